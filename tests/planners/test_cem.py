@@ -122,6 +122,30 @@ def test_same_seed_same_plan_and_no_grad():
     assert not a.requires_grad
 
 
+def test_inference_mode_gives_the_no_grad_numbers_as_ordinary_tensors():
+    """The default plans under inference mode; everything that leaves the planner is ordinary."""
+    env = PointBotEnv(2, noise_scale=0.05, seed=0)
+    td = start(env, [[-30.0, 1.0, 0.5, 0.0], [-25.0, -2.0, 0.0, 0.0]], step_count=3)
+    outs = {}
+    for mode in (True, False):
+        env.set_seed(1)
+        planner = make(env, seed=3, num_particles=2, value=quadratic_value(), constraint_key="violation",
+                       diagnostics=True, return_plan=True, inference_mode=mode)
+        outs[mode] = (planner(td.clone()), planner(td.clone()), planner)  # the second call warm starts
+    (first, second, planner), (first_ng, second_ng, _) = outs[True], outs[False]
+    for a, b in ((first, first_ng), (second, second_ng)):
+        for key in a.keys(True, True):
+            torch.testing.assert_close(a[key], b[key], rtol=0, atol=0, msg=str(key))
+            assert not a[key].is_inference(), key
+    assert not planner.plan.is_inference()
+    planner.reset(torch.tensor([True, False]))  # an in-place update of the kept warm start
+    weight = torch.ones(2, requires_grad=True)
+    (second["action"] * weight).sum().backward()  # the action takes part in autograd
+    assert weight.grad is not None
+    planner._num_fallbacks += 1  # the counters too are ordinary tensors
+    assert planner.num_fallbacks == outs[False][2].num_fallbacks + 1
+
+
 def test_batched_elements_are_independent_and_match_single_planning():
     env = PointBotEnv(1, noise_scale=0.0, start_noise=0.0)
     a, b, c = [-5.0, 2.0, 0.0, 0.0], [4.0, -3.0, 1.0, 0.0], [0.0, 8.0, 0.0, -1.0]

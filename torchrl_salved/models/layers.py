@@ -182,8 +182,17 @@ class EnsembleMLP(nn.Module):
         activation = modules["activation"]
         act = _inplace_activation(activation)
         block = self.block_rows
+        on_cpu = all_weights[0].device.type == "cpu"
+        hidden = list(zip(all_weights[:-1], all_biases[:-1]))  # (W, b) of the hidden layers
+        last_w, last_b = all_weights[-1], all_biases[-1]
 
         def run(x: torch.Tensor, members: slice | torch.Tensor | None = None) -> torch.Tensor:
+            if members is None and not torch.is_grad_enabled() and (
+                not on_cpu or x.shape[1] <= 2 * block
+            ):  # the planner's case: every member, one pass, in place (no lists built)
+                for w, b in hidden:
+                    x = act(torch.baddbmm(b, x, w))
+                return torch.baddbmm(last_b, x, last_w)
             weights, biases = all_weights, all_biases
             if members is not None:
                 if isinstance(members, slice):
@@ -195,7 +204,7 @@ class EnsembleMLP(nn.Module):
             if torch.is_grad_enabled():
                 return _forward(x, weights, biases, activation)
             rows = x.shape[1]
-            if rows <= 2 * block or x.device.type != "cpu":
+            if rows <= 2 * block or not on_cpu:
                 return _forward(x, weights, biases, act)
             # cache blocking: all the layers on one block of rows, then the next block
             parts = x.tensor_split(-(-rows // block), dim=1)

@@ -357,6 +357,8 @@ class EnsembleModelEnv(ModelBasedEnvBase):
         rng = self.rng if self.sample else None
         predict = self._modules["world_model"].structured_fn()
 
+        randn = torch.randn
+
         def transition(obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
             if low is not None:
                 action = torch.clamp(action, low, high)
@@ -365,7 +367,11 @@ class EnsembleModelEnv(ModelBasedEnvBase):
                 mean, log_var = mean[0], log_var[0]
             else:
                 mean, log_var = predict(obs, action)  # [*B, D_obs]
-            return _sample_next(obs, mean, log_var.mul_(0.5).exp_(), rng)
+            # _sample_next, inlined: s + mu + sigma * eps
+            if rng is None:
+                return obs + mean
+            eps = randn(obs.shape, generator=rng, device=obs.device, dtype=obs.dtype)
+            return torch.addcmul(obs + mean, log_var.mul_(0.5).exp_(), eps)
 
         return transition
 

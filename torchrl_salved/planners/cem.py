@@ -138,12 +138,13 @@ class SafeCEMPlanner(MPCPlannerBase):
     mean reaches, from one extra rollout, which also draws from a stochastic env's generator).
     By default the output has exactly the keys of ``CEMPlanner``'s output.
 
-    Everything runs under ``torch.no_grad()`` and is vectorised over batch x candidates x
-    particles; on an accelerator the host synchronises once per call (episode-start test) and
-    once per iteration (early stop and the all-non-finite check), never inside a tensor-step
-    rollout (a ``_step`` rollout synchronises wherever the env's ``_step`` does). On CPU, one
-    more host check per rollout spares the frozen-state bookkeeping when no imagined episode
-    ends inside the horizon.
+    Everything runs without autograd (``torch.inference_mode()`` by default, or
+    ``torch.no_grad()``) and is vectorised over batch x candidates x particles; on an
+    accelerator the host synchronises once per call (episode-start test) and once per
+    iteration (early stop and the all-non-finite check), never inside a tensor-step rollout
+    (a ``_step`` rollout synchronises wherever the env's ``_step`` does). On CPU, one more
+    host check per call spares the frozen-state bookkeeping when no imagined episode ends
+    inside the horizon.
 
     Reference: Thananjeyan et al., SAVED, arXiv:1905.13402; Chua et al., PETS,
     arXiv:1805.12114; SPEC §4.
@@ -197,6 +198,13 @@ class SafeCEMPlanner(MPCPlannerBase):
             device); the same seed gives the same plans. Default: torch's global generator.
         observation_key (NestedKey): the state key used for callables, the finiteness test and
             ``predicted_observation``. Default ``"observation"``.
+        inference_mode (bool): plan under :func:`torch.inference_mode` (no version counters
+            or view tracking: 12-16% faster per call at the small benchmark size,
+            ``benchmarks/planner_speed.py``); the action, the diagnostics and the warm start
+            are copied out as ordinary tensors. ``False`` plans under :func:`torch.no_grad`,
+            for an env that creates tensors while it is stepped and updates them in place
+            later (inference tensors cannot be updated in place outside inference mode).
+            Default ``True``.
 
     Raises:
         TypeError: for arguments of the wrong type.
@@ -242,6 +250,7 @@ class SafeCEMPlanner(MPCPlannerBase):
         diagnostics_key: str = "planner",
         generator: torch.Generator | None = None,
         observation_key: NestedKey = "observation",
+        inference_mode: bool = True,
     ):
         super().__init__(env=env, action_key=action_key)
         self.planning_horizon = _check_int("planning_horizon", planning_horizon)
@@ -298,6 +307,7 @@ class SafeCEMPlanner(MPCPlannerBase):
         self.diagnostics_key = diagnostics_key
         self.generator = generator
         self.observation_key = observation_key
+        self.inference_mode = bool(inference_mode)
         # particles allowed to violate: "more than a fraction 1 - beta" (rounding-safe)
         self._allowed_violations = math.floor((1.0 - self.beta) * self.num_particles + 1e-6)
 
@@ -351,9 +361,7 @@ class SafeCEMPlanner(MPCPlannerBase):
         self.register_buffer("_init_mean", init_mean.reshape(-1).to(device), persistent=False)
         self.register_buffer("_init_var", init_var.reshape(-1).to(device), persistent=False)
         # the ends of erfinv's argument in the truncated-normal sampler: -+(1 - 2 Phi(-2))
-        erf_high = torch.tensor(1 - 2 * _LO, dtype=dtype, device=device)
-        self.register_buffer("_erf_low", -erf_high, persistent=False)
-        self.register_buffer("_erf_high", erf_high, persistent=False)
+        self._erf_low_value, self._erf_high_value = -(1 - 2 * _LO), 1 - 2 * _LO
 
         self._prev_mean: torch.Tensor | None = None  # [*B, H, D_act], the last final means
         self._num_fallbacks: torch.Tensor | None = None
@@ -483,14 +491,16 @@ class SafeCEMPlanner(MPCPlannerBase):
 
     def _initial_stats(self, batch: torch.Size, fresh: torch.Tensor | None = None):
         """Initial mean and variance ``[*B, H, D_act]``: the shifted warm start or the prior."""
-        shape = (*batch, self.planning_horizon, self._init_mean.numel())
-        var = self._init_var.expand(shape).clone()
+        buffers = self._buffers  # (no Module.__getattr__ in the planning path)
+        init_mean, init_var = buffers["_init_mean"], buffers["_init_var"]
+        shape = (*batch, self.planning_horizon, init_mean.numel())
+        var = init_var.expand(shape).clone()
         if not self.warm_start or self._prev_mean is None:
-            return self._init_mean.expand(shape).clone(), var
-        prior = self._init_mean.expand(*batch, 1, shape[-1])
+            return init_mean.expand(shape).clone(), var
+        prior = init_mean.expand(*batch, 1, shape[-1])
         mean = torch.cat([self._prev_mean[..., 1:, :], prior], dim=-2)  # shift by one step
         if fresh is not None:
-            mean = torch.where(fresh[..., None, None], self._init_mean, mean)
+            mean = torch.where(fresh[..., None, None], init_mean, mean)
         return mean, var
 
     def _sample(self, mean: torch.Tensor, var: torch.Tensor) -> torch.Tensor:
@@ -498,20 +508,23 @@ class SafeCEMPlanner(MPCPlannerBase):
         shape = (*mean.shape[:-2], self.num_candidates, *mean.shape[-2:])
         mean = mean.unsqueeze(-3)
         var = var.unsqueeze(-3)
+        low, high = self._buffers["_low"], self._buffers["_high"]  # (no Module.__getattr__)
         if self.truncated_normal:
             # variance limited so that +-2 sigma stays in [lb, ub] (SPEC §4):
             # min(var, ((mu - lb) / 2)^2, ((ub - mu) / 2)^2)
-            half = torch.minimum(mean - self._low, self._high - mean).clamp_min_(0).div_(_TRUNC)
-            std = torch.minimum(var, half.square_()).sqrt_()  # [*B, 1, H, D]
+            half = torch.minimum(mean - low, high - mean).clamp_min_(0).div_(_TRUNC)
+            # sqrt(2) times the bounded standard deviation, [*B, 1, H, D]
+            std = torch.minimum(var, half.square_()).mul_(2.0).sqrt_()
             # inverse-CDF sampling of the standard normal truncated to [-2, 2]:
             # eps = sqrt(2) erfinv(2 (lo + (1 - 2 lo) u) - 1), u ~ U(0, 1), lo = Phi(-2)
-            # (2 (lo + (1 - 2 lo) u) - 1 lies in [2 lo - 1, 1 - 2 lo], inside erfinv's (-1, 1))
-            u = torch.rand(shape, generator=self.generator, device=mean.device, dtype=mean.dtype)
-            eps = torch.lerp(self._erf_low, self._erf_high, u).erfinv_()
-            eps = eps.mul_(math.sqrt(2)).clamp_(-_TRUNC, _TRUNC)
-            return torch.addcmul(mean, std, eps)
+            # (2 (lo + (1 - 2 lo) u) - 1 is uniform on [2 lo - 1, 1 - 2 lo], inside erfinv's
+            # (-1, 1)); the sqrt(2) is in std, the clamp keeps |eps| <= 2 against rounding
+            e = torch.empty(shape, device=mean.device, dtype=mean.dtype)
+            e = e.uniform_(self._erf_low_value, self._erf_high_value, generator=self.generator)
+            e = e.erfinv_().clamp_(-_TRUNC / math.sqrt(2), _TRUNC / math.sqrt(2))
+            return torch.addcmul(mean, std, e)
         eps = torch.randn(shape, generator=self.generator, device=mean.device, dtype=mean.dtype)
-        return torch.addcmul(mean, var.sqrt(), eps).clamp_(self._low, self._high)
+        return torch.addcmul(mean, var.sqrt(), eps).clamp_(low, high)
 
     def _expand(self, tensordict: TensorDictBase, num_candidates: int) -> TensorDictBase:
         """``[*B] -> [*B, N, P]`` rollout start; TSinf member ``p % E`` on particle ``p``."""
@@ -559,7 +572,8 @@ class SafeCEMPlanner(MPCPlannerBase):
             return None
         return env.transition_fn, env.outcome_tensors, env.done_tensors
 
-    def _imagine(self, start: TensorDictBase, actions: torch.Tensor, record: bool = False):
+    def _imagine(self, start: TensorDictBase, actions: torch.Tensor, record: bool = False,
+                 prepared: dict | None = None):
         """Roll ``actions [*B, N, H, D]`` out from ``start [*B, N, P]``.
 
         Returns:
@@ -568,7 +582,7 @@ class SafeCEMPlanner(MPCPlannerBase):
             ``[*B, N, P]``, and with ``record`` the observations ``[*B, N, P, H, D_obs]``.
         """
         if self._tensor_step is not None:
-            return self._imagine_tensors(start, actions, record)
+            return self._imagine_tensors(start, actions, record, prepared)
         # locals: attribute lookups on a TensorDictModule are slow in a tight loop
         step = self.env._step
         action_key = self.action_key
@@ -642,20 +656,15 @@ class SafeCEMPlanner(MPCPlannerBase):
         obs = torch.stack(observations, dim=nd) if record else None
         return cost, violated, td, obs
 
-    def _imagine_tensors(self, start: TensorDictBase, actions: torch.Tensor, record: bool = False):
-        """:meth:`_imagine` on plain tensors through the env's tensor step: the same numbers.
+    def _prepare_tensor_rollouts(self, start: TensorDictBase, horizon: int) -> dict:
+        """What every tensor-step rollout of one planning call from ``start [*B, N, P]`` shares.
 
-        Only the state transition runs step by step. The done flags come from the step
-        counts before the rollout (the tensor step's done depends on them alone), so the
-        frozen-after-done rule needs no per-step check; rewards and violations are computed
-        for all ``H`` steps in one call, and the final state is written into a tensordict
-        once.
+        The bound transition, the start tensors and the freezing schedule depend on the start
+        state and the horizon alone, not on the actions: they are computed once per call,
+        not once per CEM iteration.
         """
-        transition_fn, outcome, done_of = self._tensor_step
-        transition = transition_fn()  # bound for this rollout
+        transition_fn, _, done_of = self._tensor_step
         bnp = start.batch_size
-        nd = len(bnp)
-        horizon = actions.shape[-2]
         obs = start.get("observation")  # [*B, N, P, D_obs]
         device = obs.device
         count0 = start.get("step_count", None)
@@ -674,9 +683,36 @@ class SafeCEMPlanner(MPCPlannerBase):
             done = done_of(counts)  # [*B, N, P, H, 1]
             # ended[t]: done at step t or before; from step t + 1 on the carried state is frozen
             ended = done.cumsum(-2, dtype=torch.int64) > 0
+        flag = start.get("violation", None) if self.constraint_key is not None else None
+        return dict(
+            transition=transition_fn(), horizon=horizon, obs=obs, count0=count0, counts=counts,
+            done=done, ended=ended, action_shape=(*bnp, *self._action_shape),
+            start_violation=None if flag is None else flag.reshape(*bnp, -1).any(-1),
+        )
+
+    def _imagine_tensors(self, start: TensorDictBase, actions: torch.Tensor, record: bool = False,
+                         prepared: dict | None = None):
+        """:meth:`_imagine` on plain tensors through the env's tensor step: the same numbers.
+
+        Only the state transition runs step by step. The done flags come from the step
+        counts before the rollout (the tensor step's done depends on them alone), so the
+        frozen-after-done rule needs no per-step check; rewards and violations are computed
+        for all ``H`` steps in one call, and the final state is written into a tensordict
+        once. ``prepared`` is :meth:`_prepare_tensor_rollouts` of ``start`` (computed here
+        when not given).
+        """
+        horizon = actions.shape[-2]
+        if prepared is None or prepared["horizon"] != horizon:
+            prepared = self._prepare_tensor_rollouts(start, horizon)
+        outcome = self._tensor_step[1]
+        transition = prepared["transition"]
+        bnp = start.batch_size
+        nd = len(bnp)
+        obs, count0 = prepared["obs"], prepared["count0"]
+        counts, done, ended = prepared["counts"], prepared["done"], prepared["ended"]
         # one view per step, shared by the particles of a candidate: [*B, N, P, *A] each
         per_step = actions.unsqueeze(-3).expand(*bnp, *actions.shape[-2:]).unbind(-2)
-        action_shape = (*bnp, *self._action_shape)
+        action_shape = prepared["action_shape"]
         if per_step[0].shape != action_shape:
             per_step = [action.reshape(action_shape) for action in per_step]
         carried = [obs]  # the state before each step, then the final state
@@ -688,11 +724,14 @@ class SafeCEMPlanner(MPCPlannerBase):
             carried.append(obs)
         if ended is None:  # carried[t + 1] is outputs[t]: one stack of H + 1 states
             states = torch.stack(carried, dim=nd)  # [*B, N, P, H + 1, D_obs]
-            befores, afters = states[..., :-1, :], states[..., 1:, :]
+            # the outcome is elementwise: on all H + 1 contiguous states (faster kernels than
+            # on the two overlapping strided views), the reward of 0..H-1, the violation of 1..H
+            reward, violation = outcome(states, states)  # [*B, N, P, H + 1, 1] each
+            reward, violation = reward[..., :-1, :], violation[..., 1:, :]
         else:
             befores = torch.stack(carried[:-1], dim=nd)  # [*B, N, P, H, D_obs]
             afters = torch.stack(outputs, dim=nd)
-        reward, violation = outcome(befores, afters)  # [*B, N, P, H, 1] each
+            reward, violation = outcome(befores, afters)  # [*B, N, P, H, 1] each
         if ended is None:  # nothing ends before the last step: no reward is masked
             cost = reward.sum((-2, -1)).neg_()  # [*B, N, P]
             final_count, final_violation = count0 + horizon, violation[..., -1, :]
@@ -713,9 +752,8 @@ class SafeCEMPlanner(MPCPlannerBase):
         violated = None
         if self.constraint_key is not None:
             violated = violation[..., 0].any(-1)  # steps 1..H
-            flag = start.get("violation", None)  # step 0
-            if flag is not None:
-                violated = violated | flag.reshape(*bnp, -1).any(-1)
+            if prepared["start_violation"] is not None:  # step 0
+                violated = violated | prepared["start_violation"]
         observations = torch.stack(carried[1:], dim=nd) if record else None
         return cost, violated, final, observations
 
@@ -749,20 +787,21 @@ class SafeCEMPlanner(MPCPlannerBase):
         return value, miss
 
     def _score(self, cost, violated, final, value, miss):
-        """Candidate cost ``[*B, N]`` (SPEC §4), rank key ``[*B, N]``, feasible and non-finite masks."""
+        """Candidate cost ``[*B, N]`` (SPEC §4), rank key ``[*B, N]`` (``None`` without misses and
+        violations: only non-finite costs rank last), feasible and non-finite masks."""
         P = self.num_particles
         total = cost if value is None else cost + value.to(cost.dtype)  # [*B, N, P]
         obs = final.get(self.observation_key, None)
         if obs is not None and obs.is_floating_point():
-            finite_obs = torch.isfinite(obs.reshape(*obs.shape[: total.ndim], -1)).all(-1)
-            total = total.masked_fill(~finite_obs, math.nan)
+            # |x| < inf is isfinite(x) (NaN compares false) in fewer kernels; amax keeps NaN
+            largest = obs.reshape(*obs.shape[: total.ndim], -1).abs().amax(-1)
+            total = total.masked_fill(~(largest < math.inf), math.nan)
         base = total.mean(-1)  # [*B, N]
-        finite = torch.isfinite(base)
+        finite = base.abs() < math.inf
         if miss is None and violated is None:  # what follows, without misses and violations
             nonfinite = ~finite
             spec_cost = base.masked_fill(nonfinite, self.infeasible_cost)
-            rank = nonfinite.to(torch.int64).mul_(2 * P + 1)
-            return spec_cost, base, rank, finite, nonfinite
+            return spec_cost, base, None, finite, nonfinite
         zeros = torch.zeros(base.shape, dtype=torch.int64, device=base.device)
         misses = zeros if miss is None else miss.sum(-1)
         violations = zeros if violated is None else violated.sum(-1)
@@ -776,8 +815,14 @@ class SafeCEMPlanner(MPCPlannerBase):
         rank = torch.where(finite, rank, torch.full_like(rank, 2 * P + 1))
         return spec_cost, base, rank, feasible, ~finite
 
-    def _elites(self, base: torch.Tensor, rank: torch.Tensor) -> torch.Tensor:
-        """Indices ``[*B, K]`` of the elites: lowest rank, then lowest cost."""
+    def _elites(self, base: torch.Tensor, rank: torch.Tensor | None) -> torch.Tensor:
+        """Indices ``[*B, K]`` of the elites: lowest rank, then lowest cost.
+
+        ``rank=None`` (no constraint, no safe set) ranks only the non-finite costs last.
+        """
+        if rank is None:  # one sort: non-finite costs (NaN, +-inf) as +inf, after every finite one
+            key = base.masked_fill(~(base.abs() < math.inf), math.inf)
+            return torch.argsort(key, dim=-1, stable=True)[..., : self.top_k]
         by_cost = torch.argsort(torch.nan_to_num(base, nan=math.inf), dim=-1, stable=True)
         by_rank = torch.argsort(rank.gather(-1, by_cost), dim=-1, stable=True)
         return by_cost.gather(-1, by_rank[..., : self.top_k])
@@ -790,9 +835,12 @@ class SafeCEMPlanner(MPCPlannerBase):
         # alpha * old + (1 - alpha) * elite_stat, as elite_stat + alpha * (old - elite_stat)
         return torch.lerp(elite_mean, mean, self.alpha), torch.lerp(elite_var, var, self.alpha)
 
-    @torch.no_grad()
     def planning(self, tensordict: TensorDictBase) -> torch.Tensor:
         """One CEM planning step: the first action of the final mean, ``[*B, *A]``.
+
+        Runs under :func:`torch.inference_mode` (``inference_mode=True``) or
+        :func:`torch.no_grad`; what leaves the planner (the action, the diagnostics and the
+        kept warm start) is copied out of inference mode into ordinary tensors.
 
         Args:
             tensordict (TensorDict): ``[*B]`` current states (the env's observation and state
@@ -804,69 +852,90 @@ class SafeCEMPlanner(MPCPlannerBase):
         Raises:
             RuntimeError: when every candidate of a batch element has a non-finite cost.
         """
+        with torch.inference_mode() if self.inference_mode else torch.no_grad():
+            action, mean, counts, extras = self._plan(tensordict)
+        if self.inference_mode:  # ordinary tensors: usable with autograd and in place later
+            action, mean = action.clone(), mean.clone()
+            counts = [count.clone() for count in counts]
+            extras = {key: value.clone() for key, value in extras.items()}
+        self._prev_mean = mean
+        self._count(*counts)
+        for key, value in extras.items():
+            tensordict.set(key, value)
+        return action
+
+    def _plan(self, tensordict: TensorDictBase):
+        """:meth:`planning` without autograd: ``(action [*B, *A], final mean [*B, H, D], diagnostics)``."""
         batch = tensordict.batch_size
         fresh = self._auto_reset(tensordict)
         mean, var = self._initial_stats(batch, fresh)  # [*B, H, D]
         start = self._expand(tensordict, self.num_candidates)  # [*B, N, P]
+        prepared = None  # what the tensor-step rollouts of this call share
+        if self._tensor_step is not None:
+            prepared = self._prepare_tensor_rollouts(start, self.planning_horizon)
         nonfinite_count = torch.zeros(batch, dtype=torch.int64, device=mean.device)
         iterations = 0
         for _ in range(self.optim_steps):
             actions = self._sample(mean, var)  # [*B, N, H, D]
-            cost, violated, final, _ = self._imagine(start, actions)  # [*B, N, P]
+            cost, violated, final, _ = self._imagine(start, actions, prepared=prepared)  # [*B, N, P]
             value, miss = self._terminal(final)  # [*B, N, P]
             spec_cost, base, rank, feasible, nonfinite = self._score(cost, violated, final, value, miss)
             elites = self._elites(base, rank)  # [*B, K]
             mean, var = self._update(mean, var, actions, elites)
-            nonfinite_count = nonfinite_count + nonfinite.sum(-1)
+            bad = nonfinite.sum(-1)  # [*B]
+            nonfinite_count.add_(bad)
             iterations += 1
+            all_nonfinite = bad.amax() == self.num_candidates
             if self.min_variance > 0:  # one synchronisation for both tests
                 all_nonfinite, converged = torch.stack(
-                    [nonfinite.all(-1).any(), var.amax() < self.min_variance]
+                    [all_nonfinite, var.amax() < self.min_variance]
                 ).tolist()
             else:  # a variance is never below 0
-                all_nonfinite, converged = bool(nonfinite.all(-1).any()), False
+                all_nonfinite, converged = bool(all_nonfinite), False
             if all_nonfinite:
-                bad = int(nonfinite.all(-1).sum())
+                count = int((bad == self.num_candidates).sum())
                 raise RuntimeError(
                     f"SafeCEMPlanner: every one of the {self.num_candidates} candidates has a "
-                    f"non-finite cost for {bad} of {max(batch.numel(), 1)} batch element(s); the "
+                    f"non-finite cost for {count} of {max(batch.numel(), 1)} batch element(s); the "
                     "model (or value function) has most likely diverged: check its predictions "
                     "and its last fit."
                 )
             if converged:
                 break
         fallback = ~feasible.any(-1)  # [*B]
-        self._count(fallback, nonfinite_count)
-        self._prev_mean = mean
+        extras = {}
         if self.diagnostics or self.return_plan:
-            self._write_diagnostics(tensordict, spec_cost, rank, base, feasible, fallback,
-                                    nonfinite_count, iterations, mean)
-        return mean[..., 0, :].reshape(*batch, *self._action_shape)
+            extras = self._diagnostics(tensordict, spec_cost, rank, base, feasible, fallback,
+                                       nonfinite_count, iterations, mean)
+        counts = (fallback.sum(), nonfinite_count.sum())
+        return mean[..., 0, :].reshape(*batch, *self._action_shape), mean, counts, extras
 
-    def _count(self, fallback: torch.Tensor, nonfinite: torch.Tensor) -> None:
+    def _count(self, fallbacks: torch.Tensor, nonfinite: torch.Tensor) -> None:
+        """Add one call's fallbacks and non-finite scores (0-dim int64 each) to the counters."""
         if self._num_fallbacks is None:
-            self._num_fallbacks = torch.zeros((), dtype=torch.int64, device=fallback.device)
-            self._num_nonfinite = torch.zeros((), dtype=torch.int64, device=fallback.device)
-        self._num_fallbacks = self._num_fallbacks + fallback.sum()
-        self._num_nonfinite = self._num_nonfinite + nonfinite.sum()
+            self._num_fallbacks, self._num_nonfinite = fallbacks, nonfinite
+        else:
+            self._num_fallbacks = self._num_fallbacks + fallbacks
+            self._num_nonfinite = self._num_nonfinite + nonfinite
 
-    def _write_diagnostics(self, tensordict, spec_cost, rank, base, feasible, fallback,
-                           nonfinite_count, iterations, mean) -> None:
+    def _diagnostics(self, tensordict, spec_cost, rank, base, feasible, fallback,
+                     nonfinite_count, iterations, mean) -> dict:
+        """The diagnostics keys (``(diagnostics_key, name)``) and their tensors ``[*B, ...]``."""
         batch = tensordict.batch_size
         key = self.diagnostics_key
+        out = {}
         if self.diagnostics:
             best = self._elites(base, rank)[..., :1]  # [*B, 1]
-            tensordict.set((key, "cost"), spec_cost.gather(-1, best))
-            tensordict.set((key, "feasible_fraction"), feasible.float().mean(-1, keepdim=True))
-            tensordict.set((key, "fallback"), fallback.unsqueeze(-1))
-            tensordict.set((key, "num_nonfinite"), nonfinite_count.unsqueeze(-1))
-            tensordict.set(
-                (key, "num_iterations"),
-                torch.full((*batch, 1), iterations, dtype=torch.int64, device=mean.device),
+            out[key, "cost"] = spec_cost.gather(-1, best)
+            out[key, "feasible_fraction"] = feasible.float().mean(-1, keepdim=True)
+            out[key, "fallback"] = fallback.unsqueeze(-1)
+            out[key, "num_nonfinite"] = nonfinite_count.unsqueeze(-1)
+            out[key, "num_iterations"] = torch.full(
+                (*batch, 1), iterations, dtype=torch.int64, device=mean.device
             )
         if self.return_plan:
-            plan = mean.reshape(*batch, self.planning_horizon, *self._action_shape)
-            tensordict.set((key, "plan"), plan)
+            out[key, "plan"] = mean.reshape(*batch, self.planning_horizon, *self._action_shape)
             start = self._expand(tensordict, 1)  # [*B, 1, P]
             _, _, _, obs = self._imagine(start, mean.unsqueeze(-3), record=True)
-            tensordict.set((key, "predicted_observation"), obs.mean(-3).squeeze(-3))
+            out[key, "predicted_observation"] = obs.mean(-3).squeeze(-3)
+        return out
