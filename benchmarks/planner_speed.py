@@ -14,7 +14,9 @@ with 3 hidden swish layers, its input standardiser at the identity, on Pointbot 
    ``CEMPlanner`` does), a loop of ``env.step`` + ``step_mdp``, a loop of ``env._step`` (what
    ``SafeCEMPlanner`` does for envs without a tensor step), ``SafeCEMPlanner``'s tensor-step
    rollout, and the model alone: ``H`` calls of the bound transition (``transition_fn()``), a
-   floor for any planner that steps this model.
+   floor for any planner that steps this model. The last two run under
+   ``torch.inference_mode()``, as ``SafeCEMPlanner`` runs them; the others under
+   ``torch.no_grad()``.
 2. ``CEMPlanner`` as users run it (autograd on), ``CEMPlanner`` under ``torch.no_grad()``, and
    ``SafeCEMPlanner``, doing the same work: one particle, no value, no safe set, no
    constraint, all iterations (``min_variance=0``); and the model floor of the call (the
@@ -65,8 +67,9 @@ from torchrl_salved.planners import SafeCEMPlanner
 class Args:
     threads: int = 1
     """torch intra-op threads (the development machine has 2 cores, shared)."""
-    repeats: int = 5
-    """timed planning calls per configuration (the median is reported)."""
+    repeats: int = 15
+    """timed planning calls per configuration (the median is reported; the paper
+    configuration makes half as many)."""
     warmup: int = 1
     """untimed calls before timing."""
     horizon: int = 15
@@ -196,14 +199,16 @@ def rollout_strategies(env, start, num_candidates: int, horizon: int, repeats: i
     begin = planner._expand(start, num_candidates)  # [N, P=1]
     per_step = actions.unsqueeze(1).unbind(-2)  # [N, 1, D] each
 
-    def with_tensor_step():
-        planner._imagine(begin, actions)
+    def with_tensor_step():  # as SafeCEMPlanner runs it: under inference mode
+        with torch.inference_mode():
+            planner._imagine(begin, actions)
 
     def model_only():
-        transition = env.transition_fn()
-        obs = begin.get("observation")
-        for action in per_step:
-            obs = transition(obs, action)
+        with torch.inference_mode():
+            transition = env.transition_fn()
+            obs = begin.get("observation")
+            for action in per_step:
+                obs = transition(obs, action)
 
     fns = {"env.rollout": with_rollout, "env.step + step_mdp": with_step,
            "env._step loop": with_raw_step, "tensor step (SafeCEM)": with_tensor_step,
@@ -232,8 +237,8 @@ def planner_times(env, start, size: dict, args: Args) -> dict:
     begin = ours._expand(start, n)  # [N, P=1]
     action = torch.zeros(n, 1, 2)
 
-    def model_only():  # the iterations x H model steps of a call, nothing else
-        with torch.no_grad():
+    def model_only():  # the iterations x H model steps of a call, nothing else (as SafeCEM runs them)
+        with torch.inference_mode():
             for _ in range(it):
                 transition = env.transition_fn()
                 obs = begin.get("observation")

@@ -167,3 +167,19 @@ def test_bad_input():
 def test_make_pointbot_by_name():
     assert make_pointbot("pointbot4", seed=0).layout == 4
     assert make_pointbot(2).boxes.shape == (1, 2, 2)
+
+
+@pytest.mark.parametrize("layout", [1, 2, 3, 4])
+def test_outcome_of_a_whole_trajectory_in_one_call(layout):
+    """Given the same tensor twice, the rewards and violations of the two-argument call."""
+    env = PointBotEnv(layout)
+    gen = torch.Generator().manual_seed(layout)
+    states = torch.randn(40, 6, 4, generator=gen) * torch.tensor([20.0, 10.0, 2.0, 2.0])
+    states[:5] = torch.tensor([-20.0, 10.0, 0.0, 0.0])  # box corners and the goal edge included
+    states[5:10] = torch.tensor([0.5, 0.5, 0.5, 0.5])
+    reward, violation = env.outcome_tensors(states, states)
+    ref_reward, ref_violation = env.outcome_tensors(states[:, :-1], states[:, 1:])
+    assert torch.equal(reward[:, :-1], ref_reward) and torch.equal(violation[:, 1:], ref_violation)
+    assert torch.equal(violation[..., 0], env.in_obstacle(states))
+    assert torch.equal(reward[..., 0], -env.step_cost(states))
+    assert bool(violation.any()) == (layout != 1)  # layout 1 has no obstacle

@@ -145,12 +145,14 @@ def in_obstacle(states: torch.Tensor, boxes: torch.Tensor) -> torch.Tensor:
     return inside.all(-1).any(-1)
 
 
-def step_cost(states: torch.Tensor, boxes: torch.Tensor) -> torch.Tensor:
+def step_cost(states: torch.Tensor, boxes: torch.Tensor, inside: torch.Tensor | None = None) -> torch.Tensor:
     """Step cost on the state *before* the step: ``1[||s|| > 1] + 1[s in an obstacle]``.
 
     Args:
         states (Tensor): ``[*B, 4]`` states.
         boxes (Tensor): ``[M, 2, 2]`` obstacle boxes.
+        inside (Tensor, optional): bool ``[*B]``, ``in_obstacle(states, boxes)`` when the
+            caller has it already.
 
     Returns:
         float Tensor ``[*B]`` with values in ``{0, 1, 2}``.
@@ -160,7 +162,9 @@ def step_cost(states: torch.Tensor, boxes: torch.Tensor) -> torch.Tensor:
         tensor([0., 2.])
     """
     outside_goal = (~in_goal(states)).to(states.dtype)
-    return outside_goal + in_obstacle(states, boxes).to(states.dtype)
+    if inside is None:
+        inside = in_obstacle(states, boxes)
+    return outside_goal + inside.to(states.dtype)
 
 
 def dynamics(
@@ -453,7 +457,9 @@ class PointBotEnv(EnvBase):
         """``(reward, violation)``, each ``[*B, 1]``, of steps ``observation -> next_observation``.
 
         ``reward = -step_cost(observation)`` and ``violation = in_obstacle(next_observation)``;
-        elementwise over any leading dims (``[*B, T, 4]`` for ``T`` steps at once).
+        elementwise over any leading dims (``[*B, T, 4]`` for ``T`` steps at once). Given the
+        same tensor twice (a planner's whole trajectory ``[*B, T + 1, 4]``, from which it takes
+        the rewards of ``0..T-1`` and the violations of ``1..T``), the obstacle test runs once.
 
         Examples:
             >>> env = PointBotEnv(2)
@@ -463,6 +469,9 @@ class PointBotEnv(EnvBase):
             ([-1.0], [True])
         """
         boxes = self.boxes.to(observation.device)
+        if next_observation is observation:  # one obstacle test for the cost and the violation
+            inside = in_obstacle(observation, boxes)
+            return -step_cost(observation, boxes, inside)[..., None], inside[..., None]
         reward = -step_cost(observation, boxes)[..., None]
         return reward, in_obstacle(next_observation, boxes)[..., None]
 

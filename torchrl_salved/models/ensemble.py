@@ -457,7 +457,7 @@ class ProbabilisticEnsemble(nn.Module):
                     out = out.reshape(num * R * q, d_out)[slot].reshape(R, P, d_out)
                 # contiguous blocks, as in predict_members: products and kernels round by memory layout
                 out = out.reshape(*batch, d_out).contiguous()
-            mean, raw = out.split(d, dim=-1)
+            mean, raw = out[..., :d], out[..., d:]
             # _soft_clamp, the same operations: max_lv - softplus(max_lv - raw), then
             # min_lv + softplus(log_var - min_lv)
             log_var = max_lv - softplus(max_lv - raw)

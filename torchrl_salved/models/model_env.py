@@ -357,8 +357,6 @@ class EnsembleModelEnv(ModelBasedEnvBase):
         rng = self.rng if self.sample else None
         predict = self._modules["world_model"].structured_fn()
 
-        randn = torch.randn
-
         def transition(obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
             if low is not None:
                 action = torch.clamp(action, low, high)
@@ -370,7 +368,7 @@ class EnsembleModelEnv(ModelBasedEnvBase):
             # _sample_next, inlined: s + mu + sigma * eps
             if rng is None:
                 return obs + mean
-            eps = randn(obs.shape, generator=rng, device=obs.device, dtype=obs.dtype)
+            eps = obs.new_empty(obs.shape).normal_(generator=rng)  # torch.randn's draws
             return torch.addcmul(obs + mean, log_var.mul_(0.5).exp_(), eps)
 
         return transition
@@ -379,7 +377,11 @@ class EnsembleModelEnv(ModelBasedEnvBase):
         self, observation: torch.Tensor, next_observation: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """``(reward, violation)``, each ``[*B, 1]``: ``-task.step_cost(observation)`` and
-        ``task.in_obstacle(next_observation)``, elementwise over any leading dims."""
+        ``task.in_obstacle(next_observation)``, elementwise over any leading dims (the task's
+        own ``outcome_tensors`` when it has one, as :class:`~torchrl_salved.envs.PointBotEnv`)."""
+        task_outcome = getattr(self.task, "outcome_tensors", None)
+        if task_outcome is not None:
+            return task_outcome(observation, next_observation)
         reward = -self.task.step_cost(observation)[..., None]
         return reward, self.task.in_obstacle(next_observation)[..., None]
 

@@ -576,6 +576,9 @@ class SafeCEMPlanner(MPCPlannerBase):
                  prepared: dict | None = None):
         """Roll ``actions [*B, N, H, D]`` out from ``start [*B, N, P]``.
 
+        ``prepared`` (tensor-step envs only) is :meth:`_prepare_tensor_rollouts` of ``start``,
+        shared by the rollouts of one planning call; it is computed here when not given.
+
         Returns:
             cost ``[*B, N, P]`` (sum of ``-reward``, masked after the first done), violated
             ``[*B, N, P]`` bool (any step ``0..H``) or ``None``, the final tensordict
