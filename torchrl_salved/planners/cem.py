@@ -688,8 +688,8 @@ class SafeCEMPlanner(MPCPlannerBase):
             ended = done.cumsum(-2, dtype=torch.int64) > 0
         flag = start.get("violation", None) if self.constraint_key is not None else None
         return dict(
-            transition=transition_fn(), horizon=horizon, obs=obs, count0=count0, counts=counts,
-            done=done, ended=ended, action_shape=(*bnp, *self._action_shape),
+            transition=transition_fn(), horizon=horizon, batch=bnp, obs=obs, count0=count0,
+            counts=counts, done=done, ended=ended, action_shape=(*bnp, *self._action_shape),
             start_violation=None if flag is None else flag.reshape(*bnp, -1).any(-1),
         )
 
@@ -705,7 +705,7 @@ class SafeCEMPlanner(MPCPlannerBase):
         when not given).
         """
         horizon = actions.shape[-2]
-        if prepared is None or prepared["horizon"] != horizon:
+        if prepared is None or prepared["horizon"] != horizon or prepared["batch"] != start.batch_size:
             prepared = self._prepare_tensor_rollouts(start, horizon)
         outcome = self._tensor_step[1]
         transition = prepared["transition"]
