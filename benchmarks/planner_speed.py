@@ -34,8 +34,10 @@ with 3 hidden swish layers, its input standardiser at the identity, on Pointbot 
    row-major or column-major (``EnsembleLinear``), and the paper-size dynamics MLP
    (5 x 1,600 rows) in one pass or in cache blocks (``EnsembleMLP.block_rows``).
 
-It prints a table and, last, one JSON line with ``speedup_small``, ``speedup_paper`` and
-``peak_fraction``; with ``--out`` it also writes the rows and the summary as JSON. The load
+It prints a table and, last, one JSON line with ``speedup_small``, ``speedup_paper`` (ratios
+of the median times) and ``peak_fraction``, and ``speedup_*_paired``, the median of the
+per-round ratios of neighbouring calls (less sensitive to bursts of load on a shared CPU); with
+``--out`` it also writes the rows and the summary as JSON. The load
 average of the machine (``/proc/loadavg``) is recorded at the start and the end. Targets on
 the development CPU: ``speedup_small >= 3``, ``speedup_paper >= 1.3``, ``peak_fraction >= 0.6``.
 """
@@ -120,10 +122,11 @@ def median_time(fn, repeats: int, warmup: int) -> float:
 
 
 def interleaved_times(fns: dict, repeats: int, warmup: int) -> dict:
-    """``{name: (median, min)}`` seconds per call, the calls of all ``fns`` taken in turn.
+    """``{name: (median, min, times)}`` seconds per call, the calls of all ``fns`` taken in turn.
 
     Interleaving spreads the load of other processes on a shared CPU evenly over the
-    candidates being compared, so their ratio is less noisy than their absolute times.
+    candidates being compared, so their ratio is less noisy than their absolute times;
+    ``times[i]`` of two names are neighbours in time (see :func:`paired_ratio`).
     """
     for fn in fns.values():
         for _ in range(warmup):
@@ -134,7 +137,12 @@ def interleaved_times(fns: dict, repeats: int, warmup: int) -> dict:
             t0 = time.perf_counter()
             fn()
             times[name].append(time.perf_counter() - t0)
-    return {name: (statistics.median(t), min(t)) for name, t in times.items()}
+    return {name: (statistics.median(t), min(t), t) for name, t in times.items()}
+
+
+def paired_ratio(times: dict, slow: str, fast: str) -> float:
+    """Median over rounds of ``slow_i / fast_i``: calls of one round saw about the same load."""
+    return statistics.median(a / b for a, b in zip(times[slow][2], times[fast][2]))
 
 
 def matmul_peak(threads: int, size: int, repeats: int) -> float:
@@ -356,7 +364,7 @@ def main() -> None:
         env, start = make_model_env(size["hidden"], args.seed, size["members"])
         times = rollout_strategies(env, start, size["candidates"], args.horizon,
                                    max(3, 2 * args.repeats), args.warmup)
-        for how, (t, t_min) in times.items():
+        for how, (t, t_min, _) in times.items():
             print(f"{name:8s} {how:24s} {t * 1e3:10.2f} {t_min * 1e3:9.2f}")
             rows.append(dict(section="rollout", size=name, method=how, seconds=t,
                              seconds_min=t_min))
@@ -376,13 +384,14 @@ def main() -> None:
         env, start = make_model_env(size["hidden"], args.seed, size["members"])
         times = planner_times(env, start, size, args)
         ours = times["SafeCEMPlanner"][0]
-        for how, (t, t_min) in times.items():
+        for how, (t, t_min, _) in times.items():
             print(f"{name:8s} {how:26s} {t * 1e3:10.1f} {t_min * 1e3:9.1f} {t / ours:15.2f}x")
             rows.append(dict(section="planner", size=name, method=how, seconds=t,
                              seconds_min=t_min, **size))
         speedups[name] = times["CEMPlanner (autograd on)"][0] / ours
         speedups[name + "_no_grad"] = times["CEMPlanner (no_grad)"][0] / ours
         speedups[name + "_min"] = times["CEMPlanner (autograd on)"][1] / times["SafeCEMPlanner"][1]
+        speedups[name + "_paired"] = paired_ratio(times, "CEMPlanner (autograd on)", "SafeCEMPlanner")
         # the best any planner could do on this model: the stock time over the model floor
         speedups[name + "_bound"] = times["CEMPlanner (autograd on)"][0] / times["model alone (floor)"][0]
 
@@ -415,6 +424,8 @@ def main() -> None:
         speedup_small_vs_no_grad=round(speedups["small_no_grad"], 3),
         speedup_paper_vs_no_grad=round(speedups["paper_no_grad"], 3),
         speedup_small_of_min_times=round(speedups["small_min"], 3),
+        speedup_small_paired=round(speedups["small_paired"], 3),
+        speedup_paper_paired=round(speedups["paper_paired"], 3),
         speedup_paper_of_min_times=round(speedups["paper_min"], 3),
         speedup_small_bound=round(speedups["small_bound"], 3),
         speedup_paper_bound=round(speedups["paper_bound"], 3),
