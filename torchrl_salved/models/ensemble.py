@@ -417,31 +417,34 @@ class ProbabilisticEnsemble(nn.Module):
             True
         """
         modules = self._modules  # (no Module.__getattr__: planning builds this often)
-        norm = modules["input_norm"]._buffers  # Standardizer's (x - mean) / std, inlined
-        shift, scale = norm["mean"], norm["std"]
+        buffers = modules["input_norm"]._buffers
+        shift, scale = buffers["mean"], buffers["std"]
+
+        def norm(x: torch.Tensor) -> torch.Tensor:  # Standardizer.forward, without a module call
+            return (x - shift).div_(scale)
+
         run = modules["body"].inference_fn()
         params = self._parameters
         max_lv, min_lv = params["max_log_var"], params["min_log_var"]
         num, d, d_in = self.num_members, self.state_dim, self.in_features
         d_out = 2 * d
-        softplus = F.softplus
 
         def predict(states: torch.Tensor, actions: torch.Tensor):
             x = torch.cat([states, actions], dim=-1)  # [*B, P, D_in]
             batch = x.shape[:-1]
             if num == 1:  # every row on the one member
-                out = run((x.view(1, -1, d_in) - shift).div_(scale)).view(*batch, d_out)
+                out = run(norm(x.view(1, -1, d_in))).view(*batch, d_out)
             else:
                 P = batch[-1]
                 flat = x.reshape(-1, P, d_in)  # [R, P, D_in]
                 R = flat.shape[0]
                 if P < num:  # particle p -> member p: members 0..P-1 only
                     block = flat.transpose(0, 1).contiguous()  # [P, R, D_in]
-                    out = run((block - shift).div_(scale), slice(0, P)).transpose(0, 1)  # [R, P, 2 D_obs]
+                    out = run(norm(block), slice(0, P)).transpose(0, 1)  # [R, P, 2 D_obs]
                 elif P % num == 0:  # particle p = j E + e -> member e: one [E, R P / E] block
                     q = P // num
                     block = flat.reshape(R, q, num, d_in).permute(2, 0, 1, 3).reshape(num, R * q, d_in)
-                    out = run((block - shift).div_(scale))  # [E, R q, 2 D_obs]
+                    out = run(norm(block))  # [E, R q, 2 D_obs]
                     out = out.view(num, R, q, d_out).permute(1, 2, 0, 3).reshape(R, P, d_out)
                 else:  # the padded [E, C] block of predict_members, its slots computed, not sorted
                     q = -(-P // num)  # particles of member 0 per row; C = R q
@@ -453,15 +456,11 @@ class ProbabilisticEnsemble(nn.Module):
                     slot = slot.reshape(-1)  # [R P], row -> place in the padded block
                     padded = x.new_zeros(num * R * q, d_in)
                     padded[slot] = flat.reshape(-1, d_in)
-                    out = run((padded.view(num, R * q, d_in) - shift).div_(scale))  # [E, C, 2 D_obs]
+                    out = run(norm(padded.view(num, R * q, d_in)))  # [E, C, 2 D_obs]
                     out = out.reshape(num * R * q, d_out)[slot].reshape(R, P, d_out)
                 # contiguous blocks, as in predict_members: products and kernels round by memory layout
                 out = out.reshape(*batch, d_out).contiguous()
-            mean, raw = out[..., :d], out[..., d:]
-            # _soft_clamp, the same operations: max_lv - softplus(max_lv - raw), then
-            # min_lv + softplus(log_var - min_lv)
-            log_var = max_lv - softplus(max_lv - raw)
-            return mean, softplus(log_var - min_lv).add_(min_lv)
+            return out[..., :d], _soft_clamp(out[..., d:], max_lv, min_lv)
 
         return predict
 

@@ -183,16 +183,8 @@ class EnsembleMLP(nn.Module):
         act = _inplace_activation(activation)
         block = self.block_rows
         on_cpu = all_weights[0].device.type == "cpu"
-        hidden = list(zip(all_weights[:-1], all_biases[:-1]))  # (W, b) of the hidden layers
-        last_w, last_b = all_weights[-1], all_biases[-1]
 
         def run(x: torch.Tensor, members: slice | torch.Tensor | None = None) -> torch.Tensor:
-            if members is None and not torch.is_grad_enabled() and (
-                not on_cpu or x.shape[1] <= 2 * block
-            ):  # the planner's case: every member, one pass, in place (no lists built)
-                for w, b in hidden:
-                    x = act(torch.baddbmm(b, x, w))
-                return torch.baddbmm(last_b, x, last_w)
             weights, biases = all_weights, all_biases
             if members is not None:
                 if isinstance(members, slice):

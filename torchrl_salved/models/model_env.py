@@ -365,11 +365,7 @@ class EnsembleModelEnv(ModelBasedEnvBase):
                 mean, log_var = mean[0], log_var[0]
             else:
                 mean, log_var = predict(obs, action)  # [*B, D_obs]
-            # _sample_next, inlined: s + mu + sigma * eps
-            if rng is None:
-                return obs + mean
-            eps = obs.new_empty(obs.shape).normal_(generator=rng)  # torch.randn's draws
-            return torch.addcmul(obs + mean, log_var.mul_(0.5).exp_(), eps)
+            return _sample_next(obs, mean, log_var.mul_(0.5).exp_(), rng)
 
         return transition
 
@@ -397,5 +393,5 @@ def _sample_next(obs: torch.Tensor, mean: torch.Tensor, std: torch.Tensor, rng) 
     next_obs = obs + mean
     if rng is None:
         return next_obs
-    eps = torch.randn(obs.shape, generator=rng, device=obs.device, dtype=obs.dtype)
+    eps = obs.new_empty(obs.shape).normal_(generator=rng)  # torch.randn's draws, fewer lookups
     return torch.addcmul(next_obs, std, eps)

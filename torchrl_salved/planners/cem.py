@@ -39,6 +39,11 @@ def _strip_next(key: NestedKey, name: str) -> NestedKey:
     return rest[0] if len(rest) == 1 else rest
 
 
+def _finite(x: torch.Tensor) -> torch.Tensor:
+    """``isfinite(x)`` as ``|x| < inf`` (NaN compares false): fewer kernels on CPU."""
+    return x.abs() < math.inf
+
+
 def _check_int(name: str, value, minimum: int = 1) -> int:
     if isinstance(value, bool) or not isinstance(value, int):
         raise TypeError(f"SafeCEMPlanner: {name} must be an int, got {value!r}")
@@ -796,11 +801,10 @@ class SafeCEMPlanner(MPCPlannerBase):
         total = cost if value is None else cost + value.to(cost.dtype)  # [*B, N, P]
         obs = final.get(self.observation_key, None)
         if obs is not None and obs.is_floating_point():
-            # |x| < inf is isfinite(x) (NaN compares false) in fewer kernels; amax keeps NaN
-            largest = obs.reshape(*obs.shape[: total.ndim], -1).abs().amax(-1)
-            total = total.masked_fill(~(largest < math.inf), math.nan)
+            largest = obs.reshape(*obs.shape[: total.ndim], -1).abs().amax(-1)  # amax keeps NaN
+            total = total.masked_fill(~_finite(largest), math.nan)
         base = total.mean(-1)  # [*B, N]
-        finite = base.abs() < math.inf
+        finite = _finite(base)
         if miss is None and violated is None:  # what follows, without misses and violations
             nonfinite = ~finite
             spec_cost = base.masked_fill(nonfinite, self.infeasible_cost)
@@ -824,7 +828,7 @@ class SafeCEMPlanner(MPCPlannerBase):
         ``rank=None`` (no constraint, no safe set) ranks only the non-finite costs last.
         """
         if rank is None:  # one sort: non-finite costs (NaN, +-inf) as +inf, after every finite one
-            key = base.masked_fill(~(base.abs() < math.inf), math.inf)
+            key = base.masked_fill(~_finite(base), math.inf)
             return torch.argsort(key, dim=-1, stable=True)[..., : self.top_k]
         by_cost = torch.argsort(torch.nan_to_num(base, nan=math.inf), dim=-1, stable=True)
         by_rank = torch.argsort(rank.gather(-1, by_cost), dim=-1, stable=True)
