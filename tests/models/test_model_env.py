@@ -55,7 +55,7 @@ def test_check_env_specs(propagation, batch_size):
 
 
 def test_step_follows_the_model_and_the_task_rules():
-    env = EnsembleModelEnv(known_model(), PointBotEnv(2, seed=0), sample=False, seed=0)
+    env = EnsembleModelEnv(known_model(), PointBotEnv(2, seed=0), sample=False, max_steps=100, seed=0)
     # In the wall (cost 2, stays in it); just left of it (cost 1, steps into it); in the goal.
     obs = torch.tensor([[-25.0, 0.0, 0.0, 0.0], [-32.0, 0.0, 0.0, 0.0], [0.1, 0.0, 0.0, 0.0]])
     td = TensorDict(observation=obs, action=torch.zeros(3, 2), member=torch.tensor([0, 2, 1]),
@@ -73,6 +73,24 @@ def test_step_follows_the_model_and_the_task_rules():
     assert out["done"][:, 0].tolist() == [False, False, True]
     assert not out["terminated"].any()
     assert env.member_key not in out.keys()
+
+
+def test_no_time_limit_by_default():
+    """A planning model is not a real episode: it never truncates unless given max_steps."""
+    env = EnsembleModelEnv(known_model(), PointBotEnv(2, max_steps=100, seed=0), sample=False, seed=0)
+    assert env.max_steps is None
+    td = env.reset(TensorDict(observation=torch.zeros(2, 4), step_count=torch.tensor([[0], [99]]),
+                              batch_size=[2]))
+    rollout = env.rollout(5, auto_reset=False, tensordict=td)  # stops at the first done: none
+    assert rollout.batch_size == (2, 5)
+    assert rollout["next", "step_count"][1, :, 0].tolist() == [100, 101, 102, 103, 104]
+    assert not rollout["next", "done"].any() and not rollout["next", "truncated"].any()
+    assert not env.done_tensors(torch.tensor([[100], [10**6]])).any()
+    assert env.observation_spec["step_count"].is_in(rollout["next", "step_count"])
+    check_env_specs(env, seed=0)
+    limited = EnsembleModelEnv(known_model(), PointBotEnv(2, seed=0), max_steps=3, seed=0)
+    assert limited.done_tensors(torch.tensor([[2], [3]])).tolist() == [[False], [True]]
+    check_env_specs(limited, seed=0)
 
 
 def test_actions_are_clipped_to_the_task_bounds():
@@ -186,6 +204,9 @@ def test_bad_inputs_raise():
         EnsembleModelEnv(small, task)
     with pytest.raises(ValueError, match="generator must be on"):
         EnsembleModelEnv(model, task, generator=SimpleNamespace(device=torch.device("cuda")))
+    for bad_steps in (0, 2.5, True):
+        with pytest.raises(ValueError, match="max_steps must be None or an int"):
+            EnsembleModelEnv(model, task, max_steps=bad_steps)
     env = EnsembleModelEnv(model, task, seed=0)
     bad = TensorDict(observation=torch.zeros(3, 4), action=torch.zeros(2, 2), batch_size=[])
     with pytest.raises(ValueError, match="action must be"):
@@ -197,7 +218,8 @@ def random_env(propagation="tsinf", num_members=E, layout=2, seed=0):
     torch.manual_seed(0)
     model = ProbabilisticEnsemble(4, 2, num_members=num_members, hidden=16, depth=2,
                                   weight_decays=(0.0, 0.0, 0.0))
-    return EnsembleModelEnv(model, PointBotEnv(layout, seed=0), propagation=propagation, seed=seed)
+    return EnsembleModelEnv(model, PointBotEnv(layout, seed=0), propagation=propagation, max_steps=100,
+                            seed=seed)
 
 
 def start_batch(n=3, p=7):

@@ -330,18 +330,140 @@ def test_nonfinite_scores_are_infeasible_and_all_nonfinite_raises():
 
 
 # -- rollout semantics: done masking and TSinf members -----------------------------------------
-def test_costs_after_done_are_masked_and_state_frozen():
+def test_truncation_does_not_end_imagined_rollouts():
+    """A time limit is not a termination: every step is counted past the real episode's end."""
     env = PointBotEnv(1, noise_scale=0.0, start_noise=0.0, max_steps=100)
     planner = SafeCEMPlanner(env, 5, 1, 1, 1)
-    td = start(env, [-10.0, 0.0, 0.0, 0.0], step_count=98)  # truncated after 2 more steps
-    begin = planner._expand(td, 1)
-    actions = torch.ones(1, 5, 2)  # [N=1, H=5, D=2]
-    cost, _, final, obs = planner._imagine(begin, actions, record=True)
-    assert cost.item() == 2.0  # steps 99 and 100 only
-    assert final["step_count"].item() == 100
-    expected = torch.tensor([-9.0, 1.0, 1.8, 1.8])  # the state after 2 steps, then frozen
+    td = start(env, [-10.0, 0.0, 0.0, 0.0], step_count=98)  # the real episode ends in 2 steps
+    cost, _, final, obs = planner._imagine(planner._expand(td, 1), torch.ones(1, 5, 2), record=True)
+    assert cost.item() == 5.0  # steps 99..103, all outside the goal
+    assert final["step_count"].item() == 103
+    expected = torch.tensor([-1.808, 8.192, 3.3616, 3.3616])  # p += v, then v = 0.8 v + 1, 5 times
     torch.testing.assert_close(final["observation"][0, 0], expected)
     torch.testing.assert_close(obs[0, 0, -1], expected)
+
+
+class _UserEnv(EnvBase):
+    """A user's stateless env: ``x' = x + a`` on the plane, reward ``-|x'|``, a time limit
+    (``truncated`` after ``max_steps``) and a pit (``terminated`` once ``x' >= 5``); the
+    ``violation`` flag is ``x' >= 6``, a state only reached past the pit."""
+
+    batch_locked = False
+
+    def __init__(self, max_steps=100):
+        super().__init__()
+        self.max_steps = max_steps
+        self.observation_spec = Composite(observation=Unbounded((2,)),
+                                          step_count=Unbounded((1,), dtype=torch.int64),
+                                          violation=Unbounded((1,), dtype=torch.bool))
+        self.state_spec = Composite(observation=Unbounded((2,)), step_count=Unbounded((1,), dtype=torch.int64))
+        self.action_spec = Bounded(-1.0, 1.0, (2,))
+        self.reward_spec = Unbounded((1,))
+        self.done_spec = Composite(done=Unbounded((1,), dtype=torch.bool),
+                                   terminated=Unbounded((1,), dtype=torch.bool),
+                                   truncated=Unbounded((1,), dtype=torch.bool))
+
+    def _reset(self, td):
+        batch = td.batch_size if td is not None else self.batch_size
+        false = torch.zeros(*batch, 1, dtype=torch.bool)
+        return TensorDict({"observation": torch.zeros(*batch, 2), "step_count": torch.zeros(*batch, 1, dtype=torch.int64),
+                           "violation": false, "done": false, "terminated": false, "truncated": false}, batch)
+
+    def _step(self, td):
+        nxt = td["observation"] + td["action"].clamp(-1, 1)
+        count = td["step_count"] + 1
+        terminated = nxt[..., :1] >= 5
+        truncated = count >= self.max_steps
+        return TensorDict({"observation": nxt, "step_count": count, "violation": nxt[..., :1] >= 6,
+                           "reward": -nxt.norm(dim=-1, keepdim=True), "terminated": terminated,
+                           "truncated": truncated, "done": terminated | truncated}, td.batch_size)
+
+    def _set_seed(self, seed):
+        pass
+
+
+def _user_start(x, step_count):
+    return TensorDict({"observation": torch.tensor(x), "step_count": torch.tensor([step_count]),
+                       "violation": torch.tensor([False])}, [])
+
+
+def test_a_user_termination_still_ends_imagined_rollouts():
+    env = _UserEnv(max_steps=100)
+    planner = SafeCEMPlanner(env, 5, 1, 1, 1, constraint_key="violation")
+    assert planner._tensor_step is None and planner._done_out_keys == ["terminated"]
+    td = _user_start([3.0, 0.0], step_count=98)  # truncated after 2 steps: ignored
+    cost, violated, final, obs = planner._imagine(planner._expand(td, 1), torch.ones(1, 5, 2), record=True)
+    # x = (4, 1) then (5, 2): terminated at step 2; later costs and violations not counted
+    assert cost.item() == pytest.approx(math.hypot(4, 1) + math.hypot(5, 2))
+    assert not violated.any()  # x' = 6 is seen only after the termination
+    assert final["observation"][0, 0].tolist() == [5.0, 2.0] and final["step_count"].item() == 100
+    assert obs[0, 0, -1].tolist() == [5.0, 2.0]
+    # the same start without the pit in reach: all five steps counted
+    cost, _, final, _ = planner._imagine(planner._expand(_user_start([-3.0, 0.0], 98), 1), torch.ones(1, 5, 2))
+    assert cost.item() == pytest.approx(sum(math.hypot(-3 + t, t) for t in range(1, 6)))
+    assert final["step_count"].item() == 103
+
+
+def _plan_at(planner, td, step_count, reseed=None):
+    td = td.clone()
+    td["step_count"] = torch.full_like(td["step_count"], step_count)
+    planner.reset()
+    planner.generator.manual_seed(0)
+    if reseed is not None:
+        reseed()
+    out = planner(td)
+    return out["action"], planner.plan
+
+
+@pytest.mark.parametrize("name", ["pointbot", "model", "user"])
+def test_the_plan_at_step_99_is_the_plan_at_step_0(name):
+    """Same state and seed: the real episode's time limit does not change the plan (any env)."""
+    if name == "pointbot":
+        env = PointBotEnv(1, noise_scale=0.05, max_steps=100, seed=0)
+        td, reseed = start(env, [0.5, 0.2, 0.3, 0.0]), lambda: env.set_seed(1)
+    elif name == "model":
+        env = _model_env("tsinf", layout=1)
+        td, reseed = env.reset(start(env.task, [0.5, 0.2, 0.3, 0.0])), lambda: env.set_seed(1)
+    else:
+        env, reseed = _UserEnv(max_steps=100), None
+        td = _user_start([0.5, 0.2], 0)
+    planner = make(env, horizon=8, iters=3, n=40, k=5, value=None if name == "user" else quadratic_value(),
+                   num_particles=1 if name == "user" else 3)
+    assert (planner._tensor_step is None) == (name == "user")
+    first, first_plan = _plan_at(planner, td, 0, reseed)
+    last, last_plan = _plan_at(planner, td, 99, reseed)
+    assert torch.equal(first, last) and torch.equal(first_plan, last_plan)
+
+
+def test_stock_cem_planner_on_the_model_env_ignores_the_time_limit():
+    """The ``cem`` method's TorchRL CEMPlanner masks rewards after ``done``: its model never truncates."""
+    env = _model_env("tsinf", layout=1)
+    planner = CEMPlanner(env, 8, 3, 40, 5)
+    td = env.reset(start(env.task, [0.5, 0.2, 0.3, 0.0]))  # in the goal: the costs differ
+    actions = []
+    for step_count in (0, 99):
+        td["step_count"] = torch.full_like(td["step_count"], step_count)
+        torch.manual_seed(0)
+        env.set_seed(1)
+        actions.append(planner(td.clone())["action"])
+    assert torch.equal(actions[0], actions[1])
+
+
+def test_a_value_lowest_outside_the_goal_does_not_pull_the_last_action_out():
+    """In the goal at the real episode's last step, with ``V`` lowest at ``(0, 0, 1, 1)`` (just
+    outside the goal, one kick away): the planner sees the cost of the steps after the kick."""
+    env = PointBotEnv(1, noise_scale=0.0, start_noise=0.0, max_steps=100)
+    target = torch.tensor([0.0, 0.0, 1.0, 1.0])
+    value = TensorDictModule(lambda o: 0.5 * (o - target).norm(dim=-1, keepdim=True),
+                             in_keys=["observation"], out_keys=["state_value"])
+    td = start(env, [0.0, 0.0, 0.0, 0.0], step_count=99)
+
+    def next_state(horizon):
+        planner = make(env, horizon=horizon, iters=5, n=100, k=10, value=value)
+        return env.step_tensors(td["observation"], planner(td.clone())["action"]).observation
+
+    assert in_goal(next_state(5))  # staying costs V(0) = 0.71; leaving costs >= 1 per step outside
+    assert not in_goal(next_state(1))  # a horizon cut at the time limit would leave the goal
 
 
 class _MemberEnv(EnvBase):
@@ -469,14 +591,17 @@ def test_imagined_rollout_matches_env_rollout(step_count):
     td = start(env, [[-35.0, 0.0, 2.0, 0.0], [-10.0, 3.0, 0.0, 1.0]], step_count=step_count)
     actions = torch.rand(2, 6, 8, 2, generator=torch.Generator().manual_seed(0)) * 2 - 1
     cost, violated, final, _ = planner._imagine(planner._expand(td, 6), actions)  # [2, 6, 1]
+    # env.rollout resets a done element; the imagined rollout goes on past the time limit, as
+    # the real rollout from step 10 with the same states does
+    td["step_count"] = torch.full_like(td["step_count"], 10)
     reference = env.rollout(8, _PrecomputedActionsSequentialSetter(actions), auto_reset=False,
                             tensordict=td.unsqueeze(-1).expand(2, 6).clone(), break_when_any_done=False)
-    reward = _mask_post_done_reward(reference, time_dim=2)  # [2, 6, 8, 1]
+    # TorchRL's masking rule, on terminations (there are none: a truncation masks nothing)
+    reward = _mask_post_done_reward(reference, done_key=("next", "terminated"), time_dim=2)  # [2, 6, 8, 1]
     torch.testing.assert_close(cost[..., 0], -reward.sum((-2, -1)))
     seen = reference["violation"].any(-2) | reference["next", "violation"].any(-2)
     assert torch.equal(violated[..., 0], seen[..., 0])
-    if step_count == 10:  # no done inside the horizon: the same final state
-        torch.testing.assert_close(final["observation"][..., 0, :], reference["next", "observation"][..., -1, :])
+    torch.testing.assert_close(final["observation"][..., 0, :], reference["next", "observation"][..., -1, :])
 
 
 def test_transformed_env_goes_through_its_transforms():

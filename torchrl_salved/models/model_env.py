@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from torchrl.data import Bounded, Categorical
+from torchrl.data import Bounded, Categorical, Unbounded
 from torchrl.envs import EnvBase
 from torchrl.envs.model_based import ModelBasedEnvBase
 
@@ -48,8 +48,11 @@ class EnsembleModelEnv(ModelBasedEnvBase):
       over members). With ``sample=False`` this is PETS's deterministic expectation.
 
     The rest mirrors the task exactly: ``reward = -task.step_cost(s)`` on the state *before*
-    the step, ``violation = task.in_obstacle(s')``, ``step_count + 1``, truncation (``done``)
-    when ``step_count`` reaches ``task.max_steps``, never terminated. The true task's
+    the step, ``violation = task.in_obstacle(s')``, ``step_count + 1``, never terminated. The
+    model env has no time limit of its own (as TorchRL's ``ModelBasedEnvBase``): an imagined
+    rollout is not a real episode, and a time limit is a truncation, not a termination
+    (Pardo et al. 2018), so a planner must not see the real episode's. With ``max_steps`` it
+    truncates (``done`` and ``truncated``) when ``step_count`` reaches ``max_steps``. The true task's
     "stuck in an obstacle" rule is not imposed: the model predicts what it learnt. Steps run
     under ``torch.no_grad()`` (planning needs no graph).
 
@@ -66,11 +69,14 @@ class EnsembleModelEnv(ModelBasedEnvBase):
         task_env (EnvBase): the true task, e.g. a ``PointBotEnv``: its specs are copied, and it
             must have tensor methods ``step_cost(states) -> [*B]`` and
             ``in_obstacle(states) -> bool [*B]`` and a ``"observation"``, ``"step_count"``
-            and ``"violation"`` observation spec. Its ``max_steps`` (if any) sets truncation.
-            :meth:`reset` without a state draws start states from it (its generator).
+            and ``"violation"`` observation spec. :meth:`reset` without a state draws start
+            states from it (its generator).
         propagation (str): one of :data:`PROPAGATIONS`. Default ``"tsinf"`` (SPEC §3).
         member_key (str): key of the member index under TSinf. Default ``"member"``.
         sample (bool): add the ``sigma * eps`` noise. Default True (SPEC §3).
+        max_steps (int, optional): truncate imagined episodes after this many steps (e.g.
+            ``task_env.max_steps`` to mirror the real task's time limit). Default None: never
+            truncate, the ``step_count`` just counts (its spec is then unbounded above).
         generator (torch.Generator, optional): source of ``eps`` and TS1 members, on the
             env's device. Default: a new generator seeded by ``seed``.
         seed (int, optional): seed of the new generator when ``generator`` is None; None
@@ -101,6 +107,7 @@ class EnsembleModelEnv(ModelBasedEnvBase):
         propagation: str = "tsinf",
         member_key: str = "member",
         sample: bool = True,
+        max_steps: int | None = None,
         generator: torch.Generator | None = None,
         seed: int | None = None,
         device=None,
@@ -135,8 +142,10 @@ class EnsembleModelEnv(ModelBasedEnvBase):
         self.propagation = propagation
         self.member_key = member_key
         self.sample = bool(sample)
-        max_steps = getattr(task_env, "max_steps", None)
-        self.max_steps = None if max_steps is None else int(max_steps)
+        if max_steps is not None and (isinstance(max_steps, bool) or not isinstance(max_steps, int)
+                                      or max_steps < 1):
+            raise ValueError(f"{owner}: max_steps must be None or an int >= 1, got {max_steps!r}")
+        self.max_steps = max_steps
         self._make_spec(task_env)
         if generator is not None:
             if torch.device(generator.device).type != self.device.type:
@@ -148,6 +157,18 @@ class EnsembleModelEnv(ModelBasedEnvBase):
 
     def _make_spec(self, task_env: EnvBase) -> None:
         self.set_specs_from_env(task_env)
+        # the step count is bounded by this env's time limit, not the task's
+        if self.max_steps is None:
+            count = Unbounded(shape=(*self.batch_size, 1), dtype=torch.int64, device=self.device)
+        else:
+            count = Bounded(low=0, high=self.max_steps, shape=(*self.batch_size, 1), dtype=torch.int64,
+                            device=self.device)
+        for name in ("observation_spec", "state_spec"):
+            spec = getattr(self, name)
+            if "step_count" in spec.keys():
+                spec = spec.clone()
+                spec["step_count"] = count.clone()
+                setattr(self, name, spec)
         if self.propagation == "tsinf":
             state_spec = self.state_spec.clone()
             state_spec[self.member_key] = Categorical(
@@ -382,7 +403,7 @@ class EnsembleModelEnv(ModelBasedEnvBase):
         return reward, self.task.in_obstacle(next_observation)[..., None]
 
     def done_tensors(self, step_count: torch.Tensor) -> torch.Tensor:
-        """bool ``[*B, 1]``: truncation, ``step_count >= task.max_steps`` (never without one)."""
+        """bool ``[*B, 1]``: truncation, ``step_count >= max_steps`` (never when it is None)."""
         if self.max_steps is None:
             return torch.zeros(step_count.shape, dtype=torch.bool, device=step_count.device)
         return step_count >= self.max_steps

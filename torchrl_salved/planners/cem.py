@@ -11,12 +11,24 @@ from tensordict import NestedKey, TensorDictBase, unravel_key
 from tensordict.nn import TensorDictModuleBase
 from torchrl.modules.planners.common import MPCPlannerBase
 
-try:  # the same done keys TorchRL's CEMPlanner masks rewards with
-    from torchrl.modules.planners.common import _planning_done_keys
-except ImportError:  # pragma: no cover - older torchrl
 
-    def _planning_done_keys(env) -> list[NestedKey]:
-        return [unravel_key(("next", k)) for k in env.done_keys if unravel_key(k)[-1] == "done"]
+def _termination_keys(env) -> list[NestedKey]:
+    """The ``("next", ...)`` keys that end an imagined rollout: each done group's ``terminated``.
+
+    A time limit is a truncation, not a termination (Pardo et al. 2018, "Time Limits in
+    Reinforcement Learning"): an imagined rollout that crosses the real episode's time limit
+    goes on, so only ``terminated`` ends it. A done group without a ``terminated`` key (an
+    env that signals only ``done``) cannot tell the two apart, and its ``done`` counts as a
+    termination. As in TorchRL's planners, an ancestor group's key takes precedence over its
+    descendants' (``("next", "terminated")`` over ``("next", "agent", "terminated")``).
+    """
+    keys = [k if isinstance(k, tuple) else (k,) for k in (unravel_key(k) for k in env.done_keys)]
+    chosen = [k for k in keys if k[-1] == "terminated" or (k[-1] == "done" and (*k[:-1], "terminated") not in keys)]
+    prefixes = [k[:-1] for k in chosen]
+    return [
+        unravel_key(("next", *k)) for k, prefix in zip(chosen, prefixes)
+        if not any(len(other) < len(prefix) and prefix[: len(other)] == other for other in prefixes)
+    ]
 
 
 __all__ = ["SafeCEMPlanner"]
@@ -97,7 +109,8 @@ class SafeCEMPlanner(MPCPlannerBase):
     :class:`~torchrl_salved.envs.pointbot.StepTensors`) are rolled out on plain tensors:
     only the state transition runs step by step (with the TSinf layout below it needs no
     sorting of rows and no host synchronisation), rewards and violations of all ``H`` steps
-    are computed in one call and the done flags come from the step counts. Any other env (a
+    are computed in one call; a tensor step never terminates (its ``done`` is the time
+    limit). Any other env (a
     ``TransformedEnv``, a subclass that overrides ``_step``, an env whose keys differ from
     the tensor step's) is stepped through ``env._step`` on the ``[*B, N, P]`` tensordict: of
     ``env.rollout``, an ``env.step`` + ``step_mdp`` loop and an ``env._step`` loop, the last is
@@ -106,11 +119,20 @@ class SafeCEMPlanner(MPCPlannerBase):
     ``TransformedEnv`` included (``benchmarks/planner_speed.py`` times them). The keys the env
     returns that are in its observation or state spec are carried to the next step; every
     other key of the input (a stateless env's extra state, the ensemble ``member`` index)
-    stays as it was. Rewards after the first ``done`` (the env's ``done`` keys, as
-    ``torchrl.modules.planners.common._mask_post_done_reward`` uses them) are masked, and the
-    carried state is frozen from that step on, so the terminal value, the safe set and the
-    constraint see the state in which the imagined episode ended. Missing done keys mean "not
-    done"; done flags with trailing dimensions (multi-agent) count as done when any is set.
+    stays as it was.
+
+    **Time limits are not terminations** (Pardo et al. 2018). An imagined rollout always
+    counts all ``H`` steps' costs, the constraint and the terminal value, however close the
+    real episode is to its time limit: a ``truncated`` (or ``done`` without ``terminated``)
+    flag of the env is ignored, and neither the step count nor the env's truncation changes
+    the plan (from the same state and seed, the plan at step 99 equals the plan at step 0;
+    tested). Only a termination ends an imagined episode: rewards after the first
+    ``terminated`` (each done group's ``terminated`` key; its ``done`` when it has none) are
+    masked, as ``torchrl.modules.planners.common._mask_post_done_reward`` masks them after
+    ``done``, and the carried state is frozen from that step on, so the terminal value, the
+    safe set and the constraint see the state in which the imagined episode ended. Missing
+    termination keys mean "not terminated"; flags with trailing dimensions (multi-agent)
+    count when any is set.
 
     **Feasibility and fallback.** A candidate is feasible when its cost is finite, its final
     observation is finite, no particle leaves the safe set and the chance constraint holds.
@@ -147,9 +169,7 @@ class SafeCEMPlanner(MPCPlannerBase):
     ``torch.no_grad()``) and is vectorised over batch x candidates x particles; on an
     accelerator the host synchronises once per call (episode-start test) and once per
     iteration (early stop and the all-non-finite check), never inside a tensor-step rollout
-    (a ``_step`` rollout synchronises wherever the env's ``_step`` does). On CPU, one more
-    host check per call spares the frozen-state bookkeeping when no imagined episode ends
-    inside the horizon.
+    (a ``_step`` rollout synchronises wherever the env's ``_step`` does).
 
     Reference: Thananjeyan et al., SAVED, arXiv:1905.13402; Chua et al., PETS,
     arXiv:1805.12114; SPEC §4.
@@ -298,7 +318,7 @@ class SafeCEMPlanner(MPCPlannerBase):
             raise TypeError(f"SafeCEMPlanner: diagnostics_key must be a str, got {diagnostics_key!r}")
         self.reward_key = reward_key
         self._reward_out_key = _strip_next(reward_key, "reward_key")
-        self._done_out_keys = [_strip_next(k, "done key") for k in _planning_done_keys(env)]
+        self._done_out_keys = [_strip_next(k, "done key") for k in _termination_keys(env)]
         self.value = value
         self.value_key = value_key
         self.value_is_cost = bool(value_is_cost)
@@ -569,7 +589,7 @@ class SafeCEMPlanner(MPCPlannerBase):
         if (
             carried != {"observation", "step_count", "violation"}
             or unravel_key(self._reward_out_key) != "reward"
-            or [unravel_key(k) for k in self._done_out_keys] != ["done"]
+            or [unravel_key(k) for k in self._done_out_keys] != ["terminated"]
             or unravel_key(self.action_key) != "action"
             or unravel_key(self.observation_key) != "observation"
             or (self.constraint_key is not None and unravel_key(self.constraint_key) != "violation")
@@ -585,7 +605,7 @@ class SafeCEMPlanner(MPCPlannerBase):
         shared by the rollouts of one planning call; it is computed here when not given.
 
         Returns:
-            cost ``[*B, N, P]`` (sum of ``-reward``, masked after the first done), violated
+            cost ``[*B, N, P]`` (sum of ``-reward``, masked after the first termination), violated
             ``[*B, N, P]`` bool (any step ``0..H``) or ``None``, the final tensordict
             ``[*B, N, P]``, and with ``record`` the observations ``[*B, N, P, H, D_obs]``.
         """
@@ -602,7 +622,7 @@ class SafeCEMPlanner(MPCPlannerBase):
         bnp = start.batch_size
         nd = len(bnp)
         action_shape = (*bnp, *self._action_shape)
-        # on CPU a host check is cheap and spares the freezing until something is done;
+        # on CPU a host check is cheap and spares the freezing until something terminates;
         # elsewhere the done mask is kept from the start, without synchronisation
         lazy_done = actions.device.type == "cpu"
         td = start.copy()
@@ -611,7 +631,7 @@ class SafeCEMPlanner(MPCPlannerBase):
             flag = start.get(constraint_key, None)
             if flag is not None:
                 flags.append(flag)
-        done = None  # [*B, N, P], done at an earlier step: the carried state is frozen
+        done = None  # [*B, N, P], terminated at an earlier step: the carried state is frozen
         # one view per step, shared by the particles of a candidate: [*B, N, P, *A] each
         per_step = actions.unsqueeze(-3).expand(*bnp, *actions.shape[-2:]).unbind(-2)
         for action in per_step:
@@ -628,6 +648,8 @@ class SafeCEMPlanner(MPCPlannerBase):
                         f"output of {type(self.env).__name__}._step; keys: "
                         f"{list(out.keys(True, True))}"
                     )
+                if done is not None:  # no violation after the imagined episode terminated
+                    flag = flag.reshape(*bnp, -1) & ~done.unsqueeze(-1)
                 flags.append(flag)
             step_done = None
             for key in done_keys:
@@ -667,34 +689,20 @@ class SafeCEMPlanner(MPCPlannerBase):
     def _prepare_tensor_rollouts(self, start: TensorDictBase, horizon: int) -> dict:
         """What every tensor-step rollout of one planning call from ``start [*B, N, P]`` shares.
 
-        The bound transition, the start tensors and the freezing schedule depend on the start
-        state and the horizon alone, not on the actions: they are computed once per call,
-        not once per CEM iteration.
+        The bound transition and the start tensors depend on the start state and the horizon
+        alone, not on the actions: they are computed once per call, not once per CEM
+        iteration.
         """
-        transition_fn, _, done_of = self._tensor_step
+        transition_fn = self._tensor_step[0]
         bnp = start.batch_size
         obs = start.get("observation")  # [*B, N, P, D_obs]
-        device = obs.device
         count0 = start.get("step_count", None)
         if count0 is None:
-            count0 = torch.zeros((*bnp, 1), dtype=torch.int64, device=device)
-        # On CPU a host check spares the freezing when nothing ends before the last step (the
-        # done of a tensor step is monotone in the step count: test the largest count)
-        if device.type == "cpu":
-            freeze = horizon > 1 and bool(done_of(count0.max() + (horizon - 1)))
-        else:
-            freeze = horizon > 1
-        counts = done = ended = None
-        if freeze:
-            steps = torch.arange(1, horizon + 1, device=device).unsqueeze(-1)  # [H, 1]
-            counts = count0.unsqueeze(-2) + steps  # [*B, N, P, H, 1], the count after each step
-            done = done_of(counts)  # [*B, N, P, H, 1]
-            # ended[t]: done at step t or before; from step t + 1 on the carried state is frozen
-            ended = done.cumsum(-2, dtype=torch.int64) > 0
+            count0 = torch.zeros((*bnp, 1), dtype=torch.int64, device=obs.device)
         flag = start.get("violation", None) if self.constraint_key is not None else None
         return dict(
             transition=transition_fn(), horizon=horizon, batch=bnp, obs=obs, count0=count0,
-            counts=counts, done=done, ended=ended, action_shape=(*bnp, *self._action_shape),
+            action_shape=(*bnp, *self._action_shape),
             start_violation=None if flag is None else flag.reshape(*bnp, -1).any(-1),
         )
 
@@ -702,12 +710,11 @@ class SafeCEMPlanner(MPCPlannerBase):
                          prepared: dict | None = None):
         """:meth:`_imagine` on plain tensors through the env's tensor step: the same numbers.
 
-        Only the state transition runs step by step. The done flags come from the step
-        counts before the rollout (the tensor step's done depends on them alone), so the
-        frozen-after-done rule needs no per-step check; rewards and violations are computed
-        for all ``H`` steps in one call, and the final state is written into a tensordict
-        once. ``prepared`` is :meth:`_prepare_tensor_rollouts` of ``start`` (computed here
-        when not given).
+        Only the state transition runs step by step; rewards and violations are computed for
+        all ``H`` steps in one call, and the final state is written into a tensordict once.
+        A tensor step never terminates (its ``done`` is the time limit, a truncation), so no
+        reward is masked and no state is frozen. ``prepared`` is
+        :meth:`_prepare_tensor_rollouts` of ``start`` (computed here when not given).
         """
         horizon = actions.shape[-2]
         if prepared is None or prepared["horizon"] != horizon or prepared["batch"] != start.batch_size:
@@ -717,52 +724,32 @@ class SafeCEMPlanner(MPCPlannerBase):
         bnp = start.batch_size
         nd = len(bnp)
         obs, count0 = prepared["obs"], prepared["count0"]
-        counts, done, ended = prepared["counts"], prepared["done"], prepared["ended"]
         # one view per step, shared by the particles of a candidate: [*B, N, P, *A] each
         per_step = actions.unsqueeze(-3).expand(*bnp, *actions.shape[-2:]).unbind(-2)
         action_shape = prepared["action_shape"]
         if per_step[0].shape != action_shape:
             per_step = [action.reshape(action_shape) for action in per_step]
-        carried = [obs]  # the state before each step, then the final state
-        outputs = []  # each step's prediction (what the frozen rule discards included)
-        for t, action in enumerate(per_step):
-            nxt = transition(obs, action)  # [*B, N, P, D_obs]
-            outputs.append(nxt)
-            obs = nxt if ended is None or t == 0 else torch.where(ended[..., t - 1, :], obs, nxt)
-            carried.append(obs)
-        if ended is None:  # carried[t + 1] is outputs[t]: one stack of H + 1 states
-            states = torch.stack(carried, dim=nd)  # [*B, N, P, H + 1, D_obs]
-            # the outcome is elementwise: on all H + 1 contiguous states (faster kernels than
-            # on the two overlapping strided views), the reward of 0..H-1, the violation of 1..H
-            reward, violation = outcome(states, states)  # [*B, N, P, H + 1, 1] each
-            reward, violation = reward[..., :-1, :], violation[..., 1:, :]
-        else:
-            befores = torch.stack(carried[:-1], dim=nd)  # [*B, N, P, H, D_obs]
-            afters = torch.stack(outputs, dim=nd)
-            reward, violation = outcome(befores, afters)  # [*B, N, P, H, 1] each
-        if ended is None:  # nothing ends before the last step: no reward is masked
-            cost = reward.sum((-2, -1)).neg_()  # [*B, N, P]
-            final_count, final_violation = count0 + horizon, violation[..., -1, :]
-        else:  # rewards after the first done masked (TorchRL's rule)
-            cost = -reward[..., 0]  # [*B, N, P, H]
-            done_t = done[..., 0].to(torch.int64)
-            after = done_t.cumsum(-1) > done_t
-            cost = torch.where(after, torch.zeros_like(cost), cost).sum(-1)
-            # the carried step count and violation: those of the last step before the freeze
-            last = horizon - 1 - ended[..., :-1, :].sum(-2, keepdim=True)  # [*B, N, P, 1, 1]
-            final_count = counts.gather(-2, last).squeeze(-2)
-            final_violation = violation.gather(-2, last).squeeze(-2)
+        states = [obs]  # the state before each step, then the final state
+        for action in per_step:
+            obs = transition(obs, action)  # [*B, N, P, D_obs]
+            states.append(obs)
+        trajectory = torch.stack(states, dim=nd)  # [*B, N, P, H + 1, D_obs]
+        # the outcome is elementwise: on all H + 1 contiguous states (faster kernels than on
+        # the two overlapping strided views), the reward of 0..H-1, the violation of 1..H
+        reward, violation = outcome(trajectory, trajectory)  # [*B, N, P, H + 1, 1] each
+        reward, violation = reward[..., :-1, :], violation[..., 1:, :]
+        cost = reward.sum((-2, -1)).neg_()  # [*B, N, P]
         final = start.copy()
         final.set("observation", obs)
-        final.set("step_count", final_count)
-        final.set("violation", final_violation)
+        final.set("step_count", count0 + horizon)
+        final.set("violation", violation[..., -1, :])
         final.set("action", per_step[-1])
         violated = None
         if self.constraint_key is not None:
             violated = violation[..., 0].any(-1)  # steps 1..H
             if prepared["start_violation"] is not None:  # step 0
                 violated = violated | prepared["start_violation"]
-        observations = torch.stack(carried[1:], dim=nd) if record else None
+        observations = trajectory[..., 1:, :] if record else None
         return cost, violated, final, observations
 
     def _terminal(self, final: TensorDictBase):
