@@ -8,6 +8,7 @@ from torchrl_salved.envs import (
     PointBotEnv,
     dynamics,
     in_goal,
+    in_layout_difference,
     in_obstacle,
     make_pointbot,
     obstacle_boxes,
@@ -183,3 +184,17 @@ def test_outcome_of_a_whole_trajectory_in_one_call(layout):
     assert torch.equal(violation[..., 0], env.in_obstacle(states))
     assert torch.equal(reward[..., 0], -env.step_cost(states))
     assert bool(violation.any()) == (layout != 1)  # layout 1 has no obstacle
+
+
+def test_layout_difference_of_layouts_3_and_2_is_the_channel():
+    # in the channel (wall in 2, free in 3); in both walls; in neither; the channel's edges
+    states = torch.tensor([[-25.0, -5.0], [-25.0, 5.0], [-25.0, -15.0], [-35.0, -5.0], [0.0, 0.0],
+                           [-30.0, -9.99], [-20.0, -0.01], [-25.0, 0.0], [-25.0, -10.0], [-19.99, -5.0]])
+    states = torch.cat([states, torch.zeros(len(states), 2)], -1)
+    expected = [True, False, False, False, False, True, True, False, False, False]
+    assert in_layout_difference(states).tolist() == expected
+    assert in_layout_difference(states, "pointbot2", "pointbot3").tolist() == expected  # symmetric
+    assert not in_layout_difference(states, 2, 2).any()
+    # layouts 1 and 2: exactly layout 2's wall
+    assert torch.equal(in_layout_difference(states, 1, 2), in_obstacle(states, obstacle_boxes(2)))
+    assert in_layout_difference(states[None].expand(3, -1, -1)).shape == (3, len(states))

@@ -51,6 +51,15 @@ def test_buffer_holds_exactly_the_demos_and_episodes(tmp_path):
     assert rows["is_demo"][: demos * steps].all() and not rows["is_demo"][demos * steps:].any()
     costs = -rows["next", "reward"][demos * steps:].reshape(2, steps).sum(-1)
     assert costs.tolist() == [r["cost"] for r in result.metrics]
+    # the goal metrics of each row are those of its episode's states
+    obs = rows["observation"][demos * steps:].reshape(2, steps, 4)
+    paths = torch.cat([obs[:, :1], rows["next", "observation"][demos * steps:].reshape(2, steps, 4)], 1)
+    for path, row in zip(paths, result.metrics):
+        expected = loop.episode_metrics(path, cfg.env.task)
+        assert set(expected) == {"success", "reached", "steps_to_goal", "goal_exits",
+                                 "entered_layout_difference"}  # pointbot2
+        assert json.dumps(expected) == json.dumps({k: row[k] for k in expected})
+        assert row["reached"] >= row["success"]
     assert record.iteration == 2 and record.config == cfg
 
 

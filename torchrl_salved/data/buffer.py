@@ -22,6 +22,7 @@ __all__ = [
     "add_episodes",
     "cost_to_go",
     "episode_order",
+    "goal_metrics",
     "make_replay_buffer",
     "step_costs",
     "transitions",
@@ -91,6 +92,45 @@ def add_episodes(
     rows.set(SUCCESS_KEY, success[:, None].expand(num, steps).clone())
     buffer.extend(rows.reshape(-1))
     return ids
+
+
+def goal_metrics(paths: torch.Tensor) -> dict[str, torch.Tensor]:
+    """Per episode: did it end in the goal, did it ever reach it, when, and how often it left.
+
+    The paper's success is where an episode *ends* (SPEC §8); an episode that reaches the goal
+    and leaves it before the time limit is not a success, and these metrics tell the two apart.
+
+    Args:
+        paths (Tensor): ``[*N, T + 1, 4]`` states ``s_0 .. s_T`` of each episode (the start
+            state, then the state after each of its ``T`` steps).
+
+    Returns:
+        dict of Tensors ``[*N]``:
+
+        - ``success`` (bool): the final state ``s_T`` is in the goal;
+        - ``reached`` (bool): some ``s_t`` is in the goal;
+        - ``steps_to_goal`` (float): the first ``t`` with ``s_t`` in the goal (steps taken
+          before the robot first is in the goal; 0 for a start in the goal), NaN if never
+          (NaN rather than a sentinel so that means over episodes skip it);
+        - ``goal_exits`` (int64): steps that leave the goal, ``s_{t-1}`` in it and ``s_t``
+          not (all after the first reach).
+
+    Examples:
+        >>> path = torch.tensor([[5.0, 0, 0, 0], [0.5, 0, 0, 0], [2.0, 0, 0, 0], [0.0, 0, 0, 0]])
+        >>> {k: v.item() for k, v in goal_metrics(path).items()}
+        {'success': True, 'reached': True, 'steps_to_goal': 1.0, 'goal_exits': 1}
+    """
+    if paths.dim() < 2 or paths.shape[-2] < 1:
+        raise ValueError(f"goal_metrics: paths must be [*N, T + 1, D] states, got shape {tuple(paths.shape)}")
+    inside = in_goal(paths)  # [*N, T + 1]
+    reached = inside.any(-1)
+    first = inside.to(torch.uint8).argmax(-1).float()  # the first maximum: the first step in the goal
+    return {
+        "success": inside[..., -1],
+        "reached": reached,
+        "steps_to_goal": torch.where(reached, first, torch.full_like(first, math.nan)),
+        "goal_exits": (inside[..., :-1] & ~inside[..., 1:]).sum(-1),
+    }
 
 
 def transitions(data: ReplayBuffer | TensorDictBase) -> TensorDictBase:

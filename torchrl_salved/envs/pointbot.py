@@ -24,6 +24,7 @@ __all__ = [
     "StepTensors",
     "dynamics",
     "in_goal",
+    "in_layout_difference",
     "in_obstacle",
     "make_pointbot",
     "obstacle_boxes",
@@ -143,6 +144,30 @@ def in_obstacle(states: torch.Tensor, boxes: torch.Tensor) -> torch.Tensor:
     pos = states[..., None, :2]  # [*B, 1, 2]
     inside = (pos >= boxes[..., 0]) & (pos <= boxes[..., 1])  # [*B, M, 2]
     return inside.all(-1).any(-1)
+
+
+def in_layout_difference(states: torch.Tensor, layout_a: int | str = 3, layout_b: int | str = 2) -> torch.Tensor:
+    """Whether each state's position lies where two layouts' obstacles differ.
+
+    The symmetric difference of their obstacle sets: inside an obstacle of one layout and of
+    no obstacle of the other. For layouts 3 and 2 (SPEC §1) it is the channel
+    ``x in [-30, -20], y in (-10, 0)`` (a wall in layout 2, free in layout 3); an episode
+    that never enters it sees the same costs and violations in both layouts.
+
+    Args:
+        states (Tensor): ``[*B, 4]`` states (only ``x, y`` are read).
+        layout_a, layout_b (int or str): the two layouts. Default 3 and 2.
+
+    Returns:
+        bool Tensor ``[*B]``.
+
+    Examples:
+        >>> in_layout_difference(torch.tensor([[-25.0, -5.0, 0, 0], [-25.0, 5.0, 0, 0], [0.0, 0, 0, 0]]))
+        tensor([ True, False, False])
+    """
+    boxes_a = obstacle_boxes(layout_a, device=states.device).to(states.dtype)
+    boxes_b = obstacle_boxes(layout_b, device=states.device).to(states.dtype)
+    return in_obstacle(states, boxes_a) != in_obstacle(states, boxes_b)
 
 
 def step_cost(states: torch.Tensor, boxes: torch.Tensor, inside: torch.Tensor | None = None) -> torch.Tensor:

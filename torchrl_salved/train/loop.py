@@ -21,8 +21,8 @@ from torchrl.modules import CEMPlanner
 from tqdm.auto import tqdm
 
 from torchrl_salved.certify import certify_run
-from torchrl_salved.data.buffer import add_episodes, make_replay_buffer, transitions
-from torchrl_salved.envs.pointbot import PointBotEnv, in_goal, resolve_layout
+from torchrl_salved.data.buffer import add_episodes, goal_metrics, make_replay_buffer, transitions
+from torchrl_salved.envs.pointbot import PointBotEnv, in_layout_difference, resolve_layout
 from torchrl_salved.envs.teacher import collect_demonstrations
 from torchrl_salved.models.ensemble import ProbabilisticEnsemble, fit_ensemble
 from torchrl_salved.models.ensemble_value import EnsembleValue, fit_value_mc, fit_value_td
@@ -33,7 +33,7 @@ from torchrl_salved.planners.cem import SafeCEMPlanner
 from torchrl_salved.train.config import ExperimentConfig, config_from_dict, config_to_dict
 from torchrl_salved.train.logging import MetricsLog
 
-__all__ = ["RunRecord", "TrainResult", "load_run", "make_planner", "run_episode", "train"]
+__all__ = ["RunRecord", "TrainResult", "episode_metrics", "load_run", "make_planner", "run_episode", "train"]
 
 CHECKPOINT = "checkpoint.pt"
 CONFIG = "config.json"
@@ -276,6 +276,33 @@ def run_episode(env: PointBotEnv, planner, *, progress: bool = False, desc: str 
 
 _ROLLOUT_KEYS = ("observation", "action", "step_count", "violation", "done", "terminated", "truncated", "next")
 
+DIFFERENCE_LAYOUTS = (2, 3)
+"""Layouts whose episodes report ``entered_layout_difference`` (where layouts 3 and 2 differ)."""
+
+
+def episode_metrics(path: torch.Tensor, layout: int | str) -> dict[str, float]:
+    """The goal metrics of one episode as floats, for a ``metrics.csv`` row.
+
+    Args:
+        path (Tensor): ``[T + 1, 4]`` states ``s_0 .. s_T`` of the episode.
+        layout (int or str): its task.
+
+    Returns:
+        dict: ``success``, ``reached`` (0/1), ``steps_to_goal`` (NaN if never) and
+        ``goal_exits`` of :func:`~torchrl_salved.data.buffer.goal_metrics`; for layouts 2 and 3
+        also ``entered_layout_difference`` (0/1: some ``s_t`` where layouts 3 and 2 differ,
+        :func:`~torchrl_salved.envs.pointbot.in_layout_difference`).
+
+    Examples:
+        >>> path = torch.tensor([[-25.0, -5.0, 0, 0], [0.5, 0, 0, 0], [2.0, 0, 0, 0]])
+        >>> episode_metrics(path, 3)
+        {'success': 0.0, 'reached': 1.0, 'steps_to_goal': 1.0, 'goal_exits': 1.0, 'entered_layout_difference': 1.0}
+    """
+    row = {k: float(v) for k, v in goal_metrics(path).items()}
+    if resolve_layout(layout) in DIFFERENCE_LAYOUTS:
+        row["entered_layout_difference"] = float(in_layout_difference(path).any())
+    return row
+
 
 # -- the loop ----------------------------------------------------------------------------
 def train(
@@ -298,8 +325,8 @@ def train(
         preset (str): the preset's name, used in the default run name only.
 
     Returns:
-        TrainResult: per-iteration metrics (cost, success, violation, fallbacks, model and value
-        diagnostics, wall time per phase) and the run folder.
+        TrainResult: per-iteration metrics (cost, success, reached, steps_to_goal, goal_exits,
+        violation, fallbacks, model and value diagnostics, wall time per phase) and the run folder.
 
     Raises:
         ValueError: a folder holding another run, ``resume`` without a run, a corrupt checkpoint,
@@ -400,10 +427,11 @@ def train(
         episode = run_episode(env, planner, progress=progress, desc=f"episode {iteration + 1}")
         t1 = time.perf_counter()
         add_episodes(buffer, episode)
+        path = torch.cat([episode["observation"][:1], episode["next", "observation"]])  # [T + 1, 4]
         row = {
             "iteration": iteration + 1,
             "cost": float(-episode["next", "reward"].sum()),
-            "success": float(in_goal(episode["next", "observation"][-1])),
+            **episode_metrics(path, layout),  # success, reached, steps_to_goal, goal_exits, ...
             "violation": float(episode["next", "violation"].any() | episode["violation"].any()),
             "fallbacks": float(getattr(planner, "num_fallbacks", 0)),  # reset at episode start
         }
