@@ -60,10 +60,12 @@ SALVED_BASES = {0: 60.0, 1: 70.0, 2: 65.0}
 SAVED_BASES = {0: 70.0, 1: 72.0, 2: 75.0}
 
 
-def _write_metric_file(path, base, successes, violations):
-    """12 iterations, cost = base + 12 - i: mean over all base + 5.5, over the last 10 base + 4.5."""
+def _write_metric_file(path, base, successes, violations, entered=()):
+    """12 iterations, cost = base + 12 - i: mean over all base + 5.5, over the last 10 base + 4.5;
+    the goal is reached on the successes and on iterations 1..9."""
     rows = [{"iteration": i, "cost": base + 12 - i, "success": float(i in successes),
-             "violation": float(i in violations), "fallbacks": 0.0} for i in range(1, 13)]
+             "reached": float(i in successes or i <= 9), "violation": float(i in violations),
+             "entered_layout_difference": float(i in entered), "fallbacks": 0.0} for i in range(1, 13)]
     path.parent.mkdir(parents=True)
     _write_rows(path, rows)
     return path
@@ -76,7 +78,8 @@ def _hand_made_cells(tmp_path):
             # salved succeeds on 6 + 3*seed iterations, saved on 3; violations on seed iterations
             succ = set(range(1, 7 + 3 * seed)) if method == "salved" else {1, 2, 3}
             viol = set(range(1, seed + 1))
-            path = _write_metric_file(tmp_path / f"{method}-{seed}" / "metrics.csv", base, succ, viol)
+            entered = {1, 2, 3} if (method, seed) == ("salved", 1) else ()  # 3 of 12 in one seed
+            path = _write_metric_file(tmp_path / f"{method}-{seed}" / "metrics.csv", base, succ, viol, entered)
             cells.append(CellResult("pointbot2", method, seed, f"{method}{seed}", str(path.parent), "ran",
                                     read_metrics(path)))
     return cells
@@ -90,6 +93,11 @@ def test_aggregate_gives_the_hand_computed_table(tmp_path):
     assert salved.per_seed["cost_last"] == [64.5, 74.5, 69.5]
     assert salved.per_seed["success"] == pytest.approx([6 / 12, 9 / 12, 12 / 12])
     assert salved.per_seed["violation"] == pytest.approx([0.0, 1 / 12, 2 / 12])
+    assert salved.per_seed["reached"] == pytest.approx([9 / 12, 9 / 12, 12 / 12])
+    assert salved.per_seed["entered_layout_difference"] == pytest.approx([0.0, 3 / 12, 0.0])
+    # reached: 0.75, 0.75, 1.0 -> mean 5/6, s = sqrt(1/48), half = 4.302653 * s / sqrt(3) = 0.358554
+    assert salved.intervals["reached"].mean == pytest.approx(5 / 6)
+    assert salved.intervals["reached"].half_width == pytest.approx(0.358554, abs=1e-6)
     # cost over seeds: mean 70.5, s = 5 (deviations -5, 5, 0), half = 4.302653 * 5 / sqrt(3)
     iv = salved.intervals["cost"]
     assert iv.mean == pytest.approx(70.5)
@@ -114,11 +122,17 @@ def test_aggregate_gives_the_hand_computed_table(tmp_path):
 def test_report_tables_show_the_hand_computed_numbers(tmp_path):
     agg = aggregate(_hand_made_cells(tmp_path))
     md = markdown_report(agg)
-    assert "| pointbot2 | salved | 3 | 70.5 [58.1, 82.9] | 69.5 [57.1, 81.9] | 0.75 [0.13, 1.37] | 0.08 [-0.12, 0.29] |" in md
+    assert ("| pointbot2 | salved | 3 | 70.5 [58.1, 82.9] | 69.5 [57.1, 81.9] | 0.75 [0.13, 1.37] | "
+            "0.83 [0.47, 1.19] | 0.08 [-0.12, 0.29] |") in md
+    # the layout difference: 0, 0.25, 0 -> mean 1/12, s = 0.144338, half = 0.358554
+    assert "| pointbot2 | salved | 3 | 0.08 [-0.28, 0.44] | 1 of 3 |" in md
+    assert "| pointbot2 | saved | 3 | 0.00 [0.00, 0.00] | 0 of 3 |" in md
     assert "| pointbot2 | 3 | -7.3 [-18.8, 4.1] | -7.3 [-18.8, 4.1] |" in md
     assert "Student t" in md
     rows = {(r["kind"], r["method"], r["metric"]): r for r in csv_rows(agg)}
     assert rows["method", "saved", "cost"]["mean"] == pytest.approx(233.5 / 3)
+    assert rows["method", "saved", "reached"]["mean"] == pytest.approx(0.75) and rows["method", "saved", "reached"]["n_seeds"] == 3
+    assert rows["method", "salved", "entered_layout_difference"]["mean"] == pytest.approx(1 / 12)
     assert rows["paired", "salved-saved", "cost"]["ci_high"] == pytest.approx(-22 / 3 + T_975_2 * 8 / 3, rel=1e-6)
 
 
@@ -207,7 +221,7 @@ def test_failed_cell_is_reported_and_the_others_finish(tmp_path):
     assert data["meta"]["wall_time_s"] > 0
     with open(tmp_path / "out" / "results.csv", newline="") as fd:
         rows = list(csv.DictReader(fd))
-    assert len(rows) == 2 * 4  # salved and cem, four metrics each
+    assert len(rows) == 2 * 5  # salved and cem, five metrics each (reached nan: the rows lack it)
     assert (tmp_path / "out" / "cost_curves.png").stat().st_size > 0
 
 
@@ -289,3 +303,22 @@ def test_ray_runner_runs_the_same_grid(tmp_path):
     assert res.exit_code == 0, [r.error for r in res.results]
     assert [r.status for r in res.results] == ["ran", "ran"]
     assert all(len(r.metrics) == 1 for r in res.results)
+
+
+def test_cached_run_without_goal_metrics_gets_them_from_its_episodes(tmp_path, one_thread):
+    """A cell logged before ``reached`` & co. existed: the cache fills them in from its states."""
+    import torch
+
+    from torchrl_salved.harness.cell import cached_result, run_cell
+
+    (cell,) = make_grid("quick", tasks=["pointbot3"], methods=["cem"], seeds=[0],
+                        overrides=["train.iterations=2", "train.figures=false", "train.progress=false"])
+    ran = run_cell(cell, tmp_path)
+    keys = ("reached", "steps_to_goal", "goal_exits", "entered_layout_difference")
+    assert all(key in row for row in ran.metrics for key in keys)
+    ckpt = tmp_path / cell.key / "checkpoint.pt"
+    state = torch.load(ckpt, weights_only=False)
+    state["metrics"] = [{k: v for k, v in row.items() if k not in keys} for row in state["metrics"]]
+    torch.save(state, ckpt)
+    cached = cached_result(cell, tmp_path)
+    assert json.dumps(cached.metrics, sort_keys=True) == json.dumps(ran.metrics, sort_keys=True)

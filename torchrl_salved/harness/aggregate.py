@@ -2,7 +2,7 @@
 
 Pure functions on plain data (lists of metric dicts, :class:`CellResult` objects): each seed
 first gives one number per summary metric (mean iteration cost over all iterations, over the
-last 10, success rate, violation rate; SPEC §8.3), then the seeds give a mean and a Student t
+last 10, success rate, reached rate, violation rate; SPEC §8.3), then the seeds give a mean and a Student t
 interval (:func:`~torchrl_salved.harness.stats.t_interval`). SALVED and SAVED are also
 compared seed by seed (the same seed gives both the same demos and start states).
 """
@@ -16,6 +16,7 @@ from torchrl_salved.harness.grid import CellResult
 from torchrl_salved.harness.stats import Interval, t_interval
 
 __all__ = [
+    "DIFFERENCE_METRIC",
     "LAST_ITERATIONS",
     "SUMMARY_METRICS",
     "Aggregate",
@@ -30,10 +31,15 @@ __all__ = [
 LAST_ITERATIONS = 10
 """``cost_last`` averages the iteration cost over this many final iterations (SPEC §8.3)."""
 
-SUMMARY_METRICS = ("cost", "cost_last", "success", "violation")
+SUMMARY_METRICS = ("cost", "cost_last", "success", "reached", "violation")
 """Per-seed summary values: mean iteration cost (all iterations), mean iteration cost of the
-last :data:`LAST_ITERATIONS` iterations, success rate and violation rate (fractions of the
-iterations whose episode ended in the goal / entered an obstacle)."""
+last :data:`LAST_ITERATIONS` iterations, success, reached and violation rates (fractions of the
+iterations whose episode ended in the goal / was in the goal at some step / entered an
+obstacle). ``reached`` is nan for rows that do not have it."""
+
+DIFFERENCE_METRIC = "entered_layout_difference"
+"""Rate of the episodes that entered where layouts 3 and 2 differ: a summary value only for
+runs whose rows have it (``pointbot2``, ``pointbot3``)."""
 
 PAIRED_METRICS = ("cost", "cost_last")
 """Summary metrics compared seed by seed between two methods."""
@@ -48,21 +54,23 @@ def run_summary(metrics: Sequence[dict], *, last: int = LAST_ITERATIONS) -> dict
 
     Args:
         metrics (sequence of dict): rows with ``iteration``, ``cost``, ``success`` (0/1) and
-            ``violation`` (0/1), as :func:`~torchrl_salved.train.loop.train` logs them; any order.
+            ``violation`` (0/1), and optionally ``reached`` and :data:`DIFFERENCE_METRIC`
+            (0/1), as :func:`~torchrl_salved.train.loop.train` logs them; any order.
         last (int): iterations averaged by ``cost_last``. Default :data:`LAST_ITERATIONS`.
 
     Returns:
-        dict: ``cost``, ``cost_last``, ``success``, ``violation`` (nan when there are no rows)
-        and ``iterations`` (the row count).
+        dict: ``cost``, ``cost_last``, ``success``, ``reached`` (nan unless every row has it),
+        ``violation`` (nan when there are no rows), :data:`DIFFERENCE_METRIC` (only when every
+        row has it) and ``iterations`` (the row count).
 
     Raises:
         ValueError: if ``last`` < 1 or a row lacks one of the keys.
 
     Examples:
-        >>> rows = [{"iteration": i, "cost": c, "success": s, "violation": 0.0}
+        >>> rows = [{"iteration": i, "cost": c, "success": s, "reached": 1.0, "violation": 0.0}
         ...         for i, (c, s) in enumerate([(100.0, 0.0), (80.0, 1.0), (60.0, 1.0)], 1)]
         >>> run_summary(rows, last=2)
-        {'cost': 80.0, 'cost_last': 70.0, 'success': 0.6666666666666666, 'violation': 0.0, 'iterations': 3}
+        {'cost': 80.0, 'cost_last': 70.0, 'success': 0.6666666666666666, 'reached': 1.0, 'violation': 0.0, 'iterations': 3}
     """
     if isinstance(last, bool) or not isinstance(last, int) or last < 1:
         raise ValueError(f"run_summary: last must be an int >= 1, got {last!r}")
@@ -73,13 +81,21 @@ def run_summary(metrics: Sequence[dict], *, last: int = LAST_ITERATIONS) -> dict
             raise ValueError(f"run_summary: a metric row lacks {missing} (row keys: {sorted(row)})")
     rows = sorted(metrics, key=lambda r: r["iteration"])
     costs = [float(r["cost"]) for r in rows]
-    return {
+
+    def rate(key):
+        return _mean([float(r[key]) for r in rows]) if all(key in r for r in rows) else math.nan
+
+    out = {
         "cost": _mean(costs),
         "cost_last": _mean(costs[-last:]),
-        "success": _mean([float(r["success"]) for r in rows]),
-        "violation": _mean([float(r["violation"]) for r in rows]),
-        "iterations": len(rows),
+        "success": rate("success"),
+        "reached": rate("reached"),
+        "violation": rate("violation"),
     }
+    if rows and all(DIFFERENCE_METRIC in r for r in rows):
+        out[DIFFERENCE_METRIC] = rate(DIFFERENCE_METRIC)
+    out["iterations"] = len(rows)
+    return out
 
 
 def _finite(values: Iterable[float]) -> list[float]:
@@ -95,7 +111,8 @@ class MethodSummary:
     seeds: list[int]
     """Seeds of the finished cells, ascending."""
     per_seed: dict[str, list[float]]
-    """Metric -> one summary value per seed (in the order of ``seeds``)."""
+    """Metric -> one summary value per seed (in the order of ``seeds``): :data:`SUMMARY_METRICS`,
+    and :data:`DIFFERENCE_METRIC` when a seed's rows have it."""
     intervals: dict[str, Interval]
     """Metric -> mean over seeds with its t interval (seeds with a nan value left out)."""
 
@@ -225,7 +242,8 @@ def aggregate(
     methods = []
     for (task, method), rs in groups.items():
         summaries = [run_summary(r.metrics, last=last) for r in rs]
-        per_seed = {m: [s[m] for s in summaries] for m in SUMMARY_METRICS}
+        names = SUMMARY_METRICS + ((DIFFERENCE_METRIC,) if any(DIFFERENCE_METRIC in s for s in summaries) else ())
+        per_seed = {m: [s.get(m, math.nan) for s in summaries] for m in names}
         intervals = {m: t_interval(_finite(v), confidence=confidence) for m, v in per_seed.items()}
         methods.append(MethodSummary(task, method, [r.seed for r in rs], per_seed, intervals))
     paired = paired_difference(results, *pair, confidence=confidence, last=last)

@@ -8,6 +8,10 @@ A cell's run folder is ``<cache>/<config hash>``. Before training it looks at th
 - a folder with a config but no checkpoint (it died before its first checkpoint): cleared and
   trained from scratch (``ran``), as is a missing folder.
 
+Runs logged before the per-episode goal metrics existed (``reached``, ``steps_to_goal``,
+``goal_exits``, ``entered_layout_difference``) get them from the episodes stored in their
+checkpoint (:func:`with_goal_metrics`).
+
 Exceptions propagate: :func:`~torchrl_salved.harness.runners.execute_cell` turns them into a
 failed :class:`CellResult` and writes the traceback into the folder.
 """
@@ -20,7 +24,7 @@ from pathlib import Path
 
 from torchrl_salved.harness.grid import Cell, CellResult
 
-__all__ = ["CELL_FILE", "ERROR_FILE", "cached_result", "cell_dir", "cell_state", "run_cell"]
+__all__ = ["CELL_FILE", "ERROR_FILE", "cached_result", "cell_dir", "cell_state", "run_cell", "with_goal_metrics"]
 
 CELL_FILE = "cell.json"
 """Written into a cell's folder when it finishes: task, method, seed, key, preset, status."""
@@ -63,6 +67,32 @@ def cell_state(cell: Cell, cache_dir) -> tuple[str, int]:
     return ("done" if done >= cell.config.train.iterations else "partial"), done
 
 
+def with_goal_metrics(record) -> list[dict]:
+    """A run's metric rows, with the per-episode goal metrics filled in where a row lacks them.
+
+    Iteration ``k`` ran the ``k``-th non-demo episode of the run's buffer; its states give
+    :func:`~torchrl_salved.train.loop.episode_metrics`. Rows that have the metrics are kept
+    as they are.
+
+    Args:
+        record (RunRecord): from :func:`~torchrl_salved.train.loop.load_run`.
+
+    Returns:
+        list[dict]: new row dicts, in the record's order.
+    """
+    from torchrl_salved.train.figures import episode_paths
+    from torchrl_salved.train.loop import episode_metrics
+
+    rows = [dict(row) for row in record.metrics]
+    if all("reached" in row for row in rows):
+        return rows
+    _, episodes = episode_paths(record.transitions)
+    for row, path in zip(sorted(rows, key=lambda r: r["iteration"]), episodes):
+        for key, value in episode_metrics(path, record.config.env.task).items():
+            row.setdefault(key, value)
+    return rows
+
+
 def cached_result(cell: Cell, cache_dir) -> CellResult | None:
     """The ``cached`` result of a cell whose folder holds a completed run, else None.
 
@@ -91,7 +121,7 @@ def cached_result(cell: Cell, cache_dir) -> CellResult | None:
         return None
     run_dir = cell_dir(cell, cache_dir)
     return CellResult(task=cell.task, method=cell.method, seed=cell.seed, key=cell.key, run_dir=str(run_dir),
-                      status="cached", metrics=list(load_run(run_dir).metrics), wall_s=time.perf_counter() - t0)
+                      status="cached", metrics=with_goal_metrics(load_run(run_dir)), wall_s=time.perf_counter() - t0)
 
 
 def run_cell(cell: Cell, cache_dir) -> CellResult:
@@ -119,9 +149,14 @@ def run_cell(cell: Cell, cache_dir) -> CellResult:
         shutil.rmtree(run_dir)  # died before its first checkpoint: nothing to keep
     result = train(cell.config, Path(cache_dir), run_name=cell.key, resume=state == "partial", preset=cell.preset)
     status = "resumed" if state == "partial" else "ran"
+    metrics = list(result.metrics)
+    if state == "partial" and not all("reached" in row for row in metrics):  # resumed an older run
+        from torchrl_salved.train.loop import load_run
+
+        metrics = with_goal_metrics(load_run(run_dir))
     (run_dir / ERROR_FILE).unlink(missing_ok=True)
     record = {"task": cell.task, "method": cell.method, "seed": cell.seed, "key": cell.key,
               "preset": cell.preset, "status": status, "iterations": len(result.metrics)}
     (run_dir / CELL_FILE).write_text(json.dumps(record, indent=2))
     return CellResult(task=cell.task, method=cell.method, seed=cell.seed, key=cell.key, run_dir=str(run_dir),
-                      status=status, metrics=list(result.metrics), wall_s=time.perf_counter() - t0)
+                      status=status, metrics=metrics, wall_s=time.perf_counter() - t0)

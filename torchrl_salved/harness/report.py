@@ -1,13 +1,15 @@
 """The results of a grid on disk: ``results.md``, ``results.csv``, ``results.json`` and figures.
 
 - ``results.md``: one row per task and method (mean [95% t interval] over seeds of the mean
-  iteration cost, of its last 10 iterations, of the success and violation rates), the paired
-  SALVED - SAVED table, the failed cells, and how the intervals are computed;
+  iteration cost, of its last 10 iterations, of the success, reached and violation rates), the
+  paired SALVED - SAVED table, for ``pointbot3``/``pointbot2`` how often episodes entered
+  where the two layouts differ, the failed cells, and how the intervals are computed;
 - ``results.csv``: the same numbers in long form, one row per task, method (or pair) and metric;
 - ``results.json``: everything: the run's metadata, every cell with its metric rows, the
   per-seed values and the intervals;
 - ``cost_curves.png`` (paper Fig. 2): iteration cost against iteration, mean and band over
-  seeds per method, one panel per task; ``trajectories.png`` (Fig. 3): the demos and episodes
+  seeds per method, one panel per task (the legend gives each method's success and reached
+  rates); ``trajectories.png`` (Fig. 3): the demos and episodes
   of each task (rows) and method (columns), lowest seed. Figures need matplotlib (the ``plot``
   extra); without it they are skipped with a note.
 """
@@ -20,7 +22,13 @@ import warnings
 from collections.abc import Sequence
 from pathlib import Path
 
-from torchrl_salved.harness.aggregate import PAIRED_METRICS, SUMMARY_METRICS, Aggregate, iteration_curves
+from torchrl_salved.harness.aggregate import (
+    DIFFERENCE_METRIC,
+    PAIRED_METRICS,
+    SUMMARY_METRICS,
+    Aggregate,
+    iteration_curves,
+)
 from torchrl_salved.harness.grid import CellResult
 from torchrl_salved.harness.stats import Interval
 
@@ -37,10 +45,14 @@ __all__ = [
 
 CSV_FIELDS = ("kind", "task", "method", "metric", "n_seeds", "mean", "ci_low", "ci_high", "half_width", "std", "confidence")
 """Columns of ``results.csv``; ``kind`` is ``method`` (a method's values) or ``paired`` (the
-per-seed difference of two methods, ``method`` written ``a-b``)."""
+per-seed difference of two methods, ``method`` written ``a-b``); ``n_seeds`` is the number of
+seeds the interval is over. Metrics: those of
+:data:`~torchrl_salved.harness.aggregate.SUMMARY_METRICS` (``reached`` included), and
+``entered_layout_difference`` for the ``pointbot2``/``pointbot3`` methods."""
 
-METRIC_TITLES = {"cost": "cost (all)", "cost_last": "cost (last {last})", "success": "success", "violation": "violation"}
-DIGITS = {"cost": 1, "cost_last": 1, "success": 2, "violation": 2}
+METRIC_TITLES = {"cost": "cost (all)", "cost_last": "cost (last {last})", "success": "success", "reached": "reached",
+                 "violation": "violation", DIFFERENCE_METRIC: "entered layout difference"}
+DIGITS = {"cost": 1, "cost_last": 1, "success": 2, "reached": 2, "violation": 2, DIFFERENCE_METRIC: 2}
 
 
 def format_interval(iv: Interval, digits: int = 1) -> str:
@@ -80,10 +92,10 @@ def markdown_report(agg: Aggregate, *, title: str = "Benchmark results", notes: 
 
     Examples:
         >>> from torchrl_salved.harness.aggregate import aggregate
-        >>> rows = lambda c: [{"iteration": 1, "cost": c, "success": 1.0, "violation": 0.0}]
+        >>> rows = lambda c: [{"iteration": 1, "cost": c, "success": 0.0, "reached": 1.0, "violation": 0.0}]
         >>> cells = [CellResult("pointbot1", "saved", s, "k", "d", "ran", rows(c)) for s, c in enumerate([1.0, 2.0, 3.0])]
         >>> [line for line in markdown_report(aggregate(cells)).splitlines() if line.startswith("| pointbot1")]
-        ['| pointbot1 | saved | 3 | 2.0 [-0.5, 4.5] | 2.0 [-0.5, 4.5] | 1.00 [1.00, 1.00] | 0.00 [0.00, 0.00] |']
+        ['| pointbot1 | saved | 3 | 2.0 [-0.5, 4.5] | 2.0 [-0.5, 4.5] | 0.00 [0.00, 0.00] | 1.00 [1.00, 1.00] | 0.00 [0.00, 0.00] |']
     """
     pct = f"{100 * agg.confidence:g}%"
     heads = [METRIC_TITLES[m].format(last=agg.last) for m in SUMMARY_METRICS]
@@ -105,6 +117,19 @@ def markdown_report(agg: Aggregate, *, title: str = "Benchmark results", notes: 
         for p in agg.paired:
             cells = [format_interval(p.intervals[m], DIGITS[m]) for m in PAIRED_METRICS]
             lines.append(f"| {p.task} | {p.n_seeds} | " + " | ".join(cells) + " |")
+    entered = [row for row in agg.methods if DIFFERENCE_METRIC in row.intervals]
+    if entered:
+        lines += ["", "## Where layouts 3 and 2 differ", "",
+                  "Fraction of the episodes that entered the channel `x in [-30, -20], y in (-10, 0)`, "
+                  "a wall in layout 2 and free in layout 3 (mean over seeds, interval as above). A "
+                  "`pointbot3` run whose episodes never enter it sees the costs and violations it "
+                  "would see on `pointbot2`: its row is no independent evidence.", "",
+                  "| task | method | seeds | entered | seeds with an entry |", "|---|---|---:|---:|---:|"]
+        for row in entered:
+            per_seed = [v for v in row.per_seed[DIFFERENCE_METRIC] if math.isfinite(v)]
+            some = sum(v > 0 for v in per_seed)
+            lines.append(f"| {row.task} | {row.method} | {row.n_seeds} | "
+                         f"{format_interval(row.intervals[DIFFERENCE_METRIC], 2)} | {some} of {len(per_seed)} |")
     if agg.failed:
         lines += ["", "## Failed cells", ""]
         for r in agg.failed:
@@ -113,9 +138,9 @@ def markdown_report(agg: Aggregate, *, title: str = "Benchmark results", notes: 
         lines += ["", "Their tracebacks are in `results.json` and in each cell folder's `error.txt`; "
                   "they are left out of the tables."]
     lines += ["", "## How the numbers are made", "",
-              f"- Per seed: mean iteration cost over all iterations and over the last {agg.last}; success "
-              "rate and violation rate = fraction of iterations whose episode ended in the goal / "
-              "entered an obstacle.",
+              f"- Per seed: mean iteration cost over all iterations and over the last {agg.last}; success, "
+              "reached and violation rates = fraction of iterations whose episode ended in the goal "
+              "(the paper's success) / was in the goal at some step / entered an obstacle.",
               f"- Over seeds: mean +- t_({0.5 + agg.confidence / 2:g}, n-1) s / sqrt(n), s the sample std "
               "(n - 1). With one seed the interval is undefined and the table says `(1 seed)`.",
               "- The intervals assume the per-seed values are i.i.d. normal; with few seeds they are wide, "
@@ -134,7 +159,7 @@ def csv_rows(agg: Aggregate) -> list[dict]:
 
     Examples:
         >>> from torchrl_salved.harness.aggregate import aggregate
-        >>> rows = lambda c: [{"iteration": 1, "cost": c, "success": 1.0, "violation": 0.0}]
+        >>> rows = lambda c: [{"iteration": 1, "cost": c, "success": 1.0, "reached": 1.0, "violation": 0.0}]
         >>> cells = [CellResult("pointbot1", "saved", s, "k", "d", "ran", rows(c)) for s, c in enumerate([1.0, 2.0, 3.0])]
         >>> first = csv_rows(aggregate(cells))[0]
         >>> first["metric"], first["n_seeds"], round(first["ci_high"], 6)
@@ -142,7 +167,7 @@ def csv_rows(agg: Aggregate) -> list[dict]:
     """
     out = []
     for row in agg.methods:
-        for m in SUMMARY_METRICS:
+        for m in row.intervals:  # SUMMARY_METRICS, then DIFFERENCE_METRIC where present
             out.append({"kind": "method", "task": row.task, "method": row.method, "metric": m,
                         **_iv_fields(row.intervals[m])})
     for p in agg.paired:
@@ -237,7 +262,8 @@ def plot_cost_curves(results: Sequence[CellResult], path, *, band: str = "t", co
         for (t, method), c in curves.items():
             if t != task:
                 continue
-            (line,) = ax.plot(c["iteration"], c["mean"], label=f"{method} (n={max(c['n'])})")
+            label = f"{method} (n={max(c['n'])}{_rates_text(results, task, method)})"
+            (line,) = ax.plot(c["iteration"], c["mean"], label=label)
             lo, hi = (c["low"], c["high"]) if band == "t" else (c["min"], c["max"])
             ax.fill_between(c["iteration"], lo, hi, color=line.get_color(), alpha=0.2, lw=0)
         if demo_costs and task in demo_costs:
@@ -250,6 +276,18 @@ def plot_cost_curves(results: Sequence[CellResult], path, *, band: str = "t", co
     what = f"{100 * confidence:g}% t interval" if band == "t" else "min-max"
     fig.suptitle(f"Iteration cost: mean over seeds, band = {what}")
     return _save(fig, Path(path))
+
+
+def _rates_text(results: Sequence[CellResult], task: str, method: str) -> str:
+    """``"; success 0.12, reached 0.68"``: the rates over every episode of the method's finished
+    cells (a rate whose rows lack it is left out)."""
+    rows = [row for r in results if r.ok and r.task == task and r.method == method for row in r.metrics]
+    parts = []
+    for key in ("success", "reached"):
+        values = [float(row[key]) for row in rows if key in row]
+        if values and len(values) == len(rows):
+            parts.append(f"{key} {math.fsum(values) / len(values):.2f}")
+    return "".join(f"; {p}" for p in parts)
 
 
 def _load_paths(results: Sequence[CellResult]):

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import torch
 
-from torchrl_salved.data.buffer import transitions
+from torchrl_salved.data.buffer import goal_metrics, transitions
 from torchrl_salved.envs.pointbot import resolve_layout
 from torchrl_salved.envs.render import draw_task, require_matplotlib
 
@@ -28,8 +28,13 @@ def episode_paths(buffer) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
 
 
 def plot_cost_curve(ax, metrics: list[dict], *, label: str | None = None, demo_cost: float | None = None) -> None:
-    """Iteration cost against iteration on ``ax``; ``demo_cost`` as a dashed reference."""
+    """Iteration cost against iteration on ``ax``; ``demo_cost`` as a dashed reference; the
+    iterations whose episode reached the goal but ended outside it as red crosses."""
     ax.plot([r["iteration"] for r in metrics], [r["cost"] for r in metrics], marker=".", label=label)
+    left = [r for r in metrics if r.get("reached", 0.0) > r["success"]]
+    if left:
+        ax.scatter([r["iteration"] for r in left], [r["cost"] for r in left], marker="x", color="red",
+                   zorder=3, label="reached the goal, ended outside")
     if demo_cost is not None:
         ax.axhline(demo_cost, ls="--", color="0.4", label="demos (mean)")
     ax.set_xlabel("iteration")
@@ -37,7 +42,8 @@ def plot_cost_curve(ax, metrics: list[dict], *, label: str | None = None, demo_c
 
 
 def plot_trajectories(ax, layout, demos, episodes) -> None:
-    """Demos (grey) and episodes (coloured by iteration) in ``(x, y)`` over the task map."""
+    """Demos (grey) and episodes (coloured by iteration) in ``(x, y)`` over the task map; the
+    final state of an episode that reached the goal and ended outside it is a red cross."""
     import matplotlib.cm as cm
 
     draw_task(ax, layout)
@@ -46,6 +52,17 @@ def plot_trajectories(ax, layout, demos, episodes) -> None:
     colors = cm.viridis(torch.linspace(0, 1, max(len(episodes), 1)).numpy())
     for path, color in zip(episodes, colors):
         ax.plot(path[:, 0], path[:, 1], color=color, lw=1.0, zorder=3)
+    left = [path[-1] for path in episodes if _reached_and_left(path)]
+    if left:
+        ends = torch.stack(left)
+        ax.scatter(ends[:, 0], ends[:, 1], marker="x", color="red", s=30, zorder=4,
+                   label=f"reached the goal, ended outside ({len(left)} of {len(episodes)})")
+        ax.legend(fontsize="x-small", loc="best")
+
+
+def _reached_and_left(path: torch.Tensor) -> bool:
+    out = goal_metrics(path)
+    return bool(out["reached"]) and not bool(out["success"])
 
 
 @torch.no_grad()
