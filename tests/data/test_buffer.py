@@ -2,7 +2,12 @@
 import pytest
 import torch
 
-from torchrl_salved.data import add_episodes, goal_metrics, make_replay_buffer, transitions
+from torchrl_salved.data import (
+    add_episodes,
+    goal_metrics,
+    make_replay_buffer,
+    transitions,
+)
 from torchrl_salved.envs import PointBotEnv, collect_demonstrations
 
 

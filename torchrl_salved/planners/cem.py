@@ -110,11 +110,10 @@ class SafeCEMPlanner(MPCPlannerBase):
     only the state transition runs step by step (with the TSinf layout below it needs no
     sorting of rows and no host synchronisation), rewards and violations of all ``H`` steps
     are computed in one call; a tensor step never terminates (its ``done`` is the time
-    limit). Any other env (a
-    ``TransformedEnv``, a subclass that overrides ``_step``, an env whose keys differ from
-    the tensor step's) is stepped through ``env._step`` on the ``[*B, N, P]`` tensordict: of
-    ``env.rollout``, an ``env.step`` + ``step_mdp`` loop and an ``env._step`` loop, the last is
-    the fastest measured when the model is cheap. Both paths give the same numbers (tested,
+    limit). Any other env (a ``TransformedEnv``, a subclass that overrides ``_step``, an env
+    whose keys differ from the tensor step's) is stepped through ``env._step`` on the
+    ``[*B, N, P]`` tensordict: of ``env.rollout``, an ``env.step`` + ``step_mdp`` loop and an
+    ``env._step`` loop, the last is the fastest measured when the model is cheap. Both paths give the same numbers (tested,
     bit for bit) and the costs ``env.rollout`` gives (tested), transforms of a
     ``TransformedEnv`` included (``benchmarks/planner_speed.py`` times them). The keys the env
     returns that are in its observation or state spec are carried to the next step; every
@@ -606,7 +605,7 @@ class SafeCEMPlanner(MPCPlannerBase):
 
         Returns:
             cost ``[*B, N, P]`` (sum of ``-reward``, masked after the first termination), violated
-            ``[*B, N, P]`` bool (any step ``0..H``) or ``None``, the final tensordict
+            ``[*B, N, P]`` bool (any step ``0..H`` up to a termination) or ``None``, the final tensordict
             ``[*B, N, P]``, and with ``record`` the observations ``[*B, N, P, H, D_obs]``.
         """
         if self._tensor_step is not None:
