@@ -26,7 +26,8 @@ import tensordict
 import torch
 import torchrl
 
-from torchrl_salved.envs import collect_demonstrations, dynamics
+from torchrl_salved.envs import collect_demonstrations
+from torchrl_salved.envs.pointbot import dynamics
 from torchrl_salved.models.safe_set import SafeSet
 
 

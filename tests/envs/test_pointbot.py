@@ -6,13 +6,13 @@ from torchrl.envs.utils import check_env_specs
 from torchrl_salved.envs import (
     LAYOUTS,
     PointBotEnv,
-    dynamics,
     in_goal,
     in_obstacle,
     make_pointbot,
     obstacle_boxes,
     step_cost,
 )
+from torchrl_salved.envs.pointbot import dynamics
 
 
 def _td(env, obs, action, step_count=0):

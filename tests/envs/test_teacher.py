@@ -2,8 +2,8 @@
 import pytest
 import torch
 
-from torchrl_salved.envs import LQRTeacher, PointBotEnv, collect_demonstrations, in_goal, lqr_gains
-from torchrl_salved.envs.teacher import pointbot_linear_model
+from torchrl_salved.envs import LQRTeacher, PointBotEnv, collect_demonstrations, in_goal
+from torchrl_salved.envs.teacher import lqr_gains, pointbot_linear_model
 
 
 def _direct_first_gain(A, B, Q, R, horizon):

@@ -1,40 +1,36 @@
-"""Pointbot tasks and the LQR teacher that demonstrates them."""
+"""Pointbot tasks, the LQR teacher that demonstrates them, and their native gymnasium envs.
+
+Importing this package registers nothing with gymnasium: call :func:`register_gym_envs`.
+"""
+from torchrl_salved.envs.gym_env import GYM_IDS, PointBotGymEnv, register_gym_envs
 from torchrl_salved.envs.pointbot import (
     LAYOUTS,
     START_STATES,
     TASK_NAMES,
     PointBotEnv,
-    StepTensors,
-    dynamics,
     in_goal,
     in_obstacle,
     make_pointbot,
     obstacle_boxes,
-    register_gym_envs,
-    resolve_layout,
     step_cost,
 )
 from torchrl_salved.envs.render import draw_task
-from torchrl_salved.envs.teacher import LQRTeacher, collect_demonstrations, lqr_gains
-
-register_gym_envs()
+from torchrl_salved.envs.teacher import LQRTeacher, collect_demonstrations
 
 __all__ = [
+    "GYM_IDS",
     "LAYOUTS",
     "LQRTeacher",
-    "collect_demonstrations",
-    "lqr_gains",
-    "register_gym_envs",
     "START_STATES",
     "TASK_NAMES",
     "PointBotEnv",
-    "StepTensors",
+    "PointBotGymEnv",
+    "collect_demonstrations",
     "draw_task",
-    "dynamics",
     "in_goal",
     "in_obstacle",
     "make_pointbot",
     "obstacle_boxes",
-    "resolve_layout",
+    "register_gym_envs",
     "step_cost",
 ]

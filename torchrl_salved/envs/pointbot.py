@@ -27,7 +27,6 @@ __all__ = [
     "in_obstacle",
     "make_pointbot",
     "obstacle_boxes",
-    "register_gym_envs",
     "resolve_layout",
     "step_cost",
 ]
@@ -495,31 +494,3 @@ def make_pointbot(name: int | str, **kwargs) -> PointBotEnv:
         3
     """
     return PointBotEnv(resolve_layout(name), **kwargs)
-
-
-GYM_IDS: dict[int, str] = {k: f"SalvedPointBot{k}-v0" for k in LAYOUTS}
-"""Gymnasium ids of the four tasks, registered on import of ``torchrl_salved.envs``."""
-
-
-def register_gym_envs() -> list[str]:
-    """Register the four tasks with gymnasium as ``SalvedPointBot1-v0`` ... ``SalvedPointBot4-v0``.
-
-    The gymnasium envs return numpy dicts with the keys of :class:`PointBotEnv`
-    (``observation``, ``step_count``, ``violation``). Registering twice is a no-op.
-
-    Returns:
-        list of the registered ids.
-
-    Examples:
-        >>> import gymnasium
-        >>> env = gymnasium.make("SalvedPointBot2-v0")
-        >>> obs, info = env.reset(seed=0)
-        >>> obs["observation"].shape
-        (4,)
-    """
-    import gymnasium
-
-    for layout, gym_id in GYM_IDS.items():
-        if gym_id not in gymnasium.registry:
-            PointBotEnv.register_gym(gym_id, layout=layout, backend="gymnasium", to_numpy=True)
-    return list(GYM_IDS.values())
