@@ -5,6 +5,7 @@ import pytest
 
 from torchrl_salved.train.cli import build_parser, config_from_args
 from torchrl_salved.train.config import (
+    DEFAULT_PRESET,
     PRESETS,
     ExperimentConfig,
     PlannerConfig,
@@ -75,6 +76,21 @@ def test_cli_errors_name_the_problem(capsys):
     assert "huge" in capsys.readouterr().err
     with pytest.raises(ValueError, match="elites"):
         config_from_args(parser.parse_args(["--planner.num_candidates", "5"]))
+
+
+def test_default_preset_is_a_short_run_that_learns_and_the_help_shows_its_values(capsys):
+    parser = build_parser()
+    cfg = config_from_args(parser.parse_args([]))
+    assert cfg == get_preset(DEFAULT_PRESET) and DEFAULT_PRESET != "quick"  # quick stays for smoke
+    fast = get_preset("fast")
+    assert cfg.env.task == "pointbot2" and cfg.train.iterations == 3
+    assert (cfg.dynamics, cfg.value, cfg.planner) == (fast.dynamics, fast.value, fast.planner)
+    helps = {action.dest: action.help for action in parser._actions}
+    assert helps["planner.num_particles"].endswith(f"(preset {DEFAULT_PRESET}: 5)")  # paper: 20
+    assert helps["train.iterations"].endswith(f"(preset {DEFAULT_PRESET}: 3)")
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--help"])
+    assert f"(preset {DEFAULT_PRESET}: 3)" in " ".join(capsys.readouterr().out.split())
 
 
 def test_num_elites_is_a_property():

@@ -117,7 +117,7 @@ def test_figures_are_written(tmp_path):
 def test_cli_main_runs_and_prints_where_results_are(tmp_path, capsys):
     from torchrl_salved.train.cli import main
 
-    assert main(["--logdir", str(tmp_path), "--method", "oracle", "--iterations", "1",
+    assert main(["--preset", "quick", "--logdir", str(tmp_path), "--method", "oracle", "--iterations", "1",
                  "--train.progress", "false", "--train.figures", "false"]) == 0
     out = capsys.readouterr().out
     assert "run folder:" in out and "metrics:" in out

@@ -14,7 +14,7 @@ import logging
 import sys
 import typing
 
-from torchrl_salved.train.config import PRESETS, ExperimentConfig, get_preset
+from torchrl_salved.train.config import DEFAULT_PRESET, PRESETS, ExperimentConfig, get_preset
 
 __all__ = ["build_parser", "config_from_args", "main"]
 
@@ -79,21 +79,23 @@ def build_parser() -> argparse.ArgumentParser:
         description="Train SALVED / SAVED / CEM on a Pointbot task (the iterative learning-MPC loop).",
         allow_abbrev=False,
     )
-    parser.add_argument("--preset", default="quick", choices=sorted(PRESETS), help="base configuration (default: quick)")
+    parser.add_argument("--preset", default=DEFAULT_PRESET, choices=sorted(PRESETS), help=f"base configuration (default: {DEFAULT_PRESET})")
     parser.add_argument("--logdir", default="runs", help="folder that receives the run folder (default: runs)")
     parser.add_argument("--run-name", default=None, help="run folder name (default: <task>-<method>-<preset>-s<seed>)")
     parser.add_argument("--resume", action="store_true", help="continue the run in the run folder from its last checkpoint")
     parser.add_argument("--logger", default="csv", choices=["csv", "tensorboard", "wandb"], help="TorchRL logger backend; CSV is always written too")
     for alias, (section, name) in ALIASES.items():
         parser.add_argument(f"--{alias}", dest=f"{section}.{name}", default=None, help=f"alias of --{section}.{name}")
+    default = get_preset(DEFAULT_PRESET)
     for section, cls, hints in _sections():
         group = parser.add_argument_group(section)
         docs = _field_docs(cls)
         for f in dataclasses.fields(cls):
             conv = _converter(hints[f.name])
+            value = getattr(getattr(default, section), f.name)
             group.add_argument(
                 f"--{section}.{f.name}", dest=f"{section}.{f.name}", type=conv, default=None,
-                help=f"{docs.get(f.name, '')} (preset default: {f.default!r})",
+                help=f"{docs.get(f.name, '')} (preset {DEFAULT_PRESET}: {value!r})",
             )
     return parser
 

@@ -1,7 +1,7 @@
 """Configuration of a training run: one frozen dataclass per component, and the presets.
 
-Every number of SPEC.md is a field default of the ``paper`` preset; ``fast`` and ``quick`` are
-CPU-sized variants made with :func:`dataclasses.replace` (STYLE §8). ``__post_init__`` validates
+Every number of SPEC.md is a field default of the ``paper`` preset; ``fast``, ``quick`` and
+``first`` are CPU-sized variants made with :func:`dataclasses.replace` (STYLE §8). ``__post_init__`` validates
 and never assigns; derived values are properties.
 """
 from __future__ import annotations
@@ -13,6 +13,7 @@ from torchrl_salved.envs.pointbot import TASK_NAMES
 
 __all__ = [
     "METHODS",
+    "DEFAULT_PRESET",
     "PRESETS",
     "DynamicsConfig",
     "EnvConfig",
@@ -324,11 +325,18 @@ QUICK = replace(
 )
 """A smoke run of a few seconds: tiny networks, two iterations."""
 
-PRESETS: dict[str, ExperimentConfig] = {"paper": PAPER, "fast": FAST, "quick": QUICK}
+FIRST = replace(FAST, env=replace(FAST.env, task="pointbot2"), train=replace(FAST.train, iterations=3))
+"""The first run, ``salved-train`` with no flag: ``fast`` for 3 iterations on ``pointbot2``,
+long enough to reach the goal (README, Quick start)."""
+
+PRESETS: dict[str, ExperimentConfig] = {"paper": PAPER, "fast": FAST, "quick": QUICK, "first": FIRST}
+
+DEFAULT_PRESET = "first"
+"""The preset of ``salved-train`` when ``--preset`` is not given."""
 
 
 def get_preset(name: str) -> ExperimentConfig:
-    """The preset called ``name`` (``paper``, ``fast`` or ``quick``).
+    """The preset called ``name`` (``paper``, ``fast``, ``quick`` or ``first``).
 
     Examples:
         >>> cfg = get_preset("fast")
