@@ -17,8 +17,7 @@ table then lists it).
 """
 import sys
 
-from torchrl_salved.harness import main
-from torchrl_salved.harness.cli import build_parser
+from torchrl_salved.harness.cli import build_parser, main
 
 if __name__ == "__main__":
     argv = ["--preset", "fast", "--cache", "benchmarks/cache/cells", *sys.argv[1:]]  # later flags win

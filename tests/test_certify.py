@@ -25,12 +25,12 @@ from torchrl_salved.certify import (
     decrease_margin,
     format_table,
     load_run_models,
-    main,
     region_from_states,
     sample_states,
     sampled_bound,
     verified_level,
 )
+from torchrl_salved.certify.run import main
 from torchrl_salved.envs import PointBotEnv
 from torchrl_salved.models import EnsembleModelEnv, ProbabilisticEnsemble
 

@@ -11,7 +11,6 @@ from torchrl_salved.harness import (
     aggregate,
     apply_overrides,
     config_hash,
-    main,
     make_grid,
     parse_seeds,
     run_benchmark,
@@ -19,6 +18,7 @@ from torchrl_salved.harness import (
     t_interval,
     t_quantile,
 )
+from torchrl_salved.harness.cli import main
 from torchrl_salved.harness.report import csv_rows, format_interval, markdown_report
 from torchrl_salved.train.config import get_preset
 from torchrl_salved.train.logging import _write_rows, read_metrics

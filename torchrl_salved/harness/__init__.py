@@ -18,7 +18,7 @@ from torchrl_salved.harness.aggregate import (
 )
 from torchrl_salved.harness.benchmark import BenchmarkResult, run_benchmark
 from torchrl_salved.harness.cell import cached_result, run_cell
-from torchrl_salved.harness.cli import main
+from torchrl_salved.harness.cli import main  # noqa: F401 -- for console scripts installed before setup.cfg named the cli module
 from torchrl_salved.harness.grid import Cell, CellResult, apply_overrides, config_hash, make_grid, parse_seeds
 from torchrl_salved.harness.report import write_report
 from torchrl_salved.harness.runners import execute_cell, run_cells
@@ -38,7 +38,6 @@ __all__ = [
     "config_hash",
     "execute_cell",
     "iteration_curves",
-    "main",
     "make_grid",
     "paired_difference",
     "parse_seeds",

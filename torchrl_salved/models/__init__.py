@@ -1,5 +1,5 @@
 """The learned parts of SAVED and SALVED: world model, value functions and safe set."""
-from torchrl_salved.models.ensemble import EnsembleFitStats, ProbabilisticEnsemble, fit_ensemble, gaussian_nll
+from torchrl_salved.models.ensemble import EnsembleFitStats, ProbabilisticEnsemble, fit_ensemble
 from torchrl_salved.models.ensemble_value import (
     EnsembleValue,
     ValueFitStats,
@@ -7,7 +7,7 @@ from torchrl_salved.models.ensemble_value import (
     fit_value_td,
     td_targets,
 )
-from torchrl_salved.models.layers import EnsembleLinear, EnsembleMLP, Standardizer
+from torchrl_salved.models.layers import EnsembleMLP
 from torchrl_salved.models.lyapunov import (
     FORMULATION_DEFAULTS,
     FORMULATIONS,
@@ -25,7 +25,6 @@ __all__ = [
     "FORMULATIONS",
     "PROPAGATIONS",
     "EnsembleFitStats",
-    "EnsembleLinear",
     "EnsembleMLP",
     "EnsembleModelEnv",
     "EnsembleValue",
@@ -33,13 +32,11 @@ __all__ = [
     "LyapunovValue",
     "ProbabilisticEnsemble",
     "SafeSet",
-    "Standardizer",
     "ValueFitStats",
     "fit_ensemble",
     "fit_lyapunov",
     "fit_value_mc",
     "fit_value_td",
-    "gaussian_nll",
     "lyapunov_loss",
     "lyapunov_margin",
     "safe_states",

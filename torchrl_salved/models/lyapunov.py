@@ -41,11 +41,9 @@ Formulations (``formulation=``):
       Monte-Carlo cost-to-go (a SAVED-like first fit inside the Lyapunov form).
     - ``"stable"`` (the default): the decrease hinge plus the anchor, ``lambda = 1``, ``v = 2``,
       anchor weight 0.3, scale calibrated; ``l_s`` set from the data after each fit. Chosen by
-      measurement (``benchmarks/results/lyapunov_ablation.md``): on held-out demo pairs of all
-      four layouts and three seeds, 95.9% (min 94.6%) of the pairs outside the goal satisfy
-      ``V(x') - V(x) <= -c(x)`` with the full step cost ``c(x) = 1``, and the Spearman rank
-      correlation with the true cost-to-go is 0.983 (min 0.970); ``V`` is then an upper bound of
-      the cost-to-go with slack (about 3.8 times it at the start state).
+      the ablation of every formulation on held-out demo pairs (the decrease condition
+      ``V(x') - V(x) <= -c(x)`` and the rank correlation with the true cost-to-go; results in
+      ``benchmarks/results/lyapunov_ablation.md`` and the README).
 """
 from __future__ import annotations
 

@@ -15,7 +15,7 @@ iteration), so two exact methods are offered:
 - ``"band"``: the stored states are kept sorted along their widest coordinate; queries are
   sorted along it too and cut into chunks, and each chunk is compared only with the stored
   states whose coordinate lies within ``threshold`` of the chunk's range (no other state can
-  be that close). Measured fastest on CPU (``benchmarks/safe_set_speed.py``).
+  be that close). The faster one on CPU (``benchmarks/results/safe_set_speed.md``).
 - ``"matmul"``: every query against every stored state, in bounded blocks.
 
 Both compute squared distances with a matrix product, ``||q||^2 + ||b||^2 - 2 q.b`` on
@@ -113,13 +113,12 @@ class SafeSet(TensorDictModuleBase):
         state_dim (int): ``D_obs``. Default 4 (Pointbot ``[x, y, vx, vy]``).
         observation_key (NestedKey): key read by :meth:`forward`. Default ``"observation"``.
         safe_key (NestedKey): key written by :meth:`forward`. Default ``"in_safe_set"``.
-        chunk_size (int, optional): query states per block. Default 128 for ``"band"`` (the
-            fastest measured on CPU) and ``2**22 // num_stored`` for ``"matmul"``.
+        chunk_size (int, optional): query states per block. Default 128 for ``"band"`` and
+            ``2**22 // num_stored`` for ``"matmul"``.
         method (str): ``"band"``, ``"matmul"``, or ``"auto"`` (default): ``"band"`` on CPU,
-            where it measured 7-50x faster than ``"matmul"`` (8,000 planner-like queries,
-            20,000 demo states, ``benchmarks/safe_set_speed.py``); ``"matmul"`` on other
-            devices, where one large product beats many small ones (not measured here).
-            Both give identical answers.
+            where it is the faster (``benchmarks/results/safe_set_speed.md``); ``"matmul"`` on
+            other devices, where one large product beats many small ones. Both give identical
+            answers.
         device (torch.device, optional): where the states live. Default CPU.
         dtype (torch.dtype, optional): dtype of the stored states. Default
             ``torch.get_default_dtype()``.

@@ -311,7 +311,7 @@ FAST = replace(
     planner=replace(PAPER.planner, num_candidates=100, num_particles=5, iterations=3),
     train=replace(PAPER.train, iterations=20, threads=1),
 )
-"""CPU-sized: about 4 minutes for one run of one task on one core (see README, Presets)."""
+"""CPU-sized: minutes for one run of one task on one core (timings in the README, Presets)."""
 
 QUICK = replace(
     PAPER,
