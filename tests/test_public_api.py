@@ -39,3 +39,17 @@ def test_importing_the_package_loads_no_subpackage():
     code = "import sys, torchrl_salved; print(sorted(m for m in sys.modules if m.startswith('torchrl_salved.')))"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]"
+
+
+def test_console_scripts_of_setup_cfg_resolve_to_the_cli_mains():
+    import configparser
+    import pathlib
+    import pkgutil
+
+    cfg = configparser.ConfigParser()
+    cfg.read(pathlib.Path(torchrl_salved.__file__).parents[1] / "setup.cfg")
+    scripts = dict(line.split(" = ") for line in cfg["options.entry_points"]["console_scripts"].strip().splitlines())
+    assert sorted(scripts) == ["salved-bench", "salved-certify", "salved-train"]
+    for target in scripts.values():
+        func = pkgutil.resolve_name(target)
+        assert callable(func) and func.__name__ == "main" and func.__module__ == target.split(":")[0]
