@@ -62,7 +62,7 @@ class PointBotGymEnv(gymnasium.Env):
     - ``terminated`` is always False; ``truncated`` is True once ``max_steps`` steps are taken
       (a time limit);
     - ``info["violation"]`` (bool): the state after the step is inside an obstacle, and
-      ``info["cost"]`` (float, 0 or 1) the same as Safety-Gymnasium's constraint cost;
+      ``info["cost"]`` (float32, 0 or 1) the same as Safety-Gymnasium's constraint cost;
       ``reset`` returns them for the start state.
 
     The noise comes from a torch generator seeded by ``reset(seed=...)``.
