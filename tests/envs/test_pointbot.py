@@ -6,7 +6,6 @@ from torchrl.envs.utils import check_env_specs
 from torchrl_salved.envs import (
     LAYOUTS,
     PointBotEnv,
-    dynamics,
     in_goal,
     in_layout_difference,
     in_obstacle,
@@ -14,6 +13,7 @@ from torchrl_salved.envs import (
     obstacle_boxes,
     step_cost,
 )
+from torchrl_salved.envs.pointbot import dynamics
 
 
 def _td(env, obs, action, step_count=0):
