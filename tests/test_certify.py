@@ -97,8 +97,10 @@ def test_quadratic_lyapunov_fails_exactly_on_the_shell(lam):
     # {V <= c*} is an ellipsoid inside the box: volume (pi^2 / 2) c*^2 / sqrt(det P)
     ell_frac = math.pi**2 / 2 * cert.c_star**2 / math.sqrt(float(torch.linalg.det(p))) / BOX_VOLUME
     assert abs(cert.level_fraction - ell_frac) < 4 * math.sqrt(ell_frac / n) + 1e-4
-    assert cert.failures_in_level == 0
-    assert cert.bound == pytest.approx(math.log(1 / 0.05) / n)
+    # the bound on the fresh sample of n states, with whatever failures it found below c*
+    assert cert.selection_samples == cert.validation_samples == n
+    assert cert.failures_in_level <= 0.002 * n
+    assert cert.bound == pytest.approx(sampled_bound(n, 0.05, cert.failures_in_level))
 
 
 def test_verified_level_is_exact_along_the_slowest_direction():
@@ -318,8 +320,9 @@ def test_cli_writes_report_row_figure_and_failures(tiny_runs, capsys):
     assert report["method"] == "salved" and report["iteration"] == 1
     assert report["options"]["candidates"] == 10 and report["options"]["particles"] == 2
     assert 0 < cert["num_samples"] <= 200  # obstacle states excluded
-    assert 0.0 <= cert["fraction"] <= 1.0 and cert["failures_in_level"] == 0
-    assert cert["bound"] == pytest.approx(math.log(1 / 0.05) / cert["num_samples"])
+    assert 0.0 <= cert["fraction"] <= 1.0
+    assert report["selection_samples"] == cert["num_samples"] and 0 < report["validation_samples"] <= 200
+    assert cert["bound"] == pytest.approx(sampled_bound(report["validation_samples"], 0.05, cert["failures_in_level"]))
     low, high = torch.tensor(report["region"]["low"]), torch.tensor(report["region"]["high"])
     assert (low < high).all()
     assert loop["num_starts"] == 2 and loop["steps"] == 4

@@ -15,11 +15,18 @@ tests the decrease condition
 cost of SPEC §1 and ``w`` ``margin_weight``, or no margin). It reports:
 
 - the fraction of sampled states where the condition holds;
-- the verified level ``c*``: the largest level such that every sampled state with
-  ``V <= c*`` satisfies the condition (an estimate of the region of attraction
-  ``{V <= c*}``), and the volume fraction of the region inside ``{V <= c*}``;
-- a sampled bound on the failing volume inside ``{V <= c*}`` (:func:`sampled_bound`);
-- the failing states ``[F, D_obs]``, to plot or to feed back into training.
+- the verified level ``c*``: the largest level such that every state of the *selection*
+  sample with ``V <= c*`` satisfies the condition (an estimate of the region of attraction
+  ``{V <= c*}``);
+- on a fresh, independent *validation* sample (Hertneck et al. 2018 validate on fresh
+  samples): the volume fraction of the region inside ``{V <= c*}``, the failing states there
+  and a sampled bound on the failing volume inside ``{V <= c*}`` (:func:`sampled_bound`); the
+  level is fixed before these samples are drawn, so the bound is not biased by the choice;
+- the failing states ``[F, D_obs]`` of the selection sample, to plot or to feed back into training.
+
+With ``P > 1`` draws of ``x'`` per state the condition uses their mean ``E[V(x')]``
+(``draws="mean"``, a claim about the expected decrease, e.g. under process noise) or their
+largest ``V(x')`` (``draws="worst"``, a claim for every draw, e.g. every ensemble member).
 
 States inside the goal set (``||x - goal|| <= goal_radius``) are exempt: they never count as
 failures for ``c*``, the bound or the failing states, because near the goal a stochastic
@@ -44,6 +51,7 @@ from torchrl.envs.utils import step_mdp
 from torchrl_salved.envs.pointbot import GOAL_RADIUS
 
 __all__ = [
+    "DRAWS",
     "MARGINS",
     "Certificate",
     "ClosedLoopCheck",
@@ -60,6 +68,9 @@ __all__ = [
     "sampled_bound",
     "verified_level",
 ]
+
+DRAWS = ("mean", "worst")
+"""How the ``P`` draws of ``x'`` of a state enter the condition: ``E[V(x')]`` or ``max V(x')``."""
 
 MARGINS = ("cost", "none")
 """Named margins ``m(x)`` of the decrease condition: ``"cost"``, the weighted step cost
@@ -336,12 +347,14 @@ def _in_goal(states: torch.Tensor, goal: torch.Tensor | None, goal_radius: float
     return torch.linalg.vector_norm(e, dim=-1) <= goal_radius
 
 
-def _check_options(owner: str, lam, margin, margin_weight, goal_radius) -> None:
+def _check_options(owner: str, lam, margin, margin_weight, goal_radius, draws="mean") -> None:
     for name, val in (("lam", lam), ("margin_weight", margin_weight), ("goal_radius", goal_radius)):
         if isinstance(val, bool) or not isinstance(val, (int, float)) or not (math.isfinite(val) and val >= 0):
             raise ValueError(f"{owner}: {name} must be a finite number >= 0, got {val!r}")
     if not callable(margin) and margin not in MARGINS:
         raise ValueError(f"{owner}: margin must be one of {MARGINS} or a callable, got {margin!r}")
+    if draws not in DRAWS:
+        raise ValueError(f"{owner}: draws must be one of {DRAWS}, got {draws!r}")
 
 
 def _check_positive_int(owner: str, name: str, value) -> None:
@@ -360,6 +373,7 @@ def decrease_margin(
     margin_weight: float = 1.0,
     goal: torch.Tensor | None = None,
     goal_radius: float = GOAL_RADIUS,
+    draws: str = "mean",
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The decrease margin ``d(x) = E[V(x')] - lambda V(x) + m(x)``; the condition holds where ``d <= 0``.
 
@@ -379,6 +393,8 @@ def decrease_margin(
         margin_weight (float): ``w``. Default 1.0 (one cost unit per step, SPEC §7).
         goal (Tensor, optional): ``[D_obs]``. Default the origin (SPEC §1).
         goal_radius (float): Default 1.0 (SPEC §1).
+        draws (str): ``"mean"`` (``E[V(x')]`` over the draws, default) or ``"worst"`` (their
+            largest ``V(x')``: the condition for every draw).
 
     Returns:
         ``(d, v_x)``: Tensors ``[N]``, the decrease margin (NaN where ``V`` is not finite) and
@@ -393,7 +409,7 @@ def decrease_margin(
         >>> d, v_x  # 1 - 4 + 1 (outside the goal)
         (tensor([-2.]), tensor([4.]))
     """
-    _check_options("decrease_margin", lam, margin, margin_weight, goal_radius)
+    _check_options("decrease_margin", lam, margin, margin_weight, goal_radius, draws)
     if next_states.ndim == states.ndim:
         next_states = next_states.unsqueeze(-2)
     if states.ndim != 2 or next_states.shape[0] != states.shape[0] or next_states.shape[-1] != states.shape[-1]:
@@ -402,7 +418,8 @@ def decrease_margin(
             f"{tuple(states.shape)} and {tuple(next_states.shape)}"
         )
     v_x = _values(value, states)  # [N]
-    v_next = _values(value, next_states).mean(-1)  # [N]
+    v_all = _values(value, next_states)  # [N, P]
+    v_next = v_all.mean(-1) if draws == "mean" else v_all.amax(-1)  # [N]; amax propagates NaN
     d = v_next - lam * v_x + _margin(states, margin, margin_weight, goal, goal_radius)
     return d, v_x
 
@@ -509,7 +526,8 @@ class Certificate:
     name: str
     """Which value (e.g. ``"salved"``, ``"saved"``)."""
     num_samples: int
-    """``N``: sampled states of the region (obstacle states excluded when asked)."""
+    """``N``: states of the selection sample (obstacle states excluded when asked); the
+    fields up to :attr:`c_star` are computed on it."""
     fraction: float
     """Fraction of the ``N`` states where ``d(x) <= 0`` holds (goal states included)."""
     fraction_outside_goal: float
@@ -519,22 +537,31 @@ class Certificate:
     num_failures: int
     """``F``: states outside the goal where the condition fails."""
     c_star: float
-    """The verified level ``c*`` (the certified level, if ``level`` was given)."""
+    """The verified level ``c*``, chosen on the selection sample (the certified level, if
+    ``level`` was given)."""
+    selection_samples: int
+    """States the level was chosen on (``N``)."""
+    validation_samples: int
+    """``N_v``: states of the fresh validation sample, drawn independently of the selection
+    sample; the fields below are computed on it (0: no validation sample, see :attr:`bound`)."""
     level_fraction: float
     """Volume fraction of the region inside ``{V <= c*}`` (sampled)."""
     num_in_level: int
-    """Sampled states with ``V <= c*``."""
+    """Validation states with ``V <= c*``."""
     failures_in_level: int
-    """Failing states with ``V <= c*``: 0 for the verified ``c*``; may be > 0 for a given level."""
+    """Failing validation states with ``V <= c*``; may be > 0 for the verified ``c*`` too:
+    a level picked on a lucky selection sample is caught here."""
     delta: float
     """``delta``: the bound holds with confidence ``1 - delta``."""
     bound: float
     """With confidence ``1 - delta``, the volume fraction of the region made of states in
-    ``{V <= c*}`` that fail is below this (:func:`sampled_bound` of ``N`` and
-    ``failures_in_level``). It holds for the data-chosen ``c*`` too: the level sets are nested,
-    so the failing volume below a level grows with the level; if it exceeded ``eps`` at ``c*``,
-    the fixed set ``{V <= c_eps} ∩ fail`` (``c_eps`` the smallest level where it reaches
-    ``eps``) of volume ``>= eps`` would hold no sample, which has probability ``<= exp(-eps N)``."""
+    ``{V <= c*}`` that fail is below this: :func:`sampled_bound` of ``N_v`` and
+    ``failures_in_level``. The level is fixed before the validation sample is seen, so the
+    failing set is a fixed set and the ``N_v`` validation states are i.i.d. draws that land in
+    it or not. NaN when a data-chosen level has no validation sample; with a given ``level``
+    and no validation sample, the selection sample (independent of that level) serves."""
+    draws: str
+    """``"mean"`` (``E[V(x')]`` over the draws) or ``"worst"`` (the largest ``V(x')``)."""
     lam: float
     """``lambda`` used."""
     margin: str
@@ -579,18 +606,27 @@ def certificate_from_step(
     level: float | None = None,
     goal: torch.Tensor | None = None,
     goal_radius: float = GOAL_RADIUS,
+    draws: str = "mean",
+    validation: tuple[torch.Tensor, torch.Tensor] | None = None,
     name: str = "value",
 ) -> Certificate:
     """The certificate of ``value`` from sampled states and their closed-loop successors.
 
+    ``c*`` is chosen on ``(states, next_states)``; the level set's volume, its failures and
+    the bound are computed on ``validation``, an independent sample of the same region.
+
     Args:
         value (callable): ``V``, ``[*B, D_obs] -> [*B, 1]``.
-        states (Tensor): ``[N, D_obs]`` states sampled uniformly from the region.
+        states (Tensor): ``[N, D_obs]`` states sampled uniformly from the region (selection).
         next_states (Tensor): ``[N, P, D_obs]`` their successors (:func:`closed_loop_step`).
-        lam, margin, margin_weight, goal, goal_radius: the condition, see :func:`decrease_margin`.
+        lam, margin, margin_weight, goal, goal_radius, draws: the condition, see
+            :func:`decrease_margin`.
         delta (float): confidence parameter of the bound. Default 0.05.
         level (float, optional): certify this level (e.g. the learned ``l_s``) instead of the
             verified ``c*``; failures below it are counted and enter the bound.
+        validation (tuple of Tensor, optional): ``(states [N_v, D_obs], next_states
+            [N_v, P, D_obs])``, a fresh sample for the bound. Without it the bound is NaN
+            (a data-chosen level) or computed on ``states`` (a given ``level``).
         name (str): label of the value. Default ``"value"``.
 
     Returns:
@@ -602,12 +638,16 @@ def certificate_from_step(
     Examples:
         >>> v = lambda s: s.pow(2).sum(-1, keepdim=True)
         >>> x = torch.tensor([[0.5, 0.0], [2.0, 0.0], [3.0, 0.0]])
-        >>> cert = certificate_from_step(v, x, 0.5 * x, margin="none")
-        >>> cert.fraction, cert.num_failures, cert.c_star, round(cert.bound, 4)
-        (1.0, 0, 9.0, 0.9986)
+        >>> x_val = torch.tensor([[1.5, 0.0], [2.5, 0.0], [4.0, 0.0]])
+        >>> cert = certificate_from_step(v, x, 0.5 * x, margin="none", validation=(x_val, 0.5 * x_val))
+        >>> cert.fraction, cert.num_failures, cert.c_star, cert.num_in_level, round(cert.bound, 4)
+        (1.0, 0, 9.0, 2, 0.9986)
     """
-    d, v_x = decrease_margin(value, states, next_states, lam=lam, margin=margin,
-                             margin_weight=margin_weight, goal=goal, goal_radius=goal_radius)
+    if isinstance(delta, bool) or not isinstance(delta, (int, float)) or not 0 < delta < 1:
+        raise ValueError(f"certificate_from_step: delta must be in (0, 1), got {delta!r}")
+    condition = dict(lam=lam, margin=margin, margin_weight=margin_weight, goal=goal, goal_radius=goal_radius,
+                     draws=draws)
+    d, v_x = decrease_margin(value, states, next_states, **condition)
     num = states.shape[0]
     holds = d <= 0  # NaN fails
     exempt = _in_goal(states, goal, goal_radius)
@@ -618,8 +658,19 @@ def certificate_from_step(
         if isinstance(level, bool) or not isinstance(level, (int, float)):
             raise ValueError(f"certificate_from_step: level must be a float or None, got {level!r}")
         c_star = float(level)
-    in_level = v_x <= c_star
-    failures_in_level = int((fails & in_level).sum())
+    if validation is not None:  # the level is fixed: count on the fresh sample
+        val_states, val_next = validation
+        d_val, v_val = decrease_margin(value, val_states, val_next, **condition)
+        fails_val = ~(d_val <= 0) & ~_in_goal(val_states, goal, goal_radius)
+    else:
+        v_val, fails_val = v_x, fails
+    num_val = v_val.shape[0]
+    in_level = v_val <= c_star
+    failures_in_level = int((fails_val & in_level).sum())
+    if validation is None and level is None:
+        bound = math.nan  # the level was chosen on these very states: no unbiased bound
+    else:
+        bound = sampled_bound(num_val, delta, failures_in_level)
     outside = ~exempt
     finite = v_x[torch.isfinite(v_x)]
     quantiles = {"min": math.nan, "median": math.nan, "max": math.nan}
@@ -633,11 +684,14 @@ def certificate_from_step(
         num_exempt=int(exempt.sum()),
         num_failures=int(fails.sum()),
         c_star=c_star,
+        selection_samples=num,
+        validation_samples=num_val if validation is not None else 0,
         level_fraction=float(in_level.float().mean()),
         num_in_level=int(in_level.sum()),
         failures_in_level=failures_in_level,
         delta=float(delta),
-        bound=sampled_bound(num, delta, failures_in_level),
+        bound=bound,
+        draws=draws,
         lam=float(lam),
         margin="callable" if callable(margin) else margin,
         margin_weight=float(margin_weight),
@@ -657,7 +711,10 @@ def certify_values(
     region: torch.Tensor | None = None,
     states: torch.Tensor | None = None,
     num_samples: int = 4096,
+    validation_samples: int | None = None,
+    validation_states: torch.Tensor | None = None,
     num_draws: int = 1,
+    draws: str = "mean",
     lam: float = 1.0,
     margin="cost",
     margin_weight: float = 1.0,
@@ -675,7 +732,9 @@ def certify_values(
     Every value is tested on the same states ``x``; values that share a controller share the
     same successors ``x'`` (one :func:`closed_loop_step` per distinct controller), so the
     comparison differs only by the value (e.g. SALVED's Lyapunov value, constrained to
-    decrease, against SAVED's cost-to-go, which is not).
+    decrease, against SAVED's cost-to-go, which is not). Two independent samples are drawn:
+    ``c*`` is chosen on the first (selection, ``num_samples``), the bound computed on the
+    second (validation, ``validation_samples``), see :func:`certificate_from_step`.
 
     Args:
         values (Mapping[str, callable]): name -> ``V`` (``[*B, D_obs] -> [*B, 1]``).
@@ -686,9 +745,16 @@ def certify_values(
             ``states`` is given (e.g. :func:`region_from_states` of the demos' states).
         states (Tensor, optional): ``[N, D_obs]`` states to test instead of uniform samples
             (a grid, say); the bound then assumes they are i.i.d. uniform.
-        num_samples (int): ``N`` drawn from ``region``. Default 4096.
+        num_samples (int): ``N`` drawn from ``region``: the selection sample. Default 4096.
+        validation_samples (int, optional): ``N_v``, the fresh sample drawn from ``region`` after
+            the selection sample, for the bound. Default ``num_samples``.
+        validation_states (Tensor, optional): ``[N_v, D_obs]`` validation states instead (then
+            ``region`` is not needed for them). Without a region and without these, the bound
+            of a data-chosen level is NaN.
         num_draws (int): ``P``, successors per state. Default 1 (enough for deterministic
             dynamics; use a multiple of the ensemble size for a model env).
+        draws (str): ``"mean"`` (``E[V(x')]``, default) or ``"worst"`` (the condition for
+            every draw), see :func:`decrease_margin`.
         lam, margin, margin_weight, goal, goal_radius: the condition (:func:`decrease_margin`).
             Defaults ``1.0``, ``"cost"``, ``1.0``: SPEC §7's ``V(x') - V(x) <= -c(x)``.
         delta (float): confidence parameter of the bound. Default 0.05.
@@ -720,38 +786,49 @@ def certify_values(
     """
     if not isinstance(values, Mapping) or not values:
         raise ValueError(f"certify_values: values must be a non-empty mapping name -> V, got {values!r}")
-    _check_options("certify_values", lam, margin, margin_weight, goal_radius)
+    _check_options("certify_values", lam, margin, margin_weight, goal_radius, draws)
+    if validation_samples is not None:
+        _check_positive_int("certify_values", "validation_samples", validation_samples)
     device = env.device if env.device is not None else torch.device("cpu")
-    if states is None:
-        if region is None:
-            raise ValueError("certify_values: pass a region [2, D_obs] (e.g. region_from_states of the "
-                             "demos' states) or the states to test")
-        states = sample_states(region, num_samples, generator=generator, device=device)
-    else:
-        if not isinstance(states, torch.Tensor) or states.ndim != 2:
-            raise ValueError(f"certify_values: states must be [N, D_obs], got {getattr(states, 'shape', states)!r}")
-        states = states.to(device)
-    if exclude_obstacles:
-        in_obstacle = _task_in_obstacle(env)
+    in_obstacle = _task_in_obstacle(env) if exclude_obstacles else None
+
+    def prepare(given, count, what):
+        if given is None:
+            if region is None:
+                raise ValueError("certify_values: pass a region [2, D_obs] (e.g. region_from_states of the "
+                                 "demos' states) or the states to test")
+            given = sample_states(region, count, generator=generator, device=device)
+        elif not isinstance(given, torch.Tensor) or given.ndim != 2:
+            raise ValueError(f"certify_values: {what} must be [N, D_obs], got {getattr(given, 'shape', given)!r}")
+        given = given.to(device)
         if in_obstacle is not None:
-            states = states[~in_obstacle(states)]
-    if states.shape[0] == 0:
-        raise ValueError("certify_values: no state left to test (all inside obstacles?); widen the region")
+            given = given[~in_obstacle(given)]
+        if given.shape[0] == 0:
+            raise ValueError(f"certify_values: no state left in {what} (all inside obstacles?); widen the region")
+        return given
+
+    states = prepare(states, num_samples, "states")  # selection first, then the fresh validation draw
+    val_states = None
+    if validation_states is not None or region is not None:
+        val_states = prepare(validation_states, validation_samples or num_samples, "validation_states")
     controllers = controller if isinstance(controller, Mapping) else {name: controller for name in values}
     missing = [name for name in values if name not in controllers]
     if missing:
         raise ValueError(f"certify_values: controller mapping lacks {missing}; it has {sorted(controllers)}")
-    successors: dict[int, torch.Tensor] = {}
+    successors: dict[int, tuple] = {}
     certificates = {}
     for name, value in values.items():  # a loop over values (a few), each one fully batched
         pi = controllers[name]
         if id(pi) not in successors:
-            successors[id(pi)] = closed_loop_step(pi, env, states, num_draws=num_draws,
-                                                  chunk_size=chunk_size, action_key=action_key)
+            step = dict(num_draws=num_draws, chunk_size=chunk_size, action_key=action_key)
+            successors[id(pi)] = (closed_loop_step(pi, env, states, **step),
+                                  None if val_states is None else closed_loop_step(pi, env, val_states, **step))
+        nxt, val_next = successors[id(pi)]
         level = None if levels is None else levels.get(name)
         certificates[name] = certificate_from_step(
-            value, states, successors[id(pi)], lam=lam, margin=margin, margin_weight=margin_weight,
-            delta=delta, level=level, goal=goal, goal_radius=goal_radius, name=name,
+            value, states, nxt, lam=lam, margin=margin, margin_weight=margin_weight,
+            delta=delta, level=level, goal=goal, goal_radius=goal_radius, draws=draws,
+            validation=None if val_states is None else (val_states, val_next), name=name,
         )
     return certificates
 
@@ -791,13 +868,14 @@ def format_table(certificates: Mapping[str, Certificate]) -> str:
         >>> v = lambda s: s.pow(2).sum(-1, keepdim=True)
         >>> x = torch.tensor([[2.0, 0.0], [3.0, 0.0]])
         >>> print(format_table({"a": certificate_from_step(v, x, 0.5 * x, margin="none")}).splitlines()[0])
-        value  N  holds  holds_out  failures  c_star  in_level  bound
+        value  N  holds  holds_out  failures  c_star  N_val  in_level  fail_in_level  bound
     """
-    header = ("value", "N", "holds", "holds_out", "failures", "c_star", "in_level", "bound")
+    header = ("value", "N", "holds", "holds_out", "failures", "c_star", "N_val", "in_level", "fail_in_level", "bound")
     rows = [header]
     for name, c in certificates.items():
         rows.append((name, str(c.num_samples), f"{c.fraction:.3f}", f"{c.fraction_outside_goal:.3f}",
-                     str(c.num_failures), f"{c.c_star:.4g}", f"{c.level_fraction:.3f}", f"{c.bound:.2g}"))
+                     str(c.num_failures), f"{c.c_star:.4g}", str(c.validation_samples), f"{c.level_fraction:.3f}",
+                     str(c.failures_in_level), f"{c.bound:.2g}"))
     widths = [max(len(r[i]) for r in rows) for i in range(len(header))]
     return "\n".join("  ".join(cell.ljust(w) for cell, w in zip(r, widths)).rstrip() for r in rows)
 

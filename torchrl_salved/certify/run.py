@@ -27,7 +27,10 @@ import argparse
 import csv
 import json
 import math
+import os
+import re
 import sys
+import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,6 +39,7 @@ import torch
 from tensordict import TensorDictBase
 
 from torchrl_salved.certify.certificate import (
+    DRAWS,
     MARGINS,
     Certificate,
     ClosedLoopCheck,
@@ -67,7 +71,8 @@ FAILURES = "certificate_failures.pt"
 
 CSV_COLUMNS = (
     "iteration", "method", "task", "value", "dynamics", "num_samples", "fraction", "fraction_outside_goal",
-    "num_failures", "c_star", "level_fraction", "bound", "delta", "lam", "margin", "margin_weight",
+    "num_failures", "c_star", "selection_samples", "validation_samples", "level_fraction", "failures_in_level",
+    "bound", "delta", "draws", "lam", "margin", "margin_weight",
     "monotone_fraction", "step_decrease_fraction", "goal_fraction", "success_fraction", "violation_fraction",
     "time_s",
 )
@@ -178,12 +183,19 @@ def load_run_models(run_dir, *, device=None) -> RunModels:
         value, ensemble, safe_set = _build_models(config, method, device, owner)
     except KeyError as err:
         raise ValueError(f"{owner}: {run_dir / CONFIG} lacks the field {err}; is it a run of this version?") from err
+    except (TypeError, AttributeError) as err:  # a field of the wrong type
+        raise ValueError(f"{owner}: {run_dir / CONFIG} holds an invalid field ({err})") from None
     for name, module in (("value", value), ("ensemble", ensemble), ("safe_set", safe_set)):
         if module is None:
             continue
         if name not in models:
             raise ValueError(f"{owner}: {run_dir / CHECKPOINT} has no weights for {name!r} (has {sorted(models)})")
-        module.load_state_dict(models[name])
+        try:
+            module.load_state_dict(models[name])
+        except (RuntimeError, KeyError, TypeError) as err:  # shapes of another config (an edited config.json)
+            first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+            raise ValueError(f"{owner}: the weights of {name!r} in {run_dir / CHECKPOINT} do not fit "
+                             f"{run_dir / CONFIG} ({first}); was the config edited?") from None
         module.eval()
     return RunModels(run_dir=run_dir, config=config, iteration=int(state["iteration"]), method=method,
                      layout=layout, transitions=transitions(state["buffer"]).to(device), value=value,
@@ -325,6 +337,7 @@ def certify_run(
     run_dir,
     *,
     num_samples: int = 2048,
+    validation_samples: int | None = None,
     delta: float = 0.05,
     num_starts: int = 8,
     steps: int | None = None,
@@ -333,6 +346,7 @@ def certify_run(
     margin_weight: float = 1.0,
     level: float | str | None = None,
     num_draws: int = 5,
+    draws: str | None = None,
     dynamics: str = "task",
     candidates: int | None = None,
     particles: int | None = None,
@@ -349,7 +363,11 @@ def certify_run(
 
     Args:
         run_dir (str or Path): the run folder.
-        num_samples (int): ``N`` uniform states of the region. Default 2048 (CPU-friendly).
+        num_samples (int): ``N`` uniform states of the region on which ``c*`` is chosen (the
+            selection sample). Default 2048 (CPU-friendly).
+        validation_samples (int, optional): ``N_v`` fresh uniform states, drawn after and
+            independently of the selection sample, on which the bound is computed. Default
+            ``num_samples``.
         delta (float): confidence parameter of the bound. Default 0.05.
         num_starts (int): ``M`` real closed-loop trajectories. Default 8.
         steps (int, optional): ``T`` steps each. Default the run's ``env.max_steps``.
@@ -357,7 +375,11 @@ def certify_run(
             §7's ``V(x') - V(x) <= -c(x)``, in the cost units of both values.
         level (float or "l_s", optional): certify this level instead of ``c*`` (``"l_s"``: the
             Lyapunov value's learned level).
-        num_draws (int): successors per state, averaged: ``E[V(x')]``. Default 5.
+        num_draws (int): successors per state. Default 5.
+        draws (str, optional): ``"mean"`` (``E[V(x')]`` over the draws) or ``"worst"`` (the
+            condition for every draw). Default ``"mean"`` for ``dynamics="task"`` (a claim about
+            the expected decrease under the task's noise) and ``"worst"`` for ``"model"``
+            (each draw is an ensemble member: the claim is for every member).
         dynamics (str): ``"task"`` (the true Pointbot dynamics, default) or ``"model"`` (the
             run's learned model; TSinf members ``p % E`` over the draws).
         candidates, particles (int, optional): planner overrides (default the run's config).
@@ -382,9 +404,21 @@ def certify_run(
         raise ValueError(f"certify_run: dynamics must be 'task' or 'model', got {dynamics!r}")
     if margin not in MARGINS:
         raise ValueError(f"certify_run: margin must be one of {MARGINS}, got {margin!r}")
+    if draws is None:
+        draws = "worst" if dynamics == "model" else "mean"
+    if draws not in DRAWS:
+        raise ValueError(f"certify_run: draws must be one of {DRAWS}, got {draws!r}")
+    if not (isinstance(grid, (tuple, list)) and len(grid) == 2
+            and all(isinstance(g, int) and not isinstance(g, bool) and g >= 2 for g in grid)):
+        raise ValueError(f"certify_run: grid must be two ints >= 2 (--grid NX NY), got {grid!r}")
+    for name, val in (("pad", pad), ("tolerance", tolerance)):
+        if isinstance(val, bool) or not isinstance(val, (int, float)) or not (math.isfinite(val) and val >= 0):
+            raise ValueError(f"certify_run: {name} must be a finite number >= 0, got {val!r}")
     t0 = time.perf_counter()
     device = torch.device("cpu" if device is None else device)
     models = load_run_models(run_dir, device=device)
+    if write:
+        _check_writable(Path(run_dir))
     if models.value is None:
         raise ValueError(f"certify_run: method {models.method!r} learns no value function; nothing to certify")
     if level == "l_s":
@@ -404,7 +438,8 @@ def certify_run(
     condition = {"lam": lam, "margin": margin, "margin_weight": margin_weight}
     name = models.method
     cert = certify(models.value, planner, step_env, name=name, level=level, region=region, num_samples=num_samples,
-                   num_draws=num_draws, delta=delta, chunk_size=chunk_size,
+                   validation_samples=validation_samples, num_draws=num_draws, draws=draws, delta=delta,
+                   chunk_size=chunk_size,
                    generator=torch.Generator(device=device).manual_seed(seed), **condition)
     check = closed_loop_check(models.value, planner, _task_env(models, seed + 5, device), num_starts=num_starts,
                               steps=steps, tolerance=tolerance, name=name)
@@ -427,11 +462,14 @@ def certify_run(
         "method": models.method,
         "task": models.config["env"]["task"],
         "options": {
-            "num_samples": num_samples, "delta": delta, "num_starts": num_starts, "steps": check.steps,
-            "num_draws": num_draws, "dynamics": dynamics, "pad": pad, "seed": seed, "tolerance": tolerance,
+            "num_samples": num_samples, "validation_samples": validation_samples or num_samples, "delta": delta,
+            "num_starts": num_starts, "steps": check.steps, "num_draws": num_draws, "draws": draws,
+            "dynamics": dynamics, "pad": pad, "seed": seed, "tolerance": tolerance,
             "level": level, "candidates": planner.num_candidates, "particles": planner.num_particles, **condition,
         },
         "region": {"low": region[0].tolist(), "high": region[1].tolist()},
+        "selection_samples": cert.selection_samples,
+        "validation_samples": cert.validation_samples,
         "certificate": cert.to_dict(),
         "closed_loop": check.to_dict(),
         "figure": figure_name,
@@ -446,6 +484,16 @@ def certify_run(
     return RunCertificate(run_dir=run_dir, report=report, certificate=cert, closed_loop=check)
 
 
+def _check_writable(run_dir: Path) -> None:
+    """Refuse a run folder the report cannot be written into, before any work."""
+    try:
+        fd, probe = tempfile.mkstemp(dir=run_dir, prefix=".write-test.")
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as err:
+        raise ValueError(f"certify_run: cannot write the report into {run_dir} ({err.strerror or err})") from None
+
+
 def _append_row(path: Path, report: dict) -> None:
     cert, check, opts = report["certificate"], report["closed_loop"], report["options"]
     values = {"iteration": report["iteration"], "method": report["method"], "task": report["task"],
@@ -454,6 +502,16 @@ def _append_row(path: Path, report: dict) -> None:
         if key not in values:
             values[key] = cert.get(key, check.get(key))
     new = not path.exists()
+    if not new:  # a table of an older version, with other columns: rewrite it with these
+        with path.open(newline="") as f:
+            header = next(csv.reader(f), None)
+        if header != list(CSV_COLUMNS):
+            with path.open(newline="") as f:
+                old_rows = list(csv.DictReader(f))
+            with path.open("w", newline="") as f:
+                writer = csv.DictWriter(f, fieldnames=CSV_COLUMNS, extrasaction="ignore")
+                writer.writeheader()
+                writer.writerows(old_rows)
     with path.open("a", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=CSV_COLUMNS)
         if new:
@@ -462,15 +520,26 @@ def _append_row(path: Path, report: dict) -> None:
 
 
 # -- command line ------------------------------------------------------------------------
+class _Parser(argparse.ArgumentParser):
+    """An ``ArgumentParser`` whose errors are one line, ``salved-certify: error: ...``, exit 2."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``salved-certify`` parser."""
-    p = argparse.ArgumentParser(
+    p = _Parser(
         prog="salved-certify",
         description="Sampled Lyapunov certificate of a finished run's value under its planner: writes "
         "certificate.json, certificate.png and a row of certificate.csv into each run folder.",
     )
     p.add_argument("run_dirs", nargs="+", metavar="RUN_DIR", help="run folder(s) written by salved-train")
-    p.add_argument("--samples", type=int, default=2048, help="N uniform states of the region (default 2048)")
+    p.add_argument("--samples", type=int, default=2048,
+                   help="N uniform states of the region, on which c* is chosen (default 2048)")
+    p.add_argument("--validation-samples", type=int, default=None,
+                   help="N_v fresh uniform states, independent of the first, on which the bound is computed "
+                   "(default the same as --samples)")
     p.add_argument("--delta", type=float, default=0.05, help="confidence 1 - delta of the bound (default 0.05)")
     p.add_argument("--starts", type=int, default=8, help="M real closed-loop trajectories (default 8)")
     p.add_argument("--steps", type=int, default=None, help="T steps per trajectory (default the run's episode)")
@@ -481,6 +550,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--draws", type=int, default=5, help="successors per state, E[V(x')] (default 5)")
     p.add_argument("--dynamics", choices=("task", "model"), default="task",
                    help="one-step dynamics: the true task (default) or the learned model")
+    p.add_argument("--draw-reduction", choices=DRAWS, default=None,
+                   help="mean: E[V(x')] over the draws; worst: the largest V(x'), the condition for every draw "
+                   "(default mean for --dynamics task, worst for model: every ensemble member)")
     p.add_argument("--candidates", type=int, default=None, help="planner candidates (default the run's)")
     p.add_argument("--particles", type=int, default=None, help="planner particles (default the run's)")
     p.add_argument("--pad", type=float, default=0.1, help="padding of the demos' bounding box (default 0.1)")
@@ -509,31 +581,43 @@ def main(argv=None) -> int:
 
     Prints each run's certificate and closed-loop check, then the runs side by side.
     """
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.threads < 0:
+        parser.error(f"--threads must be >= 0, got {args.threads}")
+    if not re.fullmatch(r"cpu|cuda(:\d+)?", args.device):
+        parser.error(f"--device must be cpu or cuda[:N], got {args.device!r}")
+    if args.device.startswith("cuda") and not torch.cuda.is_available():
+        parser.error(f"--device {args.device!r} requested but CUDA is not available")
+    if args.grid[0] < 2 or args.grid[1] < 2:
+        parser.error(f"--grid NX NY must be two ints >= 2, got {args.grid[0]} {args.grid[1]}")
     if args.threads > 0:
         torch.set_num_threads(args.threads)
-    if args.device.startswith("cuda") and not torch.cuda.is_available():
-        print(f"salved-certify: device {args.device!r} requested but CUDA is not available", file=sys.stderr)
-        return 2
     certificates = {}
     for run_dir in args.run_dirs:
         try:
             result = certify_run(
-                run_dir, num_samples=args.samples, delta=args.delta, num_starts=args.starts, steps=args.steps,
-                lam=args.lam, margin=args.margin, margin_weight=args.margin_weight, level=_parse_level(args.level),
-                num_draws=args.draws, dynamics=args.dynamics, candidates=args.candidates, particles=args.particles,
-                pad=args.pad, grid=tuple(args.grid), tolerance=args.tolerance, seed=args.seed,
-                chunk_size=args.chunk_size, figure=not args.no_figure, device=args.device,
+                run_dir, num_samples=args.samples, validation_samples=args.validation_samples, delta=args.delta,
+                num_starts=args.starts, steps=args.steps, lam=args.lam, margin=args.margin,
+                margin_weight=args.margin_weight, level=_parse_level(args.level), num_draws=args.draws,
+                draws=args.draw_reduction, dynamics=args.dynamics, candidates=args.candidates,
+                particles=args.particles, pad=args.pad, grid=tuple(args.grid), tolerance=args.tolerance,
+                seed=args.seed, chunk_size=args.chunk_size, figure=not args.no_figure, device=args.device,
             )
-        except ValueError as err:
-            print(f"salved-certify: {err}", file=sys.stderr)
+        except ValueError as err:  # a refusal: this run folder is as it was
+            where = "" if str(run_dir) in str(err) else f"{run_dir}: "
+            print(f"{parser.prog}: error: {where}{err}", file=sys.stderr)
             return 2
+        except OSError as err:  # a failed write (a full disk)
+            print(f"{parser.prog}: error: {run_dir}: {err}", file=sys.stderr)
+            return 1
         report = result.report
         cert, check = report["certificate"], report["closed_loop"]
         print(f"{run_dir}: {report['method']} on {report['task']}, iteration {report['iteration']}")
         print(f"  decrease holds on {cert['fraction']:.3f} of {cert['num_samples']} states "
-              f"({cert['num_failures']} failures outside the goal); c* = {cert['c_star']}, "
-              f"{{V <= c*}} covers {cert['level_fraction']:.3f} of the region; failing volume there "
+              f"({cert['num_failures']} failures outside the goal); c* = {cert['c_star']}")
+        print(f"  on {cert['validation_samples']} fresh states: {{V <= c*}} covers {cert['level_fraction']:.3f} "
+              f"of the region with {cert['failures_in_level']} failures; failing volume there "
               f"< {cert['bound']:.3g} with confidence {1 - cert['delta']:.3g}")
         print(f"  closed loop ({check['num_starts']} starts x {check['steps']} steps): V monotone on "
               f"{check['monotone_fraction']:.2f}, goal reached on {check['goal_fraction']:.2f}")

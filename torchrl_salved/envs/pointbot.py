@@ -9,6 +9,7 @@ components, so the robot must also be nearly at rest.
 """
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import torch
@@ -304,8 +305,8 @@ class PointBotEnv(EnvBase):
     ):
         self.layout = resolve_layout(layout)
         for name, value in (("noise_scale", noise_scale), ("start_noise", start_noise)):
-            if not (isinstance(value, (int, float)) and value >= 0):
-                raise ValueError(f"PointBotEnv: {name} must be a number >= 0, got {value!r}")
+            if isinstance(value, bool) or not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+                raise ValueError(f"PointBotEnv: {name} must be a finite number >= 0, got {value!r}")
         if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
             raise ValueError(f"PointBotEnv: max_steps must be an int >= 1, got {max_steps!r}")
         super().__init__(device=device, batch_size=torch.Size(batch_size))
@@ -387,7 +388,17 @@ class PointBotEnv(EnvBase):
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         obs = tensordict.get("observation")
         action = tensordict.get("action")
-        if action.shape[-1] != ACTION_DIM or action.shape[:-1] != obs.shape[:-1]:
+        if obs.ndim == 0 or obs.shape[-1] != STATE_DIM:
+            raise ValueError(
+                f"PointBotEnv.step: observation must be [*B, {STATE_DIM}] ([x, y, vx, vy]), got "
+                f"{tuple(obs.shape)}"
+            )
+        if not torch.isfinite(obs).all():
+            raise ValueError(
+                "PointBotEnv.step: observation contains NaN or inf; the state it came from is not a "
+                "Pointbot state (check what set it)"
+            )
+        if action.ndim == 0 or action.shape[-1] != ACTION_DIM or action.shape[:-1] != obs.shape[:-1]:
             raise ValueError(
                 f"PointBotEnv.step: action must be [*B, {ACTION_DIM}] with *B = "
                 f"{tuple(obs.shape[:-1])}, got {tuple(action.shape)}"

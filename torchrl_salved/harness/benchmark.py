@@ -22,6 +22,7 @@ from torchrl_salved.harness.cell import run_cell
 from torchrl_salved.harness.grid import DEFAULT_METHODS, HARNESS_DEFAULTS, CellResult, make_grid, parse_seeds
 from torchrl_salved.harness.report import write_report
 from torchrl_salved.harness.runners import CellFn, run_cells
+from torchrl_salved.train.run_dir import ensure_writable_dir
 
 __all__ = ["BenchmarkResult", "environment_info", "run_benchmark"]
 
@@ -142,13 +143,16 @@ def run_benchmark(
         BenchmarkResult: the cells, the aggregate and the files; ``exit_code`` 1 if a cell failed.
 
     Raises:
-        ValueError: for an invalid grid or override (before anything runs), or runner options.
+        ValueError: for an invalid grid or override, runner options, or an ``out`` or ``cache``
+            folder that is not writable (all before anything runs).
         ImportError: for ``runner="ray"`` without Ray.
     """
     t0 = time.perf_counter()
     started = datetime.now(timezone.utc).isoformat(timespec="seconds")
     seeds = parse_seeds(seeds)
     cells = make_grid(preset, tasks, methods, seeds, overrides)
+    ensure_writable_dir(out, "run_benchmark: out")  # a read-only results folder, found before any cell
+    ensure_writable_dir(cache, "run_benchmark: cache")
     results = run_cells(cells, cache, runner=runner, workers=workers, address=address, cell_fn=cell_fn,
                         verbose=verbose)
     agg = aggregate(results)

@@ -6,7 +6,8 @@ A cell's run folder is ``<cache>/<config hash>``. Before training it looks at th
 - an interrupted run (a checkpoint with fewer iterations): continued with ``resume=True``
   (``resumed``);
 - a folder with a config but no checkpoint (it died before its first checkpoint): cleared and
-  trained from scratch (``ran``), as is a missing folder.
+  trained from scratch by ``train`` (``ran``), as is a missing folder. A folder that is not a
+  run folder (see :mod:`torchrl_salved.train.run_dir`) is refused by ``train``, untouched.
 
 Exceptions propagate: :func:`~torchrl_salved.harness.runners.execute_cell` turns them into a
 failed :class:`CellResult` and writes the traceback into the folder.
@@ -14,11 +15,11 @@ failed :class:`CellResult` and writes the traceback into the folder.
 from __future__ import annotations
 
 import json
-import shutil
 import time
 from pathlib import Path
 
 from torchrl_salved.harness.grid import Cell, CellResult
+from torchrl_salved.train.run_dir import atomic_write_text, is_run_folder
 
 __all__ = ["CELL_FILE", "ERROR_FILE", "cached_result", "cell_dir", "cell_state", "run_cell"]
 
@@ -115,13 +116,14 @@ def run_cell(cell: Cell, cache_dir) -> CellResult:
     state, _ = cell_state(cell, cache_dir)
     if state == "done":  # finished by another grid in the meantime
         return cached_result(cell, cache_dir)
-    if state == "new" and run_dir.exists():
-        shutil.rmtree(run_dir)  # died before its first checkpoint: nothing to keep
+    if state == "new" and run_dir.is_dir() and not is_run_folder(run_dir):
+        for name in (ERROR_FILE, CELL_FILE):  # a failure before train() made the folder left these
+            (run_dir / name).unlink(missing_ok=True)
     result = train(cell.config, Path(cache_dir), run_name=cell.key, resume=state == "partial", preset=cell.preset)
     status = "resumed" if state == "partial" else "ran"
     (run_dir / ERROR_FILE).unlink(missing_ok=True)
     record = {"task": cell.task, "method": cell.method, "seed": cell.seed, "key": cell.key,
               "preset": cell.preset, "status": status, "iterations": len(result.metrics)}
-    (run_dir / CELL_FILE).write_text(json.dumps(record, indent=2))
+    atomic_write_text(run_dir / CELL_FILE, json.dumps(record, indent=2))
     return CellResult(task=cell.task, method=cell.method, seed=cell.seed, key=cell.key, run_dir=str(run_dir),
                       status=status, metrics=list(result.metrics), wall_s=time.perf_counter() - t0)

@@ -12,6 +12,7 @@ from torchrl_salved.envs.pointbot import TASK_NAMES
 from torchrl_salved.harness.grid import DEFAULT_METHODS, make_grid, parse_seeds
 from torchrl_salved.harness.runners import RUNNERS, import_ray
 from torchrl_salved.train.config import METHODS, PRESETS
+from torchrl_salved.train.run_dir import ensure_writable_dir
 
 __all__ = ["build_parser", "main"]
 
@@ -21,12 +22,19 @@ def _names(values: list[str]) -> list[str]:
     return [v for text in values for v in text.split(",") if v]
 
 
+class _Parser(argparse.ArgumentParser):
+    """An ``ArgumentParser`` whose errors are one line, ``salved-bench: error: ...``, exit 2."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``salved-bench`` parser."""
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="salved-bench",
         description="Run tasks x methods x seeds (each cell one salved-train run, cached by config hash) "
-        "and write a results table with 95%% Student t intervals over seeds, and figures.",
+        "and write a results table with 95% Student t intervals over seeds, and figures.",
         allow_abbrev=False,
     )
     parser.add_argument("--tasks", nargs="+", default=list(TASK_NAMES), metavar="TASK",
@@ -78,6 +86,8 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError(f"--address {args.address!r} needs --runner ray, got --runner {args.runner}")
         if args.runner == "ray":
             import_ray()
+        ensure_writable_dir(out, "--out")  # found before any cell runs
+        ensure_writable_dir(args.cache, "--cache")
     except (ValueError, ImportError) as err:
         parser.error(str(err))
     result = run_benchmark(

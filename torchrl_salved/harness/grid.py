@@ -66,6 +66,9 @@ def config_hash(cfg: ExperimentConfig) -> str:
 
 
 def _parse_value(kind, text: str, name: str):
+    args = [a for a in typing.get_args(kind) if a is not type(None)]
+    if args:  # Optional[X]: "none" or an X
+        return None if text.strip().lower() == "none" else _parse_value(args[0], text, name)
     if kind is bool:
         low = text.strip().lower()
         if low in ("1", "true", "yes", "on"):
@@ -83,7 +86,7 @@ def parse_override(text: str) -> tuple[str, str, object]:
     """Parse ``"section.field=value"`` into ``(section, field, typed value)``.
 
     The value is converted to the field's annotated type (``int``, ``float``, ``str``;
-    ``true``/``false`` for ``bool``).
+    ``true``/``false`` for ``bool``; ``none`` or the type for an optional field).
 
     Args:
         text (str): one ``--set`` argument.
@@ -100,6 +103,8 @@ def parse_override(text: str) -> tuple[str, str, object]:
         ('train', 'iterations', 3)
         >>> parse_override("planner.truncated_normal=false")
         ('planner', 'truncated_normal', False)
+        >>> parse_override("lyapunov.lam=0.5"), parse_override("lyapunov.lam=none")
+        (('lyapunov', 'lam', 0.5), ('lyapunov', 'lam', None))
     """
     if not isinstance(text, str) or "=" not in text:
         raise ValueError(f"override must look like section.field=value, got {text!r}")

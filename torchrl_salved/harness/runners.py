@@ -76,8 +76,8 @@ def execute_cell(cell_fn: CellFn, cell: Cell, cache_dir) -> CellResult:
         try:
             run_dir.mkdir(parents=True, exist_ok=True)
             (run_dir / ERROR_FILE).write_text(text)
-        except OSError as err:  # the report still carries the text
-            text += f"\n(could not write {run_dir / ERROR_FILE}: {err})"
+        except OSError as err:  # the report still carries the text; the real error stays its last line
+            text = f"(could not write {run_dir / ERROR_FILE}: {err})\n{text}"
         return CellResult.failure(cell, str(run_dir), text, time.perf_counter() - t0)
 
 

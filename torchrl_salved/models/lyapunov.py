@@ -204,7 +204,7 @@ class LyapunovValue(TensorDictModuleBase):
 
     def value(self, obs: torch.Tensor) -> torch.Tensor:
         """``V(obs)``: ``[*B, D_obs] -> [*B, 1]``."""
-        if obs.shape[-1] != self.state_dim:
+        if obs.ndim == 0 or obs.shape[-1] != self.state_dim:
             raise ValueError(
                 f"LyapunovValue: observations must be [*B, {self.state_dim}], got {tuple(obs.shape)}"
             )

@@ -269,7 +269,7 @@ class SafeCEMPlanner(MPCPlannerBase):
         self.num_particles = _check_int("num_particles", num_particles)
         self.beta = _check_float("beta", beta, 0.0, 1.0)
         self.alpha = _check_float("alpha", alpha, 0.0, 1.0, high_open=True)
-        self.min_variance = _check_float("min_variance", min_variance, 0.0, math.inf)
+        self.min_variance = _check_float("min_variance", min_variance, 0.0, math.inf, high_open=True)
         self.infeasible_cost = _check_float(
             "infeasible_cost", infeasible_cost, 0.0, math.inf, low_open=True, high_open=True
         )
@@ -901,6 +901,12 @@ class SafeCEMPlanner(MPCPlannerBase):
                 all_nonfinite, converged = bool(all_nonfinite), False
             if all_nonfinite:
                 count = int((bad == self.num_candidates).sum())
+                obs = tensordict.get(self.observation_key, None)
+                if isinstance(obs, torch.Tensor) and not torch.isfinite(obs).all():
+                    raise ValueError(
+                        f"SafeCEMPlanner: the observation {self.observation_key!r} given to the planner "
+                        "contains NaN or inf; check what produced it (the env or the caller)"
+                    )
                 raise RuntimeError(
                     f"SafeCEMPlanner: every one of the {self.num_candidates} candidates has a "
                     f"non-finite cost for {count} of {max(batch.numel(), 1)} batch element(s); the "

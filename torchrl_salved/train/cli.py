@@ -72,9 +72,16 @@ def _sections():
         yield section.name, cls, hints
 
 
+class _Parser(argparse.ArgumentParser):
+    """An ``ArgumentParser`` whose errors are one line, ``salved-train: error: ...``, exit 2."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``salved-train`` parser, generated from the config dataclasses."""
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="salved-train",
         description="Train SALVED / SAVED / CEM on a Pointbot task (the iterative learning-MPC loop).",
         allow_abbrev=False,
@@ -98,6 +105,18 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _convert(kind, value, dest: str):
+    """A flag's text as its field's type; an error names the flag (and its alias)."""
+    if not isinstance(value, str):
+        return value
+    try:
+        return _converter(kind)(value)
+    except (ValueError, argparse.ArgumentTypeError) as err:
+        names = [f"--{dest}"] + [f"--{a}" for a, target in ALIASES.items() if ".".join(target) == dest]
+        what = getattr(kind, "__name__", str(kind))
+        raise ValueError(f"{' / '.join(names)}: expected {what}, got {value!r} ({err})") from None
+
+
 def config_from_args(args: argparse.Namespace) -> ExperimentConfig:
     """The preset named by ``args.preset`` with every given flag applied (validated)."""
     cfg = get_preset(args.preset)
@@ -106,7 +125,7 @@ def config_from_args(args: argparse.Namespace) -> ExperimentConfig:
         for f in dataclasses.fields(cls):
             value = getattr(args, f"{section}.{f.name}")
             if value is not None:
-                changes[f.name] = _converter(hints[f.name])(value) if isinstance(value, str) else value
+                changes[f.name] = _convert(hints[f.name], value, f"{section}.{f.name}")
         if changes:
             cfg = dataclasses.replace(cfg, **{section: dataclasses.replace(getattr(cfg, section), **changes)})
     return dataclasses.replace(cfg)  # re-runs ExperimentConfig's cross-field checks
@@ -121,9 +140,14 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         cfg = config_from_args(args)
-    except ValueError as err:
-        parser.error(str(err))
-    result = train(cfg, logdir=args.logdir, run_name=args.run_name, resume=args.resume, logger=args.logger, preset=args.preset)
+        result = train(cfg, logdir=args.logdir, run_name=args.run_name, resume=args.resume, logger=args.logger,
+                       preset=args.preset)
+    except ValueError as err:  # a refusal: nothing was run (or the folder is as it was)
+        print(f"{parser.prog}: error: {err}", file=sys.stderr)
+        return 2
+    except OSError as err:  # a failed write during the run (a full disk): the last checkpoint is intact
+        print(f"{parser.prog}: error: {err}", file=sys.stderr)
+        return 1
     print(result.summary())
     return 0
 

@@ -7,6 +7,8 @@ and never assigns; derived values are properties.
 from __future__ import annotations
 
 import dataclasses
+import math
+import re
 from dataclasses import dataclass, field, replace
 
 from torchrl_salved.envs.pointbot import TASK_NAMES
@@ -40,11 +42,11 @@ def _positive_int(owner: str, name: str, value, minimum: int = 1) -> None:
 
 
 def _positive_float(owner: str, name: str, value, *, allow_zero: bool = False) -> None:
-    ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
     ok = ok and (value >= 0 if allow_zero else value > 0)
     if not ok:
         bound = ">= 0" if allow_zero else "> 0"
-        raise ValueError(f"{owner}.{name} must be a number {bound}, got {value!r}")
+        raise ValueError(f"{owner}.{name} must be a finite number {bound}, got {value!r}")
 
 
 @dataclass(frozen=True)
@@ -270,8 +272,13 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.method must be one of {list(METHODS)}, got {self.method!r}")
         _positive_int("TrainConfig", "iterations", self.iterations, minimum=0)
         _positive_int("TrainConfig", "seed", self.seed, minimum=0)
-        if not (self.device == "cpu" or self.device.startswith("cuda")):
+        if not isinstance(self.device, str) or not re.fullmatch(r"cpu|cuda(:\d+)?", self.device):
             raise ValueError(f"TrainConfig.device must be 'cpu' or 'cuda[:N]', got {self.device!r}")
+        if self.certify_every and self.method == "cem":
+            raise ValueError(
+                "TrainConfig.certify_every needs a learned value to certify; method 'cem' has none "
+                "(set certify_every to 0 or choose salved, saved or oracle)"
+            )
 
 
 @dataclass(frozen=True)

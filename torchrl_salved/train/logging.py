@@ -4,14 +4,33 @@ from __future__ import annotations
 
 import csv
 import math
-import os
 from pathlib import Path
 
 from torchrl.record.loggers import CSVLogger, get_logger
 
-__all__ = ["MetricsLog", "read_metrics"]
+from torchrl_salved.train.run_dir import atomic_write, atomic_write_text
+
+__all__ = ["BACKENDS", "MetricsLog", "check_backend", "read_metrics"]
 
 METRICS_FILE = "metrics.csv"
+BACKENDS = ("csv", "tensorboard", "wandb")
+_BACKEND_MODULES = {"tensorboard": ("torch.utils.tensorboard", "tensorboard"), "wandb": ("wandb", "wandb")}
+
+
+def check_backend(backend: str) -> None:
+    """Refuse an unknown backend, or one whose package is not installed, before any file is written.
+
+    Raises:
+        ValueError: naming ``--logger`` and the package to install.
+    """
+    if backend not in BACKENDS:
+        raise ValueError(f"--logger must be one of {list(BACKENDS)}, got {backend!r}")
+    if backend in _BACKEND_MODULES:
+        module, package = _BACKEND_MODULES[backend]
+        try:
+            __import__(module)
+        except ImportError as err:
+            raise ValueError(f"--logger {backend} needs the {package} package (pip install {package}): {err}") from None
 
 
 class MetricsLog:
@@ -24,11 +43,10 @@ class MetricsLog:
     """
 
     def __init__(self, run_dir: Path, backend: str = "csv"):
+        check_backend(backend)
         self.run_dir = Path(run_dir)
         self.csv = CSVLogger(exp_name="logs", log_dir=str(self.run_dir))
         self.extra = None
-        if backend not in ("csv", "tensorboard", "wandb"):
-            raise ValueError(f"MetricsLog: backend must be csv, tensorboard or wandb, got {backend!r}")
         if backend != "csv":
             self.extra = get_logger(backend, logger_name=str(self.run_dir), experiment_name=self.run_dir.name)
         self.path = self.run_dir / METRICS_FILE
@@ -52,7 +70,7 @@ class MetricsLog:
         if scalars.is_dir():
             for path in scalars.glob("*.csv"):
                 keep = [line for line in path.read_text().splitlines() if line and int(line.split(",")[0]) <= iterations]
-                _atomic_text(path, "".join(line + "\n" for line in keep))
+                atomic_write_text(path, "".join(line + "\n" for line in keep))
         if self.path.exists():
             _write_rows(self.path, [r for r in read_metrics(self.path) if r["iteration"] <= iterations])
 
@@ -77,15 +95,11 @@ def _write_rows(path: Path, rows: list[dict]) -> None:
     names = []
     for row in rows:
         names += [k for k in row if k not in names]
-    tmp = path.with_suffix(".tmp")
-    with open(tmp, "w", newline="") as fd:
-        writer = csv.DictWriter(fd, fieldnames=names)
-        writer.writeheader()
-        writer.writerows(rows)
-    os.replace(tmp, path)
 
+    def write(tmp: Path) -> None:
+        with open(tmp, "w", newline="") as fd:
+            writer = csv.DictWriter(fd, fieldnames=names)
+            writer.writeheader()
+            writer.writerows(rows)
 
-def _atomic_text(path: Path, text: str) -> None:
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    atomic_write(path, write)

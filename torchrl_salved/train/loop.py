@@ -6,10 +6,10 @@ refit, log, checkpoint. Returns a :class:`TrainResult`; printing is a side effec
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
-import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -31,7 +31,8 @@ from torchrl_salved.models.model_env import EnsembleModelEnv
 from torchrl_salved.models.safe_set import SafeSet, safe_states
 from torchrl_salved.planners.cem import SafeCEMPlanner
 from torchrl_salved.train.config import ExperimentConfig, config_from_dict, config_to_dict
-from torchrl_salved.train.logging import MetricsLog
+from torchrl_salved.train.logging import MetricsLog, check_backend
+from torchrl_salved.train.run_dir import RunFolder, atomic_write, atomic_write_text, ensure_writable_dir
 
 __all__ = ["RunRecord", "TrainResult", "load_run", "make_planner", "run_episode", "train"]
 
@@ -82,7 +83,8 @@ class TrainResult:
             f"iterations: {len(self.metrics)}  mean cost: {self.mean_cost:.2f}  "
             f"last-10 cost: {last_mean:.2f}  success: {self.success_rate:.2f}  "
             f"violations: {self.violation_rate:.2f}",
-            f"metrics: {self.run_dir / METRICS}",
+            f"metrics: {self.run_dir / METRICS}" if self.metrics else
+            f"metrics: none (no iteration ran; {self.run_dir / CHECKPOINT} holds the first fit)",
         ]
         if self.figures:
             lines.append("figures: " + ", ".join(str(p) for p in self.figures))
@@ -121,10 +123,29 @@ def load_run(run_dir) -> RunRecord:
 
 
 # -- run folder, config, checkpoint ------------------------------------------------------
-def _prepare_run_dir(cfg: ExperimentConfig, logdir, run_name: str | None, resume: bool, preset: str) -> Path:
+def _run_path(cfg: ExperimentConfig, logdir, run_name: str | None, preset: str) -> Path:
     if run_name is None:
         run_name = f"{cfg.env.task}-{cfg.train.method}-{preset}-s{cfg.train.seed}"
-    run_dir = Path(logdir) / run_name
+    if not run_name or Path(run_name).name != run_name or run_name in (".", ".."):
+        raise ValueError(f"train: --run-name must be a plain folder name, got {run_name!r}")
+    return Path(logdir) / run_name
+
+
+def _is_valid_config(path: Path) -> bool:
+    try:
+        config_from_dict(json.loads(path.read_text()))
+    except (OSError, ValueError, TypeError):
+        return False
+    return True
+
+
+def _prepare_run_dir(folder: RunFolder, cfg: ExperimentConfig, resume: bool) -> bool:
+    """Check the locked run folder against ``cfg``; returns whether to load its checkpoint.
+
+    A folder with this run's config and a checkpoint is resumed (``resume``) or refused; one
+    without a checkpoint (its run died before the first one) is cleared and started again.
+    """
+    run_dir = folder.path
     config_path = run_dir / CONFIG
     resolved = config_to_dict(cfg)
     if config_path.exists():
@@ -139,17 +160,21 @@ def _prepare_run_dir(cfg: ExperimentConfig, logdir, run_name: str | None, resume
                 f"train: {run_dir} holds another run's config (differs in {diff}); choose another "
                 "--logdir or --run-name. Nothing was overwritten."
             )
-        if not resume:
-            raise ValueError(
-                f"train: {run_dir} already holds this run; pass --resume to continue it, or choose "
-                "another --logdir or --run-name. Nothing was overwritten."
-            )
+        if (run_dir / CHECKPOINT).exists():
+            if not resume:
+                raise ValueError(
+                    f"train: {run_dir} already holds this run; pass --resume to continue it, or choose "
+                    "another --logdir or --run-name. Nothing was overwritten."
+                )
+            return True
     elif resume:
         raise ValueError(f"train: --resume given but {run_dir} holds no run (no {CONFIG})")
-    run_dir.mkdir(parents=True, exist_ok=True)
-    if not config_path.exists():
+    folder.clear()  # nothing worth keeping: no checkpoint
+    try:
         _atomic_write_text(config_path, json.dumps(resolved, indent=2))
-    return run_dir
+    except OSError as err:
+        raise ValueError(f"train: cannot write {config_path} ({err.strerror or err})") from None
+    return False
 
 
 def _config_diff(a: dict, b: dict) -> list[str]:
@@ -161,16 +186,17 @@ def _config_diff(a: dict, b: dict) -> list[str]:
     return out
 
 
-def _atomic_write_text(path: Path, text: str) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+_atomic_write_text = atomic_write_text
 
 
 def _save_checkpoint(path: Path, state: dict) -> None:
-    tmp = path.with_suffix(".tmp")
-    torch.save(state, tmp)
-    os.replace(tmp, path)
+    """``torch.save`` through a temporary file: a failed write (a full disk) leaves the old one."""
+    try:
+        atomic_write(path, lambda tmp: torch.save(state, tmp))
+    except (OSError, RuntimeError) as err:  # torch reports a failed write as a RuntimeError
+        raise OSError(f"train: could not write {path} ({type(err).__name__}: {str(err).splitlines()[0]}); "
+                      f"is the disk full? The previous {path.name} is intact: free space and rerun "
+                      "with --resume") from None
 
 
 CHECKPOINT_KEYS = ("iteration", "buffer", "models", "optimizers", "rng", "metrics")
@@ -302,12 +328,30 @@ def train(
         diagnostics, wall time per phase) and the run folder.
 
     Raises:
-        ValueError: a folder holding another run, ``resume`` without a run, a corrupt checkpoint,
-            or a ``cuda`` device when none is available.
+        ValueError: before anything is written (see README, Run folders): a folder holding
+            another run or another program's files, a folder in use by another process,
+            ``resume`` without a run, a corrupt checkpoint, a ``cuda`` device when none is
+            available, a logger whose package is missing, a ``logdir`` that is not writable.
+        OSError: a checkpoint that could not be written (a full disk); the previous one is intact.
     """
+    # --- everything checked before the run folder is touched ---
+    if not isinstance(cfg, ExperimentConfig):
+        raise TypeError(f"train: cfg must be an ExperimentConfig, got {type(cfg).__name__}")
     if cfg.train.device.startswith("cuda") and not torch.cuda.is_available():
-        raise ValueError(f"train: device {cfg.train.device!r} requested but CUDA is not available")
-    run_dir = _prepare_run_dir(cfg, logdir, run_name, resume, preset)
+        raise ValueError(f"train: device {cfg.train.device!r} (--device) requested but CUDA is not available")
+    check_backend(logger)
+    run_dir = _run_path(cfg, logdir, run_name, preset)
+    if resume and not (run_dir / CONFIG).exists():
+        raise ValueError(f"train: --resume given but {run_dir} holds no run (no {CONFIG})")
+    if not run_dir.exists():
+        ensure_writable_dir(logdir, "train: --logdir")
+    with RunFolder.acquire(run_dir, valid_config=_is_valid_config) as folder:
+        resume = _prepare_run_dir(folder, cfg, resume)
+        return _train(cfg, run_dir, resume, logger)
+
+
+def _train(cfg: ExperimentConfig, run_dir: Path, resume: bool, logger: str) -> TrainResult:
+    """The loop of :func:`train` in the locked, checked ``run_dir``."""
     if cfg.train.threads > 0:
         torch.set_num_threads(cfg.train.threads)
     device = torch.device(cfg.train.device)
@@ -397,7 +441,8 @@ def train(
                initial=start, total=cfg.train.iterations)
     for iteration in bar:
         t0 = time.perf_counter()
-        episode = run_episode(env, planner, progress=progress, desc=f"episode {iteration + 1}")
+        with _episode_rng(seed, iteration, device):  # TorchRL's CEMPlanner draws from the global RNG
+            episode = run_episode(env, planner, progress=progress, desc=f"episode {iteration + 1}")
         t1 = time.perf_counter()
         add_episodes(buffer, episode)
         row = {
@@ -431,6 +476,19 @@ def train(
         figures = write_run_figures(run_dir, cfg, buffer, metrics, value=value, planner=planner, env=env)
     log.close()
     return TrainResult(run_dir=run_dir, metrics=metrics, figures=figures)
+
+
+@contextlib.contextmanager
+def _episode_rng(seed: int, iteration: int, device: torch.device):
+    """The global RNG seeded from the run seed and the iteration for one episode, restored after.
+
+    Stock TorchRL components (the ``cem`` method's ``CEMPlanner``) draw from it; a seed per
+    iteration keeps a resumed run exact without storing its state.
+    """
+    devices = [device] if device.type == "cuda" else []
+    with torch.random.fork_rng(devices=devices):
+        torch.manual_seed((seed * 1000 + 14) * 1_000_003 + iteration)
+        yield
 
 
 def _optimizer_of(module):
