@@ -11,6 +11,7 @@ import ast
 import dataclasses
 import inspect
 import logging
+import re
 import sys
 import typing
 
@@ -118,7 +119,22 @@ def _convert(kind, value, dest: str):
 
 
 def config_from_args(args: argparse.Namespace) -> ExperimentConfig:
-    """The preset named by ``args.preset`` with every given flag applied (validated)."""
+    """The preset named by ``args.preset`` with every given flag applied (validated).
+
+    Raises:
+        ValueError: naming the flag (``--section.field``) of an invalid value.
+    """
+    try:
+        return _config_from_args(args)
+    except ValueError as err:  # "LyapunovConfig.lam must ..." -> "--lyapunov.lam: LyapunovConfig.lam must ..."
+        flags = {cls.__name__: section for section, cls, _ in _sections()}
+        found = re.search(r"\b(\w+Config)\.(\w+)", str(err))
+        if found and found.group(1) in flags:
+            raise ValueError(f"--{flags[found.group(1)]}.{found.group(2)}: {err}") from None
+        raise
+
+
+def _config_from_args(args: argparse.Namespace) -> ExperimentConfig:
     cfg = get_preset(args.preset)
     for section, cls, hints in _sections():
         changes = {}

@@ -37,6 +37,13 @@ LEGACY_NAMES = frozenset({
 """What a run folder made before the marker existed can hold (with a valid ``config.json``)."""
 
 
+def _file_mode() -> int:
+    """``0o666`` less the process umask: the mode ``open()`` would give a new file."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
 def is_run_folder(path) -> bool:
     """Whether ``path`` is a folder carrying :data:`MARKER`."""
     return (Path(path) / MARKER).is_file()
@@ -53,6 +60,7 @@ def atomic_write(path, write: Callable[[Path], None]) -> None:
     os.close(fd)
     tmp = Path(tmp)
     try:
+        os.chmod(tmp, _file_mode())  # mkstemp makes it private
         write(tmp)
         with open(tmp, "rb+") as fh:
             os.fsync(fh.fileno())
@@ -75,6 +83,8 @@ def ensure_writable_dir(path, what: str) -> Path:
             be created or is read-only.
     """
     path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise ValueError(f"{what} {path} is a file, not a folder")
     try:
         path.mkdir(parents=True, exist_ok=True)
         fd, probe = tempfile.mkstemp(dir=path, prefix=".write-test.")
