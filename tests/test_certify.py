@@ -153,6 +153,57 @@ def test_given_level_counts_failures_and_widens_the_bound():
     assert cert.bound == pytest.approx(sampled_bound(4, 0.05, failures=1))
 
 
+def test_a_level_picked_on_a_lucky_sample_is_caught_by_the_fresh_one():
+    """``V = ||x||^2`` decreases everywhere except on a band ``2 < x_0 < 2.5`` where ``x' = 2x``.
+    A selection sample that misses the band verifies a level far above it; the independent
+    validation sample lands in the band below that level, counts its failures and widens the
+    bound, where the same-sample count would have claimed none."""
+    v = lambda s: s.pow(2).sum(-1, keepdim=True)  # noqa: E731
+
+    def step(x):
+        band = (x[:, 0] > 2.0) & (x[:, 0] < 2.5)
+        return torch.where(band[:, None], 2.0 * x, 0.5 * x).unsqueeze(1)  # [N, 1, 2]
+
+    box = torch.tensor([[-4.0, -4.0], [4.0, 4.0]])
+    fresh = sample_states(box, 2000, generator=gen(0))
+    lucky = fresh[(fresh[:, 0] < 2.0) | (fresh[:, 0] > 2.5)][:1000]  # happens to miss the band
+    fresh = sample_states(box, 1000, generator=gen(1))
+    cert = certificate_from_step(v, lucky, step(lucky), margin="none", validation=(fresh, step(fresh)))
+    assert cert.num_failures == 0 and cert.c_star == float(v(lucky).max())  # nothing failed on the selection
+    band = (fresh[:, 0] > 2.0) & (fresh[:, 0] < 2.5) & (v(fresh)[:, 0] <= cert.c_star)
+    assert cert.failures_in_level == int(band.sum()) > 30  # ~1/16 of the box
+    assert cert.selection_samples == 1000 and cert.validation_samples == 1000
+    assert cert.bound == pytest.approx(sampled_bound(1000, 0.05, cert.failures_in_level))
+    assert cert.bound > 0.04 > 10 * sampled_bound(1000, 0.05, 0)  # the same-sample claim, ln(20)/N
+    same = certificate_from_step(v, lucky, step(lucky), margin="none")
+    assert same.failures_in_level == 0 and math.isnan(same.bound)  # no fresh sample: no bound claimed
+
+
+def test_certify_values_chooses_on_one_sample_and_bounds_on_another():
+    p = lyapunov_matrix(1.0)
+    pi = LinearFeedback(K.float())
+    cert = certify(quadratic(p), pi, linear_env(), region=BOX, num_samples=300, validation_samples=200,
+                   margin_weight=2.0, generator=gen(3))
+    assert cert.selection_samples == cert.num_samples == 300 and cert.validation_samples == 200
+    # the selection states are those of a single draw; the validation states come after them
+    first = sample_states(BOX, 300, generator=gen(3))
+    assert torch.equal(cert.states, first)
+    assert cert.bound == pytest.approx(sampled_bound(200, 0.05, cert.failures_in_level))
+    d = cert.to_dict()
+    assert d["selection_samples"] == 300 and d["validation_samples"] == 200
+
+
+def test_worst_draw_is_the_largest_successor_value():
+    v = lambda s: s.pow(2).sum(-1, keepdim=True)  # noqa: E731
+    x = torch.tensor([[2.0, 0.0]])
+    nxt = torch.tensor([[[1.0, 0.0], [3.0, 0.0]]])  # V(x') 1 and 9: the mean decreases, the worst does not
+    mean, _ = decrease_margin(v, x, nxt, margin="none")
+    worst, _ = decrease_margin(v, x, nxt, margin="none", draws="worst")
+    assert mean.item() == pytest.approx(5.0 - 4.0) and worst.item() == pytest.approx(9.0 - 4.0)
+    with pytest.raises(ValueError, match="draws must be"):
+        decrease_margin(v, x, nxt, draws="median")
+
+
 def test_decrease_margin_averages_the_draws():
     v = lambda s: s.pow(2).sum(-1, keepdim=True)  # noqa: E731
     x = torch.tensor([[2.0, 0.0]])
@@ -350,3 +401,31 @@ def test_run_models_rebuild_the_trained_value(tiny_runs):
     assert salved.transitions.shape[0] == state["buffer"].shape[0]
     assert salved.safe_set.contains(salved.transitions["observation"][:5]).all()
     assert main([str(tiny_runs["salved"]) + "-missing"]) == 2
+
+
+def test_cli_refusals_are_one_line(tiny_runs, tmp_path, capsys):
+    import subprocess
+    import sys
+
+    run = tiny_runs["salved"]
+    proc = subprocess.run([sys.executable, "-m", "torchrl_salved.certify", str(run), "--grid", "0", "0"],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("salved-certify: error: --grid") and "Traceback" not in proc.stderr
+    # a config edited to another width: the weights no longer fit
+    edited = tmp_path / "edited"
+    edited.mkdir()
+    (edited / "checkpoint.pt").write_bytes((run / "checkpoint.pt").read_bytes())
+    config = json.loads((run / "config.json").read_text())
+    config["value"]["hidden"] *= 2
+    (edited / "config.json").write_text(json.dumps(config))
+    for argv, needle in (([str(edited)], "do not fit"), ([str(run), "--device", "gpu"], "--device"),
+                         ([str(run), "--pad", "inf"], "pad must be a finite"), ([str(run), "--lam", "nan"], "lam"),
+                         ([str(run), "--threads", "-1"], "--threads")):
+        try:
+            code = main([*argv, "--samples", "8", "--starts", "1", "--steps", "1", "--no-figure"])
+        except SystemExit as stop:
+            code = stop.code
+        err = capsys.readouterr().err
+        assert code == 2 and len(err.strip().splitlines()) == 1 and needle in err, (argv, err)

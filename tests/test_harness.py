@@ -289,3 +289,67 @@ def test_ray_runner_runs_the_same_grid(tmp_path):
     assert res.exit_code == 0, [r.error for r in res.results]
     assert [r.status for r in res.results] == ["ran", "ran"]
     assert all(len(r.metrics) == 1 for r in res.results)
+
+
+# -- refusals before any cell, overrides of optional fields, error text ------------------
+def test_optional_fields_can_be_overridden():
+    cfg = apply_overrides(get_preset("quick"), ["lyapunov.lam=0.5", "lyapunov.anchor_weight=none"])
+    assert cfg.lyapunov.lam == 0.5 and cfg.lyapunov.anchor_weight is None
+    cells = make_grid("quick", tasks=["pointbot1"], methods=["salved"], seeds=[0], overrides=["lyapunov.v=2"])
+    assert cells[0].config.lyapunov.v == 2.0
+    with pytest.raises(ValueError, match="override lyapunov.lam: expected a float"):
+        apply_overrides(get_preset("quick"), ["lyapunov.lam=abc"])
+    with pytest.raises(ValueError, match="finite"):
+        apply_overrides(get_preset("quick"), ["lyapunov.lam=inf"])
+
+
+def test_an_unwritable_out_is_refused_before_the_first_cell(tmp_path):
+    import subprocess
+    import sys
+
+    (tmp_path / "out").write_text("a file, not a folder")
+    proc = subprocess.run([sys.executable, "-m", "torchrl_salved.harness", "--preset", "quick", "--tasks", "pointbot1",
+                           "--methods", "cem", "--seeds", "1", *TINY, "--set", "lyapunov.lam=0.5",
+                           "--out", str(tmp_path / "out"), "--cache", str(tmp_path / "cache")],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("salved-bench: error: --out") and str(tmp_path / "out") in lines[0]
+    assert not (tmp_path / "cache").exists()  # no cell ran
+
+
+@pytest.mark.skipif(os.name != "posix" or os.geteuid() == 0, reason="needs a user a read-only folder stops")
+def test_a_read_only_out_is_refused_before_the_first_cell(tmp_path, capsys):
+    (tmp_path / "out").mkdir()
+    (tmp_path / "out").chmod(0o500)
+    try:
+        with pytest.raises(SystemExit) as info:
+            main(["--preset", "quick", "--tasks", "pointbot1", "--methods", "cem", "--seeds", "1", *TINY,
+                  "--out", str(tmp_path / "out"), "--cache", str(tmp_path / "cache")])
+    finally:
+        (tmp_path / "out").chmod(0o700)
+    assert info.value.code == 2 and "--out" in capsys.readouterr().err
+    assert not (tmp_path / "cache").exists()
+
+
+def test_help_says_95_percent(capsys):
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    out = capsys.readouterr().out
+    assert "95% Student t" in " ".join(out.split()) and "%%" not in out
+
+
+def test_a_failure_to_write_error_txt_keeps_the_real_error_last(tmp_path):
+    from torchrl_salved.harness import execute_cell
+
+    cell = make_grid("quick", tasks=["pointbot1"], methods=["cem"], seeds=[0])[0]
+    (tmp_path / cell.key).write_text("a file where the cell folder should be")
+
+    def boom(cell, cache_dir):
+        raise RuntimeError("the real error")
+
+    result = execute_cell(boom, cell, tmp_path)
+    assert result.error.strip().splitlines()[-1] == "RuntimeError: the real error"
+    assert "could not write" in result.error
+    agg = aggregate([result])
+    assert "RuntimeError: the real error" in markdown_report(agg)

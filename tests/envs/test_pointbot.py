@@ -162,6 +162,15 @@ def test_bad_input():
         env.step(_td(env, torch.zeros(4), torch.zeros(4)).set("action", torch.zeros(3)))
     with pytest.raises(ValueError, match="NaN"):
         env.step(_td(env, torch.zeros(4), torch.tensor([float("nan"), 0.0])))
+    for bad in (float("inf"), float("nan")):
+        with pytest.raises(ValueError, match="noise_scale must be a finite number"):
+            PointBotEnv(1, noise_scale=bad)
+        with pytest.raises(ValueError, match="start_noise must be a finite number"):
+            PointBotEnv(1, start_noise=bad)
+    with pytest.raises(ValueError, match="observation contains NaN or inf"):  # not passed on as a state
+        env.step(_td(env, torch.tensor([float("nan"), 0.0, 0.0, 0.0]), torch.zeros(2)))
+    with pytest.raises(ValueError, match=r"observation must be \[\*B, 4\].*\(3,\)"):
+        env.step(_td(env, torch.zeros(3), torch.zeros(2)))
 
 
 def test_make_pointbot_by_name():

@@ -98,6 +98,10 @@ def test_value_rejects_bad_input():
         LyapunovValue(4, n_v=0)
     with pytest.raises(ValueError, match="s_v must be"):
         LyapunovValue(4, s_v=-1.0)
+    with pytest.raises(ValueError, match="l_l must be a finite"):
+        LyapunovValue(4, l_l=math.inf)
+    with pytest.raises(ValueError, match=r"observations must be \[\*B, 4\], got \(\)"):
+        value(torch.tensor(1.0))  # a 0-d tensor
     with pytest.raises(ValueError, match="goal must have shape"):
         LyapunovValue(4, goal=torch.zeros(3))
 

@@ -428,12 +428,25 @@ def test_drop_in_for_cem_planner():
         (dict(generator=0), TypeError, "generator must be a torch.Generator"),
         (dict(safe_set=object()), TypeError, "safe_set must be"),
         (dict(planning_horizon=2.5), TypeError, "planning_horizon must be an int"),
+        (dict(min_variance=math.inf), ValueError, "min_variance must be in"),
+        (dict(beta=math.nan), ValueError, "beta must be in"),
+        (dict(infeasible_cost=math.inf), ValueError, "infeasible_cost must be in"),
+        (dict(init_std=math.nan), ValueError, "init_std must be in"),
     ],
 )
 def test_bad_arguments(kwargs, error, match):
     args = dict(planning_horizon=5, optim_steps=1, num_candidates=10, top_k=2) | kwargs
     with pytest.raises(error, match=match):
         SafeCEMPlanner(PointBotEnv(1), **args)
+
+
+def test_a_nan_observation_is_blamed_on_the_observation_not_the_model():
+    env = PointBotEnv(1, noise_scale=0.0)
+    planner = SafeCEMPlanner(env, 3, 2, 10, 2, generator=torch.Generator().manual_seed(0))
+    td = env.reset(TensorDict(batch_size=[2]))
+    td["observation"][1, 2] = float("nan")
+    with pytest.raises(ValueError, match="observation 'observation' given to the planner contains NaN"):
+        planner(td)
 
 
 def test_plans_in_the_ensemble_world_model_with_value_and_safe_set():

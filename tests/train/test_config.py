@@ -42,6 +42,15 @@ def test_config_round_trips_through_a_dict():
         (lambda c: dataclasses.replace(c.train, method="ppo"), "method must be one of"),
         (lambda c: dataclasses.replace(c.dynamics, propagation="mean"), "propagation"),
         (lambda c: dataclasses.replace(c.train, device="tpu"), "device"),
+        (lambda c: dataclasses.replace(c.train, device="cuda:zero"), "device"),
+        (lambda c: dataclasses.replace(c.lyapunov, lam=float("inf")), "lam must be a finite number"),
+        (lambda c: dataclasses.replace(c.env, noise_scale=float("inf")), "noise_scale must be a finite"),
+        (lambda c: dataclasses.replace(c.dynamics, lr=float("inf")), "lr must be a finite"),
+        (lambda c: dataclasses.replace(c.value, pessimism=float("nan")), "pessimism must be a finite"),
+        (lambda c: dataclasses.replace(c.planner, min_variance=float("inf")), "min_variance must be a finite"),
+        (lambda c: dataclasses.replace(c.safe_set, threshold=float("inf")), "threshold must be a finite"),
+        (lambda c: dataclasses.replace(c.dynamics, holdout_frac=float("nan")), "holdout_frac"),
+        (lambda c: dataclasses.replace(c.train, method="cem", certify_every=1), "certify_every needs a learned value"),
     ],
 )
 def test_invalid_values_are_refused_with_the_field_name(change, match):

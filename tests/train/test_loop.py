@@ -128,3 +128,52 @@ def test_optional_certificate_after_iterations(tmp_path):
     rows = (result.run_dir / "certificate.csv").read_text().strip().splitlines()
     assert len(rows) == 2  # header + one certificate, after iteration 2
     assert json.loads((result.run_dir / "certificate.json").read_text())
+
+
+REPRO = """
+import dataclasses, json, sys
+import torch
+torch.set_num_threads(1)
+from torchrl_salved.train.config import get_preset
+from torchrl_salved.train.loop import TIME_KEYS, train
+cfg = get_preset("quick")
+out = {}
+for method in ("salved", "saved", "cem", "oracle"):
+    run = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, method=method, iterations=1, seed=3,
+                                                             progress=False, figures=False))
+    rows = train(run, sys.argv[1], run_name=method).metrics
+    out[method] = [{k: v for k, v in row.items() if k not in TIME_KEYS} for row in rows]
+print(json.dumps(out))
+"""
+
+
+def test_every_method_is_reproducible_in_separate_processes(tmp_path):
+    """Each method twice, each time in a fresh interpreter (whose global RNG starts from a
+    different seed): the same metrics, ``cem`` (TorchRL's ``CEMPlanner``, global RNG) included."""
+    import subprocess
+    import sys
+
+    procs = [subprocess.Popen([sys.executable, "-c", REPRO, str(tmp_path / name)], stdout=subprocess.PIPE, text=True)
+             for name in ("a", "b")]
+    outs = [json.loads(p.communicate(timeout=300)[0].strip().splitlines()[-1]) for p in procs]  # TorchRL logs first
+    assert all(p.returncode == 0 for p in procs)
+    assert list(outs[0]) == ["salved", "saved", "cem", "oracle"]
+    for method in outs[0]:
+        assert json.dumps(outs[0][method]) == json.dumps(outs[1][method]), method  # as text: NaN equals NaN
+        assert len(outs[0][method]) == 1 and "model_holdout_mse" in outs[0][method][0] or method == "oracle"
+
+
+def test_episode_rng_is_seeded_per_iteration_and_restores_the_callers():
+    torch.manual_seed(123)
+    expected = torch.rand(3)
+    torch.manual_seed(123)
+    with loop._episode_rng(3, 0, torch.device("cpu")):
+        a = torch.rand(2)
+    assert torch.equal(torch.rand(3), expected)  # the caller's stream goes on as if nothing happened
+    with loop._episode_rng(3, 0, torch.device("cpu")):
+        b = torch.rand(2)
+    with loop._episode_rng(3, 1, torch.device("cpu")):
+        c = torch.rand(2)
+    with loop._episode_rng(4, 0, torch.device("cpu")):
+        d = torch.rand(2)
+    assert torch.equal(a, b) and not torch.equal(a, c) and not torch.equal(a, d)

@@ -169,8 +169,8 @@ class LyapunovValue(TensorDictModuleBase):
             if isinstance(val, bool) or not isinstance(val, int) or val < 1:
                 raise ValueError(f"LyapunovValue: {name} must be an int >= 1, got {val!r}")
         for name, val in (("l_l", l_l), ("s_v", s_v), ("goal_radius", goal_radius)):
-            if not isinstance(val, (int, float)) or isinstance(val, bool) or not val > 0:
-                raise ValueError(f"LyapunovValue: {name} must be a float > 0, got {val!r}")
+            if not isinstance(val, (int, float)) or isinstance(val, bool) or not 0 < val < math.inf:
+                raise ValueError(f"LyapunovValue: {name} must be a finite float > 0, got {val!r}")
         if goal is None:
             goal = torch.zeros(state_dim)
         goal = torch.as_tensor(goal, dtype=torch.float32)

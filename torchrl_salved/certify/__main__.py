@@ -1,0 +1,6 @@
+"""``python -m torchrl_salved.certify``: the same as ``salved-certify``."""
+import sys
+
+from torchrl_salved.certify.run import main
+
+sys.exit(main())
