@@ -277,3 +277,26 @@ def test_zero_iterations_names_no_missing_file(tmp_path, capsys):
     assert main(["--logdir", str(tmp_path), "--method", "cem", *FAST_FLAGS, "--iterations", "0"]) == 0
     out = capsys.readouterr().out
     assert "metrics: none" in out and "metrics.csv" not in out
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("method", ["salved", "cem"])
+def test_kill_9_at_any_moment_then_resume_gives_the_uninterrupted_metrics(tmp_path, method):
+    """A real ``kill -9`` of ``salved-train`` while it runs (after its first iteration, at
+    whatever point it has reached), then ``--resume``: the metrics of a run never killed."""
+    import time
+
+    argv = ["--logdir", str(tmp_path), "--run-name", "r", "--method", method, *FAST_FLAGS, "--iterations", "4"]
+    reference = train(_quick(method, iterations=4), tmp_path / "ref")
+    run = subprocess.Popen([sys.executable, "-m", "torchrl_salved.train", *argv], stdout=subprocess.DEVNULL,
+                           stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 240
+    while not (tmp_path / "r" / "metrics.csv").exists() and run.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    run.send_signal(signal.SIGKILL)
+    run.wait()
+    proc = _cli(*argv, "--resume")
+    assert proc.returncode == 0, proc.stderr
+    assert _without_times(read_metrics(tmp_path / "r" / "metrics.csv")) == _without_times(reference.metrics)
+    assert _without_times(load_run(tmp_path / "r").metrics) == _without_times(reference.metrics)
+    assert not [p for p in (tmp_path / "r").iterdir() if p.name.endswith(".tmp")]

@@ -147,8 +147,11 @@ class RunFolder:
         os.ftruncate(lock_fd, 0)
         os.pwrite(lock_fd, f"{os.getpid()}\n".encode(), 0)
         folder = cls(path, lock_fd)
-        if not is_run_folder(path):
-            try:
+        if is_run_folder(path):  # ours and locked: a temporary file is a dead writer's (a kill mid-write)
+            for stale in path.rglob(".*.tmp"):
+                stale.unlink(missing_ok=True)
+        else:
+            try:  # a new (empty) or adopted folder gets the marker
                 atomic_write_text(path / MARKER, json.dumps({
                     "program": "torchrl_salved.train",
                     "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
