@@ -16,7 +16,7 @@ from torchrl_salved.train.cli import main
 from torchrl_salved.train.config import get_preset
 from torchrl_salved.train.loop import TIME_KEYS, load_run, train
 from torchrl_salved.train.logging import read_metrics
-from torchrl_salved.train.run_dir import LOCK, MARKER, RunFolder, atomic_write, atomic_write_text
+from torchrl_salved.train.run_dir import LOCK, MARKER, atomic_write, atomic_write_text
 
 FAST_FLAGS = ["--iterations", "1", "--train.progress", "false", "--train.figures", "false"]
 
