@@ -26,20 +26,35 @@ with 3 hidden swish layers, its input standardiser at the identity, on Pointbot 
    repeats "small" with 5 members, every row on member 0 in both planners (the start
    state's ``member`` is 0 and ``CEMPlanner`` expands it; ``SafeCEMPlanner`` sets
    ``arange(P) % E = 0``): each computes member 0 only.
-3. The paper configuration of ``SafeCEMPlanner`` with 20 particles (TSinf) and SAVED's terminal
-   value (``EnsembleValue``, 5 members, 3 x 500): achieved GFLOP/s of the matrix products
-   (counted from the layer shapes, padded rows included) against the float32 matmul peak
-   measured on a square 2048 product right before each timed call.
-4. The layer-level choices of ``models/layers.py``: one ``baddbmm`` with the weights stored
-   row-major or column-major (``EnsembleLinear``), and the paper-size dynamics MLP
-   (5 x 1,600 rows) in one pass or in cache blocks (``EnsembleMLP.block_rows``).
+   "paper" also times ``SafeCEMPlanner(precision="bf16")``.
+3. A user-style world model: a TorchRL ``ModelBasedEnvBase`` around a ``WorldModelWrapper``
+   (a ``TensorDictModule`` over a TorchRL ``MLP`` of 3 SiLU layers predicting the next
+   observation, and a sparse reward module), no tensor step. ``CEMPlanner`` in fp32 and under
+   ``torch.autocast("cpu", dtype=torch.bfloat16)`` against ``SafeCEMPlanner`` in fp32 and
+   with ``precision="bf16"``, at the "small" and "paper" sizes of 2 (same work, one
+   particle, all iterations).
+4. The paper configuration of ``SafeCEMPlanner`` with 20 particles (TSinf) and SAVED's terminal
+   value (``EnsembleValue``, 5 members, 3 x 500), in fp32 and in bf16, calls taken in turn:
+   achieved GFLOP/s of the matrix products (counted from the layer shapes, padded rows
+   included) against the fp32 and the bf16 matmul peaks, each measured on a square 2048
+   product right before each timed call.
+5. The layer-level choices of ``models/layers.py``: one ``baddbmm`` with the weights stored
+   row-major or column-major (``EnsembleLinear``), the paper-size dynamics MLP (5 x 1,600
+   rows) in one pass or in cache blocks (``EnsembleMLP.block_rows``), and, for the bf16
+   path, bf16 copies of the weights against ``torch.autocast`` for that MLP and for the
+   user-style MLP at the paper size (400 rows).
 
 It prints a table and, last, one JSON line with ``speedup_small``, ``speedup_paper`` (ratios
 of the median times) and ``peak_fraction``, and ``speedup_*_paired``, the median of the
-per-round ratios of neighbouring calls (less sensitive to bursts of load on a shared CPU); with
-``--out`` it also writes the rows and the summary as JSON. The load
-average of the machine (``/proc/loadavg``) is recorded at the start and the end. Targets on
-the development CPU: ``speedup_small >= 3``, ``speedup_paper >= 1.3``, ``peak_fraction >= 0.6``.
+per-round ratios of neighbouring calls (less sensitive to bursts of load on a shared CPU), the
+user-style ratios ``user_small_speedup``, ``user_paper_bf16_vs_fp32_stock``,
+``user_paper_bf16_vs_autocast_stock`` (and ``*_paired``), and the paper configuration's
+``paper_config_bf16_speedup``, ``peak_fraction_bf16``; with ``--out`` it also writes the rows
+and the summary as JSON. The load average of the machine (``/proc/loadavg``) is recorded at
+the start and the end. Targets on the development CPU: ``speedup_small >= 3``,
+``speedup_paper >= 1.3``, ``peak_fraction >= 0.6``; ``user_small_speedup >= 3``,
+``user_paper_bf16_vs_fp32_stock >= 2.5``, ``user_paper_bf16_vs_autocast_stock >= 1.3``,
+``paper_config_bf16_speedup >= 3``.
 """
 from __future__ import annotations
 
@@ -53,16 +68,22 @@ from dataclasses import asdict, dataclass, fields
 import tensordict
 import torch
 import torchrl
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+from torch import nn
+from torchrl.data import Bounded, Composite, Unbounded
+from torchrl.envs.model_based import ModelBasedEnvBase
 from torchrl.envs.utils import step_mdp
-from torchrl.modules import CEMPlanner
+from torchrl.modules import MLP, CEMPlanner, WorldModelWrapper
 from torchrl.modules.planners.cem import _PrecomputedActionsSequentialSetter
 
 from torchrl_salved.envs import PointBotEnv
 from torchrl_salved.models.ensemble import ProbabilisticEnsemble
 from torchrl_salved.models.ensemble_value import EnsembleValue
-from torchrl_salved.models.layers import EnsembleMLP
+from torchrl_salved.models.layers import EnsembleMLP, _forward, _inplace_activation
 from torchrl_salved.models.model_env import EnsembleModelEnv
 from torchrl_salved.planners import SafeCEMPlanner
+from torchrl_salved.planners.world_model_step import plain_sequential
 
 
 @dataclass
@@ -80,6 +101,8 @@ class Args:
     """CEM iterations (SPEC §4)."""
     particles: int = 20
     """P of the paper configuration (SPEC §3)."""
+    paper_repeats: int = 2
+    """timed calls of the paper configuration per precision (an fp32 call takes seconds)."""
     quick: bool = False
     """tiny sizes and one repeat: a smoke test of the script, not a measurement."""
     out: str = ""
@@ -145,10 +168,10 @@ def paired_ratio(times: dict, slow: str, fast: str) -> float:
     return statistics.median(a / b for a, b in zip(times[slow][2], times[fast][2]))
 
 
-def matmul_peak(threads: int, size: int, repeats: int) -> float:
-    """Measured float32 GFLOP/s of a square ``size x size`` matrix product."""
-    a = torch.randn(size, size)
-    b = torch.randn(size, size)
+def matmul_peak(threads: int, size: int, repeats: int, dtype=torch.float32) -> float:
+    """Measured GFLOP/s of a square ``size x size`` matrix product in ``dtype``."""
+    a = torch.randn(size, size).to(dtype)
+    b = torch.randn(size, size).to(dtype)
     t = interleaved_times({"matmul": lambda: a @ b}, repeats, 2)["matmul"][1]  # best time
     return 2 * size**3 / t / 1e9
 
@@ -170,6 +193,68 @@ def make_model_env(hidden: int, seed: int, members: int) -> tuple[EnsembleModelE
     start = env.reset(task.reset())  # batch [], member 0
     start["step_count"][:] = 10  # mid-episode: no truncation inside the horizon
     return env, start
+
+
+# -- the user-style world model ------------------------------------------------------------------
+class SparseGoalReward(nn.Module):
+    """``-1[||position|| > 1]`` on the new state ``[*B, 4] -> [*B, 1]`` (a Pointbot-like reward)."""
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return -(torch.linalg.vector_norm(obs[..., :2], dim=-1, keepdim=True) > 1.0).to(obs.dtype)
+
+
+class UserModelEnv(ModelBasedEnvBase):
+    """A world-model env as a TorchRL user writes it: ``WorldModelWrapper`` around an MLP.
+
+    ``"observation"`` ``[*B, 4]``, ``"action"`` ``[*B, 2]`` in ``[-1, 1]``; the MLP (3 SiLU layers
+    of ``hidden``) predicts the next observation from both; no tensor step.
+    """
+
+    def __init__(self, hidden: int):
+        world_model = WorldModelWrapper(
+            TensorDictModule(MLP(in_features=6, out_features=4, num_cells=[hidden] * 3,
+                                 activation_class=nn.SiLU),
+                             in_keys=["observation", "action"], out_keys=["observation"]),
+            TensorDictModule(SparseGoalReward(), in_keys=["observation"], out_keys=["reward"]),
+        )
+        super().__init__(world_model, device="cpu")
+        self.observation_spec = Composite(observation=Unbounded((4,)))
+        self.state_spec = Composite(observation=Unbounded((4,)))
+        self.action_spec = Bounded(-1.0, 1.0, (2,))
+        self.reward_spec = Unbounded((1,))
+
+    def _reset(self, tensordict=None, **kwargs):
+        batch = self.batch_size if tensordict is None else tensordict.batch_size
+        return TensorDict(observation=torch.zeros(*batch, 4), batch_size=batch)
+
+
+def make_user_env(hidden: int, seed: int) -> tuple[UserModelEnv, TensorDict]:
+    torch.manual_seed(seed)
+    env = UserModelEnv(hidden)
+    start = env.reset()
+    start["observation"] = torch.randn(4)
+    return env, start
+
+
+def autocast_bf16(fn):
+    """``fn`` under ``torch.autocast("cpu", dtype=torch.bfloat16)``: how a user runs a stock planner in bf16."""
+    def run():
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            fn()
+    return run
+
+
+def user_planner_times(env, start, size: dict, args: Args, repeats: int) -> dict:
+    h, n, k, it = args.horizon, size["candidates"], size["elites"], args.iterations
+    stock = CEMPlanner(env, h, it, n, k)
+    ours = {precision: SafeCEMPlanner(env, h, it, n, k, min_variance=0.0, precision=precision,
+                                      generator=torch.Generator().manual_seed(args.seed))
+            for precision in ("fp32", "bf16")}
+    fns = {"CEMPlanner fp32": lambda: stock(start.clone()),
+           "CEMPlanner autocast bf16": autocast_bf16(lambda: stock(start.clone())),
+           "SafeCEMPlanner fp32": lambda: ours["fp32"](start.clone()),
+           "SafeCEMPlanner bf16": lambda: ours["bf16"](start.clone())}
+    return interleaved_times(fns, repeats, args.warmup)
 
 
 # -- 1. rollout strategies -----------------------------------------------------------------------
@@ -255,38 +340,57 @@ def planner_times(env, start, size: dict, args: Args) -> dict:
 
     fns = {"CEMPlanner (autograd on)": run_stock, "CEMPlanner (no_grad)": run_stock_no_grad,
            "SafeCEMPlanner": run_ours, "model alone (floor)": model_only}
+    if size.get("bf16"):
+        ours_bf16 = SafeCEMPlanner(env, h, it, n, k, min_variance=0.0, precision="bf16",
+                                   generator=torch.Generator().manual_seed(args.seed))
+        fns["SafeCEMPlanner bf16"] = lambda: ours_bf16(start.clone())
     return interleaved_times(fns, args.repeats, args.warmup)
 
 
 # -- 3. the paper configuration: particles and a terminal value ----------------------------------
 def paper_configuration(env, start, size: dict, args: Args) -> dict:
+    """``{precision: stats}`` of the paper configuration in fp32 and bf16, calls taken in turn."""
     torch.manual_seed(args.seed)
     value = EnsembleValue(4, num_members=5, hidden=size["hidden"], depth=3)
-    planner = SafeCEMPlanner(
+    planners = {precision: SafeCEMPlanner(
         env, args.horizon, args.iterations, size["candidates"], size["elites"],
-        value=value, num_particles=args.particles, min_variance=0.0,
+        value=value, num_particles=args.particles, min_variance=0.0, precision=precision,
         generator=torch.Generator().manual_seed(args.seed),
-    )
+    ) for precision in ("fp32", "bf16")}
+    dtypes = {"fp32": torch.float32, "bf16": torch.bfloat16}
     rows = size["candidates"] * args.particles  # rows per imagined step
     members = env.num_members
     padded = members * -(-rows // members)  # predict_members pads groups to equal size
     dyn = args.iterations * args.horizon * mlp_flops(env.ensemble.body, padded // members)
     val = args.iterations * mlp_flops(value.net, rows)
-    for _ in range(args.warmup):
-        planner(start.clone())
-    # the peak is measured right before each call, so that both see the same load on a
-    # shared CPU; the fraction is the median of the per-call fractions
-    seconds, peaks, fractions = [], [], []
-    for _ in range(max(1, args.repeats // 2)):
-        peaks.append(matmul_peak(args.threads, 256 if args.quick else 2048, 3 if args.quick else 5))
-        t0 = time.perf_counter()
-        planner(start.clone())
-        seconds.append(time.perf_counter() - t0)
-        fractions.append((dyn + val) / seconds[-1] / 1e9 / peaks[-1])
-    t = statistics.median(seconds)
-    return {"seconds": t, "gflop": (dyn + val) / 1e9, "gflop_dynamics": dyn / 1e9,
-            "gflop_value": val / 1e9, "gflops": (dyn + val) / t / 1e9,
-            "peak_gflops": statistics.median(peaks), "peak_fraction": statistics.median(fractions)}
+    for planner in planners.values():
+        for _ in range(args.warmup):
+            planner(start.clone())
+    # the peak of the call's precision is measured right before each call, so that both see
+    # the same load on a shared CPU; the fraction is the median of the per-call fractions
+    seconds = {p: [] for p in planners}
+    peaks = {p: [] for p in planners}
+    fractions = {p: [] for p in planners}
+    for _ in range(max(1, args.paper_repeats)):
+        for precision, planner in planners.items():
+            peaks[precision].append(matmul_peak(args.threads, 256 if args.quick else 2048,
+                                                3 if args.quick else 5, dtypes[precision]))
+            t0 = time.perf_counter()
+            planner(start.clone())
+            seconds[precision].append(time.perf_counter() - t0)
+            fractions[precision].append((dyn + val) / seconds[precision][-1] / 1e9 / peaks[precision][-1])
+    out = {}
+    for precision in planners:
+        t = statistics.median(seconds[precision])
+        out[precision] = {
+            "seconds": t, "seconds_all": seconds[precision], "gflop": (dyn + val) / 1e9,
+            "gflop_dynamics": dyn / 1e9, "gflop_value": val / 1e9, "gflops": (dyn + val) / t / 1e9,
+            "peak_gflops": statistics.median(peaks[precision]),
+            "peak_fraction": statistics.median(fractions[precision]),
+        }
+    out["bf16_speedup_paired"] = statistics.median(
+        a / b for a, b in zip(seconds["fp32"], seconds["bf16"]))
+    return out
 
 
 # -- 4. layer layout and cache blocking ----------------------------------------------------------
@@ -330,6 +434,56 @@ def layer_choices(args: Args, quick: bool) -> list[dict]:
     return rows
 
 
+def precision_choices(args: Args, quick: bool) -> list[dict]:
+    """ms per network pass without autograd: fp32, autocast bf16 and bf16 weight copies.
+
+    The ensemble MLP (5 x 1,600 rows, 500 wide; blocked as ``EnsembleMLP`` blocks) and the
+    user-style MLP (400 rows, 500 wide); 15 passes per timing inside one autocast context (one
+    imagined rollout: autocast keeps its weight casts for the context).
+    """
+    torch.manual_seed(args.seed)
+    rows = []
+    steps = 15
+    members, m, hidden = (5, 1600, 500) if not quick else (5, 80, 16)
+    mlp = EnsembleMLP(6, 8, num_members=members, hidden=hidden, depth=3)
+    x = torch.randn(members, m, 6)
+    params = [(layer.weight, layer.bias) for layer in mlp.layers]
+    act = _inplace_activation(mlp.activation)
+    fp32, bf16 = mlp.inference_fn("fp32"), mlp.inference_fn("bf16")
+
+    def ensemble_autocast():  # the fp32 layers under autocast, in the fp32 path's blocks
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            for _ in range(steps):
+                parts = x.tensor_split(max(1, -(-m // mlp.block_rows)), dim=1)
+                torch.cat([_forward(p, [w for w, _ in params], [b for _, b in params], act) for p in parts], 1)
+
+    net = MLP(in_features=6, out_features=4, num_cells=[hidden] * 3, activation_class=nn.SiLU)
+    xu = torch.randn(400 if not quick else 20, 6)
+    net_bf16 = plain_sequential(net, 1, bf16=True)
+
+    def user_autocast():
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            for _ in range(steps):
+                net(xu)
+
+    fns = {
+        ("ensemble", "fp32"): lambda: [fp32(x) for _ in range(steps)],
+        ("ensemble", "autocast"): ensemble_autocast,
+        ("ensemble", "bf16 weights"): lambda: [bf16(x) for _ in range(steps)],
+        ("user", "fp32"): lambda: [net(xu) for _ in range(steps)],
+        ("user", "autocast"): user_autocast,
+        ("user", "bf16 weights"): lambda: [net_bf16(xu) for _ in range(steps)],
+    }
+    with torch.inference_mode():
+        times = interleaved_times({f"{a}/{b}": fn for (a, b), fn in fns.items()}, max(5, args.repeats // 2), 1)
+    for model, shape in (("ensemble", f"EnsembleMLP [{members},{m},6] -> {hidden} wide"),
+                         ("user", f"MLP [{xu.shape[0]},6] -> {hidden} wide")):
+        rows.append(dict(section="precision", model=model, shape=shape,
+                         **{how.replace(" ", "_"): times[f"{model}/{how}"][0] / steps
+                            for how in ("fp32", "autocast", "bf16 weights")}))
+    return rows
+
+
 def main() -> None:
     args = parse_args()
     torch.set_num_threads(args.threads)
@@ -337,11 +491,11 @@ def main() -> None:
         args.repeats, args.warmup, args.particles = 1, 0, 5
         sizes = {"small": dict(candidates=20, elites=4, hidden=16, members=1),
                  "small_E5": dict(candidates=20, elites=4, hidden=16, members=5),
-                 "paper": dict(candidates=40, elites=8, hidden=32, members=1)}
+                 "paper": dict(candidates=40, elites=8, hidden=32, members=1, bf16=True)}
     else:
         sizes = {"small": dict(candidates=100, elites=10, hidden=64, members=1),
                  "small_E5": dict(candidates=100, elites=10, hidden=64, members=5),
-                 "paper": dict(candidates=400, elites=40, hidden=500, members=1)}
+                 "paper": dict(candidates=400, elites=40, hidden=500, members=1, bf16=True)}
     device = platform.processor() or platform.machine()
     try:
         with open("/proc/cpuinfo") as f:
@@ -355,7 +509,9 @@ def main() -> None:
     print(f"# load average at the start (1, 5, 15 min): {load_start}")
 
     peak = matmul_peak(args.threads, 256 if args.quick else 2048, 3 if args.quick else 10)
-    print(f"\nfloat32 matmul peak (square product): {peak:.1f} GFLOP/s")
+    peak_bf16 = matmul_peak(args.threads, 256 if args.quick else 2048, 3 if args.quick else 10,
+                            torch.bfloat16)
+    print(f"\nmatmul peak (square product): float32 {peak:.1f} GFLOP/s, bfloat16 {peak_bf16:.1f} GFLOP/s")
 
     print(f"\n{'size':8s} {'rollout of H steps':24s} {'median ms':>10s} {'min ms':>9s}")
     for name, size in sizes.items():
@@ -394,18 +550,47 @@ def main() -> None:
         speedups[name + "_paired"] = paired_ratio(times, "CEMPlanner (autograd on)", "SafeCEMPlanner")
         # the best any planner could do on this model: the stock time over the model floor
         speedups[name + "_bound"] = times["CEMPlanner (autograd on)"][0] / times["model alone (floor)"][0]
+        if "SafeCEMPlanner bf16" in times:
+            speedups[name + "_bf16"] = ours / times["SafeCEMPlanner bf16"][0]
+
+    print(f"\n{'size':8s} {'user-style model (no tensor step)':34s} {'median ms':>10s} {'min ms':>9s} "
+          f"{'vs SafeCEM bf16':>16s}")
+    user = {}
+    for name in ("small", "paper"):
+        size = sizes[name]
+        env, start = make_user_env(size["hidden"], args.seed)
+        repeats = args.repeats if name == "small" else max(3, args.repeats // 3)
+        times = user_planner_times(env, start, size, args, repeats)
+        fast = times["SafeCEMPlanner bf16"][0]
+        for how, (t, t_min, _) in times.items():
+            print(f"{name:8s} {how:34s} {t * 1e3:10.1f} {t_min * 1e3:9.1f} {t / fast:15.2f}x")
+            rows.append(dict(section="user_planner", size=name, method=how, seconds=t,
+                             seconds_min=t_min, **size))
+        stock, stock_ac = "CEMPlanner fp32", "CEMPlanner autocast bf16"
+        for ours in ("SafeCEMPlanner fp32", "SafeCEMPlanner bf16"):
+            tag = ours.split()[-1]
+            user[f"{name}_{tag}_vs_fp32_stock"] = times[stock][0] / times[ours][0]
+            user[f"{name}_{tag}_vs_fp32_stock_paired"] = paired_ratio(times, stock, ours)
+            user[f"{name}_{tag}_vs_autocast_stock"] = times[stock_ac][0] / times[ours][0]
+            user[f"{name}_{tag}_vs_autocast_stock_paired"] = paired_ratio(times, stock_ac, ours)
 
     size = dict(sizes["paper"], members=5)
     env, start = make_model_env(size["hidden"], args.seed, size["members"])
-    paper = paper_configuration(env, start, size, args)
+    both = paper_configuration(env, start, size, args)
+    paper, paper_bf16 = both["fp32"], both["bf16"]
     fraction = paper["peak_fraction"]
     print(f"\npaper configuration: {size['candidates']} candidates x {args.particles} particles x "
           f"H {args.horizon} x {args.iterations} iterations + terminal EnsembleValue")
-    print(f"  {paper['seconds']:.2f} s/call, {paper['gflop']:.0f} GFLOP "
-          f"({paper['gflop_dynamics']:.0f} dynamics + {paper['gflop_value']:.0f} value), "
-          f"{paper['gflops']:.1f} GFLOP/s; {100 * fraction:.0f}% of the matmul peak measured "
-          f"before each call (median {paper['peak_gflops']:.1f} GFLOP/s)")
-    rows.append(dict(section="paper_configuration", **paper))
+    for precision, stats in both.items():
+        if precision not in ("fp32", "bf16"):
+            continue
+        print(f"  {precision}: {stats['seconds']:.2f} s/call, {stats['gflop']:.0f} GFLOP "
+              f"({stats['gflop_dynamics']:.0f} dynamics + {stats['gflop_value']:.0f} value), "
+              f"{stats['gflops']:.1f} GFLOP/s; {100 * stats['peak_fraction']:.0f}% of the {precision} "
+              f"matmul peak measured before each call (median {stats['peak_gflops']:.1f} GFLOP/s)")
+        rows.append(dict(section="paper_configuration", precision=precision, **stats))
+    bf16_speedup = paper["seconds"] / paper_bf16["seconds"]
+    print(f"  bf16 speedup {bf16_speedup:.2f}x (paired {both['bf16_speedup_paired']:.2f}x)")
 
     print(f"\n{'layer product':28s} {'row-major ms':>13s} {'column-major ms':>16s}")
     for row in layer_choices(args, args.quick):
@@ -415,6 +600,12 @@ def main() -> None:
         else:
             print(f"MLP {row['shape']}: blocks of {row['block_rows']} rows {row['blocked'] * 1e3:.1f} ms, "
                   f"one pass {row['one_pass'] * 1e3:.1f} ms")
+
+    print(f"\n{'network pass, no autograd':40s} {'fp32 ms':>8s} {'autocast ms':>12s} {'bf16 weights ms':>16s}")
+    for row in precision_choices(args, args.quick):
+        rows.append(row)
+        print(f"{row['shape']:40s} {row['fp32'] * 1e3:8.2f} {row['autocast'] * 1e3:12.2f} "
+              f"{row['bf16_weights'] * 1e3:16.2f}")
     load_end = load_average()
     print(f"\n# load average at the end (1, 5, 15 min): {load_end}")
 
@@ -432,6 +623,23 @@ def main() -> None:
         peak_fraction=round(fraction, 3),
         peak_gflops=round(paper["peak_gflops"], 1),
         paper_config_gflops=round(paper["gflops"], 1),
+        paper_bf16_speedup=round(speedups["paper_bf16"], 3),
+        user_small_speedup=round(user["small_fp32_vs_fp32_stock"], 3),
+        user_small_speedup_paired=round(user["small_fp32_vs_fp32_stock_paired"], 3),
+        user_paper_bf16_vs_fp32_stock=round(user["paper_bf16_vs_fp32_stock"], 3),
+        user_paper_bf16_vs_fp32_stock_paired=round(user["paper_bf16_vs_fp32_stock_paired"], 3),
+        user_paper_bf16_vs_autocast_stock=round(user["paper_bf16_vs_autocast_stock"], 3),
+        user_paper_bf16_vs_autocast_stock_paired=round(user["paper_bf16_vs_autocast_stock_paired"], 3),
+        user_paper_fp32_vs_fp32_stock=round(user["paper_fp32_vs_fp32_stock"], 3),
+        paper_config_seconds_fp32=round(paper["seconds"], 3),
+        paper_config_seconds_bf16=round(paper_bf16["seconds"], 3),
+        paper_config_bf16_speedup=round(bf16_speedup, 3),
+        paper_config_bf16_speedup_paired=round(both["bf16_speedup_paired"], 3),
+        peak_fraction_bf16=round(paper_bf16["peak_fraction"], 3),
+        peak_gflops_bf16=round(paper_bf16["peak_gflops"], 1),
+        paper_config_gflops_bf16=round(paper_bf16["gflops"], 1),
+        matmul_peak_fp32_start=round(peak, 1),
+        matmul_peak_bf16_start=round(peak_bf16, 1),
         device=device,
         threads=args.threads,
         torch=torch.__version__,

@@ -26,6 +26,7 @@ from torchrl.data.replay_buffers import ReplayBuffer
 
 from torchrl_salved.data.buffer import transitions
 from torchrl_salved.models.layers import EnsembleMLP, Standardizer
+from torchrl_salved.models.precision import check_precision, precision_context
 
 __all__ = [
     "EnsembleFitStats",
@@ -109,10 +110,18 @@ class ProbabilisticEnsemble(nn.Module):
             depth, 1e-4 for the first layer, 5e-4 for the last, 2.5e-4 between.
         lr (float): Adam learning rate of ``self.optimizer``. Default 1e-3 (SPEC §3).
         device: torch device of the parameters. Default CPU.
+        precision (str): precision of the predictions (every call without autograd:
+            :meth:`predict`, :meth:`predict_members`, :meth:`predict_structured`, a forward
+            under ``no_grad``): ``"fp32"`` or ``"bf16"`` (the hidden products in bfloat16,
+            mean and log-variance returned as fp32; see
+            :mod:`torchrl_salved.models.precision`). Under a bf16 autocast the predictions
+            are bf16 either way. Fits choose their own (``fit_ensemble(precision=)``).
+            Settable later through :attr:`precision`. Default ``"fp32"``.
 
     Raises:
         ValueError: for non-positive sizes, ``min_log_var >= max_log_var``, a
-            ``weight_decays`` of the wrong length or with negative entries, or ``lr <= 0``.
+            ``weight_decays`` of the wrong length or with negative entries, ``lr <= 0``,
+            or an unknown ``precision``.
 
     Examples:
         >>> model = ProbabilisticEnsemble(4, 2, num_members=3, hidden=8, depth=2,
@@ -143,6 +152,7 @@ class ProbabilisticEnsemble(nn.Module):
         weight_decays=None,
         lr: float = 1e-3,
         device=None,
+        precision: str = "fp32",
     ):
         super().__init__()
         owner = "ProbabilisticEnsemble"
@@ -174,6 +184,7 @@ class ProbabilisticEnsemble(nn.Module):
         )
         self.max_log_var = nn.Parameter(torch.full((self.state_dim,), float(max_log_var)))
         self.min_log_var = nn.Parameter(torch.full((self.state_dim,), float(min_log_var)))
+        self.precision = precision
         self.to(device)
         self.optimizer = torch.optim.Adam(self.parameters(), lr=self.lr)
 
@@ -181,6 +192,15 @@ class ProbabilisticEnsemble(nn.Module):
     def device(self) -> torch.device:
         """Device of the parameters."""
         return self.max_log_var.device
+
+    @property
+    def precision(self) -> str:
+        """Precision of the predictions, ``"fp32"`` or ``"bf16"`` (that of the body's products)."""
+        return self.body.precision
+
+    @precision.setter
+    def precision(self, value: str) -> None:
+        self.body.precision = check_precision("ProbabilisticEnsemble", value)
 
     # -- forward passes -------------------------------------------------------------------
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -396,13 +416,16 @@ class ProbabilisticEnsemble(nn.Module):
             )
         return self.structured_fn()(states, actions)
 
-    def structured_fn(self):
+    def structured_fn(self, precision: str | None = None):
         """:meth:`predict_structured` as a plain function, the parameters looked up now.
 
         For many calls in a row (a planner's imagined steps): the function skips the shape
         checks, module calls and parameter lookups and gives the numbers of
         :meth:`predict_structured`. It holds the parameter tensors themselves, so an in-place
         update (a fit) is seen.
+
+        Args:
+            precision (str, optional): ``"fp32"`` or ``"bf16"``; default :attr:`precision`.
 
         Returns:
             callable ``(states [*B, P, D_obs], actions [*B, P, D_act]) -> (mean, log_var)``,
@@ -423,7 +446,7 @@ class ProbabilisticEnsemble(nn.Module):
         def norm(x: torch.Tensor) -> torch.Tensor:  # Standardizer.forward, without a module call
             return (x - shift).div_(scale)
 
-        run = modules["body"].inference_fn()
+        run = modules["body"].inference_fn(precision)
         params = self._parameters
         max_lv, min_lv = params["max_log_var"], params["min_log_var"]
         num, d, d_in = self.num_members, self.state_dim, self.in_features
@@ -594,6 +617,7 @@ def fit_ensemble(
     generator: torch.Generator | None = None,
     optimizer: torch.optim.Optimizer | None = None,
     progress: bool = False,
+    precision: str = "fp32",
 ) -> EnsembleFitStats:
     """Fit the ensemble on all transitions in ``data``, continuing from its current weights.
 
@@ -620,12 +644,18 @@ def fit_ensemble(
         optimizer (torch.optim.Optimizer, optional): default ``model.optimizer`` (Adam,
             ``model.lr``), whose state persists across fits.
         progress (bool): show a tqdm bar over epochs. Default False.
+        precision (str): ``"fp32"`` or ``"bf16"``: the forward pass of each training step
+            under a bf16 :func:`torch.autocast` (the weights, gradients, Adam state and loss
+            stay fp32; :func:`~torchrl_salved.models.precision.precision_context`). The
+            holdout metrics are predictions at the model's :attr:`~ProbabilisticEnsemble.precision`.
+            Default ``"fp32"``.
 
     Returns:
         EnsembleFitStats.
 
     Raises:
-        ValueError: for bad options, missing keys, wrong shapes or no training rows.
+        ValueError: for bad options, missing keys, wrong shapes, no training rows or an
+            unknown ``precision``.
         RuntimeError: if the loss becomes non-finite (the model diverged).
 
     Examples:
@@ -644,6 +674,7 @@ def fit_ensemble(
     _check_int(owner, "batch_size", batch_size)
     if not (isinstance(holdout_frac, (int, float)) and 0.0 <= holdout_frac < 1.0):
         raise ValueError(f"{owner}: holdout_frac must be a number in [0, 1), got {holdout_frac!r}")
+    check_precision(owner, precision)
     optimizer = model.optimizer if optimizer is None else optimizer
     start = time.perf_counter()
 
@@ -691,7 +722,8 @@ def fit_ensemble(
         batch_losses = []
         for first in range(0, num_train, batch_size):
             idx = order[:, first : first + batch_size]  # [E, b]
-            loss = model.loss(x_train[idx], y_train[idx])
+            with precision_context(precision, device):
+                loss = model.loss(x_train[idx], y_train[idx])
             if not torch.isfinite(loss):
                 raise RuntimeError(
                     f"{owner}: non-finite loss {loss.item()} at epoch {epoch}, step {steps}; the "

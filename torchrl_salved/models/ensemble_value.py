@@ -36,6 +36,7 @@ from tqdm.auto import tqdm
 
 from torchrl_salved.data.buffer import cost_to_go, episode_order, step_costs
 from torchrl_salved.models.layers import EnsembleMLP, Standardizer
+from torchrl_salved.models.precision import check_precision, precision_context
 
 __all__ = [
     "EnsembleValue",
@@ -262,14 +263,17 @@ def _regress(
     generator: torch.Generator | None,
     progress: bool,
     where: str,
+    precision: str = "fp32",
 ) -> ValueFitStats:
     """Fit every member to ``targets [K, M]`` on ``states [M, D]`` by minibatch MSE with Adam.
 
     Each member draws its own bootstrap resample of the ``M`` rows (with replacement) once per
     fit, or uses all rows (``bootstrap=False``), and visits them in its own random order each
     epoch. The loss summed over members is minimised, so each member follows its own MSE
-    gradient; the reported loss is the mean over members.
+    gradient; the reported loss is the mean over members. ``precision="bf16"`` runs each
+    forward pass under a bf16 autocast (weights, gradients and loss stay fp32).
     """
+    check_precision(where, precision)
     device = value.norm.mean.device
     states = states.to(device)
     targets = targets.to(device=device, dtype=states.dtype)
@@ -296,7 +300,8 @@ def _regress(
         num_batches = 0
         for start in range(0, m, batch_size):
             idx = order[:, start : start + batch_size]  # [K, b]
-            pred = value.net(x_all[idx]).squeeze(-1)  # [K, b]
+            with precision_context(precision, device):
+                pred = value.net(x_all[idx]).squeeze(-1)  # [K, b]
             err = (pred - targets[member, idx]).pow(2).mean(1)  # [K]
             loss = err.sum()
             value.optimizer.zero_grad(set_to_none=True)
@@ -327,6 +332,7 @@ def fit_value_mc(
     bootstrap: bool = True,
     generator: torch.Generator | None = None,
     progress: bool = False,
+    precision: str = "fp32",
 ) -> ValueFitStats:
     """First value fit: regress the Monte-Carlo cost-to-go of the demonstrations (SPEC §6).
 
@@ -345,6 +351,8 @@ def fit_value_mc(
         generator (torch.Generator, optional): source of the resampling and shuffling.
             Default: the global torch RNG.
         progress (bool): show a tqdm bar over epochs. Default False.
+        precision (str): ``"fp32"`` or ``"bf16"``, the forward passes of the fit (see
+            :mod:`torchrl_salved.models.precision`). Default ``"fp32"``.
 
     Returns:
         ValueFitStats.
@@ -366,7 +374,7 @@ def fit_value_mc(
     targets = targets.expand(value.num_members, -1)
     return _regress(
         value, states, targets, epochs=epochs, batch_size=batch_size, bootstrap=bootstrap,
-        generator=generator, progress=progress, where="fit_value_mc",
+        generator=generator, progress=progress, where="fit_value_mc", precision=precision,
     )
 
 
@@ -380,6 +388,7 @@ def fit_value_td(
     include_terminal_states: bool = False,
     generator: torch.Generator | None = None,
     progress: bool = False,
+    precision: str = "fp32",
 ) -> ValueFitStats:
     """Per-iteration value fit: regress TD(0) targets over the whole buffer (SPEC §6).
 
@@ -399,6 +408,8 @@ def fit_value_td(
         include_terminal_states (bool): as :func:`td_targets`. Default False.
         generator (torch.Generator, optional): source of the resampling and shuffling.
         progress (bool): show a tqdm bar over epochs. Default False.
+        precision (str): ``"fp32"`` or ``"bf16"``, the forward passes of the fit (see
+            :mod:`torchrl_salved.models.precision`). Default ``"fp32"``.
 
     Returns:
         ValueFitStats.
@@ -418,5 +429,5 @@ def fit_value_td(
     states, targets = td_targets(value, data, include_terminal_states=include_terminal_states)
     return _regress(
         value, states, targets, epochs=epochs, batch_size=batch_size, bootstrap=bootstrap,
-        generator=generator, progress=progress, where="fit_value_td",
+        generator=generator, progress=progress, where="fit_value_td", precision=precision,
     )

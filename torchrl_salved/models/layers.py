@@ -6,6 +6,8 @@ import math
 import torch
 from torch import nn
 
+from torchrl_salved.models.precision import bf16_autocast_active, check_precision
+
 __all__ = ["EnsembleLinear", "EnsembleMLP", "Standardizer"]
 
 
@@ -97,6 +99,13 @@ class EnsembleMLP(nn.Module):
     differ from an unblocked one in the last bit (the matrix-product kernels round by block
     size); the same input always gives the same numbers.
 
+    **bf16.** Without autograd, with :attr:`precision` ``"bf16"`` or under a bf16
+    :func:`torch.autocast` (:func:`~torchrl_salved.models.precision.precision_context`),
+    the whole network runs in bfloat16 on a bf16 copy of the weights (made once per
+    :meth:`inference_fn` and remade when a parameter changes), in blocks of
+    :attr:`bf16_block_rows` on CPU, and the output is returned as fp32. With autograd
+    (a fit) the products follow the ambient autocast, as any torch module.
+
     Args:
         in_features (int): ``I``. out_features (int): ``O``.
         num_members (int): ``E``, members (1 for a single network).
@@ -121,6 +130,14 @@ class EnsembleMLP(nn.Module):
     paper configuration's dynamics; a layer's output is 3 MB per member and no longer fits
     the cache) blocks were 3-15% faster than one pass on the shared development CPU
     (``benchmarks/planner_speed.py``)."""
+
+    bf16_block_rows: int = 512
+    """Rows per member of one block in the bf16 path on CPU (bf16 products gain from more
+    rows than fp32 ones; ``benchmarks/planner_speed.py``)."""
+
+    precision: str = "fp32"
+    """Precision of the products without autograd: ``"fp32"`` (bf16 only under a bf16
+    autocast) or ``"bf16"`` (always). Set by the owning model."""
 
     def __init__(
         self,
@@ -157,13 +174,18 @@ class EnsembleMLP(nn.Module):
         """
         return self.inference_fn()(x, members)
 
-    def inference_fn(self):
+    def inference_fn(self, precision: str | None = None):
         """:meth:`forward` as a plain function of ``(x, members=None)``, the weights looked up now.
 
         For many calls in a row (a planner's imagined steps): the function skips the module
         call and the parameter lookup of :meth:`forward` and gives its numbers. It holds the
         parameter tensors themselves, so an in-place update (a fit) is seen; a layer
         replaced afterwards is not.
+
+        Args:
+            precision (str, optional): ``"bf16"`` or ``"fp32"`` for the calls without
+                autograd; default :attr:`precision`. Under a bf16 autocast the function
+                runs in bf16 either way.
 
         Returns:
             callable ``(x [E', M, I], members=None) -> [E', M, O]``.
@@ -181,32 +203,51 @@ class EnsembleMLP(nn.Module):
         all_biases = [p["bias"] for p in params]
         activation = modules["activation"]
         act = _inplace_activation(activation)
-        block = self.block_rows
-        on_cpu = all_weights[0].device.type == "cpu"
+        precision = check_precision("EnsembleMLP.inference_fn", self.precision if precision is None else precision)
+        device_type = all_weights[0].device.type
+        on_cpu = device_type == "cpu"
+        fp32_block, bf16_block = self.block_rows, self.bf16_block_rows
+        low = {}  # the bf16 copy of the weights and the parameter versions it was made from
+
+        def bf16_params():
+            versions = [t._version for t in all_weights + all_biases]
+            if low.get("versions") != versions:
+                low["weights"] = [w.to(torch.bfloat16) for w in all_weights]
+                low["biases"] = [b.to(torch.bfloat16) for b in all_biases]
+                low["versions"] = versions
+            return low["weights"], low["biases"]
 
         def run(x: torch.Tensor, members: slice | torch.Tensor | None = None) -> torch.Tensor:
-            weights, biases = all_weights, all_biases
-            if members is not None:
-                if isinstance(members, slice):
-                    weights = [w[members] for w in weights]
-                    biases = [b[members] for b in biases]
-                else:
-                    weights = [w.index_select(0, members) for w in weights]
-                    biases = [b.index_select(0, members) for b in biases]
             if torch.is_grad_enabled():
+                weights, biases = _select(all_weights, all_biases, members)
                 return _forward(x, weights, biases, activation)
+            if precision == "bf16" or bf16_autocast_active(device_type):
+                weights, biases = _select(*bf16_params(), members)
+                x, block = x.to(torch.bfloat16), bf16_block
+            else:
+                weights, biases = _select(all_weights, all_biases, members)
+                block = fp32_block
             rows = x.shape[1]
             if rows <= 2 * block or not on_cpu:
-                return _forward(x, weights, biases, act)
+                return _forward(x, weights, biases, act).float()
             # cache blocking: all the layers on one block of rows, then the next block
             parts = x.tensor_split(-(-rows // block), dim=1)
-            return torch.cat([_forward(part, weights, biases, act) for part in parts], dim=1)
+            return torch.cat([_forward(part, weights, biases, act) for part in parts], dim=1).float()
 
         return run
 
     def weight_sq_norms(self) -> list[torch.Tensor]:
         """Per layer, ``||W||^2`` summed over all members (for per-layer weight decay)."""
         return [layer.weight.pow(2).sum() for layer in self.layers]
+
+
+def _select(weights, biases, members):
+    """The weights and biases of the selected members (a slice, an index tensor or all)."""
+    if members is None:
+        return weights, biases
+    if isinstance(members, slice):
+        return [w[members] for w in weights], [b[members] for b in biases]
+    return [w.index_select(0, members) for w in weights], [b.index_select(0, members) for b in biases]
 
 
 def _forward(x, weights, biases, act) -> torch.Tensor:

@@ -64,6 +64,7 @@ from torch import nn
 from torchrl_salved.data.buffer import DEMO_KEY, cost_to_go, transitions
 from torchrl_salved.envs.pointbot import GOAL_RADIUS
 from torchrl_salved.models.layers import EnsembleMLP, Standardizer
+from torchrl_salved.models.precision import check_precision, precision_context
 
 __all__ = [
     "FORMULATIONS",
@@ -212,7 +213,8 @@ class LyapunovValue(TensorDictModuleBase):
         e = self.error(obs)  # [*B, D]
         z = self.standardizer(e).reshape(1, -1, self.state_dim)  # [1, M, D]
         mat = self.net(z).reshape(*batch, self.n_v, self.state_dim)  # [*B, n_V, D]
-        ne = (mat @ e.unsqueeze(-1)).squeeze(-1)  # [*B, n_V]
+        with torch.autocast(e.device.type, enabled=False):  # the quadratic form in fp32 under bf16
+            ne = (mat.float() @ e.unsqueeze(-1)).squeeze(-1)  # [*B, n_V]
         quad = self.l_l * e.pow(2).sum(-1) + ne.pow(2).sum(-1)  # [*B]
         return (self.s_v * quad).unsqueeze(-1)
 
@@ -472,6 +474,7 @@ def fit_lyapunov(
     max_value: float = 1e8,
     generator: torch.Generator | None = None,
     progress: bool = False,
+    precision: str = "fp32",
 ) -> LyapunovFitStats:
     """Fit ``value`` on the transition pairs ``(x, x')`` of ``data`` with :func:`lyapunov_loss`.
 
@@ -519,6 +522,9 @@ def fit_lyapunov(
         generator (torch.Generator, optional): shuffles the pairs. Default ``torch.Generator()``
             (torch's fixed default seed).
         progress (bool): print one line per epoch.
+        precision (str): ``"fp32"`` or ``"bf16"`` (the forward pass of each step under a bf16
+            autocast, :func:`~torchrl_salved.models.precision.precision_context`; weights,
+            gradients and the loss stay fp32). Default ``"fp32"``.
 
     Returns:
         LyapunovFitStats.
@@ -551,6 +557,7 @@ def fit_lyapunov(
         raise ValueError(f"fit_lyapunov: lr must be > 0, got {lr!r}")
     if not max_value > 0:
         raise ValueError(f"fit_lyapunov: max_value must be > 0, got {max_value!r}")
+    check_precision("fit_lyapunov", precision)
     defaults = FORMULATION_DEFAULTS[formulation]
     lam = float(defaults["lam"]) if lam is None else float(lam)
     v = float(defaults["v"]) if v is None else float(v)
@@ -639,7 +646,8 @@ def fit_lyapunov(
         sums: dict[str, float] = {}
         count = 0
         for idx in perm.split(batch_size):
-            out = batch_loss(idx)
+            with precision_context(precision, device):
+                out = batch_loss(idx)
             loss = out["loss"]
             if not bool(torch.isfinite(loss)):
                 diverged, reason = True, f"non-finite loss at epoch {epoch}, step {steps + 1}"

@@ -17,6 +17,7 @@ from torchrl.envs.model_based import ModelBasedEnvBase
 
 from torchrl_salved.envs.pointbot import StepTensors
 from torchrl_salved.models.ensemble import ProbabilisticEnsemble
+from torchrl_salved.models.precision import check_precision, precision_context
 
 __all__ = ["PROPAGATIONS", "EnsembleModelEnv"]
 
@@ -76,11 +77,16 @@ class EnsembleModelEnv(ModelBasedEnvBase):
         seed (int, optional): seed of the new generator when ``generator`` is None; None
             draws one from the global torch RNG.
         device: torch device. Default the ensemble's device.
+        precision (str): ``"fp32"`` or ``"bf16"``: the ensemble's products in every step of
+            this env (states, rewards and violations stay fp32; see
+            :mod:`torchrl_salved.models.precision`). ``"fp32"`` leaves the ensemble's own
+            :attr:`~ProbabilisticEnsemble.precision` and an ambient bf16 autocast (a
+            ``SafeCEMPlanner(precision="bf16")``) in charge. Default ``"fp32"``.
 
     Raises:
-        ValueError: for an unknown ``propagation``, an ensemble whose sizes do not match the
-            task's specs, a task without the methods or keys above, or a generator on
-            another device.
+        ValueError: for an unknown ``propagation`` or ``precision``, an ensemble whose sizes
+            do not match the task's specs, a task without the methods or keys above, or a
+            generator on another device.
         TypeError: if ``ensemble`` is not a :class:`ProbabilisticEnsemble`.
 
     Examples:
@@ -104,12 +110,14 @@ class EnsembleModelEnv(ModelBasedEnvBase):
         generator: torch.Generator | None = None,
         seed: int | None = None,
         device=None,
+        precision: str = "fp32",
     ):
         owner = "EnsembleModelEnv"
         if not isinstance(ensemble, ProbabilisticEnsemble):
             raise TypeError(f"{owner}: ensemble must be a ProbabilisticEnsemble, got {type(ensemble).__name__}")
         if propagation not in PROPAGATIONS:
             raise ValueError(f"{owner}: propagation must be one of {PROPAGATIONS}, got {propagation!r}")
+        check_precision(owner, precision)
         if not isinstance(member_key, str) or not member_key:
             raise ValueError(f"{owner}: member_key must be a non-empty str, got {member_key!r}")
         for name in ("step_cost", "in_obstacle"):
@@ -135,6 +143,7 @@ class EnsembleModelEnv(ModelBasedEnvBase):
         self.propagation = propagation
         self.member_key = member_key
         self.sample = bool(sample)
+        self.precision = precision
         max_steps = getattr(task_env, "max_steps", None)
         self.max_steps = None if max_steps is None else int(max_steps)
         self._make_spec(task_env)
@@ -313,6 +322,14 @@ class EnsembleModelEnv(ModelBasedEnvBase):
         """
         if self.propagation == "tsinf" and member is None:
             return self.transition_fn()(observation, action)
+        if self.precision == "bf16":
+            with precision_context("bf16", observation.device):
+                return self._transition(observation, action, member)
+        return self._transition(observation, action, member)
+
+    def _transition(self, observation, action, member):
+        """:meth:`transition_tensors` through :meth:`ProbabilisticEnsemble.predict` or
+        :meth:`~ProbabilisticEnsemble.predict_members`."""
         obs = observation
         batch = obs.shape[:-1]
         if self._action_low is not None:
@@ -355,7 +372,9 @@ class EnsembleModelEnv(ModelBasedEnvBase):
             return self.transition_tensors
         low, high = self._action_low, self._action_high
         rng = self.rng if self.sample else None
-        predict = self._modules["world_model"].structured_fn()
+        predict = self._modules["world_model"].structured_fn(
+            "bf16" if self.precision == "bf16" else None
+        )
 
         def transition(obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
             if low is not None:

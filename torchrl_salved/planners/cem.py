@@ -11,6 +11,9 @@ from tensordict import NestedKey, TensorDictBase, unravel_key
 from tensordict.nn import TensorDictModuleBase
 from torchrl.modules.planners.common import MPCPlannerBase
 
+from torchrl_salved.models.precision import check_precision, precision_context
+from torchrl_salved.planners.world_model_step import world_model_step
+
 try:  # the same done keys TorchRL's CEMPlanner masks rewards with
     from torchrl.modules.planners.common import _planning_done_keys
 except ImportError:  # pragma: no cover - older torchrl
@@ -101,9 +104,14 @@ class SafeCEMPlanner(MPCPlannerBase):
     ``TransformedEnv``, a subclass that overrides ``_step``, an env whose keys differ from
     the tensor step's) is stepped through ``env._step`` on the ``[*B, N, P]`` tensordict: of
     ``env.rollout``, an ``env.step`` + ``step_mdp`` loop and an ``env._step`` loop, the last is
-    the fastest measured when the model is cheap. Both paths give the same numbers (tested,
-    bit for bit) and the costs ``env.rollout`` gives (tested), transforms of a
-    ``TransformedEnv`` included (``benchmarks/planner_speed.py`` times them). The keys the env
+    the fastest measured when the model is cheap. A TorchRL ``ModelBasedEnvBase`` whose
+    ``_step`` is the base class's and whose world model is a ``WorldModelWrapper`` (or any
+    ``TensorDictSequential``) of plain ``TensorDictModule`` s is stepped by calling its
+    modules on the tensors directly, its ``nn.Sequential`` / ``MLP`` layers as functional
+    calls (:func:`~torchrl_salved.planners.world_model_step.world_model_step`), which gives
+    the numbers of its ``_step`` without the tensordict work. All paths give the same
+    numbers (tested, bit for bit) and the costs ``env.rollout`` gives (tested), transforms
+    of a ``TransformedEnv`` included (``benchmarks/planner_speed.py`` times them). The keys the env
     returns that are in its observation or state spec are carried to the next step; every
     other key of the input (a stateless env's extra state, the ensemble ``member`` index)
     stays as it was. Rewards after the first ``done`` (the env's ``done`` keys, as
@@ -132,6 +140,15 @@ class SafeCEMPlanner(MPCPlannerBase):
     elements whose input has ``step_count == 0`` or ``is_init`` set, and for all elements when
     the batch shape changes. A reset of every element also zeroes the counters, which
     therefore count the current episode.
+
+    **Precision.** With ``precision="bf16"`` the model's steps and the terminal value run
+    under a bf16 :func:`torch.autocast` of the env's device
+    (:func:`~torchrl_salved.models.precision.precision_context`): the matrix products of the
+    networks in bfloat16 (the ensemble layers of :mod:`torchrl_salved.models.layers` on bf16
+    copies of their weights; any other network, a user's world model included, through
+    autocast), everything else in fp32: the carried states and the rewards are cast back to
+    their spec dtypes after every step, and the costs, scores, feasibility, the safe set and
+    the CEM statistics never leave fp32. On CUDA, ``"fp32"`` lets the products use TF32.
 
     **Diagnostics** (``diagnostics=True``), written into the input tensordict under
     ``diagnostics_key`` (default ``"planner"``): ``cost`` (float ``[*B, 1]``, the SPEC §4 cost
@@ -210,6 +227,8 @@ class SafeCEMPlanner(MPCPlannerBase):
             for an env that creates tensors while it is stepped and updates them in place
             later (inference tensors cannot be updated in place outside inference mode).
             Default ``True``.
+        precision (str): ``"fp32"`` or ``"bf16"``, the precision of the networks' products
+            while planning (see **Precision** above). Default ``"fp32"``.
 
     Raises:
         TypeError: for arguments of the wrong type.
@@ -256,8 +275,10 @@ class SafeCEMPlanner(MPCPlannerBase):
         generator: torch.Generator | None = None,
         observation_key: NestedKey = "observation",
         inference_mode: bool = True,
+        precision: str = "fp32",
     ):
         super().__init__(env=env, action_key=action_key)
+        self.precision = check_precision("SafeCEMPlanner", precision)
         self.planning_horizon = _check_int("planning_horizon", planning_horizon)
         self.optim_steps = _check_int("optim_steps", optim_steps)
         self.num_candidates = _check_int("num_candidates", num_candidates)
@@ -338,6 +359,14 @@ class SafeCEMPlanner(MPCPlannerBase):
         else:
             self._member_key = None
         self._tensor_step = self._find_tensor_step(env)
+        # under bf16, the floating outputs of a step go back to their spec dtypes
+        self._step_dtypes = {}
+        if self.precision == "bf16":
+            specs = [env.full_observation_spec, env.full_state_spec, env.full_reward_spec]
+            for key in [*carry, unravel_key(self._reward_out_key)]:
+                spec = next((s[key] for s in specs if key in s.keys(True, True)), None)
+                if spec is not None and spec.dtype.is_floating_point:
+                    self._step_dtypes[key] = spec.dtype
 
         # action bounds and the prior of the sampling distribution, [*A]
         spec = self.action_spec
@@ -400,7 +429,7 @@ class SafeCEMPlanner(MPCPlannerBase):
             planner (Mapping): the fields of ``torchrl_salved.train.PlannerConfig`` as a dict
                 (``horizon``, ``iterations``, ``num_candidates``, ``elite_frac``,
                 ``num_particles``, ``beta``, ``alpha``, ``truncated_normal``, ``warm_start``,
-                ``min_variance``).
+                ``min_variance``, and optionally ``precision``, default ``"fp32"``).
             value, safe_set, constraint_key, generator: as the constructor.
             num_candidates (int, optional): ``N`` instead of the config's; the elites keep the
                 config's fraction (at least 2).
@@ -424,6 +453,7 @@ class SafeCEMPlanner(MPCPlannerBase):
             num_particles=planner["num_particles"] if num_particles is None else num_particles,
             beta=planner["beta"], alpha=planner["alpha"], truncated_normal=planner["truncated_normal"],
             warm_start=planner["warm_start"], min_variance=planner["min_variance"], generator=generator,
+            precision=planner.get("precision", "fp32"),
         )
 
     def reset(self, env_ids=None) -> None:
@@ -592,7 +622,7 @@ class SafeCEMPlanner(MPCPlannerBase):
         if self._tensor_step is not None:
             return self._imagine_tensors(start, actions, record, prepared)
         # locals: attribute lookups on a TensorDictModule are slow in a tight loop
-        step = self.env._step
+        step = self._step_fn(start)
         action_key = self.action_key
         reward_key = self._reward_out_key
         done_keys = self._done_out_keys
@@ -663,6 +693,34 @@ class SafeCEMPlanner(MPCPlannerBase):
             violated = torch.stack([f.reshape(*bnp, -1) for f in flags], dim=-1).any(-1).any(-1)
         obs = torch.stack(observations, dim=nd) if record else None
         return cost, violated, td, obs
+
+    def _step_fn(self, start: TensorDictBase):
+        """The step of a ``_step`` rollout from ``start``: the env's ``_step``, or its tensor form
+        for a plain world-model env (:func:`world_model_step`); outputs cast back to their spec
+        dtypes under bf16."""
+        required = [unravel_key(self._reward_out_key)]
+        if self.constraint_key is not None:
+            required.append(unravel_key(self.constraint_key))
+        step = world_model_step(self.env, start, required, self._step_dtypes)
+        if step is not None:
+            return step
+        step, dtypes = self.env._step, list(self._step_dtypes.items())
+        if not dtypes:
+            return step
+
+        def restored(td: TensorDictBase) -> TensorDictBase:
+            out = step(td)
+            for key, dtype in dtypes:
+                value = out.get(key, None)
+                if value is not None and value.dtype != dtype:
+                    out.set(key, value.to(dtype))
+            return out
+
+        return restored
+
+    def _model_context(self, device):
+        """The precision context of the model's steps and the value (:func:`precision_context`)."""
+        return precision_context(self.precision, device)
 
     def _prepare_tensor_rollouts(self, start: TensorDictBase, horizon: int) -> dict:
         """What every tensor-step rollout of one planning call from ``start [*B, N, P]`` shares.
@@ -770,12 +828,13 @@ class SafeCEMPlanner(MPCPlannerBase):
         bnp = final.batch_size
         value = miss = None
         if self.value is not None:
-            if isinstance(self.value, TensorDictModuleBase):
-                flat = final.select(*self.value.in_keys, strict=False).reshape(-1)
-                value = self.value(flat).get(self.value_key)
-            else:
-                obs = final.get(self.observation_key)
-                value = self.value(obs.reshape(-1, obs.shape[-1]))
+            with self._model_context(final.device):
+                if isinstance(self.value, TensorDictModuleBase):
+                    flat = final.select(*self.value.in_keys, strict=False).reshape(-1)
+                    value = self.value(flat).get(self.value_key)
+                else:
+                    obs = final.get(self.observation_key)
+                    value = self.value(obs.reshape(-1, obs.shape[-1]))
             if value.numel() != bnp.numel():
                 raise ValueError(
                     f"SafeCEMPlanner: the value must give one number per state, got shape "
@@ -884,7 +943,8 @@ class SafeCEMPlanner(MPCPlannerBase):
         iterations = 0
         for _ in range(self.optim_steps):
             actions = self._sample(mean, var)  # [*B, N, H, D]
-            cost, violated, final, _ = self._imagine(start, actions, prepared=prepared)  # [*B, N, P]
+            with self._model_context(mean.device):
+                cost, violated, final, _ = self._imagine(start, actions, prepared=prepared)  # [*B, N, P]
             value, miss = self._terminal(final)  # [*B, N, P]
             spec_cost, base, rank, feasible, nonfinite = self._score(cost, violated, final, value, miss)
             elites = self._elites(base, rank)  # [*B, K]
@@ -943,6 +1003,7 @@ class SafeCEMPlanner(MPCPlannerBase):
         if self.return_plan:
             out[key, "plan"] = mean.reshape(*batch, self.planning_horizon, *self._action_shape)
             start = self._expand(tensordict, 1)  # [*B, 1, P]
-            _, _, _, obs = self._imagine(start, mean.unsqueeze(-3), record=True)
+            with self._model_context(mean.device):
+                _, _, _, obs = self._imagine(start, mean.unsqueeze(-3), record=True)
             out[key, "predicted_observation"] = obs.mean(-3).squeeze(-3)
         return out

@@ -39,6 +39,11 @@ def _positive_int(owner: str, name: str, value, minimum: int = 1) -> None:
         raise ValueError(f"{owner}.{name} must be an int >= {minimum}, got {value!r}")
 
 
+def _precision(owner: str, value) -> None:
+    if value not in ("fp32", "bf16"):
+        raise ValueError(f"{owner}.precision must be fp32 or bf16, got {value!r}")
+
+
 def _positive_float(owner: str, name: str, value, *, allow_zero: bool = False) -> None:
     ok = isinstance(value, (int, float)) and not isinstance(value, bool)
     ok = ok and (value >= 0 if allow_zero else value > 0)
@@ -88,6 +93,8 @@ class DynamicsConfig:
     """Fraction of the data held out for reporting only."""
     propagation: str = "tsinf"
     """Particle propagation: ``tsinf`` | ``ts1`` | ``expectation``."""
+    precision: str = "fp32"
+    """Products of the ensemble's fit: ``fp32`` | ``bf16`` (bf16 autocast of the forward passes)."""
 
     def __post_init__(self):
         for name in ("num_members", "hidden", "depth", "batch_size", "epochs"):
@@ -99,6 +106,7 @@ class DynamicsConfig:
             raise ValueError(
                 f"DynamicsConfig.propagation must be tsinf, ts1 or expectation, got {self.propagation!r}"
             )
+        _precision("DynamicsConfig", self.precision)
 
 
 @dataclass(frozen=True)
@@ -121,12 +129,15 @@ class ValueConfig:
     """K: SAVED value ensemble members."""
     pessimism: float = 3.0
     """SAVED's ``mean + (pessimism / sqrt(K)) std`` over members."""
+    precision: str = "fp32"
+    """Products of the value fits: ``fp32`` | ``bf16`` (bf16 autocast of the forward passes)."""
 
     def __post_init__(self):
         for name in ("hidden", "depth", "batch_size", "first_epochs", "epochs", "num_members"):
             _positive_int("ValueConfig", name, getattr(self, name))
         _positive_float("ValueConfig", "lr", self.lr)
         _positive_float("ValueConfig", "pessimism", self.pessimism, allow_zero=True)
+        _precision("ValueConfig", self.precision)
 
 
 @dataclass(frozen=True)
@@ -217,6 +228,10 @@ class PlannerConfig:
     """Sample from a normal truncated at +-2 sigma inside the action bounds."""
     warm_start: bool = True
     """Start each call from the previous solution shifted by one step."""
+    precision: str = "fp32"
+    """Products of the networks while planning (model steps, terminal value): ``fp32`` |
+    ``bf16`` (``SafeCEMPlanner(precision=)``; states, costs and CEM statistics stay fp32).
+    The ``cem`` baseline is TorchRL's stock planner and plans in fp32."""
 
     def __post_init__(self):
         for name in ("horizon", "num_candidates", "iterations", "num_particles"):
@@ -233,6 +248,7 @@ class PlannerConfig:
         if not 0 <= self.beta <= 1:
             raise ValueError(f"PlannerConfig.beta must be in [0, 1], got {self.beta!r}")
         _positive_float("PlannerConfig", "min_variance", self.min_variance, allow_zero=True)
+        _precision("PlannerConfig", self.precision)
 
     @property
     def num_elites(self) -> int:

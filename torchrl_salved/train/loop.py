@@ -230,15 +230,17 @@ def _fit_value(cfg: ExperimentConfig, value, buffer, rng: torch.Generator, *, fi
     epochs = v.first_epochs if first else v.epochs
     if isinstance(value, EnsembleValue):
         if first:
-            stats = fit_value_mc(value, buffer, epochs=epochs, batch_size=v.batch_size, generator=rng, progress=progress)
+            stats = fit_value_mc(value, buffer, epochs=epochs, batch_size=v.batch_size, generator=rng, progress=progress,
+                                 precision=v.precision)
         else:
-            stats = fit_value_td(value, buffer, epochs=epochs, batch_size=v.batch_size, generator=rng, progress=progress)
+            stats = fit_value_td(value, buffer, epochs=epochs, batch_size=v.batch_size, generator=rng, progress=progress,
+                                 precision=v.precision)
         return {"value_loss": float(stats.final_loss)}
     if isinstance(value, LyapunovValue):
         stats = fit_lyapunov(
             value, buffer, epochs=epochs, batch_size=v.batch_size, lr=v.lr, formulation=ly.formulation,
             margin=ly.margin, lam=ly.lam, v=ly.v, eps=ly.eps, rho=ly.rho, anchor_weight=ly.anchor_weight,
-            generator=rng, progress=progress,
+            generator=rng, progress=progress, precision=v.precision,
         )
         return {"value_loss": stats.loss, "l_s": stats.l_s, "decrease_inside": stats.decrease_inside,
                 "decrease_outside": stats.decrease_outside, "decrease_cost": stats.decrease_cost,
@@ -344,7 +346,8 @@ def train(
             return {}
         d = cfg.dynamics
         stats = fit_ensemble(ensemble, buffer, epochs=d.epochs, batch_size=d.batch_size,
-                             holdout_frac=d.holdout_frac, generator=rngs.fit, progress=progress)
+                             holdout_frac=d.holdout_frac, generator=rngs.fit, progress=progress,
+                             precision=d.precision)
         return {"model_holdout_mse": stats.holdout_mse, "model_holdout_nll": stats.holdout_nll}
 
     def write_checkpoint(completed: int) -> None:
