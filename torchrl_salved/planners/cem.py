@@ -12,7 +12,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.modules.planners.common import MPCPlannerBase
 
 from torchrl_salved.models.precision import check_precision, precision_context
-from torchrl_salved.planners.world_model_step import world_model_step
+from torchrl_salved.planners.world_model_step import step_keys, world_model_step
 
 try:  # the same done keys TorchRL's CEMPlanner masks rewards with
     from torchrl.modules.planners.common import _planning_done_keys
@@ -359,6 +359,8 @@ class SafeCEMPlanner(MPCPlannerBase):
         else:
             self._member_key = None
         self._tensor_step = self._find_tensor_step(env)
+        self._step_keys = step_keys(env)  # what a ModelBasedEnvBase's _step returns
+        self._call_step = None  # the step of the _step rollouts of the current planning call
         # under bf16, the floating outputs of a step go back to their spec dtypes
         self._step_dtypes = {}
         if self.precision == "bf16":
@@ -697,11 +699,13 @@ class SafeCEMPlanner(MPCPlannerBase):
     def _step_fn(self, start: TensorDictBase):
         """The step of a ``_step`` rollout from ``start``: the env's ``_step``, or its tensor form
         for a plain world-model env (:func:`world_model_step`); outputs cast back to their spec
-        dtypes under bf16."""
+        dtypes under bf16. Within a planning call, the one :meth:`_plan` made for its start."""
+        if self._call_step is not None:
+            return self._call_step
         required = [unravel_key(self._reward_out_key)]
         if self.constraint_key is not None:
             required.append(unravel_key(self.constraint_key))
-        step = world_model_step(self.env, start, required, self._step_dtypes)
+        step = world_model_step(self.env, start, required, self._step_dtypes, self._step_keys)
         if step is not None:
             return step
         step, dtypes = self.env._step, list(self._step_dtypes.items())
@@ -939,6 +943,16 @@ class SafeCEMPlanner(MPCPlannerBase):
         prepared = None  # what the tensor-step rollouts of this call share
         if self._tensor_step is not None:
             prepared = self._prepare_tensor_rollouts(start, self.planning_horizon)
+        else:  # the step of the _step rollouts, made once per call (in the model's precision)
+            with self._model_context(mean.device):
+                self._call_step = self._step_fn(start)
+        try:
+            return self._plan_iterations(tensordict, batch, mean, var, start, prepared)
+        finally:
+            self._call_step = None
+
+    def _plan_iterations(self, tensordict, batch, mean, var, start, prepared):
+        """The CEM iterations of :meth:`_plan` and its outputs."""
         nonfinite_count = torch.zeros(batch, dtype=torch.int64, device=mean.device)
         iterations = 0
         for _ in range(self.optim_steps):

@@ -111,7 +111,12 @@ def _plain_module(module) -> bool:
     )
 
 
-def world_model_step(env, start: TensorDictBase, required: list, dtypes: dict):
+def step_keys(env) -> list:
+    """The keys ``ModelBasedEnvBase._step`` selects: observation, done and reward spec keys."""
+    return [*env.observation_spec.keys(), *env.full_done_spec.keys(), *env.full_reward_spec.keys()]
+
+
+def world_model_step(env, start: TensorDictBase, required: list, dtypes: dict, selected: list | None = None):
     """``env._step`` on the imagined-rollout tensordict, as a function returning a dict, or ``None``.
 
     Args:
@@ -124,6 +129,7 @@ def world_model_step(env, start: TensorDictBase, required: list, dtypes: dict):
             constraint); each must be a spec key the step returns.
         dtypes (dict): ``{key: dtype}``: outputs cast to these dtypes when they differ (a
             model run under bf16 autocast keeps fp32 states and rewards).
+        selected (list, optional): :func:`step_keys` of ``env`` (a planner reads them once).
 
     Returns:
         callable ``(td) -> dict`` with the entries ``env._step(td)`` returns, or ``None``.
@@ -149,7 +155,7 @@ def world_model_step(env, start: TensorDictBase, required: list, dtypes: dict):
         modules = [model]
     if not all(_plain_module(m) for m in modules):
         return None
-    selected = [*env.observation_spec.keys(), *env.full_done_spec.keys(), *env.full_reward_spec.keys()]
+    selected = step_keys(env) if selected is None else selected
     if not all(type(k) is str for k in selected):
         return None
     present = {k for k in start.keys() if type(k) is str}
@@ -175,10 +181,13 @@ def world_model_step(env, start: TensorDictBase, required: list, dtypes: dict):
         values = {k: get(k, None) for k in reads}
         for in_keys, out_keys, fn in calls:
             out = fn(*[values[k] for k in in_keys])
-            if isinstance(out, (dict, TensorDictBase)) and all(k in out for k in out_keys):
-                out = tuple(out[k] for k in out_keys)
-            elif not isinstance(out, tuple):
+            if type(out) is torch.Tensor:  # (exact type tests first: cheaper than the ABC test)
                 out = (out,)
+            elif type(out) is not tuple:
+                if isinstance(out, (dict, TensorDictBase)) and all(k in out for k in out_keys):
+                    out = tuple(out[k] for k in out_keys)
+                elif not isinstance(out, tuple):
+                    out = (out,)
             if len(out) != len(out_keys):
                 raise RuntimeError(
                     f"SafeCEMPlanner: a world-model module returned {len(out)} tensors for the "
