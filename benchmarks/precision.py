@@ -36,7 +36,11 @@ import torch
 
 from torchrl_salved.data.buffer import cost_to_go, transitions
 from torchrl_salved.envs import collect_demonstrations
-from torchrl_salved.models.ensemble import ProbabilisticEnsemble, fit_ensemble, gaussian_nll
+from torchrl_salved.models.ensemble import (
+    ProbabilisticEnsemble,
+    fit_ensemble,
+    gaussian_nll,
+)
 from torchrl_salved.models.ensemble_value import EnsembleValue, fit_value_mc
 from torchrl_salved.train.config import get_preset
 

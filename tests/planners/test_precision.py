@@ -58,7 +58,7 @@ class CartEnv(ModelBasedEnvBase):
 
 
 def planner(env, precision="fp32", **kw):
-    args = dict(min_variance=0.0, generator=torch.Generator().manual_seed(0), precision=precision)
+    args = {"min_variance": 0.0, "generator": torch.Generator().manual_seed(0), "precision": precision}
     return SafeCEMPlanner(env, 10, 5, 200, 20, **(args | kw))
 
 

@@ -217,22 +217,29 @@ class EnsembleMLP(nn.Module):
                 low["versions"] = versions
             return low["weights"], low["biases"]
 
+        autocast_on = torch.is_autocast_enabled
+
         def run(x: torch.Tensor, members: slice | torch.Tensor | None = None) -> torch.Tensor:
+            weights, biases = all_weights, all_biases
             if torch.is_grad_enabled():
-                weights, biases = _select(all_weights, all_biases, members)
+                if members is not None:
+                    weights, biases = _select(weights, biases, members)
                 return _forward(x, weights, biases, activation)
-            if precision == "bf16" or bf16_autocast_active(device_type):
-                weights, biases = _select(*bf16_params(), members)
+            low_precision = precision == "bf16" or (autocast_on(device_type) and bf16_autocast_active(device_type))
+            if low_precision:
+                weights, biases = bf16_params()
                 x, block = x.to(torch.bfloat16), bf16_block
             else:
-                weights, biases = _select(all_weights, all_biases, members)
                 block = fp32_block
+            if members is not None:
+                weights, biases = _select(weights, biases, members)
             rows = x.shape[1]
             if rows <= 2 * block or not on_cpu:
-                return _forward(x, weights, biases, act).float()
-            # cache blocking: all the layers on one block of rows, then the next block
-            parts = x.tensor_split(-(-rows // block), dim=1)
-            return torch.cat([_forward(part, weights, biases, act) for part in parts], dim=1).float()
+                out = _forward(x, weights, biases, act)
+            else:  # cache blocking: all the layers on one block of rows, then the next block
+                parts = x.tensor_split(-(-rows // block), dim=1)
+                out = torch.cat([_forward(part, weights, biases, act) for part in parts], dim=1)
+            return out.float() if low_precision else out
 
         return run
 
