@@ -132,8 +132,9 @@ class EnsembleMLP(nn.Module):
     (``benchmarks/planner_speed.py``)."""
 
     bf16_block_rows: int = 512
-    """Rows per member of one block in the bf16 path on CPU (bf16 products gain from more
-    rows than fp32 ones; ``benchmarks/planner_speed.py``)."""
+    """Rows per member of one block in the bf16 path on CPU: bf16 products gain from more rows
+    than fp32 ones (on the development CPU, blocks of 512 rows beat blocks of 256 and one pass
+    at 1,600 and at 8,000 rows per member)."""
 
     precision: str = "fp32"
     """Precision of the products without autograd: ``"fp32"`` (bf16 only under a bf16
