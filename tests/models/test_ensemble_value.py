@@ -23,12 +23,17 @@ def _constant_members(value, constants):
         for layer in value.net.layers:
             layer.weight.zero_()
             layer.bias.zero_()
-        value.net.layers[-1].bias.copy_(torch.tensor(constants).reshape(-1, 1, 1))
+        value.net.layers[-1].bias[:, 0] = torch.tensor(constants).reshape(-1, 1)
+    value.update_target()
     return value
 
 
-def _episode_rows(costs, episode, obs_offset=0.0, done_last=True):
-    """A flat [T] rollout with step costs ``costs``; state t is ``(offset + t, 0, 0, 0)``."""
+def _episode_rows(costs, episode, obs_offset=0.0, done_last=True, end=None):
+    """A flat [T] rollout with step costs ``costs``; state t is ``(offset + t, 0, 0, 0)``.
+
+    ``end``: None (only a ``done`` flag, read as a termination), ``"truncated"`` or
+    ``"terminated"`` (TorchRL's flags, set on the last step).
+    """
     steps = len(costs)
     obs = torch.zeros(steps, 4)
     obs[:, 0] = obs_offset + torch.arange(steps, dtype=torch.float32)
@@ -36,13 +41,17 @@ def _episode_rows(costs, episode, obs_offset=0.0, done_last=True):
     nxt[:, 0] += 1
     done = torch.zeros(steps, 1, dtype=torch.bool)
     done[-1] = done_last
+    nxt_td = TensorDict(
+        observation=nxt, reward=-torch.tensor(costs, dtype=torch.float32)[:, None], done=done, batch_size=[steps]
+    )
+    if end is not None:
+        nxt_td["terminated"] = done & (end == "terminated")
+        nxt_td["truncated"] = done & (end == "truncated")
     return TensorDict(
         observation=obs,
         step_count=torch.arange(steps)[:, None],
         episode=torch.full((steps,), episode),
-        next=TensorDict(
-            observation=nxt, reward=-torch.tensor(costs, dtype=torch.float32)[:, None], done=done, batch_size=[steps]
-        ),
+        next=nxt_td,
         batch_size=[steps],
     )
 
@@ -82,7 +91,8 @@ def test_monte_carlo_targets_of_demos_match_their_returns(demos):
 
 
 def test_td_targets_on_a_two_episode_buffer():
-    # Members output 1, 2, 3 everywhere; final transitions bootstrap from 0.
+    # Members output 1, 2, 3 everywhere; a done flag without TorchRL's terminated/truncated
+    # keys is a termination: the target is the step cost alone.
     value = _constant_members(EnsembleValue(4, num_members=3, hidden=4, depth=1), [1.0, 2.0, 3.0])
     rb = make_replay_buffer(capacity=100)
     add_episodes(rb, _episode_rows([1.0, 0.0, 1.0], episode=0))
@@ -98,11 +108,11 @@ def test_td_targets_on_a_two_episode_buffer():
         dtype=torch.float32,
     )
     assert torch.equal(targets, expected)
-    # A row that is the last of its episode is final even without a done flag.
+    # A row that is the last of its episode without a done flag: the data is cut, so it bootstraps.
     no_done = torch.cat([_episode_rows([1.0, 0.0], 0, done_last=False), _episode_rows([2.0], 1, done_last=False)])
-    assert td_targets(value, no_done)[1][0].tolist() == [2.0, 0.0, 2.0]
+    assert td_targets(value, no_done)[1][0].tolist() == [2.0, 1.0, 3.0]
     # The reference's extra terminal states: each episode's last state, target 0.
-    states, targets = td_targets(value, rb, include_terminal_states=True)
+    states, targets = td_targets(value, rb, terminal_states="all")
     assert states[5:, 0].tolist() == [3.0, 52.0]
     assert targets.shape == (3, 7) and not targets[:, 5:].any()
 
@@ -110,11 +120,15 @@ def test_td_targets_on_a_two_episode_buffer():
 def test_td_targets_bootstrap_each_member_from_itself():
     value = EnsembleValue(4, num_members=2, hidden=8, depth=2)
     data = _episode_rows([1.0, 1.0, 1.0], episode=0)
+    value.update_target()
     _, targets = td_targets(value, data)
     with torch.no_grad():
         members = value.members(data["next", "observation"])  # [2, 3]
     torch.testing.assert_close(targets[:, :2], 1.0 + members[:, :2])
     assert targets[:, 2].tolist() == [1.0, 1.0]
+    # From the ensemble mean (the reference code): every member gets the same target.
+    _, targets = td_targets(value, data, bootstrap_from="mean")
+    torch.testing.assert_close(targets[:, :2], 1.0 + members[:, :2].mean(0).expand(2, 2))
 
 
 def test_pessimistic_value_is_mean_plus_scaled_std():
@@ -213,3 +227,171 @@ def test_bad_input(demos):
         cost_to_go(demos[:0])
     with pytest.raises(KeyError, match="reward"):
         cost_to_go(demos.exclude(("next", "reward")))
+
+
+def _three_steps(end):
+    """One 3-step episode, step costs 1, 0, 2, ending by ``end`` (truncated or terminated)."""
+    return _episode_rows([1.0, 0.0, 2.0], episode=0, end=end)
+
+
+@pytest.mark.parametrize(
+    "lam, truncated, terminated",
+    [
+        # v = the member's constant value. TD(0): c_t + v, and after a termination c alone.
+        (0.0, lambda v: [1 + v, 0 + v, 2 + v], lambda v: [1 + v, 0 + v, 2]),
+        # lambda = 1/2: G_2 = 2 + v (truncated) or 2; G_t = c_t + v / 2 + G_{t+1} / 2.
+        (0.5, lambda v: [1.5 + v, 1 + v, 2 + v], lambda v: [1.5 + 0.75 * v, 1 + 0.5 * v, 2]),
+        # Monte-Carlo: the remaining costs, plus V(s_T) after the time limit only.
+        (1.0, lambda v: [3 + v, 2 + v, 2 + v], lambda v: [3.0, 2.0, 2.0]),
+    ],
+)
+def test_targets_bootstrap_through_truncation_and_stop_at_termination(lam, truncated, terminated):
+    value = _constant_members(EnsembleValue(4, num_members=2, hidden=4, depth=1), [1.0, 2.0])
+    for end, expected in (("truncated", truncated), ("terminated", terminated)):
+        _, targets = td_targets(value, _three_steps(end), lam=lam)
+        torch.testing.assert_close(targets, torch.tensor([expected(1.0), expected(2.0)]))
+    # In a buffer, after a longer episode and with the rows shuffled, each row keeps its target.
+    rb = make_replay_buffer(capacity=100)
+    add_episodes(rb, _episode_rows([1.0] * 5, episode=0, end="truncated", obs_offset=20.0))
+    add_episodes(rb, _three_steps("terminated"))
+    rows = rb.storage[: len(rb)]
+    _, targets = td_targets(value, rows[torch.tensor([6, 0, 7, 1, 2, 5, 3, 4])], lam=lam)
+    torch.testing.assert_close(targets[:, [5, 0, 2]], torch.tensor([terminated(1.0), terminated(2.0)]))
+
+
+def test_pointbot_time_limit_is_a_truncation_in_the_targets():
+    from torchrl_salved.envs import PointBotEnv
+
+    value = _constant_members(EnsembleValue(4, num_members=1, hidden=4, depth=1), [5.0])
+    rollout = PointBotEnv(1, batch_size=(2,), max_steps=3, seed=0).rollout(3)
+    assert rollout["next", "truncated"][:, -1].all() and not rollout["next", "terminated"].any()
+    _, targets = td_targets(value, rollout)
+    cost = -rollout["next", "reward"].reshape(-1)
+    torch.testing.assert_close(targets[0], cost + 5.0)  # the last step bootstraps too
+
+
+@pytest.mark.parametrize("head", ["softplus", "clamp"])
+def test_non_negative_heads_give_non_negative_values(head):
+    torch.manual_seed(0)
+    value = EnsembleValue(4, num_members=3, hidden=8, depth=2, head=head)
+    with torch.no_grad():
+        value.net.layers[-1].bias.fill_(-50.0)  # raw outputs far below 0
+    states = 10 * torch.randn(200, 4)
+    assert (value.members(states) >= 0).all() and (value(states) >= 0).all()
+    linear = EnsembleValue(4, num_members=3, hidden=8, depth=2)
+    with torch.no_grad():
+        linear.net.layers[-1].bias.fill_(-50.0)
+    assert (linear(states) < 0).all()
+    # A member below 0 still gets a gradient up (the clamp head regresses the raw output).
+    value = EnsembleValue(4, num_members=2, hidden=8, depth=1, head=head, lr=0.05)
+    with torch.no_grad():
+        value.net.layers[-1].bias.fill_(-1.0)
+    demo = _episode_rows([1.0, 1.0, 1.0], episode=0)
+    fit_value_mc(value, demo, epochs=100, batch_size=3, bootstrap=False, generator=torch.Generator().manual_seed(0))
+    torch.testing.assert_close(value.members(demo["observation"]), cost_to_go(demo)[1].expand(2, 3),
+                               atol=0.3, rtol=0)
+
+
+def test_target_copy_is_not_updated_by_the_optimiser_step():
+    torch.manual_seed(0)
+    value = EnsembleValue(4, num_members=2, hidden=8, depth=2)
+    value.update_target()
+    before = [p.clone() for p in value.target_net.parameters()]
+    assert not any(p.requires_grad for p in value.target_net.parameters())
+    in_optimizer = {id(p) for g in value.optimizer.param_groups for p in g["params"]}
+    assert not in_optimizer & {id(p) for p in value.target_net.parameters()}
+    states = torch.randn(16, 4)
+    value.members(states).pow(2).sum().backward()
+    value.optimizer.step()
+    assert all(torch.equal(a, b) for a, b in zip(before, value.target_net.parameters()))
+    assert not torch.equal(value.members(states), value.members(states, target=True))
+    # The TD targets come from the copy (here: member constants 3, 7), not from the net trained.
+    _constant_members(value, [3.0, 7.0])
+    with torch.no_grad():
+        value.net.layers[-1].bias.fill_(100.0)
+    _, targets = td_targets(value, _three_steps("truncated"))
+    assert targets[:, 0].tolist() == [4.0, 8.0]
+    # A fit refreshes the copy at its end.
+    fit_value_td(value, _three_steps("truncated"), epochs=1)
+    assert all(torch.equal(a, b) for a, b in zip(value.net.parameters(), value.target_net.parameters()))
+    assert torch.equal(value.norm.mean, value.target_norm.mean)
+
+
+def _toy_chain(num, seed):
+    """``num`` 1-D episodes of 20 steps: from x0 in [4, 12] step towards 0 by 1, then stay.
+
+    The step cost is 1 while ``x > 0.5``; the cost-to-go of a state is its remaining steps outside.
+    """
+    gen = torch.Generator().manual_seed(seed)
+    eps = []
+    for i in range(num):
+        x0 = 4 + 8 * torch.rand((), generator=gen)
+        x = (x0 - torch.arange(21.0)).clamp_min(0.0)
+        obs = torch.zeros(21, 4)
+        obs[:, 0] = x
+        obs[:, 1] = 0.1 * torch.randn(21, generator=gen)
+        td = TensorDict(
+            observation=obs[:-1], step_count=torch.arange(20)[:, None], episode=torch.full((20,), i),
+            next=TensorDict(observation=obs[1:], reward=-(x[:-1] > 0.5).float()[:, None],
+                            done=torch.arange(20)[:, None] == 19, truncated=torch.arange(20)[:, None] == 19,
+                            terminated=torch.zeros(20, 1, dtype=torch.bool), batch_size=[20]),
+            batch_size=[20],
+        )
+        eps.append(td)
+    return torch.cat(eps)
+
+
+def _spearman(a, b):
+    ra, rb = a.argsort().argsort().double(), b.argsort().argsort().double()
+    ra, rb = ra - ra.mean(), rb - rb.mean()
+    return float((ra * rb).sum() / (ra.norm() * rb.norm()))
+
+
+@pytest.mark.parametrize("recipe", ["saved-rl", "tuned"])
+def test_each_recipe_fits_a_monotone_cost_to_go(recipe, one_thread):
+    from torchrl_salved.models.ensemble_value import resolve_recipe, target_lambda
+
+    opts = resolve_recipe(recipe)
+    torch.manual_seed(0)
+    value = EnsembleValue(4, num_members=2, hidden=16, depth=2, lr=1e-2, head=opts["head"], loss=opts["loss"])
+    data = _toy_chain(30, seed=0)
+    gen = torch.Generator().manual_seed(0)
+    reg = dict(weight_decay=opts["weight_decay"], holdout_frac=opts["holdout_frac"], batch_size=32, generator=gen)
+    fit_value_mc(value, data, epochs=30, **reg)
+    for _ in range(3):
+        fit_value_td(value, data, epochs=5, lam=target_lambda(opts), bootstrap_from=opts["bootstrap_from"],
+                     terminal_states=opts["terminal_states"], **reg)
+    held = _toy_chain(10, seed=1)
+    states, ctg = cost_to_go(held)
+    outside = ctg > 0
+    with torch.no_grad():
+        v = value(states[outside])[:, 0]
+    assert _spearman(v, ctg[outside]) > 0.9
+
+
+def test_value_config_recipes_and_equal_optimiser_steps(demos):
+    from dataclasses import replace
+
+    from torchrl_salved.train.config import ValueConfig, get_preset
+    from torchrl_salved.train.loop import _fit_value, _make_value
+
+    assert ValueConfig(recipe="saved-rl").recipe_options["bootstrap_from"] == "mean"
+    assert ValueConfig(recipe="saved-rl", loss="mse").recipe_options["loss"] == "mse"
+    with pytest.raises(ValueError, match="recipe"):
+        ValueConfig(recipe="nope")
+    with pytest.raises(ValueError, match="head"):
+        ValueConfig(head="relu")
+    rb = make_replay_buffer(capacity=5_000)
+    add_episodes(rb, demos, is_demo=True)
+    quick = get_preset("quick")
+    steps = {}
+    for method, recipe in (("salved", "tuned"), ("saved", "tuned"), ("saved", "saved-rl")):
+        cfg = replace(quick, train=replace(quick.train, method=method), value=replace(quick.value, recipe=recipe))
+        value = _make_value(cfg, "cpu")
+        gen = torch.Generator().manual_seed(0)
+        _fit_value(cfg, value, rb, gen, first=True, progress=False)
+        _fit_value(cfg, value, rb, gen, first=False, progress=False)
+        steps[method, recipe] = max(int(st["step"]) for st in value.optimizer.state.values())
+    per_epoch = -(-len(rb) // quick.value.batch_size)
+    expected = (quick.value.first_epochs + quick.value.epochs) * per_epoch
+    assert set(steps.values()) == {expected}, steps

@@ -131,7 +131,7 @@ def load_run_models(run_dir, *, device=None) -> RunModels:
     The constructors and their arguments are those the training loop uses
     (``torchrl_salved/train/loop.py``): ``ProbabilisticEnsemble(4, 2, num_members, hidden,
     depth, lr)``, ``LyapunovValue(4, n_v, l_l, s_v, hidden, depth)`` for ``salved`` and
-    ``oracle``, ``EnsembleValue(4, num_members, hidden, depth, pessimism, lr)`` for ``saved``,
+    ``oracle``, ``EnsembleValue.from_config(value section)`` for ``saved``,
     ``SafeSet(capacity, threshold)``; the weights come from ``checkpoint["models"]``.
 
     Args:
@@ -200,8 +200,7 @@ def _build_models(config: dict, method: str, device, owner: str):
             value = LyapunovValue(4, n_v=ly["n_v"], l_l=ly["l_l"], s_v=ly["s_v"], hidden=v_cfg["hidden"],
                                   depth=v_cfg["depth"], device=device)
         elif method == "saved":
-            value = EnsembleValue(4, num_members=v_cfg["num_members"], hidden=v_cfg["hidden"],
-                                  depth=v_cfg["depth"], pessimism=v_cfg["pessimism"], lr=v_cfg["lr"], device=device)
+            value = EnsembleValue.from_config(v_cfg, device=device)
         if method != "oracle":
             d = _section(config, "dynamics", owner)
             ensemble = ProbabilisticEnsemble(4, 2, num_members=d["num_members"], hidden=d["hidden"],

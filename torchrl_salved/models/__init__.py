@@ -1,10 +1,13 @@
 """The learned parts of SAVED and SALVED: world model, value functions and safe set."""
 from torchrl_salved.models.ensemble import EnsembleFitStats, ProbabilisticEnsemble, fit_ensemble, gaussian_nll
 from torchrl_salved.models.ensemble_value import (
+    RECIPE_DEFAULTS,
+    RECIPES,
     EnsembleValue,
     ValueFitStats,
     fit_value_mc,
     fit_value_td,
+    resolve_recipe,
     td_targets,
 )
 from torchrl_salved.models.layers import EnsembleLinear, EnsembleMLP, Standardizer
@@ -24,6 +27,8 @@ __all__ = [
     "FORMULATION_DEFAULTS",
     "FORMULATIONS",
     "PROPAGATIONS",
+    "RECIPES",
+    "RECIPE_DEFAULTS",
     "EnsembleFitStats",
     "EnsembleLinear",
     "EnsembleMLP",
@@ -42,6 +47,7 @@ __all__ = [
     "gaussian_nll",
     "lyapunov_loss",
     "lyapunov_margin",
+    "resolve_recipe",
     "safe_states",
     "td_targets",
 ]

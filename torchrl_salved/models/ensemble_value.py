@@ -1,14 +1,16 @@
 """The SAVED value function: an ensemble of cost-to-go networks and its Monte-Carlo and TD fits.
 
-Reference: Thananjeyan et al., SAVED, arXiv:1905.13402 (value function); SPEC §6.
+Reference: Thananjeyan et al., SAVED, arXiv:1905.13402 (value function); SPEC §6; the reference
+code bthananjeyan/saved-rl (``dmbrl/values/Value.py``, ``dmbrl/modeling/models/BNN.py``).
 
 ``V_k(s)`` estimates the undiscounted sum of future step costs from state ``s`` (a
-cost-to-go: lower is better, 0 in the goal at the end of an episode). The first fit regresses
-Monte-Carlo returns of the demonstrations; every later fit regresses TD(0) targets
-``c_t + V_target(s_{t+1})`` over the whole buffer. The planner uses the pessimistic estimate
-``mean_k V_k + (pessimism / sqrt(K)) std_k V_k`` as its terminal value.
+cost-to-go: lower is better). The first fit regresses Monte-Carlo returns of the
+demonstrations; every later fit regresses bootstrapped targets (TD(0), lambda-returns or
+Monte-Carlo returns with a bootstrap at the end) over the whole buffer, computed with a frozen
+*target copy* of the ensemble that is refreshed after each fit (:meth:`EnsembleValue.update_target`).
+The planner uses ``scale (mean_k V_k + (pessimism / sqrt(K)) std_k V_k)`` as its terminal value.
 
-Episodes and their ends (shared by both fits). An *episode* is a run of rows in time order:
+Episodes and their ends (shared by the fits). An *episode* is a run of rows in time order:
 
 - a TensorDict with two or more batch dimensions is read as ``[*N, T]``: the last batch
   dimension is time, every other index is one episode;
@@ -18,32 +20,135 @@ Episodes and their ends (shared by both fits). An *episode* is a run of rows in 
   are taken in order and split after each ``("next", "done")``.
 
 A row is the *final transition* of its episode when it is the last row of its episode, or when
-its ``("next", "done")`` is true. The state after a final transition (its
-``("next", "observation")``) has value 0: its Monte-Carlo return sums nothing after it, and its
-TD target is the step cost alone, ``c_{T-1} + 0``. The two fits therefore agree on a
-completed episode: the Monte-Carlo return is the fixed point of the TD targets.
+its ``("next", "done")`` is true. How the episode ended decides the bootstrap (Pardo et al.
+2018, "Time Limits in RL"): after a **termination** (``("next", "terminated")``; without that
+key, a ``("next", "done")`` that is not a ``("next", "truncated")``) the state has value 0 and
+the target is the step cost alone; after a **truncation** (a time limit, or the data simply
+ending) the target bootstraps, ``c_{T-1} + V(s_T)``. Pointbot episodes never terminate.
+
+Recipes (:data:`RECIPE_DEFAULTS`): ``saved-rl`` is the reference code's value fit literally
+(TD(0) targets from the target copy's ensemble mean, every episode's last state added with
+target 0, per-layer weight decay, a Gaussian negative log-likelihood head, 10% of the rows
+held out, the input scaler refit at every fit); ``tuned`` is the default, chosen by
+``benchmarks/saved_value_ablation.py``.
 """
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass, field
+from typing import Mapping
 
 import torch
+import torch.nn.functional as F
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
+from torch import nn
 from torchrl.data.replay_buffers import ReplayBuffer
 from tqdm.auto import tqdm
 
-from torchrl_salved.data.buffer import cost_to_go, episode_order, step_costs
+from torchrl_salved.data.buffer import SUCCESS_KEY, cost_to_go, episode_order, step_costs
+from torchrl_salved.envs.pointbot import in_goal
 from torchrl_salved.models.layers import EnsembleMLP, Standardizer
 
 __all__ = [
+    "BOOTSTRAP_FROM",
+    "HEADS",
+    "LOSSES",
+    "RECIPES",
+    "RECIPE_DEFAULTS",
+    "SAVED_RL_WEIGHT_DECAYS",
+    "TARGETS",
+    "TERMINAL_STATES",
     "EnsembleValue",
     "ValueFitStats",
     "fit_value_mc",
     "fit_value_td",
+    "resolve_recipe",
     "td_targets",
 ]
+
+TARGETS = ("td0", "lambda", "mc")
+"""Targets of the later fits: ``td0`` ``c_t + V(s_{t+1})``; ``lambda`` the lambda-return;
+``mc`` the lambda-return at lambda = 1 (the episode's remaining costs, plus ``V(s_T)`` after a
+truncation)."""
+HEADS = ("linear", "softplus", "clamp")
+"""Output of each member: ``linear`` (unbounded), ``softplus`` (``softplus(raw)`` in the fit and
+out of it, so ``V > 0``), ``clamp`` (the fit regresses the raw output; everything else sees
+``max(raw, 0)``, so ``V >= 0`` without a dead gradient)."""
+BOOTSTRAP_FROM = ("member", "mean")
+"""Which target-copy prediction a target bootstraps from: each member's own (``member``), or
+the ensemble mean (``mean``, the reference code: ``target.value(s')`` averages the members)."""
+TERMINAL_STATES = ("none", "all", "success")
+"""Extra rows of the later fits with target 0: none; every episode's last state (``all``, the
+reference code, right only for episodes that end in the goal); the last state of the
+episodes whose ``"episode_success"`` is true (``success``; the goal test when the key is
+missing)."""
+LOSSES = ("mse", "nll")
+"""``mse``: squared error; ``nll``: the reference code's probabilistic head, a Gaussian negative
+log-likelihood with a learned, soft-bounded log-variance (only the mean is used as the value)."""
+RECIPES = ("saved-rl", "tuned")
+"""Named recipes; see :data:`RECIPE_DEFAULTS`."""
+
+RECIPE_DEFAULTS: dict[str, dict] = {
+    "saved-rl": dict(target="td0", td_lambda=0.0, bootstrap_from="mean", weight_decay=1.0, head="linear",
+                     scale=1.0, terminal_states="all", holdout_frac=0.1, loss="nll"),
+    "tuned": dict(target="lambda", td_lambda=0.9, bootstrap_from="member", weight_decay=1.0, head="softplus",
+                  scale=1.0, terminal_states="none", holdout_frac=0.0, loss="mse"),
+}
+"""The options of each recipe (:func:`resolve_recipe` fills the ones left ``None``)."""
+
+SAVED_RL_WEIGHT_DECAYS = (1e-4, 2.5e-4, 2.5e-4, 5e-4)
+"""The reference code's L2 decay per layer of the 3-hidden-layer value net, applied as
+``decay * 0.5 * ||W||^2`` summed over the members (TensorFlow's ``l2_loss``); the option
+``weight_decay`` multiplies them."""
+
+_MAX_LOGVAR_INIT, _MIN_LOGVAR_INIT, _LOGVAR_BOUND_WEIGHT = 0.5, -10.0, 0.01  # the reference BNN
+
+
+def resolve_recipe(recipe: str = "tuned", **options) -> dict:
+    """The recipe's options with any given (not ``None``) value in ``options`` overriding it.
+
+    Args:
+        recipe (str): one of :data:`RECIPES`.
+        **options: any of ``target``, ``td_lambda``, ``bootstrap_from``, ``weight_decay``,
+            ``head``, ``scale``, ``terminal_states``, ``holdout_frac``, ``loss``.
+
+    Returns:
+        dict with all those keys, checked.
+
+    Raises:
+        ValueError: on an unknown recipe or option, or a value out of range.
+
+    Examples:
+        >>> resolve_recipe("saved-rl", head="softplus")["head"], resolve_recipe("saved-rl")["loss"]
+        ('softplus', 'nll')
+    """
+    if recipe not in RECIPE_DEFAULTS:
+        raise ValueError(f"value recipe must be one of {list(RECIPES)}, got {recipe!r}")
+    out = dict(RECIPE_DEFAULTS[recipe])
+    unknown = set(options) - set(out)
+    if unknown:
+        raise ValueError(f"resolve_recipe: unknown options {sorted(unknown)}; valid are {sorted(out)}")
+    out.update({k: v for k, v in options.items() if v is not None})
+    for name, valid in (("target", TARGETS), ("head", HEADS), ("bootstrap_from", BOOTSTRAP_FROM),
+                        ("terminal_states", TERMINAL_STATES), ("loss", LOSSES)):
+        if out[name] not in valid:
+            raise ValueError(f"value {name} must be one of {list(valid)}, got {out[name]!r}")
+    for name, low, high in (("td_lambda", 0.0, 1.0), ("holdout_frac", 0.0, 0.5)):
+        if not low <= out[name] <= high:
+            raise ValueError(f"value {name} must be in [{low}, {high}], got {out[name]!r}")
+    for name in ("weight_decay", "scale"):
+        if not (math.isfinite(out[name]) and out[name] >= 0):
+            raise ValueError(f"value {name} must be a finite number >= 0, got {out[name]!r}")
+    if out["scale"] == 0:
+        raise ValueError("value scale must be > 0, got 0")
+    return out
+
+
+def target_lambda(options: Mapping) -> float:
+    """lambda of the later fits' targets from resolved options: 0 (``td0``), ``td_lambda``, 1 (``mc``)."""
+    return {"td0": 0.0, "lambda": float(options["td_lambda"]), "mc": 1.0}[options["target"]]
 
 
 class EnsembleValue(TensorDictModuleBase):
@@ -53,17 +158,22 @@ class EnsembleValue(TensorDictModuleBase):
 
     Each member is an MLP of ``depth`` hidden layers of ``hidden`` swish units on the
     standardised state (the statistics are refit at every fit), with a scalar output
-    ``V_k(s)``. The output is the pessimistic cost-to-go
+    ``V_k(s)`` passed through ``head``. The output is the scaled pessimistic cost-to-go
 
-        ``V(s) = mean_k V_k(s) + (pessimism / sqrt(K)) std_k V_k(s)``,
+        ``V(s) = scale (mean_k V_k(s) + (pessimism / sqrt(K)) std_k V_k(s))``,
 
     with the population std over the ``K`` members (0 when ``K = 1``). The reference code
     divides by the dynamics ensemble size instead of ``K``; both are 5 there (SPEC §6).
 
+    A frozen copy of the networks and the standardiser (:attr:`target_net`, :attr:`target_norm`;
+    no gradient, not in :attr:`optimizer`) gives the bootstrap of the TD targets; the fits
+    refresh it with :meth:`update_target` when they end, as the reference code copies its
+    target after every fit.
+
     Called on a TensorDict it reads ``observation_key`` ``[*B, D_obs]`` and writes
-    ``value_key`` ``[*B, 1]`` (the pessimistic value), ``value_key + "_mean"`` and
-    ``value_key + "_std"`` (``[*B, 1]`` each). Called on a Tensor of states ``[*B, D_obs]`` it
-    returns the pessimistic value ``[*B, 1]``.
+    ``value_key`` ``[*B, 1]`` (the value above), ``value_key + "_mean"`` and
+    ``value_key + "_std"`` (``[*B, 1]`` each, of the members before ``scale``). Called on a
+    Tensor of states ``[*B, D_obs]`` it returns the value ``[*B, 1]``.
 
     The Adam optimiser of the fits is :attr:`optimizer`; it persists across fits (checkpoint
     it with ``value.optimizer.state_dict()``). Move the module to its device before the
@@ -76,6 +186,9 @@ class EnsembleValue(TensorDictModuleBase):
         depth (int): hidden layers. Default 3 (SPEC §6).
         pessimism (float): weight of ``std / sqrt(K)`` in the output. Default 3.0 (SPEC §6).
         lr (float): Adam learning rate of the fits. Default 1e-3 (SPEC §6).
+        head (str): one of :data:`HEADS`. Default ``"linear"``.
+        scale (float): factor of the planner's value, ``> 0`` (the fits work in cost units). Default 1.
+        loss (str): one of :data:`LOSSES`; ``nll`` adds a log-variance output per member. Default ``"mse"``.
         observation_key (NestedKey): states read. Default ``"observation"``.
         value_key (str): value written. Default ``"state_value"`` (TorchRL's name).
         device (torch.device, optional): device of the parameters. Default CPU.
@@ -88,6 +201,8 @@ class EnsembleValue(TensorDictModuleBase):
         >>> td = value(TensorDict(observation=torch.zeros(5, 4), batch_size=[5]))
         >>> td["state_value"].shape, td["state_value_std"].shape
         (torch.Size([5, 1]), torch.Size([5, 1]))
+        >>> bool((EnsembleValue(4, hidden=8, depth=1, head="softplus")(torch.randn(50, 4)) > 0).all())
+        True
     """
 
     def __init__(
@@ -99,6 +214,9 @@ class EnsembleValue(TensorDictModuleBase):
         depth: int = 3,
         pessimism: float = 3.0,
         lr: float = 1e-3,
+        head: str = "linear",
+        scale: float = 1.0,
+        loss: str = "mse",
         observation_key="observation",
         value_key: str = "state_value",
         device=None,
@@ -106,22 +224,61 @@ class EnsembleValue(TensorDictModuleBase):
         super().__init__()
         if isinstance(state_dim, bool) or not isinstance(state_dim, int) or state_dim < 1:
             raise ValueError(f"EnsembleValue: state_dim must be an int >= 1, got {state_dim!r}")
-        for name, val in (("pessimism", pessimism), ("lr", lr)):
+        for name, val in (("pessimism", pessimism), ("lr", lr), ("scale", scale)):
             if isinstance(val, bool) or not isinstance(val, (int, float)) or not math.isfinite(val):
                 raise ValueError(f"EnsembleValue: {name} must be a finite float, got {val!r}")
-        if lr <= 0:
-            raise ValueError(f"EnsembleValue: lr must be > 0, got {lr!r}")
+        for name, val in (("lr", lr), ("scale", scale)):
+            if val <= 0:
+                raise ValueError(f"EnsembleValue: {name} must be > 0, got {val!r}")
+        if head not in HEADS:
+            raise ValueError(f"EnsembleValue: head must be one of {list(HEADS)}, got {head!r}")
+        if loss not in LOSSES:
+            raise ValueError(f"EnsembleValue: loss must be one of {list(LOSSES)}, got {loss!r}")
         if not isinstance(value_key, str):
             raise TypeError(f"EnsembleValue: value_key must be a str, got {value_key!r}")
         self.state_dim = state_dim
         self.num_members = num_members
         self.pessimism = float(pessimism)
+        self.head = head
+        self.scale = float(scale)
+        self.loss = loss
         self.norm = Standardizer(state_dim)
-        self.net = EnsembleMLP(state_dim, 1, num_members=num_members, hidden=hidden, depth=depth)
+        out = 2 if loss == "nll" else 1
+        self.net = EnsembleMLP(state_dim, out, num_members=num_members, hidden=hidden, depth=depth)
+        params = list(self.net.parameters())
+        if loss == "nll":  # the reference BNN's learned bounds of the log-variance
+            self.max_logvar = nn.Parameter(torch.full((1,), _MAX_LOGVAR_INIT))
+            self.min_logvar = nn.Parameter(torch.full((1,), _MIN_LOGVAR_INIT))
+            params += [self.max_logvar, self.min_logvar]
+        self.target_norm = copy.deepcopy(self.norm)
+        self.target_net = copy.deepcopy(self.net).requires_grad_(False)
         self.to(device)
-        self.optimizer = torch.optim.Adam(self.net.parameters(), lr=lr)
+        self.optimizer = torch.optim.Adam(params, lr=lr)
         self.in_keys = [observation_key]
         self.out_keys = [value_key, f"{value_key}_mean", f"{value_key}_std"]
+
+    @classmethod
+    def from_config(cls, config: Mapping, state_dim: int = 4, device=None) -> "EnsembleValue":
+        """The value of a run's ``value`` config section (a ``ValueConfig`` as a dict).
+
+        Missing recipe fields take the recipe's defaults (:func:`resolve_recipe`).
+
+        Examples:
+            >>> EnsembleValue.from_config({"num_members": 2, "hidden": 8, "depth": 1, "pessimism": 1.0,
+            ...                            "lr": 1e-3, "recipe": "saved-rl"}).loss
+            'nll'
+        """
+        opts = _recipe_options(config)
+        return cls(state_dim, num_members=config["num_members"], hidden=config["hidden"], depth=config["depth"],
+                   pessimism=config["pessimism"], lr=config["lr"], head=opts["head"], scale=opts["scale"],
+                   loss=opts["loss"], device=device)
+
+    @torch.no_grad()
+    def update_target(self) -> None:
+        """Copy the networks and the standardiser into the target copy."""
+        for dst, src in zip(self.target_net.parameters(), self.net.parameters()):
+            dst.copy_(src)
+        self.target_norm.load_state_dict(self.norm.state_dict())
 
     def _check_states(self, states) -> torch.Tensor:
         if not isinstance(states, torch.Tensor):
@@ -132,11 +289,27 @@ class EnsembleValue(TensorDictModuleBase):
             )
         return states
 
-    def members(self, states: torch.Tensor) -> torch.Tensor:
-        """Each member's cost-to-go.
+    def raw(self, x: torch.Tensor, *, target: bool = False) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Fit-time outputs on *standardised* states ``x [K, M, D]``: ``(mean [K, M], logvar [K, M] or None)``.
+
+        The mean is after the head for ``softplus`` and before it for ``clamp`` and ``linear``;
+        ``logvar`` (``loss="nll"`` only) is soft-bounded as in the reference BNN.
+        """
+        out = (self.target_net if target else self.net)(x)
+        mean = out[..., 0]
+        if self.head == "softplus":
+            mean = F.softplus(mean)
+        if self.loss != "nll":
+            return mean, None
+        logvar = self.max_logvar - F.softplus(self.max_logvar - out[..., 1])
+        return mean, self.min_logvar + F.softplus(logvar - self.min_logvar)
+
+    def members(self, states: torch.Tensor, *, target: bool = False) -> torch.Tensor:
+        """Each member's cost-to-go (after the head, before ``scale``).
 
         Args:
             states (Tensor): ``[*B, D_obs]``.
+            target (bool): use the target copy. Default False.
 
         Returns:
             Tensor ``[K, *B]``.
@@ -150,8 +323,13 @@ class EnsembleValue(TensorDictModuleBase):
         """
         states = self._check_states(states)
         batch = states.shape[:-1]
-        x = self.norm(states.reshape(1, -1, self.state_dim))  # [1, M, D]
-        out = self.net(x.expand(self.num_members, -1, -1))  # [K, M, 1]
+        norm = self.target_norm if target else self.norm
+        x = norm(states.reshape(1, -1, self.state_dim))  # [1, M, D]
+        out = (self.target_net if target else self.net)(x.expand(self.num_members, -1, -1))[..., 0]  # [K, M]
+        if self.head == "softplus":
+            out = F.softplus(out)
+        elif self.head == "clamp":
+            out = out.clamp_min(0.0)
         return out.reshape(self.num_members, *batch)
 
     def mean_std(self, states: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -160,11 +338,11 @@ class EnsembleValue(TensorDictModuleBase):
         return v.mean(0).unsqueeze(-1), v.std(0, correction=0).unsqueeze(-1)
 
     def pessimistic(self, mean: torch.Tensor, std: torch.Tensor) -> torch.Tensor:
-        """``mean + (pessimism / sqrt(K)) std``, elementwise."""
-        return mean + (self.pessimism / math.sqrt(self.num_members)) * std
+        """``scale (mean + (pessimism / sqrt(K)) std)``, elementwise."""
+        return self.scale * (mean + (self.pessimism / math.sqrt(self.num_members)) * std)
 
     def forward(self, states: torch.Tensor | TensorDictBase):
-        """Pessimistic cost-to-go of a Tensor ``[*B, D_obs] -> [*B, 1]``, or fill a TensorDict."""
+        """Scaled pessimistic cost-to-go of a Tensor ``[*B, D_obs] -> [*B, 1]``, or fill a TensorDict."""
         if isinstance(states, TensorDictBase):
             mean, std = self.mean_std(states.get(self.in_keys[0]))
             states.set(self.out_keys[0], self.pessimistic(mean, std))
@@ -175,25 +353,81 @@ class EnsembleValue(TensorDictModuleBase):
         return self.pessimistic(mean, std)
 
 
+def _recipe_options(config: Mapping) -> dict:
+    """Resolved recipe options of a ``value`` config section (missing fields: the recipe's)."""
+    names = RECIPE_DEFAULTS["tuned"].keys()
+    return resolve_recipe(config.get("recipe", "tuned"), **{k: config.get(k) for k in names})
+
+
 @dataclass
 class ValueFitStats:
     """What one value fit did.
 
     Attributes:
-        epoch_losses (list[float]): per epoch, the mean squared error over its batches and
-            the members (in squared cost units).
+        epoch_losses (list[float]): per epoch, the mean training loss over its batches and
+            the members (squared cost units for ``mse``; the Gaussian NLL for ``nll``; without
+            the weight decay).
         final_loss (float): the last epoch's loss.
-        num_samples (int): training rows ``M``.
+        holdout_mse (float): mean squared error on the held-out rows after the fit (nan
+            without a holdout).
+        num_samples (int): training rows ``M`` (after the holdout).
         num_updates (int): optimiser steps taken.
         target_min (float), target_max (float): range of the regression targets.
     """
 
     epoch_losses: list[float] = field(default_factory=list)
     final_loss: float = math.nan
+    holdout_mse: float = math.nan
     num_samples: int = 0
     num_updates: int = 0
     target_min: float = math.nan
     target_max: float = math.nan
+
+
+def _terminated(rows: TensorDictBase) -> torch.Tensor:
+    """bool ``[M]``: the step ended the episode by a termination (see the module docstring)."""
+    m = rows.shape[0]
+    keys = rows.keys(True)
+    if ("next", "terminated") in keys:
+        return rows["next", "terminated"].reshape(m).bool()
+    if ("next", "done") not in keys:
+        return torch.zeros(m, dtype=torch.bool, device=rows.device)
+    done = rows["next", "done"].reshape(m).bool()
+    if ("next", "truncated") in keys:
+        done = done & ~rows["next", "truncated"].reshape(m).bool()
+    return done
+
+
+def _lambda_returns(cost: torch.Tensor, boot: torch.Tensor, final: torch.Tensor, lam: float) -> torch.Tensor:
+    """``G_t = c_t + (1 - lam) b_t + lam G_{t+1}``, ``G_t = c_t + b_t`` at a final row.
+
+    ``cost [M]``, ``boot [K, M]`` (``V(s_{t+1})``, 0 after a termination), ``final [M]``, all
+    in episode/time order; returns ``[K, M]``. Vectorised over the episodes: one step per time
+    index, on the episodes padded to the longest.
+    """
+    if lam == 0.0:
+        return cost + boot
+    m = cost.shape[0]
+    start = torch.zeros(m, dtype=torch.bool, device=cost.device)
+    start[0] = True
+    start[1:] = final[:-1]
+    episode = start.long().cumsum(0) - 1  # [M]
+    first = start.nonzero().squeeze(-1)  # [N]
+    time = torch.arange(m, device=cost.device) - first[episode]  # [M]
+    num, length = int(first.shape[0]), int(time.max()) + 1
+    pad_c = cost.new_zeros(num, length)
+    pad_b = boot.new_zeros(boot.shape[0], num, length)
+    pad_f = torch.ones(num, length, dtype=torch.bool, device=cost.device)
+    pad_c[episode, time] = cost
+    pad_b[:, episode, time] = boot
+    pad_f[episode, time] = final
+    out = torch.empty_like(pad_b)
+    nxt = boot.new_zeros(boot.shape[0], num)
+    for t in range(length - 1, -1, -1):
+        b = pad_b[:, :, t]
+        nxt = pad_c[:, t] + torch.where(pad_f[:, t], b, (1.0 - lam) * b + lam * nxt)
+        out[:, :, t] = nxt
+    return out[:, episode, time]
 
 
 @torch.no_grad()
@@ -201,25 +435,34 @@ def td_targets(
     value: EnsembleValue,
     data: ReplayBuffer | TensorDictBase,
     *,
-    include_terminal_states: bool = False,
+    lam: float = 0.0,
+    bootstrap_from: str = "member",
+    terminal_states: str = "none",
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """TD(0) targets ``c_t + V_k(s_{t+1})`` per member, with value 0 after a final transition.
+    """Bootstrapped targets from the target copy: TD(0), lambda-returns, or Monte-Carlo returns.
 
-    ``y_{k,t} = c_t + (1 - final_t) V_k(s_{t+1})`` with gamma = 1 (SPEC §6): member ``k``
-    bootstraps from its own prediction, made by ``value`` as it is now (so the targets are
-    those of a target network copied from ``value``). Episodes and their ends as in the
-    module docstring.
+    With ``b_t = V_tgt(s_{t+1})`` (0 after a termination; a truncated episode bootstraps) and
+    gamma = 1 (SPEC §6), the lambda-return ``G_t = c_t + (1 - lam) b_t + lam G_{t+1}``, and
+    ``G_t = c_t + b_t`` at a final transition: ``lam = 0`` is TD(0) ``c_t + b_t``; ``lam = 1``
+    the episode's remaining costs plus ``V_tgt(s_T)`` after a truncation. Episodes and their
+    ends as in the module docstring.
 
     Args:
-        value (EnsembleValue): gives ``V_k``.
+        value (EnsembleValue): gives ``V_tgt`` (its target copy, :meth:`EnsembleValue.update_target`).
         data (ReplayBuffer or TensorDict): as :func:`cost_to_go`.
-        include_terminal_states (bool): also return each episode's last state (the
-            ``("next", observation)`` of its final transition) with target 0, as the
-            reference code adds its terminal states. Default False.
+        lam (float): lambda in ``[0, 1]``. Default 0 (TD(0)).
+        bootstrap_from (str): ``member`` (member ``k`` bootstraps from target member ``k``) or
+            ``mean`` (every member from the target ensemble's mean, the reference code).
+            Default ``member``.
+        terminal_states (str): one of :data:`TERMINAL_STATES`: extra rows, the last state of
+            every (``all``) or every successful (``success``) episode, with target 0. Default ``none``.
 
     Returns:
         ``(states [M', D_obs], targets [K, M'])``: ``M' = M`` rows in the order of
-        :func:`transitions`, then (with ``include_terminal_states``) the terminal states.
+        :func:`transitions`, then the extra terminal states.
+
+    Raises:
+        ValueError: on an option out of range.
 
     Examples:
         >>> from torchrl_salved.envs import collect_demonstrations
@@ -228,27 +471,61 @@ def td_targets(
         >>> states.shape, targets.shape
         (torch.Size([200, 4]), torch.Size([2, 200]))
     """
+    if isinstance(lam, bool) or not isinstance(lam, (int, float)) or not 0.0 <= lam <= 1.0:
+        raise ValueError(f"td_targets: lam must be a float in [0, 1], got {lam!r}")
+    if bootstrap_from not in BOOTSTRAP_FROM:
+        raise ValueError(f"td_targets: bootstrap_from must be one of {list(BOOTSTRAP_FROM)}, got {bootstrap_from!r}")
+    if terminal_states not in TERMINAL_STATES:
+        raise ValueError(
+            f"td_targets: terminal_states must be one of {list(TERMINAL_STATES)}, got {terminal_states!r}"
+        )
     rows, order, final_sorted = episode_order(data)
     key = value.in_keys[0]
-    final = torch.empty_like(final_sorted)
-    final[order] = final_sorted  # [M] in row order
     states = rows[key]
     next_states = rows["next", key]
     device = value.norm.mean.device
-    next_value = value.members(next_states.to(device))  # [K, M]
-    cost = step_costs(rows).to(next_value)  # [M]
-    targets = cost + torch.where(final.to(device), 0.0, next_value)  # [K, M]
-    if include_terminal_states:
-        terminal = next_states[final]
+    boot = value.members(next_states.to(device), target=True)  # [K, M]
+    if bootstrap_from == "mean":
+        boot = boot.mean(0, keepdim=True)
+    terminated = _terminated(rows).to(device)
+    boot = torch.where(terminated, 0.0, boot)
+    cost = step_costs(rows).to(boot)  # [M]
+    order = order.to(device)
+    sorted_targets = _lambda_returns(cost[order], boot[:, order], final_sorted.to(device), float(lam))
+    targets = torch.empty_like(sorted_targets)
+    targets[:, order] = sorted_targets
+    targets = targets.expand(value.num_members, -1)
+    if terminal_states != "none":
+        final = torch.empty_like(final_sorted)
+        final[order.to(final.device)] = final_sorted  # [M] in row order
+        keep = final
+        if terminal_states == "success":
+            if SUCCESS_KEY in rows.keys():
+                keep = keep & rows[SUCCESS_KEY].reshape(-1).bool()
+            else:
+                keep = keep & in_goal(next_states)
+        terminal = next_states[keep]
         states = torch.cat([states, terminal])
         targets = torch.cat([targets, targets.new_zeros(targets.shape[0], terminal.shape[0])], dim=1)
     return states, targets
 
 
-def _check_fit_args(where: str, epochs, batch_size) -> None:
-    for name, val in (("epochs", epochs), ("batch_size", batch_size)):
+def _check_fit_args(where: str, epochs, batch_size, steps_per_epoch=None) -> None:
+    for name, val in (("epochs", epochs), ("batch_size", batch_size), ("steps_per_epoch", steps_per_epoch)):
+        if name == "steps_per_epoch" and val is None:
+            continue
         if isinstance(val, bool) or not isinstance(val, int) or val < 1:
             raise ValueError(f"{where}: {name} must be an int >= 1, got {val!r}")
+
+
+def _weight_decay_term(value: EnsembleValue, weight_decay: float) -> torch.Tensor | float:
+    """``weight_decay * sum_l d_l 0.5 ||W_l||^2`` with the reference code's per-layer ``d_l``."""
+    if weight_decay == 0:
+        return 0.0
+    norms = value.net.weight_sq_norms()
+    first, middle, last = SAVED_RL_WEIGHT_DECAYS[0], SAVED_RL_WEIGHT_DECAYS[1], SAVED_RL_WEIGHT_DECAYS[-1]
+    decays = [first] + [middle] * (len(norms) - 2) + [last] if len(norms) > 1 else [last]
+    return weight_decay * sum(d * 0.5 * n for d, n in zip(decays, norms))
 
 
 def _regress(
@@ -262,13 +539,19 @@ def _regress(
     generator: torch.Generator | None,
     progress: bool,
     where: str,
+    weight_decay: float = 0.0,
+    holdout_frac: float = 0.0,
+    steps_per_epoch: int | None = None,
 ) -> ValueFitStats:
-    """Fit every member to ``targets [K, M]`` on ``states [M, D]`` by minibatch MSE with Adam.
+    """Fit every member to ``targets [K, M]`` on ``states [M, D]`` by minibatch Adam, then refresh the target.
 
-    Each member draws its own bootstrap resample of the ``M`` rows (with replacement) once per
-    fit, or uses all rows (``bootstrap=False``), and visits them in its own random order each
-    epoch. The loss summed over members is minimised, so each member follows its own MSE
-    gradient; the reported loss is the mean over members.
+    A random ``holdout_frac`` of the rows is held out (reported only, as the reference code
+    does). Each member draws its own bootstrap resample of the remaining ``m`` rows (with
+    replacement) once per fit, or uses all of them (``bootstrap=False``), and visits them in
+    its own random order each epoch: ``ceil(m / batch_size)`` steps per epoch, or exactly
+    ``steps_per_epoch`` full batches (drawn from as many fresh orders as needed). The loss
+    summed over members is minimised, so each member follows its own gradient; the reported
+    loss is the mean over members.
     """
     device = value.norm.mean.device
     states = states.to(device)
@@ -278,10 +561,18 @@ def _regress(
             f"{where}: {int((~torch.isfinite(targets)).sum())} regression targets are not finite; "
             f"the data holds NaN/inf rewards or states, or the value network has diverged"
         )
-    num_members, m = targets.shape
+    gen_device = generator.device if generator is not None else torch.device("cpu")
+    num_members = targets.shape[0]
+    held_states = held_targets = None
+    if holdout_frac > 0:
+        num_held = int(states.shape[0] * holdout_frac)
+        perm = torch.randperm(states.shape[0], generator=generator, device=gen_device).to(device)
+        held, kept = perm[:num_held], perm[num_held:]
+        held_states, held_targets = states[held], targets[:, held]
+        states, targets = states[kept], targets[:, kept]
+    m = targets.shape[1]
     value.norm.fit(states)  # SPEC §6: standardisation refit at every fit
     x_all = value.norm(states)  # [M, D]
-    gen_device = generator.device if generator is not None else torch.device("cpu")
     if bootstrap:
         rows = torch.randint(m, (num_members, m), generator=generator, device=gen_device)
     else:
@@ -290,21 +581,32 @@ def _regress(
     member = torch.arange(num_members, device=device)[:, None]  # [K, 1]
     bar = tqdm(range(epochs), desc=where, disable=not progress, leave=False)
     for epoch in bar:
-        shuffle = torch.rand(num_members, m, generator=generator, device=gen_device).argsort(dim=1)
-        order = rows.gather(1, shuffle).to(device)  # [K, M]: each member's visiting order
+        if steps_per_epoch is None:
+            shuffle = torch.rand(num_members, m, generator=generator, device=gen_device).argsort(dim=1)
+            order = rows.gather(1, shuffle).to(device)  # [K, M]: each member's visiting order
+            batches = order.split(batch_size, dim=1)
+        else:
+            reps = -(-steps_per_epoch * batch_size // m)
+            shuffle = torch.rand(reps, num_members, m, generator=generator, device=gen_device).argsort(dim=2)
+            order = torch.cat([rows.gather(1, s) for s in shuffle], dim=1).to(device)
+            batches = order[:, : steps_per_epoch * batch_size].split(batch_size, dim=1)
         total = torch.zeros((), device=device)
-        num_batches = 0
-        for start in range(0, m, batch_size):
-            idx = order[:, start : start + batch_size]  # [K, b]
-            pred = value.net(x_all[idx]).squeeze(-1)  # [K, b]
-            err = (pred - targets[member, idx]).pow(2).mean(1)  # [K]
-            loss = err.sum()
+        for idx in batches:  # idx [K, b]
+            mean, logvar = value.raw(x_all[idx])  # [K, b]
+            y = targets[member, idx]
+            if logvar is None:
+                err = (mean - y).pow(2).mean(1)  # [K]
+                loss = err.sum()
+            else:
+                err = ((mean - y).pow(2) * torch.exp(-logvar) + logvar).mean(1)  # [K]
+                loss = err.sum() + _LOGVAR_BOUND_WEIGHT * (value.max_logvar - value.min_logvar).sum()
+            loss = loss + _weight_decay_term(value, weight_decay)
             value.optimizer.zero_grad(set_to_none=True)
             loss.backward()
             value.optimizer.step()
             total = total + err.detach().mean()
-            num_batches += 1
-        epoch_loss = float(total) / num_batches
+        stats.num_updates += len(batches)
+        epoch_loss = float(total) / len(batches)
         if not math.isfinite(epoch_loss):
             raise RuntimeError(
                 f"{where}: the loss became {epoch_loss} in epoch {epoch + 1}/{epochs} (targets in "
@@ -312,9 +614,13 @@ def _regress(
                 f"check the data for extreme values"
             )
         stats.epoch_losses.append(epoch_loss)
-        stats.num_updates += num_batches
         bar.set_postfix(loss=f"{epoch_loss:.4g}")
     stats.final_loss = stats.epoch_losses[-1]
+    if held_states is not None and held_states.shape[0] > 0:
+        with torch.no_grad():
+            pred = value.members(held_states)  # [K, H]
+            stats.holdout_mse = float((pred - held_targets).pow(2).mean())
+    value.update_target()
     return stats
 
 
@@ -325,14 +631,18 @@ def fit_value_mc(
     epochs: int = 30,
     batch_size: int = 32,
     bootstrap: bool = True,
+    weight_decay: float = 0.0,
+    holdout_frac: float = 0.0,
+    steps_per_epoch: int | None = None,
     generator: torch.Generator | None = None,
     progress: bool = False,
 ) -> ValueFitStats:
     """First value fit: regress the Monte-Carlo cost-to-go of the demonstrations (SPEC §6).
 
-    Targets from :func:`cost_to_go`; every member regresses them on its own bootstrap
-    resample with :attr:`EnsembleValue.optimizer` (the state standardisation is refit on the
-    demo states first).
+    Targets from :func:`cost_to_go` (the demos end in the goal, so nothing is bootstrapped);
+    every member regresses them on its own bootstrap resample with
+    :attr:`EnsembleValue.optimizer` (the state standardisation is refit on the demo states
+    first); the target copy is refreshed at the end.
 
     Args:
         value (EnsembleValue): fitted in place.
@@ -342,6 +652,10 @@ def fit_value_mc(
         batch_size (int): rows per member per step. Default 32 (SPEC §6).
         bootstrap (bool): each member trains on its own resample with replacement, as SAVED
             does; False: each member sees every row, in its own order. Default True.
+        weight_decay (float): multiplier of :data:`SAVED_RL_WEIGHT_DECAYS` (0: none). Default 0.
+        holdout_frac (float): fraction of the rows held out of the fit, in ``[0, 0.5]``. Default 0.
+        steps_per_epoch (int, optional): optimiser steps per epoch (full batches); default
+            ``ceil(rows / batch_size)``.
         generator (torch.Generator, optional): source of the resampling and shuffling.
             Default: the global torch RNG.
         progress (bool): show a tqdm bar over epochs. Default False.
@@ -350,7 +664,8 @@ def fit_value_mc(
         ValueFitStats.
 
     Raises:
-        ValueError: if ``epochs`` or ``batch_size`` is not an int >= 1.
+        ValueError: if ``epochs``, ``batch_size`` or ``steps_per_epoch`` is not an int >= 1,
+            or ``weight_decay`` / ``holdout_frac`` is out of range.
         RuntimeError: if a target or the loss is not finite.
 
     Examples:
@@ -361,12 +676,14 @@ def fit_value_mc(
         >>> len(stats.epoch_losses), stats.num_samples
         (2, 200)
     """
-    _check_fit_args("fit_value_mc", epochs, batch_size)
+    _check_fit_args("fit_value_mc", epochs, batch_size, steps_per_epoch)
+    _check_regularisers("fit_value_mc", weight_decay, holdout_frac)
     states, targets = cost_to_go(demos, observation_key=value.in_keys[0])
     targets = targets.expand(value.num_members, -1)
     return _regress(
         value, states, targets, epochs=epochs, batch_size=batch_size, bootstrap=bootstrap,
-        generator=generator, progress=progress, where="fit_value_mc",
+        generator=generator, progress=progress, where="fit_value_mc", weight_decay=weight_decay,
+        holdout_frac=holdout_frac, steps_per_epoch=steps_per_epoch,
     )
 
 
@@ -377,17 +694,22 @@ def fit_value_td(
     epochs: int = 15,
     batch_size: int = 32,
     bootstrap: bool = True,
-    include_terminal_states: bool = False,
+    lam: float = 0.0,
+    bootstrap_from: str = "member",
+    terminal_states: str = "none",
+    weight_decay: float = 0.0,
+    holdout_frac: float = 0.0,
+    steps_per_epoch: int | None = None,
     generator: torch.Generator | None = None,
     progress: bool = False,
 ) -> ValueFitStats:
-    """Per-iteration value fit: regress TD(0) targets over the whole buffer (SPEC §6).
+    """Per-iteration value fit: regress bootstrapped targets over the whole buffer (SPEC §6).
 
-    The targets ``c_t + V_k(s_{t+1})`` (0 after a final transition, gamma = 1) come from
-    :func:`td_targets` evaluated with ``value`` as it is before this fit, and stay fixed during
-    it: that is a target network copied at the start of each fit. Member ``k`` bootstraps from
-    its own target member. Then the standardisation is refit and each member regresses its
-    targets on its own bootstrap resample, with the persistent
+    The targets (:func:`td_targets`: TD(0) at ``lam = 0``, lambda-returns, Monte-Carlo at
+    ``lam = 1``; truncations bootstrap, terminations do not) come from the target copy, which
+    holds the value of the end of the previous fit, and stay fixed during this one; the copy
+    is refreshed when it ends. Then the standardisation is refit and each member regresses
+    its targets on its own bootstrap resample, with the persistent
     :attr:`EnsembleValue.optimizer` (Adam, lr 1e-3 by default).
 
     Args:
@@ -396,7 +718,9 @@ def fit_value_td(
         epochs (int): passes over the data. Default 15 (SPEC §6).
         batch_size (int): rows per member per step. Default 32 (SPEC §6).
         bootstrap (bool): as :func:`fit_value_mc`. Default True.
-        include_terminal_states (bool): as :func:`td_targets`. Default False.
+        lam (float), bootstrap_from (str), terminal_states (str): as :func:`td_targets`.
+        weight_decay (float), holdout_frac (float), steps_per_epoch (int, optional): as
+            :func:`fit_value_mc`.
         generator (torch.Generator, optional): source of the resampling and shuffling.
         progress (bool): show a tqdm bar over epochs. Default False.
 
@@ -404,7 +728,7 @@ def fit_value_td(
         ValueFitStats.
 
     Raises:
-        ValueError: if ``epochs`` or ``batch_size`` is not an int >= 1.
+        ValueError: on an argument out of range (as :func:`fit_value_mc`, :func:`td_targets`).
         RuntimeError: if a target or the loss is not finite.
 
     Examples:
@@ -414,9 +738,17 @@ def fit_value_td(
         >>> fit_value_td(value, demos, epochs=1).num_updates
         7
     """
-    _check_fit_args("fit_value_td", epochs, batch_size)
-    states, targets = td_targets(value, data, include_terminal_states=include_terminal_states)
+    _check_fit_args("fit_value_td", epochs, batch_size, steps_per_epoch)
+    _check_regularisers("fit_value_td", weight_decay, holdout_frac)
+    states, targets = td_targets(value, data, lam=lam, bootstrap_from=bootstrap_from, terminal_states=terminal_states)
     return _regress(
         value, states, targets, epochs=epochs, batch_size=batch_size, bootstrap=bootstrap,
-        generator=generator, progress=progress, where="fit_value_td",
+        generator=generator, progress=progress, where="fit_value_td", weight_decay=weight_decay,
+        holdout_frac=holdout_frac, steps_per_epoch=steps_per_epoch,
     )
+
+
+def _check_regularisers(where: str, weight_decay, holdout_frac) -> None:
+    for name, val, high in (("weight_decay", weight_decay, math.inf), ("holdout_frac", holdout_frac, 0.5)):
+        if isinstance(val, bool) or not isinstance(val, (int, float)) or not 0 <= val <= high:
+            raise ValueError(f"{where}: {name} must be a number in [0, {high}], got {val!r}")

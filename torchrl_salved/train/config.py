@@ -121,12 +121,48 @@ class ValueConfig:
     """K: SAVED value ensemble members."""
     pessimism: float = 3.0
     """SAVED's ``mean + (pessimism / sqrt(K)) std`` over members."""
+    recipe: str = "tuned"
+    """SAVED's value fit: ``saved-rl`` (the reference code literally) or ``tuned`` (the default,
+    chosen by benchmarks/saved_value_ablation.py). The fields below left ``None`` take the
+    recipe's value (``RECIPE_DEFAULTS`` in :mod:`torchrl_salved.models.ensemble_value`)."""
+    target: str | None = None
+    """Targets of SAVED's later fits: ``td0``, ``lambda`` (with ``td_lambda``) or ``mc``; a
+    truncated episode bootstraps ``V(s_T)``, a terminated one stops (saved-rl: td0)."""
+    td_lambda: float | None = None
+    """lambda of the ``lambda`` target, in [0, 1]."""
+    bootstrap_from: str | None = None
+    """SAVED targets bootstrap from the target copy's ``member`` (each its own) or ``mean``
+    (saved-rl)."""
+    weight_decay: float | None = None
+    """Multiplier of saved-rl's per-layer L2 decays (1e-4, 2.5e-4, ..., 5e-4) in SAVED's fits; 0: none."""
+    head: str | None = None
+    """SAVED member output: ``linear``, ``softplus`` or ``clamp`` (the last two give V >= 0)."""
+    scale: float | None = None
+    """The SAVED planner's value is ``scale`` times the fitted cost-to-go (SALVED's is about 2x)."""
+    terminal_states: str | None = None
+    """Rows with target 0 added to SAVED's later fits: ``none``, ``all`` episodes' last
+    states (saved-rl) or ``success``ful episodes' only."""
+    holdout_frac: float | None = None
+    """Fraction of the rows SAVED's fits hold out, in [0, 0.5] (saved-rl: 0.1)."""
+    loss: str | None = None
+    """SAVED's regression loss: ``mse`` or ``nll`` (saved-rl's Gaussian head with learned variance)."""
 
     def __post_init__(self):
         for name in ("hidden", "depth", "batch_size", "first_epochs", "epochs", "num_members"):
             _positive_int("ValueConfig", name, getattr(self, name))
         _positive_float("ValueConfig", "lr", self.lr)
         _positive_float("ValueConfig", "pessimism", self.pessimism, allow_zero=True)
+        try:
+            self.recipe_options
+        except ValueError as err:
+            raise ValueError(f"ValueConfig: {err}") from None
+
+    @property
+    def recipe_options(self) -> dict:
+        """SAVED's fit options: the recipe's, with the fields set here (not ``None``) overriding them."""
+        from torchrl_salved.models.ensemble_value import RECIPE_DEFAULTS, resolve_recipe
+
+        return resolve_recipe(self.recipe, **{k: getattr(self, k) for k in RECIPE_DEFAULTS["tuned"]})
 
 
 @dataclass(frozen=True)

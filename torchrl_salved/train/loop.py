@@ -25,7 +25,7 @@ from torchrl_salved.data.buffer import add_episodes, make_replay_buffer, transit
 from torchrl_salved.envs.pointbot import PointBotEnv, in_goal, resolve_layout
 from torchrl_salved.envs.teacher import collect_demonstrations
 from torchrl_salved.models.ensemble import ProbabilisticEnsemble, fit_ensemble
-from torchrl_salved.models.ensemble_value import EnsembleValue, fit_value_mc, fit_value_td
+from torchrl_salved.models.ensemble_value import EnsembleValue, fit_value_mc, fit_value_td, target_lambda
 from torchrl_salved.models.lyapunov import LyapunovValue, fit_lyapunov
 from torchrl_salved.models.model_env import EnsembleModelEnv
 from torchrl_salved.models.safe_set import SafeSet, safe_states
@@ -216,8 +216,7 @@ class _Rngs:
 def _make_value(cfg: ExperimentConfig, device):
     v, ly = cfg.value, cfg.lyapunov
     if cfg.train.method == "saved":
-        return EnsembleValue(4, num_members=v.num_members, hidden=v.hidden, depth=v.depth,
-                             pessimism=v.pessimism, lr=v.lr, device=device)
+        return EnsembleValue.from_config(dataclasses.asdict(v), device=device)
     if cfg.train.method in ("salved", "oracle"):
         return LyapunovValue(4, n_v=ly.n_v, l_l=ly.l_l, s_v=ly.s_v, hidden=v.hidden, depth=v.depth,
                              device=device)
@@ -225,14 +224,23 @@ def _make_value(cfg: ExperimentConfig, device):
 
 
 def _fit_value(cfg: ExperimentConfig, value, buffer, rng: torch.Generator, *, first: bool, progress: bool) -> dict:
-    """Fit the value of the run's method; returns its loggable diagnostics."""
+    """Fit the value of the run's method; returns its loggable diagnostics.
+
+    Both values take ``epochs * ceil(len(buffer) / batch_size)`` optimiser steps per fit (the
+    SAVED fit holds rows out or adds terminal states without changing that count).
+    """
     v, ly = cfg.value, cfg.lyapunov
     epochs = v.first_epochs if first else v.epochs
     if isinstance(value, EnsembleValue):
+        opts = v.recipe_options
+        common = dict(epochs=epochs, batch_size=v.batch_size, weight_decay=opts["weight_decay"],
+                      holdout_frac=opts["holdout_frac"], steps_per_epoch=-(-len(buffer) // v.batch_size),
+                      generator=rng)
         if first:
-            stats = fit_value_mc(value, buffer, epochs=epochs, batch_size=v.batch_size, generator=rng, progress=progress)
+            stats = fit_value_mc(value, buffer, progress=progress, **common)
         else:
-            stats = fit_value_td(value, buffer, epochs=epochs, batch_size=v.batch_size, generator=rng, progress=progress)
+            stats = fit_value_td(value, buffer, lam=target_lambda(opts), bootstrap_from=opts["bootstrap_from"],
+                                 terminal_states=opts["terminal_states"], progress=progress, **common)
         return {"value_loss": float(stats.final_loss)}
     if isinstance(value, LyapunovValue):
         stats = fit_lyapunov(
