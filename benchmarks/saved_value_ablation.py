@@ -38,7 +38,8 @@ mean cost, success and
 
 Commands (the numbers in ``benchmarks/results/saved_value_ablation.md`` come from them)::
 
-    python benchmarks/saved_value_ablation.py                       # offline, ~15 min CPU at 1 thread
+    python benchmarks/saved_value_ablation.py --default saved-rl --layouts 1 2 4    # the variants
+    python benchmarks/saved_value_ablation.py --variants --out benchmarks/results/saved_value_ablation_default
     python benchmarks/saved_value_ablation.py --part loop --workers 2   # hours of CPU
     python benchmarks/saved_value_ablation.py --part loop --preset quick --iterations 1 \\
         --loop_seeds 0 --cache /some/tmp --loop_out /some/tmp/loop    # smoke test
@@ -81,9 +82,7 @@ from torchrl_salved.models.ensemble_value import (
 VARIANTS = (
     "saved-rl",
     "saved-rl:loss=mse",
-    "saved-rl:loss=mse,holdout_frac=0",
     "saved-rl:loss=mse,holdout_frac=0,terminal_states=none",
-    "saved-rl:loss=mse,holdout_frac=0,terminal_states=success",
     "saved-rl:loss=mse,holdout_frac=0,terminal_states=none,bootstrap_from=member",
     "saved-rl:loss=mse,holdout_frac=0,terminal_states=none,weight_decay=0",
     "saved-rl:loss=mse,holdout_frac=0,terminal_states=none,head=softplus",

@@ -336,8 +336,16 @@ class ExperimentConfig:
             )
 
 
+# Value fits: SALVED's Lyapunov fit and SAVED's ensemble fit take the same number of Adam steps
+# per fit in every preset, ``epochs * ceil(buffer rows / value.batch_size)`` (``_fit_value`` in
+# train/loop.py; SAVED's holdout rows and added terminal states do not change the count). With
+# 100-step episodes: paper 30 x 313 = 9,390 steps at the first fit (100 demos), 15 x 316 = 4,740
+# at the first refit; fast 30 x 40 = 1,200, then 5 x 40 = 200 (5 x 47 = 235 at iteration 20);
+# quick (10 demos) 2 x 4 = 8, then 1 x 5 = 5.
+
 PAPER = ExperimentConfig()
-"""Every number of SPEC.md. Seconds per planning step on a CPU: meant for a GPU."""
+"""Every number of SPEC.md. Seconds per planning step on a CPU: meant for a GPU. Value fits:
+9,390 Adam steps first, then 15 x ceil(rows / 32), for both methods."""
 
 FAST = replace(
     PAPER,
@@ -346,7 +354,8 @@ FAST = replace(
     planner=replace(PAPER.planner, num_candidates=100, num_particles=5, iterations=3),
     train=replace(PAPER.train, iterations=20, threads=1),
 )
-"""CPU-sized: about 4 minutes for one run of one task on one core (see README, Presets)."""
+"""CPU-sized: about 4 minutes for one run of one task on one core (see README, Presets). Value
+fits: 1,200 Adam steps first, then 5 x ceil(rows / 256) (200-235), for both methods."""
 
 QUICK = replace(
     PAPER,
@@ -358,7 +367,8 @@ QUICK = replace(
     planner=replace(PAPER.planner, horizon=5, num_candidates=20, num_particles=2, iterations=2),
     train=replace(PAPER.train, iterations=2, threads=1),
 )
-"""A smoke run of a few seconds: tiny networks, two iterations."""
+"""A smoke run of a few seconds: tiny networks, two iterations. Value fits: 8 Adam steps first,
+then 5, for both methods."""
 
 PRESETS: dict[str, ExperimentConfig] = {"paper": PAPER, "fast": FAST, "quick": QUICK}
 
