@@ -30,7 +30,7 @@ Recipes (:data:`RECIPE_DEFAULTS`): ``saved-rl`` is the reference code's value fi
 (TD(0) targets from the target copy's ensemble mean, every episode's last state added with
 target 0, per-layer weight decay, a Gaussian negative log-likelihood head, 10% of the rows
 held out, the input scaler refit at every fit); ``tuned`` is the default, chosen by
-``benchmarks/saved_value_ablation.py``.
+``benchmarks/saved_value_ablation.py`` (:data:`RECIPE_DEFAULTS`).
 """
 from __future__ import annotations
 
@@ -93,10 +93,14 @@ RECIPES = ("saved-rl", "tuned")
 RECIPE_DEFAULTS: dict[str, dict] = {
     "saved-rl": dict(target="td0", td_lambda=0.0, bootstrap_from="mean", weight_decay=1.0, head="linear",
                      scale=1.0, terminal_states="all", holdout_frac=0.1, loss="nll"),
-    "tuned": dict(target="lambda", td_lambda=0.9, bootstrap_from="member", weight_decay=1.0, head="softplus",
+    "tuned": dict(target="mc", td_lambda=0.5, bootstrap_from="member", weight_decay=1.0, head="linear",
                   scale=1.0, terminal_states="none", holdout_frac=0.0, loss="mse"),
 }
-"""The options of each recipe (:func:`resolve_recipe` fills the ones left ``None``)."""
+"""The options of each recipe (:func:`resolve_recipe` fills the ones left ``None``). ``tuned``
+differs from ``saved-rl`` in its targets (Monte-Carlo returns that bootstrap ``V(s_T)`` at a
+time limit, each member from its own target member), its loss (MSE), and it adds no terminal
+states and holds no rows out: the variant of ``benchmarks/saved_value_ablation.py`` that left
+no low-value basin off the demos' path."""
 
 SAVED_RL_WEIGHT_DECAYS = (1e-4, 2.5e-4, 2.5e-4, 5e-4)
 """The reference code's L2 decay per layer of the 3-hidden-layer value net, applied as
