@@ -42,7 +42,7 @@ Commands (the numbers in ``benchmarks/results/saved_value_ablation.md`` come fro
     python benchmarks/saved_value_ablation.py --variants --out benchmarks/results/saved_value_ablation_default
     python benchmarks/saved_value_ablation.py --part loop --workers 2   # hours of CPU
     python benchmarks/saved_value_ablation.py --part loop --preset quick --iterations 1 \\
-        --loop_seeds 0 --cache /some/tmp --loop_out /some/tmp/loop    # smoke test
+        --loop_seeds 0 --cache <tmp>/cache --loop_out <tmp>/loop      # smoke test
 
 Writes ``--out``.{csv,json} (offline) or ``--loop_out``.{md,csv,json} (loop) and prints
 markdown tables.
