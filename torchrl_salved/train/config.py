@@ -134,6 +134,31 @@ class ValueConfig:
     """SAVED's ``mean + (pessimism / sqrt(K)) std`` over members."""
     precision: str = "fp32"
     """Products of the value fits: ``fp32`` | ``bf16`` (bf16 autocast of the forward passes)."""
+    recipe: str = "tuned"
+    """SAVED's value fit: ``saved-rl`` (the reference code literally) or ``tuned`` (the default,
+    chosen by benchmarks/saved_value_ablation.py). The fields below left ``None`` take the
+    recipe's value (``RECIPE_DEFAULTS`` in :mod:`torchrl_salved.models.ensemble_value`)."""
+    target: str | None = None
+    """Targets of SAVED's later fits: ``td0``, ``lambda`` (with ``td_lambda``) or ``mc``; a
+    truncated episode bootstraps ``V(s_T)``, a terminated one stops (saved-rl: td0)."""
+    td_lambda: float | None = None
+    """lambda of the ``lambda`` target, in [0, 1]."""
+    bootstrap_from: str | None = None
+    """SAVED targets bootstrap from the target copy's ``member`` (each its own) or ``mean``
+    (saved-rl)."""
+    weight_decay: float | None = None
+    """Multiplier of saved-rl's per-layer L2 decays (1e-4, 2.5e-4, ..., 5e-4) in SAVED's fits; 0: none."""
+    head: str | None = None
+    """SAVED member output: ``linear``, ``softplus`` or ``clamp`` (the last two give V >= 0)."""
+    scale: float | None = None
+    """The SAVED planner's value is ``scale`` times the fitted cost-to-go (SALVED's is about 2x)."""
+    terminal_states: str | None = None
+    """Rows with target 0 added to SAVED's later fits: ``none``, ``all`` episodes' last
+    states (saved-rl) or ``success``ful episodes' only."""
+    holdout_frac: float | None = None
+    """Fraction of the rows SAVED's fits hold out, in [0, 0.5] (saved-rl: 0.1)."""
+    loss: str | None = None
+    """SAVED's regression loss: ``mse`` or ``nll`` (saved-rl's Gaussian head with learned variance)."""
 
     def __post_init__(self):
         for name in ("hidden", "depth", "batch_size", "first_epochs", "epochs", "num_members"):
@@ -141,6 +166,17 @@ class ValueConfig:
         _positive_float("ValueConfig", "lr", self.lr)
         _positive_float("ValueConfig", "pessimism", self.pessimism, allow_zero=True)
         _precision("ValueConfig", self.precision)
+        try:
+            self.recipe_options
+        except ValueError as err:
+            raise ValueError(f"ValueConfig: {err}") from None
+
+    @property
+    def recipe_options(self) -> dict:
+        """SAVED's fit options: the recipe's, with the fields set here (not ``None``) overriding them."""
+        from torchrl_salved.models.ensemble_value import RECIPE_DEFAULTS, resolve_recipe
+
+        return resolve_recipe(self.recipe, **{k: getattr(self, k) for k in RECIPE_DEFAULTS["tuned"]})
 
 
 @dataclass(frozen=True)
@@ -324,8 +360,16 @@ class ExperimentConfig:
             )
 
 
+# Value fits: SALVED's Lyapunov fit and SAVED's ensemble fit take the same number of Adam steps
+# per fit in every preset, ``epochs * ceil(buffer rows / value.batch_size)`` (``_fit_value`` in
+# train/loop.py; SAVED's holdout rows and added terminal states do not change the count). With
+# 100-step episodes: paper 30 x 313 = 9,390 steps at the first fit (100 demos), 15 x 316 = 4,740
+# at the first refit; fast 30 x 40 = 1,200, then 5 x 40 = 200 (5 x 47 = 235 at iteration 20);
+# quick (10 demos) 2 x 4 = 8, then 1 x 5 = 5.
+
 PAPER = ExperimentConfig()
-"""Every number of SPEC.md. Seconds per planning step on a CPU: meant for a GPU."""
+"""Every number of SPEC.md. Seconds per planning step on a CPU: meant for a GPU. Value fits:
+9,390 Adam steps first, then 15 x ceil(rows / 32), for both methods."""
 
 FAST = replace(
     PAPER,
@@ -334,7 +378,8 @@ FAST = replace(
     planner=replace(PAPER.planner, num_candidates=100, num_particles=5, iterations=3),
     train=replace(PAPER.train, iterations=20, threads=1),
 )
-"""CPU-sized: minutes for one run of one task on one core (timings in the README, Presets)."""
+"""CPU-sized: minutes for one run of one task on one core (timings in the README, Presets). Value
+fits: 1,200 Adam steps first, then 5 x ceil(rows / 256) (200-235), for both methods."""
 
 QUICK = replace(
     PAPER,
@@ -346,7 +391,8 @@ QUICK = replace(
     planner=replace(PAPER.planner, horizon=5, num_candidates=20, num_particles=2, iterations=2),
     train=replace(PAPER.train, iterations=2, threads=1),
 )
-"""A smoke run of a few seconds: tiny networks, two iterations."""
+"""A smoke run of a few seconds: tiny networks, two iterations. Value fits: 8 Adam steps first,
+then 5, for both methods."""
 
 FIRST = replace(FAST, env=replace(FAST.env, task="pointbot2"), train=replace(FAST.train, iterations=3))
 """The first run, ``salved-train`` with no flag: ``fast`` for 3 iterations on ``pointbot2``,
