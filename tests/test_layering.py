@@ -8,7 +8,7 @@ import pathlib
 
 import torchrl_salved
 
-LAYERS = ["envs", "data", "models", "planners", "certify", "train", "harness"]
+LAYERS = ["validation", "envs", "data", "models", "planners", "certify", "train", "harness"]
 ROOT = pathlib.Path(torchrl_salved.__file__).parent
 
 

@@ -23,6 +23,7 @@ __all__ = [
     "START_STATES",
     "PointBotEnv",
     "StepTensors",
+    "TENSOR_STEP_KEYS",
     "dynamics",
     "in_goal",
     "in_layout_difference",
@@ -227,6 +228,17 @@ def dynamics(
     return nxt
 
 
+TENSOR_STEP_KEYS = {
+    "observation": "observation",
+    "step_count": "step_count",
+    "violation": "violation",
+    "reward": "reward",
+    "terminated": "terminated",
+}
+"""The keys under which ``_step`` returns the tensors of a tensor step (:class:`StepTensors`), as
+an env's ``tensor_step_keys`` (``terminated`` is always false)."""
+
+
 class StepTensors(NamedTuple):
     """One step of a stateless env as plain tensors: what ``step_tensors`` methods return.
 
@@ -261,14 +273,15 @@ class StepTensors(NamedTuple):
 
     def to_tensordict(self, batch_size, device) -> TensorDict:
         """The step as the tensordict an env's ``_step`` returns (keys as above)."""
+        keys = TENSOR_STEP_KEYS
         return TensorDict(
             {
-                "observation": self.observation,
-                "step_count": self.step_count,
-                "violation": self.violation,
-                "reward": self.reward,
+                keys["observation"]: self.observation,
+                keys["step_count"]: self.step_count,
+                keys["violation"]: self.violation,
+                keys["reward"]: self.reward,
                 "done": self.done,
-                "terminated": torch.zeros_like(self.done),
+                keys["terminated"]: torch.zeros_like(self.done),
                 "truncated": self.done.clone(),
             },
             batch_size=batch_size,
@@ -315,6 +328,9 @@ class PointBotEnv(EnvBase):
     batch_locked = False
     STATE_DIM = STATE_DIM
     ACTION_DIM = ACTION_DIM
+
+    tensor_step_keys = TENSOR_STEP_KEYS
+    """The keys of the tensor step's outputs in :meth:`_step` (a planner's fast path)."""
 
     def __init__(
         self,

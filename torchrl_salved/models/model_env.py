@@ -15,7 +15,7 @@ from torchrl.data import Bounded, Categorical, Unbounded
 from torchrl.envs import EnvBase
 from torchrl.envs.model_based import ModelBasedEnvBase
 
-from torchrl_salved.envs.pointbot import StepTensors
+from torchrl_salved.envs.pointbot import TENSOR_STEP_KEYS, StepTensors
 from torchrl_salved.models.ensemble import ProbabilisticEnsemble
 from torchrl_salved.models.precision import check_precision, precision_context
 
@@ -104,6 +104,9 @@ class EnsembleModelEnv(ModelBasedEnvBase):
         >>> env.rollout(4, auto_reset=False, tensordict=td)["next", "observation"].shape
         torch.Size([3, 20, 4, 4])
     """
+
+    tensor_step_keys = TENSOR_STEP_KEYS
+    """The keys of the tensor step's outputs in :meth:`_step` (a planner's fast path)."""
 
     def __init__(
         self,

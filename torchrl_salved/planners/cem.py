@@ -12,28 +12,27 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.modules.planners.common import MPCPlannerBase
 
 from torchrl_salved.models.precision import check_precision, precision_context
-from torchrl_salved.planners.world_model_step import step_keys, world_model_step
-
-def _termination_keys(env) -> list[NestedKey]:
-    """The ``("next", ...)`` keys that end an imagined rollout: each done group's ``terminated``.
-
-    A time limit is a truncation, not a termination (Pardo et al. 2018, "Time Limits in
-    Reinforcement Learning"): an imagined rollout that crosses the real episode's time limit
-    goes on, so only ``terminated`` ends it. A done group without a ``terminated`` key (an
-    env that signals only ``done``) cannot tell the two apart, and its ``done`` counts as a
-    termination. As in TorchRL's planners, an ancestor group's key takes precedence over its
-    descendants' (``("next", "terminated")`` over ``("next", "agent", "terminated")``).
-    """
-    keys = [k if isinstance(k, tuple) else (k,) for k in (unravel_key(k) for k in env.done_keys)]
-    chosen = [k for k in keys if k[-1] == "terminated" or (k[-1] == "done" and (*k[:-1], "terminated") not in keys)]
-    prefixes = [k[:-1] for k in chosen]
-    return [
-        unravel_key(("next", *k)) for k, prefix in zip(chosen, prefixes)
-        if not any(len(other) < len(prefix) and prefix[: len(other)] == other for other in prefixes)
-    ]
-
+from torchrl_salved.planners.rollout import (
+    StepRolloutKeys,
+    TensorRollout,
+    carry_keys,
+    expand_start,
+    find_tensor_step,
+    make_step,
+    member_layout,
+    prepare_tensor_rollout,
+    spec_dtypes,
+    step_rollout,
+    strip_next,
+    tensor_rollout,
+    termination_keys,
+)
+from torchrl_salved.planners.world_model_step import step_keys
+from torchrl_salved.validation import check_float, check_int
 
 __all__ = ["SafeCEMPlanner"]
+
+_OWNER = "SafeCEMPlanner"
 
 _TRUNC = 2.0
 """Truncation of the sampling normal, in standard deviations (SPEC §4: +-2 sigma)."""
@@ -41,41 +40,9 @@ _LO = 0.5 * (1 + math.erf(-_TRUNC / math.sqrt(2)))
 """``Phi(-2)``: the standard normal's mass below the truncation."""
 
 
-def _strip_next(key: NestedKey, name: str) -> NestedKey:
-    """``("next", *rest) -> rest``: the key as it appears in the output of ``env._step``."""
-    key = unravel_key(key)
-    if not isinstance(key, tuple) or len(key) < 2 or key[0] != "next":
-        raise ValueError(
-            f"SafeCEMPlanner: {name} must be a key under 'next' such as ('next', 'reward'), "
-            f"got {key!r}"
-        )
-    rest = key[1:]
-    return rest[0] if len(rest) == 1 else rest
-
-
 def _finite(x: torch.Tensor) -> torch.Tensor:
     """``isfinite(x)`` as ``|x| < inf`` (NaN compares false): fewer kernels on CPU."""
     return x.abs() < math.inf
-
-
-def _check_int(name: str, value, minimum: int = 1) -> int:
-    if isinstance(value, bool) or not isinstance(value, int):
-        raise TypeError(f"SafeCEMPlanner: {name} must be an int, got {value!r}")
-    if value < minimum:
-        raise ValueError(f"SafeCEMPlanner: {name} must be >= {minimum}, got {value!r}")
-    return value
-
-
-def _check_float(name: str, value, low: float, high: float, *, low_open=False, high_open=False):
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise TypeError(f"SafeCEMPlanner: {name} must be a number, got {value!r}")
-    value = float(value)
-    too_low = value <= low if low_open else value < low
-    too_high = value >= high if high_open else value > high
-    if math.isnan(value) or too_low or too_high:
-        interval = f"{'(' if low_open else '['}{low}, {high}{')' if high_open else ']'}"
-        raise ValueError(f"SafeCEMPlanner: {name} must be in {interval}, got {value!r}")
-    return value
 
 
 class SafeCEMPlanner(MPCPlannerBase):
@@ -105,27 +72,19 @@ class SafeCEMPlanner(MPCPlannerBase):
     The action returned is the first step of the final mean; the base class projects it onto
     the action spec.
 
-    **Rollouts.** Envs with a tensor step (:class:`~torchrl_salved.envs.PointBotEnv`,
-    :class:`~torchrl_salved.models.EnsembleModelEnv`: ``transition_tensors``,
-    ``transition_fn``, ``outcome_tensors`` and ``done_tensors``, see
-    :class:`~torchrl_salved.envs.pointbot.StepTensors`) are rolled out on plain tensors:
-    only the state transition runs step by step (with the TSinf layout below it needs no
-    sorting of rows and no host synchronisation), rewards and violations of all ``H`` steps
-    are computed in one call; a tensor step never terminates (its ``done`` is the time
-    limit). Any other env (a ``TransformedEnv``, a subclass that overrides ``_step``, an env
-    whose keys differ from the tensor step's) is stepped through ``env._step`` on the
-    ``[*B, N, P]`` tensordict: of ``env.rollout``, an ``env.step`` + ``step_mdp`` loop and an
-    ``env._step`` loop, the last is the fastest measured when the model is cheap. A TorchRL ``ModelBasedEnvBase`` whose
-    ``_step`` is the base class's and whose world model is a ``WorldModelWrapper`` (or any
-    ``TensorDictSequential``) of plain ``TensorDictModule`` s is stepped by calling its
-    modules on the tensors directly, its ``nn.Sequential`` / ``MLP`` layers as functional
-    calls (:func:`~torchrl_salved.planners.world_model_step.world_model_step`), which gives
-    the numbers of its ``_step`` without the tensordict work. All paths give the same numbers (tested,
-    bit for bit) and the costs ``env.rollout`` gives (tested), transforms of a
-    ``TransformedEnv`` included (``benchmarks/planner_speed.py`` times them). The keys the env
-    returns that are in its observation or state spec are carried to the next step; every
-    other key of the input (a stateless env's extra state, the ensemble ``member`` index)
-    stays as it was.
+    **Rollouts** (:mod:`torchrl_salved.planners.rollout`). Envs with a tensor step
+    (:class:`~torchrl_salved.planners.rollout.TensorStepEnv`:
+    :class:`~torchrl_salved.envs.PointBotEnv`, :class:`~torchrl_salved.models.EnsembleModelEnv`)
+    are rolled out on plain tensors, the rewards and violations of all ``H`` steps in one call;
+    any other env (a ``TransformedEnv``, a subclass that overrides ``_step``, an env whose keys
+    differ from its tensor step's) through ``env._step`` on the ``[*B, N, P]`` tensordict, or,
+    for a TorchRL ``ModelBasedEnvBase`` around a ``WorldModelWrapper`` of plain
+    ``TensorDictModule`` s, through its modules called on the tensors
+    (:func:`~torchrl_salved.planners.world_model_step.world_model_step`). All paths give the
+    same numbers (tested, bit for bit) and the costs ``env.rollout`` gives (tested), transforms
+    of a ``TransformedEnv`` included. The keys the env returns that are in its observation or
+    state spec are carried to the next step; every other key of the input (a stateless env's
+    extra state, the ensemble ``member`` index) stays as it was.
 
     **Time limits are not terminations** (Pardo et al. 2018). An imagined rollout always
     counts all ``H`` steps' costs, the constraint and the terminal value, however close the
@@ -297,23 +256,23 @@ class SafeCEMPlanner(MPCPlannerBase):
     ):
         super().__init__(env=env, action_key=action_key)
         self.precision = check_precision("SafeCEMPlanner", precision)
-        self.planning_horizon = _check_int("planning_horizon", planning_horizon)
-        self.optim_steps = _check_int("optim_steps", optim_steps)
-        self.num_candidates = _check_int("num_candidates", num_candidates)
-        self.top_k = _check_int("top_k", top_k)
+        self.planning_horizon = check_int(_OWNER, "planning_horizon", planning_horizon)
+        self.optim_steps = check_int(_OWNER, "optim_steps", optim_steps)
+        self.num_candidates = check_int(_OWNER, "num_candidates", num_candidates)
+        self.top_k = check_int(_OWNER, "top_k", top_k)
         if top_k > num_candidates:
             raise ValueError(
                 f"SafeCEMPlanner: top_k must be <= num_candidates = {num_candidates}, got {top_k}"
             )
-        self.num_particles = _check_int("num_particles", num_particles)
-        self.beta = _check_float("beta", beta, 0.0, 1.0)
-        self.alpha = _check_float("alpha", alpha, 0.0, 1.0, high_open=True)
-        self.min_variance = _check_float("min_variance", min_variance, 0.0, math.inf, high_open=True)
-        self.infeasible_cost = _check_float(
-            "infeasible_cost", infeasible_cost, 0.0, math.inf, low_open=True, high_open=True
+        self.num_particles = check_int(_OWNER, "num_particles", num_particles)
+        self.beta = check_float(_OWNER, "beta", beta, 0.0, 1.0)
+        self.alpha = check_float(_OWNER, "alpha", alpha, 0.0, 1.0, high_open=True)
+        self.min_variance = check_float(_OWNER, "min_variance", min_variance, 0.0, math.inf, high_open=True)
+        self.infeasible_cost = check_float(
+            _OWNER, "infeasible_cost", infeasible_cost, 0.0, math.inf, low_open=True, high_open=True
         )
         if init_std is not None:
-            init_std = _check_float("init_std", init_std, 0.0, math.inf, low_open=True, high_open=True)
+            init_std = check_float(_OWNER, "init_std", init_std, 0.0, math.inf, low_open=True, high_open=True)
         self.init_std = init_std
         if value is not None and not callable(value):
             raise TypeError(f"SafeCEMPlanner: value must be a TensorDictModule or callable, got {value!r}")
@@ -336,8 +295,8 @@ class SafeCEMPlanner(MPCPlannerBase):
         if not isinstance(diagnostics_key, str):
             raise TypeError(f"SafeCEMPlanner: diagnostics_key must be a str, got {diagnostics_key!r}")
         self.reward_key = reward_key
-        self._reward_out_key = _strip_next(reward_key, "reward_key")
-        self._done_out_keys = [_strip_next(k, "done key") for k in _termination_keys(env)]
+        self._reward_out_key = strip_next(reward_key, "reward_key")
+        self._done_out_keys = [strip_next(k, "done key") for k in termination_keys(env)]
         self.value = value
         self.value_key = value_key
         self.value_is_cost = bool(value_is_cost)
@@ -355,38 +314,25 @@ class SafeCEMPlanner(MPCPlannerBase):
         # particles allowed to violate: "more than a fraction 1 - beta" (rounding-safe)
         self._allowed_violations = math.floor((1.0 - self.beta) * self.num_particles + 1e-6)
 
-        # keys carried from one imagined step to the next: the env's observation and state
+        # the rollouts (planners/rollout.py): carried keys, TSinf members, the fast path
         env_batch_dims = len(env.batch_size)
-        skip = {unravel_key(action_key), unravel_key(self._reward_out_key)}
-        skip.update(unravel_key(k) for k in env.done_keys)
-        carry = []
-        for spec in (env.full_observation_spec, env.full_state_spec):
-            for key in spec.keys(True, True):
-                key = unravel_key(key)
-                if key not in skip and key not in carry:
-                    carry.append(key)
-        self._carry_keys = carry
-        member_key = getattr(env, "member_key", None)
-        if member_key is not None and unravel_key(member_key) in set(
-            unravel_key(k) for k in env.full_state_spec.keys(True, True)
-        ):
-            self._member_key = member_key
-            self._num_members = _check_int("env.num_members", int(env.num_members))
-            self._member_shape = tuple(env.full_state_spec[member_key].shape[env_batch_dims:])
-            self._member_dtype = env.full_state_spec[member_key].dtype
-        else:
-            self._member_key = None
-        self._tensor_step = self._find_tensor_step(env)
+        self._carry_keys = carry_keys(env, action_key, self._reward_out_key)
+        self._member = member_layout(env)
+        self._step_rollout_keys = StepRolloutKeys(
+            action_key, self._reward_out_key, self._done_out_keys, self._carry_keys,
+            constraint_key, observation_key,
+        )
+        self._tensor_step = find_tensor_step(
+            env, carry=self._carry_keys, member=self._member, reward_key=self._reward_out_key,
+            done_keys=self._done_out_keys, action_key=action_key, observation_key=observation_key,
+            constraint_key=constraint_key,
+        )
         self._step_keys = step_keys(env)  # what a ModelBasedEnvBase's _step returns
         self._call_step = None  # the step of the _step rollouts of the current planning call
         # under bf16, the floating outputs of a step go back to their spec dtypes
         self._step_dtypes = {}
         if self.precision == "bf16":
-            specs = [env.full_observation_spec, env.full_state_spec, env.full_reward_spec]
-            for key in [*carry, unravel_key(self._reward_out_key)]:
-                spec = next((s[key] for s in specs if key in s.keys(True, True)), None)
-                if spec is not None and spec.dtype.is_floating_point:
-                    self._step_dtypes[key] = spec.dtype
+            self._step_dtypes = spec_dtypes(env, [*self._carry_keys, unravel_key(self._reward_out_key)])
 
         # action bounds and the prior of the sampling distribution, [*A]
         spec = self.action_spec
@@ -583,234 +529,51 @@ class SafeCEMPlanner(MPCPlannerBase):
 
     def _expand(self, tensordict: TensorDictBase, num_candidates: int) -> TensorDictBase:
         """``[*B] -> [*B, N, P]`` rollout start; TSinf member ``p % E`` on particle ``p``."""
-        batch = tensordict.batch_size
-        td = tensordict.exclude("next", self.action_key, self.diagnostics_key)
-        td = td.unsqueeze(-1).unsqueeze(-1).expand(*batch, num_candidates, self.num_particles)
-        if self._member_key is not None:
-            members = torch.arange(self.num_particles, device=td.device) % self._num_members
-            members = members.to(self._member_dtype).view(-1, *(1,) * len(self._member_shape))
-            td.set(
-                self._member_key,
-                members.expand(*batch, num_candidates, self.num_particles, *self._member_shape),
-            )
-        return td
-
-    def _find_tensor_step(self, env):
-        """The env's tensor step ``(transition, outcome, done)`` when it gives what ``_step`` gives.
-
-        The env's class must define ``transition_tensors``, ``transition_fn``,
-        ``outcome_tensors`` and ``done_tensors`` (the tensor step of
-        :class:`~torchrl_salved.envs.pointbot.StepTensors`) beside the
-        ``_step`` it uses: a subclass that overrides only ``_step``, or a ``TransformedEnv``
-        (whose transforms act on tensordicts), takes the ``_step`` path. The planner's keys
-        must be the ones the tensor step stands for. Returns ``None`` otherwise.
-        """
-        cls = type(env)
-
-        def owner(name):
-            return next((c for c in cls.__mro__ if name in vars(c)), None)
-
-        names = ("transition_tensors", "transition_fn", "outcome_tensors", "done_tensors")
-        if any(owner(name) is None or owner(name) is not owner("_step") for name in names):
-            return None
-        carried = set(self._carry_keys)
-        if self._member_key is not None:
-            carried.discard(unravel_key(self._member_key))
-        if (
-            carried != {"observation", "step_count", "violation"}
-            or unravel_key(self._reward_out_key) != "reward"
-            or [unravel_key(k) for k in self._done_out_keys] != ["terminated"]
-            or unravel_key(self.action_key) != "action"
-            or unravel_key(self.observation_key) != "observation"
-            or (self.constraint_key is not None and unravel_key(self.constraint_key) != "violation")
-        ):
-            return None
-        return env.transition_fn, env.outcome_tensors, env.done_tensors
+        return expand_start(tensordict, num_candidates, self.num_particles,
+                            ("next", self.action_key, self.diagnostics_key), self._member)
 
     def _imagine(self, start: TensorDictBase, actions: torch.Tensor, record: bool = False,
-                 prepared: dict | None = None):
-        """Roll ``actions [*B, N, H, D]`` out from ``start [*B, N, P]``.
+                 prepared: TensorRollout | None = None):
+        """Roll ``actions [*B, N, H, D]`` out from ``start [*B, N, P]`` with the env's tensor step
+        (:func:`~torchrl_salved.planners.rollout.tensor_rollout`) or step by step
+        (:func:`~torchrl_salved.planners.rollout.step_rollout`).
 
         ``prepared`` (tensor-step envs only) is :meth:`_prepare_tensor_rollouts` of ``start``,
         shared by the rollouts of one planning call; it is computed here when not given.
 
         Returns:
-            cost ``[*B, N, P]`` (sum of ``-reward``, masked after the first termination), violated
-            ``[*B, N, P]`` bool (any step ``0..H`` up to a termination) or ``None``, the final tensordict
-            ``[*B, N, P]``, and with ``record`` the observations ``[*B, N, P, H, D_obs]``.
+            cost ``[*B, N, P]``, violated ``[*B, N, P]`` or ``None``, the final tensordict
+            ``[*B, N, P]`` and with ``record`` the observations ``[*B, N, P, H, D_obs]``.
         """
         if self._tensor_step is not None:
-            return self._imagine_tensors(start, actions, record, prepared)
-        # locals: attribute lookups on a TensorDictModule are slow in a tight loop
-        step = self._step_fn(start)
-        action_key = self.action_key
-        reward_key = self._reward_out_key
-        done_keys = self._done_out_keys
-        carry_keys = self._carry_keys
-        constraint_key = self.constraint_key
-        observation_key = self.observation_key
-        bnp = start.batch_size
-        nd = len(bnp)
-        action_shape = (*bnp, *self._action_shape)
-        # on CPU a host check is cheap and spares the freezing until something terminates;
-        # elsewhere the done mask is kept from the start, without synchronisation
-        lazy_done = actions.device.type == "cpu"
-        td = start.copy()
-        rewards, dones, flags, observations = [], [], [], []
-        if constraint_key is not None:
-            flag = start.get(constraint_key, None)
-            if flag is not None:
-                flags.append(flag)
-        done = None  # [*B, N, P], terminated at an earlier step: the carried state is frozen
-        # one view per step, shared by the particles of a candidate: [*B, N, P, *A] each
-        per_step = actions.unsqueeze(-3).expand(*bnp, *actions.shape[-2:]).unbind(-2)
-        for action in per_step:
-            if action.shape != action_shape:
-                action = action.reshape(action_shape)
-            td.set(action_key, action)
-            out = step(td)
-            rewards.append(out.get(reward_key))
-            if constraint_key is not None:
-                flag = out.get(constraint_key, None)
-                if flag is None:
-                    raise KeyError(
-                        f"SafeCEMPlanner: constraint_key {constraint_key!r} is not in the "
-                        f"output of {type(self.env).__name__}._step; keys: "
-                        f"{list(out.keys(True, True))}"
-                    )
-                if done is not None:  # no violation after the imagined episode terminated
-                    flag = flag.reshape(*bnp, -1) & ~done.unsqueeze(-1)
-                flags.append(flag)
-            step_done = None
-            for key in done_keys:
-                flag = out.get(key, None)
-                if flag is not None:
-                    step_done = flag if step_done is None else step_done | flag
-            for key in carry_keys:
-                new = out.get(key, None)
-                if new is None:
-                    continue
-                if done is not None:
-                    mask = done.view(*bnp, *(1,) * (new.ndim - nd))
-                    new = torch.where(mask, td.get(key), new)
-                td.set(key, new)
-            if step_done is not None:
-                step_done = step_done.reshape(*bnp, -1)
-                dones.append(step_done)
-                if done is not None:
-                    done = done | step_done.any(-1)
-                elif not lazy_done or bool(step_done.any()):
-                    done = step_done.any(-1)
-            if record:
-                observations.append(td.get(observation_key))
-        # costs of all steps at once, rewards after the first done masked (TorchRL's rule)
-        cost = -torch.stack(rewards, dim=nd).reshape(*bnp, len(rewards), -1).sum(-1)  # [*B, N, P, H]
-        if dones:
-            done_t = torch.stack(dones, dim=nd).any(-1).to(torch.int64)  # [*B, N, P, H]
-            after = done_t.cumsum(-1) > done_t
-            cost = torch.where(after, torch.zeros_like(cost), cost)
-        cost = cost.sum(-1)
-        violated = None
-        if flags:
-            violated = torch.stack([f.reshape(*bnp, -1) for f in flags], dim=-1).any(-1).any(-1)
-        obs = torch.stack(observations, dim=nd) if record else None
-        return cost, violated, td, obs
+            horizon = actions.shape[-2]
+            if prepared is None or prepared.horizon != horizon or prepared.batch != start.batch_size:
+                prepared = self._prepare_tensor_rollouts(start, horizon)
+            return tensor_rollout(self._tensor_step, prepared, start, actions,
+                                  constrained=self.constraint_key is not None, record=record)
+        return step_rollout(self._step_fn(start), start, actions, keys=self._step_rollout_keys,
+                            action_shape=self._action_shape, env_name=type(self.env).__name__,
+                            record=record)
 
     def _step_fn(self, start: TensorDictBase):
-        """The step of a ``_step`` rollout from ``start``: the env's ``_step``, or its tensor form
-        for a plain world-model env (:func:`world_model_step`); outputs cast back to their spec
-        dtypes under bf16. Within a planning call, the one :meth:`_plan` made for its start."""
+        """The step of a ``_step`` rollout from ``start``
+        (:func:`~torchrl_salved.planners.rollout.make_step`); within a planning call, the one
+        :meth:`_plan` made for its start."""
         if self._call_step is not None:
             return self._call_step
         required = [unravel_key(self._reward_out_key)]
         if self.constraint_key is not None:
             required.append(unravel_key(self.constraint_key))
-        step = world_model_step(self.env, start, required, self._step_dtypes, self._step_keys)
-        if step is not None:
-            return step
-        step, dtypes = self.env._step, list(self._step_dtypes.items())
-        if not dtypes:
-            return step
-
-        def restored(td: TensorDictBase) -> TensorDictBase:
-            out = step(td)
-            for key, dtype in dtypes:
-                value = out.get(key, None)
-                if value is not None and value.dtype != dtype:
-                    out.set(key, value.to(dtype))
-            return out
-
-        return restored
+        return make_step(self.env, start, required, self._step_dtypes, self._step_keys)
 
     def _model_context(self, device):
         """The precision context of the model's steps and the value (:func:`precision_context`)."""
         return precision_context(self.precision, device)
 
-    def _prepare_tensor_rollouts(self, start: TensorDictBase, horizon: int) -> dict:
-        """What every tensor-step rollout of one planning call from ``start [*B, N, P]`` shares.
-
-        The bound transition and the start tensors depend on the start state and the horizon
-        alone, not on the actions: they are computed once per call, not once per CEM
-        iteration.
-        """
-        transition_fn = self._tensor_step[0]
-        bnp = start.batch_size
-        obs = start.get("observation")  # [*B, N, P, D_obs]
-        count0 = start.get("step_count", None)
-        if count0 is None:
-            count0 = torch.zeros((*bnp, 1), dtype=torch.int64, device=obs.device)
-        flag = start.get("violation", None) if self.constraint_key is not None else None
-        return dict(
-            transition=transition_fn(), horizon=horizon, batch=bnp, obs=obs, count0=count0,
-            action_shape=(*bnp, *self._action_shape),
-            start_violation=None if flag is None else flag.reshape(*bnp, -1).any(-1),
-        )
-
-    def _imagine_tensors(self, start: TensorDictBase, actions: torch.Tensor, record: bool = False,
-                         prepared: dict | None = None):
-        """:meth:`_imagine` on plain tensors through the env's tensor step: the same numbers.
-
-        Only the state transition runs step by step; rewards and violations are computed for
-        all ``H`` steps in one call, and the final state is written into a tensordict once.
-        A tensor step never terminates (its ``done`` is the time limit, a truncation), so no
-        reward is masked and no state is frozen. ``prepared`` is
-        :meth:`_prepare_tensor_rollouts` of ``start`` (computed here when not given).
-        """
-        horizon = actions.shape[-2]
-        if prepared is None or prepared["horizon"] != horizon or prepared["batch"] != start.batch_size:
-            prepared = self._prepare_tensor_rollouts(start, horizon)
-        outcome = self._tensor_step[1]
-        transition = prepared["transition"]
-        bnp = start.batch_size
-        nd = len(bnp)
-        obs, count0 = prepared["obs"], prepared["count0"]
-        # one view per step, shared by the particles of a candidate: [*B, N, P, *A] each
-        per_step = actions.unsqueeze(-3).expand(*bnp, *actions.shape[-2:]).unbind(-2)
-        action_shape = prepared["action_shape"]
-        if per_step[0].shape != action_shape:
-            per_step = [action.reshape(action_shape) for action in per_step]
-        states = [obs]  # the state before each step, then the final state
-        for action in per_step:
-            obs = transition(obs, action)  # [*B, N, P, D_obs]
-            states.append(obs)
-        trajectory = torch.stack(states, dim=nd)  # [*B, N, P, H + 1, D_obs]
-        # the outcome is elementwise: on all H + 1 contiguous states (faster kernels than on
-        # the two overlapping strided views), the reward of 0..H-1, the violation of 1..H
-        reward, violation = outcome(trajectory, trajectory)  # [*B, N, P, H + 1, 1] each
-        reward, violation = reward[..., :-1, :], violation[..., 1:, :]
-        cost = reward.sum((-2, -1)).neg_()  # [*B, N, P]
-        final = start.copy()
-        final.set("observation", obs)
-        final.set("step_count", count0 + horizon)
-        final.set("violation", violation[..., -1, :])
-        final.set("action", per_step[-1])
-        violated = None
-        if self.constraint_key is not None:
-            violated = violation[..., 0].any(-1)  # steps 1..H
-            if prepared["start_violation"] is not None:  # step 0
-                violated = violated | prepared["start_violation"]
-        observations = trajectory[..., 1:, :] if record else None
-        return cost, violated, final, observations
+    def _prepare_tensor_rollouts(self, start: TensorDictBase, horizon: int) -> TensorRollout:
+        """What every tensor-step rollout of one planning call from ``start [*B, N, P]`` shares."""
+        return prepare_tensor_rollout(self._tensor_step, start, horizon, self._action_shape,
+                                      self.constraint_key is not None)
 
     def _terminal(self, final: TensorDictBase):
         """Terminal value ``[*B, N, P]`` (or ``None``) and safe-set miss ``[*B, N, P]`` (or ``None``)."""
