@@ -49,6 +49,8 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.envs.utils import step_mdp
 
 from torchrl_salved.envs.pointbot import GOAL_RADIUS
+from torchrl_salved.models.decrease import STATE_MARGINS, check_margin, decrease_residual, margin as state_margin
+from torchrl_salved.validation import check_choice, check_finite, check_float, check_int
 
 __all__ = [
     "DRAWS",
@@ -72,10 +74,11 @@ __all__ = [
 DRAWS = ("mean", "worst")
 """How the ``P`` draws of ``x'`` of a state enter the condition: ``E[V(x')]`` or ``max V(x')``."""
 
-MARGINS = ("cost", "none")
-"""Named margins ``m(x)`` of the decrease condition: ``"cost"``, the weighted step cost
-``w 1[||x - goal|| > goal_radius]`` (SPEC §7's condition ``V(x') - V(x) <= -c(x)`` at ``w = 1``,
-``lambda = 1``), or ``"none"``. A callable ``states [N, D_obs] -> [N]`` is accepted too."""
+MARGINS = STATE_MARGINS
+"""The named margins ``m(x)`` a certificate accepts: :data:`~torchrl_salved.models.decrease.STATE_MARGINS`
+(``"cost"``, the weighted step cost ``w 1[||x - goal|| > goal_radius]``, SPEC §7's condition
+``V(x') - V(x) <= -c(x)`` at ``w = 1``, ``lambda = 1``; or ``"none"``). A callable
+``states [N, D_obs] -> [N]`` is accepted too."""
 
 
 # -- region ------------------------------------------------------------------------------
@@ -104,8 +107,7 @@ def region_from_states(states: torch.Tensor, *, pad: float = 0.1, min_pad: float
         shape = tuple(states.shape) if isinstance(states, torch.Tensor) else type(states).__name__
         raise ValueError(f"region_from_states: states must be a non-empty [M, D_obs] tensor, got {shape}")
     for name, val in (("pad", pad), ("min_pad", min_pad)):
-        if isinstance(val, bool) or not isinstance(val, (int, float)) or not val >= 0:
-            raise ValueError(f"region_from_states: {name} must be a number >= 0, got {val!r}")
+        check_float("region_from_states", name, val, 0.0)
     if not torch.isfinite(states).all():
         raise ValueError("region_from_states: states contain non-finite values; drop them first")
     low, high = states.amin(0), states.amax(0)
@@ -151,7 +153,7 @@ def sample_states(region: torch.Tensor, num_samples: int, *, generator: torch.Ge
         (torch.Size([1000, 2]), True)
     """
     region = _check_region(region, "sample_states")
-    _check_positive_int("sample_states", "num_samples", num_samples)
+    check_int("sample_states", "num_samples", num_samples)
     if device is None:
         device = generator.device if generator is not None else region.device
     region = region.to(device)
@@ -289,9 +291,9 @@ def closed_loop_step(
     if not isinstance(states, torch.Tensor) or states.ndim != 2:
         shape = tuple(states.shape) if isinstance(states, torch.Tensor) else type(states).__name__
         raise ValueError(f"closed_loop_step: states must be [N, D_obs], got {shape}")
-    _check_positive_int("closed_loop_step", "num_draws", num_draws)
+    check_int("closed_loop_step", "num_draws", num_draws)
     if chunk_size is not None:
-        _check_positive_int("closed_loop_step", "chunk_size", chunk_size)
+        check_int("closed_loop_step", "chunk_size", chunk_size)
     device = env.device if env.device is not None else states.device
     states = states.to(device)
     num = states.shape[0]
@@ -326,22 +328,6 @@ def _values(value, states: torch.Tensor) -> torch.Tensor:
     return out.reshape(batch).detach()
 
 
-def _margin(states: torch.Tensor, margin, margin_weight: float, goal: torch.Tensor | None,
-            goal_radius: float) -> torch.Tensor:
-    """``m(x)`` ``[N]`` for the named margins or a callable."""
-    if callable(margin):
-        out = torch.as_tensor(margin(states), dtype=states.dtype, device=states.device)
-        if out.shape != states.shape[:-1]:
-            raise ValueError(
-                f"certify: a callable margin must return [N] = {tuple(states.shape[:-1])}, got "
-                f"{tuple(out.shape)}"
-            )
-        return margin_weight * out
-    if margin == "none":
-        return torch.zeros(states.shape[:-1], dtype=states.dtype, device=states.device)
-    return margin_weight * (~_in_goal(states, goal, goal_radius)).to(states.dtype)
-
-
 def _in_goal(states: torch.Tensor, goal: torch.Tensor | None, goal_radius: float) -> torch.Tensor:
     e = states if goal is None else states - goal.to(states.device)
     return torch.linalg.vector_norm(e, dim=-1) <= goal_radius
@@ -349,17 +335,9 @@ def _in_goal(states: torch.Tensor, goal: torch.Tensor | None, goal_radius: float
 
 def _check_options(owner: str, lam, margin, margin_weight, goal_radius, draws="mean") -> None:
     for name, val in (("lam", lam), ("margin_weight", margin_weight), ("goal_radius", goal_radius)):
-        if isinstance(val, bool) or not isinstance(val, (int, float)) or not (math.isfinite(val) and val >= 0):
-            raise ValueError(f"{owner}: {name} must be a finite number >= 0, got {val!r}")
-    if not callable(margin) and margin not in MARGINS:
-        raise ValueError(f"{owner}: margin must be one of {MARGINS} or a callable, got {margin!r}")
-    if draws not in DRAWS:
-        raise ValueError(f"{owner}: draws must be one of {DRAWS}, got {draws!r}")
-
-
-def _check_positive_int(owner: str, name: str, value) -> None:
-    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        raise ValueError(f"{owner}: {name} must be an int >= 1, got {value!r}")
+        check_finite(owner, name, val, minimum=0)
+    check_margin(owner, margin, MARGINS, allow_callable=True)
+    check_choice(owner, "draws", draws, DRAWS)
 
 
 @torch.no_grad()
@@ -420,7 +398,8 @@ def decrease_margin(
     v_x = _values(value, states)  # [N]
     v_all = _values(value, next_states)  # [N, P]
     v_next = v_all.mean(-1) if draws == "mean" else v_all.amax(-1)  # [N]; amax propagates NaN
-    d = v_next - lam * v_x + _margin(states, margin, margin_weight, goal, goal_radius)
+    m = state_margin(margin, states, goal=goal, goal_radius=goal_radius)  # [N]
+    d = decrease_residual(v_next, v_x, m, lam=lam, weight=margin_weight)
     return d, v_x
 
 
@@ -449,11 +428,9 @@ def sampled_bound(num_samples: int, delta: float = 0.05, failures: int = 0) -> f
         >>> round(sampled_bound(100, 0.05, failures=1), 4)  # Clopper-Pearson
         0.0466
     """
-    _check_positive_int("sampled_bound", "num_samples", num_samples)
-    if isinstance(delta, bool) or not isinstance(delta, (int, float)) or not 0 < delta < 1:
-        raise ValueError(f"sampled_bound: delta must be in (0, 1), got {delta!r}")
-    if isinstance(failures, bool) or not isinstance(failures, int) or not 0 <= failures <= num_samples:
-        raise ValueError(f"sampled_bound: failures must be an int in [0, {num_samples}], got {failures!r}")
+    check_int("sampled_bound", "num_samples", num_samples)
+    check_float("sampled_bound", "delta", delta, 0, 1, low_open=True, high_open=True)
+    check_int("sampled_bound", "failures", failures, 0, num_samples)
     if failures == 0:
         return min(1.0, math.log(1.0 / delta) / num_samples)
     if failures == num_samples:
@@ -643,8 +620,7 @@ def certificate_from_step(
         >>> cert.fraction, cert.num_failures, cert.c_star, cert.num_in_level, round(cert.bound, 4)
         (1.0, 0, 9.0, 2, 0.9986)
     """
-    if isinstance(delta, bool) or not isinstance(delta, (int, float)) or not 0 < delta < 1:
-        raise ValueError(f"certificate_from_step: delta must be in (0, 1), got {delta!r}")
+    check_float("certificate_from_step", "delta", delta, 0, 1, low_open=True, high_open=True)
     condition = dict(lam=lam, margin=margin, margin_weight=margin_weight, goal=goal, goal_radius=goal_radius,
                      draws=draws)
     d, v_x = decrease_margin(value, states, next_states, **condition)
@@ -655,9 +631,7 @@ def certificate_from_step(
     if level is None:
         c_star = verified_level(v_x, fails)
     else:
-        if isinstance(level, bool) or not isinstance(level, (int, float)):
-            raise ValueError(f"certificate_from_step: level must be a float or None, got {level!r}")
-        c_star = float(level)
+        c_star = check_float("certificate_from_step", "level", level)
     if validation is not None:  # the level is fixed: count on the fresh sample
         val_states, val_next = validation
         d_val, v_val = decrease_margin(value, val_states, val_next, **condition)
@@ -788,7 +762,7 @@ def certify_values(
         raise ValueError(f"certify_values: values must be a non-empty mapping name -> V, got {values!r}")
     _check_options("certify_values", lam, margin, margin_weight, goal_radius, draws)
     if validation_samples is not None:
-        _check_positive_int("certify_values", "validation_samples", validation_samples)
+        check_int("certify_values", "validation_samples", validation_samples)
     device = env.device if env.device is not None else torch.device("cpu")
     in_obstacle = _task_in_obstacle(env) if exclude_obstacles else None
 
@@ -966,12 +940,11 @@ def closed_loop_check(
     """
     if steps is None:
         steps = int(getattr(env, "max_steps", 100))
-    _check_positive_int("closed_loop_check", "steps", steps)
-    if isinstance(tolerance, bool) or not isinstance(tolerance, (int, float)) or not tolerance >= 0:
-        raise ValueError(f"closed_loop_check: tolerance must be a number >= 0, got {tolerance!r}")
+    check_int("closed_loop_check", "steps", steps)
+    check_float("closed_loop_check", "tolerance", tolerance, 0.0)
     device = env.device if env.device is not None else torch.device("cpu")
     if starts is None:
-        _check_positive_int("closed_loop_check", "num_starts", num_starts)
+        check_int("closed_loop_check", "num_starts", num_starts)
         td = env.reset(TensorDict(batch_size=[num_starts], device=device))
     else:
         if not isinstance(starts, torch.Tensor) or starts.ndim != 2:

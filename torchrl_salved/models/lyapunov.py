@@ -61,6 +61,7 @@ from torch import nn
 
 from torchrl_salved.data.buffer import DEMO_KEY, cost_to_go, transitions
 from torchrl_salved.envs.pointbot import GOAL_RADIUS
+from torchrl_salved.models.decrease import MARGINS, check_margin, decrease_residual, margin as state_margin
 from torchrl_salved.models.layers import EnsembleMLP, Standardizer
 from torchrl_salved.models.precision import check_precision, precision_context
 
@@ -77,10 +78,6 @@ __all__ = [
 
 FORMULATIONS = ("paper", "hinge", "tanh", "decrease", "regression", "stable")
 """The loss formulations :func:`lyapunov_loss` knows (see the module docstring)."""
-
-MARGINS = ("cost", "level", "none")
-"""``m(x)`` options: the sparse step cost ``1[||e|| > 1]`` (SPEC §7 default), the reference
-code's ``1[V(x) > l_s_init]``, or no margin."""
 
 FORMULATION_DEFAULTS: dict[str, dict[str, float | bool]] = {
     "paper": {"lam": 0.5, "v": 0.5, "anchor_weight": 0.0, "relative": False, "calibrate": False},
@@ -256,14 +253,8 @@ def lyapunov_margin(
         >>> lyapunov_margin(torch.tensor([[0.5, 0, 0, 0], [2.0, 0, 0, 0]]), torch.zeros(2))
         tensor([0., 1.])
     """
-    if margin not in MARGINS:
-        raise ValueError(f"lyapunov_margin: margin must be one of {MARGINS}, got {margin!r}")
-    if margin == "none":
-        return torch.zeros_like(v_x).detach()
-    if margin == "level":
-        return (v_x.detach() > l_s_init).to(v_x.dtype)
-    e = obs if goal is None else obs - goal
-    return (torch.linalg.vector_norm(e, dim=-1) > goal_radius).to(v_x.dtype)
+    check_margin("lyapunov_margin", margin)
+    return state_margin(margin, obs, v_x, goal=goal, goal_radius=goal_radius, l_s_init=l_s_init)
 
 
 def lyapunov_loss(
@@ -345,7 +336,7 @@ def lyapunov_loss(
     v = float(defaults["v"]) if v is None else float(v)
     anchor_weight = float(defaults["anchor_weight"]) if anchor_weight is None else float(anchor_weight)
     relative = bool(defaults["relative"]) if relative is None else bool(relative)
-    d_v = v_next - lam * v_x + v * margin  # [B]
+    d_v = decrease_residual(v_next, v_x, margin, lam=lam, weight=v)  # [B]
     out: dict[str, torch.Tensor] = {"dV": d_v.detach()}
     if formulation in _PAPER_LIKE:
         l_s = torch.as_tensor(l_s, dtype=v_x.dtype, device=v_x.device)
@@ -701,7 +692,7 @@ def fit_lyapunov(
         m_all = static_margin if static_margin is not None else lyapunov_margin(
             obs, v_all, margin=margin, l_s_init=value.l_s_init
         )
-        d_v = v_next_all - lam * v_all + v * m_all
+        d_v = decrease_residual(v_next_all, v_all, m_all, lam=lam, weight=v)
         holds = d_v <= 0
         inside = v_all <= value.l_s
         cost_margin = outside_goal.to(v_all.dtype)
