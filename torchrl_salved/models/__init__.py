@@ -1,5 +1,6 @@
 """The learned parts of SAVED and SALVED: world model, value functions and safe set."""
-from torchrl_salved.models.ensemble import EnsembleFitStats, ProbabilisticEnsemble, fit_ensemble
+from torchrl_salved.models.ensemble import ProbabilisticEnsemble
+from torchrl_salved.models.ensemble_fit import EnsembleFitStats, fit_ensemble
 from torchrl_salved.models.ensemble_value import (
     EnsembleValue,
     ValueFitStats,

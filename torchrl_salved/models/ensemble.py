@@ -1,4 +1,4 @@
-"""The probabilistic-ensemble dynamics model of SAVED/SALVED and the routine that fits it.
+"""The probabilistic-ensemble dynamics model of SAVED/SALVED.
 
 Reference: Chua et al., PETS, arXiv:1805.12114 (probabilistic ensemble, App. A.1);
 Thananjeyan et al., SAVED, arXiv:1905.13402; SPEC §3.
@@ -9,24 +9,23 @@ Gaussian over the state change ``s' - s``. The members share one stacked-weight
 handful of batched matrix products; :meth:`ProbabilisticEnsemble.predict_members` evaluates
 one member per row (what trajectory sampling needs) without looping in Python, and
 :meth:`ProbabilisticEnsemble.predict_structured` does the same for the TSinf particle layout
-without sorting.
+without sorting (both route the rows through :mod:`torchrl_salved.models.members`).
+:func:`~torchrl_salved.models.ensemble_fit.fit_ensemble` (in ``ensemble_fit.py``, re-exported
+here) fits it.
 """
 from __future__ import annotations
 
 import math
-import time
-from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
-from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule
 from torch import nn
-from torchrl.data.replay_buffers import ReplayBuffer
 
-from torchrl_salved.data.buffer import transitions
 from torchrl_salved.models.layers import EnsembleMLP, Standardizer
-from torchrl_salved.models.precision import check_precision, precision_context
+from torchrl_salved.models.members import rows_by_member, tsinf_rows
+from torchrl_salved.models.precision import check_precision
+from torchrl_salved.validation import check_int
 
 __all__ = [
     "EnsembleFitStats",
@@ -37,12 +36,6 @@ __all__ = [
 
 BOUND_PENALTY = 0.01
 """Weight of the log-variance bound penalty ``0.01 (sum max_lv - sum min_lv)`` (PETS; SPEC §3)."""
-
-
-def _check_int(owner: str, name: str, value, minimum: int = 1) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-        raise ValueError(f"{owner}: {name} must be an int >= {minimum}, got {value!r}")
-    return value
 
 
 def gaussian_nll(mean: torch.Tensor, log_var: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
@@ -156,11 +149,11 @@ class ProbabilisticEnsemble(nn.Module):
     ):
         super().__init__()
         owner = "ProbabilisticEnsemble"
-        self.state_dim = _check_int(owner, "state_dim", state_dim)
-        self.action_dim = _check_int(owner, "action_dim", action_dim)
-        self.num_members = _check_int(owner, "num_members", num_members)
-        _check_int(owner, "hidden", hidden)
-        _check_int(owner, "depth", depth)
+        self.state_dim = check_int(owner, "state_dim", state_dim)
+        self.action_dim = check_int(owner, "action_dim", action_dim)
+        self.num_members = check_int(owner, "num_members", num_members)
+        check_int(owner, "hidden", hidden)
+        check_int(owner, "depth", depth)
         if not float(min_log_var) < float(max_log_var):
             raise ValueError(
                 f"{owner}: min_log_var must be < max_log_var, got {min_log_var!r} >= {max_log_var!r}"
@@ -331,50 +324,8 @@ class ProbabilisticEnsemble(nn.Module):
         if rows == 0:
             empty = x.new_zeros(*batch, self.state_dim)
             return empty, empty.clone()
-        try:
-            counts = torch.bincount(m, minlength=num)  # [E] (longer if an index >= E)
-        except RuntimeError as err:  # negative indices
-            raise ValueError(
-                f"ProbabilisticEnsemble.predict_members: member indices must lie in [0, {num}), "
-                f"got a negative one ({err})"
-            ) from None
-        if counts.shape[0] != num:
-            raise ValueError(
-                f"ProbabilisticEnsemble.predict_members: member indices must lie in [0, {num}), "
-                f"got one >= {num}"
-            )
-        counts = counts.tolist()  # the one host synchronisation
-        active = [e for e, c in enumerate(counts) if c]  # members with rows
-        if len(active) == 1:  # every row on one member: no grouping
-            e = active[0]
-            out = self._body(x.unsqueeze(0), slice(e, e + 1))[0]  # [M, 2 D_obs]
-            mean, log_var = self._heads(out.reshape(*batch, 2 * self.state_dim))
-            return mean, log_var
-        cap = max(counts)  # C, rows of the largest group
-        k = len(active)
-        if k < num:  # members without rows are skipped: compact the indices to 0..k-1
-            lookup = torch.zeros(num, dtype=torch.int64, device=x.device)
-            lookup[active] = torch.arange(k, device=x.device)
-            m = lookup[m]
-            counts = [counts[e] for e in active]
-            contiguous = active[-1] - active[0] == k - 1
-            select = (slice(active[0], active[-1] + 1) if contiguous
-                      else torch.tensor(active, device=x.device))
-        else:
-            select = None
-        order = torch.argsort(m, stable=True)  # [M], rows grouped by member
-        sorted_m = m[order]
-        counts_t = torch.tensor(counts, device=x.device)
-        starts = torch.cumsum(counts_t, 0) - counts_t  # [E'], first sorted row of each group
-        rank = torch.arange(rows, device=x.device) - starts[sorted_m]  # position in the group
-        slot = torch.empty_like(m)
-        slot[order] = sorted_m * cap + rank  # [M], row -> place in the padded block
-        padded = x.new_zeros(k * cap, self.in_features)
-        padded[slot] = x
-        out = self._body(padded.view(k, cap, self.in_features), select)  # [E', C, 2 D_obs]
-        out = out.reshape(k * cap, 2 * self.state_dim)[slot]  # [M, 2 D_obs]
-        mean, log_var = self._heads(out.reshape(*batch, 2 * self.state_dim))
-        return mean, log_var
+        out = rows_by_member(self._body, x, m, num, "ProbabilisticEnsemble.predict_members")
+        return self._heads(out.reshape(*batch, 2 * self.state_dim))
 
     def predict_structured(
         self, states: torch.Tensor, actions: torch.Tensor
@@ -449,40 +400,11 @@ class ProbabilisticEnsemble(nn.Module):
         run = modules["body"].inference_fn(precision)
         params = self._parameters
         max_lv, min_lv = params["max_log_var"], params["min_log_var"]
-        num, d, d_in = self.num_members, self.state_dim, self.in_features
+        num, d = self.num_members, self.state_dim
         d_out = 2 * d
 
         def predict(states: torch.Tensor, actions: torch.Tensor):
-            x = torch.cat([states, actions], dim=-1)  # [*B, P, D_in]
-            batch = x.shape[:-1]
-            if num == 1:  # every row on the one member
-                out = run(norm(x.view(1, -1, d_in))).view(*batch, d_out)
-            else:
-                P = batch[-1]
-                flat = x.reshape(-1, P, d_in)  # [R, P, D_in]
-                R = flat.shape[0]
-                if P < num:  # particle p -> member p: members 0..P-1 only
-                    block = flat.transpose(0, 1).contiguous()  # [P, R, D_in]
-                    out = run(norm(block), slice(0, P)).transpose(0, 1)  # [R, P, 2 D_obs]
-                elif P % num == 0:  # particle p = j E + e -> member e: one [E, R P / E] block
-                    q = P // num
-                    block = flat.reshape(R, q, num, d_in).permute(2, 0, 1, 3).reshape(num, R * q, d_in)
-                    out = run(norm(block))  # [E, R q, 2 D_obs]
-                    out = out.view(num, R, q, d_out).permute(1, 2, 0, 3).reshape(R, P, d_out)
-                else:  # the padded [E, C] block of predict_members, its slots computed, not sorted
-                    q = -(-P // num)  # particles of member 0 per row; C = R q
-                    p = torch.arange(P, device=x.device)
-                    e = p % num  # [P], the member of each particle
-                    per_row = torch.div(P - e + num - 1, num, rounding_mode="floor")  # its particles per row
-                    r = torch.arange(R, device=x.device).unsqueeze(-1)  # [R, 1]
-                    slot = e * (R * q) + r * per_row + torch.div(p, num, rounding_mode="floor")
-                    slot = slot.reshape(-1)  # [R P], row -> place in the padded block
-                    padded = x.new_zeros(num * R * q, d_in)
-                    padded[slot] = flat.reshape(-1, d_in)
-                    out = run(norm(padded.view(num, R * q, d_in)))  # [E, C, 2 D_obs]
-                    out = out.reshape(num * R * q, d_out)[slot].reshape(R, P, d_out)
-                # contiguous blocks, as in predict_members: products and kernels round by memory layout
-                out = out.reshape(*batch, d_out).contiguous()
+            out = tsinf_rows(run, norm, torch.cat([states, actions], dim=-1), num, d_out)
             return out[..., :d], _soft_clamp(out[..., d:], max_lv, min_lv)
 
         return predict
@@ -565,203 +487,5 @@ class _OneMemberPerRow(nn.Module):
         return self.model.predict_members(states, actions, member)
 
 
-@dataclass(frozen=True)
-class EnsembleFitStats:
-    """What one :func:`fit_ensemble` call did and how well the model predicts held-out rows.
-
-    Holdout metrics are ``nan`` when nothing was held out.
-    """
-
-    train_loss: float
-    """Mean over the last epoch's batches of the objective (:meth:`ProbabilisticEnsemble.loss`,
-    summed over members, with penalties)."""
-    holdout_mse: float
-    """Mean squared error of the members' means on ``s' - s``, over members, rows, outputs."""
-    holdout_nll: float
-    """:func:`gaussian_nll` on the held-out rows, averaged over members."""
-    holdout_rmse: tuple[float, ...]
-    """Per output component, the RMS error of the members' means (over members and rows)."""
-    epochs: int
-    """Passes over each member's bootstrap resample."""
-    epoch_losses: tuple[float, ...]
-    """``train_loss`` of every epoch."""
-    num_train: int
-    """Rows used for training (each member draws its resample from them)."""
-    num_holdout: int
-    """Rows held out for the metrics."""
-    steps: int
-    """Optimiser steps taken."""
-    seconds: float
-    """Wall time of the fit."""
-
-
-def _rand_ints(high: int, shape, generator, device) -> torch.Tensor:
-    gen_device = generator.device if generator is not None else device
-    return torch.randint(high, shape, generator=generator, device=gen_device).to(device)
-
-
-def _rand_perm_rows(shape, generator, device) -> torch.Tensor:
-    """``[E, M]`` independent random permutations of ``0..M-1``, one per row."""
-    gen_device = generator.device if generator is not None else device
-    keys = torch.rand(shape, generator=generator, device=gen_device)
-    return keys.argsort(dim=-1).to(device)
-
-
-def fit_ensemble(
-    model: ProbabilisticEnsemble,
-    data: ReplayBuffer | TensorDictBase,
-    *,
-    epochs: int = 5,
-    batch_size: int = 32,
-    holdout_frac: float = 0.1,
-    generator: torch.Generator | None = None,
-    optimizer: torch.optim.Optimizer | None = None,
-    progress: bool = False,
-    precision: str = "fp32",
-) -> EnsembleFitStats:
-    """Fit the ensemble on all transitions in ``data``, continuing from its current weights.
-
-    Reference: PETS, arXiv:1805.12114 (App. A.1); SPEC §3.
-
-    Steps: shuffle the rows and hold out ``holdout_frac`` of them (reporting only); refit the
-    input standardiser on the training rows; draw each member's bootstrap resample (one
-    index tensor ``[E, M]``, with replacement); then, for every epoch, reshuffle each resample
-    and take batches of ``batch_size`` rows per member, one batched Adam step for all members
-    per batch. Weights and the optimiser state carry over between calls.
-
-    Args:
-        model (ProbabilisticEnsemble): the model; trained in place.
-        data (ReplayBuffer or TensorDict): transitions with ``"observation"`` ``[*, D_obs]``,
-            ``"action"`` ``[*, D_act]`` and ``("next", "observation")``; read through
-            :func:`~torchrl_salved.data.buffer.transitions`. The target is
-            ``("next", "observation") - "observation"``.
-        epochs (int): passes over each resample. Default 5 (SPEC §3).
-        batch_size (int): rows per member per step. Default 32 (SPEC §3).
-        holdout_frac (float): fraction in ``[0, 1)`` of rows held out,
-            ``int(M * holdout_frac)`` of them. Default 0.1 (SPEC §3).
-        generator (torch.Generator, optional): source of the split, resamples and shuffles.
-            Default: the global torch RNG.
-        optimizer (torch.optim.Optimizer, optional): default ``model.optimizer`` (Adam,
-            ``model.lr``), whose state persists across fits.
-        progress (bool): show a tqdm bar over epochs. Default False.
-        precision (str): ``"fp32"`` or ``"bf16"``: the forward pass of each training step
-            under a bf16 :func:`torch.autocast` (the weights, gradients, Adam state and loss
-            stay fp32; :func:`~torchrl_salved.models.precision.precision_context`). The
-            holdout metrics are predictions at the model's :attr:`~ProbabilisticEnsemble.precision`.
-            Default ``"fp32"``.
-
-    Returns:
-        EnsembleFitStats.
-
-    Raises:
-        ValueError: for bad options, missing keys, wrong shapes, no training rows or an
-            unknown ``precision``.
-        RuntimeError: if the loss becomes non-finite (the model diverged).
-
-    Examples:
-        >>> from torchrl_salved.envs import PointBotEnv
-        >>> data = PointBotEnv(1, batch_size=(4,), seed=0).rollout(20)
-        >>> model = ProbabilisticEnsemble(4, 2, num_members=2, hidden=16, depth=2,
-        ...                               weight_decays=(0.0, 0.0, 0.0))
-        >>> stats = fit_ensemble(model, data, epochs=2, generator=torch.Generator().manual_seed(0))
-        >>> stats.num_train, stats.num_holdout, stats.steps
-        (72, 8, 6)
-    """
-    owner = "fit_ensemble"
-    if not isinstance(model, ProbabilisticEnsemble):
-        raise TypeError(f"{owner}: model must be a ProbabilisticEnsemble, got {type(model).__name__}")
-    _check_int(owner, "epochs", epochs)
-    _check_int(owner, "batch_size", batch_size)
-    if not (isinstance(holdout_frac, (int, float)) and 0.0 <= holdout_frac < 1.0):
-        raise ValueError(f"{owner}: holdout_frac must be a number in [0, 1), got {holdout_frac!r}")
-    check_precision(owner, precision)
-    optimizer = model.optimizer if optimizer is None else optimizer
-    start = time.perf_counter()
-
-    # -- rows -----------------------------------------------------------------------------
-    rows = transitions(data)
-    for key in ("observation", "action", ("next", "observation")):
-        if key not in rows.keys(include_nested=True):
-            raise ValueError(f"{owner}: data must hold the key {key!r}; got keys {list(rows.keys(True))}")
-    device = model.device
-    obs = rows.get("observation").to(device=device, dtype=torch.float32)
-    act = rows.get("action").to(device=device, dtype=torch.float32)
-    nxt = rows.get(("next", "observation")).to(device=device, dtype=torch.float32)
-    if obs.shape[-1] != model.state_dim or act.shape[-1] != model.action_dim or nxt.shape != obs.shape:
-        raise ValueError(
-            f"{owner}: expected observation [M, {model.state_dim}], action [M, {model.action_dim}] "
-            f"and next observation like observation, got {tuple(obs.shape)}, {tuple(act.shape)}, "
-            f"{tuple(nxt.shape)}"
-        )
-    inputs = torch.cat([obs, act], dim=-1).reshape(-1, model.in_features)  # [M, D_in]
-    targets = (nxt - obs).reshape(-1, model.state_dim)  # [M, D_obs]
-    total = inputs.shape[0]
-    num_holdout = int(total * holdout_frac)
-    num_train = total - num_holdout
-    if num_train < 1:
-        raise ValueError(f"{owner}: no training rows: {total} rows, holdout_frac={holdout_frac}")
-
-    # -- split, standardiser, bootstrap -------------------------------------------------------
-    perm = _rand_perm_rows((1, total), generator, device)[0]
-    hold_idx, train_idx = perm[:num_holdout], perm[num_holdout:]
-    x_train, y_train = inputs[train_idx], targets[train_idx]
-    model.input_norm.fit(x_train)
-    num = model.num_members
-    boot = _rand_ints(num_train, (num, num_train), generator, device)  # [E, M_train]
-
-    # -- epochs: one batched step for all members per batch ------------------------------------
-    epoch_losses = []
-    steps = 0
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=epochs, desc="fit_ensemble", unit="epoch")
-    for epoch in range(epochs):
-        order = boot.gather(1, _rand_perm_rows((num, num_train), generator, device))  # [E, M_train]
-        batch_losses = []
-        for first in range(0, num_train, batch_size):
-            idx = order[:, first : first + batch_size]  # [E, b]
-            with precision_context(precision, device):
-                loss = model.loss(x_train[idx], y_train[idx])
-            if not torch.isfinite(loss):
-                raise RuntimeError(
-                    f"{owner}: non-finite loss {loss.item()} at epoch {epoch}, step {steps}; the "
-                    f"ensemble diverged (check the data for NaN/inf or lower the learning rate)"
-                )
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
-            steps += 1
-            batch_losses.append(loss.detach())
-        epoch_losses.append(float(torch.stack(batch_losses).mean()))
-        if bar is not None:
-            bar.update(1)
-            bar.set_postfix(loss=f"{epoch_losses[-1]:.4g}")
-    if bar is not None:
-        bar.close()
-
-    # -- holdout metrics (reporting only) ---------------------------------------------------------
-    nan = float("nan")
-    holdout_mse, holdout_nll, holdout_rmse = nan, nan, (nan,) * model.state_dim
-    if num_holdout > 0:
-        with torch.no_grad():
-            x_hold = inputs[hold_idx].expand(num, -1, -1)  # [E, M_hold, D_in]
-            y_hold = targets[hold_idx]
-            mean, log_var = model(x_hold)
-            sq = (mean - y_hold).pow(2)  # [E, M_hold, D_obs]
-            holdout_mse = float(sq.mean())
-            holdout_nll = float(gaussian_nll(mean, log_var, y_hold).mean())
-            holdout_rmse = tuple(float(v) for v in sq.mean(dim=(0, 1)).sqrt())
-    return EnsembleFitStats(
-        train_loss=epoch_losses[-1],
-        holdout_mse=holdout_mse,
-        holdout_nll=holdout_nll,
-        holdout_rmse=holdout_rmse,
-        epochs=epochs,
-        epoch_losses=tuple(epoch_losses),
-        num_train=num_train,
-        num_holdout=num_holdout,
-        steps=steps,
-        seconds=time.perf_counter() - start,
-    )
+# the fit lives in ensemble_fit.py; re-exported here (it imports the model from this module)
+from torchrl_salved.models.ensemble_fit import EnsembleFitStats, fit_ensemble  # noqa: E402

@@ -17,6 +17,7 @@ from torchrl.envs.model_based import ModelBasedEnvBase
 
 from torchrl_salved.envs.pointbot import TENSOR_STEP_KEYS, StepTensors
 from torchrl_salved.models.ensemble import ProbabilisticEnsemble
+from torchrl_salved.models.members import ts1_members, tsinf_members
 from torchrl_salved.models.precision import check_precision, precision_context
 
 __all__ = ["PROPAGATIONS", "EnsembleModelEnv"]
@@ -223,8 +224,7 @@ class EnsembleModelEnv(ModelBasedEnvBase):
         batch_shape = torch.Size(batch_shape)
         if len(batch_shape) == 0:
             return torch.zeros((), dtype=torch.int64, device=self.device)
-        members = torch.arange(batch_shape[-1], device=self.device) % self.num_members
-        return members.expand(batch_shape)
+        return tsinf_members(batch_shape[-1], self.num_members, self.device).expand(batch_shape)
 
     # -- EnvBase --------------------------------------------------------------------------
     def _set_seed(self, seed: int | None) -> None:
@@ -366,9 +366,7 @@ class EnsembleModelEnv(ModelBasedEnvBase):
             std = var.sqrt()
         else:
             if self.propagation == "ts1":
-                member = torch.randint(
-                    self.num_members, batch, generator=self.rng, device=obs.device
-                )
+                member = ts1_members(self.num_members, batch, self.rng, obs.device)
             mean, log_var = model.predict_members(obs, action, member)  # [*B, D_obs]
             std = log_var.mul_(0.5).exp_()  # log_var is a fresh tensor
         return _sample_next(obs, mean, std, self.rng if self.sample else None)

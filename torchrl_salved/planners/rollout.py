@@ -31,6 +31,7 @@ from typing import Callable, Mapping, NamedTuple, Protocol
 import torch
 from tensordict import NestedKey, TensorDictBase, unravel_key
 
+from torchrl_salved.models.members import tsinf_members
 from torchrl_salved.planners.world_model_step import world_model_step
 from torchrl_salved.validation import check_int
 
@@ -229,7 +230,7 @@ def expand_start(tensordict: TensorDictBase, num_candidates: int, num_particles:
     td = tensordict.exclude(*exclude)
     td = td.unsqueeze(-1).unsqueeze(-1).expand(*batch, num_candidates, num_particles)
     if member is not None:
-        members = torch.arange(num_particles, device=td.device) % member.num
+        members = tsinf_members(num_particles, member.num, td.device)
         members = members.to(member.dtype).view(-1, *(1,) * len(member.shape))
         td.set(member.key, members.expand(*batch, num_candidates, num_particles, *member.shape))
     return td
