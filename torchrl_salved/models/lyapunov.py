@@ -51,7 +51,7 @@ import copy
 import math
 import warnings
 from dataclasses import dataclass, field
-from typing import Sequence
+from typing import NamedTuple, Sequence
 
 import torch
 import torch.nn.functional as F
@@ -64,6 +64,7 @@ from torchrl_salved.envs.pointbot import GOAL_RADIUS
 from torchrl_salved.models.decrease import MARGINS, check_margin, decrease_residual, margin as state_margin
 from torchrl_salved.models.layers import EnsembleMLP, Standardizer
 from torchrl_salved.models.precision import check_precision, precision_context
+from torchrl_salved.validation import check_choice, check_int
 
 __all__ = [
     "FORMULATIONS",
@@ -529,30 +530,87 @@ def fit_lyapunov(
         >>> stats.finite, stats.diverged, stats.epochs
         (True, False, 1)
     """
-    # ---- check the arguments and read the pairs ----
+    owner = "fit_lyapunov"
     if not isinstance(value, LyapunovValue):
         raise TypeError(f"fit_lyapunov: value must be a LyapunovValue, got {type(value).__name__}")
-    if formulation not in FORMULATIONS:
-        raise ValueError(f"fit_lyapunov: formulation must be one of {FORMULATIONS}, got {formulation!r}")
-    if margin not in MARGINS:
-        raise ValueError(f"fit_lyapunov: margin must be one of {MARGINS}, got {margin!r}")
+    check_choice(owner, "formulation", formulation, FORMULATIONS)
+    check_margin(owner, margin)
     first_fit = int(value.num_fits) == 0
     if epochs is None:
         epochs = 30 if first_fit else 15
-    for name, val in (("epochs", epochs), ("batch_size", batch_size)):
-        if isinstance(val, bool) or not isinstance(val, int) or val < 1:
-            raise ValueError(f"fit_lyapunov: {name} must be an int >= 1, got {val!r}")
+    check_int(owner, "epochs", epochs)
+    check_int(owner, "batch_size", batch_size)
     if not lr > 0:
         raise ValueError(f"fit_lyapunov: lr must be > 0, got {lr!r}")
     if not max_value > 0:
         raise ValueError(f"fit_lyapunov: max_value must be > 0, got {max_value!r}")
-    check_precision("fit_lyapunov", precision)
+    check_precision(owner, precision)
     defaults = FORMULATION_DEFAULTS[formulation]
     lam = float(defaults["lam"]) if lam is None else float(lam)
     v = float(defaults["v"]) if v is None else float(v)
     anchor_weight = float(defaults["anchor_weight"]) if anchor_weight is None else float(anchor_weight)
     calibrate = bool(defaults["calibrate"]) if calibrate is None else bool(calibrate)
     decays = _weight_decays(value, weight_decays)
+    pairs = _fit_pairs(value, data, formulation, margin)
+    value.standardizer.fit(value.error(torch.cat([pairs.obs, pairs.next_obs])))
+    if calibrate and first_fit and pairs.target is not None:
+        _scale_from_demos(value, pairs, v)
+    optimizer = _fit_optimizer(value, lr)
+    terms = dict(formulation=formulation, lam=lam, v=v, eps=eps, rho=rho,
+                 anchor_weight=anchor_weight, relative=relative)
+    gen = generator if generator is not None else torch.Generator()
+    good = _snapshot(value, optimizer)
+    history: list[dict] = []
+    steps, last_loss, last_terms, reason = 0, float("nan"), {}, None
+    for epoch in range(1, epochs + 1):
+        sums, count, steps, reason = _fit_epoch(
+            value, optimizer, pairs, gen, batch_size, margin, terms, decays, precision, epoch, steps
+        )
+        if reason is None:
+            v_med, reason = _divergence_check(value, pairs.obs, max_value, epoch)
+        if reason is not None:
+            break
+        last_terms = {k: s / max(count, 1) for k, s in sums.items() if k != "loss"}
+        last_loss = sums.get("loss", float("nan")) / max(count, 1)
+        l_s_now = float(value.l_s.detach())
+        history.append({"epoch": epoch, "loss": last_loss, "v_median": v_med, "l_s": l_s_now})
+        good = _snapshot(value, optimizer)
+        if progress:
+            print(f"fit_lyapunov[{formulation}] epoch {epoch}/{epochs}: loss {last_loss:.4g}, "
+                  f"median V {v_med:.4g}, l_s {l_s_now:.4g}")
+    diverged = reason is not None
+    if diverged:
+        value.load_state_dict(good[0])
+        optimizer.load_state_dict(good[1])
+        warnings.warn(
+            f"fit_lyapunov: the fit diverged ({reason}); restored the weights of the last good epoch "
+            f"({len(history)} completed). Use a bounded formulation such as 'stable'.",
+            RuntimeWarning,
+            stacklevel=2,
+        )
+    return _fit_diagnostics(value, pairs, formulation, margin, lam, v, steps, last_loss, last_terms,
+                            diverged, reason, history)
+
+
+class _FitPairs(NamedTuple):
+    """The pairs of one :func:`fit_lyapunov` call, on the value's device."""
+
+    obs: torch.Tensor
+    """``[M, D]`` states ``x``."""
+    next_obs: torch.Tensor
+    """``[M, D]`` next states ``x'``."""
+    target: torch.Tensor | None
+    """``[M]`` Monte-Carlo cost-to-go (cost-unit formulations), else ``None``."""
+    is_demo: torch.Tensor | None
+    """bool ``[M]``: the row is from a demo (``None`` if no row is marked)."""
+    static_margin: torch.Tensor | None
+    """``[M]`` the ``"cost"`` margin (``None`` for the other margins, computed per batch)."""
+    outside_goal: torch.Tensor
+    """bool ``[M]``: ``x`` is outside the goal."""
+
+
+def _fit_pairs(value: LyapunovValue, data, formulation: str, margin: str) -> _FitPairs:
+    """Read the pairs ``(x, x')`` of ``data`` (checked finite) and what the fit needs per pair."""
     rows = transitions(data)
     obs_key = value.in_keys[0]
     next_key = ("next", obs_key) if isinstance(obs_key, str) else ("next", *obs_key)
@@ -582,126 +640,120 @@ def fit_lyapunov(
             obs, obs.new_zeros(num), margin="cost", goal=value.goal, goal_radius=value.goal_radius
         )
     outside_goal = torch.linalg.vector_norm(value.error(obs), dim=-1) > value.goal_radius  # [M]
+    return _FitPairs(obs, next_obs, target, is_demo, static_margin, outside_goal)
 
-    # ---- standardiser, scale calibration, optimiser ----
-    value.standardizer.fit(value.error(torch.cat([obs, next_obs])))
-    if calibrate and first_fit and target is not None:
-        with torch.no_grad():
-            sel = outside_goal if bool(outside_goal.any()) else torch.ones_like(outside_goal)
-            v_now = _state_values(value, obs[sel])
-            ratio = float((v * target[sel]).median()) / max(float(v_now.median()), 1e-12)
-            if math.isfinite(ratio) and ratio > 0:
-                value.s_v.mul_(ratio)
+
+def _scale_from_demos(value: LyapunovValue, pairs: _FitPairs, v: float) -> None:
+    """Rescale ``s_v`` so that the median ``V`` outside the goal equals the median ``v T`` there."""
+    outside_goal = pairs.outside_goal
+    with torch.no_grad():
+        sel = outside_goal if bool(outside_goal.any()) else torch.ones_like(outside_goal)
+        v_now = _state_values(value, pairs.obs[sel])
+        ratio = float((v * pairs.target[sel]).median()) / max(float(v_now.median()), 1e-12)
+        if math.isfinite(ratio) and ratio > 0:
+            value.s_v.mul_(ratio)
+
+
+def _fit_optimizer(value: LyapunovValue, lr: float) -> torch.optim.Optimizer:
+    """``value.optimizer`` (Adam, created at the first fit), its learning rate set to ``lr``."""
     if value.optimizer is None:
         value.optimizer = torch.optim.Adam(value.parameters(), lr=lr)
     optimizer = value.optimizer
     for group in optimizer.param_groups:
         group["lr"] = lr
+    return optimizer
+
+
+def _snapshot(value: LyapunovValue, optimizer: torch.optim.Optimizer):
+    """Copies of the weights and the optimiser state, restored if the fit diverges."""
+    return copy.deepcopy(value.state_dict()), copy.deepcopy(optimizer.state_dict())
+
+
+def _batch_loss(value: LyapunovValue, pairs: _FitPairs, idx: torch.Tensor, margin: str,
+                terms: dict, decays: list[float]) -> dict[str, torch.Tensor]:
+    """:func:`lyapunov_loss` of the pairs ``idx`` plus the weight decay."""
+    obs, next_obs, target = pairs.obs, pairs.next_obs, pairs.target
+    v_both = value(torch.cat([obs[idx], next_obs[idx]]))[..., 0]  # [2 b]: V(x), then V(x')
+    v_x, v_next = v_both.chunk(2)
+    if pairs.static_margin is not None:
+        m = pairs.static_margin[idx]
+    else:
+        m = lyapunov_margin(obs[idx], v_x, margin=margin, l_s_init=value.l_s_init)
+    out = lyapunov_loss(v_x, v_next, m, value.l_s, target=None if target is None else target[idx], **terms)
+    decay = sum(d * 0.5 * w for d, w in zip(decays, value.net.weight_sq_norms()))
+    out["weight_decay"] = decay
+    out["loss"] = out["loss"] + decay
+    return out
+
+
+def _fit_epoch(value, optimizer, pairs: _FitPairs, gen, batch_size: int, margin: str, terms: dict,
+               decays: list[float], precision: str, epoch: int, steps: int):
+    """One pass of minibatch Adam over the pairs, in a fresh random order from ``gen``.
+
+    Returns ``(sums, count, steps, reason)``: the sums of the loss terms over the batches, the
+    batches taken, the optimiser steps so far, and why the epoch stopped (a non-finite loss or
+    gradient) or ``None``.
+    """
+    device = pairs.obs.device
     params = [p for group in optimizer.param_groups for p in group["params"]]
+    perm = torch.randperm(pairs.obs.shape[0], generator=gen, device=gen.device).to(device)
+    sums: dict[str, float] = {}
+    count = 0
+    for idx in perm.split(batch_size):
+        with precision_context(precision, device):
+            out = _batch_loss(value, pairs, idx, margin, terms, decays)
+        loss = out["loss"]
+        if not bool(torch.isfinite(loss)):
+            return sums, count, steps, f"non-finite loss at epoch {epoch}, step {steps + 1}"
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        grad_norm = torch.nn.utils.clip_grad_norm_(params, max_norm=float("inf"))
+        if not bool(torch.isfinite(grad_norm)):
+            return sums, count, steps, f"non-finite gradient at epoch {epoch}, step {steps + 1}"
+        optimizer.step()
+        steps += 1
+        count += 1
+        for key, val in out.items():
+            if key != "dV":
+                sums[key] = sums.get(key, 0.0) + float(val.detach())
+    return sums, count, steps, None
 
-    def snapshot():
-        return copy.deepcopy(value.state_dict()), copy.deepcopy(optimizer.state_dict())
 
-    good = snapshot()
-    gen = generator if generator is not None else torch.Generator()
-    history: list[dict] = []
-    diverged = False
-    reason = None
-    steps = 0
-    last_loss = float("nan")
-    last_terms: dict[str, float] = {}
+def _divergence_check(value: LyapunovValue, obs: torch.Tensor, max_value: float, epoch: int):
+    """The end-of-epoch guard: ``(median V over obs, reason)``, the reason ``None`` when ``V`` and
+    the weights are finite and the median is at most ``max_value``."""
+    v_all = _state_values(value, obs)
+    v_med = float(v_all.median())
+    if not bool(torch.isfinite(v_all).all()) or not _all_finite(value):
+        return v_med, f"non-finite V or weights after epoch {epoch}"
+    if v_med > max_value:
+        return v_med, f"median V {v_med:.3g} > max_value {max_value:.3g} after epoch {epoch}"
+    return v_med, None
 
-    def batch_loss(idx: torch.Tensor) -> dict[str, torch.Tensor]:
-        v_both = value(torch.cat([obs[idx], next_obs[idx]]))[..., 0]  # [2 b]: V(x), then V(x')
-        v_x, v_next = v_both.chunk(2)
-        if static_margin is not None:
-            m = static_margin[idx]
-        else:
-            m = lyapunov_margin(obs[idx], v_x, margin=margin, l_s_init=value.l_s_init)
-        out = lyapunov_loss(
-            v_x, v_next, m, value.l_s, formulation=formulation, lam=lam, v=v, eps=eps, rho=rho,
-            target=None if target is None else target[idx], anchor_weight=anchor_weight,
-            relative=relative,
-        )
-        decay = sum(d * 0.5 * w for d, w in zip(decays, value.net.weight_sq_norms()))
-        out["weight_decay"] = decay
-        out["loss"] = out["loss"] + decay
-        return out
 
-    # ---- epochs of minibatch Adam, guarded ----
-    epoch = 0
-    for epoch in range(1, epochs + 1):
-        perm = torch.randperm(num, generator=gen, device=gen.device).to(device)
-        sums: dict[str, float] = {}
-        count = 0
-        for idx in perm.split(batch_size):
-            with precision_context(precision, device):
-                out = batch_loss(idx)
-            loss = out["loss"]
-            if not bool(torch.isfinite(loss)):
-                diverged, reason = True, f"non-finite loss at epoch {epoch}, step {steps + 1}"
-                break
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            grad_norm = torch.nn.utils.clip_grad_norm_(params, max_norm=float("inf"))
-            if not bool(torch.isfinite(grad_norm)):
-                diverged, reason = True, f"non-finite gradient at epoch {epoch}, step {steps + 1}"
-                break
-            optimizer.step()
-            steps += 1
-            count += 1
-            for key, val in out.items():
-                if key != "dV":
-                    sums[key] = sums.get(key, 0.0) + float(val.detach())
-        if diverged:
-            break
-        v_all = _state_values(value, obs)
-        v_med = float(v_all.median())
-        if not bool(torch.isfinite(v_all).all()) or not _all_finite(value):
-            diverged, reason = True, f"non-finite V or weights after epoch {epoch}"
-            break
-        if v_med > max_value:
-            diverged, reason = True, f"median V {v_med:.3g} > max_value {max_value:.3g} after epoch {epoch}"
-            break
-        last_terms = {k: s / max(count, 1) for k, s in sums.items() if k != "loss"}
-        last_loss = sums.get("loss", float("nan")) / max(count, 1)
-        l_s_now = float(value.l_s.detach())
-        history.append({"epoch": epoch, "loss": last_loss, "v_median": v_med, "l_s": l_s_now})
-        good = snapshot()
-        if progress:
-            print(f"fit_lyapunov[{formulation}] epoch {epoch}/{epochs}: loss {last_loss:.4g}, "
-                  f"median V {v_med:.4g}, l_s {l_s_now:.4g}")
-    completed = len(history)
-    if diverged:
-        value.load_state_dict(good[0])
-        optimizer.load_state_dict(good[1])
-        warnings.warn(
-            f"fit_lyapunov: the fit diverged ({reason}); restored the weights of the last good epoch "
-            f"({completed} completed). Use a bounded formulation such as 'stable'.",
-            RuntimeWarning,
-            stacklevel=2,
-        )
-
-    # ---- l_s from the data (cost-unit formulations), then diagnostics ----
+def _fit_diagnostics(value, pairs: _FitPairs, formulation, margin, lam, v, steps, last_loss,
+                     last_terms, diverged, reason, history) -> LyapunovFitStats:
+    """Set ``l_s`` from the demos (cost-unit formulations), count the fit, and measure the decrease."""
+    obs, is_demo = pairs.obs, pairs.is_demo
     with torch.no_grad():
         v_all = _state_values(value, obs)  # [M]
-        v_next_all = _state_values(value, next_obs)  # [M]
+        v_next_all = _state_values(value, pairs.next_obs)  # [M]
         if formulation in _COST_UNITS and bool(torch.isfinite(v_all).all()):
             demo_v = v_all[is_demo] if is_demo is not None and bool(is_demo.any()) else v_all
             value.l_s.copy_(demo_v.max())
-        m_all = static_margin if static_margin is not None else lyapunov_margin(
+        m_all = pairs.static_margin if pairs.static_margin is not None else lyapunov_margin(
             obs, v_all, margin=margin, l_s_init=value.l_s_init
         )
         d_v = decrease_residual(v_next_all, v_all, m_all, lam=lam, weight=v)
         holds = d_v <= 0
         inside = v_all <= value.l_s
-        cost_margin = outside_goal.to(v_all.dtype)
+        cost_margin = pairs.outside_goal.to(v_all.dtype)
         holds_cost = (v_next_all - v_all) <= -cost_margin
     value.num_fits += 1
     finite = _all_finite(value) and bool(torch.isfinite(v_all).all())
     return LyapunovFitStats(
         formulation=formulation,
-        epochs=completed,
+        epochs=len(history),
         steps=steps,
         loss=last_loss,
         terms=last_terms,
