@@ -14,6 +14,7 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers import ReplayBuffer
 
 from torchrl_salved.envs.pointbot import in_goal
+from torchrl_salved.validation import check_int
 
 __all__ = [
     "DEMO_KEY",
@@ -41,8 +42,7 @@ def make_replay_buffer(capacity: int = 1_000_000, device=None) -> TensorDictRepl
         >>> len(rb)
         0
     """
-    if isinstance(capacity, bool) or not isinstance(capacity, int) or capacity < 1:
-        raise ValueError(f"make_replay_buffer: capacity must be an int >= 1, got {capacity!r}")
+    check_int("make_replay_buffer", "capacity", capacity)
     return TensorDictReplayBuffer(storage=LazyTensorStorage(capacity, device=device if device is not None else "cpu"))
 
 

@@ -10,7 +10,6 @@ calls it (gymnasium 1.x has no plugin entry points).
 from __future__ import annotations
 
 import importlib.util
-import math
 
 import gymnasium
 import numpy as np
@@ -28,6 +27,7 @@ from torchrl_salved.envs.pointbot import (
     resolve_layout,
     step_cost,
 )
+from torchrl_salved.validation import check_finite, check_int
 
 __all__ = ["GYM_IDS", "PointBotGymEnv", "register_gym_envs"]
 
@@ -101,10 +101,8 @@ class PointBotGymEnv(gymnasium.Env):
     ):
         self.layout = resolve_layout(layout)
         for name, value in (("noise_scale", noise_scale), ("start_noise", start_noise)):
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 <= value < math.inf:
-                raise ValueError(f"PointBotGymEnv: {name} must be a finite number >= 0, got {value!r}")
-        if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
-            raise ValueError(f"PointBotGymEnv: max_steps must be an int >= 1, got {max_steps!r}")
+            check_finite("PointBotGymEnv", name, value, minimum=0)
+        check_int("PointBotGymEnv", "max_steps", max_steps)
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(
                 f"PointBotGymEnv: render_mode must be None or one of "

@@ -9,13 +9,14 @@ components, so the robot must also be nearly at rest.
 """
 from __future__ import annotations
 
-import math
 from typing import NamedTuple
 
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
+
+from torchrl_salved.validation import check_finite, check_int
 
 __all__ = [
     "LAYOUTS",
@@ -345,10 +346,8 @@ class PointBotEnv(EnvBase):
     ):
         self.layout = resolve_layout(layout)
         for name, value in (("noise_scale", noise_scale), ("start_noise", start_noise)):
-            if isinstance(value, bool) or not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
-                raise ValueError(f"PointBotEnv: {name} must be a finite number >= 0, got {value!r}")
-        if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
-            raise ValueError(f"PointBotEnv: max_steps must be an int >= 1, got {max_steps!r}")
+            check_finite("PointBotEnv", name, value, minimum=0)
+        check_int("PointBotEnv", "max_steps", max_steps)
         super().__init__(device=device, batch_size=torch.Size(batch_size))
         self.noise_scale = float(noise_scale)
         self.start_noise = float(start_noise)

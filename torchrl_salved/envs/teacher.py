@@ -14,6 +14,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from torchrl_salved.envs.pointbot import DAMPING, PointBotEnv, in_goal, resolve_layout
+from torchrl_salved.validation import check_int
 
 __all__ = ["LQRTeacher", "collect_demonstrations", "lqr_gains", "pointbot_linear_model"]
 
@@ -180,8 +181,7 @@ def collect_demonstrations(
         False
     """
     layout = resolve_layout(layout)
-    if isinstance(num_demos, bool) or not isinstance(num_demos, int) or num_demos < 1:
-        raise ValueError(f"collect_demonstrations: num_demos must be an int >= 1, got {num_demos!r}")
+    check_int("collect_demonstrations", "num_demos", num_demos)
     batch = num_demos if batch is None else batch
     env = PointBotEnv(layout, batch_size=(batch,), device=device, seed=seed, **(env_kwargs or {}))
     teacher = LQRTeacher(layout, horizon=env.max_steps, generator=torch.Generator().manual_seed(seed + 1))

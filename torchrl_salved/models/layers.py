@@ -7,6 +7,7 @@ import torch
 from torch import nn
 
 from torchrl_salved.models.precision import bf16_autocast_active, check_precision
+from torchrl_salved.validation import check_int
 
 __all__ = ["EnsembleLinear", "EnsembleMLP", "Standardizer"]
 
@@ -152,8 +153,7 @@ class EnsembleMLP(nn.Module):
     ):
         super().__init__()
         for name, value in (("num_members", num_members), ("hidden", hidden), ("depth", depth)):
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"EnsembleMLP: {name} must be an int >= 1, got {value!r}")
+            check_int("EnsembleMLP", name, value)
         widths = [in_features] + [hidden] * depth + [out_features]
         self.layers = nn.ModuleList(
             EnsembleLinear(num_members, i, o) for i, o in zip(widths[:-1], widths[1:])

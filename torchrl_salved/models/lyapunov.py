@@ -64,7 +64,8 @@ from torchrl_salved.envs.pointbot import GOAL_RADIUS
 from torchrl_salved.models.decrease import MARGINS, check_margin, decrease_residual, margin as state_margin
 from torchrl_salved.models.layers import EnsembleMLP, Standardizer
 from torchrl_salved.models.precision import check_precision, precision_context
-from torchrl_salved.validation import check_choice, check_int
+from torchrl_salved.validation import check_choice, check_finite, check_int
+
 
 __all__ = [
     "FORMULATIONS",
@@ -163,11 +164,9 @@ class LyapunovValue(TensorDictModuleBase):
     ):
         super().__init__()
         for name, val in (("state_dim", state_dim), ("n_v", n_v)):
-            if isinstance(val, bool) or not isinstance(val, int) or val < 1:
-                raise ValueError(f"LyapunovValue: {name} must be an int >= 1, got {val!r}")
+            check_int("LyapunovValue", name, val)
         for name, val in (("l_l", l_l), ("s_v", s_v), ("goal_radius", goal_radius)):
-            if not isinstance(val, (int, float)) or isinstance(val, bool) or not 0 < val < math.inf:
-                raise ValueError(f"LyapunovValue: {name} must be a finite float > 0, got {val!r}")
+            check_finite("LyapunovValue", name, val, minimum=0, strict=True)
         if goal is None:
             goal = torch.zeros(state_dim)
         goal = torch.as_tensor(goal, dtype=torch.float32)

@@ -34,6 +34,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.data.replay_buffers import ReplayBuffer
 
 from torchrl_salved.data.buffer import DEMO_KEY, SUCCESS_KEY, transitions
+from torchrl_salved.validation import check_choice, check_finite, check_int
 
 __all__ = ["SafeSet", "safe_states"]
 
@@ -147,18 +148,13 @@ class SafeSet(TensorDictModuleBase):
     ):
         super().__init__()
         for name, value in (("capacity", capacity), ("state_dim", state_dim)):
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"SafeSet: {name} must be an int >= 1, got {value!r}")
+            check_int("SafeSet", name, value)
         if chunk_size is not None and (
             isinstance(chunk_size, bool) or not isinstance(chunk_size, int) or chunk_size < 1
         ):
             raise ValueError(f"SafeSet: chunk_size must be None or an int >= 1, got {chunk_size!r}")
-        if isinstance(threshold, bool) or not isinstance(threshold, (int, float)) or not (
-            math.isfinite(threshold) and threshold >= 0
-        ):
-            raise ValueError(f"SafeSet: threshold must be a finite float >= 0, got {threshold!r}")
-        if method not in _METHODS:
-            raise ValueError(f"SafeSet: method must be one of {_METHODS}, got {method!r}")
+        check_finite("SafeSet", "threshold", threshold, minimum=0)
+        check_choice("SafeSet", "method", method, _METHODS)
         self.capacity = capacity
         self.threshold = float(threshold)
         self.state_dim = state_dim
