@@ -9,7 +9,6 @@ components, so the robot must also be nearly at rest.
 """
 from __future__ import annotations
 
-import math
 from typing import NamedTuple
 
 import torch
@@ -17,12 +16,15 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from torchrl_salved.validation import check_finite, check_int
+
 __all__ = [
     "LAYOUTS",
     "TASK_NAMES",
     "START_STATES",
     "PointBotEnv",
     "StepTensors",
+    "TENSOR_STEP_KEYS",
     "dynamics",
     "in_goal",
     "in_layout_difference",
@@ -227,6 +229,17 @@ def dynamics(
     return nxt
 
 
+TENSOR_STEP_KEYS = {
+    "observation": "observation",
+    "step_count": "step_count",
+    "violation": "violation",
+    "reward": "reward",
+    "terminated": "terminated",
+}
+"""The keys under which ``_step`` returns the tensors of a tensor step (:class:`StepTensors`), as
+an env's ``tensor_step_keys`` (``terminated`` is always false)."""
+
+
 class StepTensors(NamedTuple):
     """One step of a stateless env as plain tensors: what ``step_tensors`` methods return.
 
@@ -261,14 +274,15 @@ class StepTensors(NamedTuple):
 
     def to_tensordict(self, batch_size, device) -> TensorDict:
         """The step as the tensordict an env's ``_step`` returns (keys as above)."""
+        keys = TENSOR_STEP_KEYS
         return TensorDict(
             {
-                "observation": self.observation,
-                "step_count": self.step_count,
-                "violation": self.violation,
-                "reward": self.reward,
+                keys["observation"]: self.observation,
+                keys["step_count"]: self.step_count,
+                keys["violation"]: self.violation,
+                keys["reward"]: self.reward,
                 "done": self.done,
-                "terminated": torch.zeros_like(self.done),
+                keys["terminated"]: torch.zeros_like(self.done),
                 "truncated": self.done.clone(),
             },
             batch_size=batch_size,
@@ -316,6 +330,9 @@ class PointBotEnv(EnvBase):
     STATE_DIM = STATE_DIM
     ACTION_DIM = ACTION_DIM
 
+    tensor_step_keys = TENSOR_STEP_KEYS
+    """The keys of the tensor step's outputs in :meth:`_step` (a planner's fast path)."""
+
     def __init__(
         self,
         layout: int | str = 1,
@@ -329,10 +346,8 @@ class PointBotEnv(EnvBase):
     ):
         self.layout = resolve_layout(layout)
         for name, value in (("noise_scale", noise_scale), ("start_noise", start_noise)):
-            if isinstance(value, bool) or not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
-                raise ValueError(f"PointBotEnv: {name} must be a finite number >= 0, got {value!r}")
-        if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
-            raise ValueError(f"PointBotEnv: max_steps must be an int >= 1, got {max_steps!r}")
+            check_finite("PointBotEnv", name, value, minimum=0)
+        check_int("PointBotEnv", "max_steps", max_steps)
         super().__init__(device=device, batch_size=torch.Size(batch_size))
         self.noise_scale = float(noise_scale)
         self.start_noise = float(start_noise)
