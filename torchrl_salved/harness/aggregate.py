@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 
 from torchrl_salved.harness.grid import CellResult
 from torchrl_salved.harness.stats import Interval, t_interval
+from torchrl_salved.validation import check_int
 
 __all__ = [
     "DIFFERENCE_METRIC",
@@ -72,8 +73,7 @@ def run_summary(metrics: Sequence[dict], *, last: int = LAST_ITERATIONS) -> dict
         >>> run_summary(rows, last=2)
         {'cost': 80.0, 'cost_last': 70.0, 'success': 0.6666666666666666, 'reached': 1.0, 'violation': 0.0, 'iterations': 3}
     """
-    if isinstance(last, bool) or not isinstance(last, int) or last < 1:
-        raise ValueError(f"run_summary: last must be an int >= 1, got {last!r}")
+    check_int("run_summary", "last", last)
     need = ("iteration", "cost", "success", "violation")
     for row in metrics:
         missing = [k for k in need if k not in row]

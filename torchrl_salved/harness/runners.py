@@ -23,6 +23,7 @@ from pathlib import Path
 
 from torchrl_salved.harness.cell import ERROR_FILE, cached_result, cell_dir, run_cell
 from torchrl_salved.harness.grid import Cell, CellResult
+from torchrl_salved.validation import check_choice, check_int
 
 __all__ = ["RUNNERS", "CellFn", "execute_cell", "import_ray", "run_cells"]
 
@@ -200,10 +201,9 @@ def run_cells(
         >>> [r.seed for r in run_cells(cells, tempfile.mkdtemp(), runner="serial", cell_fn=fake, verbose=False)]
         [0, 1]
     """
-    if runner not in RUNNERS:
-        raise ValueError(f"run_cells: runner must be one of {list(RUNNERS)}, got {runner!r}")
-    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
-        raise ValueError(f"run_cells: workers must be an int >= 1, got {workers!r}")
+    check_choice("run_cells", "runner", runner, RUNNERS)
+    if workers is not None:
+        check_int("run_cells", "workers", workers)
     if address is not None and runner != "ray":
         raise ValueError(f"run_cells: address {address!r} is for the ray runner; got runner={runner!r}")
     cells = list(cells)

@@ -11,6 +11,8 @@ import math
 from collections.abc import Iterable
 from dataclasses import dataclass
 
+from torchrl_salved.validation import check_finite, check_float
+
 __all__ = ["Interval", "t_cdf", "t_interval", "t_quantile"]
 
 
@@ -54,9 +56,7 @@ def _betainc(a: float, b: float, x: float) -> float:
 
 
 def _check_df(df) -> float:
-    if isinstance(df, bool) or not isinstance(df, (int, float)) or not df > 0 or math.isinf(df):
-        raise ValueError(f"df must be a finite number > 0 (degrees of freedom), got {df!r}")
-    return float(df)
+    return check_finite("t distribution", "df", df, minimum=0, strict=True)
 
 
 def t_cdf(x: float, df: float) -> float:
@@ -103,8 +103,7 @@ def t_quantile(p: float, df: float) -> float:
         1.96
     """
     df = _check_df(df)
-    if isinstance(p, bool) or not isinstance(p, (int, float)) or not 0.0 < p < 1.0:
-        raise ValueError(f"t_quantile: p must be a probability in (0, 1), got {p!r}")
+    p = check_float("t_quantile", "p", p, 0.0, 1.0, low_open=True, high_open=True)
     if p == 0.5:
         return 0.0
     if p < 0.5:
@@ -183,8 +182,7 @@ def t_interval(values: Iterable[float], *, confidence: float = 0.95) -> Interval
         >>> t_interval([5.0]).low
         nan
     """
-    if isinstance(confidence, bool) or not isinstance(confidence, (int, float)) or not 0 < confidence < 1:
-        raise ValueError(f"t_interval: confidence must be in (0, 1), got {confidence!r}")
+    check_float("t_interval", "confidence", confidence, 0.0, 1.0, low_open=True, high_open=True)
     vals = [float(v) for v in values]
     bad = [v for v in vals if not math.isfinite(v)]
     if bad:

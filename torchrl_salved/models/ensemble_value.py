@@ -51,6 +51,7 @@ from torchrl_salved.data.buffer import SUCCESS_KEY, cost_to_go, episode_order, s
 from torchrl_salved.envs.pointbot import in_goal
 from torchrl_salved.models.layers import EnsembleMLP, Standardizer
 from torchrl_salved.models.precision import check_precision, precision_context
+from torchrl_salved.validation import check_choice, check_finite, check_float, check_int
 
 __all__ = [
     "BOOTSTRAP_FROM",
@@ -227,18 +228,12 @@ class EnsembleValue(TensorDictModuleBase):
         device=None,
     ):
         super().__init__()
-        if isinstance(state_dim, bool) or not isinstance(state_dim, int) or state_dim < 1:
-            raise ValueError(f"EnsembleValue: state_dim must be an int >= 1, got {state_dim!r}")
-        for name, val in (("pessimism", pessimism), ("lr", lr), ("scale", scale)):
-            if isinstance(val, bool) or not isinstance(val, (int, float)) or not math.isfinite(val):
-                raise ValueError(f"EnsembleValue: {name} must be a finite float, got {val!r}")
-        for name, val in (("lr", lr), ("scale", scale)):
-            if val <= 0:
-                raise ValueError(f"EnsembleValue: {name} must be > 0, got {val!r}")
-        if head not in HEADS:
-            raise ValueError(f"EnsembleValue: head must be one of {list(HEADS)}, got {head!r}")
-        if loss not in LOSSES:
-            raise ValueError(f"EnsembleValue: loss must be one of {list(LOSSES)}, got {loss!r}")
+        check_int("EnsembleValue", "state_dim", state_dim)
+        check_finite("EnsembleValue", "pessimism", pessimism)
+        check_finite("EnsembleValue", "lr", lr, minimum=0, strict=True)
+        check_finite("EnsembleValue", "scale", scale, minimum=0, strict=True)
+        check_choice("EnsembleValue", "head", head, HEADS)
+        check_choice("EnsembleValue", "loss", loss, LOSSES)
         if not isinstance(value_key, str):
             raise TypeError(f"EnsembleValue: value_key must be a str, got {value_key!r}")
         self.state_dim = state_dim
@@ -476,14 +471,9 @@ def td_targets(
         >>> states.shape, targets.shape
         (torch.Size([200, 4]), torch.Size([2, 200]))
     """
-    if isinstance(lam, bool) or not isinstance(lam, (int, float)) or not 0.0 <= lam <= 1.0:
-        raise ValueError(f"td_targets: lam must be a float in [0, 1], got {lam!r}")
-    if bootstrap_from not in BOOTSTRAP_FROM:
-        raise ValueError(f"td_targets: bootstrap_from must be one of {list(BOOTSTRAP_FROM)}, got {bootstrap_from!r}")
-    if terminal_states not in TERMINAL_STATES:
-        raise ValueError(
-            f"td_targets: terminal_states must be one of {list(TERMINAL_STATES)}, got {terminal_states!r}"
-        )
+    check_float("td_targets", "lam", lam, 0.0, 1.0)
+    check_choice("td_targets", "bootstrap_from", bootstrap_from, BOOTSTRAP_FROM)
+    check_choice("td_targets", "terminal_states", terminal_states, TERMINAL_STATES)
     rows, order, final_sorted = episode_order(data)
     key = value.in_keys[0]
     states = rows[key]
@@ -519,8 +509,7 @@ def _check_fit_args(where: str, epochs, batch_size, steps_per_epoch=None) -> Non
     for name, val in (("epochs", epochs), ("batch_size", batch_size), ("steps_per_epoch", steps_per_epoch)):
         if name == "steps_per_epoch" and val is None:
             continue
-        if isinstance(val, bool) or not isinstance(val, int) or val < 1:
-            raise ValueError(f"{where}: {name} must be an int >= 1, got {val!r}")
+        check_int(where, name, val)
 
 
 def _weight_decay_term(value: EnsembleValue, weight_decay: float) -> torch.Tensor | float:
@@ -768,6 +757,5 @@ def fit_value_td(
 
 
 def _check_regularisers(where: str, weight_decay, holdout_frac) -> None:
-    for name, val, high in (("weight_decay", weight_decay, math.inf), ("holdout_frac", holdout_frac, 0.5)):
-        if isinstance(val, bool) or not isinstance(val, (int, float)) or not 0 <= val <= high:
-            raise ValueError(f"{where}: {name} must be a number in [0, {high}], got {val!r}")
+    check_finite(where, "weight_decay", weight_decay, minimum=0)
+    check_float(where, "holdout_frac", holdout_frac, 0.0, 0.5)
