@@ -53,9 +53,8 @@ class EnsembleLinear(nn.Module):
     Weights are stacked ``[E, I, O]`` and applied with ``torch.baddbmm``, so the members never
     loop in Python. Each member's ``[I, O]`` matrix is stored column-major (the weight is the
     transpose of a contiguous ``[E, O, I]`` block; its shape, state dict and values are those
-    of ``[E, I, O]``): the products then run about 2.4 times faster for narrow outputs (the
-    ensemble's last layer, ``O = 8``) and as fast for the square ``500 x 500`` layers
-    (``benchmarks/planner_speed.py``). Initialised as in PETS: truncated normal weights with
+    of ``[E, I, O]``), which suits the narrow last layer (``O = 8``); the layouts are timed in
+    ``benchmarks/planner_speed.py`` (results in ``benchmarks/results/planner_speed.txt``). Initialised as in PETS: truncated normal weights with
     std ``1 / (2 sqrt(I))``, zero biases.
 
     Examples:
@@ -129,8 +128,8 @@ class EnsembleMLP(nn.Module):
     block_rows: int = 256
     """Rows per member of one block on CPU without autograd. At 1,600 rows x 500 wide (the
     paper configuration's dynamics; a layer's output is 3 MB per member and no longer fits
-    the cache) blocks were 3-15% faster than one pass on the shared development CPU
-    (``benchmarks/planner_speed.py``)."""
+    the cache) blocking keeps each block's activations in cache (timed in
+    ``benchmarks/planner_speed.py``)."""
 
     bf16_block_rows: int = 512
     """Rows per member of one block in the bf16 path on CPU: bf16 products gain from more rows

@@ -198,8 +198,7 @@ class SafeCEMPlanner(MPCPlannerBase):
         observation_key (NestedKey): the state key used for callables, the finiteness test and
             ``predicted_observation``. Default ``"observation"``.
         inference_mode (bool): plan under :func:`torch.inference_mode` (no version counters
-            or view tracking: 12-16% faster per call at the small benchmark size,
-            ``benchmarks/planner_speed.py``); the action, the diagnostics and the warm start
+            or view tracking; timed in ``benchmarks/planner_speed.py``); the action, the diagnostics and the warm start
             are copied out as ordinary tensors. ``False`` plans under :func:`torch.no_grad`,
             for an env that creates tensors while it is stepped and updates them in place
             later (inference tensors cannot be updated in place outside inference mode).
