@@ -24,7 +24,7 @@ import torch
 import torchrl
 
 from torchrl_salved.certify import certify_run, format_table
-from torchrl_salved.train.config import get_preset
+from torchrl_salved.config import get_preset
 from torchrl_salved.train.loop import train
 
 

@@ -58,12 +58,11 @@ the start and the end. Targets on the development CPU: ``speedup_small >= 3``,
 """
 from __future__ import annotations
 
-import argparse
 import json
 import platform
 import statistics
 import time
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 
 import tensordict
 import torch
@@ -77,6 +76,7 @@ from torchrl.envs.utils import step_mdp
 from torchrl.modules import MLP, CEMPlanner, WorldModelWrapper
 from torchrl.modules.planners.cem import _PrecomputedActionsSequentialSetter
 
+from torchrl_salved.cli_args import parse_dataclass
 from torchrl_salved.envs import PointBotEnv
 from torchrl_salved.models.ensemble import ProbabilisticEnsemble
 from torchrl_salved.models.ensemble_value import EnsembleValue
@@ -95,11 +95,11 @@ class Args:
     configuration makes half as many)."""
     warmup: int = 1
     """untimed calls before timing."""
-    horizon: int = 15
+    planning_horizon: int = 15
     """H, planning horizon (SPEC §4)."""
-    iterations: int = 5
+    optim_steps: int = 5
     """CEM iterations (SPEC §4)."""
-    particles: int = 20
+    num_particles: int = 20
     """P of the paper configuration (SPEC §3)."""
     paper_repeats: int = 2
     """timed calls of the paper configuration per precision (an fp32 call takes seconds)."""
@@ -112,14 +112,7 @@ class Args:
 
 
 def parse_args() -> Args:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    for f in fields(Args):
-        if f.type in (bool, "bool"):
-            parser.add_argument(f"--{f.name}", action="store_true", help=f.metadata.get("doc"))
-        else:
-            kind = {"int": int, "str": str}[f.type if isinstance(f.type, str) else f.type.__name__]
-            parser.add_argument(f"--{f.name}", type=kind, default=f.default)
-    return Args(**vars(parser.parse_args()))
+    return parse_dataclass(Args, description=__doc__.splitlines()[0])
 
 
 # -- timing helpers ------------------------------------------------------------------------------
@@ -245,7 +238,7 @@ def autocast_bf16(fn):
 
 
 def user_planner_times(env, start, size: dict, args: Args, repeats: int) -> dict:
-    h, n, k, it = args.horizon, size["candidates"], size["elites"], args.iterations
+    h, n, k, it = args.planning_horizon, size["candidates"], size["elites"], args.optim_steps
     stock = CEMPlanner(env, h, it, n, k)
     ours = {precision: SafeCEMPlanner(env, h, it, n, k, min_variance=0.0, precision=precision,
                                       generator=torch.Generator().manual_seed(args.seed))
@@ -312,7 +305,7 @@ def rollout_strategies(env, start, num_candidates: int, horizon: int, repeats: i
 
 # -- 2. CEMPlanner vs SafeCEMPlanner -------------------------------------------------------------
 def planner_times(env, start, size: dict, args: Args) -> dict:
-    h, n, k, it = args.horizon, size["candidates"], size["elites"], args.iterations
+    h, n, k, it = args.planning_horizon, size["candidates"], size["elites"], args.optim_steps
     stock = CEMPlanner(env, h, it, n, k)
     ours = SafeCEMPlanner(env, h, it, n, k, min_variance=0.0,
                           generator=torch.Generator().manual_seed(args.seed))
@@ -353,16 +346,16 @@ def paper_configuration(env, start, size: dict, args: Args) -> dict:
     torch.manual_seed(args.seed)
     value = EnsembleValue(4, num_members=5, hidden=size["hidden"], depth=3)
     planners = {precision: SafeCEMPlanner(
-        env, args.horizon, args.iterations, size["candidates"], size["elites"],
-        value=value, num_particles=args.particles, min_variance=0.0, precision=precision,
+        env, args.planning_horizon, args.optim_steps, size["candidates"], size["elites"],
+        value=value, num_particles=args.num_particles, min_variance=0.0, precision=precision,
         generator=torch.Generator().manual_seed(args.seed),
     ) for precision in ("fp32", "bf16")}
     dtypes = {"fp32": torch.float32, "bf16": torch.bfloat16}
-    rows = size["candidates"] * args.particles  # rows per imagined step
+    rows = size["candidates"] * args.num_particles  # rows per imagined step
     members = env.num_members
     padded = members * -(-rows // members)  # predict_members pads groups to equal size
-    dyn = args.iterations * args.horizon * mlp_flops(env.ensemble.body, padded // members)
-    val = args.iterations * mlp_flops(value.net, rows)
+    dyn = args.optim_steps * args.planning_horizon * mlp_flops(env.ensemble.body, padded // members)
+    val = args.optim_steps * mlp_flops(value.net, rows)
     for planner in planners.values():
         for _ in range(args.warmup):
             planner(start.clone())
@@ -488,7 +481,7 @@ def main() -> None:
     args = parse_args()
     torch.set_num_threads(args.threads)
     if args.quick:
-        args.repeats, args.warmup, args.particles = 1, 0, 5
+        args.repeats, args.warmup, args.num_particles = 1, 0, 5
         sizes = {"small": dict(candidates=20, elites=4, hidden=16, members=1),
                  "small_E5": dict(candidates=20, elites=4, hidden=16, members=5),
                  "paper": dict(candidates=40, elites=8, hidden=32, members=1, bf16=True)}
@@ -518,7 +511,7 @@ def main() -> None:
         if name == "small_E5":
             continue
         env, start = make_model_env(size["hidden"], args.seed, size["members"])
-        times = rollout_strategies(env, start, size["candidates"], args.horizon,
+        times = rollout_strategies(env, start, size["candidates"], args.planning_horizon,
                                    max(3, 2 * args.repeats), args.warmup)
         for how, (t, t_min, _) in times.items():
             print(f"{name:8s} {how:24s} {t * 1e3:10.2f} {t_min * 1e3:9.2f}")
@@ -529,10 +522,10 @@ def main() -> None:
         start_n.set("action", torch.zeros(size["candidates"], 2))
         with torch.no_grad():
             step = interleaved_times({"step": lambda: env._step(start_n)}, 10 * args.repeats, 1)
-        print(f"{name:8s} {'(one env._step) x H':24s} {step['step'][0] * args.horizon * 1e3:10.2f} "
-              f"{step['step'][1] * args.horizon * 1e3:9.2f}")
+        print(f"{name:8s} {'(one env._step) x H':24s} {step['step'][0] * args.planning_horizon * 1e3:10.2f} "
+              f"{step['step'][1] * args.planning_horizon * 1e3:9.2f}")
         rows.append(dict(section="rollout", size=name, method="env._step x H",
-                         seconds=step["step"][0] * args.horizon))
+                         seconds=step["step"][0] * args.planning_horizon))
 
     print(f"\n{'size':8s} {'planner':26s} {'median ms':>10s} {'min ms':>9s} {'SafeCEM speedup':>16s}")
     speedups = {}
@@ -579,8 +572,8 @@ def main() -> None:
     both = paper_configuration(env, start, size, args)
     paper, paper_bf16 = both["fp32"], both["bf16"]
     fraction = paper["peak_fraction"]
-    print(f"\npaper configuration: {size['candidates']} candidates x {args.particles} particles x "
-          f"H {args.horizon} x {args.iterations} iterations + terminal EnsembleValue")
+    print(f"\npaper configuration: {size['candidates']} candidates x {args.num_particles} particles x "
+          f"H {args.planning_horizon} x {args.optim_steps} iterations + terminal EnsembleValue")
     for precision, stats in both.items():
         if precision not in ("fp32", "bf16"):
             continue

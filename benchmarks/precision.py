@@ -42,7 +42,7 @@ from torchrl_salved.models.ensemble import (
     gaussian_nll,
 )
 from torchrl_salved.models.ensemble_value import EnsembleValue, fit_value_mc
-from torchrl_salved.train.config import get_preset
+from torchrl_salved.config import get_preset
 
 
 @dataclass

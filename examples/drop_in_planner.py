@@ -37,10 +37,7 @@ price of 3 more steps. The last line printed is the metrics as one JSON object.
 """
 from __future__ import annotations
 
-import argparse
-import ast
 import dataclasses
-import inspect
 import json
 import time
 from dataclasses import dataclass
@@ -54,6 +51,7 @@ from torchrl.envs.model_based import ModelBasedEnvBase
 from torchrl.envs.utils import step_mdp
 from torchrl.modules import CEMPlanner, WorldModelWrapper
 
+from torchrl_salved.cli_args import parse_dataclass
 from torchrl_salved.planners import SafeCEMPlanner
 
 
@@ -65,7 +63,7 @@ class Args:
     """Seeds torch's global RNG (the first two planners sample from it) and the generators."""
     steps: int = 80
     """Real steps per episode (8 s of cart time)."""
-    horizon: int = 10
+    planning_horizon: int = 10
     """H: imagined steps per candidate (1 s)."""
     optim_steps: int = 5
     """CEM iterations per planning step."""
@@ -93,21 +91,7 @@ SMOKE = dataclasses.replace(Args(), steps=50, optim_steps=3, num_candidates=40, 
 
 def parse_args(argv: list[str] | None = None) -> Args:
     """``--field value`` for every field of :class:`Args`; ``--smoke`` starts from :data:`SMOKE`."""
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--smoke", action="store_true", help="start from the few-second SMOKE sizes")
-    base = SMOKE if parser.parse_known_args(argv)[0].smoke else Args()
-    body = ast.parse(inspect.getsource(Args)).body[0].body
-    docs = {a.target.id: b.value.value for a, b in zip(body, body[1:])
-            if isinstance(a, ast.AnnAssign) and isinstance(b, ast.Expr)}
-    for f in dataclasses.fields(Args):
-        default, doc = getattr(base, f.name), docs.get(f.name, "").replace("%", "%%")
-        if isinstance(default, bool):
-            parser.add_argument(f"--{f.name}", action=argparse.BooleanOptionalAction, default=default, help=doc)
-        else:
-            parser.add_argument(f"--{f.name}", type=type(default), default=default, help=doc)
-    options = vars(parser.parse_args(argv))
-    options.pop("smoke")
-    return Args(**options)
+    return parse_dataclass(Args, argv, description=__doc__.splitlines()[0], alternates={"smoke": SMOKE})
 
 
 # ---- the user's model: transition, reward and constraint as TensorDict modules ---------------
@@ -214,7 +198,7 @@ def main(args: Args) -> dict:
                   device=args.device)
     value = TensorDictModule(QuadraticCostToGo(args.value_scale), in_keys=["observation"],
                              out_keys=["state_value"])
-    H, iters, N, K = args.horizon, args.optim_steps, args.num_candidates, args.top_k
+    H, iters, N, K = args.planning_horizon, args.optim_steps, args.num_candidates, args.top_k
 
     def generator() -> torch.Generator:
         return torch.Generator(device=env.device).manual_seed(args.seed)

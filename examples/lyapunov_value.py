@@ -32,10 +32,7 @@ The last line printed is the metrics as one JSON object.
 """
 from __future__ import annotations
 
-import argparse
-import ast
 import dataclasses
-import inspect
 import json
 import math
 import time
@@ -43,6 +40,7 @@ from dataclasses import dataclass
 
 import torch
 
+from torchrl_salved.cli_args import parse_dataclass
 from torchrl_salved.data import add_episodes, make_replay_buffer
 from torchrl_salved.envs import collect_demonstrations
 from torchrl_salved.models import LyapunovValue, fit_lyapunov
@@ -86,21 +84,7 @@ SMOKE = dataclasses.replace(Args(), num_demos=10, hidden=16, depth=2, epochs=2, 
 
 def parse_args(argv: list[str] | None = None) -> Args:
     """``--field value`` for every field of :class:`Args`; ``--smoke`` starts from :data:`SMOKE`."""
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--smoke", action="store_true", help="start from the few-second SMOKE sizes")
-    base = SMOKE if parser.parse_known_args(argv)[0].smoke else Args()
-    body = ast.parse(inspect.getsource(Args)).body[0].body
-    docs = {a.target.id: b.value.value for a, b in zip(body, body[1:])
-            if isinstance(a, ast.AnnAssign) and isinstance(b, ast.Expr)}
-    for f in dataclasses.fields(Args):
-        default, doc = getattr(base, f.name), docs.get(f.name, "").replace("%", "%%")
-        if isinstance(default, bool):
-            parser.add_argument(f"--{f.name}", action=argparse.BooleanOptionalAction, default=default, help=doc)
-        else:
-            parser.add_argument(f"--{f.name}", type=type(default), default=default, help=doc)
-    options = vars(parser.parse_args(argv))
-    options.pop("smoke")
-    return Args(**options)
+    return parse_dataclass(Args, argv, description=__doc__.splitlines()[0], alternates={"smoke": SMOKE})
 
 
 def plot_value(path: str, layout: int, xs: torch.Tensor, ys: torch.Tensor, v_grid: torch.Tensor,

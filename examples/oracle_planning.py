@@ -31,10 +31,7 @@ The last line printed is the metrics as one JSON object.
 """
 from __future__ import annotations
 
-import argparse
-import ast
 import dataclasses
-import inspect
 import json
 import time
 from dataclasses import dataclass
@@ -44,6 +41,7 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 from torchrl.envs.utils import step_mdp
 
+from torchrl_salved.cli_args import parse_dataclass
 from torchrl_salved.envs import PointBotEnv, in_goal
 from torchrl_salved.planners import SafeCEMPlanner
 
@@ -60,7 +58,7 @@ class Args:
     """Episode length (SPEC §1: 100)."""
     noise_scale: float = 0.05
     """Process noise std of the task and of the model (SPEC §1)."""
-    horizon: int = 15
+    planning_horizon: int = 15
     """H: imagined steps per candidate (SPEC §4)."""
     optim_steps: int = 5
     """CEM iterations per planning step (SPEC §4)."""
@@ -84,28 +82,14 @@ class Args:
     """torch CPU threads (0 keeps torch's default)."""
 
 
-SMOKE = dataclasses.replace(Args(), steps=40, horizon=10, optim_steps=2, num_candidates=40, top_k=4,
+SMOKE = dataclasses.replace(Args(), steps=40, planning_horizon=10, optim_steps=2, num_candidates=40, top_k=4,
                             num_particles=1)
 """A few-second run (``--smoke``)."""
 
 
 def parse_args(argv: list[str] | None = None) -> Args:
     """``--field value`` for every field of :class:`Args`; ``--smoke`` starts from :data:`SMOKE`."""
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--smoke", action="store_true", help="start from the few-second SMOKE sizes")
-    base = SMOKE if parser.parse_known_args(argv)[0].smoke else Args()
-    body = ast.parse(inspect.getsource(Args)).body[0].body
-    docs = {a.target.id: b.value.value for a, b in zip(body, body[1:])
-            if isinstance(a, ast.AnnAssign) and isinstance(b, ast.Expr)}
-    for f in dataclasses.fields(Args):
-        default, doc = getattr(base, f.name), docs.get(f.name, "").replace("%", "%%")
-        if isinstance(default, bool):
-            parser.add_argument(f"--{f.name}", action=argparse.BooleanOptionalAction, default=default, help=doc)
-        else:
-            parser.add_argument(f"--{f.name}", type=type(default), default=default, help=doc)
-    options = vars(parser.parse_args(argv))
-    options.pop("smoke")
-    return Args(**options)
+    return parse_dataclass(Args, argv, description=__doc__.splitlines()[0], alternates={"smoke": SMOKE})
 
 
 class QuadraticCostToGo(nn.Module):
@@ -158,7 +142,7 @@ def main(args: Args) -> dict:
     value = TensorDictModule(QuadraticCostToGo(args.w_pos, args.w_vel).to(env.device),
                              in_keys=["observation"], out_keys=["state_value"])
     planner = SafeCEMPlanner(
-        model, args.horizon, args.optim_steps, args.num_candidates, args.top_k,
+        model, args.planning_horizon, args.optim_steps, args.num_candidates, args.top_k,
         value=value, constraint_key="violation", num_particles=args.num_particles,
         return_plan=True, generator=torch.Generator(device=env.device).manual_seed(args.seed),
     )

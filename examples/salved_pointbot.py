@@ -39,10 +39,7 @@ The last line printed is the metrics as one JSON object.
 """
 from __future__ import annotations
 
-import argparse
-import ast
 import dataclasses
-import inspect
 import json
 import math
 import time
@@ -50,6 +47,7 @@ from dataclasses import dataclass
 
 import torch
 
+from torchrl_salved.cli_args import parse_dataclass
 from torchrl_salved.data import add_episodes, make_replay_buffer
 from torchrl_salved.envs import PointBotEnv, collect_demonstrations, in_goal
 from torchrl_salved.models import (
@@ -94,7 +92,7 @@ class Args:
     """Latest safe states kept (SPEC §5)."""
     safe_threshold: float = 3.0
     """A state is safe within this distance of a stored one (SPEC §5)."""
-    horizon: int = 15
+    planning_horizon: int = 15
     """H: imagined steps per candidate (SPEC §4)."""
     optim_steps: int = 3
     """CEM iterations per planning step (SPEC §4: 5)."""
@@ -112,28 +110,14 @@ class Args:
 
 SMOKE = dataclasses.replace(
     Args(), iterations=2, num_demos=10, num_members=2, hidden=16, depth=2, dyn_epochs=1, value_epochs=1,
-    horizon=5, optim_steps=2, num_candidates=20, top_k=4, num_particles=2,
+    planning_horizon=5, optim_steps=2, num_candidates=20, top_k=4, num_particles=2,
 )
 """A few-second run (``--smoke``): ten demos, tiny networks, two iterations."""
 
 
 def parse_args(argv: list[str] | None = None) -> Args:
     """``--field value`` for every field of :class:`Args`; ``--smoke`` starts from :data:`SMOKE`."""
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--smoke", action="store_true", help="start from the few-second SMOKE sizes")
-    base = SMOKE if parser.parse_known_args(argv)[0].smoke else Args()
-    body = ast.parse(inspect.getsource(Args)).body[0].body
-    docs = {a.target.id: b.value.value for a, b in zip(body, body[1:])
-            if isinstance(a, ast.AnnAssign) and isinstance(b, ast.Expr)}
-    for f in dataclasses.fields(Args):
-        default, doc = getattr(base, f.name), docs.get(f.name, "").replace("%", "%%")
-        if isinstance(default, bool):
-            parser.add_argument(f"--{f.name}", action=argparse.BooleanOptionalAction, default=default, help=doc)
-        else:
-            parser.add_argument(f"--{f.name}", type=type(default), default=default, help=doc)
-    options = vars(parser.parse_args(argv))
-    options.pop("smoke")
-    return Args(**options)
+    return parse_dataclass(Args, argv, description=__doc__.splitlines()[0], alternates={"smoke": SMOKE})
 
 
 def episode_metrics(episode) -> dict:
@@ -189,7 +173,7 @@ def main(args: Args) -> dict:
     # ---- the planner: CEM in the learned model, V(s_H) + safe set + chance constraint ----
     model_env = EnsembleModelEnv(ensemble, env, generator=model_rng)  # TSinf: particle p uses member p % E
     planner = SafeCEMPlanner(
-        model_env, args.horizon, args.optim_steps, args.num_candidates, args.top_k,
+        model_env, args.planning_horizon, args.optim_steps, args.num_candidates, args.top_k,
         value=value, safe_set=safe_set, constraint_key="violation", num_particles=args.num_particles,
         generator=plan_rng,
     )

@@ -347,7 +347,7 @@ def test_region_from_states_pads_each_side():
 # -- salved-certify on tiny run folders ----------------------------------------------------
 @pytest.fixture(scope="module")
 def tiny_runs(tmp_path_factory):
-    from torchrl_salved.train.config import get_preset
+    from torchrl_salved.config import get_preset
     from torchrl_salved.train.loop import train
 
     logdir = tmp_path_factory.mktemp("runs")
@@ -362,14 +362,14 @@ def tiny_runs(tmp_path_factory):
 def test_cli_writes_report_row_figure_and_failures(tiny_runs, capsys):
     run = tiny_runs["salved"]
     argv = [str(run), str(tiny_runs["saved"]), "--samples", "200", "--starts", "2", "--steps", "4",
-            "--grid", "8", "6", "--draws", "2", "--candidates", "10", "--seed", "1"]
+            "--grid", "8", "6", "--num-draws", "2", "--num-candidates", "10", "--seed", "1"]
     assert main(argv) == 0
     out = capsys.readouterr().out
     assert "salved" in out and "saved" in out and "holds" in out  # both runs, then the side-by-side table
     report = json.loads((run / "certificate.json").read_text())
     cert, loop = report["certificate"], report["closed_loop"]
     assert report["method"] == "salved" and report["iteration"] == 1
-    assert report["options"]["candidates"] == 10 and report["options"]["particles"] == 2
+    assert report["options"]["num_candidates"] == 10 and report["options"]["num_particles"] == 2
     assert 0 < cert["num_samples"] <= 200  # obstacle states excluded
     assert 0.0 <= cert["fraction"] <= 1.0
     assert report["selection_samples"] == cert["num_samples"] and 0 < report["validation_samples"] <= 200

@@ -20,7 +20,7 @@ from torchrl_salved.harness import (
 )
 from torchrl_salved.harness.cli import main
 from torchrl_salved.harness.report import csv_rows, format_interval, markdown_report
-from torchrl_salved.train.config import get_preset
+from torchrl_salved.config import get_preset
 from torchrl_salved.train.logging import _write_rows, read_metrics
 
 T_975_2 = 4.302653  # t_{0.975, 2}, from tables
@@ -173,7 +173,7 @@ def test_grid_refuses_bad_input():
         make_grid("quick", overrides=["env.task=pointbot1"])
     with pytest.raises(ValueError, match="no field 'nope'"):
         make_grid("quick", overrides=["train.nope=1"])
-    with pytest.raises(ValueError, match="expected a int"):
+    with pytest.raises(ValueError, match="expected an int"):
         apply_overrides(get_preset("quick"), ["train.iterations=abc"])
     with pytest.raises(ValueError, match="unknown methods"):
         make_grid("quick", methods=["ppo"])
@@ -188,6 +188,17 @@ def test_cli_usage_errors_exit_2(tmp_path, capsys):
             main([*argv, "--cache", str(tmp_path / "cache"), "--out", str(tmp_path / "out")])
         assert info.value.code == 2
     assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("old,new", [("planner.horizon", "planner.planning_horizon"),
+                                     ("planner.iterations", "planner.optim_steps"),
+                                     ("planner.elite_frac", "planner.top_k"), ("lyapunov.v", "lyapunov.margin_weight")])
+def test_old_override_names_are_refused_naming_the_new_one(old, new, tmp_path, capsys):
+    with pytest.raises(SystemExit) as info:
+        main(["--set", f"{old}=3", "--cache", str(tmp_path / "cache"), "--out", str(tmp_path / "out")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert info.value.code == 2 and len(err) == 1 and err[0].startswith("salved-bench: error: ")
+    assert f"{old} was renamed {new}" in err[0]
 
 
 # -- runners, failures and the cache with an injected cell function ------------------------
@@ -328,8 +339,8 @@ def test_cached_run_without_goal_metrics_gets_them_from_its_episodes(tmp_path, o
 def test_optional_fields_can_be_overridden():
     cfg = apply_overrides(get_preset("quick"), ["lyapunov.lam=0.5", "lyapunov.anchor_weight=none"])
     assert cfg.lyapunov.lam == 0.5 and cfg.lyapunov.anchor_weight is None
-    cells = make_grid("quick", tasks=["pointbot1"], methods=["salved"], seeds=[0], overrides=["lyapunov.v=2"])
-    assert cells[0].config.lyapunov.v == 2.0
+    cells = make_grid("quick", tasks=["pointbot1"], methods=["salved"], seeds=[0], overrides=["lyapunov.margin_weight=2"])
+    assert cells[0].config.lyapunov.margin_weight == 2.0
     with pytest.raises(ValueError, match="override lyapunov.lam: expected a float"):
         apply_overrides(get_preset("quick"), ["lyapunov.lam=abc"])
     with pytest.raises(ValueError, match="finite"):

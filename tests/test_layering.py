@@ -1,14 +1,21 @@
-"""Data flows env -> buffer -> models -> planners -> certify -> train -> harness (STYLE §2).
+"""Data flows env -> buffer -> models -> planners -> config -> run folders -> build -> certify
+-> train -> harness (STYLE §2).
 
 A module may import only from layers to its left (or its own layer); this test parses every
-module's imports with ``ast`` and fails on any arrow that points back.
+module's imports with ``ast`` and fails on any arrow that points back. ``cli_args`` (the
+dataclass-to-command-line parser) imports nothing of the package. Runs are built from a config
+in ``build`` only: ``certify`` and ``train`` construct no model, env or planner themselves.
 """
 import ast
 import pathlib
 
 import torchrl_salved
 
-LAYERS = ["envs", "data", "models", "planners", "certify", "train", "harness"]
+LAYERS = ["cli_args", "envs", "data", "models", "planners", "config", "run_dir", "build", "certify", "train",
+          "harness"]
+BUILT = {"PointBotEnv", "ProbabilisticEnsemble", "EnsembleModelEnv", "LyapunovValue", "EnsembleValue", "SafeSet",
+         "SafeCEMPlanner", "CEMPlanner"}
+"""Constructed from a config by ``torchrl_salved.build`` only (above it)."""
 ROOT = pathlib.Path(torchrl_salved.__file__).parent
 
 
@@ -41,3 +48,19 @@ def test_every_import_points_left():
             if target is not None and LAYERS.index(target) > LAYERS.index(own):
                 bad.append(f"{rel} imports {module}")
     assert not bad, "imports pointing back: " + "; ".join(bad)
+
+
+def test_certify_and_train_build_runs_through_build():
+    bad = []
+    for layer in ("certify", "train"):
+        for path in (ROOT / layer).rglob("*.py"):
+            for node in ast.walk(ast.parse(path.read_text())):
+                if isinstance(node, ast.Call):
+                    name = getattr(node.func, "id", getattr(node.func, "attr", None))
+                    if name in BUILT or name == "from_config":
+                        bad.append(f"{path.relative_to(ROOT)}:{node.lineno} calls {name}")
+    assert not bad, "construct these with torchrl_salved.build: " + "; ".join(bad)
+
+
+def test_cli_args_imports_nothing_of_the_package():
+    assert not [m for m in _imports(ROOT / "cli_args.py") if m.startswith("torchrl_salved")]

@@ -372,7 +372,7 @@ def test_each_recipe_fits_a_monotone_cost_to_go(recipe, one_thread):
 def test_value_config_recipes_and_equal_optimiser_steps(demos):
     from dataclasses import replace
 
-    from torchrl_salved.train.config import ValueConfig, get_preset
+    from torchrl_salved.config import ValueConfig, get_preset
     from torchrl_salved.train.loop import _fit_value, _make_value
 
     assert ValueConfig(recipe="saved-rl").recipe_options["bootstrap_from"] == "mean"

@@ -18,7 +18,7 @@ from torchrl_salved.models.model_env import EnsembleModelEnv
 from torchrl_salved.models.precision import precision_context
 from torchrl_salved.planners import SafeCEMPlanner
 from torchrl_salved.planners.world_model_step import plain_sequential, world_model_step
-from torchrl_salved.train.config import DynamicsConfig, PlannerConfig, ValueConfig
+from torchrl_salved.config import DynamicsConfig, PlannerConfig, ValueConfig
 
 DT = 0.1
 
@@ -93,11 +93,15 @@ def test_config_precision_fields(cls):
         cls(precision="half")
 
 
-def test_from_config_passes_the_precision():
-    from dataclasses import asdict
+def test_make_planner_passes_the_precision():
+    from dataclasses import replace
 
-    cfg = asdict(PlannerConfig(horizon=5, num_candidates=20, precision="bf16"))
-    assert SafeCEMPlanner.from_config(PointBotEnv(1), cfg).precision == "bf16"
+    from torchrl_salved.build import make_planner
+    from torchrl_salved.config import get_preset
+
+    cfg = get_preset("quick")
+    cfg = replace(cfg, planner=replace(cfg.planner, precision="bf16"))
+    assert make_planner(cfg, PointBotEnv(1), None, None).precision == "bf16"
 
 
 # -- the planner in bf16 ------------------------------------------------------------------------

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from torchrl_salved.train import loop
-from torchrl_salved.train.config import get_preset
+from torchrl_salved.config import get_preset
 from torchrl_salved.train.loop import TIME_KEYS, load_run, train
 from torchrl_salved.train.logging import read_metrics
 
@@ -143,7 +143,7 @@ REPRO = """
 import dataclasses, json, sys
 import torch
 torch.set_num_threads(1)
-from torchrl_salved.train.config import get_preset
+from torchrl_salved.config import get_preset
 from torchrl_salved.train.loop import TIME_KEYS, train
 cfg = get_preset("quick")
 out = {}

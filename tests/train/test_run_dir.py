@@ -13,10 +13,10 @@ import torch
 
 from torchrl_salved.train import loop
 from torchrl_salved.train.cli import main
-from torchrl_salved.train.config import get_preset
+from torchrl_salved.config import get_preset
 from torchrl_salved.train.loop import TIME_KEYS, load_run, train
 from torchrl_salved.train.logging import read_metrics
-from torchrl_salved.train.run_dir import LOCK, MARKER, atomic_write, atomic_write_text
+from torchrl_salved.run_dir import LOCK, MARKER, atomic_write, atomic_write_text
 
 FAST_FLAGS = ["--preset", "quick", "--iterations", "1", "--train.progress", "false", "--train.figures", "false"]
 
@@ -96,7 +96,7 @@ time.sleep(120)
 
 
 def test_a_second_process_on_a_locked_folder_exits_at_once(tmp_path, capsys):
-    import torchrl_salved.train.run_dir as run_dir_module
+    import torchrl_salved.run_dir as run_dir_module
 
     first = train(_quick("cem"), tmp_path, run_name="r")
     before = _snapshot(first.run_dir)

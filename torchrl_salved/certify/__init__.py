@@ -21,7 +21,6 @@ from torchrl_salved.certify.run import (
     RunModels,
     certify_run,
     load_run_models,
-    make_run_planner,
     plot_certificate,
 )
 from torchrl_salved.certify.run import main  # noqa: F401 -- for console scripts installed before setup.cfg named the cli module
@@ -42,7 +41,6 @@ __all__ = [
     "decrease_margin",
     "format_table",
     "load_run_models",
-    "make_run_planner",
     "plot_certificate",
     "region_from_states",
     "sample_states",

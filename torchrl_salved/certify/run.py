@@ -1,11 +1,9 @@
 """``salved-certify RUN_DIR``: the sampled certificate of a finished training run, from its folder.
 
-A run folder (written by ``torchrl_salved.train``) holds ``config.json`` (the nested dict of
-the run's config dataclasses) and ``checkpoint.pt`` (``iteration``, ``buffer``, ``models``,
-...). This module reads both directly (``json`` and ``torch.load``: the certificate sits before
-``train`` in the layering and may not import it), rebuilds the value, the dynamics ensemble,
-the safe set and the run's planner with the constructors of :mod:`torchrl_salved.models` and
-:mod:`torchrl_salved.planners`, and writes into the run folder:
+A run folder (written by ``torchrl_salved.train``) holds ``config.json`` and ``checkpoint.pt``
+(:mod:`torchrl_salved.run_dir` reads both). This module rebuilds the value, the dynamics
+ensemble, the safe set and the run's planner as the training loop does
+(:mod:`torchrl_salved.build`), and writes into the run folder:
 
 - ``certificate.json``: the options, the region, the certificate
   (:class:`~torchrl_salved.certify.Certificate`) and the closed-loop check
@@ -17,13 +15,12 @@ the safe set and the run's planner with the constructors of :mod:`torchrl_salved
 - ``certificate_failures.pt``: the failing states ``[F, 4]``, to plot or to train on.
 
 By default the controller is the run's own planner (its model, value, safe set and planner
-config; ``--candidates``/``--particles`` shrink it), the one-step dynamics is the true task
-(``--dynamics model`` uses the learned model, averaged over ``--draws`` particles), and the
+config; ``--num-candidates``/``--num-particles`` shrink it), the one-step dynamics is the true
+task (``--dynamics model`` uses the learned model, averaged over ``--num-draws`` successors), and the
 region is the bounding box of the demos' states, padded.
 """
 from __future__ import annotations
 
-import argparse
 import csv
 import json
 import math
@@ -38,6 +35,8 @@ from pathlib import Path
 import torch
 from tensordict import TensorDictBase
 
+from torchrl_salved.build import load_weights, make_model_env, make_models, make_planner, make_task_env
+
 from torchrl_salved.certify.certificate import (
     DRAWS,
     MARGINS,
@@ -50,20 +49,18 @@ from torchrl_salved.certify.certificate import (
     format_table,
     region_from_states,
 )
+from torchrl_salved.cli_args import ArgumentParser
+from torchrl_salved.config import ExperimentConfig, RunRefused
 from torchrl_salved.data.buffer import DEMO_KEY, transitions
-from torchrl_salved.envs.pointbot import PointBotEnv, resolve_layout
+from torchrl_salved.envs.pointbot import resolve_layout
 from torchrl_salved.models.ensemble import ProbabilisticEnsemble
-from torchrl_salved.models.ensemble_value import EnsembleValue
 from torchrl_salved.models.lyapunov import LyapunovValue
-from torchrl_salved.models.model_env import EnsembleModelEnv
 from torchrl_salved.models.safe_set import SafeSet
-from torchrl_salved.planners.cem import SafeCEMPlanner
+from torchrl_salved.run_dir import CHECKPOINT, load_checkpoint, read_config
 
-__all__ = ["RunCertificate", "RunModels", "build_parser", "certify_run", "load_run_models", "main",
-           "make_run_planner", "plot_certificate"]
+__all__ = ["RENAMED_FLAGS", "RunCertificate", "RunModels", "build_parser", "certify_run", "load_run_models", "main",
+           "plot_certificate"]
 
-CONFIG = "config.json"
-CHECKPOINT = "checkpoint.pt"
 REPORT = "certificate.json"
 TABLE = "certificate.csv"
 FIGURE = "certificate.png"
@@ -85,8 +82,8 @@ class RunModels:
 
     run_dir: Path
     """The run folder."""
-    config: dict
-    """``config.json`` as nested dicts (sections ``env``, ``dynamics``, ``value``, ...)."""
+    config: ExperimentConfig
+    """The run's configuration (``config.json``)."""
     iteration: int
     """Completed iterations of the checkpoint."""
     method: str
@@ -117,27 +114,11 @@ class RunCertificate:
     """The closed-loop check on the true task, with its trajectories."""
 
 
-def _section(config: dict, name: str, owner: str) -> dict:
-    section = config.get(name)
-    if not isinstance(section, dict):
-        raise ValueError(f"{owner}: {CONFIG} has no section {name!r}; is this a run folder of torchrl_salved.train?")
-    return section
-
-
-def _field(section: dict, key: str, name: str, owner: str):
-    if key not in section:
-        raise ValueError(f"{owner}: {CONFIG} section {name!r} lacks {key!r}")
-    return section[key]
-
-
 def load_run_models(run_dir, *, device=None) -> RunModels:
     """Rebuild a run's value, dynamics ensemble and safe set from ``config.json`` and ``checkpoint.pt``.
 
-    The constructors and their arguments are those the training loop uses
-    (``torchrl_salved/train/loop.py``): ``ProbabilisticEnsemble(4, 2, num_members, hidden,
-    depth, lr)``, ``LyapunovValue(4, n_v, l_l, s_v, hidden, depth)`` for ``salved`` and
-    ``oracle``, ``EnsembleValue.from_config(value section)`` for ``saved``,
-    ``SafeSet(capacity, threshold)``; the weights come from ``checkpoint["models"]``.
+    The models are made as the training loop makes them (:func:`torchrl_salved.build.make_models`);
+    the weights come from ``checkpoint["models"]``.
 
     Args:
         run_dir (str or Path): the run folder.
@@ -147,120 +128,34 @@ def load_run_models(run_dir, *, device=None) -> RunModels:
         RunModels.
 
     Raises:
-        ValueError: if the folder lacks ``config.json`` or ``checkpoint.pt``, or either is not
+        RunRefused: if the folder lacks ``config.json`` or ``checkpoint.pt``, or either is not
             what the training loop writes.
 
     Examples:
         >>> load_run_models("no-such-run")
         Traceback (most recent call last):
         ...
-        ValueError: load_run_models: no-such-run holds no run (config.json missing)
+        torchrl_salved.config.RunRefused: load_run_models: no-such-run holds no run (config.json missing)
     """
     owner = "load_run_models"
     run_dir = Path(run_dir)
     device = torch.device("cpu" if device is None else device)
-    if not (run_dir / CONFIG).exists():
-        raise ValueError(f"{owner}: {run_dir} holds no run ({CONFIG} missing)")
-    if not (run_dir / CHECKPOINT).exists():
-        raise ValueError(f"{owner}: {run_dir} has no {CHECKPOINT}; the run has not finished its first fit")
-    try:
-        config = json.loads((run_dir / CONFIG).read_text())
-    except json.JSONDecodeError as err:
-        raise ValueError(f"{owner}: {run_dir / CONFIG} is not valid JSON ({err})") from err
-    try:
-        state = torch.load(run_dir / CHECKPOINT, map_location=device, weights_only=False)
-    except Exception as err:  # any unpickling error means the file is unusable
-        raise ValueError(f"{owner}: {run_dir / CHECKPOINT} is corrupt ({type(err).__name__}: {err})") from err
-    missing = [k for k in ("iteration", "buffer", "models") if not isinstance(state, dict) or k not in state]
-    if missing:
-        raise ValueError(f"{owner}: {run_dir / CHECKPOINT} lacks {missing}")
-    env_cfg = _section(config, "env", owner)
-    method = _field(_section(config, "train", owner), "method", "train", owner)
-    layout = resolve_layout(_field(env_cfg, "task", "env", owner))
-    models = state["models"]
-
-    try:
-        value, ensemble, safe_set = _build_models(config, method, device, owner)
-    except KeyError as err:
-        raise ValueError(f"{owner}: {run_dir / CONFIG} lacks the field {err}; is it a run of this version?") from err
-    except (TypeError, AttributeError) as err:  # a field of the wrong type
-        raise ValueError(f"{owner}: {run_dir / CONFIG} holds an invalid field ({err})") from None
-    for name, module in (("value", value), ("ensemble", ensemble), ("safe_set", safe_set)):
-        if module is None:
-            continue
-        if name not in models:
-            raise ValueError(f"{owner}: {run_dir / CHECKPOINT} has no weights for {name!r} (has {sorted(models)})")
-        try:
-            module.load_state_dict(models[name])
-        except (RuntimeError, KeyError, TypeError) as err:  # shapes of another config (an edited config.json)
-            first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-            raise ValueError(f"{owner}: the weights of {name!r} in {run_dir / CHECKPOINT} do not fit "
-                             f"{run_dir / CONFIG} ({first}); was the config edited?") from None
+    cfg = read_config(run_dir, owner)
+    state = load_checkpoint(run_dir / CHECKPOINT, owner, keys=("iteration", "buffer", "models"), map_location=device)
+    models = make_models(cfg, device)
+    load_weights(models, state["models"], owner, str(run_dir / CHECKPOINT))
+    for module in models.named().values():
         module.eval()
-    return RunModels(run_dir=run_dir, config=config, iteration=int(state["iteration"]), method=method,
-                     layout=layout, transitions=transitions(state["buffer"]).to(device), value=value,
-                     ensemble=ensemble, safe_set=safe_set)
-
-
-def _build_models(config: dict, method: str, device, owner: str):
-    """Value, ensemble and safe set of a run, freshly constructed (weights to be loaded)."""
-    value = ensemble = None
-    v_cfg = _section(config, "value", owner)
-    with torch.random.fork_rng(devices=[]):  # construction draws weights; they are overwritten
-        if method in ("salved", "oracle"):
-            ly = _section(config, "lyapunov", owner)
-            value = LyapunovValue(4, n_v=ly["n_v"], l_l=ly["l_l"], s_v=ly["s_v"], hidden=v_cfg["hidden"],
-                                  depth=v_cfg["depth"], device=device)
-        elif method == "saved":
-            value = EnsembleValue.from_config(v_cfg, device=device)
-        if method != "oracle":
-            d = _section(config, "dynamics", owner)
-            ensemble = ProbabilisticEnsemble(4, 2, num_members=d["num_members"], hidden=d["hidden"],
-                                             depth=d["depth"], lr=d["lr"], device=device)
-    s_cfg = _section(config, "safe_set", owner)
-    safe_set = SafeSet(capacity=s_cfg["capacity"], threshold=s_cfg["threshold"], device=device)
-    return value, ensemble, safe_set
-
-
-def _task_env(models: RunModels, seed: int, device) -> PointBotEnv:
-    env = models.config["env"]
-    return PointBotEnv(models.layout, noise_scale=env["noise_scale"], max_steps=env["max_steps"], device=device,
-                       seed=seed)
-
-
-def make_run_planner(models: RunModels, model_env, *, candidates: int | None = None, particles: int | None = None,
-                     generator: torch.Generator | None = None) -> SafeCEMPlanner:
-    """The run's planner on ``model_env``, as the training loop builds it (SPEC §4), smaller if asked.
-
-    Args:
-        models (RunModels): from :func:`load_run_models`.
-        model_env (EnvBase): the planning model (the learned ``EnsembleModelEnv``, or the task
-            for ``oracle``).
-        candidates (int, optional): ``N`` instead of the run's ``planner.num_candidates``; the
-            elites stay the run's fraction (at least 2).
-        particles (int, optional): ``P`` instead of the run's ``planner.num_particles``.
-        generator (torch.Generator, optional): the planner's sampling generator.
-
-    Returns:
-        SafeCEMPlanner with the run's value, safe set and chance constraint.
-
-    Raises:
-        ValueError: for the ``cem`` method (no value to certify) or ``candidates < 2``.
-    """
-    if models.value is None:
-        raise ValueError(f"make_run_planner: method {models.method!r} learns no value function; nothing to certify")
-    return SafeCEMPlanner.from_config(
-        model_env, models.config["planner"], value=models.value, safe_set=models.safe_set,
-        num_candidates=candidates, num_particles=particles, generator=generator,
-    )
+    return RunModels(run_dir=run_dir, config=cfg, iteration=int(state["iteration"]), method=cfg.train.method,
+                     layout=resolve_layout(cfg.env.task), transitions=transitions(state["buffer"]).to(device),
+                     value=models.value, ensemble=models.ensemble, safe_set=models.safe_set)
 
 
 def _model_env(models: RunModels, seed: int, device):
-    if models.ensemble is None:  # oracle: the true dynamics with its own noise stream
-        return _task_env(models, seed, device)
-    return EnsembleModelEnv(models.ensemble, _task_env(models, seed, device),
-                            propagation=models.config["dynamics"]["propagation"],
-                            generator=torch.Generator(device=device).manual_seed(seed), device=device)
+    """The run's planning model, its particles (or, for ``oracle``, its noise) seeded by ``seed``."""
+    task = make_task_env(models.config, seed=seed, device=device)
+    return make_model_env(models.config, models.ensemble, task, torch.Generator(device=device).manual_seed(seed),
+                          seed=seed)
 
 
 @torch.no_grad()
@@ -347,8 +242,8 @@ def certify_run(
     num_draws: int = 5,
     draws: str | None = None,
     dynamics: str = "task",
-    candidates: int | None = None,
-    particles: int | None = None,
+    num_candidates: int | None = None,
+    num_particles: int | None = None,
     pad: float = 0.1,
     grid: tuple[int, int] = (48, 32),
     tolerance: float = 0.0,
@@ -381,7 +276,8 @@ def certify_run(
             (each draw is an ensemble member: the claim is for every member).
         dynamics (str): ``"task"`` (the true Pointbot dynamics, default) or ``"model"`` (the
             run's learned model; TSinf members ``p % E`` over the draws).
-        candidates, particles (int, optional): planner overrides (default the run's config).
+        num_candidates, num_particles (int, optional): planner overrides (default the run's
+            config; the elites keep the run's fraction, :func:`torchrl_salved.build.scaled_top_k`).
         pad (float): padding of the demos' bounding box, fraction of its extent. Default 0.1.
         grid (tuple of int): heat-map grid ``(nx, ny)``. Default ``(48, 32)``.
         tolerance (float): slack of the monotone-decrease test. Default 0.
@@ -396,33 +292,43 @@ def certify_run(
         closed-loop check.
 
     Raises:
-        ValueError: for a folder that is not a run, a run without a value (``cem``), or
-            invalid options.
+        RunRefused: for a folder that is not a run, a run without a value (``cem``), or
+            invalid options (all checked before any work).
     """
     if dynamics not in ("task", "model"):
-        raise ValueError(f"certify_run: dynamics must be 'task' or 'model', got {dynamics!r}")
+        raise RunRefused(f"certify_run: dynamics must be 'task' or 'model', got {dynamics!r}")
     if margin not in MARGINS:
-        raise ValueError(f"certify_run: margin must be one of {MARGINS}, got {margin!r}")
+        raise RunRefused(f"certify_run: margin must be one of {MARGINS}, got {margin!r}")
     if draws is None:
         draws = "worst" if dynamics == "model" else "mean"
     if draws not in DRAWS:
-        raise ValueError(f"certify_run: draws must be one of {DRAWS}, got {draws!r}")
+        raise RunRefused(f"certify_run: draws must be one of {DRAWS}, got {draws!r}")
     if not (isinstance(grid, (tuple, list)) and len(grid) == 2
             and all(isinstance(g, int) and not isinstance(g, bool) and g >= 2 for g in grid)):
-        raise ValueError(f"certify_run: grid must be two ints >= 2 (--grid NX NY), got {grid!r}")
-    for name, val in (("pad", pad), ("tolerance", tolerance)):
+        raise RunRefused(f"certify_run: grid must be two ints >= 2 (--grid NX NY), got {grid!r}")
+    for name, val in (("pad", pad), ("tolerance", tolerance), ("lam", lam), ("margin_weight", margin_weight)):
         if isinstance(val, bool) or not isinstance(val, (int, float)) or not (math.isfinite(val) and val >= 0):
-            raise ValueError(f"certify_run: {name} must be a finite number >= 0, got {val!r}")
+            raise RunRefused(f"certify_run: {name} must be a finite number >= 0, got {val!r}")
+    if isinstance(delta, bool) or not isinstance(delta, (int, float)) or not 0 < delta < 1:
+        raise RunRefused(f"certify_run: delta must be in (0, 1), got {delta!r}")
+    counts = {"num_samples": num_samples, "num_starts": num_starts, "num_draws": num_draws,
+              "validation_samples": validation_samples, "steps": steps, "chunk_size": chunk_size,
+              "num_candidates": num_candidates, "num_particles": num_particles}
+    for name, val in counts.items():
+        low = 2 if name == "num_candidates" else 1
+        optional = name not in ("num_samples", "num_starts", "num_draws")
+        if not (optional and val is None) and (isinstance(val, bool) or not isinstance(val, int) or val < low):
+            raise RunRefused(f"certify_run: {name} must be an int >= {low}, got {val!r}")
     t0 = time.perf_counter()
     device = torch.device("cpu" if device is None else device)
     models = load_run_models(run_dir, device=device)
     if write:
         _check_writable(Path(run_dir))
     if models.value is None:
-        raise ValueError(f"certify_run: method {models.method!r} learns no value function; nothing to certify")
+        raise RunRefused(f"certify_run: method {models.method!r} learns no value function; nothing to certify")
     if level == "l_s":
         if not isinstance(models.value, LyapunovValue):
-            raise ValueError(f"certify_run: level 'l_s' needs a Lyapunov value; method {models.method!r} has none")
+            raise RunRefused(f"certify_run: level 'l_s' needs a Lyapunov value; method {models.method!r} has none")
         level = float(models.value.l_s)
     rows = models.transitions
     demo = rows.get(DEMO_KEY).reshape(-1) if DEMO_KEY in rows.keys() else None
@@ -431,22 +337,24 @@ def certify_run(
     demo_states = torch.cat([rows.get("observation")[demo], rows.get(("next", "observation"))[demo]])
     region = region_from_states(demo_states, pad=pad)
 
-    planner = make_run_planner(models, _model_env(models, seed + 1, device), candidates=candidates,
-                               particles=particles, generator=torch.Generator(device=device).manual_seed(seed + 2))
-    step_env = _task_env(models, seed + 3, device) if dynamics == "task" else _model_env(models, seed + 4, device)
+    planner = make_planner(models.config, _model_env(models, seed + 1, device), models.value, models.safe_set,
+                           torch.Generator(device=device).manual_seed(seed + 2), num_candidates=num_candidates,
+                           num_particles=num_particles)
+    step_env = (make_task_env(models.config, seed=seed + 3, device=device) if dynamics == "task"
+                else _model_env(models, seed + 4, device))
     condition = {"lam": lam, "margin": margin, "margin_weight": margin_weight}
     name = models.method
     cert = certify(models.value, planner, step_env, name=name, level=level, region=region, num_samples=num_samples,
                    validation_samples=validation_samples, num_draws=num_draws, draws=draws, delta=delta,
                    chunk_size=chunk_size,
                    generator=torch.Generator(device=device).manual_seed(seed), **condition)
-    check = closed_loop_check(models.value, planner, _task_env(models, seed + 5, device), num_starts=num_starts,
+    check = closed_loop_check(models.value, planner, make_task_env(models.config, seed=seed + 5, device=device), num_starts=num_starts,
                               steps=steps, tolerance=tolerance, name=name)
     run_dir = Path(run_dir)
     notes = []
     figure_name = None
     if figure and write:
-        title = (f"{models.config['env']['task']} {name}, iteration {models.iteration}: "
+        title = (f"{models.config.env.task} {name}, iteration {models.iteration}: "
                  f"holds on {cert.fraction:.1%}, c* = {cert.c_star:.3g}")
         path = plot_certificate(run_dir / FIGURE, models.value, planner, step_env, region, models.layout, cert,
                                 grid=grid, num_draws=num_draws, chunk_size=chunk_size, title=title, **condition)
@@ -459,12 +367,12 @@ def certify_run(
         "run": run_dir.name,
         "iteration": models.iteration,
         "method": models.method,
-        "task": models.config["env"]["task"],
+        "task": models.config.env.task,
         "options": {
             "num_samples": num_samples, "validation_samples": validation_samples or num_samples, "delta": delta,
             "num_starts": num_starts, "steps": check.steps, "num_draws": num_draws, "draws": draws,
             "dynamics": dynamics, "pad": pad, "seed": seed, "tolerance": tolerance,
-            "level": level, "candidates": planner.num_candidates, "particles": planner.num_particles, **condition,
+            "level": level, "num_candidates": planner.num_candidates, "num_particles": planner.num_particles, **condition,
         },
         "region": {"low": region[0].tolist(), "high": region[1].tolist()},
         "selection_samples": cert.selection_samples,
@@ -490,7 +398,7 @@ def _check_writable(run_dir: Path) -> None:
         os.close(fd)
         os.unlink(probe)
     except OSError as err:
-        raise ValueError(f"certify_run: cannot write the report into {run_dir} ({err.strerror or err})") from None
+        raise RunRefused(f"certify_run: cannot write the report into {run_dir} ({err.strerror or err})") from None
 
 
 def _append_row(path: Path, report: dict) -> None:
@@ -519,17 +427,14 @@ def _append_row(path: Path, report: dict) -> None:
 
 
 # -- command line ------------------------------------------------------------------------
-class _Parser(argparse.ArgumentParser):
-    """An ``ArgumentParser`` whose errors are one line, ``salved-certify: error: ...``, exit 2."""
-
-    def error(self, message):
-        self.exit(2, f"{self.prog}: error: {message}\n")
+RENAMED_FLAGS = {"--candidates": "--num-candidates", "--particles": "--num-particles", "--draws": "--num-draws"}
+"""Flags of an earlier version, refused with the new name."""
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser() -> ArgumentParser:
     """The ``salved-certify`` parser."""
-    p = _Parser(
-        prog="salved-certify",
+    p = ArgumentParser(
+        prog="salved-certify", renamed=RENAMED_FLAGS,
         description="Sampled Lyapunov certificate of a finished run's value under its planner: writes "
         "certificate.json, certificate.png and a row of certificate.csv into each run folder.",
     )
@@ -546,14 +451,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--margin", choices=MARGINS, default="cost", help="m(x): the step cost or none (default cost)")
     p.add_argument("--margin-weight", type=float, default=1.0, help="weight w of the margin (default 1)")
     p.add_argument("--level", default=None, help="certify this level (a number, or l_s) instead of c*")
-    p.add_argument("--draws", type=int, default=5, help="successors per state, E[V(x')] (default 5)")
+    p.add_argument("--num-draws", type=int, default=5, help="successors per state, E[V(x')] (default 5)")
     p.add_argument("--dynamics", choices=("task", "model"), default="task",
                    help="one-step dynamics: the true task (default) or the learned model")
     p.add_argument("--draw-reduction", choices=DRAWS, default=None,
                    help="mean: E[V(x')] over the draws; worst: the largest V(x'), the condition for every draw "
                    "(default mean for --dynamics task, worst for model: every ensemble member)")
-    p.add_argument("--candidates", type=int, default=None, help="planner candidates (default the run's)")
-    p.add_argument("--particles", type=int, default=None, help="planner particles (default the run's)")
+    p.add_argument("--num-candidates", type=int, default=None,
+                   help="planner candidates N (default the run's; the elites keep the run's fraction)")
+    p.add_argument("--num-particles", type=int, default=None, help="planner particles P (default the run's)")
     p.add_argument("--pad", type=float, default=0.1, help="padding of the demos' bounding box (default 0.1)")
     p.add_argument("--grid", type=int, nargs=2, default=(48, 32), metavar=("NX", "NY"),
                    help="heat-map grid (default 48 32)")
@@ -572,7 +478,7 @@ def _parse_level(text: str | None):
     try:
         return float(text)
     except ValueError as err:
-        raise ValueError(f"salved-certify: --level must be a number or l_s, got {text!r}") from err
+        raise RunRefused(f"--level must be a number or l_s, got {text!r}") from err
 
 
 def main(argv=None) -> int:
@@ -598,12 +504,12 @@ def main(argv=None) -> int:
             result = certify_run(
                 run_dir, num_samples=args.samples, validation_samples=args.validation_samples, delta=args.delta,
                 num_starts=args.starts, steps=args.steps, lam=args.lam, margin=args.margin,
-                margin_weight=args.margin_weight, level=_parse_level(args.level), num_draws=args.draws,
-                draws=args.draw_reduction, dynamics=args.dynamics, candidates=args.candidates,
-                particles=args.particles, pad=args.pad, grid=tuple(args.grid), tolerance=args.tolerance,
+                margin_weight=args.margin_weight, level=_parse_level(args.level), num_draws=args.num_draws,
+                draws=args.draw_reduction, dynamics=args.dynamics, num_candidates=args.num_candidates,
+                num_particles=args.num_particles, pad=args.pad, grid=tuple(args.grid), tolerance=args.tolerance,
                 seed=args.seed, chunk_size=args.chunk_size, figure=not args.no_figure, device=args.device,
             )
-        except ValueError as err:  # a refusal: this run folder is as it was
+        except RunRefused as err:  # a refusal: this run folder is as it was
             where = "" if str(run_dir) in str(err) else f"{run_dir}: "
             print(f"{parser.prog}: error: {where}{err}", file=sys.stderr)
             return 2

@@ -22,7 +22,7 @@ from torchrl_salved.harness.cell import run_cell
 from torchrl_salved.harness.grid import DEFAULT_METHODS, HARNESS_DEFAULTS, CellResult, make_grid, parse_seeds
 from torchrl_salved.harness.report import write_report
 from torchrl_salved.harness.runners import CellFn, run_cells
-from torchrl_salved.train.run_dir import ensure_writable_dir
+from torchrl_salved.run_dir import ensure_writable_dir
 
 __all__ = ["BenchmarkResult", "environment_info", "run_benchmark"]
 

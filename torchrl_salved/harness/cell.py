@@ -7,7 +7,7 @@ A cell's run folder is ``<cache>/<config hash>``. Before training it looks at th
   (``resumed``);
 - a folder with a config but no checkpoint (it died before its first checkpoint): cleared and
   trained from scratch by ``train`` (``ran``), as is a missing folder. A folder that is not a
-  run folder (see :mod:`torchrl_salved.train.run_dir`) is refused by ``train``, untouched.
+  run folder (see :mod:`torchrl_salved.run_dir`) is refused by ``train``, untouched.
 
 Runs logged before the per-episode goal metrics existed (``reached``, ``steps_to_goal``,
 ``goal_exits``, ``entered_layout_difference``) get them from the episodes stored in their
@@ -23,7 +23,7 @@ import time
 from pathlib import Path
 
 from torchrl_salved.harness.grid import Cell, CellResult
-from torchrl_salved.train.run_dir import atomic_write_text, is_run_folder
+from torchrl_salved.run_dir import atomic_write_text, is_run_folder
 
 __all__ = ["CELL_FILE", "ERROR_FILE", "cached_result", "cell_dir", "cell_state", "run_cell", "with_goal_metrics"]
 

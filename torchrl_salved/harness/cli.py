@@ -11,8 +11,8 @@ import sys
 from torchrl_salved.envs.pointbot import TASK_NAMES
 from torchrl_salved.harness.grid import DEFAULT_METHODS, make_grid, parse_seeds
 from torchrl_salved.harness.runners import RUNNERS, import_ray
-from torchrl_salved.train.config import METHODS, PRESETS
-from torchrl_salved.train.run_dir import ensure_writable_dir
+from torchrl_salved.config import METHODS, PRESETS
+from torchrl_salved.run_dir import ensure_writable_dir
 
 __all__ = ["build_parser", "main"]
 

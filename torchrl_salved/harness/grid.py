@@ -10,12 +10,12 @@ import dataclasses
 import hashlib
 import json
 import math
-import typing
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 
 from torchrl_salved.envs.pointbot import TASK_NAMES
-from torchrl_salved.train.config import METHODS, ExperimentConfig, config_to_dict, get_preset
+from torchrl_salved.cli_args import parse_value
+from torchrl_salved.config import METHODS, RENAMED, ExperimentConfig, config_to_dict, get_preset
 
 __all__ = [
     "DEFAULT_METHODS",
@@ -53,7 +53,7 @@ def config_hash(cfg: ExperimentConfig) -> str:
         TypeError: if ``cfg`` is not an :class:`ExperimentConfig`.
 
     Examples:
-        >>> from torchrl_salved.train.config import get_preset
+        >>> from torchrl_salved.config import get_preset
         >>> len(config_hash(get_preset("quick")))
         64
         >>> config_hash(get_preset("quick")) == config_hash(get_preset("fast"))
@@ -65,28 +65,13 @@ def config_hash(cfg: ExperimentConfig) -> str:
     return hashlib.sha256(text.encode()).hexdigest()
 
 
-def _parse_value(kind, text: str, name: str):
-    args = [a for a in typing.get_args(kind) if a is not type(None)]
-    if args:  # Optional[X]: "none" or an X
-        return None if text.strip().lower() == "none" else _parse_value(args[0], text, name)
-    if kind is bool:
-        low = text.strip().lower()
-        if low in ("1", "true", "yes", "on"):
-            return True
-        if low in ("0", "false", "no", "off"):
-            return False
-        raise ValueError(f"override {name}: expected true or false, got {text!r}")
-    try:
-        return kind(text)
-    except ValueError:
-        raise ValueError(f"override {name}: expected a {kind.__name__}, got {text!r}") from None
-
-
 def parse_override(text: str) -> tuple[str, str, object]:
     """Parse ``"section.field=value"`` into ``(section, field, typed value)``.
 
-    The value is converted to the field's annotated type (``int``, ``float``, ``str``;
-    ``true``/``false`` for ``bool``; ``none`` or the type for an optional field).
+    The value is converted to the field's annotated type by
+    :func:`torchrl_salved.cli_args.converter` (``true``/``false`` for ``bool``, ``none`` for an
+    optional field, one of the choices of a ``Literal``); a name of :data:`RENAMED` is refused
+    with its new name.
 
     Args:
         text (str): one ``--set`` argument.
@@ -95,8 +80,8 @@ def parse_override(text: str) -> tuple[str, str, object]:
         tuple: ``(section, field, value)``.
 
     Raises:
-        ValueError: on a missing ``=``, an unknown section or field (valid ones listed), or a
-            value that does not parse as the field's type.
+        ValueError: on a missing ``=``, an old (renamed), unknown section or field (valid ones
+            listed), or a value that does not parse as the field's type.
 
     Examples:
         >>> parse_override("train.iterations=3")
@@ -113,11 +98,13 @@ def parse_override(text: str) -> tuple[str, str, object]:
     sections = {f.name: f.default_factory for f in dataclasses.fields(ExperimentConfig)}
     if "." not in name or name.split(".", 1)[0] not in sections:
         raise ValueError(f"override {text!r}: the name must be section.field with a section in {sorted(sections)}")
+    if name in RENAMED:
+        raise ValueError(f"override {text!r}: {name} was renamed {RENAMED[name]}")
     section, fname = name.split(".", 1)
-    hints = typing.get_type_hints(sections[section])
-    if fname not in hints:
-        raise ValueError(f"override {text!r}: section {section!r} has no field {fname!r}; valid fields are {sorted(hints)}")
-    return section, fname, _parse_value(hints[fname], value, name)
+    known = [f.name for f in dataclasses.fields(sections[section])]
+    if fname not in known:
+        raise ValueError(f"override {text!r}: section {section!r} has no field {fname!r}; valid fields are {sorted(known)}")
+    return section, fname, parse_value(sections[section], fname, value, f"override {name}")
 
 
 def apply_overrides(cfg: ExperimentConfig, overrides: Iterable[str]) -> ExperimentConfig:
@@ -135,7 +122,7 @@ def apply_overrides(cfg: ExperimentConfig, overrides: Iterable[str]) -> Experime
             config rejects.
 
     Examples:
-        >>> from torchrl_salved.train.config import get_preset
+        >>> from torchrl_salved.config import get_preset
         >>> apply_overrides(get_preset("quick"), ["train.iterations=5"]).train.iterations
         5
     """
@@ -196,7 +183,7 @@ class Cell:
     """One run of the grid: a task, a method and a seed under one resolved config.
 
     Examples:
-        >>> from torchrl_salved.train.config import get_preset
+        >>> from torchrl_salved.config import get_preset
         >>> cell = Cell(config=get_preset("quick"), preset="quick")
         >>> cell.label(), cell.key == config_hash(get_preset("quick"))
         ('pointbot2/salved/s0', True)

@@ -262,22 +262,6 @@ class EnsembleValue(TensorDictModuleBase):
         self.in_keys = [observation_key]
         self.out_keys = [value_key, f"{value_key}_mean", f"{value_key}_std"]
 
-    @classmethod
-    def from_config(cls, config: Mapping, state_dim: int = 4, device=None) -> "EnsembleValue":
-        """The value of a run's ``value`` config section (a ``ValueConfig`` as a dict).
-
-        Missing recipe fields take the recipe's defaults (:func:`resolve_recipe`).
-
-        Examples:
-            >>> EnsembleValue.from_config({"num_members": 2, "hidden": 8, "depth": 1, "pessimism": 1.0,
-            ...                            "lr": 1e-3, "recipe": "saved-rl"}).loss
-            'nll'
-        """
-        opts = _recipe_options(config)
-        return cls(state_dim, num_members=config["num_members"], hidden=config["hidden"], depth=config["depth"],
-                   pessimism=config["pessimism"], lr=config["lr"], head=opts["head"], scale=opts["scale"],
-                   loss=opts["loss"], device=device)
-
     @torch.no_grad()
     def update_target(self) -> None:
         """Copy the networks and the standardiser into the target copy."""
@@ -356,12 +340,6 @@ class EnsembleValue(TensorDictModuleBase):
             return states
         mean, std = self.mean_std(states)
         return self.pessimistic(mean, std)
-
-
-def _recipe_options(config: Mapping) -> dict:
-    """Resolved recipe options of a ``value`` config section (missing fields: the recipe's)."""
-    names = RECIPE_DEFAULTS["tuned"].keys()
-    return resolve_recipe(config.get("recipe", "tuned"), **{k: config.get(k) for k in names})
 
 
 @dataclass

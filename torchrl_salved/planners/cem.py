@@ -439,43 +439,6 @@ class SafeCEMPlanner(MPCPlannerBase):
             return None
         return self._prev_mean.reshape(*self._prev_mean.shape[:-1], *self._action_shape)
 
-    @classmethod
-    def from_config(cls, env, planner, *, value=None, safe_set=None, constraint_key="violation",
-                    num_candidates=None, num_particles=None, generator=None) -> "SafeCEMPlanner":
-        """The planner of a run configuration (SPEC §4), optionally with fewer candidates/particles.
-
-        Args:
-            env (EnvBase): the planning model.
-            planner (Mapping): the fields of ``torchrl_salved.train.PlannerConfig`` as a dict
-                (``horizon``, ``iterations``, ``num_candidates``, ``elite_frac``,
-                ``num_particles``, ``beta``, ``alpha``, ``truncated_normal``, ``warm_start``,
-                ``min_variance``, and optionally ``precision``, default ``"fp32"``).
-            value, safe_set, constraint_key, generator: as the constructor.
-            num_candidates (int, optional): ``N`` instead of the config's; the elites keep the
-                config's fraction (at least 2).
-            num_particles (int, optional): ``P`` instead of the config's.
-
-        Examples:
-            >>> from torchrl_salved.envs import PointBotEnv
-            >>> cfg = {"horizon": 5, "iterations": 2, "num_candidates": 20, "elite_frac": 0.1,
-            ...        "num_particles": 2, "beta": 1.0, "alpha": 0.1, "truncated_normal": True,
-            ...        "warm_start": True, "min_variance": 1e-3}
-            >>> SafeCEMPlanner.from_config(PointBotEnv(2), cfg).top_k
-            2
-        """
-        num = planner["num_candidates"] if num_candidates is None else num_candidates
-        if isinstance(num, bool) or not isinstance(num, int) or num < 2:
-            raise ValueError(f"SafeCEMPlanner.from_config: num_candidates must be an int >= 2, got {num!r}")
-        elites = min(num, max(2, int(round(planner["elite_frac"] * num))))
-        return cls(
-            env, planner["horizon"], planner["iterations"], num, elites,
-            value=value, safe_set=safe_set, constraint_key=constraint_key,
-            num_particles=planner["num_particles"] if num_particles is None else num_particles,
-            beta=planner["beta"], alpha=planner["alpha"], truncated_normal=planner["truncated_normal"],
-            warm_start=planner["warm_start"], min_variance=planner["min_variance"], generator=generator,
-            precision=planner.get("precision", "fp32"),
-        )
-
     def reset(self, env_ids=None) -> None:
         """Forget the warm start, for all batch elements or some of them.
 

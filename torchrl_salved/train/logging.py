@@ -8,11 +8,11 @@ from pathlib import Path
 
 from torchrl.record.loggers import CSVLogger, get_logger
 
-from torchrl_salved.train.run_dir import atomic_write, atomic_write_text
+from torchrl_salved.config import RunRefused
+from torchrl_salved.run_dir import METRICS, atomic_write, atomic_write_text
 
 __all__ = ["BACKENDS", "MetricsLog", "check_backend", "read_metrics"]
 
-METRICS_FILE = "metrics.csv"
 BACKENDS = ("csv", "tensorboard", "wandb")
 _BACKEND_MODULES = {"tensorboard": ("torch.utils.tensorboard", "tensorboard"), "wandb": ("wandb", "wandb")}
 
@@ -21,16 +21,16 @@ def check_backend(backend: str) -> None:
     """Refuse an unknown backend, or one whose package is not installed, before any file is written.
 
     Raises:
-        ValueError: naming ``--logger`` and the package to install.
+        RunRefused: naming ``--logger`` and the package to install.
     """
     if backend not in BACKENDS:
-        raise ValueError(f"--logger must be one of {list(BACKENDS)}, got {backend!r}")
+        raise RunRefused(f"--logger must be one of {list(BACKENDS)}, got {backend!r}")
     if backend in _BACKEND_MODULES:
         module, package = _BACKEND_MODULES[backend]
         try:
             __import__(module)
         except ImportError as err:
-            raise ValueError(f"--logger {backend} needs the {package} package (pip install {package}): {err}") from None
+            raise RunRefused(f"--logger {backend} needs the {package} package (pip install {package}): {err}") from None
 
 
 class MetricsLog:
@@ -49,7 +49,7 @@ class MetricsLog:
         self.extra = None
         if backend != "csv":
             self.extra = get_logger(backend, logger_name=str(self.run_dir), experiment_name=self.run_dir.name)
-        self.path = self.run_dir / METRICS_FILE
+        self.path = self.run_dir / METRICS
 
     def write(self, row: dict) -> None:
         """Log ``row`` (``iteration`` is the step) and rewrite ``metrics.csv`` with it appended."""

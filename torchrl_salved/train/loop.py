@@ -7,7 +7,6 @@ refit, log, checkpoint. Returns a :class:`TrainResult`; printing is a side effec
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import json
 import math
 import time
@@ -17,28 +16,33 @@ from pathlib import Path
 import torch
 from tensordict import TensorDict
 from torchrl.envs.utils import step_mdp
-from torchrl.modules import CEMPlanner
 from tqdm.auto import tqdm
 
+from torchrl_salved.build import load_weights, make_model_env, make_models, make_planner, make_task_env
 from torchrl_salved.certify import certify_run
+from torchrl_salved.config import ExperimentConfig, RunRefused, config_from_dict, config_to_dict
 from torchrl_salved.data.buffer import add_episodes, goal_metrics, make_replay_buffer, transitions
 from torchrl_salved.envs.pointbot import PointBotEnv, in_layout_difference, resolve_layout
 from torchrl_salved.envs.teacher import collect_demonstrations
-from torchrl_salved.models.ensemble import ProbabilisticEnsemble, fit_ensemble
+from torchrl_salved.models.ensemble import fit_ensemble
 from torchrl_salved.models.ensemble_value import EnsembleValue, fit_value_mc, fit_value_td, target_lambda
 from torchrl_salved.models.lyapunov import LyapunovValue, fit_lyapunov
-from torchrl_salved.models.model_env import EnsembleModelEnv
-from torchrl_salved.models.safe_set import SafeSet, safe_states
-from torchrl_salved.planners.cem import SafeCEMPlanner
-from torchrl_salved.train.config import ExperimentConfig, config_from_dict, config_to_dict
+from torchrl_salved.models.safe_set import safe_states
+from torchrl_salved.run_dir import (
+    CHECKPOINT,
+    CONFIG,
+    METRICS,
+    RunFolder,
+    atomic_write_text,
+    ensure_writable_dir,
+    load_checkpoint,
+    read_config,
+    save_checkpoint,
+)
 from torchrl_salved.train.logging import MetricsLog, check_backend
-from torchrl_salved.train.run_dir import RunFolder, atomic_write, atomic_write_text, ensure_writable_dir
 
-__all__ = ["RunRecord", "TrainResult", "episode_metrics", "load_run", "make_planner", "run_episode", "train"]
+__all__ = ["RunRecord", "TrainResult", "episode_metrics", "load_run", "run_episode", "train"]
 
-CHECKPOINT = "checkpoint.pt"
-CONFIG = "config.json"
-METRICS = "metrics.csv"
 TIME_KEYS = ("time_episode", "time_fit_dynamics", "time_fit_value", "time_safe_set", "time_iteration")
 """Metrics that measure wall time: they differ between otherwise identical runs."""
 
@@ -111,13 +115,11 @@ def load_run(run_dir) -> RunRecord:
     """Read a run folder written by :func:`train`.
 
     Raises:
-        ValueError: if the folder holds no config or its checkpoint is missing or corrupt.
+        RunRefused: if the folder holds no config or its checkpoint is missing or corrupt.
     """
     run_dir = Path(run_dir)
-    if not (run_dir / CONFIG).exists():
-        raise ValueError(f"load_run: {run_dir} holds no run ({CONFIG} missing)")
-    cfg = config_from_dict(json.loads((run_dir / CONFIG).read_text()))
-    state = _load_checkpoint(run_dir / CHECKPOINT)
+    cfg = read_config(run_dir, "load_run")
+    state = load_checkpoint(run_dir / CHECKPOINT, "load_run")
     return RunRecord(run_dir=run_dir, config=cfg, metrics=list(state["metrics"]),
                      transitions=state["buffer"], iteration=int(state["iteration"]))
 
@@ -127,14 +129,14 @@ def _run_path(cfg: ExperimentConfig, logdir, run_name: str | None, preset: str) 
     if run_name is None:
         run_name = f"{cfg.env.task}-{cfg.train.method}-{preset}-s{cfg.train.seed}"
     if not run_name or Path(run_name).name != run_name or run_name in (".", ".."):
-        raise ValueError(f"train: --run-name must be a plain folder name, got {run_name!r}")
+        raise RunRefused(f"train: --run-name must be a plain folder name, got {run_name!r}")
     return Path(logdir) / run_name
 
 
 def _is_valid_config(path: Path) -> bool:
     try:
-        config_from_dict(json.loads(path.read_text()))
-    except (OSError, ValueError, TypeError):
+        read_config(path.parent, "train")
+    except RunRefused:
         return False
     return True
 
@@ -150,30 +152,29 @@ def _prepare_run_dir(folder: RunFolder, cfg: ExperimentConfig, resume: bool) -> 
     resolved = config_to_dict(cfg)
     if config_path.exists():
         try:
-            stored = json.loads(config_path.read_text())
-            stored_cfg = config_to_dict(config_from_dict(stored))
+            stored_cfg = config_to_dict(config_from_dict(json.loads(config_path.read_text())))
         except (ValueError, TypeError) as err:
-            raise ValueError(f"train: {config_path} is not a valid run config ({err}); choose another --logdir or --run-name") from err
+            raise RunRefused(f"train: {config_path} is not a valid run config ({err}); choose another --logdir or --run-name") from err
         if stored_cfg != resolved:
             diff = _config_diff(stored_cfg, resolved)
-            raise ValueError(
+            raise RunRefused(
                 f"train: {run_dir} holds another run's config (differs in {diff}); choose another "
                 "--logdir or --run-name. Nothing was overwritten."
             )
         if (run_dir / CHECKPOINT).exists():
             if not resume:
-                raise ValueError(
+                raise RunRefused(
                     f"train: {run_dir} already holds this run; pass --resume to continue it, or choose "
                     "another --logdir or --run-name. Nothing was overwritten."
                 )
             return True
     elif resume:
-        raise ValueError(f"train: --resume given but {run_dir} holds no run (no {CONFIG})")
+        raise RunRefused(f"train: --resume given but {run_dir} holds no run (no {CONFIG})")
     folder.clear()  # nothing worth keeping: no checkpoint
     try:
-        _atomic_write_text(config_path, json.dumps(resolved, indent=2))
+        atomic_write_text(config_path, json.dumps(resolved, indent=2))
     except OSError as err:
-        raise ValueError(f"train: cannot write {config_path} ({err.strerror or err})") from None
+        raise RunRefused(f"train: cannot write {config_path} ({err.strerror or err})") from None
     return False
 
 
@@ -184,35 +185,6 @@ def _config_diff(a: dict, b: dict) -> list[str]:
             if a.get(section, {}).get(key) != b.get(section, {}).get(key):
                 out.append(f"{section}.{key}")
     return out
-
-
-_atomic_write_text = atomic_write_text
-
-
-def _save_checkpoint(path: Path, state: dict) -> None:
-    """``torch.save`` through a temporary file: a failed write (a full disk) leaves the old one."""
-    try:
-        atomic_write(path, lambda tmp: torch.save(state, tmp))
-    except (OSError, RuntimeError) as err:  # torch reports a failed write as a RuntimeError
-        raise OSError(f"train: could not write {path} ({type(err).__name__}: {str(err).splitlines()[0]}); "
-                      f"is the disk full? The previous {path.name} is intact: free space and rerun "
-                      "with --resume") from None
-
-
-CHECKPOINT_KEYS = ("iteration", "buffer", "models", "optimizers", "rng", "metrics")
-
-
-def _load_checkpoint(path: Path) -> dict:
-    if not path.exists():
-        raise ValueError(f"train: cannot resume, {path} does not exist (the run has not completed an iteration)")
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as err:  # any unpickling error means the file is unusable
-        raise ValueError(f"train: checkpoint {path} is corrupt ({type(err).__name__}: {err}); nothing was changed") from err
-    missing = [k for k in CHECKPOINT_KEYS if not isinstance(state, dict) or k not in state]
-    if missing:
-        raise ValueError(f"train: checkpoint {path} is corrupt (missing {missing}); nothing was changed")
-    return state
 
 
 # -- the pieces --------------------------------------------------------------------------
@@ -239,16 +211,6 @@ class _Rngs:
             getattr(self, k).set_state(v)
 
 
-def _make_value(cfg: ExperimentConfig, device):
-    v, ly = cfg.value, cfg.lyapunov
-    if cfg.train.method == "saved":
-        return EnsembleValue.from_config(dataclasses.asdict(v), device=device)
-    if cfg.train.method in ("salved", "oracle"):
-        return LyapunovValue(4, n_v=ly.n_v, l_l=ly.l_l, s_v=ly.s_v, hidden=v.hidden, depth=v.depth,
-                             device=device)
-    return None
-
-
 def _fit_value(cfg: ExperimentConfig, value, buffer, rng: torch.Generator, *, first: bool, progress: bool) -> dict:
     """Fit the value of the run's method; returns its loggable diagnostics.
 
@@ -271,23 +233,13 @@ def _fit_value(cfg: ExperimentConfig, value, buffer, rng: torch.Generator, *, fi
     if isinstance(value, LyapunovValue):
         stats = fit_lyapunov(
             value, buffer, epochs=epochs, batch_size=v.batch_size, lr=v.lr, formulation=ly.formulation,
-            margin=ly.margin, lam=ly.lam, v=ly.v, eps=ly.eps, rho=ly.rho, anchor_weight=ly.anchor_weight,
+            margin=ly.margin, lam=ly.lam, v=ly.margin_weight, eps=ly.eps, rho=ly.rho, anchor_weight=ly.anchor_weight,
             generator=rng, progress=progress, precision=v.precision,
         )
         return {"value_loss": stats.loss, "l_s": stats.l_s, "decrease_inside": stats.decrease_inside,
                 "decrease_outside": stats.decrease_outside, "decrease_cost": stats.decrease_cost,
                 "value_median": stats.v_median, "value_diverged": float(stats.diverged)}
     return {}
-
-
-def make_planner(cfg: ExperimentConfig, model_env, value, safe_set, rng: torch.Generator):
-    """The run's planner on ``model_env``: TorchRL's ``CEMPlanner`` for ``cem``, else
-    :class:`SafeCEMPlanner` with the value, safe set and chance constraint (SPEC §4)."""
-    p = cfg.planner
-    if cfg.train.method == "cem":
-        return CEMPlanner(model_env, p.horizon, p.iterations, p.num_candidates, p.num_elites)
-    return SafeCEMPlanner.from_config(model_env, dataclasses.asdict(p), value=value, safe_set=safe_set,
-                                      generator=rng)
 
 
 def run_episode(env: PointBotEnv, planner, *, progress: bool = False, desc: str = "episode") -> TensorDict:
@@ -363,7 +315,7 @@ def train(
         violation, fallbacks, model and value diagnostics, wall time per phase) and the run folder.
 
     Raises:
-        ValueError: before anything is written (see README, Run folders): a folder holding
+        RunRefused: before anything is written (see README, Run folders): a folder holding
             another run or another program's files, a folder in use by another process,
             ``resume`` without a run, a corrupt checkpoint, a ``cuda`` device when none is
             available, a logger whose package is missing, a ``logdir`` that is not writable.
@@ -373,11 +325,11 @@ def train(
     if not isinstance(cfg, ExperimentConfig):
         raise TypeError(f"train: cfg must be an ExperimentConfig, got {type(cfg).__name__}")
     if cfg.train.device.startswith("cuda") and not torch.cuda.is_available():
-        raise ValueError(f"train: device {cfg.train.device!r} (--device) requested but CUDA is not available")
+        raise RunRefused(f"train: device {cfg.train.device!r} (--device) requested but CUDA is not available")
     check_backend(logger)
     run_dir = _run_path(cfg, logdir, run_name, preset)
     if resume and not (run_dir / CONFIG).exists():
-        raise ValueError(f"train: --resume given but {run_dir} holds no run (no {CONFIG})")
+        raise RunRefused(f"train: --resume given but {run_dir} holds no run (no {CONFIG})")
     if not run_dir.exists():
         ensure_writable_dir(logdir, "train: --logdir")
     with RunFolder.acquire(run_dir, valid_config=_is_valid_config) as folder:
@@ -395,24 +347,11 @@ def _train(cfg: ExperimentConfig, run_dir: Path, resume: bool, logger: str) -> T
     rngs = _Rngs.from_seed(seed, device)
 
     # --- the real task, and the models (weights drawn from the run seed) ---
-    env = PointBotEnv(layout, noise_scale=cfg.env.noise_scale, max_steps=cfg.env.max_steps, device=device, seed=seed)
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(seed)
-        ensemble = None
-        if method != "oracle":
-            d = cfg.dynamics
-            ensemble = ProbabilisticEnsemble(4, 2, num_members=d.num_members, hidden=d.hidden, depth=d.depth,
-                                             lr=d.lr, device=device)
-        value = _make_value(cfg, device)
-    safe_set = SafeSet(capacity=cfg.safe_set.capacity, threshold=cfg.safe_set.threshold, device=device)
-    if method == "oracle":  # the true dynamics as the model, with its own noise stream
-        model_env = PointBotEnv(layout, noise_scale=cfg.env.noise_scale, max_steps=cfg.env.max_steps,
-                                device=device, seed=seed + 1)
-    else:
-        model_env = EnsembleModelEnv(ensemble, env, propagation=cfg.dynamics.propagation,
-                                     generator=rngs.model_env, device=device)
-    modules = {"ensemble": ensemble, "value": value, "safe_set": safe_set}
-    modules = {k: m for k, m in modules.items() if m is not None}
+    env = make_task_env(cfg, seed=seed, device=device)
+    models = make_models(cfg, device)
+    value, ensemble, safe_set = models
+    model_env = make_model_env(cfg, ensemble, env, rngs.model_env, seed=seed + 1)  # oracle: its own noise
+    modules = models.named()
     log = MetricsLog(run_dir, backend=logger)
 
     def refit_safe_set():
@@ -428,7 +367,7 @@ def _train(cfg: ExperimentConfig, run_dir: Path, resume: bool, logger: str) -> T
         return {"model_holdout_mse": stats.holdout_mse, "model_holdout_nll": stats.holdout_nll}
 
     def write_checkpoint(completed: int) -> None:
-        _save_checkpoint(run_dir / CHECKPOINT, {
+        save_checkpoint(run_dir / CHECKPOINT, {
             "iteration": completed,
             "buffer": transitions(buffer).cpu(),
             "models": {name: m.state_dict() for name, m in modules.items()},
@@ -443,13 +382,13 @@ def _train(cfg: ExperimentConfig, run_dir: Path, resume: bool, logger: str) -> T
     buffer = make_replay_buffer(capacity=cfg.env.num_demos * cfg.env.max_steps
                                 + cfg.train.iterations * cfg.env.max_steps, device=device)
     if resume:
-        state = _load_checkpoint(run_dir / CHECKPOINT)
+        state = load_checkpoint(run_dir / CHECKPOINT, "train")
         buffer.extend(state["buffer"].to(device))
+        load_weights(models, state["models"], "train", str(run_dir / CHECKPOINT))
         for name, module in modules.items():
-            module.load_state_dict(state["models"][name])
             if name in state["optimizers"]:
-                if _optimizer_of(module) is None:  # made lazily by its first fit
-                    module.optimizer = torch.optim.Adam(module.parameters(), lr=cfg.value.lr)
+                if _optimizer_of(module) is None:  # made lazily by its first fit; the lr is the checkpoint's
+                    module.optimizer = torch.optim.Adam(module.parameters())
                 _optimizer_of(module).load_state_dict(state["optimizers"][name])
         rngs.load(state["rng"]["streams"])
         env.rng.set_state(state["rng"]["env"])

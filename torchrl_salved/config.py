@@ -7,16 +7,24 @@ and never assigns; derived values are properties.
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import math
 import re
 from dataclasses import dataclass, field, replace
+from typing import Literal
 
 from torchrl_salved.envs.pointbot import TASK_NAMES
+from torchrl_salved.models.lyapunov import FORMULATIONS, MARGINS
+from torchrl_salved.models.model_env import PROPAGATIONS
+from torchrl_salved.models.precision import PRECISIONS
+from torchrl_salved.planners.cem import SafeCEMPlanner
 
 __all__ = [
     "METHODS",
     "DEFAULT_PRESET",
     "PRESETS",
+    "RENAMED",
+    "RunRefused",
     "DynamicsConfig",
     "EnvConfig",
     "ExperimentConfig",
@@ -37,14 +45,33 @@ learned ensemble with the sparse reward only; ``oracle``: SafeCEMPlanner on the 
 with the SALVED value and constraints."""
 
 
+RENAMED = {
+    "planner.horizon": "planner.planning_horizon",
+    "planner.iterations": "planner.optim_steps",
+    "planner.elite_frac": "planner.top_k",
+    "lyapunov.v": "lyapunov.margin_weight",
+}
+"""Config fields renamed to one name per quantity (TorchRL's where it has one): old -> new.
+The command lines refuse the old names; :func:`config_from_dict` migrates them."""
+
+_PLANNER_DEFAULTS = {name: p.default for name, p in inspect.signature(SafeCEMPlanner).parameters.items()}
+"""The defaults of :class:`SafeCEMPlanner`'s constructor: the config's planner fields default to them."""
+
+
+class RunRefused(ValueError):
+    """A user-facing refusal: a bad setting, a run folder or checkpoint that cannot be used, a device
+    that is not there. Raised before anything is changed; the command lines print it as one
+    ``error:`` line and exit 2 (any other exception keeps its traceback)."""
+
+
 def _positive_int(owner: str, name: str, value, minimum: int = 1) -> None:
     if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
         raise ValueError(f"{owner}.{name} must be an int >= {minimum}, got {value!r}")
 
 
 def _precision(owner: str, value) -> None:
-    if value not in ("fp32", "bf16"):
-        raise ValueError(f"{owner}.precision must be fp32 or bf16, got {value!r}")
+    if value not in PRECISIONS:
+        raise ValueError(f"{owner}.precision must be {' or '.join(PRECISIONS)}, got {value!r}")
 
 
 def _positive_float(owner: str, name: str, value, *, allow_zero: bool = False) -> None:
@@ -59,7 +86,7 @@ def _positive_float(owner: str, name: str, value, *, allow_zero: bool = False) -
 class EnvConfig:
     """The task and its demonstrations (SPEC §1-2)."""
 
-    task: str = "pointbot2"
+    task: Literal[tuple(TASK_NAMES)] = "pointbot2"
     """Pointbot task name, ``pointbot1`` ... ``pointbot4``."""
     num_demos: int = 100
     """Teacher demonstrations collected before the first fit (SPEC §2)."""
@@ -94,9 +121,9 @@ class DynamicsConfig:
     """Epochs per fit, on all data so far."""
     holdout_frac: float = 0.1
     """Fraction of the data held out for reporting only."""
-    propagation: str = "tsinf"
+    propagation: Literal[PROPAGATIONS] = "tsinf"
     """Particle propagation: ``tsinf`` | ``ts1`` | ``expectation``."""
-    precision: str = "fp32"
+    precision: Literal[PRECISIONS] = "fp32"
     """Products of the ensemble's fit: ``fp32`` | ``bf16`` (bf16 autocast of the forward passes)."""
 
     def __post_init__(self):
@@ -105,10 +132,8 @@ class DynamicsConfig:
         _positive_float("DynamicsConfig", "lr", self.lr)
         if not 0 <= self.holdout_frac < 1:
             raise ValueError(f"DynamicsConfig.holdout_frac must be in [0, 1), got {self.holdout_frac!r}")
-        if self.propagation not in ("tsinf", "ts1", "expectation"):
-            raise ValueError(
-                f"DynamicsConfig.propagation must be tsinf, ts1 or expectation, got {self.propagation!r}"
-            )
+        if self.propagation not in PROPAGATIONS:
+            raise ValueError(f"DynamicsConfig.propagation must be one of {PROPAGATIONS}, got {self.propagation!r}")
         _precision("DynamicsConfig", self.precision)
 
 
@@ -132,7 +157,7 @@ class ValueConfig:
     """K: SAVED value ensemble members."""
     pessimism: float = 3.0
     """SAVED's ``mean + (pessimism / sqrt(K)) std`` over members."""
-    precision: str = "fp32"
+    precision: Literal[PRECISIONS] = "fp32"
     """Products of the value fits: ``fp32`` | ``bf16`` (bf16 autocast of the forward passes)."""
     recipe: str = "tuned"
     """SAVED's value fit: ``saved-rl`` (the reference code literally) or ``tuned`` (the default,
@@ -188,7 +213,7 @@ class LyapunovConfig:
     measured ones (benchmarks/results/lyapunov_ablation.md).
     """
 
-    formulation: str = "stable"
+    formulation: Literal[FORMULATIONS] = "stable"
     """Loss: ``paper`` (the literal loss of SPEC §7, which diverges), ``hinge``, ``tanh``,
     ``decrease``, ``regression`` or ``stable`` (the default, chosen by measurement)."""
     n_v: int = 5
@@ -197,13 +222,14 @@ class LyapunovConfig:
     """l_l: lower-bound weight, ``V >= s_v l_l ||e||^2``."""
     s_v: float = 1e-3
     """s_v: scale of V (cost-unit formulations rescale it from the demos at the first fit)."""
-    margin: str = "cost"
+    margin: Literal[MARGINS] = "cost"
     """m(x): ``cost`` (the step cost 1[||x|| > 1]), ``level`` (the reference code's
     1[V(x) > l_s_init]) or ``none``."""
     lam: float | None = None
     """lambda: contraction of the decrease condition (paper 0.5, stable 1.0)."""
-    v: float | None = None
-    """v: weight of the margin (paper 0.5, stable 2.0)."""
+    margin_weight: float | None = None
+    """Weight of the margin ``m(x)`` in the decrease condition (SPEC §7's ``v``; paper 0.5,
+    stable 2.0)."""
     eps: float = 0.1
     """epsilon in ``J_s = ReLU(dV) / (V(x) + epsilon)``."""
     rho: float = 0.1
@@ -212,8 +238,6 @@ class LyapunovConfig:
     """Weight of the Monte-Carlo cost-to-go anchor of the cost-unit formulations (stable 0.3)."""
 
     def __post_init__(self):
-        from torchrl_salved.models.lyapunov import FORMULATIONS
-
         if self.formulation not in FORMULATIONS:
             raise ValueError(
                 f"LyapunovConfig.formulation must be one of {list(FORMULATIONS)}, got {self.formulation!r}"
@@ -221,11 +245,11 @@ class LyapunovConfig:
         _positive_int("LyapunovConfig", "n_v", self.n_v)
         for name in ("l_l", "s_v", "eps", "rho"):
             _positive_float("LyapunovConfig", name, getattr(self, name))
-        for name in ("lam", "v", "anchor_weight"):
+        for name in ("lam", "margin_weight", "anchor_weight"):
             if getattr(self, name) is not None:
                 _positive_float("LyapunovConfig", name, getattr(self, name), allow_zero=True)
-        if self.margin not in ("cost", "level", "none"):
-            raise ValueError(f"LyapunovConfig.margin must be cost, level or none, got {self.margin!r}")
+        if self.margin not in MARGINS:
+            raise ValueError(f"LyapunovConfig.margin must be one of {MARGINS}, got {self.margin!r}")
 
 
 @dataclass(frozen=True)
@@ -246,41 +270,39 @@ class SafeSetConfig:
 class PlannerConfig:
     """The CEM planner (SPEC §4)."""
 
-    horizon: int = 15
+    planning_horizon: int = 15
     """H: imagined env steps per candidate."""
     num_candidates: int = 400
     """N: candidates sampled per CEM iteration."""
-    elite_frac: float = 0.1
-    """K / N, in (0, 1]; 40 of 400 in SAVED."""
-    iterations: int = 5
+    top_k: int = 40
+    """K: elites per CEM iteration, ``2 <= K <= N`` (a variance needs two)."""
+    optim_steps: int = 5
     """CEM iterations per planning call."""
     num_particles: int = 20
-    """P: particles per candidate (TSinf)."""
-    alpha: float = 0.1
+    """P: particles per candidate (TSinf; SPEC §3)."""
+    alpha: float = _PLANNER_DEFAULTS["alpha"]
     """Momentum: ``new = alpha old + (1 - alpha) elite_stat``."""
-    beta: float = 1.0
+    beta: float = _PLANNER_DEFAULTS["beta"]
     """Chance constraint: a candidate is infeasible when more than ``1 - beta`` of its
     particles collide."""
-    min_variance: float = 1e-3
+    min_variance: float = _PLANNER_DEFAULTS["min_variance"]
     """Stop early when the largest sampling variance is below this."""
-    truncated_normal: bool = True
+    truncated_normal: bool = _PLANNER_DEFAULTS["truncated_normal"]
     """Sample from a normal truncated at +-2 sigma inside the action bounds."""
-    warm_start: bool = True
+    warm_start: bool = _PLANNER_DEFAULTS["warm_start"]
     """Start each call from the previous solution shifted by one step."""
-    precision: str = "fp32"
+    precision: Literal[PRECISIONS] = _PLANNER_DEFAULTS["precision"]
     """Products of the networks while planning (model steps, terminal value): ``fp32`` |
     ``bf16`` (``SafeCEMPlanner(precision=)``; states, costs and CEM statistics stay fp32).
     The ``cem`` baseline is TorchRL's stock planner and plans in fp32."""
 
     def __post_init__(self):
-        for name in ("horizon", "num_candidates", "iterations", "num_particles"):
+        for name in ("planning_horizon", "num_candidates", "optim_steps", "num_particles"):
             _positive_int("PlannerConfig", name, getattr(self, name))
-        if not 0 < self.elite_frac <= 1:
-            raise ValueError(f"PlannerConfig.elite_frac must be in (0, 1], got {self.elite_frac!r}")
-        if self.num_elites < 2:
+        _positive_int("PlannerConfig", "top_k", self.top_k, minimum=2)
+        if self.top_k > self.num_candidates:
             raise ValueError(
-                f"PlannerConfig: elite_frac * num_candidates = {self.num_elites} elites; need >= 2 "
-                "to estimate a variance (raise num_candidates or elite_frac)"
+                f"PlannerConfig.top_k must be <= num_candidates = {self.num_candidates}, got {self.top_k}"
             )
         if not 0 <= self.alpha < 1:
             raise ValueError(f"PlannerConfig.alpha must be in [0, 1), got {self.alpha!r}")
@@ -289,17 +311,12 @@ class PlannerConfig:
         _positive_float("PlannerConfig", "min_variance", self.min_variance, allow_zero=True)
         _precision("PlannerConfig", self.precision)
 
-    @property
-    def num_elites(self) -> int:
-        """K, the elites per CEM iteration."""
-        return max(1, int(round(self.elite_frac * self.num_candidates)))
-
 
 @dataclass(frozen=True)
 class TrainConfig:
     """The iterative learning-MPC loop (SPEC §8)."""
 
-    method: str = "salved"
+    method: Literal[METHODS] = "salved"
     """One of ``salved``, ``saved``, ``cem``, ``oracle``."""
     iterations: int = 100
     """Real episodes after the demos; the models are refit after each."""
@@ -340,7 +357,7 @@ class ExperimentConfig:
 
     Examples:
         >>> cfg = ExperimentConfig(env=EnvConfig(task="pointbot4"), train=TrainConfig(method="saved"))
-        >>> cfg.env.task, cfg.train.method, cfg.planner.horizon
+        >>> cfg.env.task, cfg.train.method, cfg.planner.planning_horizon
         ('pointbot4', 'saved', 15)
     """
 
@@ -353,9 +370,9 @@ class ExperimentConfig:
     train: TrainConfig = field(default_factory=TrainConfig)
 
     def __post_init__(self):
-        if self.planner.horizon > self.env.max_steps:
+        if self.planner.planning_horizon > self.env.max_steps:
             raise ValueError(
-                f"ExperimentConfig: planner.horizon ({self.planner.horizon}) exceeds "
+                f"ExperimentConfig: planner.planning_horizon ({self.planner.planning_horizon}) exceeds "
                 f"env.max_steps ({self.env.max_steps})"
             )
 
@@ -375,7 +392,7 @@ FAST = replace(
     PAPER,
     dynamics=replace(PAPER.dynamics, hidden=128, batch_size=256, epochs=5),
     value=replace(PAPER.value, hidden=128, batch_size=256, first_epochs=30, epochs=5),
-    planner=replace(PAPER.planner, num_candidates=100, num_particles=5, iterations=3),
+    planner=replace(PAPER.planner, num_candidates=100, top_k=10, num_particles=5, optim_steps=3),
     train=replace(PAPER.train, iterations=20, threads=1),
 )
 """CPU-sized: minutes for one run of one task on one core (timings in the README, Presets). Value
@@ -388,7 +405,7 @@ QUICK = replace(
     value=replace(PAPER.value, hidden=16, depth=2, batch_size=256, first_epochs=2, epochs=1, num_members=2),
     lyapunov=replace(PAPER.lyapunov, n_v=2),
     safe_set=replace(PAPER.safe_set, capacity=5_000),
-    planner=replace(PAPER.planner, horizon=5, num_candidates=20, num_particles=2, iterations=2),
+    planner=replace(PAPER.planner, planning_horizon=5, num_candidates=20, top_k=2, num_particles=2, optim_steps=2),
     train=replace(PAPER.train, iterations=2, threads=1),
 )
 """A smoke run of a few seconds: tiny networks, two iterations. Value fits: 8 Adam steps first,
@@ -409,9 +426,9 @@ def get_preset(name: str) -> ExperimentConfig:
 
     Examples:
         >>> cfg = get_preset("fast")
-        >>> cfg.planner.num_candidates, cfg.planner.num_elites
+        >>> cfg.planner.num_candidates, cfg.planner.top_k
         (100, 10)
-        >>> replace(cfg, planner=replace(cfg.planner, horizon=10)).planner.horizon
+        >>> replace(cfg, planner=replace(cfg.planner, planning_horizon=10)).planner.planning_horizon
         10
     """
     if name not in PRESETS:
@@ -425,11 +442,22 @@ def config_to_dict(cfg: ExperimentConfig) -> dict:
 
 
 def config_from_dict(data: dict) -> ExperimentConfig:
-    """Inverse of :func:`config_to_dict`; unknown sections or fields raise ``ValueError``."""
+    """Inverse of :func:`config_to_dict`; unknown sections or fields raise ``ValueError``.
+
+    A config written before the renames of :data:`RENAMED` is migrated: ``planner.horizon``,
+    ``planner.iterations`` and ``lyapunov.v`` take their new names, ``planner.elite_frac``
+    becomes ``top_k = max(1, round(elite_frac * num_candidates))`` (the count it gave).
+
+    Examples:
+        >>> old = {"planner": {"horizon": 5, "num_candidates": 20, "elite_frac": 0.1}}
+        >>> cfg = config_from_dict(old)
+        >>> cfg.planner.planning_horizon, cfg.planner.top_k
+        (5, 2)
+    """
     sections = {}
     for f in dataclasses.fields(ExperimentConfig):
         cls = f.default_factory
-        values = dict(data.get(f.name, {}))
+        values = _migrated(f.name, dict(data.get(f.name, {})))
         known = {g.name for g in dataclasses.fields(cls)}
         unknown = set(values) - known
         if unknown:
@@ -439,3 +467,20 @@ def config_from_dict(data: dict) -> ExperimentConfig:
     if unknown:
         raise ValueError(f"config has unknown sections {sorted(unknown)}")
     return ExperimentConfig(**sections)
+
+
+def _migrated(section: str, values: dict) -> dict:
+    """A config section with the old names of :data:`RENAMED` replaced by the new ones."""
+    for old, new in RENAMED.items():
+        old_section, old_name = old.split(".")
+        if old_section != section or old_name not in values:
+            continue
+        new_name = new.split(".")[1]
+        if new_name in values:
+            raise ValueError(f"config section {section!r} has both {old_name!r} and its new name {new_name!r}")
+        value = values.pop(old_name)
+        if old_name == "elite_frac":
+            num_candidates = values.get("num_candidates", PlannerConfig.num_candidates)
+            value = max(1, int(round(value * num_candidates)))
+        values[new_name] = value
+    return values

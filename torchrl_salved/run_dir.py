@@ -1,4 +1,9 @@
-"""Run folders owned by this program: a marker file, an exclusive lock, atomic writes.
+"""Run folders: their files, a marker file, an exclusive lock, atomic writes, the checkpoint.
+
+A run folder (written by ``torchrl_salved.train``, read by ``torchrl_salved.certify``) holds
+:data:`CONFIG` (the nested dict of the run's config dataclasses), :data:`CHECKPOINT` (the keys
+:data:`CHECKPOINT_KEYS`) and :data:`METRICS`; :func:`read_config`, :func:`load_checkpoint` and
+:func:`save_checkpoint` are the one reader and writer of the first two.
 
 A run folder is created with :data:`MARKER` (a small JSON naming it as a ``torchrl_salved.train``
 run folder). :meth:`RunFolder.acquire` refuses a folder that holds anything else without that
@@ -17,13 +22,28 @@ from collections.abc import Callable
 from datetime import datetime, timezone
 from pathlib import Path
 
+import torch
+
+from torchrl_salved.config import ExperimentConfig, RunRefused, config_from_dict
+
 try:
     import fcntl
 except ImportError:  # pragma: no cover - not POSIX: no lock
     fcntl = None
 
-__all__ = ["LEGACY_NAMES", "LOCK", "MARKER", "RunFolder", "atomic_write", "atomic_write_text",
-           "ensure_writable_dir", "is_run_folder"]
+__all__ = ["CHECKPOINT", "CHECKPOINT_KEYS", "CONFIG", "LEGACY_NAMES", "LOCK", "MARKER", "METRICS", "RunFolder",
+           "atomic_write", "atomic_write_text", "ensure_writable_dir", "is_run_folder", "load_checkpoint",
+           "read_config", "save_checkpoint"]
+
+CONFIG = "config.json"
+"""The run's resolved configuration, :func:`~torchrl_salved.config.config_to_dict` as JSON."""
+CHECKPOINT = "checkpoint.pt"
+"""The state after the last completed iteration (``torch.save`` of a dict of :data:`CHECKPOINT_KEYS`)."""
+METRICS = "metrics.csv"
+"""One row per completed iteration."""
+CHECKPOINT_KEYS = ("iteration", "buffer", "models", "optimizers", "rng", "metrics")
+"""What a checkpoint holds: completed iterations, the stored transitions, the modules' and
+optimisers' state dicts, every random stream, the metrics rows."""
 
 MARKER = "salved-run.json"
 """Names a folder as a run folder of ``torchrl_salved.train``; written when the folder is made."""
@@ -79,19 +99,19 @@ def ensure_writable_dir(path, what: str) -> Path:
     """Create the folder ``path`` (and parents) and check that a file can be written in it.
 
     Raises:
-        ValueError: naming ``what`` (e.g. ``"--logdir"``) and the path, when it is a file, cannot
+        RunRefused: naming ``what`` (e.g. ``"--logdir"``) and the path, when it is a file, cannot
             be created or is read-only.
     """
     path = Path(path)
     if path.exists() and not path.is_dir():
-        raise ValueError(f"{what} {path} is a file, not a folder")
+        raise RunRefused(f"{what} {path} is a file, not a folder")
     try:
         path.mkdir(parents=True, exist_ok=True)
         fd, probe = tempfile.mkstemp(dir=path, prefix=".write-test.")
         os.close(fd)
         os.unlink(probe)
     except OSError as err:
-        raise ValueError(f"{what} {path} is not a writable folder ({err.strerror or err})") from None
+        raise RunRefused(f"{what} {path} is not a writable folder ({err.strerror or err})") from None
     return path
 
 
@@ -114,19 +134,19 @@ class RunFolder:
         which ``valid_config`` is true; it gets the marker). Anything else is refused untouched.
 
         Raises:
-            ValueError: the path is a file, a foreign folder, not writable, or in use by another
+            RunRefused: the path is a file, a foreign folder, not writable, or in use by another
                 process (its pid named).
         """
         path = Path(path)
         if path.exists() and not path.is_dir():
-            raise ValueError(f"{owner}: {path} is a file, not a run folder; choose another --logdir or --run-name")
+            raise RunRefused(f"{owner}: {path} is a file, not a run folder; choose another --logdir or --run-name")
         if path.is_dir() and not is_run_folder(path):
             names = sorted(p.name for p in path.iterdir() if p.name != LOCK)
             legacy = names and set(names) <= LEGACY_NAMES | {path.name} and valid_config is not None \
                 and valid_config(path / "config.json")
             if names and not legacy:
                 shown = ", ".join(names[:4]) + (", ..." if len(names) > 4 else "")
-                raise ValueError(
+                raise RunRefused(
                     f"{owner}: {path} is not a run folder of this program (it holds {shown} and no {MARKER}); "
                     "choose another --logdir or --run-name. Nothing was touched."
                 )
@@ -134,7 +154,7 @@ class RunFolder:
             path.mkdir(parents=True, exist_ok=True)
             lock_fd = os.open(path / LOCK, os.O_RDWR | os.O_CREAT, 0o644)
         except OSError as err:
-            raise ValueError(f"{owner}: cannot create the run folder {path} ({err.strerror or err}); "
+            raise RunRefused(f"{owner}: cannot create the run folder {path} ({err.strerror or err}); "
                              "check --logdir") from None
         if fcntl is not None:
             try:
@@ -142,7 +162,7 @@ class RunFolder:
             except OSError:
                 pid = os.read(lock_fd, 32).decode(errors="replace").strip() or "unknown"
                 os.close(lock_fd)
-                raise ValueError(f"{owner}: run folder {path} is in use by pid {pid}; wait for that run to "
+                raise RunRefused(f"{owner}: run folder {path} is in use by pid {pid}; wait for that run to "
                                  "finish or choose another --run-name") from None
         os.ftruncate(lock_fd, 0)
         os.pwrite(lock_fd, f"{os.getpid()}\n".encode(), 0)
@@ -158,7 +178,7 @@ class RunFolder:
                 }, indent=2))
             except OSError as err:
                 folder.release()
-                raise ValueError(f"{owner}: cannot write into the run folder {path} ({err.strerror or err})") from None
+                raise RunRefused(f"{owner}: cannot write into the run folder {path} ({err.strerror or err})") from None
         return folder
 
     def clear(self) -> None:
@@ -184,3 +204,53 @@ class RunFolder:
 
     def __exit__(self, *exc) -> None:
         self.release()
+
+
+def read_config(run_dir, owner: str) -> ExperimentConfig:
+    """The configuration in ``run_dir``'s :data:`CONFIG` (old field names migrated).
+
+    Raises:
+        RunRefused: naming ``owner``, when the file is missing or is not a valid config.
+    """
+    path = Path(run_dir) / CONFIG
+    if not path.exists():
+        raise RunRefused(f"{owner}: {Path(run_dir)} holds no run ({CONFIG} missing)")
+    try:
+        return config_from_dict(json.loads(path.read_text()))
+    except (OSError, ValueError, TypeError) as err:
+        raise RunRefused(f"{owner}: {path} is not a valid run config ({err})") from None
+
+
+def save_checkpoint(path, state: dict) -> None:
+    """``torch.save`` through a temporary file: a failed write (a full disk) leaves the old one.
+
+    Raises:
+        OSError: the write failed; the previous file is intact.
+    """
+    path = Path(path)
+    try:
+        atomic_write(path, lambda tmp: torch.save(state, tmp))
+    except (OSError, RuntimeError) as err:  # torch reports a failed write as a RuntimeError
+        raise OSError(f"train: could not write {path} ({type(err).__name__}: {str(err).splitlines()[0]}); "
+                      f"is the disk full? The previous {path.name} is intact: free space and rerun "
+                      "with --resume") from None
+
+
+def load_checkpoint(path, owner: str, *, keys=CHECKPOINT_KEYS, map_location="cpu") -> dict:
+    """The checkpoint at ``path``, checked to hold ``keys``.
+
+    Raises:
+        RunRefused: naming ``owner``, when it is missing, corrupt or lacks a key.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise RunRefused(f"{owner}: {path} does not exist (the run has not finished its first fit)")
+    try:
+        state = torch.load(path, map_location=map_location, weights_only=False)
+    except Exception as err:  # any unpickling error means the file is unusable
+        raise RunRefused(f"{owner}: checkpoint {path} is corrupt ({type(err).__name__}: {err}); "
+                         "nothing was changed") from None
+    missing = [k for k in keys if not isinstance(state, dict) or k not in state]
+    if missing:
+        raise RunRefused(f"{owner}: checkpoint {path} is corrupt (missing {missing}); nothing was changed")
+    return state

@@ -1,0 +1,172 @@
+"""A run's parts from its configuration: the one place that turns an :class:`ExperimentConfig`
+into models, envs and a planner (``train`` and ``certify`` both build through it).
+
+- :func:`make_task_env`: the real Pointbot task;
+- :func:`make_models`: the value, the dynamics ensemble and the safe set of the method
+  (weights drawn from the run seed);
+- :func:`make_model_env`: the planning model (the ensemble as an env, or the true dynamics
+  for ``oracle``);
+- :func:`make_planner`: TorchRL's ``CEMPlanner`` for ``cem``, else :class:`SafeCEMPlanner`;
+- :func:`load_weights`: a checkpoint's state dicts into the models, with a clear error.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+from torchrl.modules import CEMPlanner
+
+from torchrl_salved.config import ExperimentConfig, RunRefused
+from torchrl_salved.envs.pointbot import PointBotEnv, resolve_layout
+from torchrl_salved.models.ensemble import ProbabilisticEnsemble
+from torchrl_salved.models.ensemble_value import EnsembleValue
+from torchrl_salved.models.lyapunov import LyapunovValue
+from torchrl_salved.models.model_env import EnsembleModelEnv
+from torchrl_salved.models.safe_set import SafeSet
+from torchrl_salved.planners.cem import SafeCEMPlanner
+
+__all__ = ["Models", "load_weights", "make_model_env", "make_models", "make_planner", "make_task_env", "scaled_top_k"]
+
+STATE_DIM, ACTION_DIM = 4, 2
+"""Pointbot's state ``(x, y, vx, vy)`` and action ``(ax, ay)`` sizes."""
+
+
+class Models(NamedTuple):
+    """The learned parts of a run; ``None`` where the method has none."""
+
+    value: LyapunovValue | EnsembleValue | None
+    """``LyapunovValue`` (``salved``, ``oracle``), ``EnsembleValue`` (``saved``), None (``cem``)."""
+    ensemble: ProbabilisticEnsemble | None
+    """The dynamics model; None for ``oracle`` (it plans in the true dynamics)."""
+    safe_set: SafeSet
+    """The safe set."""
+
+    def named(self) -> dict[str, torch.nn.Module]:
+        """``{"ensemble", "value", "safe_set"}`` -> module, the ones that exist (checkpoint names)."""
+        named = {"ensemble": self.ensemble, "value": self.value, "safe_set": self.safe_set}
+        return {k: m for k, m in named.items() if m is not None}
+
+
+def make_task_env(cfg: ExperimentConfig, *, seed: int, device=None) -> PointBotEnv:
+    """The run's task, ``PointBotEnv(env.task, noise_scale, max_steps)``, its noise seeded by ``seed``."""
+    e = cfg.env
+    return PointBotEnv(resolve_layout(e.task), noise_scale=e.noise_scale, max_steps=e.max_steps, device=device,
+                       seed=seed)
+
+
+def make_models(cfg: ExperimentConfig, device=None) -> Models:
+    """The method's value, ensemble and safe set, fresh; their weights drawn from ``cfg.train.seed``.
+
+    The global RNG is seeded inside :func:`torch.random.fork_rng` (and restored after), so the
+    same config gives the same initial weights wherever it is built.
+
+    Examples:
+        >>> from torchrl_salved.config import get_preset
+        >>> models = make_models(get_preset("quick"))
+        >>> type(models.value).__name__, models.ensemble.num_members
+        ('LyapunovValue', 2)
+    """
+    method, d, v, ly = cfg.train.method, cfg.dynamics, cfg.value, cfg.lyapunov
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(cfg.train.seed)
+        ensemble = value = None
+        if method != "oracle":
+            ensemble = ProbabilisticEnsemble(STATE_DIM, ACTION_DIM, num_members=d.num_members, hidden=d.hidden,
+                                             depth=d.depth, lr=d.lr, device=device)
+        if method == "saved":
+            opts = v.recipe_options
+            value = EnsembleValue(STATE_DIM, num_members=v.num_members, hidden=v.hidden, depth=v.depth,
+                                  pessimism=v.pessimism, lr=v.lr, head=opts["head"], scale=opts["scale"],
+                                  loss=opts["loss"], device=device)
+        elif method in ("salved", "oracle"):
+            value = LyapunovValue(STATE_DIM, n_v=ly.n_v, l_l=ly.l_l, s_v=ly.s_v, hidden=v.hidden, depth=v.depth,
+                                  device=device)
+    safe_set = SafeSet(capacity=cfg.safe_set.capacity, threshold=cfg.safe_set.threshold, device=device)
+    return Models(value=value, ensemble=ensemble, safe_set=safe_set)
+
+
+def make_model_env(cfg: ExperimentConfig, ensemble: ProbabilisticEnsemble | None, task_env: PointBotEnv,
+                   generator: torch.Generator | None, *, seed: int = 0):
+    """The planning model: ``EnsembleModelEnv(ensemble, task_env)`` with the configured propagation.
+
+    Args:
+        cfg (ExperimentConfig): the run's configuration.
+        ensemble (ProbabilisticEnsemble or None): the dynamics; ``None`` (``oracle``) gives the
+            true task with its own noise stream, seeded by ``seed``.
+        task_env (PointBotEnv): the task (specs, cost and constraint of the model env).
+        generator (torch.Generator, optional): the particles' sampling generator.
+        seed (int): the oracle model's noise seed.
+    """
+    if ensemble is None:
+        return make_task_env(cfg, seed=seed, device=task_env.device)
+    return EnsembleModelEnv(ensemble, task_env, propagation=cfg.dynamics.propagation, generator=generator,
+                            device=task_env.device)
+
+
+def scaled_top_k(top_k: int, num_candidates: int, new_num_candidates: int) -> int:
+    """The elite count for ``new_num_candidates`` keeping the fraction ``top_k / num_candidates``
+    (at least 2, at most ``new_num_candidates``); ``top_k`` itself when the count is unchanged.
+
+    Examples:
+        >>> scaled_top_k(40, 400, 400), scaled_top_k(40, 400, 100), scaled_top_k(2, 20, 10)
+        (40, 10, 2)
+    """
+    if new_num_candidates == num_candidates:
+        return top_k
+    return min(new_num_candidates, max(2, int(round(top_k * new_num_candidates / num_candidates))))
+
+
+def make_planner(cfg: ExperimentConfig, model_env, value, safe_set, generator: torch.Generator | None = None, *,
+                 num_candidates: int | None = None, num_particles: int | None = None):
+    """The run's planner on ``model_env`` (SPEC §4), optionally with fewer candidates or particles.
+
+    Args:
+        cfg (ExperimentConfig): the run's configuration (``cfg.planner``, ``cfg.train.method``).
+        model_env (EnvBase): the planning model (:func:`make_model_env`).
+        value, safe_set: the terminal value and the safe set (:func:`make_models`); unused by ``cem``.
+        generator (torch.Generator, optional): the sampling generator of :class:`SafeCEMPlanner`.
+        num_candidates (int, optional): ``N`` instead of ``planner.num_candidates``; the elite
+            count keeps the configured fraction (:func:`scaled_top_k`).
+        num_particles (int, optional): ``P`` instead of ``planner.num_particles``.
+
+    Returns:
+        TorchRL's ``CEMPlanner`` for ``cem`` (the sparse reward only; it draws from the global
+        RNG), else :class:`SafeCEMPlanner` with the value, the safe set and the chance
+        constraint on ``"violation"``.
+
+    Raises:
+        RunRefused: for ``num_candidates < 2`` or ``num_particles < 1``.
+    """
+    p = cfg.planner
+    n = p.num_candidates if num_candidates is None else num_candidates
+    particles = p.num_particles if num_particles is None else num_particles
+    for name, val, low in (("num_candidates", n, 2), ("num_particles", particles, 1)):
+        if isinstance(val, bool) or not isinstance(val, int) or val < low:
+            raise RunRefused(f"make_planner: {name} must be an int >= {low}, got {val!r}")
+    top_k = scaled_top_k(p.top_k, p.num_candidates, n)
+    if cfg.train.method == "cem":
+        return CEMPlanner(model_env, p.planning_horizon, p.optim_steps, n, top_k)
+    return SafeCEMPlanner(
+        model_env, p.planning_horizon, p.optim_steps, n, top_k, value=value, safe_set=safe_set,
+        constraint_key="violation", num_particles=particles, beta=p.beta, alpha=p.alpha,
+        truncated_normal=p.truncated_normal, warm_start=p.warm_start, min_variance=p.min_variance,
+        generator=generator, precision=p.precision,
+    )
+
+
+def load_weights(models: Models, state_dicts: dict, owner: str, where: str) -> None:
+    """Load a checkpoint's ``models`` entry (name -> state dict) into ``models``.
+
+    Raises:
+        RunRefused: naming ``owner`` and ``where`` (the checkpoint), when a module has no weights
+            there or they do not fit it (a config edited after the run).
+    """
+    for name, module in models.named().items():
+        if name not in state_dicts:
+            raise RunRefused(f"{owner}: {where} has no weights for {name!r} (has {sorted(state_dicts)})")
+        try:
+            module.load_state_dict(state_dicts[name])
+        except (RuntimeError, KeyError, TypeError) as err:  # shapes of another config
+            first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+            raise RunRefused(f"{owner}: the weights of {name!r} in {where} do not fit its config ({first}); "
+                             "was the config edited?") from None
