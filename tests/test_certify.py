@@ -429,3 +429,12 @@ def test_cli_refusals_are_one_line(tiny_runs, tmp_path, capsys):
             code = stop.code
         err = capsys.readouterr().err
         assert code == 2 and len(err.strip().splitlines()) == 1 and needle in err, (argv, err)
+
+
+@pytest.mark.parametrize("old,new", [("--candidates", "--num-candidates"), ("--particles", "--num-particles"),
+                                     ("--draws", "--num-draws")])
+def test_old_certify_flags_are_refused_naming_the_new_one(old, new, capsys):
+    with pytest.raises(SystemExit) as stop:
+        main(["some-run", old, "3"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert stop.value.code == 2 and err == [f"salved-certify: error: {old} was renamed {new}"]

@@ -143,7 +143,8 @@ def add_fields(parser, cls, *, prefix: str = "", base=None, base_name: str = "de
                aliases: Mapping[str, str] | None = None, no_flags: bool = False) -> None:
     """Add a flag ``--<prefix><field>`` for every field of the dataclass ``cls`` to ``parser`` (or a group).
 
-    Every flag defaults to ``None`` (not given); :func:`read_fields` applies the given ones.
+    A flag not given leaves no attribute on the namespace (``argparse.SUPPRESS``), so ``none``
+    can set an optional field; :func:`read_fields` applies the given ones.
 
     Args:
         parser: an ``ArgumentParser`` or an argument group.
@@ -165,14 +166,14 @@ def add_fields(parser, cls, *, prefix: str = "", base=None, base_name: str = "de
         if base is not None:
             help_text += f" ({base_name}: {getattr(base, f.name)!r})".replace("%", "%%")
         choices = typing.get_args(kind) if typing.get_origin(kind) is typing.Literal else None
-        kwargs = dict(dest=dest, default=None, type=_argparse_type(converter(kind)), help=help_text)
+        kwargs = dict(dest=dest, default=argparse.SUPPRESS, type=_argparse_type(converter(kind)), help=help_text)
         if choices:
             kwargs["metavar"] = "{" + ",".join(map(str, choices)) + "}"
         flags = [f"--{dest}", *extra.get(f.name, [])]
         if kind is bool:
             parser.add_argument(*flags, nargs="?", const=True, **kwargs)
             if no_flags:
-                parser.add_argument(f"--no-{dest}", dest=dest, action="store_false", default=None,
+                parser.add_argument(f"--no-{dest}", dest=dest, action="store_false", default=argparse.SUPPRESS,
                                     help=f"same as --{dest} false")
         else:
             parser.add_argument(*flags, **kwargs)
@@ -182,8 +183,8 @@ def read_fields(namespace: argparse.Namespace, cls, base, *, prefix: str = ""):
     """``base`` (an instance of ``cls``, or None for ``cls()``) with the flags of
     :func:`add_fields` that were given applied; ``cls.__post_init__`` validates the result."""
     base = cls() if base is None else base
-    changes = {f.name: getattr(namespace, f"{prefix}{f.name}") for f in dataclasses.fields(cls)}
-    changes = {k: v for k, v in changes.items() if v is not None}
+    changes = {f.name: getattr(namespace, f"{prefix}{f.name}") for f in dataclasses.fields(cls)
+               if hasattr(namespace, f"{prefix}{f.name}")}
     return dataclasses.replace(base, **changes) if changes else base
 
 

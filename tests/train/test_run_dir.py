@@ -301,3 +301,13 @@ def test_kill_9_at_any_moment_then_resume_gives_the_uninterrupted_metrics(tmp_pa
     assert _without_times(read_metrics(tmp_path / "r" / "metrics.csv")) == _without_times(reference.metrics)
     assert _without_times(load_run(tmp_path / "r").metrics) == _without_times(reference.metrics)
     assert not [p for p in (tmp_path / "r").iterdir() if p.name.endswith(".tmp")]
+
+
+def test_a_bug_inside_the_run_keeps_its_traceback(tmp_path, monkeypatch):
+    """Only refusals (RunRefused) become one error line; a ValueError from a bug propagates."""
+    def broken_fit(*args, **kwargs):
+        raise ValueError("a genuine bug")
+
+    monkeypatch.setattr(loop, "fit_ensemble", broken_fit)
+    with pytest.raises(ValueError, match="a genuine bug"):
+        main(["--logdir", str(tmp_path), "--method", "salved", *FAST_FLAGS])
