@@ -38,7 +38,7 @@ def main() -> None:
     p.add_argument("--logdir", default="runs/certify_compare")
     p.add_argument("--samples", type=int, default=1024)
     p.add_argument("--starts", type=int, default=4)
-    p.add_argument("--candidates", type=int, default=50)
+    p.add_argument("--num-candidates", type=int, default=50)
     p.add_argument("--out", default="benchmarks/results/certify_compare.json")
     args = p.parse_args()
     torch.set_num_threads(1)
@@ -58,7 +58,7 @@ def main() -> None:
 
     rows, certificates = [], {}
     for method, run_dir in runs.items():
-        result = certify_run(run_dir, num_samples=args.samples, num_starts=args.starts, candidates=args.candidates,
+        result = certify_run(run_dir, num_samples=args.samples, num_starts=args.starts, num_candidates=args.num_candidates,
                              seed=args.seed, grid=(40, 28))
         certificates[method] = result.certificate
         report = result.report

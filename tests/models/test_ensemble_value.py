@@ -372,8 +372,9 @@ def test_each_recipe_fits_a_monotone_cost_to_go(recipe, one_thread):
 def test_value_config_recipes_and_equal_optimiser_steps(demos):
     from dataclasses import replace
 
+    from torchrl_salved.build import make_models
     from torchrl_salved.config import ValueConfig, get_preset
-    from torchrl_salved.train.loop import _fit_value, _make_value
+    from torchrl_salved.train.loop import _fit_value
 
     assert ValueConfig(recipe="saved-rl").recipe_options["bootstrap_from"] == "mean"
     assert ValueConfig(recipe="saved-rl", loss="mse").recipe_options["loss"] == "mse"
@@ -387,7 +388,7 @@ def test_value_config_recipes_and_equal_optimiser_steps(demos):
     steps = {}
     for method, recipe in (("salved", "tuned"), ("saved", "tuned"), ("saved", "saved-rl")):
         cfg = replace(quick, train=replace(quick.train, method=method), value=replace(quick.value, recipe=recipe))
-        value = _make_value(cfg, "cpu")
+        value = make_models(cfg, "cpu").value
         gen = torch.Generator().manual_seed(0)
         _fit_value(cfg, value, rb, gen, first=True, progress=False)
         _fit_value(cfg, value, rb, gen, first=False, progress=False)
