@@ -10,6 +10,7 @@ versions) plus the table.
 Defaults are CPU-sized: the ``fast`` preset for 5 iterations per method, a planner shrunk to
 50 candidates for the certificate, 1024 samples, 4 real starts.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -46,9 +47,19 @@ def main() -> None:
     base = get_preset(args.preset)
     runs, train_time = {}, {}
     for method in args.methods:
-        cfg = replace(base, env=replace(base.env, task=args.task),
-                      train=replace(base.train, method=method, iterations=args.iterations, seed=args.seed,
-                                    progress=False, figures=False, threads=1))
+        cfg = replace(
+            base,
+            env=replace(base.env, task=args.task),
+            train=replace(
+                base.train,
+                method=method,
+                iterations=args.iterations,
+                seed=args.seed,
+                progress=False,
+                figures=False,
+                threads=1,
+            ),
+        )
         run_dir = Path(args.logdir) / f"{args.task}-{method}-{args.preset}-i{args.iterations}-s{args.seed}"
         t0 = time.perf_counter()
         if not (run_dir / "checkpoint.pt").exists():
@@ -58,17 +69,41 @@ def main() -> None:
 
     rows, certificates = [], {}
     for method, run_dir in runs.items():
-        result = certify_run(run_dir, num_samples=args.samples, num_starts=args.starts, num_candidates=args.num_candidates,
-                             seed=args.seed, grid=(40, 28))
+        result = certify_run(
+            run_dir,
+            num_samples=args.samples,
+            num_starts=args.starts,
+            num_candidates=args.num_candidates,
+            seed=args.seed,
+            grid=(40, 28),
+        )
         certificates[method] = result.certificate
         report = result.report
         for section in ("certificate", "closed_loop"):
             for metric, value in report[section].items():
                 if isinstance(value, (int, float)) and not isinstance(value, bool):
-                    rows.append({"preset": args.preset, "task": args.task, "seed": args.seed, "method": method,
-                                 "iterations": args.iterations, "metric": f"{section}.{metric}", "value": value})
-        rows.append({"preset": args.preset, "task": args.task, "seed": args.seed, "method": method,
-                     "iterations": args.iterations, "metric": "time_certify_s", "value": report["time_s"]})
+                    rows.append(
+                        {
+                            "preset": args.preset,
+                            "task": args.task,
+                            "seed": args.seed,
+                            "method": method,
+                            "iterations": args.iterations,
+                            "metric": f"{section}.{metric}",
+                            "value": value,
+                        }
+                    )
+        rows.append(
+            {
+                "preset": args.preset,
+                "task": args.task,
+                "seed": args.seed,
+                "method": method,
+                "iterations": args.iterations,
+                "metric": "time_certify_s",
+                "value": report["time_s"],
+            }
+        )
         print(f"{method}: certificate in {report['time_s']:.1f} s; closed loop {report['closed_loop']}")
     table = format_table(certificates)
     print(table)

@@ -25,6 +25,7 @@ Run::
 It prints a table and, last, one JSON line; the same record goes to
 ``benchmarks/results/ensemble_forward.json``. CPU timings on a shared machine are noisy.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -107,9 +108,7 @@ def main() -> None:
     device = torch.device(args.device)
     num, rows = args.members, args.candidates * args.particles
     per_member = rows // num
-    model = ProbabilisticEnsemble(
-        4, 2, num_members=num, hidden=args.hidden, depth=args.depth, device=device
-    )
+    model = ProbabilisticEnsemble(4, 2, num_members=num, hidden=args.hidden, depth=args.depth, device=device)
     model.input_norm.fit(torch.randn(1000, 6, device=device) * 10)
     layers = model.body.layers
     widths = [6] + [args.hidden] * args.depth + [8]
@@ -150,15 +149,19 @@ def main() -> None:
     member = (torch.arange(args.particles, device=device) % num).expand(args.candidates, -1)
     env = EnsembleModelEnv(model, PointBotEnv(2, device=device, seed=0), seed=0)
     td = TensorDict(
-        observation=states, action=actions, member=member.clone(),
+        observation=states,
+        action=actions,
+        member=member.clone(),
         step_count=torch.zeros(args.candidates, args.particles, 1, dtype=torch.int64, device=device),
-        batch_size=[args.candidates, args.particles], device=device,
+        batch_size=[args.candidates, args.particles],
+        device=device,
     )
     # The same calls on a tiny ensemble (hidden 8): what is left is the per-step overhead
     # (grouping, gather, noise, cost, TorchRL's step), measured directly rather than as the
     # difference of two large, noisy times.
-    tiny = ProbabilisticEnsemble(4, 2, num_members=num, hidden=8, depth=args.depth,
-                                 weight_decays=(0.0,) * (args.depth + 1), device=device)
+    tiny = ProbabilisticEnsemble(
+        4, 2, num_members=num, hidden=8, depth=args.depth, weight_decays=(0.0,) * (args.depth + 1), device=device
+    )
     tiny_env = EnsembleModelEnv(tiny, PointBotEnv(2, device=device, seed=0), seed=0)
     a = torch.randn(args.peak_size, args.peak_size, device=device)
     b = torch.randn(args.peak_size, args.peak_size, device=device)
@@ -190,11 +193,17 @@ def main() -> None:
         times = time_round_robin(fns, args.repeats, args.warmup, device)
 
     peak = flops["peak matmul"] / times["peak matmul"] / 1e9
-    device_name = torch.cuda.get_device_name(device) if device.type == "cuda" else platform.processor() or platform.machine()
-    print(f"# ensemble forward at planning size: {args.candidates} x {args.particles} rows, "
-          f"E={num}, {args.depth} x {args.hidden} swish, {flop_per_row / 1e6:.3f} MFLOP/row")
-    print(f"# device {device} ({device_name}), {args.threads} threads, torch {torch.__version__}, "
-          f"torchrl {torchrl.__version__}; median of {args.repeats} after {args.warmup} warm-up")
+    device_name = (
+        torch.cuda.get_device_name(device) if device.type == "cuda" else platform.processor() or platform.machine()
+    )
+    print(
+        f"# ensemble forward at planning size: {args.candidates} x {args.particles} rows, "
+        f"E={num}, {args.depth} x {args.hidden} swish, {flop_per_row / 1e6:.3f} MFLOP/row"
+    )
+    print(
+        f"# device {device} ({device_name}), {args.threads} threads, torch {torch.__version__}, "
+        f"torchrl {torchrl.__version__}; median of {args.repeats} after {args.warmup} warm-up"
+    )
     print("# NOTE: the CPU is shared with other jobs: these numbers are noisy (rerun to compare)")
     print(f"{'variant':30s} {'ms':>9s} {'GFLOP/s':>9s} {'% peak':>7s}")
     records = {}
@@ -210,11 +219,15 @@ def main() -> None:
     step_overhead = times["tiny env.step [N, P]"] - times["tiny forward [E, M/E, 6]"]
     gather_overhead = times["tiny predict_members [N, P]"] - times["tiny forward [E, M/E, 6]"]
     vmap_vs_bmm = times["body vmap (torch.func)"] / times["body baddbmm (EnsembleMLP)"]
-    print(f"# overhead of predict_members over forward (tiny model): {gather_overhead * 1e3:.2f} ms "
-          f"(grouping, padding, gather) = {100 * gather_overhead / fwd:.1f}% of the full forward")
-    print(f"# overhead of env.step over forward (tiny model): {step_overhead * 1e3:.2f} ms "
-          f"(all of the above + noise, cost, violation, TorchRL step) = "
-          f"{100 * step_overhead / fwd:.1f}% of the full forward")
+    print(
+        f"# overhead of predict_members over forward (tiny model): {gather_overhead * 1e3:.2f} ms "
+        f"(grouping, padding, gather) = {100 * gather_overhead / fwd:.1f}% of the full forward"
+    )
+    print(
+        f"# overhead of env.step over forward (tiny model): {step_overhead * 1e3:.2f} ms "
+        f"(all of the above + noise, cost, violation, TorchRL step) = "
+        f"{100 * step_overhead / fwd:.1f}% of the full forward"
+    )
     print(f"# vmap / baddbmm time ratio = {vmap_vs_bmm:.2f}")
     result = {
         "benchmark": "ensemble_forward",

@@ -26,6 +26,7 @@ Command (about 10 minutes on 2 shared CPU cores; the numbers in
 Writes ``benchmarks/results/lyapunov_ablation.{csv,json}``, prints a markdown table and, last,
 one JSON line with the per-formulation means.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -42,9 +43,9 @@ import tensordict
 import torch
 import torchrl
 
+from torchrl_salved.data import cost_to_go
 from torchrl_salved.envs.pointbot import in_goal
 from torchrl_salved.envs.teacher import collect_demonstrations
-from torchrl_salved.data import cost_to_go
 from torchrl_salved.models.lyapunov import LyapunovValue, fit_lyapunov
 
 
@@ -59,7 +60,13 @@ class Args:
     seeds: tuple[int, ...] = (0, 1, 2)
     """Seeds of the default: each seeds the demos, the network init and the minibatch order."""
     formulations: tuple[str, ...] = (
-        "paper", "hinge", "tanh", "decrease", "regression", "stable:v=1.5", "stable:anchor_weight=1.0",
+        "paper",
+        "hinge",
+        "tanh",
+        "decrease",
+        "regression",
+        "stable:v=1.5",
+        "stable:anchor_weight=1.0",
     )
     """The alternatives (``FORMULATIONS`` in ``models/lyapunov.py``); ``name:key=val,...`` overrides
     options of :func:`fit_lyapunov`."""
@@ -161,7 +168,12 @@ def run_one(args: Args, formulation: str, layout: int, seed: int, demos) -> dict
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         stats = fit_lyapunov(
-            value, train, epochs=args.epochs, batch_size=args.batch_size, formulation=name, generator=gen,
+            value,
+            train,
+            epochs=args.epochs,
+            batch_size=args.batch_size,
+            formulation=name,
+            generator=gen,
             **kwargs,
         )
     fit_s = time.perf_counter() - start
@@ -182,7 +194,16 @@ def run_one(args: Args, formulation: str, layout: int, seed: int, demos) -> dict
 
 
 METRICS = (
-    "finite", "diverged", "dec_m_out", "dec_m_all", "dec_0", "mono", "spearman", "v_start", "ctg_start", "fit_s",
+    "finite",
+    "diverged",
+    "dec_m_out",
+    "dec_m_all",
+    "dec_0",
+    "mono",
+    "spearman",
+    "v_start",
+    "ctg_start",
+    "fit_s",
 )
 
 
@@ -198,10 +219,18 @@ def summarise(rows: list[dict]) -> dict[str, float]:
 
 def print_row(label: str, s: dict) -> None:
     cells = [
-        label, f"{s['runs']}", f"{s['finite']:.2f}", f"{s['diverged']:.2f}",
-        f"{s['dec_m_out']:.3f} ({s['dec_m_out_min']:.3f})", f"{s['dec_m_all']:.3f} ({s['dec_m_all_min']:.3f})",
-        f"{s['dec_0']:.3f}", f"{s['mono']:.2f} ({s['mono_min']:.2f})", f"{s['spearman']:.3f} ({s['spearman_min']:.3f})",
-        f"{s['v_start']:.3g}", f"{s['ctg_start']:.1f}", f"{s['fit_s']:.1f}",
+        label,
+        f"{s['runs']}",
+        f"{s['finite']:.2f}",
+        f"{s['diverged']:.2f}",
+        f"{s['dec_m_out']:.3f} ({s['dec_m_out_min']:.3f})",
+        f"{s['dec_m_all']:.3f} ({s['dec_m_all_min']:.3f})",
+        f"{s['dec_0']:.3f}",
+        f"{s['mono']:.2f} ({s['mono_min']:.2f})",
+        f"{s['spearman']:.3f} ({s['spearman_min']:.3f})",
+        f"{s['v_start']:.3g}",
+        f"{s['ctg_start']:.1f}",
+        f"{s['fit_s']:.1f}",
     ]
     print("| " + " | ".join(cells) + " |")
 
@@ -221,12 +250,23 @@ def reproduce_paper(args: Args) -> None:
         value = LyapunovValue(4, hidden=args.hidden, depth=args.depth, s_v=s_v)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
-            stats = fit_lyapunov(value, demos, epochs=args.epochs, batch_size=args.batch_size, formulation="paper",
-                                 max_value=float("inf"), generator=torch.Generator().manual_seed(0))
-        print(f"\npaper, s_v = {s_v}: " + ", ".join(
-            f"epoch {h['epoch']}: median V {h['v_median']:.2g}, l_s {h['l_s']:.2f}" for h in stats.history))
-        print(f"stopped: {stats.reason}; decrease dV <= 0 on {stats.decrease_outside:.3f} of pairs outside "
-              f"{{V <= l_s}} ({stats.decrease_inside} inside)")
+            stats = fit_lyapunov(
+                value,
+                demos,
+                epochs=args.epochs,
+                batch_size=args.batch_size,
+                formulation="paper",
+                max_value=float("inf"),
+                generator=torch.Generator().manual_seed(0),
+            )
+        print(
+            f"\npaper, s_v = {s_v}: "
+            + ", ".join(f"epoch {h['epoch']}: median V {h['v_median']:.2g}, l_s {h['l_s']:.2f}" for h in stats.history)
+        )
+        print(
+            f"stopped: {stats.reason}; decrease dV <= 0 on {stats.decrease_outside:.3f} of pairs outside "
+            f"{{V <= l_s}} ({stats.decrease_inside} inside)"
+        )
 
 
 def main() -> None:
@@ -239,8 +279,9 @@ def main() -> None:
     total = time.perf_counter()
     cpu_total = time.process_time()
     jobs = [(args.default, layout, seed) for seed in args.seeds for layout in args.layouts]
-    jobs += [(f, layout, seed) for seed in args.ablation_seeds for layout in args.ablation_layouts
-             for f in args.formulations]
+    jobs += [
+        (f, layout, seed) for seed in args.ablation_seeds for layout in args.ablation_layouts for f in args.formulations
+    ]
     demos_cache: dict[tuple[int, int], object] = {}
     for formulation, layout, seed in jobs:
         if (layout, seed) not in demos_cache:
@@ -268,8 +309,10 @@ def main() -> None:
     grid = {(layout, seed) for layout in args.ablation_layouts for seed in args.ablation_seeds}
     compared = [args.default] + [f for f in args.formulations if f != args.default]
     summary = {
-        "ablation": {f: summarise([r for r in rows if r["formulation"] == f and (r["layout"], r["seed"]) in grid])
-                     for f in compared},
+        "ablation": {
+            f: summarise([r for r in rows if r["formulation"] == f and (r["layout"], r["seed"]) in grid])
+            for f in compared
+        },
         "default_all": summarise([r for r in rows if r["formulation"] == args.default]),
         "default_by_layout": {
             str(layout): summarise([r for r in rows if r["formulation"] == args.default and r["layout"] == layout])
@@ -286,8 +329,10 @@ def main() -> None:
         json.dump({"args": dataclasses.asdict(args), "env": env, "summary": summary, "rows": rows}, f, indent=1)
 
     # ---- markdown tables: mean (min) over runs ----
-    print(f"\nAll formulations, layouts {list(args.ablation_layouts)} x seeds {list(args.ablation_seeds)}; "
-          f"held-out demo pairs; margin m = {args.margin} (step cost units)\n")
+    print(
+        f"\nAll formulations, layouts {list(args.ablation_layouts)} x seeds {list(args.ablation_seeds)}; "
+        f"held-out demo pairs; margin m = {args.margin} (step cost units)\n"
+    )
     print(HEADER)
     for form, s in summary["ablation"].items():
         print_row(form, s)
@@ -296,12 +341,26 @@ def main() -> None:
     for layout, s in summary["default_by_layout"].items():
         print_row(layout, s)
     print_row("all", summary["default_all"])
-    brief = {k: round(v, 4) for k, v in summary["default_all"].items() if not k.endswith("_min") or k in
-             ("dec_m_out_min", "spearman_min")}
-    print(json.dumps({"benchmark": "lyapunov_ablation", "default": args.default, "total_s": round(env["total_s"], 1),
-                      "cpu_s": round(env["cpu_s"], 1), "default_all": brief,
-                      "ablation": {f: {k: round(s[k], 4) for k in ("finite", "dec_m_out", "spearman", "v_start")}
-                                   for f, s in summary["ablation"].items()}}))
+    brief = {
+        k: round(v, 4)
+        for k, v in summary["default_all"].items()
+        if not k.endswith("_min") or k in ("dec_m_out_min", "spearman_min")
+    }
+    print(
+        json.dumps(
+            {
+                "benchmark": "lyapunov_ablation",
+                "default": args.default,
+                "total_s": round(env["total_s"], 1),
+                "cpu_s": round(env["cpu_s"], 1),
+                "default_all": brief,
+                "ablation": {
+                    f: {k: round(s[k], 4) for k in ("finite", "dec_m_out", "spearman", "v_start")}
+                    for f, s in summary["ablation"].items()
+                },
+            }
+        )
+    )
 
 
 if __name__ == "__main__":

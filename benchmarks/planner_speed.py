@@ -56,6 +56,7 @@ the start and the end. Targets on the development CPU: ``speedup_small >= 3``,
 ``user_paper_bf16_vs_fp32_stock >= 2.5``, ``user_paper_bf16_vs_autocast_stock >= 1.3``,
 ``paper_config_bf16_speedup >= 3``.
 """
+
 from __future__ import annotations
 
 import json
@@ -205,9 +206,11 @@ class UserModelEnv(ModelBasedEnvBase):
 
     def __init__(self, hidden: int):
         world_model = WorldModelWrapper(
-            TensorDictModule(MLP(in_features=6, out_features=4, num_cells=[hidden] * 3,
-                                 activation_class=nn.SiLU),
-                             in_keys=["observation", "action"], out_keys=["observation"]),
+            TensorDictModule(
+                MLP(in_features=6, out_features=4, num_cells=[hidden] * 3, activation_class=nn.SiLU),
+                in_keys=["observation", "action"],
+                out_keys=["observation"],
+            ),
             TensorDictModule(SparseGoalReward(), in_keys=["observation"], out_keys=["reward"]),
         )
         super().__init__(world_model, device="cpu")
@@ -231,22 +234,29 @@ def make_user_env(hidden: int, seed: int) -> tuple[UserModelEnv, TensorDict]:
 
 def autocast_bf16(fn):
     """``fn`` under ``torch.autocast("cpu", dtype=torch.bfloat16)``: how a user runs a stock planner in bf16."""
+
     def run():
         with torch.autocast("cpu", dtype=torch.bfloat16):
             fn()
+
     return run
 
 
 def user_planner_times(env, start, size: dict, args: Args, repeats: int) -> dict:
     h, n, k, it = args.planning_horizon, size["candidates"], size["elites"], args.optim_steps
     stock = CEMPlanner(env, h, it, n, k)
-    ours = {precision: SafeCEMPlanner(env, h, it, n, k, min_variance=0.0, precision=precision,
-                                      generator=torch.Generator().manual_seed(args.seed))
-            for precision in ("fp32", "bf16")}
-    fns = {"CEMPlanner fp32": lambda: stock(start.clone()),
-           "CEMPlanner autocast bf16": autocast_bf16(lambda: stock(start.clone())),
-           "SafeCEMPlanner fp32": lambda: ours["fp32"](start.clone()),
-           "SafeCEMPlanner bf16": lambda: ours["bf16"](start.clone())}
+    ours = {
+        precision: SafeCEMPlanner(
+            env, h, it, n, k, min_variance=0.0, precision=precision, generator=torch.Generator().manual_seed(args.seed)
+        )
+        for precision in ("fp32", "bf16")
+    }
+    fns = {
+        "CEMPlanner fp32": lambda: stock(start.clone()),
+        "CEMPlanner autocast bf16": autocast_bf16(lambda: stock(start.clone())),
+        "SafeCEMPlanner fp32": lambda: ours["fp32"](start.clone()),
+        "SafeCEMPlanner bf16": lambda: ours["bf16"](start.clone()),
+    }
     return interleaved_times(fns, repeats, args.warmup)
 
 
@@ -257,8 +267,13 @@ def rollout_strategies(env, start, num_candidates: int, horizon: int, repeats: i
     carry = ["observation", "step_count", "violation"]
 
     def with_rollout():
-        env.rollout(horizon, _PrecomputedActionsSequentialSetter(actions), auto_reset=False,
-                    tensordict=td0.clone(), break_when_any_done=False)
+        env.rollout(
+            horizon,
+            _PrecomputedActionsSequentialSetter(actions),
+            auto_reset=False,
+            tensordict=td0.clone(),
+            break_when_any_done=False,
+        )
 
     def with_step():
         td = td0.copy()
@@ -296,9 +311,13 @@ def rollout_strategies(env, start, num_candidates: int, horizon: int, repeats: i
             for action in per_step:
                 obs = transition(obs, action)
 
-    fns = {"env.rollout": with_rollout, "env.step + step_mdp": with_step,
-           "env._step loop": with_raw_step, "tensor step (SafeCEM)": with_tensor_step,
-           "model alone (floor)": model_only}
+    fns = {
+        "env.rollout": with_rollout,
+        "env.step + step_mdp": with_step,
+        "env._step loop": with_raw_step,
+        "tensor step (SafeCEM)": with_tensor_step,
+        "model alone (floor)": model_only,
+    }
     with torch.no_grad():
         return interleaved_times(fns, repeats, warmup)
 
@@ -307,8 +326,7 @@ def rollout_strategies(env, start, num_candidates: int, horizon: int, repeats: i
 def planner_times(env, start, size: dict, args: Args) -> dict:
     h, n, k, it = args.planning_horizon, size["candidates"], size["elites"], args.optim_steps
     stock = CEMPlanner(env, h, it, n, k)
-    ours = SafeCEMPlanner(env, h, it, n, k, min_variance=0.0,
-                          generator=torch.Generator().manual_seed(args.seed))
+    ours = SafeCEMPlanner(env, h, it, n, k, min_variance=0.0, generator=torch.Generator().manual_seed(args.seed))
 
     def run_stock():
         stock(start.clone())
@@ -331,11 +349,16 @@ def planner_times(env, start, size: dict, args: Args) -> dict:
                 for _ in range(h):
                     obs = transition(obs, action)
 
-    fns = {"CEMPlanner (autograd on)": run_stock, "CEMPlanner (no_grad)": run_stock_no_grad,
-           "SafeCEMPlanner": run_ours, "model alone (floor)": model_only}
+    fns = {
+        "CEMPlanner (autograd on)": run_stock,
+        "CEMPlanner (no_grad)": run_stock_no_grad,
+        "SafeCEMPlanner": run_ours,
+        "model alone (floor)": model_only,
+    }
     if size.get("bf16"):
-        ours_bf16 = SafeCEMPlanner(env, h, it, n, k, min_variance=0.0, precision="bf16",
-                                   generator=torch.Generator().manual_seed(args.seed))
+        ours_bf16 = SafeCEMPlanner(
+            env, h, it, n, k, min_variance=0.0, precision="bf16", generator=torch.Generator().manual_seed(args.seed)
+        )
         fns["SafeCEMPlanner bf16"] = lambda: ours_bf16(start.clone())
     return interleaved_times(fns, args.repeats, args.warmup)
 
@@ -345,11 +368,21 @@ def paper_configuration(env, start, size: dict, args: Args) -> dict:
     """``{precision: stats}`` of the paper configuration in fp32 and bf16, calls taken in turn."""
     torch.manual_seed(args.seed)
     value = EnsembleValue(4, num_members=5, hidden=size["hidden"], depth=3)
-    planners = {precision: SafeCEMPlanner(
-        env, args.planning_horizon, args.optim_steps, size["candidates"], size["elites"],
-        value=value, num_particles=args.num_particles, min_variance=0.0, precision=precision,
-        generator=torch.Generator().manual_seed(args.seed),
-    ) for precision in ("fp32", "bf16")}
+    planners = {
+        precision: SafeCEMPlanner(
+            env,
+            args.planning_horizon,
+            args.optim_steps,
+            size["candidates"],
+            size["elites"],
+            value=value,
+            num_particles=args.num_particles,
+            min_variance=0.0,
+            precision=precision,
+            generator=torch.Generator().manual_seed(args.seed),
+        )
+        for precision in ("fp32", "bf16")
+    }
     dtypes = {"fp32": torch.float32, "bf16": torch.bfloat16}
     rows = size["candidates"] * args.num_particles  # rows per imagined step
     members = env.num_members
@@ -366,8 +399,9 @@ def paper_configuration(env, start, size: dict, args: Args) -> dict:
     fractions = {p: [] for p in planners}
     for _ in range(max(1, args.paper_repeats)):
         for precision, planner in planners.items():
-            peaks[precision].append(matmul_peak(args.threads, 256 if args.quick else 2048,
-                                                3 if args.quick else 5, dtypes[precision]))
+            peaks[precision].append(
+                matmul_peak(args.threads, 256 if args.quick else 2048, 3 if args.quick else 5, dtypes[precision])
+            )
             t0 = time.perf_counter()
             planner(start.clone())
             seconds[precision].append(time.perf_counter() - t0)
@@ -376,13 +410,16 @@ def paper_configuration(env, start, size: dict, args: Args) -> dict:
     for precision in planners:
         t = statistics.median(seconds[precision])
         out[precision] = {
-            "seconds": t, "seconds_all": seconds[precision], "gflop": (dyn + val) / 1e9,
-            "gflop_dynamics": dyn / 1e9, "gflop_value": val / 1e9, "gflops": (dyn + val) / t / 1e9,
+            "seconds": t,
+            "seconds_all": seconds[precision],
+            "gflop": (dyn + val) / 1e9,
+            "gflop_dynamics": dyn / 1e9,
+            "gflop_value": val / 1e9,
+            "gflops": (dyn + val) / t / 1e9,
             "peak_gflops": statistics.median(peaks[precision]),
             "peak_fraction": statistics.median(fractions[precision]),
         }
-    out["bf16_speedup_paired"] = statistics.median(
-        a / b for a, b in zip(seconds["fp32"], seconds["bf16"]))
+    out["bf16_speedup_paired"] = statistics.median(a / b for a, b in zip(seconds["fp32"], seconds["bf16"]))
     return out
 
 
@@ -391,8 +428,14 @@ def layer_choices(args: Args, quick: bool) -> list[dict]:
     """Times of one product with row- and column-major weights, and of blocked vs one-pass MLPs."""
     rows = []
     torch.manual_seed(args.seed)
-    shapes = [(1, 100, 64, 64), (1, 100, 64, 8), (1, 400, 500, 500), (1, 400, 500, 8),
-              (5, 1600, 500, 500), (5, 1600, 500, 8)]
+    shapes = [
+        (1, 100, 64, 64),
+        (1, 100, 64, 8),
+        (1, 400, 500, 500),
+        (1, 400, 500, 8),
+        (5, 1600, 500, 500),
+        (5, 1600, 500, 8),
+    ]
     if quick:
         shapes = [(1, 20, 16, 16), (1, 20, 16, 8)]
     with torch.no_grad():
@@ -406,11 +449,15 @@ def layer_choices(args: Args, quick: bool) -> list[dict]:
             def rep(weight, n=n, x=x, b=b):
                 return lambda: [torch.baddbmm(b, x, weight) for _ in range(n)]
 
-            times = interleaved_times({"row-major": rep(w), "column-major": rep(w_col)},
-                                      max(5, args.repeats), 1)
-            rows.append(dict(section="layout", shape=f"[{members},{m},{i}]x[{i},{o}]",
-                             row_major=times["row-major"][0] / n,
-                             column_major=times["column-major"][0] / n))
+            times = interleaved_times({"row-major": rep(w), "column-major": rep(w_col)}, max(5, args.repeats), 1)
+            rows.append(
+                dict(
+                    section="layout",
+                    shape=f"[{members},{m},{i}]x[{i},{o}]",
+                    row_major=times["row-major"][0] / n,
+                    column_major=times["column-major"][0] / n,
+                )
+            )
         members, m, hidden = (5, 1600, 500) if not quick else (5, 80, 16)
         mlp = EnsembleMLP(6, 8, num_members=members, hidden=hidden, depth=3)
         x = torch.randn(members, m, 6)
@@ -419,11 +466,16 @@ def layer_choices(args: Args, quick: bool) -> list[dict]:
         one_pass.block_rows = 10**9
         if quick:
             mlp.block_rows = 16
-        times = interleaved_times({"blocked": lambda: mlp(x), "one pass": lambda: one_pass(x)},
-                                  max(5, args.repeats), 1)
-        rows.append(dict(section="blocking", shape=f"[{members},{m},6] -> {hidden} wide",
-                         blocked=times["blocked"][0], one_pass=times["one pass"][0],
-                         block_rows=mlp.block_rows))
+        times = interleaved_times({"blocked": lambda: mlp(x), "one pass": lambda: one_pass(x)}, max(5, args.repeats), 1)
+        rows.append(
+            dict(
+                section="blocking",
+                shape=f"[{members},{m},6] -> {hidden} wide",
+                blocked=times["blocked"][0],
+                one_pass=times["one pass"][0],
+                block_rows=mlp.block_rows,
+            )
+        )
     return rows
 
 
@@ -469,11 +521,21 @@ def precision_choices(args: Args, quick: bool) -> list[dict]:
     }
     with torch.inference_mode():
         times = interleaved_times({f"{a}/{b}": fn for (a, b), fn in fns.items()}, max(5, args.repeats // 2), 1)
-    for model, shape in (("ensemble", f"EnsembleMLP [{members},{m},6] -> {hidden} wide"),
-                         ("user", f"MLP [{xu.shape[0]},6] -> {hidden} wide")):
-        rows.append(dict(section="precision", model=model, shape=shape,
-                         **{how.replace(" ", "_"): times[f"{model}/{how}"][0] / steps
-                            for how in ("fp32", "autocast", "bf16 weights")}))
+    for model, shape in (
+        ("ensemble", f"EnsembleMLP [{members},{m},6] -> {hidden} wide"),
+        ("user", f"MLP [{xu.shape[0]},6] -> {hidden} wide"),
+    ):
+        rows.append(
+            dict(
+                section="precision",
+                model=model,
+                shape=shape,
+                **{
+                    how.replace(" ", "_"): times[f"{model}/{how}"][0] / steps
+                    for how in ("fp32", "autocast", "bf16 weights")
+                },
+            )
+        )
     return rows
 
 
@@ -482,13 +544,17 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     if args.quick:
         args.repeats, args.warmup, args.num_particles = 1, 0, 5
-        sizes = {"small": dict(candidates=20, elites=4, hidden=16, members=1),
-                 "small_E5": dict(candidates=20, elites=4, hidden=16, members=5),
-                 "paper": dict(candidates=40, elites=8, hidden=32, members=1, bf16=True)}
+        sizes = {
+            "small": dict(candidates=20, elites=4, hidden=16, members=1),
+            "small_E5": dict(candidates=20, elites=4, hidden=16, members=5),
+            "paper": dict(candidates=40, elites=8, hidden=32, members=1, bf16=True),
+        }
     else:
-        sizes = {"small": dict(candidates=100, elites=10, hidden=64, members=1),
-                 "small_E5": dict(candidates=100, elites=10, hidden=64, members=5),
-                 "paper": dict(candidates=400, elites=40, hidden=500, members=1, bf16=True)}
+        sizes = {
+            "small": dict(candidates=100, elites=10, hidden=64, members=1),
+            "small_E5": dict(candidates=100, elites=10, hidden=64, members=5),
+            "paper": dict(candidates=400, elites=40, hidden=500, members=1, bf16=True),
+        }
     device = platform.processor() or platform.machine()
     try:
         with open("/proc/cpuinfo") as f:
@@ -497,13 +563,14 @@ def main() -> None:
         pass
     rows = []
     load_start = load_average()
-    print(f"# planner_speed on {device}, {args.threads} thread(s), torch {torch.__version__}, "
-          f"torchrl {torchrl.__version__}; the CPU may be shared, numbers are noisy")
+    print(
+        f"# planner_speed on {device}, {args.threads} thread(s), torch {torch.__version__}, "
+        f"torchrl {torchrl.__version__}; the CPU may be shared, numbers are noisy"
+    )
     print(f"# load average at the start (1, 5, 15 min): {load_start}")
 
     peak = matmul_peak(args.threads, 256 if args.quick else 2048, 3 if args.quick else 10)
-    peak_bf16 = matmul_peak(args.threads, 256 if args.quick else 2048, 3 if args.quick else 10,
-                            torch.bfloat16)
+    peak_bf16 = matmul_peak(args.threads, 256 if args.quick else 2048, 3 if args.quick else 10, torch.bfloat16)
     print(f"\nmatmul peak (square product): float32 {peak:.1f} GFLOP/s, bfloat16 {peak_bf16:.1f} GFLOP/s")
 
     print(f"\n{'size':8s} {'rollout of H steps':24s} {'median ms':>10s} {'min ms':>9s}")
@@ -511,21 +578,24 @@ def main() -> None:
         if name == "small_E5":
             continue
         env, start = make_model_env(size["hidden"], args.seed, size["members"])
-        times = rollout_strategies(env, start, size["candidates"], args.planning_horizon,
-                                   max(3, 2 * args.repeats), args.warmup)
+        times = rollout_strategies(
+            env, start, size["candidates"], args.planning_horizon, max(3, 2 * args.repeats), args.warmup
+        )
         for how, (t, t_min, _) in times.items():
             print(f"{name:8s} {how:24s} {t * 1e3:10.2f} {t_min * 1e3:9.2f}")
-            rows.append(dict(section="rollout", size=name, method=how, seconds=t,
-                             seconds_min=t_min))
+            rows.append(dict(section="rollout", size=name, method=how, seconds=t, seconds_min=t_min))
         # one bare model step at the same batch, for the share of the model in each
         start_n = start.unsqueeze(-1).expand(size["candidates"]).clone()
         start_n.set("action", torch.zeros(size["candidates"], 2))
         with torch.no_grad():
             step = interleaved_times({"step": lambda: env._step(start_n)}, 10 * args.repeats, 1)
-        print(f"{name:8s} {'(one env._step) x H':24s} {step['step'][0] * args.planning_horizon * 1e3:10.2f} "
-              f"{step['step'][1] * args.planning_horizon * 1e3:9.2f}")
-        rows.append(dict(section="rollout", size=name, method="env._step x H",
-                         seconds=step["step"][0] * args.planning_horizon))
+        print(
+            f"{name:8s} {'(one env._step) x H':24s} {step['step'][0] * args.planning_horizon * 1e3:10.2f} "
+            f"{step['step'][1] * args.planning_horizon * 1e3:9.2f}"
+        )
+        rows.append(
+            dict(section="rollout", size=name, method="env._step x H", seconds=step["step"][0] * args.planning_horizon)
+        )
 
     print(f"\n{'size':8s} {'planner':26s} {'median ms':>10s} {'min ms':>9s} {'SafeCEM speedup':>16s}")
     speedups = {}
@@ -535,8 +605,7 @@ def main() -> None:
         ours = times["SafeCEMPlanner"][0]
         for how, (t, t_min, _) in times.items():
             print(f"{name:8s} {how:26s} {t * 1e3:10.1f} {t_min * 1e3:9.1f} {t / ours:15.2f}x")
-            rows.append(dict(section="planner", size=name, method=how, seconds=t,
-                             seconds_min=t_min, **size))
+            rows.append(dict(section="planner", size=name, method=how, seconds=t, seconds_min=t_min, **size))
         speedups[name] = times["CEMPlanner (autograd on)"][0] / ours
         speedups[name + "_no_grad"] = times["CEMPlanner (no_grad)"][0] / ours
         speedups[name + "_min"] = times["CEMPlanner (autograd on)"][1] / times["SafeCEMPlanner"][1]
@@ -546,8 +615,10 @@ def main() -> None:
         if "SafeCEMPlanner bf16" in times:
             speedups[name + "_bf16"] = ours / times["SafeCEMPlanner bf16"][0]
 
-    print(f"\n{'size':8s} {'user-style model (no tensor step)':34s} {'median ms':>10s} {'min ms':>9s} "
-          f"{'vs SafeCEM bf16':>16s}")
+    print(
+        f"\n{'size':8s} {'user-style model (no tensor step)':34s} {'median ms':>10s} {'min ms':>9s} "
+        f"{'vs SafeCEM bf16':>16s}"
+    )
     user = {}
     for name in ("small", "paper"):
         size = sizes[name]
@@ -557,8 +628,7 @@ def main() -> None:
         fast = times["SafeCEMPlanner bf16"][0]
         for how, (t, t_min, _) in times.items():
             print(f"{name:8s} {how:34s} {t * 1e3:10.1f} {t_min * 1e3:9.1f} {t / fast:15.2f}x")
-            rows.append(dict(section="user_planner", size=name, method=how, seconds=t,
-                             seconds_min=t_min, **size))
+            rows.append(dict(section="user_planner", size=name, method=how, seconds=t, seconds_min=t_min, **size))
         stock, stock_ac = "CEMPlanner fp32", "CEMPlanner autocast bf16"
         for ours in ("SafeCEMPlanner fp32", "SafeCEMPlanner bf16"):
             tag = ours.split()[-1]
@@ -572,15 +642,19 @@ def main() -> None:
     both = paper_configuration(env, start, size, args)
     paper, paper_bf16 = both["fp32"], both["bf16"]
     fraction = paper["peak_fraction"]
-    print(f"\npaper configuration: {size['candidates']} candidates x {args.num_particles} particles x "
-          f"H {args.planning_horizon} x {args.optim_steps} iterations + terminal EnsembleValue")
+    print(
+        f"\npaper configuration: {size['candidates']} candidates x {args.num_particles} particles x "
+        f"H {args.planning_horizon} x {args.optim_steps} iterations + terminal EnsembleValue"
+    )
     for precision, stats in both.items():
         if precision not in ("fp32", "bf16"):
             continue
-        print(f"  {precision}: {stats['seconds']:.2f} s/call, {stats['gflop']:.0f} GFLOP "
-              f"({stats['gflop_dynamics']:.0f} dynamics + {stats['gflop_value']:.0f} value), "
-              f"{stats['gflops']:.1f} GFLOP/s; {100 * stats['peak_fraction']:.0f}% of the {precision} "
-              f"matmul peak measured before each call (median {stats['peak_gflops']:.1f} GFLOP/s)")
+        print(
+            f"  {precision}: {stats['seconds']:.2f} s/call, {stats['gflop']:.0f} GFLOP "
+            f"({stats['gflop_dynamics']:.0f} dynamics + {stats['gflop_value']:.0f} value), "
+            f"{stats['gflops']:.1f} GFLOP/s; {100 * stats['peak_fraction']:.0f}% of the {precision} "
+            f"matmul peak measured before each call (median {stats['peak_gflops']:.1f} GFLOP/s)"
+        )
         rows.append(dict(section="paper_configuration", precision=precision, **stats))
     bf16_speedup = paper["seconds"] / paper_bf16["seconds"]
     print(f"  bf16 speedup {bf16_speedup:.2f}x (paired {both['bf16_speedup_paired']:.2f}x)")
@@ -591,14 +665,18 @@ def main() -> None:
         if row["section"] == "layout":
             print(f"{row['shape']:28s} {row['row_major'] * 1e3:13.3f} {row['column_major'] * 1e3:16.3f}")
         else:
-            print(f"MLP {row['shape']}: blocks of {row['block_rows']} rows {row['blocked'] * 1e3:.1f} ms, "
-                  f"one pass {row['one_pass'] * 1e3:.1f} ms")
+            print(
+                f"MLP {row['shape']}: blocks of {row['block_rows']} rows {row['blocked'] * 1e3:.1f} ms, "
+                f"one pass {row['one_pass'] * 1e3:.1f} ms"
+            )
 
     print(f"\n{'network pass, no autograd':40s} {'fp32 ms':>8s} {'autocast ms':>12s} {'bf16 weights ms':>16s}")
     for row in precision_choices(args, args.quick):
         rows.append(row)
-        print(f"{row['shape']:40s} {row['fp32'] * 1e3:8.2f} {row['autocast'] * 1e3:12.2f} "
-              f"{row['bf16_weights'] * 1e3:16.2f}")
+        print(
+            f"{row['shape']:40s} {row['fp32'] * 1e3:8.2f} {row['autocast'] * 1e3:12.2f} "
+            f"{row['bf16_weights'] * 1e3:16.2f}"
+        )
     load_end = load_average()
     print(f"\n# load average at the end (1, 5, 15 min): {load_end}")
 

@@ -22,6 +22,7 @@ Command (about 2 minutes on one core)::
 
 It prints a markdown table and, last, one JSON line with the summary.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -34,6 +35,7 @@ from dataclasses import asdict, dataclass, fields
 
 import torch
 
+from torchrl_salved.config import get_preset
 from torchrl_salved.data.buffer import cost_to_go, transitions
 from torchrl_salved.envs import collect_demonstrations
 from torchrl_salved.models.ensemble import (
@@ -42,7 +44,6 @@ from torchrl_salved.models.ensemble import (
     gaussian_nll,
 )
 from torchrl_salved.models.ensemble_value import EnsembleValue, fit_value_mc
-from torchrl_salved.config import get_preset
 
 
 @dataclass
@@ -99,8 +100,15 @@ def one_seed(args: Args, seed: int) -> dict:
         model = ProbabilisticEnsemble(4, 2, num_members=d.num_members, hidden=d.hidden, depth=d.depth, lr=d.lr)
         model.load_state_dict(init.state_dict())
         t0 = time.perf_counter()
-        fit_ensemble(model, demos, epochs=d.epochs, batch_size=d.batch_size, holdout_frac=d.holdout_frac,
-                     generator=torch.Generator().manual_seed(seed), precision=precision)
+        fit_ensemble(
+            model,
+            demos,
+            epochs=d.epochs,
+            batch_size=d.batch_size,
+            holdout_frac=d.holdout_frac,
+            generator=torch.Generator().manual_seed(seed),
+            precision=precision,
+        )
         row[f"fit_seconds_{precision}"] = time.perf_counter() - t0
         with torch.no_grad():  # evaluated in fp32 for both
             mean, log_var = model.predict(obs, act)  # [E, M, D]
@@ -133,8 +141,14 @@ def one_seed(args: Args, seed: int) -> dict:
         value = EnsembleValue(4, num_members=v.num_members, hidden=v.hidden, depth=v.depth, lr=v.lr)
         value.load_state_dict(init_v.state_dict())
         t0 = time.perf_counter()
-        fit_value_mc(value, demos, epochs=v.first_epochs, batch_size=v.batch_size,
-                     generator=torch.Generator().manual_seed(seed), precision=precision)
+        fit_value_mc(
+            value,
+            demos,
+            epochs=v.first_epochs,
+            batch_size=v.batch_size,
+            generator=torch.Generator().manual_seed(seed),
+            precision=precision,
+        )
         row[f"value_fit_seconds_{precision}"] = time.perf_counter() - t0
         with torch.no_grad():
             row[f"value_holdout_mse_{precision}"] = float((value.members(states) - targets).pow(2).mean())
@@ -143,8 +157,9 @@ def one_seed(args: Args, seed: int) -> dict:
 
 def commit() -> str:
     try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                              check=True).stdout.strip()
+        return subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=True
+        ).stdout.strip()
     except (OSError, subprocess.CalledProcessError):
         return "n/a"
 
@@ -164,19 +179,23 @@ def main() -> None:
 
     print(f"# precision on {device}, {args.threads} thread(s), torch {torch.__version__}, commit {commit()}")
     print(f"# {args.task}, {args.demos} training demos, {args.demos} held-out demos, seeds 0..{args.seeds - 1}\n")
-    print("| seed | |mu bf16 - mu fp32| / sigma: median / p99 / max | |sigma bf16 - sigma| / sigma: median / max "
-          "| model error / sigma: median | NLL fp32 fit | NLL bf16 fit | NLL bf16 fit, bf16 predictions "
-          "| MSE fp32 / bf16 fit | fit s fp32 / bf16 | value MSE fp32 / bf16 fit | value fit s fp32 / bf16 |")
+    print(
+        "| seed | |mu bf16 - mu fp32| / sigma: median / p99 / max | |sigma bf16 - sigma| / sigma: median / max "
+        "| model error / sigma: median | NLL fp32 fit | NLL bf16 fit | NLL bf16 fit, bf16 predictions "
+        "| MSE fp32 / bf16 fit | fit s fp32 / bf16 | value MSE fp32 / bf16 fit | value fit s fp32 / bf16 |"
+    )
     print("|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         m, s, e = r["mean_err_over_std"], r["std_rel_err"], r["model_err_over_std"]
-        print(f"| {r['seed']} | {m['median']:.4f} / {m['p99']:.4f} / {m['max']:.4f} | {s['median']:.4f} / {s['max']:.4f} "
-              f"| {e['median']:.3f} | {r['holdout_nll_fp32']:.3f} | {r['holdout_nll_bf16']:.3f} "
-              f"| {r['holdout_nll_bf16_fit_bf16_predict']:.3f} "
-              f"| {r['holdout_mse_fp32']:.2e} / {r['holdout_mse_bf16']:.2e} "
-              f"| {r['fit_seconds_fp32']:.1f} / {r['fit_seconds_bf16']:.1f} "
-              f"| {r['value_holdout_mse_fp32']:.1f} / {r['value_holdout_mse_bf16']:.1f} "
-              f"| {r['value_fit_seconds_fp32']:.1f} / {r['value_fit_seconds_bf16']:.1f} |")
+        print(
+            f"| {r['seed']} | {m['median']:.4f} / {m['p99']:.4f} / {m['max']:.4f} | {s['median']:.4f} / {s['max']:.4f} "
+            f"| {e['median']:.3f} | {r['holdout_nll_fp32']:.3f} | {r['holdout_nll_bf16']:.3f} "
+            f"| {r['holdout_nll_bf16_fit_bf16_predict']:.3f} "
+            f"| {r['holdout_mse_fp32']:.2e} / {r['holdout_mse_bf16']:.2e} "
+            f"| {r['fit_seconds_fp32']:.1f} / {r['fit_seconds_bf16']:.1f} "
+            f"| {r['value_holdout_mse_fp32']:.1f} / {r['value_holdout_mse_bf16']:.1f} "
+            f"| {r['value_fit_seconds_fp32']:.1f} / {r['value_fit_seconds_bf16']:.1f} |"
+        )
     summary = {
         "mean_err_over_std_p99_max": max(r["mean_err_over_std"]["p99"] for r in rows),
         "mean_err_over_std_max": max(r["mean_err_over_std"]["max"] for r in rows),
@@ -186,8 +205,14 @@ def main() -> None:
         "holdout_nll_diff_per_seed": [r["holdout_nll_bf16"] - r["holdout_nll_fp32"] for r in rows],
         "value_mse_fp32_mean": statistics.mean(r["value_holdout_mse_fp32"] for r in rows),
         "value_mse_bf16_mean": statistics.mean(r["value_holdout_mse_bf16"] for r in rows),
-        "device": device, "threads": args.threads, "torch": torch.__version__, "commit": commit(),
-        "task": args.task, "demos": args.demos, "seeds": args.seeds, "quick": args.quick,
+        "device": device,
+        "threads": args.threads,
+        "torch": torch.__version__,
+        "commit": commit(),
+        "task": args.task,
+        "demos": args.demos,
+        "seeds": args.seeds,
+        "quick": args.quick,
     }
     if args.out:
         with open(args.out, "w") as f:

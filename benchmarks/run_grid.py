@@ -15,6 +15,7 @@ Cost: one ``fast`` cell takes minutes on one core, so the default grid is about 
 2-core machine; the ``paper`` preset belongs on a GPU. Exit code 1 when a cell failed (the
 table then lists it).
 """
+
 import sys
 
 from torchrl_salved.harness.cli import build_parser, main

@@ -14,6 +14,7 @@ Run::
 Prints one row per query set and method (best and median of ``--repeats`` timed calls after a
 warm-up), then a JSON line with every row, the device name and the library versions.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -94,23 +95,53 @@ def main() -> None:
         for name, s in sets.items():
             out, best, median = _time(lambda: s.contains(queries), args.repeats, sync)
             reference = out if reference is None else reference
-            rows.append(dict(queries=case, method=name, best_ms=best, median_ms=median,
-                             safe_fraction=float(out.float().mean()), agrees=bool(torch.equal(out, reference))))
+            rows.append(
+                dict(
+                    queries=case,
+                    method=name,
+                    best_ms=best,
+                    median_ms=median,
+                    safe_fraction=float(out.float().mean()),
+                    agrees=bool(torch.equal(out, reference)),
+                )
+            )
         chunks = [q for q in queries.split(1024)]
         out, best, median = _time(
             lambda: torch.cat([torch.cdist(q, stored).amin(-1) <= args.threshold for q in chunks]), args.repeats, sync
         )
-        rows.append(dict(queries=case, method="cdist", best_ms=best, median_ms=median,
-                         safe_fraction=float(out.float().mean()), agrees=bool(torch.equal(out, reference))))
+        rows.append(
+            dict(
+                queries=case,
+                method="cdist",
+                best_ms=best,
+                median_ms=median,
+                safe_fraction=float(out.float().mean()),
+                agrees=bool(torch.equal(out, reference)),
+            )
+        )
         for row in rows[-len(sets) - 1 :]:
-            print(f"{row['queries']:<12} {row['method']:<10} {row['best_ms']:>8.1f} {row['median_ms']:>10.1f} "
-                  f"{row['safe_fraction']:>6.2f} {str(row['agrees']):>6}")
+            print(
+                f"{row['queries']:<12} {row['method']:<10} {row['best_ms']:>8.1f} {row['median_ms']:>10.1f} "
+                f"{row['safe_fraction']:>6.2f} {str(row['agrees']):>6}"
+            )
     device_name = torch.cuda.get_device_name(device) if device.type == "cuda" else platform.processor() or "cpu"
-    print(json.dumps(dict(
-        benchmark="safe_set_speed", device=str(device), device_name=device_name, threads=args.threads,
-        torch=torch.__version__, torchrl=torchrl.__version__, tensordict=tensordict.__version__,
-        capacity=args.capacity, num_queries=args.num_queries, seed=args.seed, rows=rows,
-    )))
+    print(
+        json.dumps(
+            dict(
+                benchmark="safe_set_speed",
+                device=str(device),
+                device_name=device_name,
+                threads=args.threads,
+                torch=torch.__version__,
+                torchrl=torchrl.__version__,
+                tensordict=tensordict.__version__,
+                capacity=args.capacity,
+                num_queries=args.num_queries,
+                seed=args.seed,
+                rows=rows,
+            )
+        )
+    )
 
 
 if __name__ == "__main__":

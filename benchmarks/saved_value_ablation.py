@@ -47,6 +47,7 @@ Commands (the numbers in ``benchmarks/results/saved_value_ablation.md`` come fro
 Writes ``--out``.{csv,json} (offline) or ``--loop_out``.{md,csv,json} (loop) and prints
 markdown tables.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -263,7 +264,7 @@ def evaluate(value: EnsembleValue, held, ctg_start_ref: float, parked=None, grid
 
 def run_one(args: Args, spec: str, layout: int, seed: int, demos, first_fits: dict) -> dict:
     opts = variant_options(spec)
-    train, held = demos[: args.num_demos - args.holdout], demos[args.num_demos - args.holdout:]
+    train, held = demos[: args.num_demos - args.holdout], demos[args.num_demos - args.holdout :]
     reg = dict(batch_size=args.batch_size, weight_decay=opts["weight_decay"], holdout_frac=opts["holdout_frac"])
     td = dict(lam=target_lambda(opts), bootstrap_from=opts["bootstrap_from"], terminal_states=opts["terminal_states"])
     # the first fit depends on these options only: shared between variants
@@ -271,8 +272,9 @@ def run_one(args: Args, spec: str, layout: int, seed: int, demos, first_fits: di
     start = time.perf_counter()
     if key not in first_fits:
         torch.manual_seed(seed)
-        value = EnsembleValue(4, num_members=args.members, hidden=args.hidden, depth=3, head=opts["head"],
-                              loss=opts["loss"])
+        value = EnsembleValue(
+            4, num_members=args.members, hidden=args.hidden, depth=3, head=opts["head"], loss=opts["loss"]
+        )
         gen = torch.Generator().manual_seed(seed)
         fit_value_mc(value, train, epochs=args.first_epochs, generator=gen, **reg)
         first_fits[key] = (value, gen.get_state())
@@ -323,11 +325,16 @@ HEADER = (
 def table_row(label: str, s: dict, scale: float) -> str:
     def ratio(p):
         return s[f"{p}_v_start"] / (scale * s["mc_ctg_start"])
+
     cells = [
-        label, str(s["runs"]),
+        label,
+        str(s["runs"]),
         " / ".join(f"{s[f'{p}_spearman']:.3f}" for p in PHASES) + f" (min {s['stress_spearman_min']:.3f})",
         " / ".join(f"{s[f'{p}_dec_c_out']:.3f}" for p in PHASES),
-        f"{s['stress_dec_0']:.3f}", f"{s['stress_mono']:.2f}", f"{s['stress_neg']:.3f}", f"{s['stress_v_goal']:.2f}",
+        f"{s['stress_dec_0']:.3f}",
+        f"{s['stress_mono']:.2f}",
+        f"{s['stress_neg']:.3f}",
+        f"{s['stress_v_goal']:.2f}",
         f"{ratio('mc'):.2f} / {ratio('stress'):.2f}",
         f"{s['mc_basin']:.2f} / {s['stress_basin']:.2f} (min {s['stress_basin_min']:.2f})",
         " / ".join(f"{s[f'{p}_far_low']:.3f}" for p in PHASES),
@@ -340,8 +347,13 @@ def offline(args: Args) -> None:
     rows: list[dict] = []
     total, cpu_total = time.perf_counter(), time.process_time()
     jobs = [(args.default, layout, seed) for seed in args.seeds for layout in args.layouts]
-    jobs += [(v, layout, seed) for seed in args.seeds for layout in args.ablation_layouts for v in args.variants
-             if v != args.default]
+    jobs += [
+        (v, layout, seed)
+        for seed in args.seeds
+        for layout in args.ablation_layouts
+        for v in args.variants
+        if v != args.default
+    ]
     demos_cache: dict = {}
     first_fits: dict = {}
     for spec, layout, seed in sorted(jobs, key=lambda j: (j[2], j[1])):
@@ -351,18 +363,31 @@ def offline(args: Args) -> None:
             demos_cache[(layout, seed)] = collect_demonstrations(layout, num_demos=args.num_demos, seed=seed)
         row = run_one(args, spec, layout, seed, demos_cache[(layout, seed)], first_fits)
         rows.append(row)
-        print(f"{spec:>72} L{layout} s{seed}: spearman {row['mc_spearman']:.3f}/{row['demo_spearman']:.3f}/"
-              f"{row['stress_spearman']:.3f}, basin {row['stress_basin']:.2f}, {row['fit_s']:.1f} s", flush=True)
-    env = {"device": "cpu", "cpu": platform.processor() or platform.machine(), "threads": torch.get_num_threads(),
-           "torch": torch.__version__, "torchrl": torchrl.__version__, "tensordict": tensordict.__version__,
-           "total_s": time.perf_counter() - total, "cpu_s": time.process_time() - cpu_total}
+        print(
+            f"{spec:>72} L{layout} s{seed}: spearman {row['mc_spearman']:.3f}/{row['demo_spearman']:.3f}/"
+            f"{row['stress_spearman']:.3f}, basin {row['stress_basin']:.2f}, {row['fit_s']:.1f} s",
+            flush=True,
+        )
+    env = {
+        "device": "cpu",
+        "cpu": platform.processor() or platform.machine(),
+        "threads": torch.get_num_threads(),
+        "torch": torch.__version__,
+        "torchrl": torchrl.__version__,
+        "tensordict": tensordict.__version__,
+        "total_s": time.perf_counter() - total,
+        "cpu_s": time.process_time() - cpu_total,
+    }
     grid = {(layout, seed) for layout in args.ablation_layouts for seed in args.seeds}
     compared = [args.default] + [v for v in args.variants if v != args.default]
     summary = {
-        "ablation": {v: summarise([r for r in rows if r["variant"] == v and (r["layout"], r["seed"]) in grid])
-                     for v in compared},
-        "default_by_layout": {str(layout): summarise([r for r in rows if r["variant"] == args.default
-                                                      and r["layout"] == layout]) for layout in args.layouts},
+        "ablation": {
+            v: summarise([r for r in rows if r["variant"] == v and (r["layout"], r["seed"]) in grid]) for v in compared
+        },
+        "default_by_layout": {
+            str(layout): summarise([r for r in rows if r["variant"] == args.default and r["layout"] == layout])
+            for layout in args.layouts
+        },
         "default_all": summarise([r for r in rows if r["variant"] == args.default]),
         "default_options": variant_options(args.default),
     }
@@ -384,8 +409,11 @@ def offline(args: Args) -> None:
     for layout, s in summary["default_by_layout"].items():
         print(table_row(layout, s, scale))
     print(table_row("all", summary["default_all"], scale))
-    print(json.dumps({"benchmark": "saved_value_ablation", "total_s": round(env["total_s"], 1),
-                      "cpu_s": round(env["cpu_s"], 1)}))
+    print(
+        json.dumps(
+            {"benchmark": "saved_value_ablation", "total_s": round(env["total_s"], 1), "cpu_s": round(env["cpu_s"], 1)}
+        )
+    )
 
 
 # ---------------------------------------------------------------- loop
@@ -412,9 +440,16 @@ def collapse_stats(metrics: list[dict], max_steps: int) -> dict[str, float]:
     def mean(key):
         vals = [float(r[key]) for r in metrics if key in r]
         return sum(vals) / len(vals) if vals else float("nan")
-    return {"collapsed_iterations": collapsed, "ends_collapsed": ends, "never_succeeded": not seen_success,
-            "cost": mean("cost"),
-            "success": mean("success"), "reached": mean("reached"), "iterations": len(metrics)}
+
+    return {
+        "collapsed_iterations": collapsed,
+        "ends_collapsed": ends,
+        "never_succeeded": not seen_success,
+        "cost": mean("cost"),
+        "success": mean("success"),
+        "reached": mean("reached"),
+        "iterations": len(metrics),
+    }
 
 
 def loop(args: Args) -> None:
@@ -426,10 +461,10 @@ def loop(args: Args) -> None:
     rows: list[dict] = []
     for spec in specs:
         overrides = variant_overrides(spec) + [f"train.iterations={args.iterations}"]
-        cells = make_grid(args.preset, tasks=tasks, methods=["saved"], seeds=list(args.loop_seeds),
-                          overrides=overrides)
-        for cell, result in zip(cells, run_cells(cells, args.cache, runner="local" if args.workers > 1 else "serial",
-                                                 workers=args.workers)):
+        cells = make_grid(args.preset, tasks=tasks, methods=["saved"], seeds=list(args.loop_seeds), overrides=overrides)
+        for cell, result in zip(
+            cells, run_cells(cells, args.cache, runner="local" if args.workers > 1 else "serial", workers=args.workers)
+        ):
             row = {"variant": spec, "task": cell.task, "seed": cell.seed, "key": cell.key, "status": result.status}
             row.update(collapse_stats(result.metrics, cell.config.env.max_steps) if result.ok else {})
             rows.append(row)
@@ -440,10 +475,14 @@ def loop(args: Args) -> None:
         writer = csv.DictWriter(f, fieldnames=fields)
         writer.writeheader()
         writer.writerows(rows)
-    lines = [f"# SAVED value variants in the loop ({args.preset}, {args.iterations} iterations, layouts "
-             f"{list(args.loop_layouts)} x seeds {list(args.loop_seeds)})", "",
-             "| variant | runs | failed | collapsed iterations (total) | runs ending collapsed | runs never "
-             "succeeding | mean cost | success | reached |", "|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        f"# SAVED value variants in the loop ({args.preset}, {args.iterations} iterations, layouts "
+        f"{list(args.loop_layouts)} x seeds {list(args.loop_seeds)})",
+        "",
+        "| variant | runs | failed | collapsed iterations (total) | runs ending collapsed | runs never "
+        "succeeding | mean cost | success | reached |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
     summary = {}
     for spec in specs:
         ok = [r for r in rows if r["variant"] == spec and r["status"] != "failed"]
@@ -452,14 +491,23 @@ def loop(args: Args) -> None:
         def mean(key):
             vals = [r[key] for r in ok if not math.isnan(r[key])]
             return sum(vals) / len(vals) if vals else float("nan")
-        s = {"runs": len(ok), "failed": n_fail, "collapsed_iterations": sum(r["collapsed_iterations"] for r in ok),
-             "ends_collapsed": sum(r["ends_collapsed"] for r in ok),
-             "never_succeeded": sum(r["never_succeeded"] for r in ok), "cost": mean("cost"),
-             "success": mean("success"), "reached": mean("reached")}
+
+        s = {
+            "runs": len(ok),
+            "failed": n_fail,
+            "collapsed_iterations": sum(r["collapsed_iterations"] for r in ok),
+            "ends_collapsed": sum(r["ends_collapsed"] for r in ok),
+            "never_succeeded": sum(r["never_succeeded"] for r in ok),
+            "cost": mean("cost"),
+            "success": mean("success"),
+            "reached": mean("reached"),
+        }
         summary[spec] = s
-        lines.append(f"| {spec} | {s['runs']} | {s['failed']} | {s['collapsed_iterations']} | {s['ends_collapsed']} | "
-                     f"{s['never_succeeded']} | "
-                     f"{s['cost']:.1f} | {s['success']:.2f} | {s['reached']:.2f} |")
+        lines.append(
+            f"| {spec} | {s['runs']} | {s['failed']} | {s['collapsed_iterations']} | {s['ends_collapsed']} | "
+            f"{s['never_succeeded']} | "
+            f"{s['cost']:.1f} | {s['success']:.2f} | {s['reached']:.2f} |"
+        )
     text = "\n".join(lines) + "\n"
     out.with_suffix(".md").write_text(text)
     with open(out.with_suffix(".json"), "w") as f:

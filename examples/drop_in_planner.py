@@ -35,6 +35,7 @@ Both plain planners wander (every candidate costs the same); the terminal value 
 to the goal but speeds past the limit for 12 steps; the constraint keeps ``|v| <= 1`` at the
 price of 3 more steps. The last line printed is the metrics as one JSON object.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -130,8 +131,11 @@ class CartEnv(ModelBasedEnvBase):
     def __init__(self, *, start: float, goal_radius: float, speed_limit: float, dt: float = 0.1, device="cpu"):
         world_model = WorldModelWrapper(
             TensorDictModule(DoubleIntegrator(dt), in_keys=["observation", "action"], out_keys=["observation"]),
-            TensorDictModule(SparseRewardAndSpeedLimit(goal_radius, speed_limit), in_keys=["observation"],
-                             out_keys=["reward", "violation"]),
+            TensorDictModule(
+                SparseRewardAndSpeedLimit(goal_radius, speed_limit),
+                in_keys=["observation"],
+                out_keys=["reward", "violation"],
+            ),
         )
         super().__init__(world_model, device=device)
         self.observation_spec = Composite(
@@ -148,8 +152,9 @@ class CartEnv(ModelBasedEnvBase):
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         batch = self.batch_size if tensordict is None else tensordict.batch_size
         obs = self.start.expand(*batch, 2).clone()  # [*B, 2]
-        return TensorDict(observation=obs, violation=obs[..., 1:].abs() > self.speed_limit,
-                          batch_size=batch, device=self.device)
+        return TensorDict(
+            observation=obs, violation=obs[..., 1:].abs() > self.speed_limit, batch_size=batch, device=self.device
+        )
 
 
 class QuadraticCostToGo(nn.Module):
@@ -194,10 +199,8 @@ def main(args: Args) -> dict:
     # ---- seed and build the env ----
     if args.threads > 0:
         torch.set_num_threads(args.threads)
-    env = CartEnv(start=args.start, goal_radius=args.goal_radius, speed_limit=args.speed_limit,
-                  device=args.device)
-    value = TensorDictModule(QuadraticCostToGo(args.value_scale), in_keys=["observation"],
-                             out_keys=["state_value"])
+    env = CartEnv(start=args.start, goal_radius=args.goal_radius, speed_limit=args.speed_limit, device=args.device)
+    value = TensorDictModule(QuadraticCostToGo(args.value_scale), in_keys=["observation"], out_keys=["state_value"])
     H, iters, N, K = args.planning_horizon, args.optim_steps, args.num_candidates, args.top_k
 
     def generator() -> torch.Generator:
@@ -212,8 +215,12 @@ def main(args: Args) -> dict:
             env, H, iters, N, K, value=value, constraint_key="violation", generator=generator()
         ),
     }
-    labels = {"cem": "CEMPlanner", "safe_cem": "SafeCEMPlanner", "safe_cem_value": "SafeCEMPlanner + value",
-              "safe_cem_value_constraint": "SafeCEMPlanner + value + constraint"}
+    labels = {
+        "cem": "CEMPlanner",
+        "safe_cem": "SafeCEMPlanner",
+        "safe_cem_value": "SafeCEMPlanner + value",
+        "safe_cem_value_constraint": "SafeCEMPlanner + value + constraint",
+    }
 
     # ---- closed-loop episodes (the global RNG reseeded for each: the first two draw from it) ----
     metrics = {}
@@ -224,8 +231,10 @@ def main(args: Args) -> dict:
     # ---- report ----
     print(f"{'controller':36s} {'return':>7s} {'violations':>10s} {'max|v|':>7s} {'goal':>5s} {'ms/step':>8s}")
     for name, m in metrics.items():
-        print(f"{labels[name]:36s} {m['return']:7.1f} {m['violations']:10d} {m['max_speed']:7.2f} "
-              f"{'yes' if m['reached_goal'] else 'no':>5s} {m['plan_ms_per_step']:8.1f}")
+        print(
+            f"{labels[name]:36s} {m['return']:7.1f} {m['violations']:10d} {m['max_speed']:7.2f} "
+            f"{'yes' if m['reached_goal'] else 'no':>5s} {m['plan_ms_per_step']:8.1f}"
+        )
     print(json.dumps(metrics))
     return metrics
 

@@ -30,6 +30,7 @@ away from the goal, and every demo position lies inside the zero-velocity contou
 
 The last line printed is the metrics as one JSON object.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -87,8 +88,9 @@ def parse_args(argv: list[str] | None = None) -> Args:
     return parse_dataclass(Args, argv, description=__doc__.splitlines()[0], alternates={"smoke": SMOKE})
 
 
-def plot_value(path: str, layout: int, xs: torch.Tensor, ys: torch.Tensor, v_grid: torch.Tensor,
-               l_s: float, demo_xy: torch.Tensor) -> str | None:
+def plot_value(
+    path: str, layout: int, xs: torch.Tensor, ys: torch.Tensor, v_grid: torch.Tensor, l_s: float, demo_xy: torch.Tensor
+) -> str | None:
     """Heat map of ``V`` ``[G, G]`` (log color scale), the demos ``[N, T + 1, 2]`` and ``V = l_s``."""
     try:
         from matplotlib.colors import LogNorm
@@ -136,8 +138,11 @@ def main(args: Args) -> dict:
     # ---- the value and its fit ----
     torch.manual_seed(args.seed)  # the value's initial weights
     value = LyapunovValue(4, hidden=args.hidden, depth=args.depth, device=device)
-    fit_options = {"epochs": args.epochs or None, "batch_size": args.batch_size,
-                   "generator": torch.Generator(device=device).manual_seed(args.seed)}
+    fit_options = {
+        "epochs": args.epochs or None,
+        "batch_size": args.batch_size,
+        "generator": torch.Generator(device=device).manual_seed(args.seed),
+    }
     if args.formulation:
         fit_options["formulation"] = args.formulation
     t0 = time.perf_counter()
@@ -185,16 +190,23 @@ def main(args: Args) -> dict:
         "figure": None,
     }
     if args.plot:
-        metrics["figure"] = plot_value(args.out, args.layout, xs.cpu(), ys.cpu(), v_grid.cpu(), stats.l_s,
-                                       demo_states[..., :2].cpu())
+        metrics["figure"] = plot_value(
+            args.out, args.layout, xs.cpu(), ys.cpu(), v_grid.cpu(), stats.l_s, demo_states[..., :2].cpu()
+        )
 
     # ---- report ----
-    print(f"fit_lyapunov[{stats.formulation}] on {metrics['num_pairs']} demo pairs of Pointbot {args.layout}: "
-          f"{stats.epochs} epochs in {fit_seconds:.1f} s, finite {stats.finite}, diverged {stats.diverged}")
-    print(f"  decrease condition holds on {_percent(stats.decrease_inside)} of the pairs inside {{V <= l_s}}, "
-          f"{_percent(stats.decrease_outside)} outside; V(x') - V(x) <= -c(x) on {_percent(stats.decrease_cost)}")
-    print(f"  l_s = {stats.l_s:.4g}; median V over the demos {stats.v_median:.4g}, max {stats.v_max:.4g}; "
-          f"V(goal) = {v_goal:.3g}; demo states in {{V <= l_s}}: {metrics['demo_states_in_level_set']:.1%}")
+    print(
+        f"fit_lyapunov[{stats.formulation}] on {metrics['num_pairs']} demo pairs of Pointbot {args.layout}: "
+        f"{stats.epochs} epochs in {fit_seconds:.1f} s, finite {stats.finite}, diverged {stats.diverged}"
+    )
+    print(
+        f"  decrease condition holds on {_percent(stats.decrease_inside)} of the pairs inside {{V <= l_s}}, "
+        f"{_percent(stats.decrease_outside)} outside; V(x') - V(x) <= -c(x) on {_percent(stats.decrease_cost)}"
+    )
+    print(
+        f"  l_s = {stats.l_s:.4g}; median V over the demos {stats.v_median:.4g}, max {stats.v_max:.4g}; "
+        f"V(goal) = {v_goal:.3g}; demo states in {{V <= l_s}}: {metrics['demo_states_in_level_set']:.1%}"
+    )
     if metrics["figure"]:
         print(f"figure: {metrics['figure']}")
     print(json.dumps({k: None if isinstance(v, float) and not math.isfinite(v) else v for k, v in metrics.items()}))
@@ -204,7 +216,6 @@ def main(args: Args) -> dict:
 def _percent(fraction: float) -> str:
     """``0.822 -> "82.2%"``; ``nan`` (no pair in that part) -> ``"n/a"``."""
     return f"{fraction:.1%}" if math.isfinite(fraction) else "n/a"
-
 
 
 if __name__ == "__main__":

@@ -29,6 +29,7 @@ Expected outcome (measured, seed 0, defaults, one core of a shared 2-core CPU):
 
 The last line printed is the metrics as one JSON object.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -82,8 +83,9 @@ class Args:
     """torch CPU threads (0 keeps torch's default)."""
 
 
-SMOKE = dataclasses.replace(Args(), steps=40, planning_horizon=10, optim_steps=2, num_candidates=40, top_k=4,
-                            num_particles=1)
+SMOKE = dataclasses.replace(
+    Args(), steps=40, planning_horizon=10, optim_steps=2, num_candidates=40, top_k=4, num_particles=1
+)
 """A few-second run (``--smoke``)."""
 
 
@@ -116,8 +118,14 @@ def plot_episode(path: str, layout: int, states: torch.Tensor, plans: torch.Tens
     draw_task(ax, layout)
     for t in range(0, plans.shape[0], 5):  # the plan's predicted positions, from the state at t
         path_xy = torch.cat([states[t : t + 1, :2], plans[t, :, :2]]).numpy()  # [H + 1, 2]
-        ax.plot(path_xy[:, 0], path_xy[:, 1], color="tab:orange", lw=0.8, alpha=0.6,
-                label="plans (every 5th step)" if t == 0 else None)
+        ax.plot(
+            path_xy[:, 0],
+            path_xy[:, 1],
+            color="tab:orange",
+            lw=0.8,
+            alpha=0.6,
+            label="plans (every 5th step)" if t == 0 else None,
+        )
     xy = states[:, :2].numpy()  # [T + 1, 2]
     ax.plot(xy[:, 0], xy[:, 1], "-o", color="tab:blue", ms=2, lw=1.2, label="executed")
     ax.set_title(f"SafeCEMPlanner on the true Pointbot {layout}, quadratic terminal value")
@@ -133,18 +141,28 @@ def main(args: Args) -> dict:
     # ---- seed, the task, and a second copy of it as the planner's model ----
     if args.threads > 0:
         torch.set_num_threads(args.threads)
-    env = PointBotEnv(args.layout, noise_scale=args.noise_scale, max_steps=args.steps,
-                      device=args.device, seed=args.seed)
-    model = PointBotEnv(args.layout, noise_scale=args.noise_scale, max_steps=args.steps,
-                        device=args.device, seed=args.seed + 1)
+    env = PointBotEnv(
+        args.layout, noise_scale=args.noise_scale, max_steps=args.steps, device=args.device, seed=args.seed
+    )
+    model = PointBotEnv(
+        args.layout, noise_scale=args.noise_scale, max_steps=args.steps, device=args.device, seed=args.seed + 1
+    )
 
     # ---- the planner: sparse cost + quadratic terminal value + chance constraint ----
-    value = TensorDictModule(QuadraticCostToGo(args.w_pos, args.w_vel).to(env.device),
-                             in_keys=["observation"], out_keys=["state_value"])
+    value = TensorDictModule(
+        QuadraticCostToGo(args.w_pos, args.w_vel).to(env.device), in_keys=["observation"], out_keys=["state_value"]
+    )
     planner = SafeCEMPlanner(
-        model, args.planning_horizon, args.optim_steps, args.num_candidates, args.top_k,
-        value=value, constraint_key="violation", num_particles=args.num_particles,
-        return_plan=True, generator=torch.Generator(device=env.device).manual_seed(args.seed),
+        model,
+        args.planning_horizon,
+        args.optim_steps,
+        args.num_candidates,
+        args.top_k,
+        value=value,
+        constraint_key="violation",
+        num_particles=args.num_particles,
+        return_plan=True,
+        generator=torch.Generator(device=env.device).manual_seed(args.seed),
     )
 
     # ---- the episode: plan, act, repeat ----
@@ -179,9 +197,11 @@ def main(args: Args) -> dict:
         "fallbacks": planner.num_fallbacks,
         "figure": plot_episode(args.out, args.layout, states, plans) if args.plot else None,
     }
-    print(f"layout {args.layout}: cost {cost:.0f}, success {metrics['success']}, violation {violation}, "
-          f"first step in the goal {metrics['first_step_in_goal']}, distance {metrics['start_distance']:.1f} "
-          f"-> {metrics['final_distance']:.2f}, {metrics['plan_ms_per_step']:.0f} ms per planning step")
+    print(
+        f"layout {args.layout}: cost {cost:.0f}, success {metrics['success']}, violation {violation}, "
+        f"first step in the goal {metrics['first_step_in_goal']}, distance {metrics['start_distance']:.1f} "
+        f"-> {metrics['final_distance']:.2f}, {metrics['plan_ms_per_step']:.0f} ms per planning step"
+    )
     if metrics["figure"]:
         print(f"figure: {metrics['figure']}")
     print(json.dumps(metrics))

@@ -37,6 +37,7 @@ candidate was infeasible: :attr:`SafeCEMPlanner.num_fallbacks`).
 
 The last line printed is the metrics as one JSON object.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -109,8 +110,19 @@ class Args:
 
 
 SMOKE = dataclasses.replace(
-    Args(), iterations=2, num_demos=10, num_members=2, hidden=16, depth=2, dyn_epochs=1, value_epochs=1,
-    planning_horizon=5, optim_steps=2, num_candidates=20, top_k=4, num_particles=2,
+    Args(),
+    iterations=2,
+    num_demos=10,
+    num_members=2,
+    hidden=16,
+    depth=2,
+    dyn_epochs=1,
+    value_epochs=1,
+    planning_horizon=5,
+    optim_steps=2,
+    num_candidates=20,
+    top_k=4,
+    num_particles=2,
 )
 """A few-second run (``--smoke``): ten demos, tiny networks, two iterations."""
 
@@ -147,34 +159,48 @@ def main(args: Args) -> dict:
 
     # ---- the models: dynamics ensemble, Lyapunov value, safe set ----
     torch.manual_seed(args.seed)  # initial weights
-    ensemble = ProbabilisticEnsemble(4, 2, num_members=args.num_members, hidden=args.hidden, depth=args.depth,
-                                     device=device)
+    ensemble = ProbabilisticEnsemble(
+        4, 2, num_members=args.num_members, hidden=args.hidden, depth=args.depth, device=device
+    )
     value = LyapunovValue(4, hidden=args.hidden, depth=args.depth, device=device)  # V(s) -> [*B, 1]
     safe_set = SafeSet(capacity=args.safe_capacity, threshold=args.safe_threshold, device=device)
 
     def refit(first: bool) -> dict:
         """Safe set, dynamics and value on everything in the buffer; returns a few diagnostics."""
         safe_set.fit(buffer)  # the demo states and those of successful episodes
-        dyn = fit_ensemble(ensemble, buffer, epochs=args.dyn_epochs, batch_size=args.dyn_batch_size,
-                           generator=fit_rng)
+        dyn = fit_ensemble(ensemble, buffer, epochs=args.dyn_epochs, batch_size=args.dyn_batch_size, generator=fit_rng)
         epochs = None if first or args.value_epochs == 0 else args.value_epochs
         lyap = fit_lyapunov(value, buffer, epochs=epochs, batch_size=args.value_batch_size, generator=fit_rng)
-        return {"model_holdout_mse": dyn.holdout_mse, "l_s": lyap.l_s, "decrease_cost": lyap.decrease_cost,
-                "value_finite": lyap.finite, "safe_states": safe_set.num_stored}
+        return {
+            "model_holdout_mse": dyn.holdout_mse,
+            "l_s": lyap.l_s,
+            "decrease_cost": lyap.decrease_cost,
+            "value_finite": lyap.finite,
+            "safe_states": safe_set.num_stored,
+        }
 
     # ---- first fit, on the demos ----
     t0 = time.perf_counter()
     first_fit = refit(first=True)
     first_fit["seconds"] = time.perf_counter() - t0
-    print(f"demos: {args.num_demos}, mean cost {float(-demos['next', 'reward'].sum(-2).mean()):.1f}; first fit "
-          f"{first_fit['seconds']:.1f} s, l_s {first_fit['l_s']:.4g}, model holdout MSE "
-          f"{first_fit['model_holdout_mse']:.3g}")
+    print(
+        f"demos: {args.num_demos}, mean cost {float(-demos['next', 'reward'].sum(-2).mean()):.1f}; first fit "
+        f"{first_fit['seconds']:.1f} s, l_s {first_fit['l_s']:.4g}, model holdout MSE "
+        f"{first_fit['model_holdout_mse']:.3g}"
+    )
 
     # ---- the planner: CEM in the learned model, V(s_H) + safe set + chance constraint ----
     model_env = EnsembleModelEnv(ensemble, env, generator=model_rng)  # TSinf: particle p uses member p % E
     planner = SafeCEMPlanner(
-        model_env, args.planning_horizon, args.optim_steps, args.num_candidates, args.top_k,
-        value=value, safe_set=safe_set, constraint_key="violation", num_particles=args.num_particles,
+        model_env,
+        args.planning_horizon,
+        args.optim_steps,
+        args.num_candidates,
+        args.top_k,
+        value=value,
+        safe_set=safe_set,
+        constraint_key="violation",
+        num_particles=args.num_particles,
         generator=plan_rng,
     )
 
@@ -189,9 +215,11 @@ def main(args: Args) -> dict:
         row.update(refit(first=False))
         row.update(episode_seconds=t1 - t0, fit_seconds=time.perf_counter() - t1)
         rows.append(row)
-        print(f"iteration {iteration}: cost {row['cost']:.0f}, success {row['success']}, violation "
-              f"{row['violation']}, blind planning steps {row['fallbacks']}, episode {row['episode_seconds']:.1f} s, "
-              f"refit {row['fit_seconds']:.1f} s")
+        print(
+            f"iteration {iteration}: cost {row['cost']:.0f}, success {row['success']}, violation "
+            f"{row['violation']}, blind planning steps {row['fallbacks']}, episode {row['episode_seconds']:.1f} s, "
+            f"refit {row['fit_seconds']:.1f} s"
+        )
 
     # ---- summary ----
     def mean(key: str) -> float:
@@ -206,9 +234,11 @@ def main(args: Args) -> dict:
         "violation_rate": mean("violation"),
         "iterations": rows,
     }
-    print(f"SALVED on Pointbot {args.layout}, {len(rows)} iterations: mean cost {metrics['mean_cost']:.1f} "
-          f"(demos {metrics['demo_cost']:.1f}), success {metrics['success_rate']:.0%}, violations "
-          f"{metrics['violation_rate']:.0%}")
+    print(
+        f"SALVED on Pointbot {args.layout}, {len(rows)} iterations: mean cost {metrics['mean_cost']:.1f} "
+        f"(demos {metrics['demo_cost']:.1f}), success {metrics['success_rate']:.0%}, violations "
+        f"{metrics['violation_rate']:.0%}"
+    )
     print(json.dumps(metrics))
     return metrics
 

@@ -1,4 +1,5 @@
 """torchrl_salved.build: a run's parts from its config, the same for train and certify."""
+
 import dataclasses
 
 import pytest
@@ -7,8 +8,8 @@ from torchrl.modules import CEMPlanner
 
 from torchrl_salved.build import load_weights, make_model_env, make_models, make_planner, make_task_env, scaled_top_k
 from torchrl_salved.config import RunRefused, get_preset
-from torchrl_salved.models import EnsembleModelEnv, EnsembleValue, LyapunovValue
 from torchrl_salved.envs import PointBotEnv
+from torchrl_salved.models import EnsembleModelEnv, EnsembleValue, LyapunovValue
 from torchrl_salved.planners import SafeCEMPlanner
 
 
@@ -17,8 +18,15 @@ def _cfg(method, preset="quick"):
     return dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, method=method))
 
 
-@pytest.mark.parametrize("method,value,has_ensemble", [("salved", LyapunovValue, True), ("saved", EnsembleValue, True),
-                                                       ("oracle", LyapunovValue, False), ("cem", type(None), True)])
+@pytest.mark.parametrize(
+    "method,value,has_ensemble",
+    [
+        ("salved", LyapunovValue, True),
+        ("saved", EnsembleValue, True),
+        ("oracle", LyapunovValue, False),
+        ("cem", type(None), True),
+    ],
+)
 def test_models_of_each_method_and_their_planner(method, value, has_ensemble):
     cfg = _cfg(method)
     models = make_models(cfg)
@@ -32,9 +40,13 @@ def test_models_of_each_method_and_their_planner(method, value, has_ensemble):
         assert type(planner) is CEMPlanner and planner.top_k == p.top_k and planner.optim_steps == p.optim_steps
     else:
         assert isinstance(planner, SafeCEMPlanner) and planner.value is models.value
-        assert (planner.planning_horizon, planner.optim_steps, planner.num_candidates, planner.top_k,
-                planner.num_particles) == (p.planning_horizon, p.optim_steps, p.num_candidates, p.top_k,
-                                           p.num_particles)
+        assert (
+            planner.planning_horizon,
+            planner.optim_steps,
+            planner.num_candidates,
+            planner.top_k,
+            planner.num_particles,
+        ) == (p.planning_horizon, p.optim_steps, p.num_candidates, p.top_k, p.num_particles)
 
 
 def test_same_seed_same_weights_and_the_global_rng_untouched():
@@ -49,8 +61,9 @@ def test_fewer_candidates_keep_the_elite_fraction():
     assert scaled_top_k(40, 400, 400) == 40 and scaled_top_k(40, 400, 100) == 10 and scaled_top_k(2, 20, 5) == 2
     cfg = _cfg("salved", "paper")
     models = make_models(_cfg("salved"))
-    planner = make_planner(cfg, make_task_env(cfg, seed=0), models.value, models.safe_set, num_candidates=100,
-                           num_particles=3)
+    planner = make_planner(
+        cfg, make_task_env(cfg, seed=0), models.value, models.safe_set, num_candidates=100, num_particles=3
+    )
     assert (planner.num_candidates, planner.top_k, planner.num_particles) == (100, 10, 3)
     with pytest.raises(RunRefused, match="num_candidates must be an int >= 2"):
         make_planner(cfg, make_task_env(cfg, seed=0), models.value, models.safe_set, num_candidates=1)

@@ -7,6 +7,7 @@ gives ``V(x') - lambda V(x) = -||x||^2`` exactly, so with the cost margin ``w 1[
 condition fails exactly on the shell ``1 < ||x|| < sqrt(w)`` and the verified level is
 ``c* = lambda_min(P)`` (the smallest ``V`` just outside the unit ball).
 """
+
 import csv
 import json
 import math
@@ -75,8 +76,17 @@ def test_quadratic_lyapunov_fails_exactly_on_the_shell(lam):
     p = lyapunov_matrix(lam)
     assert torch.allclose(A_CL.T @ p @ A_CL - lam * p, -torch.eye(4, dtype=torch.float64), atol=1e-10)
     w, n = 2.0, 20_000
-    cert = certify(quadratic(p), LinearFeedback(K.float()), linear_env(), region=BOX, num_samples=n, lam=lam,
-                   margin="cost", margin_weight=w, generator=gen(0))
+    cert = certify(
+        quadratic(p),
+        LinearFeedback(K.float()),
+        linear_env(),
+        region=BOX,
+        num_samples=n,
+        lam=lam,
+        margin="cost",
+        margin_weight=w,
+        generator=gen(0),
+    )
     assert cert.num_samples == n  # layout 1 has no obstacle to exclude
     assert (cert.states @ K.float().T).abs().max() < 1.0  # no clipping: the closed form applies
     # failures: exactly the shell 1 < ||x|| < sqrt(w), minus nothing else
@@ -127,8 +137,9 @@ def test_a_bump_in_v_is_found_where_the_algebra_puts_it():
     def bumped(s):
         return base(s) + h * (s[..., :1] > 1.0).float()
 
-    cert = certify(bumped, LinearFeedback(K.float()), linear_env(), region=BOX, num_samples=4000,
-                   margin="none", generator=gen(1))
+    cert = certify(
+        bumped, LinearFeedback(K.float()), linear_env(), region=BOX, num_samples=4000, margin="none", generator=gen(1)
+    )
     x, vx = cert.states[:, 0], cert.states[:, 2]
     enters = (x <= 1.0) & (x + vx > 1.0)
     in_goal = cert.states.norm(dim=-1) <= 1.0
@@ -182,8 +193,16 @@ def test_a_level_picked_on_a_lucky_sample_is_caught_by_the_fresh_one():
 def test_certify_values_chooses_on_one_sample_and_bounds_on_another():
     p = lyapunov_matrix(1.0)
     pi = LinearFeedback(K.float())
-    cert = certify(quadratic(p), pi, linear_env(), region=BOX, num_samples=300, validation_samples=200,
-                   margin_weight=2.0, generator=gen(3))
+    cert = certify(
+        quadratic(p),
+        pi,
+        linear_env(),
+        region=BOX,
+        num_samples=300,
+        validation_samples=200,
+        margin_weight=2.0,
+        generator=gen(3),
+    )
     assert cert.selection_samples == cert.num_samples == 300 and cert.validation_samples == 200
     # the selection states are those of a single draw; the validation states come after them
     first = sample_states(BOX, 300, generator=gen(3))
@@ -221,8 +240,12 @@ def test_sampled_bound_formula_and_clopper_pearson():
     assert sampled_bound(2, 0.01) == 1.0  # capped
     for n, k, delta in ((100, 1, 0.05), (500, 7, 0.1), (50, 49, 0.05)):
         bound = sampled_bound(n, delta, failures=k)
-        cdf = torch.distributions.Binomial(n, torch.tensor(bound, dtype=torch.float64)).log_prob(
-            torch.arange(k + 1, dtype=torch.float64)).exp().sum()
+        cdf = (
+            torch.distributions.Binomial(n, torch.tensor(bound, dtype=torch.float64))
+            .log_prob(torch.arange(k + 1, dtype=torch.float64))
+            .exp()
+            .sum()
+        )
         assert float(cdf) == pytest.approx(delta, rel=1e-6)  # P(Bin(n, bound) <= k) = delta
     assert sampled_bound(100, 0.05, failures=1) == pytest.approx(0.0466, abs=1e-4)  # tables
     assert sampled_bound(100, 0.05, failures=1) < sampled_bound(100, 0.05, failures=2)
@@ -305,12 +328,12 @@ def test_closed_loop_check_stable_and_unstable_feedback():
     outward = LinearFeedback(torch.tensor([[0.0, 0, 0.5, 0], [0, 0.0, 0, 0.5]]))
     away = starts[((starts[:, :2] * starts[:, 2:]).sum(-1) > 0) & (starts.norm(dim=-1) > 1.0)]
     assert away.shape[0] >= 5
-    unstable = closed_loop_check(lambda s: s.pow(2).sum(-1, keepdim=True), outward, linear_env(), steps=20,
-                                 starts=away)
+    unstable = closed_loop_check(lambda s: s.pow(2).sum(-1, keepdim=True), outward, linear_env(), steps=20, starts=away)
     assert unstable.monotone_fraction == 0.0 and unstable.step_decrease_fraction == 0.0
     assert unstable.goal_fraction == 0.0 and unstable.success_fraction == 0.0
-    starts_from_env = closed_loop_check(quadratic(p), LinearFeedback(K.float()), PointBotEnv(1, seed=0),
-                                        num_starts=3, steps=2)
+    starts_from_env = closed_loop_check(
+        quadratic(p), LinearFeedback(K.float()), PointBotEnv(1, seed=0), num_starts=3, steps=2
+    )
     assert starts_from_env.observations.shape == (3, 3, 4)
     assert (starts_from_env.observations[:, 0, 0] < -90).all()  # layout 1 starts near (-100, 0)
 
@@ -361,8 +384,25 @@ def tiny_runs(tmp_path_factory):
 
 def test_cli_writes_report_row_figure_and_failures(tiny_runs, capsys):
     run = tiny_runs["salved"]
-    argv = [str(run), str(tiny_runs["saved"]), "--samples", "200", "--starts", "2", "--steps", "4",
-            "--grid", "8", "6", "--num-draws", "2", "--num-candidates", "10", "--seed", "1"]
+    argv = [
+        str(run),
+        str(tiny_runs["saved"]),
+        "--samples",
+        "200",
+        "--starts",
+        "2",
+        "--steps",
+        "4",
+        "--grid",
+        "8",
+        "6",
+        "--num-draws",
+        "2",
+        "--num-candidates",
+        "10",
+        "--seed",
+        "1",
+    ]
     assert main(argv) == 0
     out = capsys.readouterr().out
     assert "salved" in out and "saved" in out and "holds" in out  # both runs, then the side-by-side table
@@ -408,8 +448,12 @@ def test_cli_refusals_are_one_line(tiny_runs, tmp_path, capsys):
     import sys
 
     run = tiny_runs["salved"]
-    proc = subprocess.run([sys.executable, "-m", "torchrl_salved.certify", str(run), "--grid", "0", "0"],
-                          capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(
+        [sys.executable, "-m", "torchrl_salved.certify", str(run), "--grid", "0", "0"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert proc.returncode == 2, proc.stderr
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("salved-certify: error: --grid") and "Traceback" not in proc.stderr
@@ -420,9 +464,13 @@ def test_cli_refusals_are_one_line(tiny_runs, tmp_path, capsys):
     config = json.loads((run / "config.json").read_text())
     config["value"]["hidden"] *= 2
     (edited / "config.json").write_text(json.dumps(config))
-    for argv, needle in (([str(edited)], "do not fit"), ([str(run), "--device", "gpu"], "--device"),
-                         ([str(run), "--pad", "inf"], "pad must be a finite"), ([str(run), "--lam", "nan"], "lam"),
-                         ([str(run), "--threads", "-1"], "--threads")):
+    for argv, needle in (
+        ([str(edited)], "do not fit"),
+        ([str(run), "--device", "gpu"], "--device"),
+        ([str(run), "--pad", "inf"], "pad must be a finite"),
+        ([str(run), "--lam", "nan"], "lam"),
+        ([str(run), "--threads", "-1"], "--threads"),
+    ):
         try:
             code = main([*argv, "--samples", "8", "--starts", "1", "--steps", "1", "--no-figure"])
         except SystemExit as stop:
@@ -431,8 +479,9 @@ def test_cli_refusals_are_one_line(tiny_runs, tmp_path, capsys):
         assert code == 2 and len(err.strip().splitlines()) == 1 and needle in err, (argv, err)
 
 
-@pytest.mark.parametrize("old,new", [("--candidates", "--num-candidates"), ("--particles", "--num-particles"),
-                                     ("--draws", "--num-draws")])
+@pytest.mark.parametrize(
+    "old,new", [("--candidates", "--num-candidates"), ("--particles", "--num-particles"), ("--draws", "--num-draws")]
+)
 def test_old_certify_flags_are_refused_naming_the_new_one(old, new, capsys):
     with pytest.raises(SystemExit) as stop:
         main(["some-run", old, "3"])

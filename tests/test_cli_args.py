@@ -1,4 +1,5 @@
 """The one dataclass-to-command-line parser (torchrl_salved.cli_args)."""
+
 import dataclasses
 import typing
 
@@ -24,12 +25,16 @@ class Opts:
 def test_converters_of_every_supported_type():
     assert converter(int)("7") == 7 and converter(float)("0.5") == 0.5 and converter(str)("x") == "x"
     assert converter(float | None)("none") is None and converter(float | None)("2") == 2.0
-    assert converter(typing.Optional[int])("None") is None
+    assert converter(typing.Optional[int])("None") is None  # noqa: UP045 (the old spelling)
     assert converter(bool)("False") is False and converter(bool)("yes") is True
     assert converter(typing.Literal["a", "b"])("b") == "b"
     assert converter(tuple[int, ...])("48,32") == (48, 32)
-    for kind, text, needle in ((int, "1.5", "expected an int"), (bool, "maybe", "true or false"),
-                               (typing.Literal["a", "b"], "c", "one of a, b"), (float | None, "x", "a float")):
+    for kind, text, needle in (
+        (int, "1.5", "expected an int"),
+        (bool, "maybe", "true or false"),
+        (typing.Literal["a", "b"], "c", "one of a, b"),
+        (float | None, "x", "a float"),
+    ):
         with pytest.raises(ValueError, match=needle):
             converter(kind)(text)
     with pytest.raises(TypeError):
@@ -50,18 +55,24 @@ def test_flags_apply_to_the_base_and_bool_forms():
     parser = ArgumentParser(prog="p")
     add_fields(parser, Opts, prefix="o.", no_flags=True)
     ns = parser.parse_args(["--o.rate", "none", "--o.mode", "slow", "--o.grid", "1,2,3", "--no-o.plot"])
-    assert read_fields(ns, Opts, Opts(rate=0.1), prefix="o.") == Opts(rate=None, mode="slow", grid=(1, 2, 3),
-                                                                      plot=False)
+    assert read_fields(ns, Opts, Opts(rate=0.1), prefix="o.") == Opts(
+        rate=None, mode="slow", grid=(1, 2, 3), plot=False
+    )
     assert read_fields(parser.parse_args(["--o.plot"]), Opts, Opts(plot=False), prefix="o.").plot is True
     assert read_fields(parser.parse_args(["--o.plot", "false"]), Opts, None, prefix="o.").plot is False
     assert read_fields(parser.parse_args([]), Opts, Opts(steps=5), prefix="o.") == Opts(steps=5)
 
 
-@pytest.mark.parametrize("argv,needle", [(["--steps", "x"], "--steps: expected an int, got 'x'"),
-                                         (["--mode", "medium"], "--mode: expected one of fast, slow"),
-                                         (["--old", "3"], "--old was renamed --steps"),
-                                         (["--old=3"], "--old was renamed --steps"),
-                                         (["--nope"], "unrecognized arguments: --nope")])
+@pytest.mark.parametrize(
+    "argv,needle",
+    [
+        (["--steps", "x"], "--steps: expected an int, got 'x'"),
+        (["--mode", "medium"], "--mode: expected one of fast, slow"),
+        (["--old", "3"], "--old was renamed --steps"),
+        (["--old=3"], "--old was renamed --steps"),
+        (["--nope"], "unrecognized arguments: --nope"),
+    ],
+)
 def test_errors_are_one_line_with_exit_2(argv, needle, capsys):
     parser = ArgumentParser(prog="p", renamed={"--old": "--steps"})
     add_fields(parser, Opts)

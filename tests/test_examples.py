@@ -1,4 +1,5 @@
 """The scripts in ``examples/``: each one's smoke run, its returned metrics and its command line (STYLE §11, §13)."""
+
 import ast
 import dataclasses
 import importlib

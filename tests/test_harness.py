@@ -1,4 +1,5 @@
 """The benchmark harness: t intervals, aggregation by hand, the grid, runners, cache, failures."""
+
 import csv
 import json
 import math
@@ -6,6 +7,7 @@ import os
 
 import pytest
 
+from torchrl_salved.config import get_preset
 from torchrl_salved.harness import (
     CellResult,
     aggregate,
@@ -20,7 +22,6 @@ from torchrl_salved.harness import (
 )
 from torchrl_salved.harness.cli import main
 from torchrl_salved.harness.report import csv_rows, format_interval, markdown_report
-from torchrl_salved.config import get_preset
 from torchrl_salved.train.logging import _write_rows, read_metrics
 
 T_975_2 = 4.302653  # t_{0.975, 2}, from tables
@@ -63,9 +64,18 @@ SAVED_BASES = {0: 70.0, 1: 72.0, 2: 75.0}
 def _write_metric_file(path, base, successes, violations, entered=()):
     """12 iterations, cost = base + 12 - i: mean over all base + 5.5, over the last 10 base + 4.5;
     the goal is reached on the successes and on iterations 1..9."""
-    rows = [{"iteration": i, "cost": base + 12 - i, "success": float(i in successes),
-             "reached": float(i in successes or i <= 9), "violation": float(i in violations),
-             "entered_layout_difference": float(i in entered), "fallbacks": 0.0} for i in range(1, 13)]
+    rows = [
+        {
+            "iteration": i,
+            "cost": base + 12 - i,
+            "success": float(i in successes),
+            "reached": float(i in successes or i <= 9),
+            "violation": float(i in violations),
+            "entered_layout_difference": float(i in entered),
+            "fallbacks": 0.0,
+        }
+        for i in range(1, 13)
+    ]
     path.parent.mkdir(parents=True)
     _write_rows(path, rows)
     return path
@@ -80,8 +90,9 @@ def _hand_made_cells(tmp_path):
             viol = set(range(1, seed + 1))
             entered = {1, 2, 3} if (method, seed) == ("salved", 1) else ()  # 3 of 12 in one seed
             path = _write_metric_file(tmp_path / f"{method}-{seed}" / "metrics.csv", base, succ, viol, entered)
-            cells.append(CellResult("pointbot2", method, seed, f"{method}{seed}", str(path.parent), "ran",
-                                    read_metrics(path)))
+            cells.append(
+                CellResult("pointbot2", method, seed, f"{method}{seed}", str(path.parent), "ran", read_metrics(path))
+            )
     return cells
 
 
@@ -122,8 +133,10 @@ def test_aggregate_gives_the_hand_computed_table(tmp_path):
 def test_report_tables_show_the_hand_computed_numbers(tmp_path):
     agg = aggregate(_hand_made_cells(tmp_path))
     md = markdown_report(agg)
-    assert ("| pointbot2 | salved | 3 | 70.5 [58.1, 82.9] | 69.5 [57.1, 81.9] | 0.75 [0.13, 1.37] | "
-            "0.83 [0.47, 1.19] | 0.08 [-0.12, 0.29] |") in md
+    assert (
+        "| pointbot2 | salved | 3 | 70.5 [58.1, 82.9] | 69.5 [57.1, 81.9] | 0.75 [0.13, 1.37] | "
+        "0.83 [0.47, 1.19] | 0.08 [-0.12, 0.29] |"
+    ) in md
     # the layout difference: 0, 0.25, 0 -> mean 1/12, s = 0.144338, half = 0.358554
     assert "| pointbot2 | salved | 3 | 0.08 [-0.28, 0.44] | 1 of 3 |" in md
     assert "| pointbot2 | saved | 3 | 0.00 [0.00, 0.00] | 0 of 3 |" in md
@@ -131,7 +144,10 @@ def test_report_tables_show_the_hand_computed_numbers(tmp_path):
     assert "Student t" in md
     rows = {(r["kind"], r["method"], r["metric"]): r for r in csv_rows(agg)}
     assert rows["method", "saved", "cost"]["mean"] == pytest.approx(233.5 / 3)
-    assert rows["method", "saved", "reached"]["mean"] == pytest.approx(0.75) and rows["method", "saved", "reached"]["n_seeds"] == 3
+    assert (
+        rows["method", "saved", "reached"]["mean"] == pytest.approx(0.75)
+        and rows["method", "saved", "reached"]["n_seeds"] == 3
+    )
     assert rows["method", "salved", "entered_layout_difference"]["mean"] == pytest.approx(1 / 12)
     assert rows["paired", "salved-saved", "cost"]["ci_high"] == pytest.approx(-22 / 3 + T_975_2 * 8 / 3, rel=1e-6)
 
@@ -158,8 +174,13 @@ def test_seeds_count_or_list():
 
 
 def test_grid_cells_and_hashes():
-    cells = make_grid("quick", tasks=["pointbot1", "pointbot3"], methods=["salved", "cem"], seeds=[0, 1],
-                      overrides=["train.iterations=4"])
+    cells = make_grid(
+        "quick",
+        tasks=["pointbot1", "pointbot3"],
+        methods=["salved", "cem"],
+        seeds=[0, 1],
+        overrides=["train.iterations=4"],
+    )
     assert len(cells) == 8
     assert [c.label() for c in cells[:3]] == ["pointbot1/salved/s0", "pointbot1/salved/s1", "pointbot1/cem/s0"]
     assert all(c.config.train.iterations == 4 and c.config.train.progress is False for c in cells)
@@ -182,17 +203,28 @@ def test_grid_refuses_bad_input():
 
 
 def test_cli_usage_errors_exit_2(tmp_path, capsys):
-    for argv in (["--tasks", "pointbot9"], ["--set", "train.seed=3"], ["--seeds", "0"],
-                 ["--address", "x:1"], ["--set", "train.iterations=-1"]):
+    for argv in (
+        ["--tasks", "pointbot9"],
+        ["--set", "train.seed=3"],
+        ["--seeds", "0"],
+        ["--address", "x:1"],
+        ["--set", "train.iterations=-1"],
+    ):
         with pytest.raises(SystemExit) as info:
             main([*argv, "--cache", str(tmp_path / "cache"), "--out", str(tmp_path / "out")])
         assert info.value.code == 2
     assert not (tmp_path / "out").exists()
 
 
-@pytest.mark.parametrize("old,new", [("planner.horizon", "planner.planning_horizon"),
-                                     ("planner.iterations", "planner.optim_steps"),
-                                     ("planner.elite_frac", "planner.top_k"), ("lyapunov.v", "lyapunov.margin_weight")])
+@pytest.mark.parametrize(
+    "old,new",
+    [
+        ("planner.horizon", "planner.planning_horizon"),
+        ("planner.iterations", "planner.optim_steps"),
+        ("planner.elite_frac", "planner.top_k"),
+        ("lyapunov.v", "lyapunov.margin_weight"),
+    ],
+)
 def test_old_override_names_are_refused_naming_the_new_one(old, new, tmp_path, capsys):
     with pytest.raises(SystemExit) as info:
         main(["--set", f"{old}=3", "--cache", str(tmp_path / "cache"), "--out", str(tmp_path / "out")])
@@ -212,8 +244,17 @@ def fake_cell(cell, cache_dir):
 
 def test_failed_cell_is_reported_and_the_others_finish(tmp_path):
     with pytest.warns(UserWarning, match="trajectories: skipping"):  # fake cells leave no checkpoint
-        res = run_benchmark("quick", ["pointbot1"], ["salved", "saved", "cem"], "2", out=tmp_path / "out",
-                            cache=tmp_path / "cache", runner="serial", cell_fn=fake_cell, verbose=False)
+        res = run_benchmark(
+            "quick",
+            ["pointbot1"],
+            ["salved", "saved", "cem"],
+            "2",
+            out=tmp_path / "out",
+            cache=tmp_path / "cache",
+            runner="serial",
+            cell_fn=fake_cell,
+            verbose=False,
+        )
     assert [r.status for r in res.results] == ["ran", "ran", "failed", "failed", "ran", "ran"]
     assert res.exit_code == 1
     failed = res.results[2]
@@ -249,8 +290,24 @@ def _statuses(out):
 
 
 def test_local_runner_end_to_end_then_cached(tmp_path):
-    argv = ["--preset", "quick", "--tasks", "pointbot2", "--methods", "salved,saved", "--seeds", "1",
-            *TINY, "--runner", "local", "--workers", "2", "--cache", str(tmp_path / "cache"), "--quiet"]
+    argv = [
+        "--preset",
+        "quick",
+        "--tasks",
+        "pointbot2",
+        "--methods",
+        "salved,saved",
+        "--seeds",
+        "1",
+        *TINY,
+        "--runner",
+        "local",
+        "--workers",
+        "2",
+        "--cache",
+        str(tmp_path / "cache"),
+        "--quiet",
+    ]
     assert main([*argv, "--out", str(tmp_path / "first")]) == 0
     assert _statuses(tmp_path / "first") == ["ran", "ran"]
     md = (tmp_path / "first" / "results.md").read_text()
@@ -289,9 +346,17 @@ def test_interrupted_cell_fails_then_resumes(tmp_path, monkeypatch, one_thread):
     def crash(self, row):  # after the episode, before its checkpoint: the run stops at iteration 0
         raise RuntimeError(f"killed during iteration {row['iteration']}")
 
-    kwargs = dict(preset="quick", tasks=["pointbot1"], methods=["cem"], seeds=[0],
-                  overrides=["train.iterations=1", "train.figures=false"], cache=tmp_path / "cache",
-                  runner="serial", figures=False, verbose=False)
+    kwargs = dict(
+        preset="quick",
+        tasks=["pointbot1"],
+        methods=["cem"],
+        seeds=[0],
+        overrides=["train.iterations=1", "train.figures=false"],
+        cache=tmp_path / "cache",
+        runner="serial",
+        figures=False,
+        verbose=False,
+    )
     monkeypatch.setattr(run_logging.MetricsLog, "write", crash)
     first = run_benchmark(out=tmp_path / "a", **kwargs)
     (failed,) = first.results
@@ -308,9 +373,19 @@ def test_interrupted_cell_fails_then_resumes(tmp_path, monkeypatch, one_thread):
 
 def test_ray_runner_runs_the_same_grid(tmp_path):
     pytest.importorskip("ray", reason="the ray runner is optional (pip install 'torchrl_salved[ray]')")
-    res = run_benchmark("quick", ["pointbot1"], ["salved", "cem"], "1", ["train.iterations=1", "train.figures=false"],
-                        out=tmp_path / "out", cache=tmp_path / "cache", runner="ray", workers=2, figures=False,
-                        verbose=False)
+    res = run_benchmark(
+        "quick",
+        ["pointbot1"],
+        ["salved", "cem"],
+        "1",
+        ["train.iterations=1", "train.figures=false"],
+        out=tmp_path / "out",
+        cache=tmp_path / "cache",
+        runner="ray",
+        workers=2,
+        figures=False,
+        verbose=False,
+    )
     assert res.exit_code == 0, [r.error for r in res.results]
     assert [r.status for r in res.results] == ["ran", "ran"]
     assert all(len(r.metrics) == 1 for r in res.results)
@@ -322,8 +397,13 @@ def test_cached_run_without_goal_metrics_gets_them_from_its_episodes(tmp_path, o
 
     from torchrl_salved.harness.cell import cached_result, run_cell
 
-    (cell,) = make_grid("quick", tasks=["pointbot3"], methods=["cem"], seeds=[0],
-                        overrides=["train.iterations=2", "train.figures=false", "train.progress=false"])
+    (cell,) = make_grid(
+        "quick",
+        tasks=["pointbot3"],
+        methods=["cem"],
+        seeds=[0],
+        overrides=["train.iterations=2", "train.figures=false", "train.progress=false"],
+    )
     ran = run_cell(cell, tmp_path)
     keys = ("reached", "steps_to_goal", "goal_exits", "entered_layout_difference")
     assert all(key in row for row in ran.metrics for key in keys)
@@ -339,7 +419,9 @@ def test_cached_run_without_goal_metrics_gets_them_from_its_episodes(tmp_path, o
 def test_optional_fields_can_be_overridden():
     cfg = apply_overrides(get_preset("quick"), ["lyapunov.lam=0.5", "lyapunov.anchor_weight=none"])
     assert cfg.lyapunov.lam == 0.5 and cfg.lyapunov.anchor_weight is None
-    cells = make_grid("quick", tasks=["pointbot1"], methods=["salved"], seeds=[0], overrides=["lyapunov.margin_weight=2"])
+    cells = make_grid(
+        "quick", tasks=["pointbot1"], methods=["salved"], seeds=[0], overrides=["lyapunov.margin_weight=2"]
+    )
     assert cells[0].config.lyapunov.margin_weight == 2.0
     with pytest.raises(ValueError, match="override lyapunov.lam: expected a float"):
         apply_overrides(get_preset("quick"), ["lyapunov.lam=abc"])
@@ -352,10 +434,31 @@ def test_an_unwritable_out_is_refused_before_the_first_cell(tmp_path):
     import sys
 
     (tmp_path / "out").write_text("a file, not a folder")
-    proc = subprocess.run([sys.executable, "-m", "torchrl_salved.harness", "--preset", "quick", "--tasks", "pointbot1",
-                           "--methods", "cem", "--seeds", "1", *TINY, "--set", "lyapunov.lam=0.5",
-                           "--out", str(tmp_path / "out"), "--cache", str(tmp_path / "cache")],
-                          capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "torchrl_salved.harness",
+            "--preset",
+            "quick",
+            "--tasks",
+            "pointbot1",
+            "--methods",
+            "cem",
+            "--seeds",
+            "1",
+            *TINY,
+            "--set",
+            "lyapunov.lam=0.5",
+            "--out",
+            str(tmp_path / "out"),
+            "--cache",
+            str(tmp_path / "cache"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("salved-bench: error: --out") and str(tmp_path / "out") in lines[0]
@@ -368,8 +471,23 @@ def test_a_read_only_out_is_refused_before_the_first_cell(tmp_path, capsys):
     (tmp_path / "out").chmod(0o500)
     try:
         with pytest.raises(SystemExit) as info:
-            main(["--preset", "quick", "--tasks", "pointbot1", "--methods", "cem", "--seeds", "1", *TINY,
-                  "--out", str(tmp_path / "out"), "--cache", str(tmp_path / "cache")])
+            main(
+                [
+                    "--preset",
+                    "quick",
+                    "--tasks",
+                    "pointbot1",
+                    "--methods",
+                    "cem",
+                    "--seeds",
+                    "1",
+                    *TINY,
+                    "--out",
+                    str(tmp_path / "out"),
+                    "--cache",
+                    str(tmp_path / "cache"),
+                ]
+            )
     finally:
         (tmp_path / "out").chmod(0o700)
     assert info.value.code == 2 and "--out" in capsys.readouterr().err

@@ -6,15 +6,36 @@ module's imports with ``ast`` and fails on any arrow that points back. ``cli_arg
 dataclass-to-command-line parser) imports nothing of the package. Runs are built from a config
 in ``build`` only: ``certify`` and ``train`` construct no model, env or planner themselves.
 """
+
 import ast
 import pathlib
 
 import torchrl_salved
 
-LAYERS = ["validation", "cli_args", "envs", "data", "models", "planners", "config", "run_dir", "build", "certify", "train",
-          "harness"]
-BUILT = {"PointBotEnv", "ProbabilisticEnsemble", "EnsembleModelEnv", "LyapunovValue", "EnsembleValue", "SafeSet",
-         "SafeCEMPlanner", "CEMPlanner"}
+LAYERS = [
+    "validation",
+    "cli_args",
+    "envs",
+    "data",
+    "models",
+    "planners",
+    "config",
+    "run_dir",
+    "build",
+    "certify",
+    "train",
+    "harness",
+]
+BUILT = {
+    "PointBotEnv",
+    "ProbabilisticEnsemble",
+    "EnsembleModelEnv",
+    "LyapunovValue",
+    "EnsembleValue",
+    "SafeSet",
+    "SafeCEMPlanner",
+    "CEMPlanner",
+}
 """Constructed from a config by ``torchrl_salved.build`` only (above it)."""
 ROOT = pathlib.Path(torchrl_salved.__file__).parent
 

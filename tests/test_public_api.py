@@ -1,4 +1,5 @@
 """The public surface: the package root's names, the subpackages' ``__all__``, a cheap import."""
+
 import importlib
 import subprocess
 import sys
@@ -8,14 +9,34 @@ import pytest
 import torchrl_salved
 
 SUBPACKAGES = ["envs", "data", "models", "planners", "certify", "train", "harness"]
-INTERNALS = {"dynamics", "StepTensors", "lqr_gains", "resolve_layout", "EnsembleLinear", "Standardizer",
-             "gaussian_nll", "main"}
+INTERNALS = {
+    "dynamics",
+    "StepTensors",
+    "lqr_gains",
+    "resolve_layout",
+    "EnsembleLinear",
+    "Standardizer",
+    "gaussian_nll",
+    "main",
+}
 
 
 def test_root_exports_what_a_torchrl_user_reaches_for():
-    for name in ["SafeCEMPlanner", "EnsembleModelEnv", "ProbabilisticEnsemble", "PointBotEnv", "make_pointbot",
-                 "collect_demonstrations", "EnsembleValue", "LyapunovValue", "SafeSet",
-                 "ExperimentConfig", "get_preset", "PointBotGymEnv", "register_gym_envs"]:
+    for name in [
+        "SafeCEMPlanner",
+        "EnsembleModelEnv",
+        "ProbabilisticEnsemble",
+        "PointBotEnv",
+        "make_pointbot",
+        "collect_demonstrations",
+        "EnsembleValue",
+        "LyapunovValue",
+        "SafeSet",
+        "ExperimentConfig",
+        "get_preset",
+        "PointBotGymEnv",
+        "register_gym_envs",
+    ]:
         assert name in torchrl_salved.__all__, name
     import torchrl_salved.train.loop as loop  # the subpackage is not shadowed by its function
 
@@ -25,7 +46,7 @@ def test_root_exports_what_a_torchrl_user_reaches_for():
         assert name in module.__all__ and getattr(torchrl_salved, name) is getattr(module, name), name
     assert set(torchrl_salved.__all__) <= set(dir(torchrl_salved))
     with pytest.raises(AttributeError, match="nope"):
-        torchrl_salved.nope
+        getattr(torchrl_salved, "nope")  # noqa: B009
 
 
 @pytest.mark.parametrize("sub", SUBPACKAGES)

@@ -1,4 +1,5 @@
 """The shared argument checks of torchrl_salved.validation."""
+
 import math
 import re
 
@@ -29,8 +30,14 @@ def test_check_int_types_and_bounds():
 
 @pytest.mark.parametrize(
     "value, low_open, high_open, ok",
-    [(0.0, False, False, True), (0.0, True, False, False), (1.0, False, True, False),
-     (1.0, False, False, True), (math.nan, False, False, False), (0.5, True, True, True)],
+    [
+        (0.0, False, False, True),
+        (0.0, True, False, False),
+        (1.0, False, True, False),
+        (1.0, False, False, True),
+        (math.nan, False, False, False),
+        (0.5, True, True, True),
+    ],
 )
 def test_check_float_intervals(value, low_open, high_open, ok):
     if ok:

@@ -9,6 +9,7 @@ Examples:
     >>> torchrl_salved.SafeCEMPlanner.__module__
     'torchrl_salved.planners.cem'
 """
+
 import importlib
 
 __version__ = "0.1.0"

@@ -9,6 +9,7 @@ into models, envs and a planner (``train`` and ``certify`` both build through it
 - :func:`make_planner`: TorchRL's ``CEMPlanner`` for ``cem``, else :class:`SafeCEMPlanner`;
 - :func:`load_weights`: a checkpoint's state dicts into the models, with a clear error.
 """
+
 from __future__ import annotations
 
 from typing import NamedTuple
@@ -50,8 +51,9 @@ class Models(NamedTuple):
 def make_task_env(cfg: ExperimentConfig, *, seed: int, device=None) -> PointBotEnv:
     """The run's task, ``PointBotEnv(env.task, noise_scale, max_steps)``, its noise seeded by ``seed``."""
     e = cfg.env
-    return PointBotEnv(resolve_layout(e.task), noise_scale=e.noise_scale, max_steps=e.max_steps, device=device,
-                       seed=seed)
+    return PointBotEnv(
+        resolve_layout(e.task), noise_scale=e.noise_scale, max_steps=e.max_steps, device=device, seed=seed
+    )
 
 
 def make_models(cfg: ExperimentConfig, device=None) -> Models:
@@ -71,22 +73,39 @@ def make_models(cfg: ExperimentConfig, device=None) -> Models:
         torch.manual_seed(cfg.train.seed)
         ensemble = value = None
         if method != "oracle":
-            ensemble = ProbabilisticEnsemble(STATE_DIM, ACTION_DIM, num_members=d.num_members, hidden=d.hidden,
-                                             depth=d.depth, lr=d.lr, device=device)
+            ensemble = ProbabilisticEnsemble(
+                STATE_DIM, ACTION_DIM, num_members=d.num_members, hidden=d.hidden, depth=d.depth, lr=d.lr, device=device
+            )
         if method == "saved":
             opts = v.recipe_options
-            value = EnsembleValue(STATE_DIM, num_members=v.num_members, hidden=v.hidden, depth=v.depth,
-                                  pessimism=v.pessimism, lr=v.lr, head=opts["head"], scale=opts["scale"],
-                                  loss=opts["loss"], device=device)
+            value = EnsembleValue(
+                STATE_DIM,
+                num_members=v.num_members,
+                hidden=v.hidden,
+                depth=v.depth,
+                pessimism=v.pessimism,
+                lr=v.lr,
+                head=opts["head"],
+                scale=opts["scale"],
+                loss=opts["loss"],
+                device=device,
+            )
         elif method in ("salved", "oracle"):
-            value = LyapunovValue(STATE_DIM, n_v=ly.n_v, l_l=ly.l_l, s_v=ly.s_v, hidden=v.hidden, depth=v.depth,
-                                  device=device)
+            value = LyapunovValue(
+                STATE_DIM, n_v=ly.n_v, l_l=ly.l_l, s_v=ly.s_v, hidden=v.hidden, depth=v.depth, device=device
+            )
     safe_set = SafeSet(capacity=cfg.safe_set.capacity, threshold=cfg.safe_set.threshold, device=device)
     return Models(value=value, ensemble=ensemble, safe_set=safe_set)
 
 
-def make_model_env(cfg: ExperimentConfig, ensemble: ProbabilisticEnsemble | None, task_env: PointBotEnv,
-                   generator: torch.Generator | None, *, seed: int = 0):
+def make_model_env(
+    cfg: ExperimentConfig,
+    ensemble: ProbabilisticEnsemble | None,
+    task_env: PointBotEnv,
+    generator: torch.Generator | None,
+    *,
+    seed: int = 0,
+):
     """The planning model: ``EnsembleModelEnv(ensemble, task_env)`` with the configured propagation.
 
     Args:
@@ -99,8 +118,9 @@ def make_model_env(cfg: ExperimentConfig, ensemble: ProbabilisticEnsemble | None
     """
     if ensemble is None:
         return make_task_env(cfg, seed=seed, device=task_env.device)
-    return EnsembleModelEnv(ensemble, task_env, propagation=cfg.dynamics.propagation, generator=generator,
-                            device=task_env.device)
+    return EnsembleModelEnv(
+        ensemble, task_env, propagation=cfg.dynamics.propagation, generator=generator, device=task_env.device
+    )
 
 
 def scaled_top_k(top_k: int, num_candidates: int, new_num_candidates: int) -> int:
@@ -116,8 +136,16 @@ def scaled_top_k(top_k: int, num_candidates: int, new_num_candidates: int) -> in
     return min(new_num_candidates, max(2, int(round(top_k * new_num_candidates / num_candidates))))
 
 
-def make_planner(cfg: ExperimentConfig, model_env, value, safe_set, generator: torch.Generator | None = None, *,
-                 num_candidates: int | None = None, num_particles: int | None = None):
+def make_planner(
+    cfg: ExperimentConfig,
+    model_env,
+    value,
+    safe_set,
+    generator: torch.Generator | None = None,
+    *,
+    num_candidates: int | None = None,
+    num_particles: int | None = None,
+):
     """The run's planner on ``model_env`` (SPEC §4), optionally with fewer candidates or particles.
 
     Args:
@@ -147,10 +175,22 @@ def make_planner(cfg: ExperimentConfig, model_env, value, safe_set, generator: t
     if cfg.train.method == "cem":
         return CEMPlanner(model_env, p.planning_horizon, p.optim_steps, n, top_k)
     return SafeCEMPlanner(
-        model_env, p.planning_horizon, p.optim_steps, n, top_k, value=value, safe_set=safe_set,
-        constraint_key="violation", num_particles=particles, beta=p.beta, alpha=p.alpha,
-        truncated_normal=p.truncated_normal, warm_start=p.warm_start, min_variance=p.min_variance,
-        generator=generator, precision=p.precision,
+        model_env,
+        p.planning_horizon,
+        p.optim_steps,
+        n,
+        top_k,
+        value=value,
+        safe_set=safe_set,
+        constraint_key="violation",
+        num_particles=particles,
+        beta=p.beta,
+        alpha=p.alpha,
+        truncated_normal=p.truncated_normal,
+        warm_start=p.warm_start,
+        min_variance=p.min_variance,
+        generator=generator,
+        precision=p.precision,
     )
 
 
@@ -168,5 +208,6 @@ def load_weights(models: Models, state_dicts: dict, owner: str, where: str) -> N
             module.load_state_dict(state_dicts[name])
         except (RuntimeError, KeyError, TypeError) as err:  # shapes of another config
             first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-            raise RunRefused(f"{owner}: the weights of {name!r} in {where} do not fit its config ({first}); "
-                             "was the config edited?") from None
+            raise RunRefused(
+                f"{owner}: the weights of {name!r} in {where} do not fit its config ({first}); was the config edited?"
+            ) from None

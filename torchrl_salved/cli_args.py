@@ -10,6 +10,7 @@
   ``X | None`` (``none``), ``Literal[...]`` (one of the choices) and ``tuple[X, ...]``
   (comma separated).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -58,8 +59,13 @@ def field_docs(cls) -> dict[str, str]:
     body = tree.body[0].body
     docs = {}
     for node, nxt in zip(body[:-1], body[1:]):
-        if (isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name) and isinstance(nxt, ast.Expr)
-                and isinstance(nxt.value, ast.Constant) and isinstance(nxt.value.value, str)):
+        if (
+            isinstance(node, ast.AnnAssign)
+            and isinstance(node.target, ast.Name)
+            and isinstance(nxt, ast.Expr)
+            and isinstance(nxt.value, ast.Constant)
+            and isinstance(nxt.value.value, str)
+        ):
             docs[node.target.id] = " ".join(nxt.value.value.split())
     return docs
 
@@ -97,6 +103,7 @@ def converter(kind) -> Callable[[str], object]:
         optional.__name__ = f"{getattr(inner[0], '__name__', inner[0])} or none"
         return optional
     if origin is typing.Literal:
+
         def choice(text: str):
             for value in args:
                 if text == str(value):
@@ -116,6 +123,7 @@ def converter(kind) -> Callable[[str], object]:
     if kind is bool:
         return _parse_bool
     if kind in (int, float, str):
+
         def scalar(text: str):
             try:
                 return kind(text)
@@ -129,6 +137,7 @@ def converter(kind) -> Callable[[str], object]:
 
 def _argparse_type(parse):
     """``parse`` as an argparse ``type=``: its ``ValueError`` becomes argparse's one-line error."""
+
     def convert(text: str):
         try:
             return parse(text)
@@ -139,8 +148,16 @@ def _argparse_type(parse):
     return convert
 
 
-def add_fields(parser, cls, *, prefix: str = "", base=None, base_name: str = "default",
-               aliases: Mapping[str, str] | None = None, no_flags: bool = False) -> None:
+def add_fields(
+    parser,
+    cls,
+    *,
+    prefix: str = "",
+    base=None,
+    base_name: str = "default",
+    aliases: Mapping[str, str] | None = None,
+    no_flags: bool = False,
+) -> None:
     """Add a flag ``--<prefix><field>`` for every field of the dataclass ``cls`` to ``parser`` (or a group).
 
     A flag not given leaves no attribute on the namespace (``argparse.SUPPRESS``), so ``none``
@@ -173,8 +190,13 @@ def add_fields(parser, cls, *, prefix: str = "", base=None, base_name: str = "de
         if kind is bool:
             parser.add_argument(*flags, nargs="?", const=True, **kwargs)
             if no_flags:
-                parser.add_argument(f"--no-{dest}", dest=dest, action="store_false", default=argparse.SUPPRESS,
-                                    help=f"same as --{dest} false")
+                parser.add_argument(
+                    f"--no-{dest}",
+                    dest=dest,
+                    action="store_false",
+                    default=argparse.SUPPRESS,
+                    help=f"same as --{dest} false",
+                )
         else:
             parser.add_argument(*flags, **kwargs)
 
@@ -183,8 +205,11 @@ def read_fields(namespace: argparse.Namespace, cls, base, *, prefix: str = ""):
     """``base`` (an instance of ``cls``, or None for ``cls()``) with the flags of
     :func:`add_fields` that were given applied; ``cls.__post_init__`` validates the result."""
     base = cls() if base is None else base
-    changes = {f.name: getattr(namespace, f"{prefix}{f.name}") for f in dataclasses.fields(cls)
-               if hasattr(namespace, f"{prefix}{f.name}")}
+    changes = {
+        f.name: getattr(namespace, f"{prefix}{f.name}")
+        for f in dataclasses.fields(cls)
+        if hasattr(namespace, f"{prefix}{f.name}")
+    }
     return dataclasses.replace(base, **changes) if changes else base
 
 
@@ -197,9 +222,14 @@ def parse_value(cls, name: str, text: str, owner: str):
         raise ValueError(f"{owner}: {err}") from None
 
 
-
-def parse_dataclass(cls, argv: list[str] | None = None, *, description: str | None = None,
-                    alternates: Mapping[str, object] | None = None, prog: str | None = None):
+def parse_dataclass(
+    cls,
+    argv: list[str] | None = None,
+    *,
+    description: str | None = None,
+    alternates: Mapping[str, object] | None = None,
+    prog: str | None = None,
+):
     """An instance of the dataclass ``cls`` from a command line: ``--<field> value`` per field
     (bools also ``--<field>`` / ``--no-<field>``), defaults ``cls()``; a flag ``--<name>`` per
     entry of ``alternates`` (``{"smoke": SMOKE}``) starts from that instance instead, and the

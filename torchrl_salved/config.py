@@ -4,6 +4,7 @@ Every number of SPEC.md is a field default of the ``paper`` preset; ``fast``, ``
 ``first`` are CPU-sized variants made with :func:`dataclasses.replace` (STYLE §8). ``__post_init__`` validates
 and never assigns; derived values are properties.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -192,7 +193,7 @@ class ValueConfig:
         _positive_float("ValueConfig", "pessimism", self.pessimism, allow_zero=True)
         _precision("ValueConfig", self.precision)
         try:
-            self.recipe_options
+            self.recipe_options  # noqa: B018 (resolving the recipe validates it)
         except ValueError as err:
             raise ValueError(f"ValueConfig: {err}") from None
 
@@ -301,9 +302,7 @@ class PlannerConfig:
             _positive_int("PlannerConfig", name, getattr(self, name))
         _positive_int("PlannerConfig", "top_k", self.top_k, minimum=2)
         if self.top_k > self.num_candidates:
-            raise ValueError(
-                f"PlannerConfig.top_k must be <= num_candidates = {self.num_candidates}, got {self.top_k}"
-            )
+            raise ValueError(f"PlannerConfig.top_k must be <= num_candidates = {self.num_candidates}, got {self.top_k}")
         if not 0 <= self.alpha < 1:
             raise ValueError(f"PlannerConfig.alpha must be in [0, 1), got {self.alpha!r}")
         if not 0 <= self.beta <= 1:

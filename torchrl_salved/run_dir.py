@@ -13,6 +13,7 @@ stops at once with "in use by pid N". The lock is the kernel's: a killed process
 Every file is written through a temporary file of a unique name in the same folder and
 ``os.replace``, so a crash or a full disk leaves the previous version whole.
 """
+
 from __future__ import annotations
 
 import json
@@ -31,9 +32,23 @@ try:
 except ImportError:  # pragma: no cover - not POSIX: no lock
     fcntl = None
 
-__all__ = ["CHECKPOINT", "CHECKPOINT_KEYS", "CONFIG", "LEGACY_NAMES", "LOCK", "MARKER", "METRICS", "RunFolder",
-           "atomic_write", "atomic_write_text", "ensure_writable_dir", "is_run_folder", "load_checkpoint",
-           "read_config", "save_checkpoint"]
+__all__ = [
+    "CHECKPOINT",
+    "CHECKPOINT_KEYS",
+    "CONFIG",
+    "LEGACY_NAMES",
+    "LOCK",
+    "MARKER",
+    "METRICS",
+    "RunFolder",
+    "atomic_write",
+    "atomic_write_text",
+    "ensure_writable_dir",
+    "is_run_folder",
+    "load_checkpoint",
+    "read_config",
+    "save_checkpoint",
+]
 
 CONFIG = "config.json"
 """The run's resolved configuration, :func:`~torchrl_salved.config.config_to_dict` as JSON."""
@@ -49,11 +64,24 @@ MARKER = "salved-run.json"
 """Names a folder as a run folder of ``torchrl_salved.train``; written when the folder is made."""
 LOCK = "salved-run.lock"
 """The lock file; it holds the pid of the process that has (or last had) the run."""
-LEGACY_NAMES = frozenset({
-    "config.json", "checkpoint.pt", "metrics.csv", "logs", "cost.png", "trajectories.png", "value.png",
-    "certificate.json", "certificate.csv", "certificate.png", "certificate_failures.pt", "cell.json",
-    "error.txt", "wandb",
-})
+LEGACY_NAMES = frozenset(
+    {
+        "config.json",
+        "checkpoint.pt",
+        "metrics.csv",
+        "logs",
+        "cost.png",
+        "trajectories.png",
+        "value.png",
+        "certificate.json",
+        "certificate.csv",
+        "certificate.png",
+        "certificate_failures.pt",
+        "cell.json",
+        "error.txt",
+        "wandb",
+    }
+)
 """What a run folder made before the marker existed can hold (with a valid ``config.json``)."""
 
 
@@ -126,7 +154,7 @@ class RunFolder:
         self._lock_fd = lock_fd
 
     @classmethod
-    def acquire(cls, path, *, owner: str = "train", valid_config: Callable[[Path], bool] | None = None) -> "RunFolder":
+    def acquire(cls, path, *, owner: str = "train", valid_config: Callable[[Path], bool] | None = None) -> RunFolder:
         """Take the run folder ``path`` for this process.
 
         An existing folder must carry :data:`MARKER`, be empty (or hold only :data:`LOCK`), or be
@@ -142,8 +170,12 @@ class RunFolder:
             raise RunRefused(f"{owner}: {path} is a file, not a run folder; choose another --logdir or --run-name")
         if path.is_dir() and not is_run_folder(path):
             names = sorted(p.name for p in path.iterdir() if p.name != LOCK)
-            legacy = names and set(names) <= LEGACY_NAMES | {path.name} and valid_config is not None \
+            legacy = (
+                names
+                and set(names) <= LEGACY_NAMES | {path.name}
+                and valid_config is not None
                 and valid_config(path / "config.json")
+            )
             if names and not legacy:
                 shown = ", ".join(names[:4]) + (", ..." if len(names) > 4 else "")
                 raise RunRefused(
@@ -154,16 +186,19 @@ class RunFolder:
             path.mkdir(parents=True, exist_ok=True)
             lock_fd = os.open(path / LOCK, os.O_RDWR | os.O_CREAT, 0o644)
         except OSError as err:
-            raise RunRefused(f"{owner}: cannot create the run folder {path} ({err.strerror or err}); "
-                             "check --logdir") from None
+            raise RunRefused(
+                f"{owner}: cannot create the run folder {path} ({err.strerror or err}); check --logdir"
+            ) from None
         if fcntl is not None:
             try:
                 fcntl.flock(lock_fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except OSError:
                 pid = os.read(lock_fd, 32).decode(errors="replace").strip() or "unknown"
                 os.close(lock_fd)
-                raise RunRefused(f"{owner}: run folder {path} is in use by pid {pid}; wait for that run to "
-                                 "finish or choose another --run-name") from None
+                raise RunRefused(
+                    f"{owner}: run folder {path} is in use by pid {pid}; wait for that run to "
+                    "finish or choose another --run-name"
+                ) from None
         os.ftruncate(lock_fd, 0)
         os.pwrite(lock_fd, f"{os.getpid()}\n".encode(), 0)
         folder = cls(path, lock_fd)
@@ -172,10 +207,16 @@ class RunFolder:
                 stale.unlink(missing_ok=True)
         else:
             try:  # a new (empty) or adopted folder gets the marker
-                atomic_write_text(path / MARKER, json.dumps({
-                    "program": "torchrl_salved.train",
-                    "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-                }, indent=2))
+                atomic_write_text(
+                    path / MARKER,
+                    json.dumps(
+                        {
+                            "program": "torchrl_salved.train",
+                            "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+                        },
+                        indent=2,
+                    ),
+                )
             except OSError as err:
                 folder.release()
                 raise RunRefused(f"{owner}: cannot write into the run folder {path} ({err.strerror or err})") from None
@@ -199,7 +240,7 @@ class RunFolder:
             os.close(self._lock_fd)
             self._lock_fd = None
 
-    def __enter__(self) -> "RunFolder":
+    def __enter__(self) -> RunFolder:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -231,9 +272,11 @@ def save_checkpoint(path, state: dict) -> None:
     try:
         atomic_write(path, lambda tmp: torch.save(state, tmp))
     except (OSError, RuntimeError) as err:  # torch reports a failed write as a RuntimeError
-        raise OSError(f"train: could not write {path} ({type(err).__name__}: {str(err).splitlines()[0]}); "
-                      f"is the disk full? The previous {path.name} is intact: free space and rerun "
-                      "with --resume") from None
+        raise OSError(
+            f"train: could not write {path} ({type(err).__name__}: {str(err).splitlines()[0]}); "
+            f"is the disk full? The previous {path.name} is intact: free space and rerun "
+            "with --resume"
+        ) from None
 
 
 def load_checkpoint(path, owner: str, *, keys=CHECKPOINT_KEYS, map_location="cpu") -> dict:
@@ -248,8 +291,9 @@ def load_checkpoint(path, owner: str, *, keys=CHECKPOINT_KEYS, map_location="cpu
     try:
         state = torch.load(path, map_location=map_location, weights_only=False)
     except Exception as err:  # any unpickling error means the file is unusable
-        raise RunRefused(f"{owner}: checkpoint {path} is corrupt ({type(err).__name__}: {err}); "
-                         "nothing was changed") from None
+        raise RunRefused(
+            f"{owner}: checkpoint {path} is corrupt ({type(err).__name__}: {err}); nothing was changed"
+        ) from None
     missing = [k for k in keys if not isinstance(state, dict) or k not in state]
     if missing:
         raise RunRefused(f"{owner}: checkpoint {path} is corrupt (missing {missing}); nothing was changed")

@@ -6,10 +6,11 @@ A value of the wrong type raises :class:`ArgumentTypeError`, which is both a ``T
 callers catching either keep working; a value out of range raises ``ValueError``. ``bool`` is
 never accepted as a number.
 """
+
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from collections.abc import Sequence
 
 import torch
 
@@ -51,8 +52,16 @@ def check_int(owner: str, name: str, value, minimum: int | None = 1, maximum: in
     return value
 
 
-def check_float(owner: str, name: str, value, low: float = -math.inf, high: float = math.inf, *,
-                low_open: bool = False, high_open: bool = False) -> float:
+def check_float(
+    owner: str,
+    name: str,
+    value,
+    low: float = -math.inf,
+    high: float = math.inf,
+    *,
+    low_open: bool = False,
+    high_open: bool = False,
+) -> float:
     """``float(value)`` if ``value`` is a number (not NaN) in the interval from ``low`` to ``high``.
 
     ``low_open`` / ``high_open`` exclude the ends. The message names the interval, e.g.
@@ -77,8 +86,7 @@ def check_float(owner: str, name: str, value, low: float = -math.inf, high: floa
     return number
 
 
-def check_finite(owner: str, name: str, value, minimum: float | None = None, *,
-                 strict: bool = False) -> float:
+def check_finite(owner: str, name: str, value, minimum: float | None = None, *, strict: bool = False) -> float:
     """``float(value)`` if ``value`` is a finite number, ``>= minimum`` (``> minimum`` with ``strict``).
 
     The message reads ``"... must be a finite number >= 0, got ..."``.
@@ -113,8 +121,9 @@ def check_choice(owner: str, name: str, value, choices: Sequence):
     return value
 
 
-def check_tensor(owner: str, name: str, value, *, ndim: int | None = None,
-                 last_dim: int | None = None, finite: bool = False) -> torch.Tensor:
+def check_tensor(
+    owner: str, name: str, value, *, ndim: int | None = None, last_dim: int | None = None, finite: bool = False
+) -> torch.Tensor:
     """``value`` if it is a tensor with ``ndim`` dims and last dim ``last_dim`` (``None``: any),
     and, with ``finite``, no NaN or inf (a host synchronisation).
 

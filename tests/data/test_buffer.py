@@ -1,4 +1,5 @@
 """The replay buffer of demos and episodes."""
+
 import pytest
 import torch
 
@@ -38,11 +39,13 @@ def test_bad_input():
 
 def test_goal_metrics_on_constructed_episodes():
     """Three episodes of 6 steps, states on the x axis (goal: |x| <= 1 at rest)."""
-    x = torch.tensor([
-        [5.0, 3.0, 0.5, 0.0, 2.0, 1.5, 0.9],  # reaches at t=2, leaves at t=4, back at t=6: success
-        [5.0, 0.5, 2.0, 0.0, 3.0, 4.0, 5.0],  # reaches at t=1, leaves twice, ends outside
-        [5.0, 4.0, 3.0, 2.0, 1.5, 1.1, 1.01],  # never reaches
-    ])
+    x = torch.tensor(
+        [
+            [5.0, 3.0, 0.5, 0.0, 2.0, 1.5, 0.9],  # reaches at t=2, leaves at t=4, back at t=6: success
+            [5.0, 0.5, 2.0, 0.0, 3.0, 4.0, 5.0],  # reaches at t=1, leaves twice, ends outside
+            [5.0, 4.0, 3.0, 2.0, 1.5, 1.1, 1.01],  # never reaches
+        ]
+    )
     paths = torch.zeros(3, 7, 4)
     paths[..., 0] = x
     out = goal_metrics(paths)

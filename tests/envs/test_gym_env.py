@@ -1,4 +1,5 @@
 """The native gymnasium envs: the gymnasium API checker, PointBotEnv's numbers, registration."""
+
 import subprocess
 import sys
 import warnings

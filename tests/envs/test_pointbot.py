@@ -1,4 +1,5 @@
 """PointBotEnv and its tensor geometry against the closed-form task of SPEC §1."""
+
 import pytest
 import torch
 from torchrl.envs.utils import check_env_specs
@@ -80,16 +81,20 @@ def test_goal_test_uses_all_four_components():
 
 def test_obstacle_bounds_inclusive_and_layouts():
     boxes = obstacle_boxes(2)
-    pts = torch.tensor(
-        [[-30.0, -20.0, 0, 0], [-20.0, 20.0, 0, 0], [-30.01, 0.0, 0, 0], [-25.0, 20.01, 0, 0]]
-    )
+    pts = torch.tensor([[-30.0, -20.0, 0, 0], [-20.0, 20.0, 0, 0], [-30.01, 0.0, 0, 0], [-25.0, 20.01, 0, 0]])
     assert in_obstacle(pts, boxes).tolist() == [True, True, False, False]
     # layout 3 leaves a channel y in (-10, 0); layout 4 boxes in the goal
     b3 = obstacle_boxes(3)
-    assert in_obstacle(torch.tensor([[-25.0, -5.0, 0, 0], [-25.0, -10.0, 0, 0], [-25.0, 0.0, 0, 0]]), b3).tolist() == [False, True, True]
+    assert in_obstacle(torch.tensor([[-25.0, -5.0, 0, 0], [-25.0, -10.0, 0, 0], [-25.0, 0.0, 0, 0]]), b3).tolist() == [
+        False,
+        True,
+        True,
+    ]
     b4 = obstacle_boxes(4)
     assert b4.shape == (4, 2, 2)
-    assert in_obstacle(torch.tensor([[2.0, 7.0, 0, 0], [-10.0, 15.0, 0, 0], [-10.0, -15.0, 0, 0], [10.0, 0.0, 0, 0]]), b4).tolist() == [True, True, True, False]
+    assert in_obstacle(
+        torch.tensor([[2.0, 7.0, 0, 0], [-10.0, 15.0, 0, 0], [-10.0, -15.0, 0, 0], [10.0, 0.0, 0, 0]]), b4
+    ).tolist() == [True, True, True, False]
     assert obstacle_boxes(1).shape == (0, 2, 2)
     assert not in_obstacle(torch.randn(5, 3, 4) * 50, obstacle_boxes(1)).any()
     assert set(LAYOUTS) == {1, 2, 3, 4}
@@ -197,8 +202,20 @@ def test_outcome_of_a_whole_trajectory_in_one_call(layout):
 
 def test_layout_difference_of_layouts_3_and_2_is_the_channel():
     # in the channel (wall in 2, free in 3); in both walls; in neither; the channel's edges
-    states = torch.tensor([[-25.0, -5.0], [-25.0, 5.0], [-25.0, -15.0], [-35.0, -5.0], [0.0, 0.0],
-                           [-30.0, -9.99], [-20.0, -0.01], [-25.0, 0.0], [-25.0, -10.0], [-19.99, -5.0]])
+    states = torch.tensor(
+        [
+            [-25.0, -5.0],
+            [-25.0, 5.0],
+            [-25.0, -15.0],
+            [-35.0, -5.0],
+            [0.0, 0.0],
+            [-30.0, -9.99],
+            [-20.0, -0.01],
+            [-25.0, 0.0],
+            [-25.0, -10.0],
+            [-19.99, -5.0],
+        ]
+    )
     states = torch.cat([states, torch.zeros(len(states), 2)], -1)
     expected = [True, False, False, False, False, True, True, False, False, False]
     assert in_layout_difference(states).tolist() == expected

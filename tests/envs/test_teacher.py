@@ -1,4 +1,5 @@
 """The LQR teacher and its demonstrations against SPEC §2."""
+
 import pytest
 import torch
 
@@ -14,7 +15,7 @@ def _direct_first_gain(A, B, Q, R, horizon):
     gamma = torch.zeros((horizon + 1) * n, horizon * m, dtype=A.dtype)
     for t in range(1, horizon + 1):
         for k in range(t):
-            gamma[t * n:(t + 1) * n, k * m:(k + 1) * m] = torch.linalg.matrix_power(A, t - 1 - k) @ B
+            gamma[t * n : (t + 1) * n, k * m : (k + 1) * m] = torch.linalg.matrix_power(A, t - 1 - k) @ B
     q_bar = torch.block_diag(*[Q] * (horizon + 1))
     r_bar = torch.block_diag(*[R] * horizon)
     gain = -torch.linalg.solve(gamma.T @ q_bar @ gamma + r_bar, gamma.T @ q_bar @ phi)

@@ -1,4 +1,5 @@
 """The decrease condition is defined once: the loss, the fit diagnostics and the certificate agree."""
+
 import torch
 
 from torchrl_salved.certify import MARGINS as CERTIFY_MARGINS

@@ -1,4 +1,5 @@
 """ProbabilisticEnsemble and fit_ensemble: known answers, reproducibility, errors (SPEC §3)."""
+
 import math
 
 import pytest
@@ -30,8 +31,13 @@ def one_thread():
 
 def tiny(num_members=3, hidden=8, depth=1, **kwargs):
     return ProbabilisticEnsemble(
-        4, 2, num_members=num_members, hidden=hidden, depth=depth,
-        weight_decays=kwargs.pop("weight_decays", (0.0,) * (depth + 1)), **kwargs
+        4,
+        2,
+        num_members=num_members,
+        hidden=hidden,
+        depth=depth,
+        weight_decays=kwargs.pop("weight_decays", (0.0,) * (depth + 1)),
+        **kwargs,
     )
 
 
@@ -44,8 +50,7 @@ def fitted():
     """20 teacher demos of layout 2, hidden 64, 10 epochs (~1 s); fresh demos to test on."""
     torch.manual_seed(0)
     model = ProbabilisticEnsemble(4, 2, num_members=5, hidden=64, depth=3)
-    stats = fit_ensemble(model, collect_demonstrations(2, num_demos=20, seed=0), epochs=10,
-                         generator=gen(0))
+    stats = fit_ensemble(model, collect_demonstrations(2, num_demos=20, seed=0), epochs=10, generator=gen(0))
     test = collect_demonstrations(2, num_demos=5, seed=1).reshape(-1)
     return model, stats, test
 
@@ -153,8 +158,9 @@ def test_predict_structured_rejects_bad_shapes():
 
 def test_tensordict_module_reads_observation_and_action():
     model = tiny(num_members=3)
-    td = TensorDict(observation=torch.randn(5, 4), action=torch.randn(5, 2),
-                    member=torch.tensor([0, 1, 2, 2, 1]), batch_size=[5])
+    td = TensorDict(
+        observation=torch.randn(5, 4), action=torch.randn(5, 2), member=torch.tensor([0, 1, 2, 2, 1]), batch_size=[5]
+    )
     per_row = model.tensordict_module()(td.clone())
     every = model.tensordict_module(member_key=None)(td.clone())
     assert every["delta_mean"].shape == (5, 3, 4)
@@ -255,16 +261,14 @@ def test_standardiser_is_refit_on_the_training_rows_at_every_fit():
     torch.testing.assert_close(model.input_norm.std, x.std(0, unbiased=False))
     second = PointBotEnv(2, batch_size=(4,), seed=1).rollout(10)  # starts at x = -50, not -100
     fit_ensemble(model, second, epochs=1, holdout_frac=0.0, generator=gen(0))
-    assert model.input_norm.mean[0].item() == pytest.approx(
-        second["observation"][..., 0].mean().item(), rel=1e-5)
+    assert model.input_norm.mean[0].item() == pytest.approx(second["observation"][..., 0].mean().item(), rel=1e-5)
     assert model.input_norm.mean[0].item() > -60
 
 
 def test_fit_overfits_64_noise_free_transitions():
     data = PointBotEnv(1, noise_scale=0.0, batch_size=(4,), seed=0).rollout(16)  # 64 rows
     torch.manual_seed(0)
-    model = ProbabilisticEnsemble(4, 2, num_members=5, hidden=32, depth=2,
-                                  weight_decays=(0.0, 0.0, 0.0))
+    model = ProbabilisticEnsemble(4, 2, num_members=5, hidden=32, depth=2, weight_decays=(0.0, 0.0, 0.0))
     rows = data.reshape(-1)
     target = rows["next", "observation"] - rows["observation"]
     before = (model.predict(rows["observation"], rows["action"])[0] - target).pow(2).mean().sqrt()
@@ -327,8 +331,7 @@ def test_fit_rejects_bad_arguments():
     with pytest.raises(ValueError, match="must hold the key"):
         fit_ensemble(model, data.exclude("action"))
     with pytest.raises(ValueError, match="expected observation"):
-        fit_ensemble(ProbabilisticEnsemble(3, 2, num_members=2, hidden=4, depth=1,
-                                           weight_decays=(0.0, 0.0)), data)
+        fit_ensemble(ProbabilisticEnsemble(3, 2, num_members=2, hidden=4, depth=1, weight_decays=(0.0, 0.0)), data)
     with pytest.raises(TypeError, match="ProbabilisticEnsemble"):
         fit_ensemble(torch.nn.Linear(2, 2), data)
 

@@ -1,4 +1,5 @@
 """The SAVED ensemble value function and its Monte-Carlo and TD fits (SPEC §6)."""
+
 import math
 
 import pytest
@@ -288,8 +289,7 @@ def test_non_negative_heads_give_non_negative_values(head):
         value.net.layers[-1].bias.fill_(-1.0)
     demo = _episode_rows([1.0, 1.0, 1.0], episode=0)
     fit_value_mc(value, demo, epochs=100, batch_size=3, bootstrap=False, generator=torch.Generator().manual_seed(0))
-    torch.testing.assert_close(value.members(demo["observation"]), cost_to_go(demo)[1].expand(2, 3),
-                               atol=0.3, rtol=0)
+    torch.testing.assert_close(value.members(demo["observation"]), cost_to_go(demo)[1].expand(2, 3), atol=0.3, rtol=0)
 
 
 def test_target_copy_is_not_updated_by_the_optimiser_step():
@@ -331,10 +331,17 @@ def _toy_chain(num, seed):
         obs[:, 0] = x
         obs[:, 1] = 0.1 * torch.randn(21, generator=gen)
         td = TensorDict(
-            observation=obs[:-1], step_count=torch.arange(20)[:, None], episode=torch.full((20,), i),
-            next=TensorDict(observation=obs[1:], reward=-(x[:-1] > 0.5).float()[:, None],
-                            done=torch.arange(20)[:, None] == 19, truncated=torch.arange(20)[:, None] == 19,
-                            terminated=torch.zeros(20, 1, dtype=torch.bool), batch_size=[20]),
+            observation=obs[:-1],
+            step_count=torch.arange(20)[:, None],
+            episode=torch.full((20,), i),
+            next=TensorDict(
+                observation=obs[1:],
+                reward=-(x[:-1] > 0.5).float()[:, None],
+                done=torch.arange(20)[:, None] == 19,
+                truncated=torch.arange(20)[:, None] == 19,
+                terminated=torch.zeros(20, 1, dtype=torch.bool),
+                batch_size=[20],
+            ),
             batch_size=[20],
         )
         eps.append(td)
@@ -359,8 +366,15 @@ def test_each_recipe_fits_a_monotone_cost_to_go(recipe, one_thread):
     reg = dict(weight_decay=opts["weight_decay"], holdout_frac=opts["holdout_frac"], batch_size=32, generator=gen)
     fit_value_mc(value, data, epochs=30, **reg)
     for _ in range(3):
-        fit_value_td(value, data, epochs=5, lam=target_lambda(opts), bootstrap_from=opts["bootstrap_from"],
-                     terminal_states=opts["terminal_states"], **reg)
+        fit_value_td(
+            value,
+            data,
+            epochs=5,
+            lam=target_lambda(opts),
+            bootstrap_from=opts["bootstrap_from"],
+            terminal_states=opts["terminal_states"],
+            **reg,
+        )
     held = _toy_chain(10, seed=1)
     states, ctg = cost_to_go(held)
     outside = ctg > 0

@@ -1,4 +1,5 @@
 """EnsembleLinear, EnsembleMLP, Standardizer: layout, no-grad fast paths, member selection."""
+
 import math
 
 import pytest

@@ -1,4 +1,5 @@
 """Tests of the SALVED Lyapunov value, its loss formulations and its guarded fit (SPEC §7)."""
+
 import math
 import warnings
 
@@ -196,8 +197,11 @@ def test_cost_to_go_by_hand():
     reward = -torch.tensor([1.0, 2.0, 1.0, 0.0, 1.0])[:, None]
     done = torch.tensor([False, True, False, False, True])[:, None]
     rows = TensorDict(
-        {"observation": torch.zeros(5, 4), "next": {"reward": reward, "done": done},
-         "episode": torch.tensor([0, 0, 0, 1, 1])},
+        {
+            "observation": torch.zeros(5, 4),
+            "next": {"reward": reward, "done": done},
+            "episode": torch.tensor([0, 0, 0, 1, 1]),
+        },
         batch_size=[5],
     )
     torch.testing.assert_close(cost_to_go(rows)[1], torch.tensor([3.0, 2.0, 1.0, 1.0, 1.0]))

@@ -1,4 +1,5 @@
 """EnsembleModelEnv: specs, known-model steps, propagation modes, seeds, errors (SPEC §3)."""
+
 from types import SimpleNamespace
 
 import pytest
@@ -6,7 +7,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs
 
-from torchrl_salved.envs import PointBotEnv, START_STATES, in_obstacle, obstacle_boxes, step_cost
+from torchrl_salved.envs import START_STATES, PointBotEnv, in_obstacle, obstacle_boxes, step_cost
 from torchrl_salved.models.ensemble import ProbabilisticEnsemble
 from torchrl_salved.models.model_env import PROPAGATIONS, EnsembleModelEnv
 
@@ -25,8 +26,7 @@ def one_thread():
 def known_model(raw_log_var=-100.0, num_members=E):
     """Member ``e`` predicts ``s' - s = (e, e, e, e)`` whatever the input; log-variance from
     ``raw_log_var`` (-100: at ``min_lv = -10``, sigma = 0.0067)."""
-    model = ProbabilisticEnsemble(4, 2, num_members=num_members, hidden=8, depth=1,
-                                  weight_decays=(0.0, 0.0))
+    model = ProbabilisticEnsemble(4, 2, num_members=num_members, hidden=8, depth=1, weight_decays=(0.0, 0.0))
     last = model.body.layers[-1]
     with torch.no_grad():
         last.weight.zero_()
@@ -47,8 +47,7 @@ def particles(env, n=3, p=10):
 def test_check_env_specs(propagation, batch_size):
     torch.manual_seed(0)
     model = ProbabilisticEnsemble(4, 2, num_members=E, hidden=8, depth=1, weight_decays=(0.0, 0.0))
-    env = EnsembleModelEnv(model, PointBotEnv(2, batch_size=batch_size, seed=0),
-                           propagation=propagation, seed=0)
+    env = EnsembleModelEnv(model, PointBotEnv(2, batch_size=batch_size, seed=0), propagation=propagation, seed=0)
     check_env_specs(env)
     assert not env.batch_locked
     assert (env.member_key in env.state_spec.keys()) == (propagation == "tsinf")
@@ -58,8 +57,13 @@ def test_step_follows_the_model_and_the_task_rules():
     env = EnsembleModelEnv(known_model(), PointBotEnv(2, seed=0), sample=False, max_steps=100, seed=0)
     # In the wall (cost 2, stays in it); just left of it (cost 1, steps into it); in the goal.
     obs = torch.tensor([[-25.0, 0.0, 0.0, 0.0], [-32.0, 0.0, 0.0, 0.0], [0.1, 0.0, 0.0, 0.0]])
-    td = TensorDict(observation=obs, action=torch.zeros(3, 2), member=torch.tensor([0, 2, 1]),
-                    step_count=torch.tensor([[3], [98], [99]]), batch_size=[3])
+    td = TensorDict(
+        observation=obs,
+        action=torch.zeros(3, 2),
+        member=torch.tensor([0, 2, 1]),
+        step_count=torch.tensor([[3], [98], [99]]),
+        batch_size=[3],
+    )
     out = env.step(td)["next"]
     expected = obs + torch.tensor([0.0, 2.0, 1.0])[:, None]
     torch.testing.assert_close(out["observation"], expected)
@@ -79,8 +83,7 @@ def test_no_time_limit_by_default():
     """A planning model is not a real episode: it never truncates unless given max_steps."""
     env = EnsembleModelEnv(known_model(), PointBotEnv(2, max_steps=100, seed=0), sample=False, seed=0)
     assert env.max_steps is None
-    td = env.reset(TensorDict(observation=torch.zeros(2, 4), step_count=torch.tensor([[0], [99]]),
-                              batch_size=[2]))
+    td = env.reset(TensorDict(observation=torch.zeros(2, 4), step_count=torch.tensor([[0], [99]]), batch_size=[2]))
     rollout = env.rollout(5, auto_reset=False, tensordict=td)  # stops at the first done: none
     assert rollout.batch_size == (2, 5)
     assert rollout["next", "step_count"][1, :, 0].tolist() == [100, 101, 102, 103, 104]
@@ -97,8 +100,12 @@ def test_actions_are_clipped_to_the_task_bounds():
     torch.manual_seed(0)
     model = ProbabilisticEnsemble(4, 2, num_members=E, hidden=8, depth=1, weight_decays=(0.0, 0.0))
     env = EnsembleModelEnv(model, PointBotEnv(1, seed=0), sample=False, seed=0)
-    td = TensorDict(observation=torch.zeros(2, 4), member=torch.tensor([1, 1]),
-                    action=torch.tensor([[5.0, -3.0], [1.0, -1.0]]), batch_size=[2])
+    td = TensorDict(
+        observation=torch.zeros(2, 4),
+        member=torch.tensor([1, 1]),
+        action=torch.tensor([[5.0, -3.0], [1.0, -1.0]]),
+        batch_size=[2],
+    )
     out = env.step(td)["next", "observation"]
     torch.testing.assert_close(out[0], out[1])
 
@@ -123,35 +130,38 @@ def test_tsinf_without_a_member_uses_the_row_index_mod_e():
 
 
 def test_ts1_draws_a_new_member_per_row_and_step():
-    env = EnsembleModelEnv(known_model(), PointBotEnv(1, seed=0), propagation="ts1",
-                           sample=False, seed=0)
+    env = EnsembleModelEnv(known_model(), PointBotEnv(1, seed=0), propagation="ts1", sample=False, seed=0)
     td = env.task.reset().expand(4000).clone()
     rollout = env.rollout(2, auto_reset=False, tensordict=td, break_when_any_done=False)
     steps = rollout["next", "observation"][..., 0]  # [4000, 2] x after each step
     first, second = steps[:, 0] - td["observation"][:, 0], steps[:, 1] - steps[:, 0]
     counts = torch.bincount(first.round().long(), minlength=E)
-    assert ((counts - 800).abs() < 4 * 800 ** 0.5).all()  # uniform members, within 4 sigma
+    assert ((counts - 800).abs() < 4 * 800**0.5).all()  # uniform members, within 4 sigma
     assert (first.round() != second.round()).float().mean() > 0.7  # 0.8 if independent
 
 
 def test_expectation_uses_the_mean_and_the_mixture_variance():
     env = EnsembleModelEnv(known_model(), PointBotEnv(1, seed=0), propagation="expectation", seed=0)
-    td = TensorDict(observation=torch.zeros(20000, 4), action=torch.zeros(20000, 2),
-                    batch_size=[20000])
+    td = TensorDict(observation=torch.zeros(20000, 4), action=torch.zeros(20000, 2), batch_size=[20000])
     delta = env.step(td)["next", "observation"]
     # Members predict 0..4: mean 2, variance mean(sigma^2) + var(0..4) = e^-10 + 2.
     assert delta.mean().item() == pytest.approx(2.0, abs=0.02)
     assert delta.std().item() == pytest.approx((2.0 + torch.exp(torch.tensor(-10.0)).item()) ** 0.5, rel=0.02)
-    deterministic = EnsembleModelEnv(known_model(), PointBotEnv(1, seed=0),
-                                     propagation="expectation", sample=False, seed=0)
+    deterministic = EnsembleModelEnv(
+        known_model(), PointBotEnv(1, seed=0), propagation="expectation", sample=False, seed=0
+    )
     torch.testing.assert_close(deterministic.step(td[:3])["next", "observation"], torch.full((3, 4), 2.0))
 
 
 def test_sampled_noise_has_the_predicted_std():
     model = known_model(raw_log_var=-2.0)
     env = EnsembleModelEnv(model, PointBotEnv(1, seed=0), seed=0)
-    td = TensorDict(observation=torch.zeros(20000, 4), action=torch.zeros(20000, 2),
-                    member=torch.full((20000,), 3), batch_size=[20000])
+    td = TensorDict(
+        observation=torch.zeros(20000, 4),
+        action=torch.zeros(20000, 2),
+        member=torch.full((20000,), 3),
+        batch_size=[20000],
+    )
     noise = env.step(td)["next", "observation"] - 3.0
     _, log_var = model(torch.zeros(E, 1, 6))
     sigma = torch.exp(0.5 * log_var[3, 0])  # lv = f(-2) under the soft bounds, sigma ~ 0.35
@@ -216,10 +226,8 @@ def test_bad_inputs_raise():
 # -- the tensor step (what SafeCEMPlanner rolls out) ---------------------------------------------
 def random_env(propagation="tsinf", num_members=E, layout=2, seed=0):
     torch.manual_seed(0)
-    model = ProbabilisticEnsemble(4, 2, num_members=num_members, hidden=16, depth=2,
-                                  weight_decays=(0.0, 0.0, 0.0))
-    return EnsembleModelEnv(model, PointBotEnv(layout, seed=0), propagation=propagation, max_steps=100,
-                            seed=seed)
+    model = ProbabilisticEnsemble(4, 2, num_members=num_members, hidden=16, depth=2, weight_decays=(0.0, 0.0, 0.0))
+    return EnsembleModelEnv(model, PointBotEnv(layout, seed=0), propagation=propagation, max_steps=100, seed=seed)
 
 
 def start_batch(n=3, p=7):

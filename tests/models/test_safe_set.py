@@ -1,4 +1,5 @@
 """The SAVED safe set: nearest stored state within a threshold (SPEC §5)."""
+
 import pytest
 import torch
 from tensordict import TensorDict

@@ -1,4 +1,5 @@
 """SafeCEMPlanner (SPEC §4) on the true Pointbot task and hand-made cases with known answers."""
+
 import math
 
 import pytest
@@ -129,8 +130,16 @@ def test_inference_mode_gives_the_no_grad_numbers_as_ordinary_tensors():
     outs = {}
     for mode in (True, False):
         env.set_seed(1)
-        planner = make(env, seed=3, num_particles=2, value=quadratic_value(), constraint_key="violation",
-                       diagnostics=True, return_plan=True, inference_mode=mode)
+        planner = make(
+            env,
+            seed=3,
+            num_particles=2,
+            value=quadratic_value(),
+            constraint_key="violation",
+            diagnostics=True,
+            return_plan=True,
+            inference_mode=mode,
+        )
         outs[mode] = (planner(td.clone()), planner(td.clone()), planner)  # the second call warm starts
     (first, second, planner), (first_ng, second_ng, _) = outs[True], outs[False]
     for a, b in ((first, first_ng), (second, second_ng)):
@@ -260,9 +269,10 @@ def test_score_chance_constraint_and_safe_set_penalty():
 
 def _toward_x(env, **kw):
     """From the origin at rest with a cost pulling to x = 2: plans fx > 0 unless forbidden."""
+
     class Pull(nn.Module):
         def forward(self, obs):
-            return ((obs[..., :1] - 2.0).square() + obs[..., 2:].square().sum(-1, keepdim=True))
+            return (obs[..., :1] - 2.0).square() + obs[..., 2:].square().sum(-1, keepdim=True)
 
     value = TensorDictModule(Pull(), in_keys=["observation"], out_keys=["state_value"])
     return make(env, horizon=6, n=80, k=8, value=value, return_plan=True, diagnostics=True, **kw)
@@ -316,7 +326,8 @@ def test_nonfinite_scores_are_infeasible_and_all_nonfinite_raises():
     env = PointBotEnv(1, noise_scale=0.0, start_noise=0.0)
     nan_right = TensorDictModule(
         lambda o: torch.where(o[..., :1] > 0, torch.nan, -o[..., :1]),  # likes +x, NaN past 0
-        in_keys=["observation"], out_keys=["state_value"],
+        in_keys=["observation"],
+        out_keys=["state_value"],
     )
     planner = make(env, horizon=5, value=nan_right, diagnostics=True, return_plan=True)
     out = planner(start(env, [-1.0, 0.0, 0.0, 0.0], step_count=3))
@@ -353,38 +364,62 @@ class _UserEnv(EnvBase):
     def __init__(self, max_steps=100):
         super().__init__()
         self.max_steps = max_steps
-        self.observation_spec = Composite(observation=Unbounded((2,)),
-                                          step_count=Unbounded((1,), dtype=torch.int64),
-                                          violation=Unbounded((1,), dtype=torch.bool))
+        self.observation_spec = Composite(
+            observation=Unbounded((2,)),
+            step_count=Unbounded((1,), dtype=torch.int64),
+            violation=Unbounded((1,), dtype=torch.bool),
+        )
         self.state_spec = Composite(observation=Unbounded((2,)), step_count=Unbounded((1,), dtype=torch.int64))
         self.action_spec = Bounded(-1.0, 1.0, (2,))
         self.reward_spec = Unbounded((1,))
-        self.done_spec = Composite(done=Unbounded((1,), dtype=torch.bool),
-                                   terminated=Unbounded((1,), dtype=torch.bool),
-                                   truncated=Unbounded((1,), dtype=torch.bool))
+        self.done_spec = Composite(
+            done=Unbounded((1,), dtype=torch.bool),
+            terminated=Unbounded((1,), dtype=torch.bool),
+            truncated=Unbounded((1,), dtype=torch.bool),
+        )
 
     def _reset(self, td):
         batch = td.batch_size if td is not None else self.batch_size
         false = torch.zeros(*batch, 1, dtype=torch.bool)
-        return TensorDict({"observation": torch.zeros(*batch, 2), "step_count": torch.zeros(*batch, 1, dtype=torch.int64),
-                           "violation": false, "done": false, "terminated": false, "truncated": false}, batch)
+        return TensorDict(
+            {
+                "observation": torch.zeros(*batch, 2),
+                "step_count": torch.zeros(*batch, 1, dtype=torch.int64),
+                "violation": false,
+                "done": false,
+                "terminated": false,
+                "truncated": false,
+            },
+            batch,
+        )
 
     def _step(self, td):
         nxt = td["observation"] + td["action"].clamp(-1, 1)
         count = td["step_count"] + 1
         terminated = nxt[..., :1] >= 5
         truncated = count >= self.max_steps
-        return TensorDict({"observation": nxt, "step_count": count, "violation": nxt[..., :1] >= 6,
-                           "reward": -nxt.norm(dim=-1, keepdim=True), "terminated": terminated,
-                           "truncated": truncated, "done": terminated | truncated}, td.batch_size)
+        return TensorDict(
+            {
+                "observation": nxt,
+                "step_count": count,
+                "violation": nxt[..., :1] >= 6,
+                "reward": -nxt.norm(dim=-1, keepdim=True),
+                "terminated": terminated,
+                "truncated": truncated,
+                "done": terminated | truncated,
+            },
+            td.batch_size,
+        )
 
     def _set_seed(self, seed):
         pass
 
 
 def _user_start(x, step_count):
-    return TensorDict({"observation": torch.tensor(x), "step_count": torch.tensor([step_count]),
-                       "violation": torch.tensor([False])}, [])
+    return TensorDict(
+        {"observation": torch.tensor(x), "step_count": torch.tensor([step_count]), "violation": torch.tensor([False])},
+        [],
+    )
 
 
 def test_a_user_termination_still_ends_imagined_rollouts():
@@ -427,8 +462,15 @@ def test_the_plan_at_step_99_is_the_plan_at_step_0(name):
     else:
         env, reseed = _UserEnv(max_steps=100), None
         td = _user_start([0.5, 0.2], 0)
-    planner = make(env, horizon=8, iters=3, n=40, k=5, value=None if name == "user" else quadratic_value(),
-                   num_particles=1 if name == "user" else 3)
+    planner = make(
+        env,
+        horizon=8,
+        iters=3,
+        n=40,
+        k=5,
+        value=None if name == "user" else quadratic_value(),
+        num_particles=1 if name == "user" else 3,
+    )
     assert (planner._tensor_step is None) == (name == "user")
     first, first_plan = _plan_at(planner, td, 0, reseed)
     last, last_plan = _plan_at(planner, td, 99, reseed)
@@ -454,8 +496,9 @@ def test_a_value_lowest_outside_the_goal_does_not_pull_the_last_action_out():
     outside the goal, one kick away): the planner sees the cost of the steps after the kick."""
     env = PointBotEnv(1, noise_scale=0.0, start_noise=0.0, max_steps=100)
     target = torch.tensor([0.0, 0.0, 1.0, 1.0])
-    value = TensorDictModule(lambda o: 0.5 * (o - target).norm(dim=-1, keepdim=True),
-                             in_keys=["observation"], out_keys=["state_value"])
+    value = TensorDictModule(
+        lambda o: 0.5 * (o - target).norm(dim=-1, keepdim=True), in_keys=["observation"], out_keys=["state_value"]
+    )
     td = start(env, [0.0, 0.0, 0.0, 0.0], step_count=99)
 
     def next_state(horizon):
@@ -526,7 +569,8 @@ def test_drop_in_for_cem_planner():
     world_model = WorldModelWrapper(
         SafeModule(
             MLP(out_features=4, activation_class=nn.ReLU, activate_last_layer=True, depth=0),
-            in_keys=["hidden_observation", "action"], out_keys=["hidden_observation"],
+            in_keys=["hidden_observation", "action"],
+            out_keys=["hidden_observation"],
         ),
         SafeModule(nn.Linear(4, 1), in_keys=["hidden_observation"], out_keys=["reward"]),
     )
@@ -583,9 +627,18 @@ def test_plans_in_the_ensemble_world_model_with_value_and_safe_set():
     env = EnsembleModelEnv(model, task, seed=0)
     safe = SafeSet(capacity=100, threshold=3.0)
     safe.add(task.reset(TensorDict({}, [50]))["observation"])  # around the start state
-    planner = make(env, horizon=4, iters=2, n=12, k=3, num_particles=6, constraint_key="violation",
-                   value=EnsembleValue(4, num_members=2, hidden=8, depth=1), safe_set=safe,
-                   diagnostics=True)
+    planner = make(
+        env,
+        horizon=4,
+        iters=2,
+        n=12,
+        k=3,
+        num_particles=6,
+        constraint_key="violation",
+        value=EnsembleValue(4, num_members=2, hidden=8, depth=1),
+        safe_set=safe,
+        diagnostics=True,
+    )
     td = task.reset()  # a state of the real task: no member key
     out = planner(td)
     assert task.action_spec.is_in(out["action"]) and out["action"].shape == (2,)
@@ -607,8 +660,13 @@ def test_imagined_rollout_matches_env_rollout(step_count):
     # env.rollout resets a done element; the imagined rollout goes on past the time limit, as
     # the real rollout from step 10 with the same states does
     td["step_count"] = torch.full_like(td["step_count"], 10)
-    reference = env.rollout(8, _PrecomputedActionsSequentialSetter(actions), auto_reset=False,
-                            tensordict=td.unsqueeze(-1).expand(2, 6).clone(), break_when_any_done=False)
+    reference = env.rollout(
+        8,
+        _PrecomputedActionsSequentialSetter(actions),
+        auto_reset=False,
+        tensordict=td.unsqueeze(-1).expand(2, 6).clone(),
+        break_when_any_done=False,
+    )
     # TorchRL's masking rule, on terminations (there are none: a truncation masks nothing)
     reward = _mask_post_done_reward(reference, done_key=("next", "terminated"), time_dim=2)  # [2, 6, 8, 1]
     torch.testing.assert_close(cost[..., 0], -reward.sum((-2, -1)))
@@ -638,8 +696,7 @@ def _model_env(propagation="tsinf", num_members=3, layout=2):
     from torchrl_salved.models.model_env import EnsembleModelEnv
 
     torch.manual_seed(0)
-    model = ProbabilisticEnsemble(4, 2, num_members=num_members, hidden=16, depth=2,
-                                  weight_decays=(0.0, 0.0, 0.0))
+    model = ProbabilisticEnsemble(4, 2, num_members=num_members, hidden=16, depth=2, weight_decays=(0.0, 0.0, 0.0))
     return EnsembleModelEnv(model, PointBotEnv(layout, seed=0), propagation=propagation, seed=0)
 
 
@@ -671,8 +728,9 @@ def _both_paths(env, planner, fn):
 def test_tensor_rollout_gives_the_numbers_of_the_step_rollout(name, particles, step_count):
     env = TENSOR_ENVS[name]()
     planner = SafeCEMPlanner(env, 8, 1, 6, 2, constraint_key="violation", num_particles=particles)
-    td = start(env.task if name != "pointbot" else env, [[-33.0, 0.0, 2.0, 0.0], [-30.1, 3.0, 0.0, 1.0]],
-               step_count=step_count)
+    td = start(
+        env.task if name != "pointbot" else env, [[-33.0, 0.0, 2.0, 0.0], [-30.1, 3.0, 0.0, 1.0]], step_count=step_count
+    )
     td = env.reset(td) if name != "pointbot" else td
     td["step_count"][1] = 10  # one element ends inside the horizon (95, 99), the other not
     actions = torch.rand(2, 6, 8, 2, generator=torch.Generator().manual_seed(0)) * 2 - 1
@@ -689,9 +747,19 @@ def test_tensor_rollout_gives_the_numbers_of_the_step_rollout(name, particles, s
 @pytest.mark.parametrize("name", ["pointbot", "tsinf"])
 def test_tensor_path_plans_the_same_as_the_step_path(name):
     env = TENSOR_ENVS[name]()
-    planner = SafeCEMPlanner(env, 6, 3, 30, 5, num_particles=4, constraint_key="violation",
-                             value=quadratic_value(), diagnostics=True, return_plan=True,
-                             generator=torch.Generator().manual_seed(0))
+    planner = SafeCEMPlanner(
+        env,
+        6,
+        3,
+        30,
+        5,
+        num_particles=4,
+        constraint_key="violation",
+        value=quadratic_value(),
+        diagnostics=True,
+        return_plan=True,
+        generator=torch.Generator().manual_seed(0),
+    )
     td = start(env.task if name != "pointbot" else env, [[-33.0, 0.0, 1.0, 0.0]], step_count=97)
     td = env.reset(td) if name != "pointbot" else td
 

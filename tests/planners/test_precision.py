@@ -1,5 +1,6 @@
 """The precision option (fp32 | bf16) of the planner, the models and the fits, and the tensor step
 of plain TorchRL world-model envs."""
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -9,6 +10,7 @@ from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs.model_based import ModelBasedEnvBase
 from torchrl.modules import MLP, SafeModule, WorldModelWrapper
 
+from torchrl_salved.config import DynamicsConfig, PlannerConfig, ValueConfig
 from torchrl_salved.envs import PointBotEnv, collect_demonstrations
 from torchrl_salved.models.ensemble import ProbabilisticEnsemble, fit_ensemble
 from torchrl_salved.models.ensemble_value import EnsembleValue, fit_value_mc
@@ -18,7 +20,6 @@ from torchrl_salved.models.model_env import EnsembleModelEnv
 from torchrl_salved.models.precision import precision_context
 from torchrl_salved.planners import SafeCEMPlanner
 from torchrl_salved.planners.world_model_step import plain_sequential, world_model_step
-from torchrl_salved.config import DynamicsConfig, PlannerConfig, ValueConfig
 
 DT = 0.1
 
@@ -64,22 +65,28 @@ def planner(env, precision="fp32", **kw):
 
 def ensemble_env(hidden=16):
     torch.manual_seed(0)
-    model = ProbabilisticEnsemble(4, 2, num_members=3, hidden=hidden, depth=2,
-                                  weight_decays=(0.0, 0.0, 0.0))
+    model = ProbabilisticEnsemble(4, 2, num_members=3, hidden=hidden, depth=2, weight_decays=(0.0, 0.0, 0.0))
     return EnsembleModelEnv(model, PointBotEnv(1, seed=0), seed=0)
 
 
 # -- validation ---------------------------------------------------------------------------------
-@pytest.mark.parametrize("make", [
-    lambda p: SafeCEMPlanner(PointBotEnv(1), 5, 1, 10, 2, precision=p),
-    lambda p: ProbabilisticEnsemble(4, 2, hidden=8, depth=1, weight_decays=(0.0, 0.0), precision=p),
-    lambda p: EnsembleModelEnv(ensemble_env().ensemble, PointBotEnv(1), precision=p),
-    lambda p: fit_ensemble(ensemble_env().ensemble, PointBotEnv(1, batch_size=(2,)).rollout(5), precision=p),
-    lambda p: fit_value_mc(EnsembleValue(4, num_members=2, hidden=8, depth=1),
-                           collect_demonstrations(1, num_demos=1, seed=0), precision=p),
-    lambda p: fit_lyapunov(LyapunovValue(4, hidden=8, depth=1), collect_demonstrations(1, num_demos=1, seed=0),
-                           epochs=1, precision=p),
-])
+@pytest.mark.parametrize(
+    "make",
+    [
+        lambda p: SafeCEMPlanner(PointBotEnv(1), 5, 1, 10, 2, precision=p),
+        lambda p: ProbabilisticEnsemble(4, 2, hidden=8, depth=1, weight_decays=(0.0, 0.0), precision=p),
+        lambda p: EnsembleModelEnv(ensemble_env().ensemble, PointBotEnv(1), precision=p),
+        lambda p: fit_ensemble(ensemble_env().ensemble, PointBotEnv(1, batch_size=(2,)).rollout(5), precision=p),
+        lambda p: fit_value_mc(
+            EnsembleValue(4, num_members=2, hidden=8, depth=1),
+            collect_demonstrations(1, num_demos=1, seed=0),
+            precision=p,
+        ),
+        lambda p: fit_lyapunov(
+            LyapunovValue(4, hidden=8, depth=1), collect_demonstrations(1, num_demos=1, seed=0), epochs=1, precision=p
+        ),
+    ],
+)
 @pytest.mark.parametrize("bad", ["fp16", "float32", None])
 def test_an_unknown_precision_is_refused_naming_the_argument(make, bad):
     with pytest.raises(ValueError, match="precision must be one of"):
@@ -144,8 +151,18 @@ def test_bf16_on_the_ensemble_env_and_value():
     td = PointBotEnv(1, seed=0).reset()
     actions = {}
     for precision in ("fp32", "bf16"):
-        p = SafeCEMPlanner(env, 5, 3, 40, 5, value=value, num_particles=3, precision=precision,
-                           diagnostics=True, generator=torch.Generator().manual_seed(0))
+        p = SafeCEMPlanner(
+            env,
+            5,
+            3,
+            40,
+            5,
+            value=value,
+            num_particles=3,
+            precision=precision,
+            diagnostics=True,
+            generator=torch.Generator().manual_seed(0),
+        )
         out = p(td.clone())
         assert out["action"].dtype == torch.float32 and out["planner", "cost"].dtype == torch.float32
         actions[precision] = out["action"]
@@ -198,8 +215,13 @@ def test_bf16_value_fits_run_and_learn():
     value = EnsembleValue(4, num_members=2, hidden=16, depth=1, lr=1e-2)
     stats = fit_value_mc(value, demos, epochs=20, generator=torch.Generator().manual_seed(0), precision="bf16")
     assert stats.epoch_losses[-1] < 0.2 * stats.epoch_losses[0]
-    lyap = fit_lyapunov(LyapunovValue(4, hidden=16, depth=1), demos, epochs=2,
-                        generator=torch.Generator().manual_seed(0), precision="bf16")
+    lyap = fit_lyapunov(
+        LyapunovValue(4, hidden=16, depth=1),
+        demos,
+        epochs=2,
+        generator=torch.Generator().manual_seed(0),
+        precision="bf16",
+    )
     assert lyap.finite and not lyap.diverged
 
 

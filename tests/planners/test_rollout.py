@@ -1,4 +1,5 @@
 """The rollout engines' contract: the fast path is taken from what the env declares."""
+
 import torch
 
 from torchrl_salved.envs import PointBotEnv

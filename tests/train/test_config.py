@@ -1,19 +1,20 @@
 """Configs, presets and the generated command line."""
+
 import dataclasses
 
 import pytest
 
-from torchrl_salved.train.cli import build_parser, config_from_args
 from torchrl_salved.config import (
     DEFAULT_PRESET,
     PRESETS,
-    RunRefused,
     ExperimentConfig,
     PlannerConfig,
+    RunRefused,
     config_from_dict,
     config_to_dict,
     get_preset,
 )
+from torchrl_salved.train.cli import build_parser, config_from_args
 
 
 def test_paper_preset_has_the_spec_numbers():
@@ -71,9 +72,25 @@ def test_horizon_longer_than_the_episode_is_refused():
 def test_cli_overrides_any_field_and_aliases():
     parser = build_parser()
     args = parser.parse_args(
-        ["--preset", "fast", "--env", "pointbot3", "--method", "saved", "--seed", "4",
-         "--planner.planning_horizon", "7", "--train.figures", "false", "--lyapunov.formulation", "paper",
-         "--lyapunov.lam", "none", "--planner.warm_start"]
+        [
+            "--preset",
+            "fast",
+            "--env",
+            "pointbot3",
+            "--method",
+            "saved",
+            "--seed",
+            "4",
+            "--planner.planning_horizon",
+            "7",
+            "--train.figures",
+            "false",
+            "--lyapunov.formulation",
+            "paper",
+            "--lyapunov.lam",
+            "none",
+            "--planner.warm_start",
+        ]
     )
     cfg = config_from_args(args)
     assert cfg.env.task == "pointbot3" and cfg.train.method == "saved" and cfg.train.seed == 4
@@ -133,13 +150,20 @@ def test_old_field_names_of_a_stored_config_are_migrated():
         config_from_dict({"planner": {"horizon": 3, "planning_horizon": 3}})
 
 
-@pytest.mark.parametrize("old,new", [("--planner.horizon", "--planner.planning_horizon"),
-                                     ("--planner.iterations", "--planner.optim_steps"),
-                                     ("--planner.elite_frac", "--planner.top_k"),
-                                     ("--lyapunov.v", "--lyapunov.margin_weight")])
+@pytest.mark.parametrize(
+    "old,new",
+    [
+        ("--planner.horizon", "--planner.planning_horizon"),
+        ("--planner.iterations", "--planner.optim_steps"),
+        ("--planner.elite_frac", "--planner.top_k"),
+        ("--lyapunov.v", "--lyapunov.margin_weight"),
+    ],
+)
 def test_old_flags_are_refused_naming_the_new_one(old, new, capsys):
     with pytest.raises(SystemExit) as stop:
-        build_parser().parse_args(["--preset", "quick", f"{old}=3" if "v" in old else old, "3"][: 3 if "v" in old else 4])
+        build_parser().parse_args(
+            ["--preset", "quick", f"{old}=3" if "v" in old else old, "3"][: 3 if "v" in old else 4]
+        )
     err = capsys.readouterr().err.strip().splitlines()
     assert stop.value.code == 2 and len(err) == 1 and err[0] == f"salved-train: error: {old} was renamed {new}"
 

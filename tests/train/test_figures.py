@@ -1,4 +1,5 @@
 """The run figures mark the episodes that reached the goal and ended outside it."""
+
 import pytest
 import torch
 
@@ -22,8 +23,10 @@ def test_reached_and_left_episodes_are_marked():
     marks = [c for c in ax.collections if c.get_label().startswith("reached the goal")]
     assert len(marks) == 1 and marks[0].get_label() == "reached the goal, ended outside (1 of 3)"
     assert marks[0].get_offsets().tolist() == [[3.0, 0.0]]  # the final state of the second episode
-    metrics = [{"iteration": i, "cost": c, "success": s, "reached": r}
-               for i, (c, s, r) in enumerate([(30.0, 1.0, 1.0), (100.0, 0.0, 1.0), (100.0, 0.0, 0.0)], 1)]
+    metrics = [
+        {"iteration": i, "cost": c, "success": s, "reached": r}
+        for i, (c, s, r) in enumerate([(30.0, 1.0, 1.0), (100.0, 0.0, 1.0), (100.0, 0.0, 0.0)], 1)
+    ]
     fig2, ax2 = plt.subplots()
     plot_cost_curve(ax2, metrics)
     (mark,) = ax2.collections

@@ -1,14 +1,15 @@
 """The training loop end to end on the quick preset: methods, buffer, resume, bad input."""
+
 import dataclasses
 import json
 
 import pytest
 import torch
 
-from torchrl_salved.train import loop
 from torchrl_salved.config import get_preset
-from torchrl_salved.train.loop import TIME_KEYS, load_run, train
+from torchrl_salved.train import loop
 from torchrl_salved.train.logging import read_metrics
+from torchrl_salved.train.loop import TIME_KEYS, load_run, train
 
 
 def _quick(method="salved", iterations=2, **train_changes):
@@ -48,16 +49,21 @@ def test_buffer_holds_exactly_the_demos_and_episodes(tmp_path):
     demos, steps = cfg.env.num_demos, cfg.env.max_steps
     assert rows.shape == ((demos + 2) * steps,)
     assert rows["episode"].tolist() == sum(([i] * steps for i in range(demos + 2)), [])
-    assert rows["is_demo"][: demos * steps].all() and not rows["is_demo"][demos * steps:].any()
-    costs = -rows["next", "reward"][demos * steps:].reshape(2, steps).sum(-1)
+    assert rows["is_demo"][: demos * steps].all() and not rows["is_demo"][demos * steps :].any()
+    costs = -rows["next", "reward"][demos * steps :].reshape(2, steps).sum(-1)
     assert costs.tolist() == [r["cost"] for r in result.metrics]
     # the goal metrics of each row are those of its episode's states
-    obs = rows["observation"][demos * steps:].reshape(2, steps, 4)
-    paths = torch.cat([obs[:, :1], rows["next", "observation"][demos * steps:].reshape(2, steps, 4)], 1)
+    obs = rows["observation"][demos * steps :].reshape(2, steps, 4)
+    paths = torch.cat([obs[:, :1], rows["next", "observation"][demos * steps :].reshape(2, steps, 4)], 1)
     for path, row in zip(paths, result.metrics):
         expected = loop.episode_metrics(path, cfg.env.task)
-        assert set(expected) == {"success", "reached", "steps_to_goal", "goal_exits",
-                                 "entered_layout_difference"}  # pointbot2
+        assert set(expected) == {
+            "success",
+            "reached",
+            "steps_to_goal",
+            "goal_exits",
+            "entered_layout_difference",
+        }  # pointbot2
         assert json.dumps(expected) == json.dumps({k: row[k] for k in expected})
         assert row["reached"] >= row["success"]
     assert record.iteration == 2 and record.config == cfg
@@ -126,8 +132,25 @@ def test_figures_are_written(tmp_path):
 def test_cli_main_runs_and_prints_where_results_are(tmp_path, capsys):
     from torchrl_salved.train.cli import main
 
-    assert main(["--preset", "quick", "--logdir", str(tmp_path), "--method", "oracle", "--iterations", "1",
-                 "--train.progress", "false", "--train.figures", "false"]) == 0
+    assert (
+        main(
+            [
+                "--preset",
+                "quick",
+                "--logdir",
+                str(tmp_path),
+                "--method",
+                "oracle",
+                "--iterations",
+                "1",
+                "--train.progress",
+                "false",
+                "--train.figures",
+                "false",
+            ]
+        )
+        == 0
+    )
     out = capsys.readouterr().out
     assert "run folder:" in out and "metrics:" in out
 
@@ -162,8 +185,10 @@ def test_every_method_is_reproducible_in_separate_processes(tmp_path):
     import subprocess
     import sys
 
-    procs = [subprocess.Popen([sys.executable, "-c", REPRO, str(tmp_path / name)], stdout=subprocess.PIPE, text=True)
-             for name in ("a", "b")]
+    procs = [
+        subprocess.Popen([sys.executable, "-c", REPRO, str(tmp_path / name)], stdout=subprocess.PIPE, text=True)
+        for name in ("a", "b")
+    ]
     outs = [json.loads(p.communicate(timeout=300)[0].strip().splitlines()[-1]) for p in procs]  # TorchRL logs first
     assert all(p.returncode == 0 for p in procs)
     assert list(outs[0]) == ["salved", "saved", "cem", "oracle"]

@@ -1,5 +1,6 @@
 """Run folders: owned (marker), locked, restarted when they hold no checkpoint, atomic writes,
 and every refusal of salved-train as one error line with exit 2."""
+
 import dataclasses
 import json
 import os
@@ -11,20 +12,24 @@ from pathlib import Path
 import pytest
 import torch
 
+from torchrl_salved.config import get_preset
+from torchrl_salved.run_dir import LOCK, MARKER, atomic_write, atomic_write_text
 from torchrl_salved.train import loop
 from torchrl_salved.train.cli import main
-from torchrl_salved.config import get_preset
-from torchrl_salved.train.loop import TIME_KEYS, load_run, train
 from torchrl_salved.train.logging import read_metrics
-from torchrl_salved.run_dir import LOCK, MARKER, atomic_write, atomic_write_text
+from torchrl_salved.train.loop import TIME_KEYS, load_run, train
 
 FAST_FLAGS = ["--preset", "quick", "--iterations", "1", "--train.progress", "false", "--train.figures", "false"]
 
 
 def _quick(method="salved", iterations=1, **train_changes):
     cfg = get_preset("quick")
-    return dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, method=method, iterations=iterations,
-                                                              progress=False, figures=False, **train_changes))
+    return dataclasses.replace(
+        cfg,
+        train=dataclasses.replace(
+            cfg.train, method=method, iterations=iterations, progress=False, figures=False, **train_changes
+        ),
+    )
 
 
 def _without_times(rows):
@@ -33,8 +38,7 @@ def _without_times(rows):
 
 def _cli(*argv, module="torchrl_salved.train", **kwargs):
     """Run a command line in a fresh interpreter (the environment, PYTHONPATH included, inherited)."""
-    return subprocess.run([sys.executable, "-m", module, *argv], capture_output=True, text=True, timeout=300,
-                          **kwargs)
+    return subprocess.run([sys.executable, "-m", module, *argv], capture_output=True, text=True, timeout=300, **kwargs)
 
 
 def _one_error_line(proc_or_err: str, prog: str = "salved-train") -> str:
@@ -59,7 +63,10 @@ def test_another_programs_folder_is_refused_untouched(tmp_path):
     assert proc.returncode == 2
     line = _one_error_line(proc.stderr)
     assert str(results) in line and "not a run folder" in line and "checkpoint.pt" in line
-    assert _snapshot(results) == before and sorted(p.name for p in results.iterdir()) == ["checkpoint.pt", "metrics.csv"]
+    assert _snapshot(results) == before and sorted(p.name for p in results.iterdir()) == [
+        "checkpoint.pt",
+        "metrics.csv",
+    ]
 
 
 def test_an_empty_folder_is_adopted_and_marked(tmp_path):
@@ -72,7 +79,9 @@ def test_an_empty_folder_is_adopted_and_marked(tmp_path):
 def test_a_run_folder_of_an_earlier_version_is_resumed(tmp_path):
     cfg = _quick("cem", iterations=2)
     full = train(cfg, tmp_path / "ref", run_name="r")
-    partial = train(dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, iterations=1)), tmp_path, run_name="r")
+    partial = train(
+        dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, iterations=1)), tmp_path, run_name="r"
+    )
     config = json.loads((partial.run_dir / "config.json").read_text())
     config["train"]["iterations"] = 2  # as if the earlier version was killed after iteration 1 of 2
     (partial.run_dir / "config.json").write_text(json.dumps(config))
@@ -100,8 +109,9 @@ def test_a_second_process_on_a_locked_folder_exits_at_once(tmp_path, capsys):
 
     first = train(_quick("cem"), tmp_path, run_name="r")
     before = _snapshot(first.run_dir)
-    holder = subprocess.Popen([sys.executable, "-c", HOLD, run_dir_module.__file__, str(first.run_dir)],
-                              stdout=subprocess.PIPE, text=True)
+    holder = subprocess.Popen(
+        [sys.executable, "-c", HOLD, run_dir_module.__file__, str(first.run_dir)], stdout=subprocess.PIPE, text=True
+    )
     try:
         assert holder.stdout.readline().strip() == "locked"
         assert (first.run_dir / LOCK).read_text().strip() == str(holder.pid)
@@ -289,8 +299,9 @@ def test_kill_9_at_any_moment_then_resume_gives_the_uninterrupted_metrics(tmp_pa
 
     argv = ["--logdir", str(tmp_path), "--run-name", "r", "--method", method, *FAST_FLAGS, "--iterations", "4"]
     reference = train(_quick(method, iterations=4), tmp_path / "ref")
-    run = subprocess.Popen([sys.executable, "-m", "torchrl_salved.train", *argv], stdout=subprocess.DEVNULL,
-                           stderr=subprocess.DEVNULL)
+    run = subprocess.Popen(
+        [sys.executable, "-m", "torchrl_salved.train", *argv], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
     deadline = time.monotonic() + 240
     while not (tmp_path / "r" / "metrics.csv").exists() and run.poll() is None and time.monotonic() < deadline:
         time.sleep(0.05)
@@ -305,6 +316,7 @@ def test_kill_9_at_any_moment_then_resume_gives_the_uninterrupted_metrics(tmp_pa
 
 def test_a_bug_inside_the_run_keeps_its_traceback(tmp_path, monkeypatch):
     """Only refusals (RunRefused) become one error line; a ValueError from a bug propagates."""
+
     def broken_fit(*args, **kwargs):
         raise ValueError("a genuine bug")
 

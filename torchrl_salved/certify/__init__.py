@@ -1,4 +1,5 @@
 """Certify what was learned: a sampled Lyapunov certificate of a value under a controller."""
+
 from torchrl_salved.certify.certificate import (
     MARGINS,
     Certificate,
@@ -21,9 +22,9 @@ from torchrl_salved.certify.run import (
     RunModels,
     certify_run,
     load_run_models,
+    main,  # noqa: F401 -- for console scripts installed before setup.cfg named the cli module
     plot_certificate,
 )
-from torchrl_salved.certify.run import main  # noqa: F401 -- for console scripts installed before setup.cfg named the cli module
 
 __all__ = [
     "MARGINS",

@@ -1,4 +1,5 @@
 """``python -m torchrl_salved.certify``: the same as ``salved-certify``."""
+
 import sys
 
 from torchrl_salved.certify.run import main

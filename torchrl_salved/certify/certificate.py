@@ -37,11 +37,12 @@ step cost is zero there). They are still counted, as failing or not, in :attr:`f
 the controller out and reports how often ``V`` decreases monotonically along the trajectory and
 how often the goal is reached.
 """
+
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Callable, Mapping
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -49,7 +50,8 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.envs.utils import step_mdp
 
 from torchrl_salved.envs.pointbot import GOAL_RADIUS
-from torchrl_salved.models.decrease import STATE_MARGINS, check_margin, decrease_residual, margin as state_margin
+from torchrl_salved.models.decrease import STATE_MARGINS, check_margin, decrease_residual
+from torchrl_salved.models.decrease import margin as state_margin
 from torchrl_salved.validation import check_choice, check_finite, check_float, check_int
 
 __all__ = [
@@ -117,9 +119,12 @@ def region_from_states(states: torch.Tensor, *, pad: float = 0.1, min_pad: float
 
 def _check_region(region: torch.Tensor, owner: str) -> torch.Tensor:
     region = torch.as_tensor(region, dtype=torch.float32)
-    if region.ndim != 2 or region.shape[0] != 2 or not torch.isfinite(region).all() or not (
-        region[1] > region[0]
-    ).all():
+    if (
+        region.ndim != 2
+        or region.shape[0] != 2
+        or not torch.isfinite(region).all()
+        or not (region[1] > region[0]).all()
+    ):
         raise ValueError(
             f"{owner}: region must be a finite [2, D_obs] box with low < high in every dimension, "
             f"got {region.tolist() if region.numel() < 20 else tuple(region.shape)}"
@@ -127,8 +132,9 @@ def _check_region(region: torch.Tensor, owner: str) -> torch.Tensor:
     return region
 
 
-def sample_states(region: torch.Tensor, num_samples: int, *, generator: torch.Generator | None = None,
-                  device=None) -> torch.Tensor:
+def sample_states(
+    region: torch.Tensor, num_samples: int, *, generator: torch.Generator | None = None, device=None
+) -> torch.Tensor:
     """``num_samples`` states drawn uniformly from the box ``region``.
 
     Args:
@@ -183,8 +189,14 @@ class LinearFeedback(TensorDictModuleBase):
         tensor([[-1.1000,  0.0000]])
     """
 
-    def __init__(self, gain: torch.Tensor, *, goal: torch.Tensor | None = None,
-                 observation_key="observation", action_key="action"):
+    def __init__(
+        self,
+        gain: torch.Tensor,
+        *,
+        goal: torch.Tensor | None = None,
+        observation_key="observation",
+        action_key="action",
+    ):
         super().__init__()
         gain = torch.as_tensor(gain, dtype=torch.float32)
         if gain.ndim != 2:
@@ -436,8 +448,10 @@ def sampled_bound(num_samples: int, delta: float = 0.05, failures: int = 0) -> f
     if failures == num_samples:
         return 1.0
     k = torch.arange(failures + 1, dtype=torch.float64)
-    log_binom = torch.lgamma(torch.tensor(num_samples + 1.0, dtype=torch.float64)) - torch.lgamma(k + 1) - torch.lgamma(
-        num_samples - k + 1
+    log_binom = (
+        torch.lgamma(torch.tensor(num_samples + 1.0, dtype=torch.float64))
+        - torch.lgamma(k + 1)
+        - torch.lgamma(num_samples - k + 1)
     )
 
     def cdf(p: float) -> float:  # P(Binomial(N, p) <= k), decreasing in p
@@ -621,8 +635,9 @@ def certificate_from_step(
         (1.0, 0, 9.0, 2, 0.9986)
     """
     check_float("certificate_from_step", "delta", delta, 0, 1, low_open=True, high_open=True)
-    condition = dict(lam=lam, margin=margin, margin_weight=margin_weight, goal=goal, goal_radius=goal_radius,
-                     draws=draws)
+    condition = dict(
+        lam=lam, margin=margin, margin_weight=margin_weight, goal=goal, goal_radius=goal_radius, draws=draws
+    )
     d, v_x = decrease_margin(value, states, next_states, **condition)
     num = states.shape[0]
     holds = d <= 0  # NaN fails
@@ -769,8 +784,10 @@ def certify_values(
     def prepare(given, count, what):
         if given is None:
             if region is None:
-                raise ValueError("certify_values: pass a region [2, D_obs] (e.g. region_from_states of the "
-                                 "demos' states) or the states to test")
+                raise ValueError(
+                    "certify_values: pass a region [2, D_obs] (e.g. region_from_states of the "
+                    "demos' states) or the states to test"
+                )
             given = sample_states(region, count, generator=generator, device=device)
         elif not isinstance(given, torch.Tensor) or given.ndim != 2:
             raise ValueError(f"certify_values: {what} must be [N, D_obs], got {getattr(given, 'shape', given)!r}")
@@ -795,14 +812,26 @@ def certify_values(
         pi = controllers[name]
         if id(pi) not in successors:
             step = dict(num_draws=num_draws, chunk_size=chunk_size, action_key=action_key)
-            successors[id(pi)] = (closed_loop_step(pi, env, states, **step),
-                                  None if val_states is None else closed_loop_step(pi, env, val_states, **step))
+            successors[id(pi)] = (
+                closed_loop_step(pi, env, states, **step),
+                None if val_states is None else closed_loop_step(pi, env, val_states, **step),
+            )
         nxt, val_next = successors[id(pi)]
         level = None if levels is None else levels.get(name)
         certificates[name] = certificate_from_step(
-            value, states, nxt, lam=lam, margin=margin, margin_weight=margin_weight,
-            delta=delta, level=level, goal=goal, goal_radius=goal_radius, draws=draws,
-            validation=None if val_states is None else (val_states, val_next), name=name,
+            value,
+            states,
+            nxt,
+            lam=lam,
+            margin=margin,
+            margin_weight=margin_weight,
+            delta=delta,
+            level=level,
+            goal=goal,
+            goal_radius=goal_radius,
+            draws=draws,
+            validation=None if val_states is None else (val_states, val_next),
+            name=name,
         )
     return certificates
 
@@ -847,9 +876,20 @@ def format_table(certificates: Mapping[str, Certificate]) -> str:
     header = ("value", "N", "holds", "holds_out", "failures", "c_star", "N_val", "in_level", "fail_in_level", "bound")
     rows = [header]
     for name, c in certificates.items():
-        rows.append((name, str(c.num_samples), f"{c.fraction:.3f}", f"{c.fraction_outside_goal:.3f}",
-                     str(c.num_failures), f"{c.c_star:.4g}", str(c.validation_samples), f"{c.level_fraction:.3f}",
-                     str(c.failures_in_level), f"{c.bound:.2g}"))
+        rows.append(
+            (
+                name,
+                str(c.num_samples),
+                f"{c.fraction:.3f}",
+                f"{c.fraction_outside_goal:.3f}",
+                str(c.num_failures),
+                f"{c.c_star:.4g}",
+                str(c.validation_samples),
+                f"{c.level_fraction:.3f}",
+                str(c.failures_in_level),
+                f"{c.bound:.2g}",
+            )
+        )
     widths = [max(len(r[i]) for r in rows) for i in range(len(header))]
     return "\n".join("  ".join(cell.ljust(w) for cell, w in zip(r, widths)).rstrip() for r in rows)
 

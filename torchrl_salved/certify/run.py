@@ -19,6 +19,7 @@ config; ``--num-candidates``/``--num-particles`` shrink it), the one-step dynami
 task (``--dynamics model`` uses the learned model, averaged over ``--num-draws`` successors), and the
 region is the bounding box of the demos' states, padded.
 """
+
 from __future__ import annotations
 
 import csv
@@ -36,7 +37,6 @@ import torch
 from tensordict import TensorDictBase
 
 from torchrl_salved.build import load_weights, make_model_env, make_models, make_planner, make_task_env
-
 from torchrl_salved.certify.certificate import (
     DRAWS,
     MARGINS,
@@ -58,8 +58,16 @@ from torchrl_salved.models.lyapunov import LyapunovValue
 from torchrl_salved.models.safe_set import SafeSet
 from torchrl_salved.run_dir import CHECKPOINT, load_checkpoint, read_config
 
-__all__ = ["RENAMED_FLAGS", "RunCertificate", "RunModels", "build_parser", "certify_run", "load_run_models", "main",
-           "plot_certificate"]
+__all__ = [
+    "RENAMED_FLAGS",
+    "RunCertificate",
+    "RunModels",
+    "build_parser",
+    "certify_run",
+    "load_run_models",
+    "main",
+    "plot_certificate",
+]
 
 REPORT = "certificate.json"
 TABLE = "certificate.csv"
@@ -67,10 +75,31 @@ FIGURE = "certificate.png"
 FAILURES = "certificate_failures.pt"
 
 CSV_COLUMNS = (
-    "iteration", "method", "task", "value", "dynamics", "num_samples", "fraction", "fraction_outside_goal",
-    "num_failures", "c_star", "selection_samples", "validation_samples", "level_fraction", "failures_in_level",
-    "bound", "delta", "draws", "lam", "margin", "margin_weight",
-    "monotone_fraction", "step_decrease_fraction", "goal_fraction", "success_fraction", "violation_fraction",
+    "iteration",
+    "method",
+    "task",
+    "value",
+    "dynamics",
+    "num_samples",
+    "fraction",
+    "fraction_outside_goal",
+    "num_failures",
+    "c_star",
+    "selection_samples",
+    "validation_samples",
+    "level_fraction",
+    "failures_in_level",
+    "bound",
+    "delta",
+    "draws",
+    "lam",
+    "margin",
+    "margin_weight",
+    "monotone_fraction",
+    "step_decrease_fraction",
+    "goal_fraction",
+    "success_fraction",
+    "violation_fraction",
     "time_s",
 )
 """Columns of ``certificate.csv``, one row per :func:`certify_run`."""
@@ -146,22 +175,45 @@ def load_run_models(run_dir, *, device=None) -> RunModels:
     load_weights(models, state["models"], owner, str(run_dir / CHECKPOINT))
     for module in models.named().values():
         module.eval()
-    return RunModels(run_dir=run_dir, config=cfg, iteration=int(state["iteration"]), method=cfg.train.method,
-                     layout=resolve_layout(cfg.env.task), transitions=transitions(state["buffer"]).to(device),
-                     value=models.value, ensemble=models.ensemble, safe_set=models.safe_set)
+    return RunModels(
+        run_dir=run_dir,
+        config=cfg,
+        iteration=int(state["iteration"]),
+        method=cfg.train.method,
+        layout=resolve_layout(cfg.env.task),
+        transitions=transitions(state["buffer"]).to(device),
+        value=models.value,
+        ensemble=models.ensemble,
+        safe_set=models.safe_set,
+    )
 
 
 def _model_env(models: RunModels, seed: int, device):
     """The run's planning model, its particles (or, for ``oracle``, its noise) seeded by ``seed``."""
     task = make_task_env(models.config, seed=seed, device=device)
-    return make_model_env(models.config, models.ensemble, task, torch.Generator(device=device).manual_seed(seed),
-                          seed=seed)
+    return make_model_env(
+        models.config, models.ensemble, task, torch.Generator(device=device).manual_seed(seed), seed=seed
+    )
 
 
 @torch.no_grad()
-def plot_certificate(path, value, controller, env, region: torch.Tensor, layout: int, certificate: Certificate, *,
-                     lam: float = 1.0, margin="cost", margin_weight: float = 1.0, grid=(48, 32),
-                     num_draws: int = 1, chunk_size: int | None = None, title: str | None = None) -> Path | None:
+def plot_certificate(
+    path,
+    value,
+    controller,
+    env,
+    region: torch.Tensor,
+    layout: int,
+    certificate: Certificate,
+    *,
+    lam: float = 1.0,
+    margin="cost",
+    margin_weight: float = 1.0,
+    grid=(48, 32),
+    num_draws: int = 1,
+    chunk_size: int | None = None,
+    title: str | None = None,
+) -> Path | None:
     """Heat map of the decrease margin over ``(x, y)`` at zero velocity, ``{V <= c*}`` and the obstacles.
 
     The margin ``E[V(x')] - lambda V(x) + m(x)`` (blue: the condition holds, red: it fails) is
@@ -213,8 +265,15 @@ def plot_certificate(path, value, controller, env, region: torch.Tensor, layout:
     ax.plot([], [], color="k", label=f"$V = c^* = {c_star:.3g}$")
     fails = certificate.failing_states.cpu()
     if fails.shape[0]:
-        ax.scatter(fails[:, 0], fails[:, 1], s=3, color="tab:orange", alpha=0.6, zorder=2,
-                   label=f"failing samples ({fails.shape[0]}, projected)")
+        ax.scatter(
+            fails[:, 0],
+            fails[:, 1],
+            s=3,
+            color="tab:orange",
+            alpha=0.6,
+            zorder=2,
+            label=f"failing samples ({fails.shape[0]}, projected)",
+        )
     draw_task(ax, layout)
     ax.set_aspect("equal", adjustable="box")  # keep the region's limits (draw_task adjusts the data limits)
     ax.set_xlim(float(region[0, 0]), float(region[1, 0]))
@@ -303,17 +362,27 @@ def certify_run(
         draws = "worst" if dynamics == "model" else "mean"
     if draws not in DRAWS:
         raise RunRefused(f"certify_run: draws must be one of {DRAWS}, got {draws!r}")
-    if not (isinstance(grid, (tuple, list)) and len(grid) == 2
-            and all(isinstance(g, int) and not isinstance(g, bool) and g >= 2 for g in grid)):
+    if not (
+        isinstance(grid, (tuple, list))
+        and len(grid) == 2
+        and all(isinstance(g, int) and not isinstance(g, bool) and g >= 2 for g in grid)
+    ):
         raise RunRefused(f"certify_run: grid must be two ints >= 2 (--grid NX NY), got {grid!r}")
     for name, val in (("pad", pad), ("tolerance", tolerance), ("lam", lam), ("margin_weight", margin_weight)):
         if isinstance(val, bool) or not isinstance(val, (int, float)) or not (math.isfinite(val) and val >= 0):
             raise RunRefused(f"certify_run: {name} must be a finite number >= 0, got {val!r}")
     if isinstance(delta, bool) or not isinstance(delta, (int, float)) or not 0 < delta < 1:
         raise RunRefused(f"certify_run: delta must be in (0, 1), got {delta!r}")
-    counts = {"num_samples": num_samples, "num_starts": num_starts, "num_draws": num_draws,
-              "validation_samples": validation_samples, "steps": steps, "chunk_size": chunk_size,
-              "num_candidates": num_candidates, "num_particles": num_particles}
+    counts = {
+        "num_samples": num_samples,
+        "num_starts": num_starts,
+        "num_draws": num_draws,
+        "validation_samples": validation_samples,
+        "steps": steps,
+        "chunk_size": chunk_size,
+        "num_candidates": num_candidates,
+        "num_particles": num_particles,
+    }
     for name, val in counts.items():
         low = 2 if name == "num_candidates" else 1
         optional = name not in ("num_samples", "num_starts", "num_draws")
@@ -337,27 +406,69 @@ def certify_run(
     demo_states = torch.cat([rows.get("observation")[demo], rows.get(("next", "observation"))[demo]])
     region = region_from_states(demo_states, pad=pad)
 
-    planner = make_planner(models.config, _model_env(models, seed + 1, device), models.value, models.safe_set,
-                           torch.Generator(device=device).manual_seed(seed + 2), num_candidates=num_candidates,
-                           num_particles=num_particles)
-    step_env = (make_task_env(models.config, seed=seed + 3, device=device) if dynamics == "task"
-                else _model_env(models, seed + 4, device))
+    planner = make_planner(
+        models.config,
+        _model_env(models, seed + 1, device),
+        models.value,
+        models.safe_set,
+        torch.Generator(device=device).manual_seed(seed + 2),
+        num_candidates=num_candidates,
+        num_particles=num_particles,
+    )
+    step_env = (
+        make_task_env(models.config, seed=seed + 3, device=device)
+        if dynamics == "task"
+        else _model_env(models, seed + 4, device)
+    )
     condition = {"lam": lam, "margin": margin, "margin_weight": margin_weight}
     name = models.method
-    cert = certify(models.value, planner, step_env, name=name, level=level, region=region, num_samples=num_samples,
-                   validation_samples=validation_samples, num_draws=num_draws, draws=draws, delta=delta,
-                   chunk_size=chunk_size,
-                   generator=torch.Generator(device=device).manual_seed(seed), **condition)
-    check = closed_loop_check(models.value, planner, make_task_env(models.config, seed=seed + 5, device=device), num_starts=num_starts,
-                              steps=steps, tolerance=tolerance, name=name)
+    cert = certify(
+        models.value,
+        planner,
+        step_env,
+        name=name,
+        level=level,
+        region=region,
+        num_samples=num_samples,
+        validation_samples=validation_samples,
+        num_draws=num_draws,
+        draws=draws,
+        delta=delta,
+        chunk_size=chunk_size,
+        generator=torch.Generator(device=device).manual_seed(seed),
+        **condition,
+    )
+    check = closed_loop_check(
+        models.value,
+        planner,
+        make_task_env(models.config, seed=seed + 5, device=device),
+        num_starts=num_starts,
+        steps=steps,
+        tolerance=tolerance,
+        name=name,
+    )
     run_dir = Path(run_dir)
     notes = []
     figure_name = None
     if figure and write:
-        title = (f"{models.config.env.task} {name}, iteration {models.iteration}: "
-                 f"holds on {cert.fraction:.1%}, c* = {cert.c_star:.3g}")
-        path = plot_certificate(run_dir / FIGURE, models.value, planner, step_env, region, models.layout, cert,
-                                grid=grid, num_draws=num_draws, chunk_size=chunk_size, title=title, **condition)
+        title = (
+            f"{models.config.env.task} {name}, iteration {models.iteration}: "
+            f"holds on {cert.fraction:.1%}, c* = {cert.c_star:.3g}"
+        )
+        path = plot_certificate(
+            run_dir / FIGURE,
+            models.value,
+            planner,
+            step_env,
+            region,
+            models.layout,
+            cert,
+            grid=grid,
+            num_draws=num_draws,
+            chunk_size=chunk_size,
+            title=title,
+            **condition,
+        )
         if path is None:
             notes.append("figure skipped: matplotlib is not installed (pip install 'torchrl_salved[plot]')")
         else:
@@ -369,10 +480,21 @@ def certify_run(
         "method": models.method,
         "task": models.config.env.task,
         "options": {
-            "num_samples": num_samples, "validation_samples": validation_samples or num_samples, "delta": delta,
-            "num_starts": num_starts, "steps": check.steps, "num_draws": num_draws, "draws": draws,
-            "dynamics": dynamics, "pad": pad, "seed": seed, "tolerance": tolerance,
-            "level": level, "num_candidates": planner.num_candidates, "num_particles": planner.num_particles, **condition,
+            "num_samples": num_samples,
+            "validation_samples": validation_samples or num_samples,
+            "delta": delta,
+            "num_starts": num_starts,
+            "steps": check.steps,
+            "num_draws": num_draws,
+            "draws": draws,
+            "dynamics": dynamics,
+            "pad": pad,
+            "seed": seed,
+            "tolerance": tolerance,
+            "level": level,
+            "num_candidates": planner.num_candidates,
+            "num_particles": planner.num_particles,
+            **condition,
         },
         "region": {"low": region[0].tolist(), "high": region[1].tolist()},
         "selection_samples": cert.selection_samples,
@@ -385,8 +507,10 @@ def certify_run(
     }
     if write:
         (run_dir / REPORT).write_text(json.dumps(report, indent=2))
-        torch.save({"failing_states": cert.failing_states.cpu(), "c_star": cert.c_star, "options": report["options"]},
-                   run_dir / FAILURES)
+        torch.save(
+            {"failing_states": cert.failing_states.cpu(), "c_star": cert.c_star, "options": report["options"]},
+            run_dir / FAILURES,
+        )
         _append_row(run_dir / TABLE, report)
     return RunCertificate(run_dir=run_dir, report=report, certificate=cert, closed_loop=check)
 
@@ -403,8 +527,14 @@ def _check_writable(run_dir: Path) -> None:
 
 def _append_row(path: Path, report: dict) -> None:
     cert, check, opts = report["certificate"], report["closed_loop"], report["options"]
-    values = {"iteration": report["iteration"], "method": report["method"], "task": report["task"],
-              "value": cert["name"], "dynamics": opts["dynamics"], "time_s": f"{report['time_s']:.2f}"}
+    values = {
+        "iteration": report["iteration"],
+        "method": report["method"],
+        "task": report["task"],
+        "value": cert["name"],
+        "dynamics": opts["dynamics"],
+        "time_s": f"{report['time_s']:.2f}",
+    }
     for key in CSV_COLUMNS:
         if key not in values:
             values[key] = cert.get(key, check.get(key))
@@ -434,16 +564,22 @@ RENAMED_FLAGS = {"--candidates": "--num-candidates", "--particles": "--num-parti
 def build_parser() -> ArgumentParser:
     """The ``salved-certify`` parser."""
     p = ArgumentParser(
-        prog="salved-certify", renamed=RENAMED_FLAGS,
+        prog="salved-certify",
+        renamed=RENAMED_FLAGS,
         description="Sampled Lyapunov certificate of a finished run's value under its planner: writes "
         "certificate.json, certificate.png and a row of certificate.csv into each run folder.",
     )
     p.add_argument("run_dirs", nargs="+", metavar="RUN_DIR", help="run folder(s) written by salved-train")
-    p.add_argument("--samples", type=int, default=2048,
-                   help="N uniform states of the region, on which c* is chosen (default 2048)")
-    p.add_argument("--validation-samples", type=int, default=None,
-                   help="N_v fresh uniform states, independent of the first, on which the bound is computed "
-                   "(default the same as --samples)")
+    p.add_argument(
+        "--samples", type=int, default=2048, help="N uniform states of the region, on which c* is chosen (default 2048)"
+    )
+    p.add_argument(
+        "--validation-samples",
+        type=int,
+        default=None,
+        help="N_v fresh uniform states, independent of the first, on which the bound is computed "
+        "(default the same as --samples)",
+    )
     p.add_argument("--delta", type=float, default=0.05, help="confidence 1 - delta of the bound (default 0.05)")
     p.add_argument("--starts", type=int, default=8, help="M real closed-loop trajectories (default 8)")
     p.add_argument("--steps", type=int, default=None, help="T steps per trajectory (default the run's episode)")
@@ -452,17 +588,30 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--margin-weight", type=float, default=1.0, help="weight w of the margin (default 1)")
     p.add_argument("--level", default=None, help="certify this level (a number, or l_s) instead of c*")
     p.add_argument("--num-draws", type=int, default=5, help="successors per state, E[V(x')] (default 5)")
-    p.add_argument("--dynamics", choices=("task", "model"), default="task",
-                   help="one-step dynamics: the true task (default) or the learned model")
-    p.add_argument("--draw-reduction", choices=DRAWS, default=None,
-                   help="mean: E[V(x')] over the draws; worst: the largest V(x'), the condition for every draw "
-                   "(default mean for --dynamics task, worst for model: every ensemble member)")
-    p.add_argument("--num-candidates", type=int, default=None,
-                   help="planner candidates N (default the run's; the elites keep the run's fraction)")
+    p.add_argument(
+        "--dynamics",
+        choices=("task", "model"),
+        default="task",
+        help="one-step dynamics: the true task (default) or the learned model",
+    )
+    p.add_argument(
+        "--draw-reduction",
+        choices=DRAWS,
+        default=None,
+        help="mean: E[V(x')] over the draws; worst: the largest V(x'), the condition for every draw "
+        "(default mean for --dynamics task, worst for model: every ensemble member)",
+    )
+    p.add_argument(
+        "--num-candidates",
+        type=int,
+        default=None,
+        help="planner candidates N (default the run's; the elites keep the run's fraction)",
+    )
     p.add_argument("--num-particles", type=int, default=None, help="planner particles P (default the run's)")
     p.add_argument("--pad", type=float, default=0.1, help="padding of the demos' bounding box (default 0.1)")
-    p.add_argument("--grid", type=int, nargs=2, default=(48, 32), metavar=("NX", "NY"),
-                   help="heat-map grid (default 48 32)")
+    p.add_argument(
+        "--grid", type=int, nargs=2, default=(48, 32), metavar=("NX", "NY"), help="heat-map grid (default 48 32)"
+    )
     p.add_argument("--tolerance", type=float, default=0.0, help="slack of the monotone test (default 0)")
     p.add_argument("--seed", type=int, default=0, help="seed of samples, planner and envs (default 0)")
     p.add_argument("--chunk-size", type=int, default=256, help="states per planning call (default 256)")
@@ -502,12 +651,28 @@ def main(argv=None) -> int:
     for run_dir in args.run_dirs:
         try:
             result = certify_run(
-                run_dir, num_samples=args.samples, validation_samples=args.validation_samples, delta=args.delta,
-                num_starts=args.starts, steps=args.steps, lam=args.lam, margin=args.margin,
-                margin_weight=args.margin_weight, level=_parse_level(args.level), num_draws=args.num_draws,
-                draws=args.draw_reduction, dynamics=args.dynamics, num_candidates=args.num_candidates,
-                num_particles=args.num_particles, pad=args.pad, grid=tuple(args.grid), tolerance=args.tolerance,
-                seed=args.seed, chunk_size=args.chunk_size, figure=not args.no_figure, device=args.device,
+                run_dir,
+                num_samples=args.samples,
+                validation_samples=args.validation_samples,
+                delta=args.delta,
+                num_starts=args.starts,
+                steps=args.steps,
+                lam=args.lam,
+                margin=args.margin,
+                margin_weight=args.margin_weight,
+                level=_parse_level(args.level),
+                num_draws=args.num_draws,
+                draws=args.draw_reduction,
+                dynamics=args.dynamics,
+                num_candidates=args.num_candidates,
+                num_particles=args.num_particles,
+                pad=args.pad,
+                grid=tuple(args.grid),
+                tolerance=args.tolerance,
+                seed=args.seed,
+                chunk_size=args.chunk_size,
+                figure=not args.no_figure,
+                device=args.device,
             )
         except RunRefused as err:  # a refusal: this run folder is as it was
             where = "" if str(run_dir) in str(err) else f"{run_dir}: "
@@ -519,15 +684,24 @@ def main(argv=None) -> int:
         report = result.report
         cert, check = report["certificate"], report["closed_loop"]
         print(f"{run_dir}: {report['method']} on {report['task']}, iteration {report['iteration']}")
-        print(f"  decrease holds on {cert['fraction']:.3f} of {cert['num_samples']} states "
-              f"({cert['num_failures']} failures outside the goal); c* = {cert['c_star']}")
-        print(f"  on {cert['validation_samples']} fresh states: {{V <= c*}} covers {cert['level_fraction']:.3f} "
-              f"of the region with {cert['failures_in_level']} failures; failing volume there "
-              f"< {cert['bound']:.3g} with confidence {1 - cert['delta']:.3g}")
-        print(f"  closed loop ({check['num_starts']} starts x {check['steps']} steps): V monotone on "
-              f"{check['monotone_fraction']:.2f}, goal reached on {check['goal_fraction']:.2f}")
-        print(f"  wrote {REPORT}, {TABLE}" + (f", {report['figure']}" if report["figure"] else "")
-              + "".join(f"; {n}" for n in report["notes"]))
+        print(
+            f"  decrease holds on {cert['fraction']:.3f} of {cert['num_samples']} states "
+            f"({cert['num_failures']} failures outside the goal); c* = {cert['c_star']}"
+        )
+        print(
+            f"  on {cert['validation_samples']} fresh states: {{V <= c*}} covers {cert['level_fraction']:.3f} "
+            f"of the region with {cert['failures_in_level']} failures; failing volume there "
+            f"< {cert['bound']:.3g} with confidence {1 - cert['delta']:.3g}"
+        )
+        print(
+            f"  closed loop ({check['num_starts']} starts x {check['steps']} steps): V monotone on "
+            f"{check['monotone_fraction']:.2f}, goal reached on {check['goal_fraction']:.2f}"
+        )
+        print(
+            f"  wrote {REPORT}, {TABLE}"
+            + (f", {report['figure']}" if report["figure"] else "")
+            + "".join(f"; {n}" for n in report["notes"])
+        )
         certificates[Path(run_dir).name] = result.certificate
     print(format_table(certificates))
     return 0

@@ -4,6 +4,7 @@ Every transition is stored flat (one row per step) with the id of the episode it
 whether that episode is a demonstration, and whether it ended in the goal; the dynamics and
 value fits read all rows, the safe set reads the rows of successful episodes (SPEC §5, §8).
 """
+
 from __future__ import annotations
 
 import math
@@ -46,9 +47,7 @@ def make_replay_buffer(capacity: int = 1_000_000, device=None) -> TensorDictRepl
     return TensorDictReplayBuffer(storage=LazyTensorStorage(capacity, device=device if device is not None else "cpu"))
 
 
-def add_episodes(
-    buffer: ReplayBuffer, episodes: TensorDictBase, *, is_demo: bool = False
-) -> torch.Tensor:
+def add_episodes(buffer: ReplayBuffer, episodes: TensorDictBase, *, is_demo: bool = False) -> torch.Tensor:
     """Add whole episodes ``[N, T]`` (TorchRL rollout format) to ``buffer``, flattened to rows.
 
     Each row gets ``"episode"`` (int64, a new id per episode, continuing after the largest id
@@ -75,8 +74,7 @@ def add_episodes(
         episodes = episodes.unsqueeze(0)
     if episodes.batch_dims != 2:
         raise ValueError(
-            f"add_episodes: episodes must be a [N, T] or [T] tensordict, got batch shape "
-            f"{tuple(episodes.batch_size)}"
+            f"add_episodes: episodes must be a [N, T] or [T] tensordict, got batch shape {tuple(episodes.batch_size)}"
         )
     num, steps = episodes.batch_size
     first = 0
@@ -150,9 +148,7 @@ def transitions(data: ReplayBuffer | TensorDictBase) -> TensorDictBase:
         return data.storage[: len(data)]
     if isinstance(data, TensorDictBase):
         return data.reshape(-1)
-    raise TypeError(
-        f"transitions: data must be a TorchRL ReplayBuffer or a TensorDict, got {type(data).__name__}"
-    )
+    raise TypeError(f"transitions: data must be a TorchRL ReplayBuffer or a TensorDict, got {type(data).__name__}")
 
 
 def episode_order(data: ReplayBuffer | TensorDictBase) -> tuple[TensorDictBase, torch.Tensor, torch.Tensor]:

@@ -2,6 +2,7 @@
 
 Importing this package registers nothing with gymnasium: call :func:`register_gym_envs`.
 """
+
 from torchrl_salved.envs.gym_env import GYM_IDS, PointBotGymEnv, register_gym_envs
 from torchrl_salved.envs.pointbot import (
     LAYOUTS,

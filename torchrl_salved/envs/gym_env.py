@@ -7,6 +7,7 @@ the numbers of ``PointBotEnv(layout, seed=seed)``. Nothing is registered on impo
 ``gymnasium.make("torchrl_salved.envs.gym_register:SalvedPointBot2-v0")`` imports a module that
 calls it (gymnasium 1.x has no plugin entry points).
 """
+
 from __future__ import annotations
 
 import importlib.util
@@ -146,9 +147,7 @@ class PointBotGymEnv(gymnasium.Env):
         """One step; ``action`` is any array-like of 2 finite numbers."""
         action = np.asarray(action, dtype=np.float32)
         if action.shape != (ACTION_DIM,):
-            raise ValueError(
-                f"PointBotGymEnv.step: action must have shape ({ACTION_DIM},), got {action.shape}"
-            )
+            raise ValueError(f"PointBotGymEnv.step: action must have shape ({ACTION_DIM},), got {action.shape}")
         if not np.isfinite(action).all():
             raise ValueError(f"PointBotGymEnv.step: action must be finite, got {action.tolist()}")
         noise = None

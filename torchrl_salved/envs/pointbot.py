@@ -7,6 +7,7 @@ reference code orders it ``(x, vx, y, vy)``). Units are arbitrary length units a
 step (``dt = 1``). The goal is the origin; the goal set is ``||s||_2 <= 1`` over all four
 components, so the robot must also be nearly at rest.
 """
+
 from __future__ import annotations
 
 from typing import NamedTuple
@@ -84,14 +85,9 @@ def resolve_layout(layout: int | str) -> int:
     if isinstance(layout, str):
         if layout in TASK_NAMES:
             return TASK_NAMES[layout]
-        raise ValueError(
-            f"unknown Pointbot task {layout!r}; valid names are {sorted(TASK_NAMES)}"
-        )
+        raise ValueError(f"unknown Pointbot task {layout!r}; valid names are {sorted(TASK_NAMES)}")
     if isinstance(layout, bool) or not isinstance(layout, int) or layout not in LAYOUTS:
-        raise ValueError(
-            f"layout must be one of {sorted(LAYOUTS)} or a name in {sorted(TASK_NAMES)}, "
-            f"got {layout!r}"
-        )
+        raise ValueError(f"layout must be one of {sorted(LAYOUTS)} or a name in {sorted(TASK_NAMES)}, got {layout!r}")
     return layout
 
 
@@ -361,9 +357,7 @@ class PointBotEnv(EnvBase):
         batch = self.batch_size
         self.observation_spec = Composite(
             observation=Unbounded(shape=(*batch, STATE_DIM), dtype=torch.float32, device=self.device),
-            step_count=Bounded(
-                low=0, high=self.max_steps, shape=(*batch, 1), dtype=torch.int64, device=self.device
-            ),
+            step_count=Bounded(low=0, high=self.max_steps, shape=(*batch, 1), dtype=torch.int64, device=self.device),
             violation=Categorical(n=2, shape=(*batch, 1), dtype=torch.bool, device=self.device),
             shape=batch,
             device=self.device,
@@ -406,9 +400,7 @@ class PointBotEnv(EnvBase):
     # -- EnvBase --------------------------------------------------------------------------
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         batch = self.batch_size if tensordict is None else tensordict.batch_size
-        noise = torch.randn(
-            (*batch, STATE_DIM), generator=self.rng, device=self.device, dtype=torch.float32
-        )
+        noise = torch.randn((*batch, STATE_DIM), generator=self.rng, device=self.device, dtype=torch.float32)
         obs = self.start_state.expand(*batch, STATE_DIM) + self.start_noise * noise
         false = torch.zeros((*batch, 1), dtype=torch.bool, device=self.device)
         return TensorDict(
@@ -429,8 +421,7 @@ class PointBotEnv(EnvBase):
         action = tensordict.get("action")
         if obs.ndim == 0 or obs.shape[-1] != STATE_DIM:
             raise ValueError(
-                f"PointBotEnv.step: observation must be [*B, {STATE_DIM}] ([x, y, vx, vy]), got "
-                f"{tuple(obs.shape)}"
+                f"PointBotEnv.step: observation must be [*B, {STATE_DIM}] ([x, y, vx, vy]), got {tuple(obs.shape)}"
             )
         if not torch.isfinite(obs).all():
             raise ValueError(
@@ -474,9 +465,7 @@ class PointBotEnv(EnvBase):
             ([0.0, 0.0, 1.0, 1.0], 1, False)
         """
         if step_count is None:
-            step_count = torch.zeros(
-                (*observation.shape[:-1], 1), dtype=torch.int64, device=observation.device
-            )
+            step_count = torch.zeros((*observation.shape[:-1], 1), dtype=torch.int64, device=observation.device)
         next_obs = self.transition_tensors(observation, action)
         reward, violation = self.outcome_tensors(observation, next_obs)
         next_count = step_count + 1
@@ -492,7 +481,9 @@ class PointBotEnv(EnvBase):
         noise = None
         if self.noise_scale > 0:
             noise = self.noise_scale * torch.randn(
-                observation.shape, generator=self.rng, device=observation.device,
+                observation.shape,
+                generator=self.rng,
+                device=observation.device,
                 dtype=observation.dtype,
             )
         return dynamics(observation, action, noise, self.boxes.to(observation.device))

@@ -1,4 +1,5 @@
 """Drawing a Pointbot task map with matplotlib (the ``plot`` extra)."""
+
 from __future__ import annotations
 
 from torchrl_salved.envs.pointbot import GOAL_RADIUS, LAYOUTS, START_STATES, resolve_layout
@@ -18,9 +19,7 @@ def require_matplotlib():
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
     except ImportError as err:  # pragma: no cover - depends on the install
-        raise ImportError(
-            "figures need matplotlib: pip install 'torchrl_salved[plot]'"
-        ) from err
+        raise ImportError("figures need matplotlib: pip install 'torchrl_salved[plot]'") from err
     return plt
 
 

@@ -7,6 +7,7 @@ noise-free linear Pointbot dynamics, with exploration noise early in the episode
 deliberately sub-optimal (they pass high over the obstacles), which is what SAVED and SALVED
 must improve on.
 """
+
 from __future__ import annotations
 
 import torch
@@ -21,16 +22,12 @@ __all__ = ["LQRTeacher", "collect_demonstrations", "lqr_gains", "pointbot_linear
 
 def pointbot_linear_model(dtype=torch.float64) -> tuple[torch.Tensor, torch.Tensor]:
     """``(A [4, 4], B [4, 2])`` of the noise-free Pointbot dynamics ``s' = A s + B a``."""
-    A = torch.tensor(
-        [[1, 0, 1, 0], [0, 1, 0, 1], [0, 0, DAMPING, 0], [0, 0, 0, DAMPING]], dtype=dtype
-    )
+    A = torch.tensor([[1, 0, 1, 0], [0, 1, 0, 1], [0, 0, DAMPING, 0], [0, 0, 0, DAMPING]], dtype=dtype)
     B = torch.tensor([[0, 0], [0, 0], [1, 0], [0, 1]], dtype=dtype)
     return A, B
 
 
-def lqr_gains(
-    A: torch.Tensor, B: torch.Tensor, Q: torch.Tensor, R: torch.Tensor, horizon: int
-) -> torch.Tensor:
+def lqr_gains(A: torch.Tensor, B: torch.Tensor, Q: torch.Tensor, R: torch.Tensor, horizon: int) -> torch.Tensor:
     """Time-varying finite-horizon LQR gains by the backward Riccati recursion.
 
     Minimises ``sum_{t<T} (s_t^T Q s_t + a_t^T R a_t) + s_T^T Q s_T`` with ``a_t = K_t s_t``:
@@ -190,15 +187,17 @@ def collect_demonstrations(
         rollout = env.rollout(env.max_steps, teacher, auto_reset=True)
         drawn += batch
         final = rollout["next", "observation"][:, -1]
-        ok = in_goal(final) & ~rollout["next", "violation"].any(-2).squeeze(-1) & ~rollout["violation"].any(-2).squeeze(-1)
+        ok = (
+            in_goal(final)
+            & ~rollout["next", "violation"].any(-2).squeeze(-1)
+            & ~rollout["violation"].any(-2).squeeze(-1)
+        )
         accepted.append(rollout[ok])
         if sum(a.shape[0] for a in accepted) >= num_demos:
             break
     else:
         got = sum(a.shape[0] for a in accepted)
-        raise RuntimeError(
-            f"collect_demonstrations: only {got} of {num_demos} demos accepted after {drawn} rollouts"
-        )
+        raise RuntimeError(f"collect_demonstrations: only {got} of {num_demos} demos accepted after {drawn} rollouts")
     demos = torch.cat(accepted, 0)[:num_demos]
     # attempts until the num_demos-th acceptance, counted exactly
     n_before = sum(a.shape[0] for a in accepted[:-1])

@@ -7,6 +7,7 @@ aggregate over seeds with Student t intervals (:mod:`~torchrl_salved.harness.agg
 :mod:`~torchrl_salved.harness.stats`) and write ``results.md``, ``results.csv``,
 ``results.json`` and the figures (:mod:`~torchrl_salved.harness.report`).
 """
+
 from torchrl_salved.harness.aggregate import (
     Aggregate,
     MethodSummary,

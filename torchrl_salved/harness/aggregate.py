@@ -6,6 +6,7 @@ last 10, success rate, reached rate, violation rate; SPEC §8.3), then the seeds
 interval (:func:`~torchrl_salved.harness.stats.t_interval`). SALVED and SAVED are also
 compared seed by seed (the same seed gives both the same demos and start states).
 """
+
 from __future__ import annotations
 
 import math
@@ -170,8 +171,12 @@ def _by_task_method(results: Iterable[CellResult]) -> dict[tuple[str, str], list
 
 
 def paired_difference(
-    results: Iterable[CellResult], a: str = "salved", b: str = "saved", *,
-    confidence: float = 0.95, last: int = LAST_ITERATIONS,
+    results: Iterable[CellResult],
+    a: str = "salved",
+    b: str = "saved",
+    *,
+    confidence: float = 0.95,
+    last: int = LAST_ITERATIONS,
 ) -> list[PairedComparison]:
     """Per task, the seed-by-seed difference of method ``a``'s summary values minus ``b``'s.
 
@@ -210,7 +215,10 @@ def paired_difference(
 
 
 def aggregate(
-    results: Iterable[CellResult], *, confidence: float = 0.95, last: int = LAST_ITERATIONS,
+    results: Iterable[CellResult],
+    *,
+    confidence: float = 0.95,
+    last: int = LAST_ITERATIONS,
     pair: tuple[str, str] = ("salved", "saved"),
 ) -> Aggregate:
     """Summaries per task and method over seeds, the paired comparison, and the failed cells.
@@ -251,7 +259,10 @@ def aggregate(
 
 
 def iteration_curves(
-    results: Iterable[CellResult], metric: str = "cost", *, confidence: float = 0.95,
+    results: Iterable[CellResult],
+    metric: str = "cost",
+    *,
+    confidence: float = 0.95,
 ) -> dict[tuple[str, str], dict[str, list[float]]]:
     """Per task and method, ``metric`` at each iteration summarised over seeds (for Fig. 2).
 

@@ -4,6 +4,7 @@ Reads top to bottom: the grid (preset + overrides, tasks x methods x seeds), the
 cached cells skipped), the aggregate over seeds, the report files with the run's metadata
 (command line, machine, versions, git commit, wall time).
 """
+
 from __future__ import annotations
 
 import os
@@ -58,8 +59,13 @@ def _git_info() -> dict:
         commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, timeout=10)
         if commit.returncode != 0:
             return {"commit": None, "dirty": None}
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
-                               capture_output=True, text=True, timeout=10)
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            cwd=root,
+            capture_output=True,
+            text=True,
+            timeout=10,
+        )
         return {"commit": commit.stdout.strip(), "dirty": bool(dirty.stdout.strip()) if dirty.returncode == 0 else None}
     except (OSError, subprocess.SubprocessError):
         return {"commit": None, "dirty": None}
@@ -90,10 +96,18 @@ def environment_info(device: str = "cpu") -> dict:
     if device.startswith("cuda") and torch.cuda.is_available():
         name = torch.cuda.get_device_name(torch.device(device))
     return {
-        "machine": {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
-                    "python": platform.python_version(), "cpu_count": os.cpu_count()},
-        "versions": {"torch": torch.__version__, "torchrl": torchrl.__version__,
-                     "tensordict": tensordict.__version__, "torchrl_salved": torchrl_salved.__version__},
+        "machine": {
+            "platform": platform.platform(),
+            "processor": platform.processor() or platform.machine(),
+            "python": platform.python_version(),
+            "cpu_count": os.cpu_count(),
+        },
+        "versions": {
+            "torch": torch.__version__,
+            "torchrl": torchrl.__version__,
+            "tensordict": tensordict.__version__,
+            "torchrl_salved": torchrl_salved.__version__,
+        },
         "device": {"name": device, "description": name},
         "git": _git_info(),
     }
@@ -153,8 +167,7 @@ def run_benchmark(
     cells = make_grid(preset, tasks, methods, seeds, overrides)
     ensure_writable_dir(out, "run_benchmark: out")  # a read-only results folder, found before any cell
     ensure_writable_dir(cache, "run_benchmark: cache")
-    results = run_cells(cells, cache, runner=runner, workers=workers, address=address, cell_fn=cell_fn,
-                        verbose=verbose)
+    results = run_cells(cells, cache, runner=runner, workers=workers, address=address, cell_fn=cell_fn, verbose=verbose)
     agg = aggregate(results)
     counts: dict[str, int] = {}
     for r in results:
@@ -163,9 +176,14 @@ def run_benchmark(
         "command": list(sys.argv if command is None else command),
         "preset": preset,
         "overrides": [*HARNESS_DEFAULTS, *overrides],
-        "tasks": list(tasks), "methods": list(methods), "seeds": seeds,
-        "runner": runner, "workers": workers or os.cpu_count(), "address": address,
-        "out": str(out), "cache": str(cache),
+        "tasks": list(tasks),
+        "methods": list(methods),
+        "seeds": seeds,
+        "runner": runner,
+        "workers": workers or os.cpu_count(),
+        "address": address,
+        "out": str(out),
+        "cache": str(cache),
         "cell_fn": f"{getattr(cell_fn, '__module__', '?')}.{getattr(cell_fn, '__qualname__', repr(cell_fn))}",
         "started": started,
         "statuses": counts,

@@ -16,6 +16,7 @@ checkpoint (:func:`with_goal_metrics`).
 Exceptions propagate: :func:`~torchrl_salved.harness.runners.execute_cell` turns them into a
 failed :class:`CellResult` and writes the traceback into the folder.
 """
+
 from __future__ import annotations
 
 import json
@@ -121,8 +122,16 @@ def cached_result(cell: Cell, cache_dir) -> CellResult | None:
     if state != "done":
         return None
     run_dir = cell_dir(cell, cache_dir)
-    return CellResult(task=cell.task, method=cell.method, seed=cell.seed, key=cell.key, run_dir=str(run_dir),
-                      status="cached", metrics=with_goal_metrics(load_run(run_dir)), wall_s=time.perf_counter() - t0)
+    return CellResult(
+        task=cell.task,
+        method=cell.method,
+        seed=cell.seed,
+        key=cell.key,
+        run_dir=str(run_dir),
+        status="cached",
+        metrics=with_goal_metrics(load_run(run_dir)),
+        wall_s=time.perf_counter() - t0,
+    )
 
 
 def run_cell(cell: Cell, cache_dir) -> CellResult:
@@ -157,8 +166,23 @@ def run_cell(cell: Cell, cache_dir) -> CellResult:
 
         metrics = with_goal_metrics(load_run(run_dir))
     (run_dir / ERROR_FILE).unlink(missing_ok=True)
-    record = {"task": cell.task, "method": cell.method, "seed": cell.seed, "key": cell.key,
-              "preset": cell.preset, "status": status, "iterations": len(result.metrics)}
+    record = {
+        "task": cell.task,
+        "method": cell.method,
+        "seed": cell.seed,
+        "key": cell.key,
+        "preset": cell.preset,
+        "status": status,
+        "iterations": len(result.metrics),
+    }
     atomic_write_text(run_dir / CELL_FILE, json.dumps(record, indent=2))
-    return CellResult(task=cell.task, method=cell.method, seed=cell.seed, key=cell.key, run_dir=str(run_dir),
-                      status=status, metrics=metrics, wall_s=time.perf_counter() - t0)
+    return CellResult(
+        task=cell.task,
+        method=cell.method,
+        seed=cell.seed,
+        key=cell.key,
+        run_dir=str(run_dir),
+        status=status,
+        metrics=metrics,
+        wall_s=time.perf_counter() - t0,
+    )

@@ -3,15 +3,16 @@
 Exit codes: 0 every cell finished; 1 some cell failed (the others finished and are in the
 results); 2 bad arguments (nothing ran).
 """
+
 from __future__ import annotations
 
 import argparse
 import sys
 
+from torchrl_salved.config import METHODS, PRESETS
 from torchrl_salved.envs.pointbot import TASK_NAMES
 from torchrl_salved.harness.grid import DEFAULT_METHODS, make_grid, parse_seeds
 from torchrl_salved.harness.runners import RUNNERS, import_ray
-from torchrl_salved.config import METHODS, PRESETS
 from torchrl_salved.run_dir import ensure_writable_dir
 
 __all__ = ["build_parser", "main"]
@@ -37,27 +38,58 @@ def build_parser() -> argparse.ArgumentParser:
         "and write a results table with 95% Student t intervals over seeds, and figures.",
         allow_abbrev=False,
     )
-    parser.add_argument("--tasks", nargs="+", default=list(TASK_NAMES), metavar="TASK",
-                        help=f"tasks, space or comma separated (default: all of {', '.join(TASK_NAMES)})")
-    parser.add_argument("--methods", nargs="+", default=list(DEFAULT_METHODS), metavar="METHOD",
-                        help=f"methods among {', '.join(METHODS)} (default: {', '.join(DEFAULT_METHODS)})")
-    parser.add_argument("--seeds", default="3",
-                        help="a count (3: seeds 0,1,2) or a comma list of seeds (0,5,7; one seed: '7,') (default: 3)")
+    parser.add_argument(
+        "--tasks",
+        nargs="+",
+        default=list(TASK_NAMES),
+        metavar="TASK",
+        help=f"tasks, space or comma separated (default: all of {', '.join(TASK_NAMES)})",
+    )
+    parser.add_argument(
+        "--methods",
+        nargs="+",
+        default=list(DEFAULT_METHODS),
+        metavar="METHOD",
+        help=f"methods among {', '.join(METHODS)} (default: {', '.join(DEFAULT_METHODS)})",
+    )
+    parser.add_argument(
+        "--seeds",
+        default="3",
+        help="a count (3: seeds 0,1,2) or a comma list of seeds (0,5,7; one seed: '7,') (default: 3)",
+    )
     parser.add_argument("--preset", default="fast", choices=sorted(PRESETS), help="base configuration (default: fast)")
-    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.FIELD=VALUE",
-                        help="override a config field in every cell, e.g. --set train.iterations=10 (repeatable; "
-                        "the fields are those of salved-train --help)")
-    parser.add_argument("--runner", default="local", choices=RUNNERS,
-                        help="local: process pool on this machine; ray: Ray tasks (the ray extra); serial: "
-                        "in this process (default: local)")
+    parser.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="SECTION.FIELD=VALUE",
+        help="override a config field in every cell, e.g. --set train.iterations=10 (repeatable; "
+        "the fields are those of salved-train --help)",
+    )
+    parser.add_argument(
+        "--runner",
+        default="local",
+        choices=RUNNERS,
+        help="local: process pool on this machine; ray: Ray tasks (the ray extra); serial: "
+        "in this process (default: local)",
+    )
     parser.add_argument("--workers", type=int, default=None, help="parallel cells (default: the CPU count)")
-    parser.add_argument("--address", default=None,
-                        help="Ray cluster address to join (ray runner; default: start a local Ray)")
+    parser.add_argument(
+        "--address", default=None, help="Ray cluster address to join (ray runner; default: start a local Ray)"
+    )
     parser.add_argument("--out", default=None, help="results folder (default: runs/bench-<preset>)")
-    parser.add_argument("--cache", default="runs/cells",
-                        help="cells cache: each cell runs in <cache>/<sha256 of its config> (default: runs/cells)")
-    parser.add_argument("--band", default="t", choices=["t", "minmax"],
-                        help="band of the cost curves: t interval or min-max over seeds (default: t)")
+    parser.add_argument(
+        "--cache",
+        default="runs/cells",
+        help="cells cache: each cell runs in <cache>/<sha256 of its config> (default: runs/cells)",
+    )
+    parser.add_argument(
+        "--band",
+        default="t",
+        choices=["t", "minmax"],
+        help="band of the cost curves: t interval or min-max over seeds (default: t)",
+    )
     parser.add_argument("--no-figures", dest="figures", action="store_false", help="skip the PNG figures")
     parser.add_argument("--quiet", action="store_true", help="no progress line per cell")
     return parser
@@ -91,9 +123,20 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, ImportError) as err:
         parser.error(str(err))
     result = run_benchmark(
-        args.preset, tasks, methods, seeds, args.overrides,
-        out=out, cache=args.cache, runner=args.runner, workers=args.workers, address=args.address,
-        figures=args.figures, band=args.band, command=command, verbose=not args.quiet,
+        args.preset,
+        tasks,
+        methods,
+        seeds,
+        args.overrides,
+        out=out,
+        cache=args.cache,
+        runner=args.runner,
+        workers=args.workers,
+        address=args.address,
+        figures=args.figures,
+        band=args.band,
+        command=command,
+        verbose=not args.quiet,
     )
     print((result.out_dir / "results.md").read_text())
     print("files: " + ", ".join(str(p) for p in result.files))

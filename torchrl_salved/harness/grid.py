@@ -4,6 +4,7 @@ A cell is identified by the sha256 of its resolved config JSON (sorted keys), so
 or command lines that resolve to the same config share one cached run, and any change to any
 field gives a new cell.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -13,9 +14,9 @@ import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 
-from torchrl_salved.envs.pointbot import TASK_NAMES
 from torchrl_salved.cli_args import parse_value
 from torchrl_salved.config import METHODS, RENAMED, ExperimentConfig, config_to_dict, get_preset
+from torchrl_salved.envs.pointbot import TASK_NAMES
 
 __all__ = [
     "DEFAULT_METHODS",
@@ -103,7 +104,9 @@ def parse_override(text: str) -> tuple[str, str, object]:
     section, fname = name.split(".", 1)
     known = [f.name for f in dataclasses.fields(sections[section])]
     if fname not in known:
-        raise ValueError(f"override {text!r}: section {section!r} has no field {fname!r}; valid fields are {sorted(known)}")
+        raise ValueError(
+            f"override {text!r}: section {section!r} has no field {fname!r}; valid fields are {sorted(known)}"
+        )
     return section, fname, parse_value(sections[section], fname, value, f"override {name}")
 
 
@@ -249,10 +252,18 @@ class CellResult:
         return self.status != "failed"
 
     @classmethod
-    def failure(cls, cell: Cell, run_dir: str, error: str, wall_s: float = math.nan) -> "CellResult":
+    def failure(cls, cell: Cell, run_dir: str, error: str, wall_s: float = math.nan) -> CellResult:
         """A failed result for ``cell`` with the traceback text ``error``."""
-        return cls(task=cell.task, method=cell.method, seed=cell.seed, key=cell.key, run_dir=run_dir,
-                   status="failed", error=error, wall_s=wall_s)
+        return cls(
+            task=cell.task,
+            method=cell.method,
+            seed=cell.seed,
+            key=cell.key,
+            run_dir=run_dir,
+            status="failed",
+            error=error,
+            wall_s=wall_s,
+        )
 
 
 def make_grid(

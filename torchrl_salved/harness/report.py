@@ -13,6 +13,7 @@
   of each task (rows) and method (columns), lowest seed. Figures need matplotlib (the ``plot``
   extra); without it they are skipped with a note.
 """
+
 from __future__ import annotations
 
 import csv
@@ -43,15 +44,33 @@ __all__ = [
     "write_report",
 ]
 
-CSV_FIELDS = ("kind", "task", "method", "metric", "n_seeds", "mean", "ci_low", "ci_high", "half_width", "std", "confidence")
+CSV_FIELDS = (
+    "kind",
+    "task",
+    "method",
+    "metric",
+    "n_seeds",
+    "mean",
+    "ci_low",
+    "ci_high",
+    "half_width",
+    "std",
+    "confidence",
+)
 """Columns of ``results.csv``; ``kind`` is ``method`` (a method's values) or ``paired`` (the
 per-seed difference of two methods, ``method`` written ``a-b``); ``n_seeds`` is the number of
 seeds the interval is over. Metrics: those of
 :data:`~torchrl_salved.harness.aggregate.SUMMARY_METRICS` (``reached`` included), and
 ``entered_layout_difference`` for the ``pointbot2``/``pointbot3`` methods."""
 
-METRIC_TITLES = {"cost": "cost (all)", "cost_last": "cost (last {last})", "success": "success", "reached": "reached",
-                 "violation": "violation", DIFFERENCE_METRIC: "entered layout difference"}
+METRIC_TITLES = {
+    "cost": "cost (all)",
+    "cost_last": "cost (last {last})",
+    "success": "success",
+    "reached": "reached",
+    "violation": "violation",
+    DIFFERENCE_METRIC: "entered layout difference",
+}
 DIGITS = {"cost": 1, "cost_last": 1, "success": 2, "reached": 2, "violation": 2, DIFFERENCE_METRIC: 2}
 
 
@@ -99,59 +118,90 @@ def markdown_report(agg: Aggregate, *, title: str = "Benchmark results", notes: 
     """
     pct = f"{100 * agg.confidence:g}%"
     heads = [METRIC_TITLES[m].format(last=agg.last) for m in SUMMARY_METRICS]
-    lines = [f"# {title}", "",
-             f"Mean over seeds [{pct} confidence interval, Student t over the per-seed values].", "",
-             "| task | method | seeds | " + " | ".join(heads) + " |",
-             "|---|---|---:|" + "---:|" * len(heads)]
+    lines = [
+        f"# {title}",
+        "",
+        f"Mean over seeds [{pct} confidence interval, Student t over the per-seed values].",
+        "",
+        "| task | method | seeds | " + " | ".join(heads) + " |",
+        "|---|---|---:|" + "---:|" * len(heads),
+    ]
     for row in agg.methods:
         cells = [format_interval(row.intervals[m], DIGITS[m]) for m in SUMMARY_METRICS]
         lines.append(f"| {row.task} | {row.method} | {row.n_seeds} | " + " | ".join(cells) + " |")
     if agg.paired:
         a, b = agg.paired[0].a, agg.paired[0].b
         heads = [METRIC_TITLES[m].format(last=agg.last) for m in PAIRED_METRICS]
-        lines += ["", f"## {a} - {b}, paired by seed", "",
-                  f"Per-seed difference of the mean iteration cost ({a} minus {b}; negative: {a} is "
-                  f"cheaper), its mean and {pct} t interval over the seeds both finished.", "",
-                  "| task | seeds | " + " | ".join(f"diff {h}" for h in heads) + " |",
-                  "|---|---:|" + "---:|" * len(heads)]
+        lines += [
+            "",
+            f"## {a} - {b}, paired by seed",
+            "",
+            f"Per-seed difference of the mean iteration cost ({a} minus {b}; negative: {a} is "
+            f"cheaper), its mean and {pct} t interval over the seeds both finished.",
+            "",
+            "| task | seeds | " + " | ".join(f"diff {h}" for h in heads) + " |",
+            "|---|---:|" + "---:|" * len(heads),
+        ]
         for p in agg.paired:
             cells = [format_interval(p.intervals[m], DIGITS[m]) for m in PAIRED_METRICS]
             lines.append(f"| {p.task} | {p.n_seeds} | " + " | ".join(cells) + " |")
     entered = [row for row in agg.methods if DIFFERENCE_METRIC in row.intervals]
     if entered:
-        lines += ["", "## Where layouts 3 and 2 differ", "",
-                  "Fraction of the episodes that entered the channel `x in [-30, -20], y in (-10, 0)`, "
-                  "a wall in layout 2 and free in layout 3 (mean over seeds, interval as above). A "
-                  "`pointbot3` run whose episodes never enter it sees the costs and violations it "
-                  "would see on `pointbot2`: its row is no independent evidence.", "",
-                  "| task | method | seeds | entered | seeds with an entry |", "|---|---|---:|---:|---:|"]
+        lines += [
+            "",
+            "## Where layouts 3 and 2 differ",
+            "",
+            "Fraction of the episodes that entered the channel `x in [-30, -20], y in (-10, 0)`, "
+            "a wall in layout 2 and free in layout 3 (mean over seeds, interval as above). A "
+            "`pointbot3` run whose episodes never enter it sees the costs and violations it "
+            "would see on `pointbot2`: its row is no independent evidence.",
+            "",
+            "| task | method | seeds | entered | seeds with an entry |",
+            "|---|---|---:|---:|---:|",
+        ]
         for row in entered:
             per_seed = [v for v in row.per_seed[DIFFERENCE_METRIC] if math.isfinite(v)]
             some = sum(v > 0 for v in per_seed)
-            lines.append(f"| {row.task} | {row.method} | {row.n_seeds} | "
-                         f"{format_interval(row.intervals[DIFFERENCE_METRIC], 2)} | {some} of {len(per_seed)} |")
+            lines.append(
+                f"| {row.task} | {row.method} | {row.n_seeds} | "
+                f"{format_interval(row.intervals[DIFFERENCE_METRIC], 2)} | {some} of {len(per_seed)} |"
+            )
     if agg.failed:
         lines += ["", "## Failed cells", ""]
         for r in agg.failed:
             last = r.error.strip().splitlines()[-1] if r.error else "unknown error"
             lines.append(f"- {r.task}/{r.method}/s{r.seed} (`{r.key[:12]}`): {last}")
-        lines += ["", "Their tracebacks are in `results.json` and in each cell folder's `error.txt`; "
-                  "they are left out of the tables."]
-    lines += ["", "## How the numbers are made", "",
-              f"- Per seed: mean iteration cost over all iterations and over the last {agg.last}; success, "
-              "reached and violation rates = fraction of iterations whose episode ended in the goal "
-              "(the paper's success) / was in the goal at some step / entered an obstacle.",
-              f"- Over seeds: mean +- t_({0.5 + agg.confidence / 2:g}, n-1) s / sqrt(n), s the sample std "
-              "(n - 1). With one seed the interval is undefined and the table says `(1 seed)`.",
-              "- The intervals assume the per-seed values are i.i.d. normal; with few seeds they are wide, "
-              "and for the rates they are not clipped to [0, 1]."]
+        lines += [
+            "",
+            "Their tracebacks are in `results.json` and in each cell folder's `error.txt`; "
+            "they are left out of the tables.",
+        ]
+    lines += [
+        "",
+        "## How the numbers are made",
+        "",
+        f"- Per seed: mean iteration cost over all iterations and over the last {agg.last}; success, "
+        "reached and violation rates = fraction of iterations whose episode ended in the goal "
+        "(the paper's success) / was in the goal at some step / entered an obstacle.",
+        f"- Over seeds: mean +- t_({0.5 + agg.confidence / 2:g}, n-1) s / sqrt(n), s the sample std "
+        "(n - 1). With one seed the interval is undefined and the table says `(1 seed)`.",
+        "- The intervals assume the per-seed values are i.i.d. normal; with few seeds they are wide, "
+        "and for the rates they are not clipped to [0, 1].",
+    ]
     lines += [f"- {note}" for note in notes]
     return "\n".join(lines) + "\n"
 
 
 def _iv_fields(iv: Interval) -> dict:
-    return {"n_seeds": iv.n, "mean": iv.mean, "ci_low": iv.low, "ci_high": iv.high,
-            "half_width": iv.half_width, "std": iv.std, "confidence": iv.confidence}
+    return {
+        "n_seeds": iv.n,
+        "mean": iv.mean,
+        "ci_low": iv.low,
+        "ci_high": iv.high,
+        "half_width": iv.half_width,
+        "std": iv.std,
+        "confidence": iv.confidence,
+    }
 
 
 def csv_rows(agg: Aggregate) -> list[dict]:
@@ -168,12 +218,14 @@ def csv_rows(agg: Aggregate) -> list[dict]:
     out = []
     for row in agg.methods:
         for m in row.intervals:  # SUMMARY_METRICS, then DIFFERENCE_METRIC where present
-            out.append({"kind": "method", "task": row.task, "method": row.method, "metric": m,
-                        **_iv_fields(row.intervals[m])})
+            out.append(
+                {"kind": "method", "task": row.task, "method": row.method, "metric": m, **_iv_fields(row.intervals[m])}
+            )
     for p in agg.paired:
         for m in PAIRED_METRICS:
-            out.append({"kind": "paired", "task": p.task, "method": f"{p.a}-{p.b}", "metric": m,
-                        **_iv_fields(p.intervals[m])})
+            out.append(
+                {"kind": "paired", "task": p.task, "method": f"{p.a}-{p.b}", "metric": m, **_iv_fields(p.intervals[m])}
+            )
     return out
 
 
@@ -202,21 +254,35 @@ def _aggregate_json(agg: Aggregate) -> dict:
         "confidence": agg.confidence,
         "last": agg.last,
         "interval": "Student t over the per-seed values: mean +- t_{(1+confidence)/2, n-1} s / sqrt(n)",
-        "methods": [{"task": r.task, "method": r.method, "seeds": r.seeds, "per_seed": r.per_seed,
-                     "intervals": r.intervals} for r in agg.methods],
-        "paired": [{"task": p.task, "a": p.a, "b": p.b, "seeds": p.seeds, "diffs": p.diffs,
-                    "intervals": p.intervals} for p in agg.paired],
-        "failed": [{"task": r.task, "method": r.method, "seed": r.seed, "key": r.key, "error": r.error}
-                   for r in agg.failed],
+        "methods": [
+            {"task": r.task, "method": r.method, "seeds": r.seeds, "per_seed": r.per_seed, "intervals": r.intervals}
+            for r in agg.methods
+        ],
+        "paired": [
+            {"task": p.task, "a": p.a, "b": p.b, "seeds": p.seeds, "diffs": p.diffs, "intervals": p.intervals}
+            for p in agg.paired
+        ],
+        "failed": [
+            {"task": r.task, "method": r.method, "seed": r.seed, "key": r.key, "error": r.error} for r in agg.failed
+        ],
     }
 
 
 def _cell_json(r: CellResult, last: int) -> dict:
     from torchrl_salved.harness.aggregate import run_summary
 
-    return {"task": r.task, "method": r.method, "seed": r.seed, "key": r.key, "run_dir": r.run_dir,
-            "status": r.status, "wall_s": r.wall_s, "error": r.error,
-            "summary": run_summary(r.metrics, last=last) if r.ok else None, "metrics": r.metrics}
+    return {
+        "task": r.task,
+        "method": r.method,
+        "seed": r.seed,
+        "key": r.key,
+        "run_dir": r.run_dir,
+        "status": r.status,
+        "wall_s": r.wall_s,
+        "error": r.error,
+        "summary": run_summary(r.metrics, last=last) if r.ok else None,
+        "metrics": r.metrics,
+    }
 
 
 # -- figures -----------------------------------------------------------------------------
@@ -229,8 +295,14 @@ def _panel_grid(plt, n: int, *, size=(5.0, 3.6)):
     return fig, list(axes.flat[:n])
 
 
-def plot_cost_curves(results: Sequence[CellResult], path, *, band: str = "t", confidence: float = 0.95,
-                     demo_costs: dict[str, float] | None = None) -> Path:
+def plot_cost_curves(
+    results: Sequence[CellResult],
+    path,
+    *,
+    band: str = "t",
+    confidence: float = 0.95,
+    demo_costs: dict[str, float] | None = None,
+) -> Path:
     """Iteration cost against iteration per method, mean over seeds and a band, one panel per task.
 
     Args:
@@ -303,7 +375,7 @@ def _load_paths(results: Sequence[CellResult]):
         try:
             rows = load_run(r.run_dir).transitions
         except ValueError as err:  # no checkpoint (e.g. an injected cell): no paths to draw
-            warnings.warn(f"trajectories: skipping {r.task}/{r.method}/s{r.seed}: {err}")
+            warnings.warn(f"trajectories: skipping {r.task}/{r.method}/s{r.seed}: {err}", stacklevel=2)
             continue
         demos, episodes = episode_paths(rows)
         demo = rows["is_demo"]
@@ -332,8 +404,12 @@ def plot_trajectory_grid(paths: dict, path) -> Path:
     plt = require_matplotlib()
     tasks = list(dict.fromkeys(t for t, _ in paths))
     methods = list(dict.fromkeys(m for _, m in paths))
-    fig, axes = plt.subplots(max(len(tasks), 1), max(len(methods), 1),
-                             figsize=(4.2 * max(len(methods), 1), 3.4 * max(len(tasks), 1)), squeeze=False)
+    fig, axes = plt.subplots(
+        max(len(tasks), 1),
+        max(len(methods), 1),
+        figsize=(4.2 * max(len(methods), 1), 3.4 * max(len(tasks), 1)),
+        squeeze=False,
+    )
     for i, task in enumerate(tasks):
         for j, method in enumerate(methods):
             ax = axes[i][j]
@@ -356,8 +432,9 @@ def _save(fig, path: Path) -> Path:
     return path
 
 
-def write_report(out_dir, results: Sequence[CellResult], agg: Aggregate, meta: dict, *,
-                 figures: bool = True, band: str = "t") -> list[Path]:
+def write_report(
+    out_dir, results: Sequence[CellResult], agg: Aggregate, meta: dict, *, figures: bool = True, band: str = "t"
+) -> list[Path]:
     """Write ``results.md``, ``results.csv``, ``results.json`` and (optionally) the figures.
 
     Args:
@@ -384,13 +461,16 @@ def write_report(out_dir, results: Sequence[CellResult], agg: Aggregate, meta: d
                 if math.isfinite(cost):
                     demo_costs.setdefault(task, []).append(cost)
             mean_demo = {t: sum(v) / len(v) for t, v in demo_costs.items()}
-            written.append(plot_cost_curves(results, out_dir / "cost_curves.png", band=band,
-                                            confidence=agg.confidence, demo_costs=mean_demo))
+            written.append(
+                plot_cost_curves(
+                    results, out_dir / "cost_curves.png", band=band, confidence=agg.confidence, demo_costs=mean_demo
+                )
+            )
             if paths:
                 written.append(plot_trajectory_grid(paths, out_dir / "trajectories.png"))
         except ImportError as err:
             figure_note = f"figures skipped: {err}"
-            warnings.warn(figure_note)
+            warnings.warn(figure_note, stacklevel=2)
     elif not figures:
         figure_note = "figures not requested"
     if figure_note:
@@ -409,8 +489,10 @@ def write_report(out_dir, results: Sequence[CellResult], agg: Aggregate, meta: d
         for row in csv_rows(agg):
             writer.writerow({k: ("nan" if isinstance(v, float) and math.isnan(v) else v) for k, v in row.items()})
     js = out_dir / "results.json"
-    payload = {"meta": {**meta, "figures": [p.name for p in written], "figure_note": figure_note},
-               "aggregate": _aggregate_json(agg),
-               "cells": [_cell_json(r, agg.last) for r in results]}
+    payload = {
+        "meta": {**meta, "figures": [p.name for p in written], "figure_note": figure_note},
+        "aggregate": _aggregate_json(agg),
+        "cells": [_cell_json(r, agg.last) for r in results],
+    }
     js.write_text(json.dumps(to_jsonable(payload), indent=2, allow_nan=False))
     return [md, csv_path, js, *written]

@@ -10,6 +10,7 @@ Every runner calls :func:`execute_cell`, which turns an exception of the cell in
 :class:`CellResult` (traceback text kept, also written to ``<cache>/<key>/error.txt``), so one
 failed cell never stops the others.
 """
+
 from __future__ import annotations
 
 import concurrent.futures as cf
@@ -85,8 +86,12 @@ def execute_cell(cell_fn: CellFn, cell: Cell, cache_dir) -> CellResult:
 def _report(done: int, total: int, result: CellResult) -> None:
     last = f"cost {result.metrics[-1]['cost']:.1f}" if result.metrics else "no iterations"
     what = result.error.strip().splitlines()[-1] if result.error else last
-    print(f"[{done}/{total}] {result.task}/{result.method}/s{result.seed}: {result.status} "
-          f"({result.wall_s:.1f} s) {what}", file=sys.stderr, flush=True)
+    print(
+        f"[{done}/{total}] {result.task}/{result.method}/s{result.seed}: {result.status} "
+        f"({result.wall_s:.1f} s) {what}",
+        file=sys.stderr,
+        flush=True,
+    )
 
 
 def _run_serial(cells, cache_dir, cell_fn, on_result):
@@ -122,7 +127,9 @@ def import_ray():
     try:
         import ray
     except ImportError as err:
-        raise ImportError("the ray runner needs Ray: pip install 'torchrl_salved[ray]' (or pip install 'ray>=2.9')") from err
+        raise ImportError(
+            "the ray runner needs Ray: pip install 'torchrl_salved[ray]' (or pip install 'ray>=2.9')"
+        ) from err
     return ray
 
 

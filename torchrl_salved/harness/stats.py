@@ -5,6 +5,7 @@ dependency. The t distribution function is written through the regularised incom
 function, evaluated by its continued fraction (Lentz's method); the quantile is found by
 bisection on it, to about 1e-12.
 """
+
 from __future__ import annotations
 
 import math
@@ -155,8 +156,15 @@ class Interval:
 
     def as_dict(self) -> dict:
         """The fields and ``half_width`` as a plain dict (JSON-ready apart from nan)."""
-        return {"mean": self.mean, "low": self.low, "high": self.high, "half_width": self.half_width,
-                "std": self.std, "n": self.n, "confidence": self.confidence}
+        return {
+            "mean": self.mean,
+            "low": self.low,
+            "high": self.high,
+            "half_width": self.half_width,
+            "std": self.std,
+            "n": self.n,
+            "confidence": self.confidence,
+        }
 
 
 def t_interval(values: Iterable[float], *, confidence: float = 0.95) -> Interval:

@@ -1,4 +1,5 @@
 """The learned parts of SAVED and SALVED: world model, value functions and safe set."""
+
 from torchrl_salved.models.ensemble import ProbabilisticEnsemble
 from torchrl_salved.models.ensemble_fit import EnsembleFitStats, fit_ensemble
 from torchrl_salved.models.ensemble_value import (

@@ -4,6 +4,7 @@ Reference: Mittal et al. 2020 (Eq. 12-14); SALVED paper Sec. 3.3; SPEC §7. The 
 used by the value's loss and fit (:mod:`torchrl_salved.models.lyapunov`) and by the
 certificate (:mod:`torchrl_salved.certify.certificate`).
 """
+
 from __future__ import annotations
 
 import torch
@@ -31,9 +32,15 @@ def check_margin(owner: str, kind, choices=MARGINS, *, allow_callable: bool = Fa
     return check_choice(owner, "margin", kind, choices)
 
 
-def margin(kind, states: torch.Tensor, v_x: torch.Tensor | None = None, *,
-           goal: torch.Tensor | None = None, goal_radius: float = GOAL_RADIUS,
-           l_s_init: float = 1.0) -> torch.Tensor:
+def margin(
+    kind,
+    states: torch.Tensor,
+    v_x: torch.Tensor | None = None,
+    *,
+    goal: torch.Tensor | None = None,
+    goal_radius: float = GOAL_RADIUS,
+    l_s_init: float = 1.0,
+) -> torch.Tensor:
     """The margin ``m(x)``, one per state, of 0/1 floats (no gradient) or a callable's values.
 
     Args:
@@ -59,8 +66,7 @@ def margin(kind, states: torch.Tensor, v_x: torch.Tensor | None = None, *,
         out = torch.as_tensor(kind(states), dtype=dtype, device=states.device)
         if out.shape != states.shape[:-1]:
             raise ValueError(
-                f"margin: a callable margin must return [N] = {tuple(states.shape[:-1])}, got "
-                f"{tuple(out.shape)}"
+                f"margin: a callable margin must return [N] = {tuple(states.shape[:-1])}, got {tuple(out.shape)}"
             )
         return out
     if kind == "none":
@@ -75,8 +81,9 @@ def margin(kind, states: torch.Tensor, v_x: torch.Tensor | None = None, *,
     return (torch.linalg.vector_norm(e, dim=-1) > goal_radius).to(dtype)
 
 
-def decrease_residual(v_next: torch.Tensor, v_x: torch.Tensor, m: torch.Tensor, *,
-                      lam: float, weight: float) -> torch.Tensor:
+def decrease_residual(
+    v_next: torch.Tensor, v_x: torch.Tensor, m: torch.Tensor, *, lam: float, weight: float
+) -> torch.Tensor:
     """``dV = V(x') - lambda V(x) + w m(x)``: the decrease condition holds where ``dV <= 0``.
 
     Args:

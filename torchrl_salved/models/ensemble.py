@@ -13,6 +13,7 @@ without sorting (both route the rows through :mod:`torchrl_salved.models.members
 :func:`~torchrl_salved.models.ensemble_fit.fit_ensemble` (in ``ensemble_fit.py``, re-exported
 here) fits it.
 """
+
 from __future__ import annotations
 
 import math
@@ -155,9 +156,7 @@ class ProbabilisticEnsemble(nn.Module):
         check_int(owner, "hidden", hidden)
         check_int(owner, "depth", depth)
         if not float(min_log_var) < float(max_log_var):
-            raise ValueError(
-                f"{owner}: min_log_var must be < max_log_var, got {min_log_var!r} >= {max_log_var!r}"
-            )
+            raise ValueError(f"{owner}: min_log_var must be < max_log_var, got {min_log_var!r} >= {max_log_var!r}")
         if weight_decays is None:  # SPEC §3's pattern, stretched to any depth
             weight_decays = (1e-4,) + (2.5e-4,) * (depth - 1) + (5e-4,)
         decays = tuple(float(d) for d in weight_decays)
@@ -244,9 +243,7 @@ class ProbabilisticEnsemble(nn.Module):
                 f"got {tuple(states.shape[:-1])} and {tuple(actions.shape[:-1])}"
             )
 
-    def predict(
-        self, states: torch.Tensor, actions: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor]:
+    def predict(self, states: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Every member's prediction for every row.
 
         Args:
@@ -327,9 +324,7 @@ class ProbabilisticEnsemble(nn.Module):
         out = rows_by_member(self._body, x, m, num, "ProbabilisticEnsemble.predict_members")
         return self._heads(out.reshape(*batch, 2 * self.state_dim))
 
-    def predict_structured(
-        self, states: torch.Tensor, actions: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor]:
+    def predict_structured(self, states: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Member ``p mod E`` for particle ``p`` of the last batch dim (the TSinf layout).
 
         The same numbers as :meth:`predict_members` with ``member = arange(P) % E`` along the
@@ -441,9 +436,7 @@ class ProbabilisticEnsemble(nn.Module):
         in_keys = list(self.in_keys)
         if member_key is None:
             return TensorDictModule(_AllMembers(self), in_keys=in_keys, out_keys=list(out_keys))
-        return TensorDictModule(
-            _OneMemberPerRow(self), in_keys=in_keys + [member_key], out_keys=list(out_keys)
-        )
+        return TensorDictModule(_OneMemberPerRow(self), in_keys=in_keys + [member_key], out_keys=list(out_keys))
 
     # -- training objective ---------------------------------------------------------------
     def loss(self, inputs: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:

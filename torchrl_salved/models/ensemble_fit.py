@@ -2,6 +2,7 @@
 
 Reference: Chua et al., PETS, arXiv:1805.12114 (App. A.1); SPEC §3.
 """
+
 from __future__ import annotations
 
 import time

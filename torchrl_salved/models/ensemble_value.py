@@ -32,12 +32,13 @@ target 0, per-layer weight decay, a Gaussian negative log-likelihood head, 10% o
 held out, the input scaler refit at every fit); ``tuned`` is the default, chosen by
 ``benchmarks/saved_value_ablation.py`` (:data:`RECIPE_DEFAULTS`).
 """
+
 from __future__ import annotations
 
 import copy
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Mapping
 
 import torch
 import torch.nn.functional as F
@@ -93,10 +94,28 @@ RECIPES = ("saved-rl", "tuned")
 """Named recipes; see :data:`RECIPE_DEFAULTS`."""
 
 RECIPE_DEFAULTS: dict[str, dict] = {
-    "saved-rl": dict(target="td0", td_lambda=0.0, bootstrap_from="mean", weight_decay=1.0, head="linear",
-                     scale=1.0, terminal_states="all", holdout_frac=0.1, loss="nll"),
-    "tuned": dict(target="mc", td_lambda=0.5, bootstrap_from="member", weight_decay=1.0, head="linear",
-                  scale=1.0, terminal_states="none", holdout_frac=0.0, loss="mse"),
+    "saved-rl": dict(
+        target="td0",
+        td_lambda=0.0,
+        bootstrap_from="mean",
+        weight_decay=1.0,
+        head="linear",
+        scale=1.0,
+        terminal_states="all",
+        holdout_frac=0.1,
+        loss="nll",
+    ),
+    "tuned": dict(
+        target="mc",
+        td_lambda=0.5,
+        bootstrap_from="member",
+        weight_decay=1.0,
+        head="linear",
+        scale=1.0,
+        terminal_states="none",
+        holdout_frac=0.0,
+        loss="mse",
+    ),
 }
 """The options of each recipe (:func:`resolve_recipe` fills the ones left ``None``). ``tuned``
 differs from ``saved-rl`` in its targets (Monte-Carlo returns that bootstrap ``V(s_T)`` at a
@@ -137,8 +156,13 @@ def resolve_recipe(recipe: str = "tuned", **options) -> dict:
     if unknown:
         raise ValueError(f"resolve_recipe: unknown options {sorted(unknown)}; valid are {sorted(out)}")
     out.update({k: v for k, v in options.items() if v is not None})
-    for name, valid in (("target", TARGETS), ("head", HEADS), ("bootstrap_from", BOOTSTRAP_FROM),
-                        ("terminal_states", TERMINAL_STATES), ("loss", LOSSES)):
+    for name, valid in (
+        ("target", TARGETS),
+        ("head", HEADS),
+        ("bootstrap_from", BOOTSTRAP_FROM),
+        ("terminal_states", TERMINAL_STATES),
+        ("loss", LOSSES),
+    ):
         if out[name] not in valid:
             raise ValueError(f"value {name} must be one of {list(valid)}, got {out[name]!r}")
     for name, low, high in (("td_lambda", 0.0, 1.0), ("holdout_frac", 0.0, 0.5)):
@@ -268,9 +292,7 @@ class EnsembleValue(TensorDictModuleBase):
         if not isinstance(states, torch.Tensor):
             raise TypeError(f"EnsembleValue: states must be a Tensor, got {type(states).__name__}")
         if states.dim() < 1 or states.shape[-1] != self.state_dim:
-            raise ValueError(
-                f"EnsembleValue: states must be [*B, {self.state_dim}], got {tuple(states.shape)}"
-            )
+            raise ValueError(f"EnsembleValue: states must be [*B, {self.state_dim}], got {tuple(states.shape)}")
         return states
 
     def raw(self, x: torch.Tensor, *, target: bool = False) -> tuple[torch.Tensor, torch.Tensor | None]:
@@ -662,10 +684,19 @@ def fit_value_mc(
     states, targets = cost_to_go(demos, observation_key=value.in_keys[0])
     targets = targets.expand(value.num_members, -1)
     return _regress(
-        value, states, targets, epochs=epochs, batch_size=batch_size, bootstrap=bootstrap,
-        generator=generator, progress=progress, where="fit_value_mc", precision=precision,
+        value,
+        states,
+        targets,
+        epochs=epochs,
+        batch_size=batch_size,
+        bootstrap=bootstrap,
+        generator=generator,
+        progress=progress,
+        where="fit_value_mc",
+        precision=precision,
         weight_decay=weight_decay,
-        holdout_frac=holdout_frac, steps_per_epoch=steps_per_epoch,
+        holdout_frac=holdout_frac,
+        steps_per_epoch=steps_per_epoch,
     )
 
 
@@ -727,10 +758,19 @@ def fit_value_td(
     _check_regularisers("fit_value_td", weight_decay, holdout_frac)
     states, targets = td_targets(value, data, lam=lam, bootstrap_from=bootstrap_from, terminal_states=terminal_states)
     return _regress(
-        value, states, targets, epochs=epochs, batch_size=batch_size, bootstrap=bootstrap,
-        generator=generator, progress=progress, where="fit_value_td", precision=precision,
+        value,
+        states,
+        targets,
+        epochs=epochs,
+        batch_size=batch_size,
+        bootstrap=bootstrap,
+        generator=generator,
+        progress=progress,
+        where="fit_value_td",
+        precision=precision,
         weight_decay=weight_decay,
-        holdout_frac=holdout_frac, steps_per_epoch=steps_per_epoch,
+        holdout_frac=holdout_frac,
+        steps_per_epoch=steps_per_epoch,
     )
 
 

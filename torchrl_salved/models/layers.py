@@ -1,4 +1,5 @@
 """Building blocks shared by the learned models: stacked-weight ensemble MLPs and standardisers."""
+
 from __future__ import annotations
 
 import math
@@ -154,9 +155,7 @@ class EnsembleMLP(nn.Module):
         for name, value in (("num_members", num_members), ("hidden", hidden), ("depth", depth)):
             check_int("EnsembleMLP", name, value)
         widths = [in_features] + [hidden] * depth + [out_features]
-        self.layers = nn.ModuleList(
-            EnsembleLinear(num_members, i, o) for i, o in zip(widths[:-1], widths[1:])
-        )
+        self.layers = nn.ModuleList(EnsembleLinear(num_members, i, o) for i, o in zip(widths[:-1], widths[1:]))
         self.activation = activation()
         self.num_members = num_members
 

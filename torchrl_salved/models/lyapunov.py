@@ -45,13 +45,15 @@ Formulations (``formulation=``):
       ``V(x') - V(x) <= -c(x)`` and the rank correlation with the true cost-to-go; results in
       ``benchmarks/results/lyapunov_ablation.md`` and the README).
 """
+
 from __future__ import annotations
 
 import copy
 import math
 import warnings
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import NamedTuple, Sequence
+from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -61,11 +63,11 @@ from torch import nn
 
 from torchrl_salved.data.buffer import DEMO_KEY, cost_to_go, transitions
 from torchrl_salved.envs.pointbot import GOAL_RADIUS
-from torchrl_salved.models.decrease import MARGINS, check_margin, decrease_residual, margin as state_margin
+from torchrl_salved.models.decrease import MARGINS, check_margin, decrease_residual
+from torchrl_salved.models.decrease import margin as state_margin
 from torchrl_salved.models.layers import EnsembleMLP, Standardizer
 from torchrl_salved.models.precision import check_precision, precision_context
 from torchrl_salved.validation import check_choice, check_finite, check_int
-
 
 __all__ = [
     "FORMULATIONS",
@@ -171,9 +173,7 @@ class LyapunovValue(TensorDictModuleBase):
             goal = torch.zeros(state_dim)
         goal = torch.as_tensor(goal, dtype=torch.float32)
         if goal.shape != (state_dim,):
-            raise ValueError(
-                f"LyapunovValue: goal must have shape ({state_dim},), got {tuple(goal.shape)}"
-            )
+            raise ValueError(f"LyapunovValue: goal must have shape ({state_dim},), got {tuple(goal.shape)}")
         self.in_keys = [observation_key]
         self.out_keys = [value_key]
         self.state_dim = state_dim
@@ -201,9 +201,7 @@ class LyapunovValue(TensorDictModuleBase):
     def value(self, obs: torch.Tensor) -> torch.Tensor:
         """``V(obs)``: ``[*B, D_obs] -> [*B, 1]``."""
         if obs.ndim == 0 or obs.shape[-1] != self.state_dim:
-            raise ValueError(
-                f"LyapunovValue: observations must be [*B, {self.state_dim}], got {tuple(obs.shape)}"
-            )
+            raise ValueError(f"LyapunovValue: observations must be [*B, {self.state_dim}], got {tuple(obs.shape)}")
         batch = obs.shape[:-1]
         e = self.error(obs)  # [*B, D]
         z = self.standardizer(e).reshape(1, -1, self.state_dim)  # [1, M, D]
@@ -362,9 +360,7 @@ def lyapunov_loss(
         if target is None:
             raise ValueError(f"lyapunov_loss: formulation {formulation!r} needs target (the MC cost-to-go)")
         if target.shape != v_x.shape:
-            raise ValueError(
-                f"lyapunov_loss: target must have shape {tuple(v_x.shape)}, got {tuple(target.shape)}"
-            )
+            raise ValueError(f"lyapunov_loss: target must have shape {tuple(v_x.shape)}, got {tuple(target.shape)}")
         j_anchor = (torch.log1p(v_x) - torch.log1p(v * target)).pow(2)
         out["J_anchor"] = j_anchor.mean()
         loss = loss + anchor_weight * out["J_anchor"]
@@ -422,8 +418,7 @@ def _weight_decays(value: LyapunovValue, weight_decays: Sequence[float] | None) 
     decays = [float(d) for d in weight_decays]
     if len(decays) != num_layers or any(d < 0 for d in decays):
         raise ValueError(
-            f"fit_lyapunov: weight_decays must be {num_layers} floats >= 0 (one per layer), got "
-            f"{tuple(weight_decays)}"
+            f"fit_lyapunov: weight_decays must be {num_layers} floats >= 0 (one per layer), got {tuple(weight_decays)}"
         )
     return decays
 
@@ -555,8 +550,9 @@ def fit_lyapunov(
     if calibrate and first_fit and pairs.target is not None:
         _scale_from_demos(value, pairs, v)
     optimizer = _fit_optimizer(value, lr)
-    terms = dict(formulation=formulation, lam=lam, v=v, eps=eps, rho=rho,
-                 anchor_weight=anchor_weight, relative=relative)
+    terms = dict(
+        formulation=formulation, lam=lam, v=v, eps=eps, rho=rho, anchor_weight=anchor_weight, relative=relative
+    )
     gen = generator if generator is not None else torch.Generator()
     good = _snapshot(value, optimizer)
     history: list[dict] = []
@@ -575,8 +571,10 @@ def fit_lyapunov(
         history.append({"epoch": epoch, "loss": last_loss, "v_median": v_med, "l_s": l_s_now})
         good = _snapshot(value, optimizer)
         if progress:
-            print(f"fit_lyapunov[{formulation}] epoch {epoch}/{epochs}: loss {last_loss:.4g}, "
-                  f"median V {v_med:.4g}, l_s {l_s_now:.4g}")
+            print(
+                f"fit_lyapunov[{formulation}] epoch {epoch}/{epochs}: loss {last_loss:.4g}, "
+                f"median V {v_med:.4g}, l_s {l_s_now:.4g}"
+            )
     diverged = reason is not None
     if diverged:
         value.load_state_dict(good[0])
@@ -587,8 +585,9 @@ def fit_lyapunov(
             RuntimeWarning,
             stacklevel=2,
         )
-    return _fit_diagnostics(value, pairs, formulation, margin, lam, v, steps, last_loss, last_terms,
-                            diverged, reason, history)
+    return _fit_diagnostics(
+        value, pairs, formulation, margin, lam, v, steps, last_loss, last_terms, diverged, reason, history
+    )
 
 
 class _FitPairs(NamedTuple):
@@ -668,8 +667,9 @@ def _snapshot(value: LyapunovValue, optimizer: torch.optim.Optimizer):
     return copy.deepcopy(value.state_dict()), copy.deepcopy(optimizer.state_dict())
 
 
-def _batch_loss(value: LyapunovValue, pairs: _FitPairs, idx: torch.Tensor, margin: str,
-                terms: dict, decays: list[float]) -> dict[str, torch.Tensor]:
+def _batch_loss(
+    value: LyapunovValue, pairs: _FitPairs, idx: torch.Tensor, margin: str, terms: dict, decays: list[float]
+) -> dict[str, torch.Tensor]:
     """:func:`lyapunov_loss` of the pairs ``idx`` plus the weight decay."""
     obs, next_obs, target = pairs.obs, pairs.next_obs, pairs.target
     v_both = value(torch.cat([obs[idx], next_obs[idx]]))[..., 0]  # [2 b]: V(x), then V(x')
@@ -685,8 +685,19 @@ def _batch_loss(value: LyapunovValue, pairs: _FitPairs, idx: torch.Tensor, margi
     return out
 
 
-def _fit_epoch(value, optimizer, pairs: _FitPairs, gen, batch_size: int, margin: str, terms: dict,
-               decays: list[float], precision: str, epoch: int, steps: int):
+def _fit_epoch(
+    value,
+    optimizer,
+    pairs: _FitPairs,
+    gen,
+    batch_size: int,
+    margin: str,
+    terms: dict,
+    decays: list[float],
+    precision: str,
+    epoch: int,
+    steps: int,
+):
     """One pass of minibatch Adam over the pairs, in a fresh random order from ``gen``.
 
     Returns ``(sums, count, steps, reason)``: the sums of the loss terms over the batches, the
@@ -730,8 +741,9 @@ def _divergence_check(value: LyapunovValue, obs: torch.Tensor, max_value: float,
     return v_med, None
 
 
-def _fit_diagnostics(value, pairs: _FitPairs, formulation, margin, lam, v, steps, last_loss,
-                     last_terms, diverged, reason, history) -> LyapunovFitStats:
+def _fit_diagnostics(
+    value, pairs: _FitPairs, formulation, margin, lam, v, steps, last_loss, last_terms, diverged, reason, history
+) -> LyapunovFitStats:
     """Set ``l_s`` from the demos (cost-unit formulations), count the fit, and measure the decrease."""
     obs, is_demo = pairs.obs, pairs.is_demo
     with torch.no_grad():
@@ -740,8 +752,10 @@ def _fit_diagnostics(value, pairs: _FitPairs, formulation, margin, lam, v, steps
         if formulation in _COST_UNITS and bool(torch.isfinite(v_all).all()):
             demo_v = v_all[is_demo] if is_demo is not None and bool(is_demo.any()) else v_all
             value.l_s.copy_(demo_v.max())
-        m_all = pairs.static_margin if pairs.static_margin is not None else lyapunov_margin(
-            obs, v_all, margin=margin, l_s_init=value.l_s_init
+        m_all = (
+            pairs.static_margin
+            if pairs.static_margin is not None
+            else lyapunov_margin(obs, v_all, margin=margin, l_s_init=value.l_s_init)
         )
         d_v = decrease_residual(v_next_all, v_all, m_all, lam=lam, weight=v)
         holds = d_v <= 0

@@ -12,9 +12,10 @@ row and step, TSinf fixes one per particle for the whole rollout); SPEC §3.
 ``run(block [E', C, D_in], members) -> [E', C, D_out]`` is the ensemble body evaluated on the
 members ``members`` (a slice or index tensor of them, ``None`` for all).
 """
+
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import torch
 
@@ -36,8 +37,7 @@ def ts1_members(num_members: int, batch_shape, generator=None, device=None) -> t
     return torch.randint(num_members, batch_shape, generator=generator, device=device)
 
 
-def rows_by_member(run: Callable, x: torch.Tensor, member: torch.Tensor, num_members: int,
-                   owner: str) -> torch.Tensor:
+def rows_by_member(run: Callable, x: torch.Tensor, member: torch.Tensor, num_members: int, owner: str) -> torch.Tensor:
     """Row ``i`` of ``x [M, D_in]`` through member ``member[i]`` (int64 ``[M]``, ``M >= 1``): ``[M, D_out]``.
 
     Only the members that have rows are evaluated. When every row has the same member, the
@@ -54,9 +54,7 @@ def rows_by_member(run: Callable, x: torch.Tensor, member: torch.Tensor, num_mem
     try:
         counts = torch.bincount(m, minlength=num)  # [E] (longer if an index >= E)
     except RuntimeError as err:  # negative indices
-        raise ValueError(
-            f"{owner}: member indices must lie in [0, {num}), got a negative one ({err})"
-        ) from None
+        raise ValueError(f"{owner}: member indices must lie in [0, {num}), got a negative one ({err})") from None
     if counts.shape[0] != num:
         raise ValueError(f"{owner}: member indices must lie in [0, {num}), got one >= {num}")
     counts = counts.tolist()  # the one host synchronisation
@@ -72,8 +70,7 @@ def rows_by_member(run: Callable, x: torch.Tensor, member: torch.Tensor, num_mem
         m = lookup[m]
         counts = [counts[e] for e in active]
         contiguous = active[-1] - active[0] == k - 1
-        select = (slice(active[0], active[-1] + 1) if contiguous
-                  else torch.tensor(active, device=x.device))
+        select = slice(active[0], active[-1] + 1) if contiguous else torch.tensor(active, device=x.device)
     else:
         select = None
     order = torch.argsort(m, stable=True)  # [M], rows grouped by member
@@ -90,8 +87,7 @@ def rows_by_member(run: Callable, x: torch.Tensor, member: torch.Tensor, num_mem
     return out.reshape(k * cap, out.shape[-1])[slot]  # [M, D_out]
 
 
-def tsinf_rows(run: Callable, norm: Callable, x: torch.Tensor, num_members: int,
-               d_out: int) -> torch.Tensor:
+def tsinf_rows(run: Callable, norm: Callable, x: torch.Tensor, num_members: int, d_out: int) -> torch.Tensor:
     """``x [*B, P, D_in]`` through member ``p mod E`` for particle ``p``: ``[*B, P, D_out]``.
 
     The numbers of :func:`rows_by_member` with :func:`tsinf_members` along the last batch dim

@@ -7,6 +7,7 @@ so a planner steps it from any batch shape exactly as it would step the true tas
 next state comes from the model. Reward and violation are the task's own functions of the
 imagined states.
 """
+
 from __future__ import annotations
 
 import torch
@@ -133,13 +134,15 @@ class EnsembleModelEnv(ModelBasedEnvBase):
             raise ValueError(f"{owner}: member_key must be a non-empty str, got {member_key!r}")
         for name in ("step_cost", "in_obstacle"):
             if not callable(getattr(task_env, name, None)):
-                raise ValueError(f"{owner}: task_env must have a tensor method {name}(states); "
-                                 f"{type(task_env).__name__} has none")
+                raise ValueError(
+                    f"{owner}: task_env must have a tensor method {name}(states); {type(task_env).__name__} has none"
+                )
         obs_keys = set(task_env.observation_spec.keys())
         missing = {"observation", "step_count", "violation"} - obs_keys
         if missing:
-            raise ValueError(f"{owner}: task_env's observation_spec lacks {sorted(missing)}; "
-                             f"got keys {sorted(obs_keys)}")
+            raise ValueError(
+                f"{owner}: task_env's observation_spec lacks {sorted(missing)}; got keys {sorted(obs_keys)}"
+            )
         obs_dim = task_env.observation_spec["observation"].shape[-1]
         act_dim = task_env.action_spec.shape[-1]
         if (obs_dim, act_dim) != (ensemble.state_dim, ensemble.action_dim):
@@ -154,16 +157,14 @@ class EnsembleModelEnv(ModelBasedEnvBase):
         self.propagation = propagation
         self.member_key = member_key
         self.sample = bool(sample)
-        if max_steps is not None and (isinstance(max_steps, bool) or not isinstance(max_steps, int)
-                                      or max_steps < 1):
+        if max_steps is not None and (isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1):
             raise ValueError(f"{owner}: max_steps must be None or an int >= 1, got {max_steps!r}")
         self.max_steps = max_steps
         self.precision = precision
         self._make_spec(task_env)
         if generator is not None:
             if torch.device(generator.device).type != self.device.type:
-                raise ValueError(f"{owner}: generator must be on {self.device}, got one on "
-                                 f"{generator.device}")
+                raise ValueError(f"{owner}: generator must be on {self.device}, got one on {generator.device}")
             self.rng = generator
         else:
             self._set_seed(seed)
@@ -174,8 +175,9 @@ class EnsembleModelEnv(ModelBasedEnvBase):
         if self.max_steps is None:
             count = Unbounded(shape=(*self.batch_size, 1), dtype=torch.int64, device=self.device)
         else:
-            count = Bounded(low=0, high=self.max_steps, shape=(*self.batch_size, 1), dtype=torch.int64,
-                            device=self.device)
+            count = Bounded(
+                low=0, high=self.max_steps, shape=(*self.batch_size, 1), dtype=torch.int64, device=self.device
+            )
         for name in ("observation_spec", "state_spec"):
             spec = getattr(self, name)
             if "step_count" in spec.keys():
@@ -318,9 +320,7 @@ class EnsembleModelEnv(ModelBasedEnvBase):
             (torch.Size([3, 20, 4]), torch.Size([3, 20, 1]))
         """
         if step_count is None:
-            step_count = torch.zeros(
-                (*observation.shape[:-1], 1), dtype=torch.int64, device=observation.device
-            )
+            step_count = torch.zeros((*observation.shape[:-1], 1), dtype=torch.int64, device=observation.device)
         next_obs = self.transition_tensors(observation, action, member=member)
         reward, violation = self.outcome_tensors(observation, next_obs)
         next_count = step_count + 1
@@ -394,9 +394,7 @@ class EnsembleModelEnv(ModelBasedEnvBase):
             return self.transition_tensors
         low, high = self._action_low, self._action_high
         rng = self.rng if self.sample else None
-        predict = self._modules["world_model"].structured_fn(
-            "bf16" if self.precision == "bf16" else None
-        )
+        predict = self._modules["world_model"].structured_fn("bf16" if self.precision == "bf16" else None)
 
         def transition(obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
             if low is not None:

@@ -14,6 +14,7 @@ the products accumulate in fp32) and keeps everything else in fp32. On CPUs with
 bf16 path under it (:func:`bf16_autocast_active`). On CUDA, ``"fp32"`` also lets the products
 use TF32 inside the context.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -40,9 +41,7 @@ def check_precision(owner: str, value, name: str = "precision") -> str:
 
 def bf16_autocast_active(device_type: str) -> bool:
     """Whether a bf16 :func:`torch.autocast` is active for ``device_type`` (``"cpu"``, ``"cuda"``)."""
-    return torch.is_autocast_enabled(device_type) and (
-        torch.get_autocast_dtype(device_type) == torch.bfloat16
-    )
+    return torch.is_autocast_enabled(device_type) and (torch.get_autocast_dtype(device_type) == torch.bfloat16)
 
 
 @contextlib.contextmanager

@@ -24,6 +24,7 @@ coordinates ~100), and bound its rounding error: a query whose nearest distance 
 that bound of the threshold is re-checked with the direct formula. The result is therefore
 identical to a brute-force ``((s - b)**2).sum(-1).min() <= threshold**2``.
 """
+
 from __future__ import annotations
 
 import math
@@ -46,9 +47,7 @@ of the product formula against the direct one, on centred coordinates."""
 _METHODS = ("auto", "band", "matmul")
 
 
-def safe_states(
-    data: ReplayBuffer | TensorDictBase, *, observation_key: str = "observation"
-) -> torch.Tensor:
+def safe_states(data: ReplayBuffer | TensorDictBase, *, observation_key: str = "observation") -> torch.Tensor:
     """The states that fill the safe set: every state of the demos and of successful episodes.
 
     Rows are selected when ``"is_demo"`` or ``"episode_success"`` is true (the keys written by
@@ -346,10 +345,7 @@ class SafeSet(TensorDictModuleBase):
         """Direct ``((q - b)**2).sum(-1).min() <= t^2`` against every stored state, in blocks."""
         stored = self._storage[: self._num_stored]
         rows = max(1, _BLOCK_ELEMENTS // (stored.shape[0] * self.state_dim))
-        out = [
-            ((q[:, None, :] - stored[None]) ** 2).sum(-1).amin(-1) <= self._threshold_sq
-            for q in query.split(rows)
-        ]
+        out = [((q[:, None, :] - stored[None]) ** 2).sum(-1).amin(-1) <= self._threshold_sq for q in query.split(rows)]
         return torch.cat(out)
 
     def _block_min(self, query: torch.Tensor, stored: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -369,9 +365,7 @@ class SafeSet(TensorDictModuleBase):
         q_sq = (q * q).sum(-1)  # [Q]
         # Rounding of the product (in its dtype) plus that of the direct formula near t^2.
         eps, eps_direct = torch.finfo(q.dtype).eps, torch.finfo(query.dtype).eps
-        margin = (_MARGIN_FACTOR * (self.state_dim + 2)) * (
-            eps * (q_sq + b_sq.max()) + eps_direct * self._threshold_sq
-        )
+        margin = (_MARGIN_FACTOR * (self.state_dim + 2)) * (eps * (q_sq + b_sq.max()) + eps_direct * self._threshold_sq)
         rows = max(1, _BLOCK_ELEMENTS // q.shape[0])
         best = torch.full_like(q_sq, math.inf)
         for start in range(0, b.shape[0], rows):
@@ -403,11 +397,11 @@ class SafeSet(TensorDictModuleBase):
         hi = torch.searchsorted(coord, high + self.threshold + slack, right=True)
         approx = torch.full((n,), math.inf, dtype=query.dtype, device=query.device)
         margin = torch.zeros(n, dtype=query.dtype, device=query.device)
-        for c, (l, h) in enumerate(zip(lo.tolist(), hi.tolist())):
-            if h <= l:
+        for c, (first, last) in enumerate(zip(lo.tolist(), hi.tolist())):
+            if last <= first:
                 continue  # no stored state in the band: the chunk stays unsafe
             s = slice(c * chunk, (c + 1) * chunk)
-            approx[s], margin[s] = self._block_min(sorted_query[s], stored[l:h])
+            approx[s], margin[s] = self._block_min(sorted_query[s], stored[first:last])
         inside = torch.empty_like(finite)
         inside[order] = self._decide(sorted_query, approx, margin)
         return inside

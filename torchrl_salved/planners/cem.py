@@ -3,9 +3,11 @@
 Reference: Thananjeyan et al., SAVED, arXiv:1905.13402 (Alg. 1, the constrained CEM);
 Chua et al., PETS, arXiv:1805.12114 (TSinf particles, truncated-normal CEM); SPEC §4.
 """
+
 from __future__ import annotations
 
 import math
+
 import torch
 from tensordict import NestedKey, TensorDictBase, unravel_key
 from tensordict.nn import TensorDictModuleBase
@@ -260,9 +262,7 @@ class SafeCEMPlanner(MPCPlannerBase):
         self.num_candidates = check_int(_OWNER, "num_candidates", num_candidates)
         self.top_k = check_int(_OWNER, "top_k", top_k)
         if top_k > num_candidates:
-            raise ValueError(
-                f"SafeCEMPlanner: top_k must be <= num_candidates = {num_candidates}, got {top_k}"
-            )
+            raise ValueError(f"SafeCEMPlanner: top_k must be <= num_candidates = {num_candidates}, got {top_k}")
         self.num_particles = check_int(_OWNER, "num_particles", num_particles)
         self.beta = check_float(_OWNER, "beta", beta, 0.0, 1.0)
         self.alpha = check_float(_OWNER, "alpha", alpha, 0.0, 1.0, high_open=True)
@@ -284,8 +284,10 @@ class SafeCEMPlanner(MPCPlannerBase):
             )
         if generator is not None and not isinstance(generator, torch.Generator):
             raise TypeError(f"SafeCEMPlanner: generator must be a torch.Generator, got {generator!r}")
-        if generator is not None and env.device is not None and (
-            torch.device(generator.device).type != torch.device(env.device).type
+        if (
+            generator is not None
+            and env.device is not None
+            and (torch.device(generator.device).type != torch.device(env.device).type)
         ):
             raise ValueError(
                 f"SafeCEMPlanner: generator must be on the env's device {env.device}, got one on "
@@ -318,12 +320,21 @@ class SafeCEMPlanner(MPCPlannerBase):
         self._carry_keys = carry_keys(env, action_key, self._reward_out_key)
         self._member = member_layout(env)
         self._step_rollout_keys = StepRolloutKeys(
-            action_key, self._reward_out_key, self._done_out_keys, self._carry_keys,
-            constraint_key, observation_key,
+            action_key,
+            self._reward_out_key,
+            self._done_out_keys,
+            self._carry_keys,
+            constraint_key,
+            observation_key,
         )
         self._tensor_step = find_tensor_step(
-            env, carry=self._carry_keys, member=self._member, reward_key=self._reward_out_key,
-            done_keys=self._done_out_keys, action_key=action_key, observation_key=observation_key,
+            env,
+            carry=self._carry_keys,
+            member=self._member,
+            reward_key=self._reward_out_key,
+            done_keys=self._done_out_keys,
+            action_key=action_key,
+            observation_key=observation_key,
             constraint_key=constraint_key,
         )
         self._step_keys = step_keys(env)  # what a ModelBasedEnvBase's _step returns
@@ -422,8 +433,7 @@ class SafeCEMPlanner(MPCPlannerBase):
                 ids = ids.squeeze(-1)
             if ids.shape != batch:
                 raise ValueError(
-                    f"SafeCEMPlanner.reset: a mask must have the batch shape {tuple(batch)}, "
-                    f"got {tuple(ids.shape)}"
+                    f"SafeCEMPlanner.reset: a mask must have the batch shape {tuple(batch)}, got {tuple(ids.shape)}"
                 )
             ids = ids.reshape(-1)
         elif ids.numel() and (ids.min() < -flat.shape[0] or ids.max() >= flat.shape[0]):
@@ -491,11 +501,17 @@ class SafeCEMPlanner(MPCPlannerBase):
 
     def _expand(self, tensordict: TensorDictBase, num_candidates: int) -> TensorDictBase:
         """``[*B] -> [*B, N, P]`` rollout start; TSinf member ``p % E`` on particle ``p``."""
-        return expand_start(tensordict, num_candidates, self.num_particles,
-                            ("next", self.action_key, self.diagnostics_key), self._member)
+        return expand_start(
+            tensordict,
+            num_candidates,
+            self.num_particles,
+            ("next", self.action_key, self.diagnostics_key),
+            self._member,
+        )
 
-    def _imagine(self, start: TensorDictBase, actions: torch.Tensor, record: bool = False,
-                 prepared: TensorRollout | None = None):
+    def _imagine(
+        self, start: TensorDictBase, actions: torch.Tensor, record: bool = False, prepared: TensorRollout | None = None
+    ):
         """Roll ``actions [*B, N, H, D]`` out from ``start [*B, N, P]`` with the env's tensor step
         (:func:`~torchrl_salved.planners.rollout.tensor_rollout`) or step by step
         (:func:`~torchrl_salved.planners.rollout.step_rollout`).
@@ -511,11 +527,18 @@ class SafeCEMPlanner(MPCPlannerBase):
             horizon = actions.shape[-2]
             if prepared is None or prepared.horizon != horizon or prepared.batch != start.batch_size:
                 prepared = self._prepare_tensor_rollouts(start, horizon)
-            return tensor_rollout(self._tensor_step, prepared, start, actions,
-                                  constrained=self.constraint_key is not None, record=record)
-        return step_rollout(self._step_fn(start), start, actions, keys=self._step_rollout_keys,
-                            action_shape=self._action_shape, env_name=type(self.env).__name__,
-                            record=record)
+            return tensor_rollout(
+                self._tensor_step, prepared, start, actions, constrained=self.constraint_key is not None, record=record
+            )
+        return step_rollout(
+            self._step_fn(start),
+            start,
+            actions,
+            keys=self._step_rollout_keys,
+            action_shape=self._action_shape,
+            env_name=type(self.env).__name__,
+            record=record,
+        )
 
     def _step_fn(self, start: TensorDictBase):
         """The step of a ``_step`` rollout from ``start``
@@ -534,8 +557,9 @@ class SafeCEMPlanner(MPCPlannerBase):
 
     def _prepare_tensor_rollouts(self, start: TensorDictBase, horizon: int) -> TensorRollout:
         """What every tensor-step rollout of one planning call from ``start [*B, N, P]`` shares."""
-        return prepare_tensor_rollout(self._tensor_step, start, horizon, self._action_shape,
-                                      self.constraint_key is not None)
+        return prepare_tensor_rollout(
+            self._tensor_step, start, horizon, self._action_shape, self.constraint_key is not None
+        )
 
     def _terminal(self, final: TensorDictBase):
         """Terminal value ``[*B, N, P]`` (or ``None``) and safe-set miss ``[*B, N, P]`` (or ``None``)."""
@@ -586,9 +610,7 @@ class SafeCEMPlanner(MPCPlannerBase):
         misses = zeros if miss is None else miss.sum(-1)
         violations = zeros if violated is None else violated.sum(-1)
         constraint_ok = violations <= self._allowed_violations
-        spec_cost = torch.where(
-            finite & constraint_ok, base + self.infeasible_cost * misses / P, self.infeasible_cost
-        )
+        spec_cost = torch.where(finite & constraint_ok, base + self.infeasible_cost * misses / P, self.infeasible_cost)
         feasible = finite & constraint_ok & (misses == 0)
         # rank: 0 if feasible; else violations (when too many) + misses; non-finite last
         rank = torch.where(constraint_ok, zeros, violations) + misses
@@ -678,9 +700,7 @@ class SafeCEMPlanner(MPCPlannerBase):
             iterations += 1
             all_nonfinite = bad.amax() == self.num_candidates
             if self.min_variance > 0:  # one synchronisation for both tests
-                all_nonfinite, converged = torch.stack(
-                    [all_nonfinite, var.amax() < self.min_variance]
-                ).tolist()
+                all_nonfinite, converged = torch.stack([all_nonfinite, var.amax() < self.min_variance]).tolist()
             else:  # a variance is never below 0
                 all_nonfinite, converged = bool(all_nonfinite), False
             if all_nonfinite:
@@ -702,8 +722,9 @@ class SafeCEMPlanner(MPCPlannerBase):
         fallback = ~feasible.any(-1)  # [*B]
         extras = {}
         if self.diagnostics or self.return_plan:
-            extras = self._diagnostics(tensordict, spec_cost, rank, base, feasible, fallback,
-                                       nonfinite_count, iterations, mean)
+            extras = self._diagnostics(
+                tensordict, spec_cost, rank, base, feasible, fallback, nonfinite_count, iterations, mean
+            )
         counts = (fallback.sum(), nonfinite_count.sum())
         return mean[..., 0, :].reshape(*batch, *self._action_shape), mean, counts, extras
 
@@ -715,8 +736,9 @@ class SafeCEMPlanner(MPCPlannerBase):
             self._num_fallbacks = self._num_fallbacks + fallbacks
             self._num_nonfinite = self._num_nonfinite + nonfinite
 
-    def _diagnostics(self, tensordict, spec_cost, rank, base, feasible, fallback,
-                     nonfinite_count, iterations, mean) -> dict:
+    def _diagnostics(
+        self, tensordict, spec_cost, rank, base, feasible, fallback, nonfinite_count, iterations, mean
+    ) -> dict:
         """The diagnostics keys (``(diagnostics_key, name)``) and their tensors ``[*B, ...]``."""
         batch = tensordict.batch_size
         key = self.diagnostics_key
@@ -727,9 +749,7 @@ class SafeCEMPlanner(MPCPlannerBase):
             out[key, "feasible_fraction"] = feasible.float().mean(-1, keepdim=True)
             out[key, "fallback"] = fallback.unsqueeze(-1)
             out[key, "num_nonfinite"] = nonfinite_count.unsqueeze(-1)
-            out[key, "num_iterations"] = torch.full(
-                (*batch, 1), iterations, dtype=torch.int64, device=mean.device
-            )
+            out[key, "num_iterations"] = torch.full((*batch, 1), iterations, dtype=torch.int64, device=mean.device)
         if self.return_plan:
             out[key, "plan"] = mean.reshape(*batch, self.planning_horizon, *self._action_shape)
             start = self._expand(tensordict, 1)  # [*B, 1, P]

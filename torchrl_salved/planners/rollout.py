@@ -24,9 +24,11 @@ Two engines give the same numbers (tested bit for bit):
 Under ``precision="bf16"`` the steps run in the planner's precision context and their floating
 outputs are cast back to their spec dtypes (:func:`spec_dtypes`).
 """
+
 from __future__ import annotations
 
-from typing import Callable, Mapping, NamedTuple, Protocol
+from collections.abc import Callable, Mapping
+from typing import NamedTuple, Protocol
 
 import torch
 from tensordict import NestedKey, TensorDictBase, unravel_key
@@ -152,10 +154,7 @@ def strip_next(key: NestedKey, name: str) -> NestedKey:
     """``("next", *rest) -> rest``: the key as it appears in the output of ``env._step``."""
     key = unravel_key(key)
     if not isinstance(key, tuple) or len(key) < 2 or key[0] != "next":
-        raise ValueError(
-            f"SafeCEMPlanner: {name} must be a key under 'next' such as ('next', 'reward'), "
-            f"got {key!r}"
-        )
+        raise ValueError(f"SafeCEMPlanner: {name} must be a key under 'next' such as ('next', 'reward'), got {key!r}")
     rest = key[1:]
     return rest[0] if len(rest) == 1 else rest
 
@@ -175,7 +174,8 @@ def termination_keys(env) -> list[NestedKey]:
     chosen = [k for k in keys if k[-1] == "terminated" or (k[-1] == "done" and (*k[:-1], "terminated") not in keys)]
     prefixes = [k[:-1] for k in chosen]
     return [
-        unravel_key(("next", *k)) for k, prefix in zip(chosen, prefixes)
+        unravel_key(("next", *k))
+        for k, prefix in zip(chosen, prefixes)
         if not any(len(other) < len(prefix) and prefix[: len(other)] == other for other in prefixes)
     ]
 
@@ -205,7 +205,7 @@ def member_layout(env) -> MemberLayout | None:
     return MemberLayout(
         member_key,
         check_int("SafeCEMPlanner", "env.num_members", int(env.num_members)),
-        tuple(spec.shape[len(env.batch_size):]),
+        tuple(spec.shape[len(env.batch_size) :]),
         spec.dtype,
     )
 
@@ -222,8 +222,9 @@ def spec_dtypes(env, keys: list) -> dict:
 
 
 # -- the start ----------------------------------------------------------------------------
-def expand_start(tensordict: TensorDictBase, num_candidates: int, num_particles: int,
-                 exclude: tuple, member: MemberLayout | None) -> TensorDictBase:
+def expand_start(
+    tensordict: TensorDictBase, num_candidates: int, num_particles: int, exclude: tuple, member: MemberLayout | None
+) -> TensorDictBase:
     """``[*B] -> [*B, N, P]`` rollout start without the ``exclude`` keys; TSinf member ``p % E``
     on particle ``p`` when ``member`` is given."""
     batch = tensordict.batch_size
@@ -237,9 +238,17 @@ def expand_start(tensordict: TensorDictBase, num_candidates: int, num_particles:
 
 
 # -- the tensor-step engine -----------------------------------------------------------------
-def find_tensor_step(env, *, carry: list, member: MemberLayout | None, reward_key: NestedKey,
-                     done_keys: list, action_key: NestedKey, observation_key: NestedKey,
-                     constraint_key: NestedKey | None) -> TensorStep | None:
+def find_tensor_step(
+    env,
+    *,
+    carry: list,
+    member: MemberLayout | None,
+    reward_key: NestedKey,
+    done_keys: list,
+    action_key: NestedKey,
+    observation_key: NestedKey,
+    constraint_key: NestedKey | None,
+) -> TensorStep | None:
     """The env's tensor step when it gives what ``_step`` gives for the planner's keys, else ``None``.
 
     The env's class must define the :data:`TENSOR_STEP_METHODS` of :class:`TensorStepEnv` beside
@@ -279,8 +288,9 @@ def find_tensor_step(env, *, carry: list, member: MemberLayout | None, reward_ke
     return TensorStep(env.transition_fn, env.outcome_tensors, env.done_tensors, own, action_key)
 
 
-def prepare_tensor_rollout(step: TensorStep, start: TensorDictBase, horizon: int,
-                           action_shape: torch.Size, constrained: bool) -> TensorRollout:
+def prepare_tensor_rollout(
+    step: TensorStep, start: TensorDictBase, horizon: int, action_shape: torch.Size, constrained: bool
+) -> TensorRollout:
     """The :class:`TensorRollout` of ``start [*B, N, P]``: the bound transition and the start tensors."""
     bnp = start.batch_size
     obs = start.get(step.keys["observation"])  # [*B, N, P, D_obs]
@@ -289,14 +299,25 @@ def prepare_tensor_rollout(step: TensorStep, start: TensorDictBase, horizon: int
         count0 = torch.zeros((*bnp, 1), dtype=torch.int64, device=obs.device)
     flag = start.get(step.keys["violation"], None) if constrained else None
     return TensorRollout(
-        transition=step.transition_fn(), horizon=horizon, batch=bnp, observation=obs,
-        step_count=count0, action_shape=(*bnp, *action_shape),
+        transition=step.transition_fn(),
+        horizon=horizon,
+        batch=bnp,
+        observation=obs,
+        step_count=count0,
+        action_shape=(*bnp, *action_shape),
         start_violation=None if flag is None else flag.reshape(*bnp, -1).any(-1),
     )
 
 
-def tensor_rollout(step: TensorStep, shared: TensorRollout, start: TensorDictBase,
-                   actions: torch.Tensor, *, constrained: bool, record: bool = False):
+def tensor_rollout(
+    step: TensorStep,
+    shared: TensorRollout,
+    start: TensorDictBase,
+    actions: torch.Tensor,
+    *,
+    constrained: bool,
+    record: bool = False,
+):
     """Roll ``actions [*B, N, H, D]`` out from ``start [*B, N, P]`` through the env's tensor step.
 
     Only the state transition runs step by step; rewards and violations are computed for all
@@ -365,9 +386,16 @@ def make_step(env, start: TensorDictBase, required: list, dtypes: dict, selected
     return restored
 
 
-def step_rollout(step: Callable, start: TensorDictBase, actions: torch.Tensor, *,
-                 keys: StepRolloutKeys, action_shape: torch.Size, env_name: str,
-                 record: bool = False):
+def step_rollout(
+    step: Callable,
+    start: TensorDictBase,
+    actions: torch.Tensor,
+    *,
+    keys: StepRolloutKeys,
+    action_shape: torch.Size,
+    env_name: str,
+    record: bool = False,
+):
     """Roll ``actions [*B, N, H, D]`` out from ``start [*B, N, P]`` with ``step`` (:func:`make_step`).
 
     Returns:

@@ -14,6 +14,7 @@ those of ``env._step`` (tested bit for bit in fp32).
 Anything else (an overridden ``_step``, hooks, functional parameters, nested keys, modules
 with options that change the call) gets ``None``, and the planner keeps ``env._step``.
 """
+
 from __future__ import annotations
 
 import torch
@@ -30,8 +31,7 @@ from torchrl_salved.models.precision import bf16_autocast_active
 __all__ = ["plain_sequential", "world_model_step"]
 
 _ACTIVATIONS = {nn.SiLU: F.silu, nn.ReLU: F.relu, nn.Tanh: torch.tanh, nn.Sigmoid: torch.sigmoid}
-_INPLACE = {nn.SiLU: torch._C._nn.silu_, nn.ReLU: torch.relu_, nn.Tanh: torch.tanh_,
-            nn.Sigmoid: torch.sigmoid_}
+_INPLACE = {nn.SiLU: torch._C._nn.silu_, nn.ReLU: torch.relu_, nn.Tanh: torch.tanh_, nn.Sigmoid: torch.sigmoid_}
 
 
 def _no_hooks(module: nn.Module) -> bool:
@@ -190,8 +190,7 @@ def world_model_step(env, start: TensorDictBase, required: list, dtypes: dict, s
                     out = (out,)
             if len(out) != len(out_keys):
                 raise RuntimeError(
-                    f"SafeCEMPlanner: a world-model module returned {len(out)} tensors for the "
-                    f"out_keys {out_keys}"
+                    f"SafeCEMPlanner: a world-model module returned {len(out)} tensors for the out_keys {out_keys}"
                 )
             for k, v in zip(out_keys, out):
                 values[k] = v if type(v) is torch.Tensor else TensorDict.from_any(v)

@@ -1,4 +1,5 @@
 """The iterative learning-MPC loop, its configuration and its command line."""
+
 from torchrl_salved.config import (
     METHODS,
     PRESETS,

@@ -1,4 +1,5 @@
 """``python -m torchrl_salved.train``: the same as ``salved-train``."""
+
 import sys
 
 from torchrl_salved.train.cli import main

@@ -4,6 +4,7 @@ Every field of every config dataclass is a flag ``--<section>.<field>`` generate
 dataclasses (with its docstring as help); the common ones have short aliases: ``--env``
 (``env.task``), ``--method``, ``--seed``, ``--device``, ``--iterations``.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -53,16 +54,34 @@ def build_parser(preset: str = DEFAULT_PRESET) -> ArgumentParser:
         description="Train SALVED / SAVED / CEM on a Pointbot task (the iterative learning-MPC loop).",
         renamed=RENAMED_FLAGS,
     )
-    parser.add_argument("--preset", default=DEFAULT_PRESET, choices=sorted(PRESETS), help=f"base configuration (default: {DEFAULT_PRESET})")
+    parser.add_argument(
+        "--preset",
+        default=DEFAULT_PRESET,
+        choices=sorted(PRESETS),
+        help=f"base configuration (default: {DEFAULT_PRESET})",
+    )
     parser.add_argument("--logdir", default="runs", help="folder that receives the run folder (default: runs)")
     parser.add_argument("--run-name", default=None, help="run folder name (default: <task>-<method>-<preset>-s<seed>)")
-    parser.add_argument("--resume", action="store_true", help="continue the run in the run folder from its last checkpoint")
-    parser.add_argument("--logger", default="csv", choices=["csv", "tensorboard", "wandb"], help="TorchRL logger backend; CSV is always written too")
+    parser.add_argument(
+        "--resume", action="store_true", help="continue the run in the run folder from its last checkpoint"
+    )
+    parser.add_argument(
+        "--logger",
+        default="csv",
+        choices=["csv", "tensorboard", "wandb"],
+        help="TorchRL logger backend; CSV is always written too",
+    )
     base = get_preset(preset)
     for section, cls in _sections():
         aliases = {f"--{alias}": name for alias, (sec, name) in ALIASES.items() if sec == section}
-        add_fields(parser.add_argument_group(section), cls, prefix=f"{section}.", base=getattr(base, section),
-                   base_name=f"preset {preset}", aliases=aliases)
+        add_fields(
+            parser.add_argument_group(section),
+            cls,
+            prefix=f"{section}.",
+            base=getattr(base, section),
+            base_name=f"preset {preset}",
+            aliases=aliases,
+        )
     return parser
 
 
@@ -95,8 +114,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         cfg = config_from_args(args)
-        result = train(cfg, logdir=args.logdir, run_name=args.run_name, resume=args.resume, logger=args.logger,
-                       preset=args.preset)
+        result = train(
+            cfg, logdir=args.logdir, run_name=args.run_name, resume=args.resume, logger=args.logger, preset=args.preset
+        )
     except RunRefused as err:  # a refusal: nothing was run (or the folder is as it was)
         print(f"{parser.prog}: error: {err}", file=sys.stderr)
         return 2

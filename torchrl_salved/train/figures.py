@@ -1,5 +1,6 @@
 """The figures of a run (the ``plot`` extra): cost curve (paper Fig. 2), trajectories over the
 task map (Fig. 3) and the value as a heat map with the trajectories (Fig. 1)."""
+
 from __future__ import annotations
 
 import warnings
@@ -33,8 +34,14 @@ def plot_cost_curve(ax, metrics: list[dict], *, label: str | None = None, demo_c
     ax.plot([r["iteration"] for r in metrics], [r["cost"] for r in metrics], marker=".", label=label)
     left = [r for r in metrics if r.get("reached", 0.0) > r["success"]]
     if left:
-        ax.scatter([r["iteration"] for r in left], [r["cost"] for r in left], marker="x", color="red",
-                   zorder=3, label="reached the goal, ended outside")
+        ax.scatter(
+            [r["iteration"] for r in left],
+            [r["cost"] for r in left],
+            marker="x",
+            color="red",
+            zorder=3,
+            label="reached the goal, ended outside",
+        )
     if demo_cost is not None:
         ax.axhline(demo_cost, ls="--", color="0.4", label="demos (mean)")
     ax.set_xlabel("iteration")
@@ -55,8 +62,15 @@ def plot_trajectories(ax, layout, demos, episodes) -> None:
     left = [path[-1] for path in episodes if _reached_and_left(path)]
     if left:
         ends = torch.stack(left)
-        ax.scatter(ends[:, 0], ends[:, 1], marker="x", color="red", s=30, zorder=4,
-                   label=f"reached the goal, ended outside ({len(left)} of {len(episodes)})")
+        ax.scatter(
+            ends[:, 0],
+            ends[:, 1],
+            marker="x",
+            color="red",
+            s=30,
+            zorder=4,
+            label=f"reached the goal, ended outside ({len(left)} of {len(episodes)})",
+        )
         ax.legend(fontsize="x-small", loc="best")
 
 
@@ -87,7 +101,7 @@ def write_run_figures(run_dir, cfg, buffer, metrics, *, value=None, planner=None
     try:
         plt = require_matplotlib()
     except ImportError as err:
-        warnings.warn(f"figures skipped: {err}")
+        warnings.warn(f"figures skipped: {err}", stacklevel=2)
         return []
     run_dir = Path(run_dir)
     layout = resolve_layout(cfg.env.task)

@@ -1,5 +1,6 @@
 """Per-iteration metrics of a run: TorchRL's ``CSVLogger`` (one file per scalar, under
 ``logs/``), an optional TorchRL tensorboard/wandb logger, and one wide ``metrics.csv``."""
+
 from __future__ import annotations
 
 import csv
@@ -69,7 +70,9 @@ class MetricsLog:
         scalars = self.run_dir / "logs" / "scalars"
         if scalars.is_dir():
             for path in scalars.glob("*.csv"):
-                keep = [line for line in path.read_text().splitlines() if line and int(line.split(",")[0]) <= iterations]
+                keep = [
+                    line for line in path.read_text().splitlines() if line and int(line.split(",")[0]) <= iterations
+                ]
                 atomic_write_text(path, "".join(line + "\n" for line in keep))
         if self.path.exists():
             _write_rows(self.path, [r for r in read_metrics(self.path) if r["iteration"] <= iterations])

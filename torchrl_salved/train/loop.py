@@ -4,6 +4,7 @@ Reads top to bottom: seed, build the task, demos into the replay buffer, fit the
 dynamics and value, then per iteration one real episode with the planner, add it to the buffer,
 refit, log, checkpoint. Returns a :class:`TrainResult`; printing is a side effect.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -87,8 +88,9 @@ class TrainResult:
             f"iterations: {len(self.metrics)}  mean cost: {self.mean_cost:.2f}  "
             f"last-10 cost: {last_mean:.2f}  success: {self.success_rate:.2f}  "
             f"violations: {self.violation_rate:.2f}",
-            f"metrics: {self.run_dir / METRICS}" if self.metrics else
-            f"metrics: none (no iteration ran; {self.run_dir / CHECKPOINT} holds the first fit)",
+            f"metrics: {self.run_dir / METRICS}"
+            if self.metrics
+            else f"metrics: none (no iteration ran; {self.run_dir / CHECKPOINT} holds the first fit)",
         ]
         if self.figures:
             lines.append("figures: " + ", ".join(str(p) for p in self.figures))
@@ -120,8 +122,13 @@ def load_run(run_dir) -> RunRecord:
     run_dir = Path(run_dir)
     cfg = read_config(run_dir, "load_run")
     state = load_checkpoint(run_dir / CHECKPOINT, "load_run")
-    return RunRecord(run_dir=run_dir, config=cfg, metrics=list(state["metrics"]),
-                     transitions=state["buffer"], iteration=int(state["iteration"]))
+    return RunRecord(
+        run_dir=run_dir,
+        config=cfg,
+        metrics=list(state["metrics"]),
+        transitions=state["buffer"],
+        iteration=int(state["iteration"]),
+    )
 
 
 # -- run folder, config, checkpoint ------------------------------------------------------
@@ -154,7 +161,9 @@ def _prepare_run_dir(folder: RunFolder, cfg: ExperimentConfig, resume: bool) -> 
         try:
             stored_cfg = config_to_dict(config_from_dict(json.loads(config_path.read_text())))
         except (ValueError, TypeError) as err:
-            raise RunRefused(f"train: {config_path} is not a valid run config ({err}); choose another --logdir or --run-name") from err
+            raise RunRefused(
+                f"train: {config_path} is not a valid run config ({err}); choose another --logdir or --run-name"
+            ) from err
         if stored_cfg != resolved:
             diff = _config_diff(stored_cfg, resolved)
             raise RunRefused(
@@ -197,7 +206,7 @@ class _Rngs:
     model_env: torch.Generator
 
     @classmethod
-    def from_seed(cls, seed: int, device: torch.device) -> "_Rngs":
+    def from_seed(cls, seed: int, device: torch.device) -> _Rngs:
         def gen(offset):
             return torch.Generator(device=device).manual_seed(seed * 1000 + offset)
 
@@ -221,24 +230,55 @@ def _fit_value(cfg: ExperimentConfig, value, buffer, rng: torch.Generator, *, fi
     epochs = v.first_epochs if first else v.epochs
     if isinstance(value, EnsembleValue):
         opts = v.recipe_options
-        common = dict(epochs=epochs, batch_size=v.batch_size, weight_decay=opts["weight_decay"],
-                      holdout_frac=opts["holdout_frac"], steps_per_epoch=-(-len(buffer) // v.batch_size),
-                      generator=rng, precision=v.precision)
+        common = dict(
+            epochs=epochs,
+            batch_size=v.batch_size,
+            weight_decay=opts["weight_decay"],
+            holdout_frac=opts["holdout_frac"],
+            steps_per_epoch=-(-len(buffer) // v.batch_size),
+            generator=rng,
+            precision=v.precision,
+        )
         if first:
             stats = fit_value_mc(value, buffer, progress=progress, **common)
         else:
-            stats = fit_value_td(value, buffer, lam=target_lambda(opts), bootstrap_from=opts["bootstrap_from"],
-                                 terminal_states=opts["terminal_states"], progress=progress, **common)
+            stats = fit_value_td(
+                value,
+                buffer,
+                lam=target_lambda(opts),
+                bootstrap_from=opts["bootstrap_from"],
+                terminal_states=opts["terminal_states"],
+                progress=progress,
+                **common,
+            )
         return {"value_loss": float(stats.final_loss)}
     if isinstance(value, LyapunovValue):
         stats = fit_lyapunov(
-            value, buffer, epochs=epochs, batch_size=v.batch_size, lr=v.lr, formulation=ly.formulation,
-            margin=ly.margin, lam=ly.lam, v=ly.margin_weight, eps=ly.eps, rho=ly.rho, anchor_weight=ly.anchor_weight,
-            generator=rng, progress=progress, precision=v.precision,
+            value,
+            buffer,
+            epochs=epochs,
+            batch_size=v.batch_size,
+            lr=v.lr,
+            formulation=ly.formulation,
+            margin=ly.margin,
+            lam=ly.lam,
+            v=ly.margin_weight,
+            eps=ly.eps,
+            rho=ly.rho,
+            anchor_weight=ly.anchor_weight,
+            generator=rng,
+            progress=progress,
+            precision=v.precision,
         )
-        return {"value_loss": stats.loss, "l_s": stats.l_s, "decrease_inside": stats.decrease_inside,
-                "decrease_outside": stats.decrease_outside, "decrease_cost": stats.decrease_cost,
-                "value_median": stats.v_median, "value_diverged": float(stats.diverged)}
+        return {
+            "value_loss": stats.loss,
+            "l_s": stats.l_s,
+            "decrease_inside": stats.decrease_inside,
+            "decrease_outside": stats.decrease_outside,
+            "decrease_cost": stats.decrease_cost,
+            "value_median": stats.v_median,
+            "value_diverged": float(stats.diverged),
+        }
     return {}
 
 
@@ -361,26 +401,42 @@ def _train(cfg: ExperimentConfig, run_dir: Path, resume: bool, logger: str) -> T
         if ensemble is None:
             return {}
         d = cfg.dynamics
-        stats = fit_ensemble(ensemble, buffer, epochs=d.epochs, batch_size=d.batch_size,
-                             holdout_frac=d.holdout_frac, generator=rngs.fit, progress=progress,
-                             precision=d.precision)
+        stats = fit_ensemble(
+            ensemble,
+            buffer,
+            epochs=d.epochs,
+            batch_size=d.batch_size,
+            holdout_frac=d.holdout_frac,
+            generator=rngs.fit,
+            progress=progress,
+            precision=d.precision,
+        )
         return {"model_holdout_mse": stats.holdout_mse, "model_holdout_nll": stats.holdout_nll}
 
     def write_checkpoint(completed: int) -> None:
-        save_checkpoint(run_dir / CHECKPOINT, {
-            "iteration": completed,
-            "buffer": transitions(buffer).cpu(),
-            "models": {name: m.state_dict() for name, m in modules.items()},
-            "optimizers": {name: _optimizer_of(m).state_dict() for name, m in modules.items()
-                           if _optimizer_of(m) is not None},
-            "rng": {"streams": rngs.state(), "env": env.rng.get_state(), "torch": torch.get_rng_state(),
-                    "model_env_task": model_env.rng.get_state() if isinstance(model_env, PointBotEnv) else None},
-            "metrics": metrics,
-        })
+        save_checkpoint(
+            run_dir / CHECKPOINT,
+            {
+                "iteration": completed,
+                "buffer": transitions(buffer).cpu(),
+                "models": {name: m.state_dict() for name, m in modules.items()},
+                "optimizers": {
+                    name: _optimizer_of(m).state_dict() for name, m in modules.items() if _optimizer_of(m) is not None
+                },
+                "rng": {
+                    "streams": rngs.state(),
+                    "env": env.rng.get_state(),
+                    "torch": torch.get_rng_state(),
+                    "model_env_task": model_env.rng.get_state() if isinstance(model_env, PointBotEnv) else None,
+                },
+                "metrics": metrics,
+            },
+        )
 
     # --- demos into the buffer and first fit, or everything back from the checkpoint ---
-    buffer = make_replay_buffer(capacity=cfg.env.num_demos * cfg.env.max_steps
-                                + cfg.train.iterations * cfg.env.max_steps, device=device)
+    buffer = make_replay_buffer(
+        capacity=cfg.env.num_demos * cfg.env.max_steps + cfg.train.iterations * cfg.env.max_steps, device=device
+    )
     if resume:
         state = load_checkpoint(run_dir / CHECKPOINT, "train")
         buffer.extend(state["buffer"].to(device))
@@ -399,8 +455,13 @@ def _train(cfg: ExperimentConfig, run_dir: Path, resume: bool, logger: str) -> T
         start = state["iteration"]
         log.truncate(start)
     else:
-        demos = collect_demonstrations(layout, cfg.env.num_demos, seed=seed, device=device,
-                                       env_kwargs={"noise_scale": cfg.env.noise_scale, "max_steps": cfg.env.max_steps})
+        demos = collect_demonstrations(
+            layout,
+            cfg.env.num_demos,
+            seed=seed,
+            device=device,
+            env_kwargs={"noise_scale": cfg.env.noise_scale, "max_steps": cfg.env.max_steps},
+        )
         add_episodes(buffer, demos, is_demo=True)
         refit_safe_set()
         refit_dynamics()
@@ -412,8 +473,13 @@ def _train(cfg: ExperimentConfig, run_dir: Path, resume: bool, logger: str) -> T
     planner = make_planner(cfg, model_env, value, safe_set, rngs.planner)
 
     # --- iterations: one real episode, add it, refit, log, checkpoint ---
-    bar = tqdm(range(start, cfg.train.iterations), desc=f"{method} {cfg.env.task}", disable=not progress,
-               initial=start, total=cfg.train.iterations)
+    bar = tqdm(
+        range(start, cfg.train.iterations),
+        desc=f"{method} {cfg.env.task}",
+        disable=not progress,
+        initial=start,
+        total=cfg.train.iterations,
+    )
     for iteration in bar:
         t0 = time.perf_counter()
         with _episode_rng(seed, iteration, device):  # TorchRL's CEMPlanner draws from the global RNG
@@ -435,8 +501,13 @@ def _train(cfg: ExperimentConfig, run_dir: Path, resume: bool, logger: str) -> T
         t3 = time.perf_counter()
         refit_safe_set()
         t4 = time.perf_counter()
-        row.update(time_episode=t1 - t0, time_fit_dynamics=t2 - t1, time_fit_value=t3 - t2,
-                   time_safe_set=t4 - t3, time_iteration=t4 - t0)
+        row.update(
+            time_episode=t1 - t0,
+            time_fit_dynamics=t2 - t1,
+            time_fit_value=t3 - t2,
+            time_safe_set=t4 - t3,
+            time_iteration=t4 - t0,
+        )
         metrics.append(row)
         log.write(row)
         write_checkpoint(iteration + 1)
