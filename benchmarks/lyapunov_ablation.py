@@ -65,7 +65,7 @@ class Args:
         "tanh",
         "decrease",
         "regression",
-        "stable:v=1.5",
+        "stable:margin_weight=1.5",
         "stable:anchor_weight=1.0",
     )
     """The alternatives (``FORMULATIONS`` in ``models/lyapunov.py``); ``name:key=val,...`` overrides
@@ -149,7 +149,7 @@ def evaluate(value: LyapunovValue, demos, margin: float) -> dict[str, float]:
 
 
 def parse_formulation(spec: str) -> tuple[str, dict[str, float]]:
-    """``"stable:v=2.0,anchor_weight=1"`` -> ``("stable", {"v": 2.0, "anchor_weight": 1.0})``."""
+    """``"stable:margin_weight=2.0,anchor_weight=1"`` -> ``("stable", {"margin_weight": 2.0, "anchor_weight": 1.0})``."""
     name, _, opts = spec.partition(":")
     kwargs = {}
     for item in filter(None, opts.split(",")):

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import dataclasses
 import inspect
-import math
 import re
 from dataclasses import dataclass, field, replace
 from typing import Literal
@@ -19,6 +18,7 @@ from torchrl_salved.models.lyapunov import FORMULATIONS, MARGINS
 from torchrl_salved.models.model_env import PROPAGATIONS
 from torchrl_salved.models.precision import PRECISIONS
 from torchrl_salved.planners.cem import SafeCEMPlanner
+from torchrl_salved.validation import check_choice, check_finite, check_int
 
 __all__ = [
     "METHODS",
@@ -66,21 +66,15 @@ class RunRefused(ValueError):
 
 
 def _positive_int(owner: str, name: str, value, minimum: int = 1) -> None:
-    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-        raise ValueError(f"{owner}.{name} must be an int >= {minimum}, got {value!r}")
+    check_int(owner, name, value, minimum=minimum)
 
 
 def _precision(owner: str, value) -> None:
-    if value not in PRECISIONS:
-        raise ValueError(f"{owner}.precision must be {' or '.join(PRECISIONS)}, got {value!r}")
+    check_choice(owner, "precision", value, PRECISIONS)
 
 
 def _positive_float(owner: str, name: str, value, *, allow_zero: bool = False) -> None:
-    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-    ok = ok and (value >= 0 if allow_zero else value > 0)
-    if not ok:
-        bound = ">= 0" if allow_zero else "> 0"
-        raise ValueError(f"{owner}.{name} must be a finite number {bound}, got {value!r}")
+    check_finite(owner, name, value, minimum=0, strict=not allow_zero)
 
 
 @dataclass(frozen=True)

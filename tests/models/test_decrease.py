@@ -29,5 +29,5 @@ def test_loss_and_certificate_use_the_same_residual():
     assert torch.equal(expected, v_next - 0.7 * v_x + 1.5 * m)
     d, _ = decrease_margin(v, x, x_next, lam=0.7, margin="cost", margin_weight=1.5)
     assert torch.equal(d, expected)
-    out = lyapunov_loss(v_x, v_next, m, 1.0, formulation="decrease", lam=0.7, v=1.5)
+    out = lyapunov_loss(v_x, v_next, m, 1.0, formulation="decrease", lam=0.7, margin_weight=1.5)
     assert torch.equal(out["dV"], expected)

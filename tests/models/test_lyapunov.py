@@ -151,17 +151,19 @@ def test_cost_unit_losses_by_hand():
     margin = torch.tensor([1.0, 1.0, 0.0])
     target = torch.tensor([6.0, 2.0, 0.0])
     # lambda = 1, v = 1.5: dV = [9 - 10 + 1.5, 1 - 3 + 1.5, 0.1 - 0.2] = [0.5, -0.5, -0.1]
-    dec = lyapunov_loss(v_x, v_next, margin, 0.0, formulation="decrease", v=1.5)
+    dec = lyapunov_loss(v_x, v_next, margin, 0.0, formulation="decrease", margin_weight=1.5)
     assert dec["loss"].item() == pytest.approx(0.5 / 3)
     # anchor: (log 11 - log 10)^2, (log 4 - log 4)^2, (log 1.2 - log 1)^2
     anchor = (math.log(1.1) ** 2 + math.log(1.2) ** 2) / 3
-    reg = lyapunov_loss(v_x, v_next, margin, 0.0, formulation="regression", target=target, v=1.5)
+    reg = lyapunov_loss(v_x, v_next, margin, 0.0, formulation="regression", target=target, margin_weight=1.5)
     assert reg["loss"].item() == pytest.approx(anchor, rel=1e-5)
-    stable = lyapunov_loss(v_x, v_next, margin, 0.0, formulation="stable", target=target, anchor_weight=0.3, v=1.5)
+    stable = lyapunov_loss(
+        v_x, v_next, margin, 0.0, formulation="stable", target=target, anchor_weight=0.3, margin_weight=1.5
+    )
     assert stable["loss"].item() == pytest.approx(0.5 / 3 + 0.3 * anchor, rel=1e-5)
-    rel = lyapunov_loss(v_x, v_next, margin, 0.0, formulation="decrease", relative=True, v=1.5)
+    rel = lyapunov_loss(v_x, v_next, margin, 0.0, formulation="decrease", relative=True, margin_weight=1.5)
     assert rel["loss"].item() == pytest.approx(0.5 / 11 / 3)
-    lam = lyapunov_loss(v_x, v_next, margin, 0.0, formulation="decrease", lam=0.5, v=1.0)
+    lam = lyapunov_loss(v_x, v_next, margin, 0.0, formulation="decrease", lam=0.5, margin_weight=1.0)
     # dV = [9 - 5 + 1, 1 - 1.5 + 1, 0.1 - 0.1] = [5, 0.5, 0]
     assert lam["loss"].item() == pytest.approx(5.5 / 3)
     # the defaults of the cost-unit formulations: lambda = 1, v = 2, anchor weight 0.3 ("stable")

@@ -40,7 +40,7 @@ def test_config_round_trips_through_a_dict():
     "change,match",
     [
         (lambda c: dataclasses.replace(c.env, task="pointbot7"), "task must be one of"),
-        (lambda c: dataclasses.replace(c.planner, top_k=1), "top_k must be an int >= 2"),
+        (lambda c: dataclasses.replace(c.planner, top_k=1), "top_k must be >= 2"),
         (lambda c: dataclasses.replace(c.planner, top_k=401), "top_k must be <= num_candidates"),
         (lambda c: dataclasses.replace(c.lyapunov, margin="cst"), "margin must be one of"),
         (lambda c: dataclasses.replace(c.planner, beta=1.5), "beta"),

@@ -36,10 +36,10 @@ Formulations (``formulation=``):
     - ``"tanh"``: ``J_vol`` replaced by ``tanh(sign(dV) (l_s - V))`` (bounded both ways);
       saturates, and ``V`` drifts.
     - ``"decrease"``: ``V`` in cost units (scale calibrated on the demos' Monte-Carlo cost-to-go
-      at the first fit) and only the decrease hinge ``ReLU(V(x') - lambda V(x) + v m(x))``.
-    - ``"regression"``: only the anchor: log-space regression of ``V`` on ``v`` times the
+      at the first fit) and only the decrease hinge ``ReLU(V(x') - lambda V(x) + w m(x))``.
+    - ``"regression"``: only the anchor: log-space regression of ``V`` on ``w`` times the
       Monte-Carlo cost-to-go (a SAVED-like first fit inside the Lyapunov form).
-    - ``"stable"`` (the default): the decrease hinge plus the anchor, ``lambda = 1``, ``v = 2``,
+    - ``"stable"`` (the default): the decrease hinge plus the anchor, ``lambda = 1``, ``w = 2``,
       anchor weight 0.3, scale calibrated; ``l_s`` set from the data after each fit. Chosen by
       the ablation of every formulation on held-out demo pairs (the decrease condition
       ``V(x') - V(x) <= -c(x)`` and the rank correlation with the true cost-to-go; results in
@@ -84,14 +84,14 @@ FORMULATIONS = ("paper", "hinge", "tanh", "decrease", "regression", "stable")
 """The loss formulations :func:`lyapunov_loss` knows (see the module docstring)."""
 
 FORMULATION_DEFAULTS: dict[str, dict[str, float | bool]] = {
-    "paper": {"lam": 0.5, "v": 0.5, "anchor_weight": 0.0, "relative": False, "calibrate": False},
-    "hinge": {"lam": 0.5, "v": 0.5, "anchor_weight": 0.0, "relative": False, "calibrate": False},
-    "tanh": {"lam": 0.5, "v": 0.5, "anchor_weight": 0.0, "relative": False, "calibrate": False},
-    "decrease": {"lam": 1.0, "v": 2.0, "anchor_weight": 0.0, "relative": False, "calibrate": True},
-    "regression": {"lam": 1.0, "v": 2.0, "anchor_weight": 1.0, "relative": False, "calibrate": True},
-    "stable": {"lam": 1.0, "v": 2.0, "anchor_weight": 0.3, "relative": False, "calibrate": True},
+    "paper": {"lam": 0.5, "margin_weight": 0.5, "anchor_weight": 0.0, "relative": False, "calibrate": False},
+    "hinge": {"lam": 0.5, "margin_weight": 0.5, "anchor_weight": 0.0, "relative": False, "calibrate": False},
+    "tanh": {"lam": 0.5, "margin_weight": 0.5, "anchor_weight": 0.0, "relative": False, "calibrate": False},
+    "decrease": {"lam": 1.0, "margin_weight": 2.0, "anchor_weight": 0.0, "relative": False, "calibrate": True},
+    "regression": {"lam": 1.0, "margin_weight": 2.0, "anchor_weight": 1.0, "relative": False, "calibrate": True},
+    "stable": {"lam": 1.0, "margin_weight": 2.0, "anchor_weight": 0.3, "relative": False, "calibrate": True},
 }
-"""Per formulation, the defaults of ``lam`` (contraction ``lambda``), ``v`` (margin weight),
+"""Per formulation, the defaults of ``lam`` (contraction ``lambda``), ``margin_weight`` (``w``, the margin weight),
 ``anchor_weight`` (weight of the cost-to-go anchor), ``relative`` (divide the decrease hinge by
 ``V(x) + 1``, measured worse) and ``calibrate`` (set ``s_v`` from the demos' cost-to-go at the
 first fit). ``paper``: SPEC §7; the others: measured in
@@ -263,7 +263,7 @@ def lyapunov_loss(
     *,
     formulation: str = "stable",
     lam: float | None = None,
-    v: float | None = None,
+    margin_weight: float | None = None,
     eps: float = 0.1,
     rho: float = 0.1,
     target: torch.Tensor | None = None,
@@ -274,7 +274,7 @@ def lyapunov_loss(
 
     Reference: Mittal et al. 2020 (Eq. 12-14); SALVED paper Sec. 3.3; SPEC §7.
 
-    Common to all formulations: ``dV = V(x') - lambda V(x) + v m(x)`` (the pair satisfies the
+    Common to all formulations: ``dV = V(x') - lambda V(x) + w m(x)`` (the pair satisfies the
     decrease condition when ``dV <= 0``). ``sign`` carries no gradient.
 
     - ``"paper"``: ``I = 0.5 (sign(l_s - V(x)) + 1)``, ``J_s = ReLU(dV) / (V(x) + eps)``,
@@ -282,10 +282,10 @@ def lyapunov_loss(
     - ``"hinge"``: as ``"paper"`` with ``J_vol = ReLU(sign(dV) (l_s - V(x)))``.
     - ``"tanh"``: as ``"paper"`` with ``J_vol = tanh(sign(dV) (l_s - V(x)))``.
     - ``"decrease"``: ``J_dec = ReLU(dV)`` (cost units, all pairs), ``loss = mean(J_dec)``.
-    - ``"regression"``: ``J_anchor = (log(1 + V(x)) - log(1 + v T(x)))^2``, ``T`` the
+    - ``"regression"``: ``J_anchor = (log(1 + V(x)) - log(1 + w T(x)))^2``, ``T`` the
       Monte-Carlo cost-to-go ``target``; ``loss = anchor_weight mean(J_anchor)``.
     - ``"stable"``: ``loss = mean(J_dec) + anchor_weight mean(J_anchor)``. With ``lambda = 1``
-      and ``m`` the step cost, ``V = v T`` satisfies ``dV = 0`` exactly along the data, so the
+      and ``m`` the step cost, ``V = w T`` satisfies ``dV = 0`` exactly along the data, so the
       two terms agree; the hinge makes the decrease one-sided on every pair.
 
     Weight decay is not included (:func:`fit_lyapunov` adds it).
@@ -298,7 +298,7 @@ def lyapunov_loss(
         formulation (str): one of :data:`FORMULATIONS`. Default ``"stable"``.
         lam (float, optional): ``lambda``. Default per formulation (:data:`FORMULATION_DEFAULTS`:
             0.5 paper-like, SPEC §7; 1.0 cost-unit).
-        v (float, optional): margin weight ``v``. Default per formulation (0.5 paper-like;
+        margin_weight (float, optional): margin weight ``w``. Default per formulation (0.5 paper-like;
             2.0 cost-unit).
         eps (float): ``epsilon`` of ``J_s``. Default 0.1 (SPEC §7).
         rho (float): ``rho``. Default 0.1 (SPEC §7).
@@ -331,10 +331,10 @@ def lyapunov_loss(
         )
     defaults = FORMULATION_DEFAULTS[formulation]
     lam = float(defaults["lam"]) if lam is None else float(lam)
-    v = float(defaults["v"]) if v is None else float(v)
+    margin_weight = float(defaults["margin_weight"]) if margin_weight is None else float(margin_weight)
     anchor_weight = float(defaults["anchor_weight"]) if anchor_weight is None else float(anchor_weight)
     relative = bool(defaults["relative"]) if relative is None else bool(relative)
-    d_v = decrease_residual(v_next, v_x, margin, lam=lam, weight=v)  # [B]
+    d_v = decrease_residual(v_next, v_x, margin, lam=lam, weight=margin_weight)  # [B]
     out: dict[str, torch.Tensor] = {"dV": d_v.detach()}
     if formulation in _PAPER_LIKE:
         l_s = torch.as_tensor(l_s, dtype=v_x.dtype, device=v_x.device)
@@ -361,7 +361,7 @@ def lyapunov_loss(
             raise ValueError(f"lyapunov_loss: formulation {formulation!r} needs target (the MC cost-to-go)")
         if target.shape != v_x.shape:
             raise ValueError(f"lyapunov_loss: target must have shape {tuple(v_x.shape)}, got {tuple(target.shape)}")
-        j_anchor = (torch.log1p(v_x) - torch.log1p(v * target)).pow(2)
+        j_anchor = (torch.log1p(v_x) - torch.log1p(margin_weight * target)).pow(2)
         out["J_anchor"] = j_anchor.mean()
         loss = loss + anchor_weight * out["J_anchor"]
     out["loss"] = loss
@@ -448,7 +448,7 @@ def fit_lyapunov(
     formulation: str = "stable",
     margin: str = "cost",
     lam: float | None = None,
-    v: float | None = None,
+    margin_weight: float | None = None,
     eps: float = 0.1,
     rho: float = 0.1,
     anchor_weight: float | None = None,
@@ -473,7 +473,7 @@ def fit_lyapunov(
     Cost-unit formulations (``"decrease"``, ``"regression"``, ``"stable"``) read the Monte-Carlo
     cost-to-go ``T`` of each row (:func:`~torchrl_salved.data.buffer.cost_to_go`); when
     ``calibrate`` is set, the first fit rescales ``s_v`` so that the median ``V`` over the fit states outside the goal
-    equals the median of ``v T`` there, so that ``V`` starts in cost units. After each fit they
+    equals the median of ``w T`` there, so that ``V`` starts in cost units. After each fit they
     set ``l_s`` to the largest ``V`` over the demo states (all states if no row is marked as a
     demo): the demos lie in ``{V <= l_s}``.
 
@@ -495,7 +495,7 @@ def fit_lyapunov(
         formulation (str): one of :data:`FORMULATIONS`. Default ``"stable"`` (measured; the
             literal loss is ``"paper"``).
         margin (str): ``m(x)``, one of :data:`MARGINS`. Default ``"cost"`` (SPEC §7).
-        lam, v, anchor_weight, relative, calibrate: see :data:`FORMULATION_DEFAULTS` (defaults
+        lam, margin_weight, anchor_weight, relative, calibrate: see :data:`FORMULATION_DEFAULTS` (defaults
             per formulation).
         eps (float): Default 0.1 (SPEC §7). rho (float): Default 0.1 (SPEC §7).
         weight_decays (sequence of float, optional): one per layer. Default
@@ -541,17 +541,23 @@ def fit_lyapunov(
     check_precision(owner, precision)
     defaults = FORMULATION_DEFAULTS[formulation]
     lam = float(defaults["lam"]) if lam is None else float(lam)
-    v = float(defaults["v"]) if v is None else float(v)
+    margin_weight = float(defaults["margin_weight"]) if margin_weight is None else float(margin_weight)
     anchor_weight = float(defaults["anchor_weight"]) if anchor_weight is None else float(anchor_weight)
     calibrate = bool(defaults["calibrate"]) if calibrate is None else bool(calibrate)
     decays = _weight_decays(value, weight_decays)
     pairs = _fit_pairs(value, data, formulation, margin)
     value.standardizer.fit(value.error(torch.cat([pairs.obs, pairs.next_obs])))
     if calibrate and first_fit and pairs.target is not None:
-        _scale_from_demos(value, pairs, v)
+        _scale_from_demos(value, pairs, margin_weight)
     optimizer = _fit_optimizer(value, lr)
     terms = dict(
-        formulation=formulation, lam=lam, v=v, eps=eps, rho=rho, anchor_weight=anchor_weight, relative=relative
+        formulation=formulation,
+        lam=lam,
+        margin_weight=margin_weight,
+        eps=eps,
+        rho=rho,
+        anchor_weight=anchor_weight,
+        relative=relative,
     )
     gen = generator if generator is not None else torch.Generator()
     good = _snapshot(value, optimizer)
@@ -586,7 +592,7 @@ def fit_lyapunov(
             stacklevel=2,
         )
     return _fit_diagnostics(
-        value, pairs, formulation, margin, lam, v, steps, last_loss, last_terms, diverged, reason, history
+        value, pairs, formulation, margin, lam, margin_weight, steps, last_loss, last_terms, diverged, reason, history
     )
 
 
@@ -641,13 +647,13 @@ def _fit_pairs(value: LyapunovValue, data, formulation: str, margin: str) -> _Fi
     return _FitPairs(obs, next_obs, target, is_demo, static_margin, outside_goal)
 
 
-def _scale_from_demos(value: LyapunovValue, pairs: _FitPairs, v: float) -> None:
-    """Rescale ``s_v`` so that the median ``V`` outside the goal equals the median ``v T`` there."""
+def _scale_from_demos(value: LyapunovValue, pairs: _FitPairs, margin_weight: float) -> None:
+    """Rescale ``s_v`` so that the median ``V`` outside the goal equals the median ``margin_weight T`` there."""
     outside_goal = pairs.outside_goal
     with torch.no_grad():
         sel = outside_goal if bool(outside_goal.any()) else torch.ones_like(outside_goal)
         v_now = _state_values(value, pairs.obs[sel])
-        ratio = float((v * pairs.target[sel]).median()) / max(float(v_now.median()), 1e-12)
+        ratio = float((margin_weight * pairs.target[sel]).median()) / max(float(v_now.median()), 1e-12)
         if math.isfinite(ratio) and ratio > 0:
             value.s_v.mul_(ratio)
 
@@ -742,7 +748,18 @@ def _divergence_check(value: LyapunovValue, obs: torch.Tensor, max_value: float,
 
 
 def _fit_diagnostics(
-    value, pairs: _FitPairs, formulation, margin, lam, v, steps, last_loss, last_terms, diverged, reason, history
+    value,
+    pairs: _FitPairs,
+    formulation,
+    margin,
+    lam,
+    margin_weight,
+    steps,
+    last_loss,
+    last_terms,
+    diverged,
+    reason,
+    history,
 ) -> LyapunovFitStats:
     """Set ``l_s`` from the demos (cost-unit formulations), count the fit, and measure the decrease."""
     obs, is_demo = pairs.obs, pairs.is_demo
@@ -757,7 +774,7 @@ def _fit_diagnostics(
             if pairs.static_margin is not None
             else lyapunov_margin(obs, v_all, margin=margin, l_s_init=value.l_s_init)
         )
-        d_v = decrease_residual(v_next_all, v_all, m_all, lam=lam, weight=v)
+        d_v = decrease_residual(v_next_all, v_all, m_all, lam=lam, weight=margin_weight)
         holds = d_v <= 0
         inside = v_all <= value.l_s
         cost_margin = pairs.outside_goal.to(v_all.dtype)

@@ -97,9 +97,9 @@ def config_from_args(args) -> ExperimentConfig:
             part = read_fields(args, cls, getattr(cfg, section), prefix=f"{section}.")
             cfg = dataclasses.replace(cfg, **{section: part})
         return dataclasses.replace(cfg)  # re-runs ExperimentConfig's cross-field checks
-    except ValueError as err:  # "LyapunovConfig.lam must ..." -> "--lyapunov.lam: LyapunovConfig.lam must ..."
+    except ValueError as err:  # "LyapunovConfig: lam must ..." -> "--lyapunov.lam: LyapunovConfig: lam must ..."
         flags = {cls.__name__: section for section, cls in _sections()}
-        found = re.search(r"\b(\w+Config)\.(\w+)", str(err))
+        found = re.search(r"\b(\w+Config)(?:\.|: )(\w+)", str(err))
         if found and found.group(1) in flags:
             raise RunRefused(f"--{flags[found.group(1)]}.{found.group(2)}: {err}") from None
         raise RunRefused(str(err)) from None

@@ -262,7 +262,7 @@ def _fit_value(cfg: ExperimentConfig, value, buffer, rng: torch.Generator, *, fi
             formulation=ly.formulation,
             margin=ly.margin,
             lam=ly.lam,
-            v=ly.margin_weight,
+            margin_weight=ly.margin_weight,
             eps=ly.eps,
             rho=ly.rho,
             anchor_weight=ly.anchor_weight,
