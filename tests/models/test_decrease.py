@@ -2,7 +2,6 @@
 
 import torch
 
-from torchrl_salved.certify import MARGINS as CERTIFY_MARGINS
 from torchrl_salved.certify import decrease_margin
 from torchrl_salved.models import lyapunov_loss
 from torchrl_salved.models.decrease import MARGINS, STATE_MARGINS, decrease_residual, margin
@@ -16,7 +15,7 @@ def test_margins():
     assert margin("level", x, v_x, l_s_init=1.0).tolist() == [0.0, 1.0, 0.0]
     assert margin("none", x).tolist() == [0.0, 0.0, 0.0]
     assert margin(lambda s: s[:, 1], x).tolist() == [0.0, 0.0, 3.0]
-    assert set(STATE_MARGINS) < set(MARGINS) and CERTIFY_MARGINS == STATE_MARGINS
+    assert set(STATE_MARGINS) < set(MARGINS)
 
 
 def test_loss_and_certificate_use_the_same_residual():

@@ -1,7 +1,6 @@
 """Certify what was learned: a sampled Lyapunov certificate of a value under a controller."""
 
 from torchrl_salved.certify.certificate import (
-    MARGINS,
     Certificate,
     ClosedLoopCheck,
     LinearFeedback,
@@ -27,7 +26,6 @@ from torchrl_salved.certify.run import (
 )
 
 __all__ = [
-    "MARGINS",
     "Certificate",
     "ClosedLoopCheck",
     "LinearFeedback",

@@ -56,7 +56,6 @@ from torchrl_salved.validation import check_choice, check_finite, check_float, c
 
 __all__ = [
     "DRAWS",
-    "MARGINS",
     "Certificate",
     "ClosedLoopCheck",
     "LinearFeedback",
@@ -75,12 +74,6 @@ __all__ = [
 
 DRAWS = ("mean", "worst")
 """How the ``P`` draws of ``x'`` of a state enter the condition: ``E[V(x')]`` or ``max V(x')``."""
-
-MARGINS = STATE_MARGINS
-"""The named margins ``m(x)`` a certificate accepts: :data:`~torchrl_salved.models.decrease.STATE_MARGINS`
-(``"cost"``, the weighted step cost ``w 1[||x - goal|| > goal_radius]``, SPEC §7's condition
-``V(x') - V(x) <= -c(x)`` at ``w = 1``, ``lambda = 1``; or ``"none"``). A callable
-``states [N, D_obs] -> [N]`` is accepted too."""
 
 
 # -- region ------------------------------------------------------------------------------
@@ -348,7 +341,7 @@ def _in_goal(states: torch.Tensor, goal: torch.Tensor | None, goal_radius: float
 def _check_options(owner: str, lam, margin, margin_weight, goal_radius, draws="mean") -> None:
     for name, val in (("lam", lam), ("margin_weight", margin_weight), ("goal_radius", goal_radius)):
         check_finite(owner, name, val, minimum=0)
-    check_margin(owner, margin, MARGINS, allow_callable=True)
+    check_margin(owner, margin, STATE_MARGINS, allow_callable=True)
     check_choice(owner, "draws", draws, DRAWS)
 
 

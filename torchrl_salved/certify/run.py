@@ -39,7 +39,6 @@ from tensordict import TensorDictBase
 from torchrl_salved.build import load_weights, make_model_env, make_models, make_planner, make_task_env
 from torchrl_salved.certify.certificate import (
     DRAWS,
-    MARGINS,
     Certificate,
     ClosedLoopCheck,
     certify,
@@ -53,10 +52,12 @@ from torchrl_salved.cli_args import ArgumentParser
 from torchrl_salved.config import ExperimentConfig, RunRefused
 from torchrl_salved.data.buffer import DEMO_KEY, transitions
 from torchrl_salved.envs.pointbot import resolve_layout
+from torchrl_salved.models.decrease import STATE_MARGINS
 from torchrl_salved.models.ensemble import ProbabilisticEnsemble
 from torchrl_salved.models.lyapunov import LyapunovValue
 from torchrl_salved.models.safe_set import SafeSet
 from torchrl_salved.run_dir import CHECKPOINT, load_checkpoint, read_config
+from torchrl_salved.validation import check_choice, check_finite, check_float, check_int
 
 __all__ = [
     "RENAMED_FLAGS",
@@ -286,6 +287,20 @@ def plot_certificate(
     return path
 
 
+def _check_options(dynamics, margin, draws, grid, pad, tolerance, lam, margin_weight, delta) -> None:
+    owner = "certify_run"
+    check_choice(owner, "dynamics", dynamics, ("task", "model"))
+    check_choice(owner, "margin", margin, STATE_MARGINS)
+    check_choice(owner, "draws", draws, DRAWS)
+    if not (isinstance(grid, (tuple, list)) and len(grid) == 2):
+        raise ValueError(f"{owner}: grid must be two ints >= 2 (--grid NX NY), got {grid!r}")
+    for g in grid:
+        check_int(owner, "grid", g, minimum=2)
+    for name, val in (("pad", pad), ("tolerance", tolerance), ("lam", lam), ("margin_weight", margin_weight)):
+        check_finite(owner, name, val, minimum=0)
+    check_float(owner, "delta", delta, 0.0, 1.0, low_open=True, high_open=True)
+
+
 def certify_run(
     run_dir,
     *,
@@ -354,40 +369,24 @@ def certify_run(
         RunRefused: for a folder that is not a run, a run without a value (``cem``), or
             invalid options (all checked before any work).
     """
-    if dynamics not in ("task", "model"):
-        raise RunRefused(f"certify_run: dynamics must be 'task' or 'model', got {dynamics!r}")
-    if margin not in MARGINS:
-        raise RunRefused(f"certify_run: margin must be one of {MARGINS}, got {margin!r}")
     if draws is None:
         draws = "worst" if dynamics == "model" else "mean"
-    if draws not in DRAWS:
-        raise RunRefused(f"certify_run: draws must be one of {DRAWS}, got {draws!r}")
-    if not (
-        isinstance(grid, (tuple, list))
-        and len(grid) == 2
-        and all(isinstance(g, int) and not isinstance(g, bool) and g >= 2 for g in grid)
-    ):
-        raise RunRefused(f"certify_run: grid must be two ints >= 2 (--grid NX NY), got {grid!r}")
-    for name, val in (("pad", pad), ("tolerance", tolerance), ("lam", lam), ("margin_weight", margin_weight)):
-        if isinstance(val, bool) or not isinstance(val, (int, float)) or not (math.isfinite(val) and val >= 0):
-            raise RunRefused(f"certify_run: {name} must be a finite number >= 0, got {val!r}")
-    if isinstance(delta, bool) or not isinstance(delta, (int, float)) or not 0 < delta < 1:
-        raise RunRefused(f"certify_run: delta must be in (0, 1), got {delta!r}")
-    counts = {
-        "num_samples": num_samples,
-        "num_starts": num_starts,
-        "num_draws": num_draws,
-        "validation_samples": validation_samples,
-        "steps": steps,
-        "chunk_size": chunk_size,
-        "num_candidates": num_candidates,
-        "num_particles": num_particles,
-    }
-    for name, val in counts.items():
-        low = 2 if name == "num_candidates" else 1
-        optional = name not in ("num_samples", "num_starts", "num_draws")
-        if not (optional and val is None) and (isinstance(val, bool) or not isinstance(val, int) or val < low):
-            raise RunRefused(f"certify_run: {name} must be an int >= {low}, got {val!r}")
+    try:  # every option checked before any work
+        _check_options(dynamics, margin, draws, grid, pad, tolerance, lam, margin_weight, delta)
+        for name, val in {"num_samples": num_samples, "num_starts": num_starts, "num_draws": num_draws}.items():
+            check_int("certify_run", name, val)
+        optional = {
+            "validation_samples": validation_samples,
+            "steps": steps,
+            "chunk_size": chunk_size,
+            "num_candidates": num_candidates,
+            "num_particles": num_particles,
+        }
+        for name, val in optional.items():
+            if val is not None:
+                check_int("certify_run", name, val, minimum=2 if name == "num_candidates" else 1)
+    except ValueError as err:
+        raise RunRefused(str(err)) from None
     t0 = time.perf_counter()
     device = torch.device("cpu" if device is None else device)
     models = load_run_models(run_dir, device=device)
@@ -584,7 +583,7 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--starts", type=int, default=8, help="M real closed-loop trajectories (default 8)")
     p.add_argument("--steps", type=int, default=None, help="T steps per trajectory (default the run's episode)")
     p.add_argument("--lam", type=float, default=1.0, help="contraction lambda (default 1)")
-    p.add_argument("--margin", choices=MARGINS, default="cost", help="m(x): the step cost or none (default cost)")
+    p.add_argument("--margin", choices=STATE_MARGINS, default="cost", help="m(x): the step cost or none (default cost)")
     p.add_argument("--margin-weight", type=float, default=1.0, help="weight w of the margin (default 1)")
     p.add_argument("--level", default=None, help="certify this level (a number, or l_s) instead of c*")
     p.add_argument("--num-draws", type=int, default=5, help="successors per state, E[V(x')] (default 5)")
