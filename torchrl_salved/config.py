@@ -14,7 +14,7 @@ from dataclasses import dataclass, field, replace
 from typing import Literal
 
 from torchrl_salved.envs.pointbot import TASK_NAMES
-from torchrl_salved.models.lyapunov import FORMULATIONS, MARGINS
+from torchrl_salved.models.lyapunov import FIRST_FIT_EPOCHS, FORMULATIONS, MARGINS, REFIT_EPOCHS
 from torchrl_salved.models.model_env import PROPAGATIONS
 from torchrl_salved.models.precision import PRECISIONS
 from torchrl_salved.planners.cem import SafeCEMPlanner
@@ -144,9 +144,9 @@ class ValueConfig:
     """Adam learning rate."""
     batch_size: int = 32
     """Minibatch size."""
-    first_epochs: int = 30
+    first_epochs: int = FIRST_FIT_EPOCHS
     """Epochs of the first fit, on the demos."""
-    epochs: int = 15
+    epochs: int = REFIT_EPOCHS
     """Epochs of every later fit, on the whole buffer."""
     num_members: int = 5
     """K: SAVED value ensemble members."""
@@ -274,7 +274,8 @@ class PlannerConfig:
     optim_steps: int = 5
     """CEM iterations per planning call."""
     num_particles: int = 20
-    """P: particles per candidate (TSinf; SPEC §3)."""
+    """P: particles per candidate (TSinf; SPEC §3's 20). ``SafeCEMPlanner``'s own default is 1,
+    so that it plans as TorchRL's ``CEMPlanner`` when dropped in; a run always passes this."""
     alpha: float = _PLANNER_DEFAULTS["alpha"]
     """Momentum: ``new = alpha old + (1 - alpha) elite_stat``."""
     beta: float = _PLANNER_DEFAULTS["beta"]

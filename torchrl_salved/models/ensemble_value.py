@@ -51,6 +51,7 @@ from tqdm.auto import tqdm
 from torchrl_salved.data.buffer import SUCCESS_KEY, cost_to_go, episode_order, step_costs
 from torchrl_salved.envs.pointbot import in_goal
 from torchrl_salved.models.layers import EnsembleMLP, Standardizer
+from torchrl_salved.models.lyapunov import FIRST_FIT_EPOCHS, REFIT_EPOCHS
 from torchrl_salved.models.precision import check_precision, precision_context
 from torchrl_salved.validation import check_choice, check_finite, check_float, check_int
 
@@ -628,7 +629,7 @@ def fit_value_mc(
     value: EnsembleValue,
     demos: ReplayBuffer | TensorDictBase,
     *,
-    epochs: int = 30,
+    epochs: int = FIRST_FIT_EPOCHS,
     batch_size: int = 32,
     bootstrap: bool = True,
     weight_decay: float = 0.0,
@@ -704,7 +705,7 @@ def fit_value_td(
     value: EnsembleValue,
     data: ReplayBuffer | TensorDictBase,
     *,
-    epochs: int = 15,
+    epochs: int = REFIT_EPOCHS,
     batch_size: int = 32,
     bootstrap: bool = True,
     lam: float = 0.0,

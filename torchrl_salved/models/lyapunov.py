@@ -70,6 +70,8 @@ from torchrl_salved.models.precision import check_precision, precision_context
 from torchrl_salved.validation import check_choice, check_finite, check_int
 
 __all__ = [
+    "FIRST_FIT_EPOCHS",
+    "REFIT_EPOCHS",
     "FORMULATIONS",
     "FORMULATION_DEFAULTS",
     "MARGINS",
@@ -79,6 +81,11 @@ __all__ = [
     "lyapunov_loss",
     "lyapunov_margin",
 ]
+
+FIRST_FIT_EPOCHS = 30
+"""Epochs of a value's first fit, on the demos (SPEC §6-7); ``ValueConfig.first_epochs``."""
+REFIT_EPOCHS = 15
+"""Epochs of every later value fit, on the whole buffer (SPEC §6-7); ``ValueConfig.epochs``."""
 
 FORMULATIONS = ("paper", "hinge", "tanh", "decrease", "regression", "stable")
 """The loss formulations :func:`lyapunov_loss` knows (see the module docstring)."""
@@ -531,7 +538,7 @@ def fit_lyapunov(
     check_margin(owner, margin)
     first_fit = int(value.num_fits) == 0
     if epochs is None:
-        epochs = 30 if first_fit else 15
+        epochs = FIRST_FIT_EPOCHS if first_fit else REFIT_EPOCHS
     check_int(owner, "epochs", epochs)
     check_int(owner, "batch_size", batch_size)
     if not lr > 0:
