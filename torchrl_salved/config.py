@@ -179,6 +179,9 @@ class ValueConfig:
     """Fraction of the rows SAVED's fits hold out, in [0, 0.5] (saved-rl: 0.1)."""
     loss: str | None = None
     """SAVED's regression loss: ``mse`` or ``nll`` (saved-rl's Gaussian head with learned variance)."""
+    target_cap: float | None = None
+    """Upper bound of SAVED's later-fit targets (``inf``: none, both recipes); the episode length
+    bounds the growth of a bootstrapped target where the policy parks (gamma = 1)."""
 
     def __post_init__(self):
         for name in ("hidden", "depth", "batch_size", "first_epochs", "epochs", "num_members"):

@@ -13,6 +13,7 @@ from torchrl_salved.models.ensemble_value import (
     EnsembleValue,
     fit_value_mc,
     fit_value_td,
+    resolve_recipe,
     td_targets,
 )
 from torchrl_salved.models.safe_set import SafeSet
@@ -410,3 +411,16 @@ def test_value_config_recipes_and_equal_optimiser_steps(demos):
     per_epoch = -(-len(rb) // quick.value.batch_size)
     expected = (quick.value.first_epochs + quick.value.epochs) * per_epoch
     assert set(steps.values()) == {expected}, steps
+
+
+def test_target_cap_bounds_the_bootstrapped_targets():
+    # Monte-Carlo through a time limit with member values 1 and 50: targets [3 + v, 2 + v, 2 + v].
+    value = _constant_members(EnsembleValue(4, num_members=2, hidden=4, depth=1), [1.0, 50.0])
+    _, free = td_targets(value, _three_steps("truncated"), lam=1.0)
+    _, capped = td_targets(value, _three_steps("truncated"), lam=1.0, target_cap=10.0)
+    torch.testing.assert_close(free, torch.tensor([[4.0, 3.0, 3.0], [53.0, 52.0, 52.0]]))
+    torch.testing.assert_close(capped, torch.tensor([[4.0, 3.0, 3.0], [10.0, 10.0, 10.0]]))
+    with pytest.raises(ValueError, match="target_cap"):
+        td_targets(value, _three_steps("truncated"), target_cap=0.0)
+    assert resolve_recipe("tuned")["target_cap"] == math.inf
+    assert resolve_recipe("tuned", target_cap=100.0)["target_cap"] == 100.0

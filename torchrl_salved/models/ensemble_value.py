@@ -105,6 +105,7 @@ RECIPE_DEFAULTS: dict[str, dict] = {
         terminal_states="all",
         holdout_frac=0.1,
         loss="nll",
+        target_cap=math.inf,
     ),
     "tuned": dict(
         target="mc",
@@ -116,6 +117,7 @@ RECIPE_DEFAULTS: dict[str, dict] = {
         terminal_states="none",
         holdout_frac=0.0,
         loss="mse",
+        target_cap=math.inf,
     ),
 }
 """The options of each recipe (:func:`resolve_recipe` fills the ones left ``None``). ``tuned``
@@ -138,7 +140,7 @@ def resolve_recipe(recipe: str = "tuned", **options) -> dict:
     Args:
         recipe (str): one of :data:`RECIPES`.
         **options: any of ``target``, ``td_lambda``, ``bootstrap_from``, ``weight_decay``,
-            ``head``, ``scale``, ``terminal_states``, ``holdout_frac``, ``loss``.
+            ``head``, ``scale``, ``terminal_states``, ``holdout_frac``, ``loss``, ``target_cap``.
 
     Returns:
         dict with all those keys, checked.
@@ -174,6 +176,8 @@ def resolve_recipe(recipe: str = "tuned", **options) -> dict:
             raise ValueError(f"value {name} must be a finite number >= 0, got {out[name]!r}")
     if out["scale"] == 0:
         raise ValueError("value scale must be > 0, got 0")
+    if not out["target_cap"] > 0:  # inf: no cap
+        raise ValueError(f"value target_cap must be > 0 (inf: none), got {out['target_cap']!r}")
     return out
 
 
@@ -439,6 +443,7 @@ def td_targets(
     lam: float = 0.0,
     bootstrap_from: str = "member",
     terminal_states: str = "none",
+    target_cap: float = math.inf,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Bootstrapped targets from the target copy: TD(0), lambda-returns, or Monte-Carlo returns.
 
@@ -457,6 +462,10 @@ def td_targets(
             Default ``member``.
         terminal_states (str): one of :data:`TERMINAL_STATES`: extra rows, the last state of
             every (``all``) or every successful (``success``) episode, with target 0. Default ``none``.
+        target_cap (float): the targets are clamped to at most this (``inf``: no cap). With
+            gamma = 1 a state the policy never leaves the cost region from has no finite
+            cost-to-go, and bootstrapping through the time limit grows its target by up to
+            ``T`` every refit; a cap of ``T`` (the episode length) bounds it. Default ``inf``.
 
     Returns:
         ``(states [M', D_obs], targets [K, M'])``: ``M' = M`` rows in the order of
@@ -475,6 +484,7 @@ def td_targets(
     check_float("td_targets", "lam", lam, 0.0, 1.0)
     check_choice("td_targets", "bootstrap_from", bootstrap_from, BOOTSTRAP_FROM)
     check_choice("td_targets", "terminal_states", terminal_states, TERMINAL_STATES)
+    check_float("td_targets", "target_cap", target_cap, 0.0, math.inf, low_open=True)
     rows, order, final_sorted = episode_order(data)
     key = value.in_keys[0]
     states = rows[key]
@@ -489,7 +499,7 @@ def td_targets(
     order = order.to(device)
     sorted_targets = _lambda_returns(cost[order], boot[:, order], final_sorted.to(device), float(lam))
     targets = torch.empty_like(sorted_targets)
-    targets[:, order] = sorted_targets
+    targets[:, order] = sorted_targets.clamp(max=target_cap)
     targets = targets.expand(value.num_members, -1)
     if terminal_states != "none":
         final = torch.empty_like(final_sorted)
@@ -711,6 +721,7 @@ def fit_value_td(
     lam: float = 0.0,
     bootstrap_from: str = "member",
     terminal_states: str = "none",
+    target_cap: float = math.inf,
     weight_decay: float = 0.0,
     holdout_frac: float = 0.0,
     steps_per_epoch: int | None = None,
@@ -733,7 +744,7 @@ def fit_value_td(
         epochs (int): passes over the data. Default 15 (SPEC §6).
         batch_size (int): rows per member per step. Default 32 (SPEC §6).
         bootstrap (bool): as :func:`fit_value_mc`. Default True.
-        lam (float), bootstrap_from (str), terminal_states (str): as :func:`td_targets`.
+        lam (float), bootstrap_from (str), terminal_states (str), target_cap (float): as :func:`td_targets`.
         weight_decay (float), holdout_frac (float), steps_per_epoch (int, optional): as
             :func:`fit_value_mc`.
         generator (torch.Generator, optional): source of the resampling and shuffling.
@@ -757,7 +768,9 @@ def fit_value_td(
     """
     _check_fit_args("fit_value_td", epochs, batch_size, steps_per_epoch)
     _check_regularisers("fit_value_td", weight_decay, holdout_frac)
-    states, targets = td_targets(value, data, lam=lam, bootstrap_from=bootstrap_from, terminal_states=terminal_states)
+    states, targets = td_targets(
+        value, data, lam=lam, bootstrap_from=bootstrap_from, terminal_states=terminal_states, target_cap=target_cap
+    )
     return _regress(
         value,
         states,

@@ -248,6 +248,7 @@ def _fit_value(cfg: ExperimentConfig, value, buffer, rng: torch.Generator, *, fi
                 lam=target_lambda(opts),
                 bootstrap_from=opts["bootstrap_from"],
                 terminal_states=opts["terminal_states"],
+                target_cap=opts["target_cap"],
                 progress=progress,
                 **common,
             )
