@@ -1,7 +1,8 @@
 """A run's parts from its configuration: the one place that turns an :class:`ExperimentConfig`
 into models, envs and a planner (``train`` and ``certify`` both build through it).
 
-- :func:`make_task_env`: the real Pointbot task;
+- :func:`make_task`: the run's :class:`~torchrl_salved.envs.task.Task` (``cfg.env.task`` from the registry);
+- :func:`make_task_env`: the real env of the task;
 - :func:`make_models`: the value, the dynamics ensemble and the safe set of the method
   (weights drawn from the run seed);
 - :func:`make_model_env`: the planning model (the ensemble as an env, or the true dynamics
@@ -18,7 +19,7 @@ import torch
 from torchrl.modules import CEMPlanner
 
 from torchrl_salved.config import ExperimentConfig, RunRefused
-from torchrl_salved.envs.pointbot import PointBotEnv, resolve_layout
+from torchrl_salved.envs.task import Task, get_task
 from torchrl_salved.models.ensemble import ProbabilisticEnsemble
 from torchrl_salved.models.ensemble_value import EnsembleValue
 from torchrl_salved.models.lyapunov import LyapunovValue
@@ -26,10 +27,16 @@ from torchrl_salved.models.model_env import EnsembleModelEnv
 from torchrl_salved.models.safe_set import SafeSet
 from torchrl_salved.planners.cem import SafeCEMPlanner
 
-__all__ = ["Models", "load_weights", "make_model_env", "make_models", "make_planner", "make_task_env", "scaled_top_k"]
-
-STATE_DIM, ACTION_DIM = 4, 2
-"""Pointbot's state ``(x, y, vx, vy)`` and action ``(ax, ay)`` sizes."""
+__all__ = [
+    "Models",
+    "load_weights",
+    "make_model_env",
+    "make_models",
+    "make_planner",
+    "make_task",
+    "make_task_env",
+    "scaled_top_k",
+]
 
 
 class Models(NamedTuple):
@@ -48,15 +55,37 @@ class Models(NamedTuple):
         return {k: m for k, m in named.items() if m is not None}
 
 
-def make_task_env(cfg: ExperimentConfig, *, seed: int, device=None) -> PointBotEnv:
-    """The run's task, ``PointBotEnv(env.task, noise_scale, max_steps)``, its noise seeded by ``seed``."""
+def make_task(cfg: ExperimentConfig) -> Task:
+    """The run's task: ``get_task(env.task, max_steps=env.max_steps, noise_scale=env.noise_scale)``.
+
+    Raises:
+        RunRefused: for a task whose factory refuses these settings.
+    """
     e = cfg.env
-    return PointBotEnv(
-        resolve_layout(e.task), noise_scale=e.noise_scale, max_steps=e.max_steps, device=device, seed=seed
-    )
+    try:
+        return get_task(e.task, max_steps=e.max_steps, noise_scale=e.noise_scale)
+    except ValueError as err:
+        raise RunRefused(f"task {e.task!r}: {err}") from None
 
 
-def make_models(cfg: ExperimentConfig, device=None) -> Models:
+def make_task_env(cfg: ExperimentConfig, *, seed: int, device=None, task: Task | None = None):
+    """The run's real env, ``task.make_env(seed, device)`` (for Pointbot a ``PointBotEnv`` whose noise ``seed`` seeds).
+
+    Raises:
+        RunRefused: when the env's observation or action sizes are not the task's.
+    """
+    task = make_task(cfg) if task is None else task
+    env = task.make_env(seed, device)
+    obs_dim, act_dim = env.observation_spec["observation"].shape[-1], env.action_spec.shape[-1]
+    if (obs_dim, act_dim) != (task.observation_dim, task.action_dim):
+        raise RunRefused(
+            f"task {task.name!r}: make_env gave an env with observation dim {obs_dim} and action dim {act_dim}; "
+            f"the task has {task.observation_dim} and {task.action_dim}"
+        )
+    return env
+
+
+def make_models(cfg: ExperimentConfig, device=None, *, task: Task | None = None) -> Models:
     """The method's value, ensemble and safe set, fresh; their weights drawn from ``cfg.train.seed``.
 
     The global RNG is seeded inside :func:`torch.random.fork_rng` (and restored after), so the
@@ -69,17 +98,19 @@ def make_models(cfg: ExperimentConfig, device=None) -> Models:
         ('LyapunovValue', 2)
     """
     method, d, v, ly = cfg.train.method, cfg.dynamics, cfg.value, cfg.lyapunov
+    task = make_task(cfg) if task is None else task
+    state_dim, action_dim = task.observation_dim, task.action_dim
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(cfg.train.seed)
         ensemble = value = None
         if method != "oracle":
             ensemble = ProbabilisticEnsemble(
-                STATE_DIM, ACTION_DIM, num_members=d.num_members, hidden=d.hidden, depth=d.depth, lr=d.lr, device=device
+                state_dim, action_dim, num_members=d.num_members, hidden=d.hidden, depth=d.depth, lr=d.lr, device=device
             )
         if method == "saved":
             opts = v.recipe_options
             value = EnsembleValue(
-                STATE_DIM,
+                state_dim,
                 num_members=v.num_members,
                 hidden=v.hidden,
                 depth=v.depth,
@@ -92,34 +123,60 @@ def make_models(cfg: ExperimentConfig, device=None) -> Models:
             )
         elif method in ("salved", "oracle"):
             value = LyapunovValue(
-                STATE_DIM, n_v=ly.n_v, l_l=ly.l_l, s_v=ly.s_v, hidden=v.hidden, depth=v.depth, device=device
+                state_dim,
+                n_v=ly.n_v,
+                l_l=ly.l_l,
+                s_v=ly.s_v,
+                hidden=v.hidden,
+                depth=v.depth,
+                equilibrium=task.equilibrium,
+                in_goal=task.in_goal,
+                device=device,
             )
-    safe_set = SafeSet(capacity=cfg.safe_set.capacity, threshold=cfg.safe_set.threshold, device=device)
+    safe_set = SafeSet(
+        capacity=cfg.safe_set.capacity, threshold=cfg.safe_set.threshold, state_dim=state_dim, device=device
+    )
     return Models(value=value, ensemble=ensemble, safe_set=safe_set)
 
 
 def make_model_env(
     cfg: ExperimentConfig,
     ensemble: ProbabilisticEnsemble | None,
-    task_env: PointBotEnv,
+    task_env,
     generator: torch.Generator | None,
     *,
     seed: int = 0,
+    task: Task | None = None,
 ):
-    """The planning model: ``EnsembleModelEnv(ensemble, task_env)`` with the configured propagation.
+    """The planning model: ``EnsembleModelEnv(ensemble, task_env, task=task)`` with the configured propagation.
 
     Args:
         cfg (ExperimentConfig): the run's configuration.
         ensemble (ProbabilisticEnsemble or None): the dynamics; ``None`` (``oracle``) gives the
-            true task with its own noise stream, seeded by ``seed``.
-        task_env (PointBotEnv): the task (specs, cost and constraint of the model env).
+            task's stateless copy of the true dynamics (``task.oracle_env``), seeded by ``seed``.
+        task_env (EnvBase): the real env (specs of the model env).
         generator (torch.Generator, optional): the particles' sampling generator.
         seed (int): the oracle model's noise seed.
+        task (Task, optional): the task (cost and constraint of the model env). Default :func:`make_task`.
+
+    Raises:
+        RunRefused: for ``oracle`` on a task without ``oracle_env``.
     """
+    task = make_task(cfg) if task is None else task
     if ensemble is None:
-        return make_task_env(cfg, seed=seed, device=task_env.device)
+        if task.oracle_env is None:
+            raise RunRefused(
+                f"method 'oracle' plans in the true dynamics; task {task.name!r} has no oracle_env "
+                "(a stateless copy of its dynamics)"
+            )
+        return task.oracle_env(seed, task_env.device)
     return EnsembleModelEnv(
-        ensemble, task_env, propagation=cfg.dynamics.propagation, generator=generator, device=task_env.device
+        ensemble,
+        task_env,
+        task=task,
+        propagation=cfg.dynamics.propagation,
+        generator=generator,
+        device=task_env.device,
     )
 
 

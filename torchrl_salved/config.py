@@ -14,7 +14,7 @@ import re
 from dataclasses import dataclass, field, replace
 from typing import Literal
 
-from torchrl_salved.envs.pointbot import TASK_NAMES
+from torchrl_salved.envs.task import task_names
 from torchrl_salved.models.lyapunov import FORMULATIONS, MARGINS
 from torchrl_salved.models.model_env import PROPAGATIONS
 from torchrl_salved.models.precision import PRECISIONS
@@ -87,18 +87,23 @@ def _positive_float(owner: str, name: str, value, *, allow_zero: bool = False) -
 class EnvConfig:
     """The task and its demonstrations (SPEC §1-2)."""
 
-    task: Literal[tuple(TASK_NAMES)] = "pointbot2"
-    """Pointbot task name, ``pointbot1`` ... ``pointbot4``."""
+    task: str = "pointbot2"
+    """A registered task (``torchrl_salved.envs.task.get_task``): ``pointbot1`` ... ``pointbot4``,
+    ``pendulum``, or one added with ``register_task``."""
     num_demos: int = 100
     """Teacher demonstrations collected before the first fit (SPEC §2)."""
     noise_scale: float = 0.05
-    """Std of the process noise on every state component (SPEC §1)."""
+    """Std of the process noise on every state component (SPEC §1; Pointbot only, ``pendulum``
+    is deterministic and ignores it)."""
     max_steps: int = 100
     """Episode length ``T`` (SPEC §1)."""
 
     def __post_init__(self):
-        if self.task not in TASK_NAMES:
-            raise ValueError(f"EnvConfig.task must be one of {sorted(TASK_NAMES)}, got {self.task!r}")
+        names = task_names()
+        if self.task not in names:
+            raise ValueError(
+                f"EnvConfig.task must be a registered task, one of {names} (register_task adds one), got {self.task!r}"
+            )
         _positive_int("EnvConfig", "num_demos", self.num_demos)
         _positive_float("EnvConfig", "noise_scale", self.noise_scale, allow_zero=True)
         _positive_int("EnvConfig", "max_steps", self.max_steps)
@@ -414,14 +419,32 @@ FIRST = replace(FAST, env=replace(FAST.env, task="pointbot2"), train=replace(FAS
 """The first run, ``salved-train`` with no flag: ``fast`` for 3 iterations on ``pointbot2``,
 long enough to reach the goal (README, Quick start)."""
 
-PRESETS: dict[str, ExperimentConfig] = {"paper": PAPER, "fast": FAST, "quick": QUICK, "first": FIRST}
+PENDULUM = replace(
+    FAST,
+    env=replace(FAST.env, task="pendulum", num_demos=50),
+    dynamics=replace(FAST.dynamics, epochs=40),
+    safe_set=replace(FAST.safe_set, threshold=0.5),
+    planner=replace(FAST.planner, num_candidates=60, top_k=6),
+    train=replace(FAST.train, iterations=8),
+)
+"""``fast`` for gymnasium's Pendulum (README, Use SALVED on your own env): 50 demos, 40 dynamics
+epochs per fit (its dynamics are nonlinear), a safe-set threshold of 0.5 in ``(cos, sin,
+theta_dot)`` units, 60 candidates, 8 iterations."""
+
+PRESETS: dict[str, ExperimentConfig] = {
+    "paper": PAPER,
+    "fast": FAST,
+    "quick": QUICK,
+    "first": FIRST,
+    "pendulum": PENDULUM,
+}
 
 DEFAULT_PRESET = "first"
 """The preset of ``salved-train`` when ``--preset`` is not given."""
 
 
 def get_preset(name: str) -> ExperimentConfig:
-    """The preset called ``name`` (``paper``, ``fast``, ``quick`` or ``first``).
+    """The preset called ``name`` (``paper``, ``fast``, ``quick``, ``first`` or ``pendulum``).
 
     Examples:
         >>> cfg = get_preset("fast")

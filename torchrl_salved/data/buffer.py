@@ -14,7 +14,7 @@ from tensordict import TensorDictBase
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers import ReplayBuffer
 
-from torchrl_salved.envs.pointbot import in_goal
+from torchrl_salved.envs.pointbot import in_goal as pointbot_in_goal
 from torchrl_salved.validation import check_int
 
 __all__ = [
@@ -47,7 +47,9 @@ def make_replay_buffer(capacity: int = 1_000_000, device=None) -> TensorDictRepl
     return TensorDictReplayBuffer(storage=LazyTensorStorage(capacity, device=device if device is not None else "cpu"))
 
 
-def add_episodes(buffer: ReplayBuffer, episodes: TensorDictBase, *, is_demo: bool = False) -> torch.Tensor:
+def add_episodes(
+    buffer: ReplayBuffer, episodes: TensorDictBase, *, is_demo: bool = False, in_goal=None
+) -> torch.Tensor:
     """Add whole episodes ``[N, T]`` (TorchRL rollout format) to ``buffer``, flattened to rows.
 
     Each row gets ``"episode"`` (int64, a new id per episode, continuing after the largest id
@@ -58,6 +60,8 @@ def add_episodes(buffer: ReplayBuffer, episodes: TensorDictBase, *, is_demo: boo
         buffer (ReplayBuffer): from :func:`make_replay_buffer`.
         episodes (TensorDict): ``[N, T]`` or ``[T]`` (one episode) rollout.
         is_demo (bool): mark the rows as demonstrations.
+        in_goal (callable, optional): the task's goal set ``[*B, D] -> bool [*B]`` (a
+            :class:`~torchrl_salved.envs.task.Task`'s). Default Pointbot's ``||s|| <= 1``.
 
     Returns:
         Tensor ``[N]``: the ids given to the episodes.
@@ -84,7 +88,7 @@ def add_episodes(buffer: ReplayBuffer, episodes: TensorDictBase, *, is_demo: boo
     rows = episodes.exclude(*[k for k in (EPISODE_KEY, DEMO_KEY, SUCCESS_KEY) if k in episodes.keys()])
     rows = rows.clone()
     device = rows.device
-    success = in_goal(episodes["next", "observation"][:, -1])  # [N]
+    success = (pointbot_in_goal if in_goal is None else in_goal)(episodes["next", "observation"][:, -1])  # [N]
     rows.set(EPISODE_KEY, ids.to(device)[:, None].expand(num, steps).clone())
     rows.set(DEMO_KEY, torch.full((num, steps), bool(is_demo), device=device))
     rows.set(SUCCESS_KEY, success[:, None].expand(num, steps).clone())
@@ -92,15 +96,16 @@ def add_episodes(buffer: ReplayBuffer, episodes: TensorDictBase, *, is_demo: boo
     return ids
 
 
-def goal_metrics(paths: torch.Tensor) -> dict[str, torch.Tensor]:
+def goal_metrics(paths: torch.Tensor, in_goal=None) -> dict[str, torch.Tensor]:
     """Per episode: did it end in the goal, did it ever reach it, when, and how often it left.
 
     The paper's success is where an episode *ends* (SPEC §8); an episode that reaches the goal
     and leaves it before the time limit is not a success, and these metrics tell the two apart.
 
     Args:
-        paths (Tensor): ``[*N, T + 1, 4]`` states ``s_0 .. s_T`` of each episode (the start
+        paths (Tensor): ``[*N, T + 1, D]`` states ``s_0 .. s_T`` of each episode (the start
             state, then the state after each of its ``T`` steps).
+        in_goal (callable, optional): the task's goal set. Default Pointbot's ``||s|| <= 1``.
 
     Returns:
         dict of Tensors ``[*N]``:
@@ -120,7 +125,7 @@ def goal_metrics(paths: torch.Tensor) -> dict[str, torch.Tensor]:
     """
     if paths.dim() < 2 or paths.shape[-2] < 1:
         raise ValueError(f"goal_metrics: paths must be [*N, T + 1, D] states, got shape {tuple(paths.shape)}")
-    inside = in_goal(paths)  # [*N, T + 1]
+    inside = (pointbot_in_goal if in_goal is None else in_goal)(paths)  # [*N, T + 1]
     reached = inside.any(-1)
     first = inside.to(torch.uint8).argmax(-1).float()  # the first maximum: the first step in the goal
     return {

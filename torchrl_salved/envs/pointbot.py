@@ -32,6 +32,8 @@ __all__ = [
     "in_obstacle",
     "make_pointbot",
     "obstacle_boxes",
+    "outcome_tensors",
+    "pointbot_task",
     "resolve_layout",
     "step_cost",
 ]
@@ -509,12 +511,7 @@ class PointBotEnv(EnvBase):
             >>> reward.tolist(), violation.tolist()
             ([-1.0], [True])
         """
-        boxes = self.boxes.to(observation.device)
-        if next_observation is observation:  # one obstacle test for the cost and the violation
-            inside = in_obstacle(observation, boxes)
-            return -step_cost(observation, boxes, inside)[..., None], inside[..., None]
-        reward = -step_cost(observation, boxes)[..., None]
-        return reward, in_obstacle(next_observation, boxes)[..., None]
+        return outcome_tensors(observation, next_observation, self.boxes)
 
     def done_tensors(self, step_count: torch.Tensor) -> torch.Tensor:
         """bool ``[*B, 1]``: an episode whose step count (after the step) is ``step_count`` ends.
@@ -524,6 +521,87 @@ class PointBotEnv(EnvBase):
             [[False], [True]]
         """
         return step_count >= self.max_steps
+
+
+def outcome_tensors(
+    observation: torch.Tensor, next_observation: torch.Tensor, boxes: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(reward, violation)``, each ``[*B, 1]``: ``-step_cost(observation)`` and ``in_obstacle(next_observation)``.
+
+    Elementwise over any leading dims; given the same tensor twice, the obstacle test runs once
+    (see :meth:`PointBotEnv.outcome_tensors`).
+    """
+    boxes = boxes.to(observation.device)
+    if next_observation is observation:  # one obstacle test for the cost and the violation
+        inside = in_obstacle(observation, boxes)
+        return -step_cost(observation, boxes, inside)[..., None], inside[..., None]
+    reward = -step_cost(observation, boxes)[..., None]
+    return reward, in_obstacle(next_observation, boxes)[..., None]
+
+
+def pointbot_task(layout: int | str, *, max_steps: int = 100, noise_scale: float = 0.05):
+    """A Pointbot layout as a :class:`~torchrl_salved.envs.task.Task` (what ``get_task("pointbot2")`` gives).
+
+    The real env and the ``oracle`` model are :class:`PointBotEnv`; the demos are the LQR
+    teacher's (:func:`~torchrl_salved.envs.teacher.collect_demonstrations`).
+
+    Examples:
+        >>> task = pointbot_task(2)
+        >>> task.name, task.observation_dim, task.action_dim, task.max_steps
+        ('pointbot2', 4, 2, 100)
+    """
+    from functools import partial
+
+    from torchrl_salved.envs.task import Task
+
+    layout = resolve_layout(layout)
+    boxes = obstacle_boxes(layout)
+
+    def make_env(seed: int, device=None) -> PointBotEnv:
+        return PointBotEnv(layout, noise_scale=noise_scale, max_steps=max_steps, device=device, seed=seed)
+
+    def demos(num_demos: int, seed: int, device=None):
+        from torchrl_salved.envs.teacher import collect_demonstrations
+
+        env_kwargs = {"noise_scale": noise_scale, "max_steps": max_steps}
+        return collect_demonstrations(layout, num_demos, seed=seed, device=device, env_kwargs=env_kwargs)
+
+    def episode_metrics(path: torch.Tensor) -> dict:
+        if layout not in (2, 3):
+            return {}
+        return {"entered_layout_difference": float(in_layout_difference(path).any())}
+
+    def draw(ax) -> None:
+        from torchrl_salved.envs.render import draw_task
+
+        draw_task(ax, layout)
+
+    return Task(
+        name=f"pointbot{layout}",
+        observation_dim=STATE_DIM,
+        action_spec=Bounded(low=-1.0, high=1.0, shape=(ACTION_DIM,), dtype=torch.float32),
+        step_cost=partial(_step_cost_in, boxes=boxes),
+        violation=partial(_in_obstacle_in, boxes=boxes),
+        in_goal=in_goal,
+        equilibrium=torch.zeros(STATE_DIM),
+        max_steps=max_steps,
+        make_env=make_env,
+        demos=demos,
+        oracle_env=make_env,
+        outcome=partial(outcome_tensors, boxes=boxes),
+        episode_metrics=episode_metrics,
+        draw=draw,
+        plot_coordinates=lambda states: states[..., :2],
+        plot_states=lambda plane: torch.cat([plane, torch.zeros_like(plane)], -1),
+    )
+
+
+def _step_cost_in(states: torch.Tensor, boxes: torch.Tensor) -> torch.Tensor:
+    return step_cost(states, boxes.to(states.device))
+
+
+def _in_obstacle_in(states: torch.Tensor, boxes: torch.Tensor) -> torch.Tensor:
+    return in_obstacle(states, boxes.to(states.device))
 
 
 def make_pointbot(name: int | str, **kwargs) -> PointBotEnv:

@@ -11,6 +11,7 @@ import sys
 
 from torchrl_salved.config import METHODS, PRESETS
 from torchrl_salved.envs.pointbot import TASK_NAMES
+from torchrl_salved.envs.task import task_names
 from torchrl_salved.harness.grid import DEFAULT_METHODS, make_grid, parse_seeds
 from torchrl_salved.harness.runners import RUNNERS, import_ray
 from torchrl_salved.run_dir import ensure_writable_dir
@@ -43,7 +44,8 @@ def build_parser() -> argparse.ArgumentParser:
         nargs="+",
         default=list(TASK_NAMES),
         metavar="TASK",
-        help=f"tasks, space or comma separated (default: all of {', '.join(TASK_NAMES)})",
+        help=f"registered tasks ({', '.join(task_names())}), space or comma separated "
+        f"(default: {', '.join(TASK_NAMES)})",
     )
     parser.add_argument(
         "--methods",

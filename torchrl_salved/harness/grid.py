@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 from torchrl_salved.cli_args import parse_value
 from torchrl_salved.config import METHODS, RENAMED, ExperimentConfig, config_to_dict, get_preset
 from torchrl_salved.envs.pointbot import TASK_NAMES
+from torchrl_salved.envs.task import task_names
 
 __all__ = [
     "DEFAULT_METHODS",
@@ -280,7 +281,7 @@ def make_grid(
 
     Args:
         preset (str): preset name (``paper``, ``fast``, ``quick``). Default ``fast``.
-        tasks (sequence of str): Pointbot task names. Default all four.
+        tasks (sequence of str): registered task names. Default the four Pointbot tasks.
         methods (sequence of str): methods (``salved``, ``saved``, ``cem``, ``oracle``).
             Default :data:`DEFAULT_METHODS`.
         seeds (sequence of int): run seeds. Default ``(0, 1, 2)``.
@@ -300,7 +301,7 @@ def make_grid(
         ['pointbot1/salved/s0', 'pointbot1/salved/s1']
     """
     tasks, methods, seeds = list(tasks), list(methods), list(seeds)
-    for name, values, valid in (("tasks", tasks, sorted(TASK_NAMES)), ("methods", methods, list(METHODS))):
+    for name, values, valid in (("tasks", tasks, task_names()), ("methods", methods, list(METHODS))):
         if not values:
             raise ValueError(f"make_grid: {name} must not be empty; valid values are {valid}")
         unknown = [v for v in values if v not in valid]

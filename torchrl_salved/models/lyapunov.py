@@ -127,10 +127,15 @@ class LyapunovValue(TensorDictModuleBase):
             first fit.
         hidden (int): hidden width of ``Vnet``. Default 500 (SPEC §7).
         depth (int): hidden layers of ``Vnet``. Default 3 (SPEC §7).
-        goal (Tensor, optional): ``[D_obs]`` goal state. Default the origin (SPEC §1).
+        equilibrium (Tensor, optional): ``[D_obs]`` the goal equilibrium ``e`` is taken from, so
+            ``V(equilibrium) = 0``. Default the origin (SPEC §1). ``goal`` is the same argument
+            under its older name (give one of the two).
         l_s_init (float): initial value of the learned level ``l_s``. Default 1 (SPEC §7).
         goal_radius (float): radius of the goal ball, for the margin ``1[||e|| > r]``.
             Default 1.0 (SPEC §1).
+        in_goal (callable, optional): the task's goal set ``[*B, D_obs] -> bool [*B]``; when
+            given, the fit's ``"cost"`` margin is ``1[x not in the goal]`` (the task's sparse
+            step cost) instead of the ball ``1[||e|| > goal_radius]``. Default none.
         activation (type): activation class of ``Vnet``. Default ``nn.SiLU`` (swish, SPEC §7).
         observation_key (NestedKey): input key. Default ``"observation"``.
         value_key (NestedKey): output key. Default ``"state_value"``.
@@ -159,6 +164,8 @@ class LyapunovValue(TensorDictModuleBase):
         goal: torch.Tensor | None = None,
         l_s_init: float = 1.0,
         goal_radius: float = GOAL_RADIUS,
+        equilibrium: torch.Tensor | None = None,
+        in_goal=None,
         activation: type[nn.Module] = nn.SiLU,
         observation_key="observation",
         value_key="state_value",
@@ -169,11 +176,22 @@ class LyapunovValue(TensorDictModuleBase):
             check_int("LyapunovValue", name, val)
         for name, val in (("l_l", l_l), ("s_v", s_v), ("goal_radius", goal_radius)):
             check_finite("LyapunovValue", name, val, minimum=0, strict=True)
+        if goal is not None and equilibrium is not None:
+            raise ValueError("LyapunovValue: give equilibrium or its older name goal, not both")
+        name = "goal" if goal is not None else "equilibrium"
+        goal = equilibrium if goal is None else goal
         if goal is None:
             goal = torch.zeros(state_dim)
         goal = torch.as_tensor(goal, dtype=torch.float32)
         if goal.shape != (state_dim,):
-            raise ValueError(f"LyapunovValue: goal must have shape ({state_dim},), got {tuple(goal.shape)}")
+            raise ValueError(
+                f"LyapunovValue: {name} must have shape ({state_dim},) (state_dim), got {tuple(goal.shape)}"
+            )
+        if not bool(torch.isfinite(goal).all()):
+            raise ValueError(f"LyapunovValue: {name} must be finite, got {goal.tolist()}")
+        if in_goal is not None and not callable(in_goal):
+            raise ValueError(f"LyapunovValue: in_goal must be None or a callable [*B, D] -> bool [*B], got {in_goal!r}")
+        self.in_goal = in_goal
         self.in_keys = [observation_key]
         self.out_keys = [value_key]
         self.state_dim = state_dim
@@ -633,6 +651,11 @@ def _fit_pairs(value: LyapunovValue, data, formulation: str, margin: str) -> _Fi
         target = cost_to_go(rows)[1].to(device)  # [M]
     is_demo = rows.get(DEMO_KEY).reshape(-1).to(device) if DEMO_KEY in rows.keys() else None
     static_margin = None
+    if value.in_goal is not None:  # the task's goal set: the margin is its sparse step cost
+        outside_goal = ~value.in_goal(obs)  # [M]
+        if margin == "cost":
+            static_margin = outside_goal.to(obs.dtype)
+        return _FitPairs(obs, next_obs, target, is_demo, static_margin, outside_goal)
     if margin == "cost":
         static_margin = lyapunov_margin(
             obs, obs.new_zeros(num), margin="cost", goal=value.goal, goal_radius=value.goal_radius

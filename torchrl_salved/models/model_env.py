@@ -17,6 +17,7 @@ from torchrl.envs import EnvBase
 from torchrl.envs.model_based import ModelBasedEnvBase
 
 from torchrl_salved.envs.pointbot import TENSOR_STEP_KEYS, StepTensors
+from torchrl_salved.envs.task import Task
 from torchrl_salved.models.ensemble import ProbabilisticEnsemble
 from torchrl_salved.models.members import ts1_members, tsinf_members
 from torchrl_salved.models.precision import check_precision, precision_context
@@ -69,11 +70,13 @@ class EnsembleModelEnv(ModelBasedEnvBase):
 
     Args:
         ensemble (ProbabilisticEnsemble): the dynamics model (moved to ``device``).
-        task_env (EnvBase): the true task, e.g. a ``PointBotEnv``: its specs are copied, and it
-            must have tensor methods ``step_cost(states) -> [*B]`` and
-            ``in_obstacle(states) -> bool [*B]`` and a ``"observation"``, ``"step_count"``
-            and ``"violation"`` observation spec. :meth:`reset` without a state draws start
-            states from it (its generator).
+        task_env (EnvBase): the real env, e.g. a ``PointBotEnv`` or a ``GymEnv`` through
+            :func:`~torchrl_salved.envs.task.task_env`: its specs are copied (it needs an
+            ``"observation"``, ``"step_count"`` and ``"violation"`` observation spec).
+            :meth:`reset` without a state draws start states from it. Without ``task`` it must
+            have tensor methods ``step_cost(states) -> [*B]`` and ``in_obstacle(states) -> bool [*B]``.
+        task (Task, optional): the task whose ``step_cost``, ``violation`` (and ``outcome``)
+            give the reward and violation of every step. Default none: ``task_env``'s methods.
         propagation (str): one of :data:`PROPAGATIONS`. Default ``"tsinf"`` (SPEC §3).
         member_key (str): key of the member index under TSinf. Default ``"member"``.
         sample (bool): add the ``sigma * eps`` noise. Default True (SPEC §3).
@@ -115,6 +118,7 @@ class EnsembleModelEnv(ModelBasedEnvBase):
         ensemble: ProbabilisticEnsemble,
         task_env: EnvBase,
         *,
+        task: Task | None = None,
         propagation: str = "tsinf",
         member_key: str = "member",
         sample: bool = True,
@@ -132,11 +136,15 @@ class EnsembleModelEnv(ModelBasedEnvBase):
         check_precision(owner, precision)
         if not isinstance(member_key, str) or not member_key:
             raise ValueError(f"{owner}: member_key must be a non-empty str, got {member_key!r}")
-        for name in ("step_cost", "in_obstacle"):
-            if not callable(getattr(task_env, name, None)):
-                raise ValueError(
-                    f"{owner}: task_env must have a tensor method {name}(states); {type(task_env).__name__} has none"
-                )
+        if task is not None and not isinstance(task, Task):
+            raise TypeError(f"{owner}: task must be a torchrl_salved.envs.task.Task, got {type(task).__name__}")
+        if task is None:
+            for name in ("step_cost", "in_obstacle"):
+                if not callable(getattr(task_env, name, None)):
+                    raise ValueError(
+                        f"{owner}: task_env must have a tensor method {name}(states) (or pass task=, a Task); "
+                        f"{type(task_env).__name__} has none"
+                    )
         obs_keys = set(task_env.observation_spec.keys())
         missing = {"observation", "step_count", "violation"} - obs_keys
         if missing:
@@ -154,6 +162,9 @@ class EnsembleModelEnv(ModelBasedEnvBase):
         device = ensemble.device if device is None else torch.device(device)
         super().__init__(ensemble, device=device, batch_size=task_env.batch_size)
         self.task = task_env
+        self.task_def = task
+        """The :class:`~torchrl_salved.envs.task.Task` whose cost and constraint the steps use (None:
+        ``task_env``'s own ``step_cost`` / ``in_obstacle``)."""
         self.propagation = propagation
         self.member_key = member_key
         self.sample = bool(sample)
@@ -252,7 +263,7 @@ class EnsembleModelEnv(ModelBasedEnvBase):
             {
                 "observation": obs,
                 "step_count": step_count.to(self.device),
-                "violation": self.task.in_obstacle(obs)[..., None],
+                "violation": self._violation(obs)[..., None],
                 "done": false,
                 "terminated": false.clone(),
                 "truncated": false.clone(),
@@ -414,11 +425,18 @@ class EnsembleModelEnv(ModelBasedEnvBase):
         """``(reward, violation)``, each ``[*B, 1]``: ``-task.step_cost(observation)`` and
         ``task.in_obstacle(next_observation)``, elementwise over any leading dims (the task's
         own ``outcome_tensors`` when it has one, as :class:`~torchrl_salved.envs.PointBotEnv`)."""
+        if self.task_def is not None:
+            return self.task_def.outcome_tensors(observation, next_observation)
         task_outcome = getattr(self.task, "outcome_tensors", None)
         if task_outcome is not None:
             return task_outcome(observation, next_observation)
         reward = -self.task.step_cost(observation)[..., None]
         return reward, self.task.in_obstacle(next_observation)[..., None]
+
+    def _violation(self, states: torch.Tensor) -> torch.Tensor:
+        if self.task_def is not None:
+            return self.task_def.violation(states)
+        return self.task.in_obstacle(states)
 
     def done_tensors(self, step_count: torch.Tensor) -> torch.Tensor:
         """bool ``[*B, 1]``: truncation, ``step_count >= max_steps`` (never when it is None)."""

@@ -9,15 +9,15 @@ from pathlib import Path
 import torch
 
 from torchrl_salved.data.buffer import goal_metrics, transitions
-from torchrl_salved.envs.pointbot import resolve_layout
-from torchrl_salved.envs.render import draw_task, require_matplotlib
+from torchrl_salved.envs.render import require_matplotlib
+from torchrl_salved.envs.task import Task, get_task
 
 __all__ = ["episode_paths", "plot_cost_curve", "plot_trajectories", "plot_value_heatmap", "write_run_figures"]
 
 
 def episode_paths(buffer) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
     """``(demo paths, episode paths)`` of a replay buffer or flat transitions, each path
-    ``[T + 1, 4]`` states (the episode's observations and its last next observation)."""
+    ``[T + 1, D]`` states (the episode's observations and its last next observation)."""
     rows = transitions(buffer)
     demos, episodes = [], []
     for eid in rows["episode"].unique().tolist():
@@ -48,20 +48,31 @@ def plot_cost_curve(ax, metrics: list[dict], *, label: str | None = None, demo_c
     ax.set_ylabel("iteration cost")
 
 
-def plot_trajectories(ax, layout, demos, episodes) -> None:
-    """Demos (grey) and episodes (coloured by iteration) in ``(x, y)`` over the task map; the
-    final state of an episode that reached the goal and ended outside it is a red cross."""
+def plot_trajectories(ax, task, demos, episodes) -> None:
+    """Demos (grey) and episodes (coloured by iteration) in the task's plane (``(x, y)`` for
+    Pointbot) over its map when it draws one; the final state of an episode that reached the
+    goal and ended outside it is a red cross.
+
+    Args:
+        task (Task, int or str): the task (a Pointbot layout or a registered name).
+    """
     import matplotlib.cm as cm
 
-    draw_task(ax, layout)
+    task = _as_task(task)
+    if task.draw is not None:
+        task.draw(ax)
     for path in demos:
-        ax.plot(path[:, 0], path[:, 1], color="0.75", lw=0.6, zorder=2)
+        xy = _broken(task.coordinates(path))
+        ax.plot(xy[:, 0], xy[:, 1], color="0.75", lw=0.6, zorder=2)
     colors = cm.viridis(torch.linspace(0, 1, max(len(episodes), 1)).numpy())
     for path, color in zip(episodes, colors):
-        ax.plot(path[:, 0], path[:, 1], color=color, lw=1.0, zorder=3)
-    left = [path[-1] for path in episodes if _reached_and_left(path)]
+        xy = _broken(task.coordinates(path))
+        ax.plot(xy[:, 0], xy[:, 1], color=color, lw=1.0, zorder=3)
+    ax.set_xlabel(task.plot_labels[0])
+    ax.set_ylabel(task.plot_labels[1])
+    left = [path[-1] for path in episodes if _reached_and_left(path, task)]
     if left:
-        ends = torch.stack(left)
+        ends = task.coordinates(torch.stack(left))
         ax.scatter(
             ends[:, 0],
             ends[:, 1],
@@ -74,27 +85,51 @@ def plot_trajectories(ax, layout, demos, episodes) -> None:
         ax.legend(fontsize="x-small", loc="best")
 
 
-def _reached_and_left(path: torch.Tensor) -> bool:
-    out = goal_metrics(path)
+def _broken(xy: torch.Tensor) -> torch.Tensor:
+    """A path ``[T, 2]`` with a NaN row where it jumps by more than 3/4 of its extent in a
+    coordinate (an angle wrapping from pi to -pi), so the plotted line breaks there."""
+    if xy.shape[0] < 2:
+        return xy
+    jump = (xy[1:] - xy[:-1]).abs() > 0.75 * (xy.max(0).values - xy.min(0).values).clamp_min(1e-9)
+    cut = jump.any(-1).nonzero().squeeze(-1).tolist()
+    if not cut:
+        return xy
+    pieces, start = [], 0
+    for i in cut:
+        pieces += [xy[start : i + 1], torch.full((1, 2), float("nan"))]
+        start = i + 1
+    return torch.cat([*pieces, xy[start:]])
+
+
+def _as_task(task) -> Task:
+    if isinstance(task, Task):
+        return task
+    return get_task(f"pointbot{task}" if isinstance(task, int) and not isinstance(task, bool) else task)
+
+
+def _reached_and_left(path: torch.Tensor, task: Task) -> bool:
+    out = goal_metrics(path, task.in_goal)
     return bool(out["reached"]) and not bool(out["success"])
 
 
 @torch.no_grad()
-def plot_value_heatmap(ax, value, extent, *, resolution: int = 120) -> None:
-    """``value`` (a cost-to-go: ``[*B, 4] -> [*B, 1]``) over ``(x, y)`` at zero velocity, on
-    ``extent = (xmin, xmax, ymin, ymax)``."""
+def plot_value_heatmap(ax, value, extent, *, resolution: int = 120, plot_states=None) -> None:
+    """``value`` (a cost-to-go: ``[*B, D] -> [*B, 1]``) over a plane on ``extent = (xmin, xmax,
+    ymin, ymax)``: the states ``plot_states(plane)`` (a task's; default Pointbot's ``(x, y)``
+    at zero velocity)."""
     xmin, xmax, ymin, ymax = extent
     xs, ys = torch.linspace(xmin, xmax, resolution), torch.linspace(ymin, ymax, resolution)
     grid = torch.stack(torch.meshgrid(xs, ys, indexing="xy"), -1)  # [R, R, 2]
-    states = torch.cat([grid, torch.zeros_like(grid)], -1)
+    states = torch.cat([grid, torch.zeros_like(grid)], -1) if plot_states is None else plot_states(grid)
     device = next(iter(value.parameters())).device
     v = value(states.to(device))[..., 0].cpu()
     im = ax.imshow(v.numpy(), origin="lower", extent=extent, aspect="auto", cmap="magma")
     ax.figure.colorbar(im, ax=ax, label="value (cost-to-go)")
 
 
-def write_run_figures(run_dir, cfg, buffer, metrics, *, value=None, planner=None, env=None) -> list[Path]:
-    """Write ``cost.png``, ``trajectories.png`` and (with a value) ``value.png`` into ``run_dir``.
+def write_run_figures(run_dir, cfg, buffer, metrics, *, value=None, planner=None, env=None, task=None) -> list[Path]:
+    """Write ``cost.png``, ``trajectories.png`` and (with a value, on a task with ``plot_states``)
+    ``value.png`` into ``run_dir``; ``task`` defaults to ``cfg.env.task`` from the registry.
 
     Returns the written paths; an empty list, with a warning, when matplotlib is missing.
     """
@@ -104,7 +139,7 @@ def write_run_figures(run_dir, cfg, buffer, metrics, *, value=None, planner=None
         warnings.warn(f"figures skipped: {err}", stacklevel=2)
         return []
     run_dir = Path(run_dir)
-    layout = resolve_layout(cfg.env.task)
+    task = _as_task(cfg.env.task if task is None else task)
     demos, episodes = episode_paths(buffer)
     demo_cost = None
     rows = transitions(buffer)
@@ -119,20 +154,26 @@ def write_run_figures(run_dir, cfg, buffer, metrics, *, value=None, planner=None
     written.append(_save(fig, run_dir / "cost.png"))
 
     fig, ax = plt.subplots(figsize=(6, 4.5))
-    plot_trajectories(ax, layout, demos, episodes)
+    plot_trajectories(ax, task, demos, episodes)
     ax.set_title(f"{cfg.env.task} {cfg.train.method}: demos (grey), episodes (by iteration)")
     written.append(_save(fig, run_dir / "trajectories.png"))
 
-    if value is not None:
+    if value is not None and task.plot_states is not None:
         paths = demos + episodes
-        allpos = torch.cat(paths)[:, :2]
-        lo, hi = allpos.min(0).values - 5, allpos.max(0).values + 5
+        allpos = task.coordinates(torch.cat(paths))
+        pad = 0.1 * (allpos.max(0).values - allpos.min(0).values)
+        lo, hi = allpos.min(0).values - pad, allpos.max(0).values + pad
         fig, ax = plt.subplots(figsize=(6, 4.5))
-        plot_value_heatmap(ax, value, (float(lo[0]), float(hi[0]), float(lo[1]), float(hi[1])))
+        extent = (float(lo[0]), float(hi[0]), float(lo[1]), float(hi[1]))
+        plot_value_heatmap(ax, value, extent, plot_states=task.plot_states)
         for path in episodes:
-            ax.plot(path[:, 0], path[:, 1], color="cyan", lw=0.8)
-        draw_task(ax, layout)
-        ax.set_title(f"{cfg.env.task} {cfg.train.method}: value at zero velocity, episodes")
+            xy = _broken(task.coordinates(path))
+            ax.plot(xy[:, 0], xy[:, 1], color="cyan", lw=0.8)
+        if task.draw is not None:
+            task.draw(ax)
+        ax.set_xlabel(task.plot_labels[0])
+        ax.set_ylabel(task.plot_labels[1])
+        ax.set_title(f"{cfg.env.task} {cfg.train.method}: value, episodes")
         written.append(_save(fig, run_dir / "value.png"))
     return written
 

@@ -19,15 +19,15 @@ from tensordict import TensorDict
 from torchrl.envs.utils import step_mdp
 from tqdm.auto import tqdm
 
-from torchrl_salved.build import load_weights, make_model_env, make_models, make_planner, make_task_env
+from torchrl_salved.build import load_weights, make_model_env, make_models, make_planner, make_task, make_task_env
 from torchrl_salved.certify import certify_run
 from torchrl_salved.config import ExperimentConfig, RunRefused, config_from_dict, config_to_dict
 from torchrl_salved.data.buffer import add_episodes, goal_metrics, make_replay_buffer, transitions
-from torchrl_salved.envs.pointbot import PointBotEnv, in_layout_difference, resolve_layout
-from torchrl_salved.envs.teacher import collect_demonstrations
+from torchrl_salved.envs.task import Task, get_task
 from torchrl_salved.models.ensemble import fit_ensemble
 from torchrl_salved.models.ensemble_value import EnsembleValue, fit_value_mc, fit_value_td, target_lambda
 from torchrl_salved.models.lyapunov import LyapunovValue, fit_lyapunov
+from torchrl_salved.models.model_env import EnsembleModelEnv
 from torchrl_salved.models.safe_set import safe_states
 from torchrl_salved.run_dir import (
     CHECKPOINT,
@@ -282,17 +282,20 @@ def _fit_value(cfg: ExperimentConfig, value, buffer, rng: torch.Generator, *, fi
     return {}
 
 
-def run_episode(env: PointBotEnv, planner, *, progress: bool = False, desc: str = "episode") -> TensorDict:
-    """One real episode of ``env.max_steps`` steps with ``planner`` as the policy.
+def run_episode(
+    env, planner, *, max_steps: int | None = None, progress: bool = False, desc: str = "episode"
+) -> TensorDict:
+    """One real episode of ``max_steps`` steps (default ``env.max_steps``) with ``planner`` as the policy.
 
     Returns:
         TensorDict ``[T]`` in TorchRL's rollout format.
     """
+    steps_total = env.max_steps if max_steps is None else max_steps
     if hasattr(planner, "reset"):
         planner.reset()
     td = env.reset()
     steps = []
-    for _ in tqdm(range(env.max_steps), desc=desc, leave=False, disable=not progress):
+    for _ in tqdm(range(steps_total), desc=desc, leave=False, disable=not progress):
         td = planner(td)
         td = env.step(td)
         steps.append(td.exclude(*[k for k in td.keys() if k not in _ROLLOUT_KEYS]))
@@ -302,21 +305,19 @@ def run_episode(env: PointBotEnv, planner, *, progress: bool = False, desc: str 
 
 _ROLLOUT_KEYS = ("observation", "action", "step_count", "violation", "done", "terminated", "truncated", "next")
 
-DIFFERENCE_LAYOUTS = (2, 3)
-"""Layouts whose episodes report ``entered_layout_difference`` (where layouts 3 and 2 differ)."""
 
-
-def episode_metrics(path: torch.Tensor, layout: int | str) -> dict[str, float]:
+def episode_metrics(path: torch.Tensor, task: Task | int | str) -> dict[str, float]:
     """The goal metrics of one episode as floats, for a ``metrics.csv`` row.
 
     Args:
-        path (Tensor): ``[T + 1, 4]`` states ``s_0 .. s_T`` of the episode.
-        layout (int or str): its task.
+        path (Tensor): ``[T + 1, D]`` states ``s_0 .. s_T`` of the episode.
+        task (Task, int or str): its task (a Pointbot layout ``1..4`` or a registered name).
 
     Returns:
         dict: ``success``, ``reached`` (0/1), ``steps_to_goal`` (NaN if never) and
-        ``goal_exits`` of :func:`~torchrl_salved.data.buffer.goal_metrics`; for layouts 2 and 3
-        also ``entered_layout_difference`` (0/1: some ``s_t`` where layouts 3 and 2 differ,
+        ``goal_exits`` of :func:`~torchrl_salved.data.buffer.goal_metrics` in the task's goal
+        set, then the task's ``episode_metrics`` (for Pointbot layouts 2 and 3
+        ``entered_layout_difference``, 0/1: some ``s_t`` where layouts 3 and 2 differ,
         :func:`~torchrl_salved.envs.pointbot.in_layout_difference`).
 
     Examples:
@@ -324,9 +325,11 @@ def episode_metrics(path: torch.Tensor, layout: int | str) -> dict[str, float]:
         >>> episode_metrics(path, 3)
         {'success': 0.0, 'reached': 1.0, 'steps_to_goal': 1.0, 'goal_exits': 1.0, 'entered_layout_difference': 1.0}
     """
-    row = {k: float(v) for k, v in goal_metrics(path).items()}
-    if resolve_layout(layout) in DIFFERENCE_LAYOUTS:
-        row["entered_layout_difference"] = float(in_layout_difference(path).any())
+    if not isinstance(task, Task):
+        task = get_task(f"pointbot{task}" if isinstance(task, int) and not isinstance(task, bool) else task)
+    row = {k: float(v) for k, v in goal_metrics(path, task.in_goal).items()}
+    if task.episode_metrics is not None:
+        row.update(task.episode_metrics(path))
     return row
 
 
@@ -383,14 +386,16 @@ def _train(cfg: ExperimentConfig, run_dir: Path, resume: bool, logger: str) -> T
         torch.set_num_threads(cfg.train.threads)
     device = torch.device(cfg.train.device)
     seed, method, progress = cfg.train.seed, cfg.train.method, cfg.train.progress
-    layout = resolve_layout(cfg.env.task)
     rngs = _Rngs.from_seed(seed, device)
 
-    # --- the real task, and the models (weights drawn from the run seed) ---
-    env = make_task_env(cfg, seed=seed, device=device)
-    models = make_models(cfg, device)
+    # --- the task, its real env, and the models (weights drawn from the run seed) ---
+    task = make_task(cfg)
+    env = make_task_env(cfg, seed=seed, device=device, task=task)
+    models = make_models(cfg, device, task=task)
     value, ensemble, safe_set = models
-    model_env = make_model_env(cfg, ensemble, env, rngs.model_env, seed=seed + 1)  # oracle: its own noise
+    model_env = make_model_env(cfg, ensemble, env, rngs.model_env, seed=seed + 1, task=task)  # oracle: own noise
+    seeded_by_generator = _generator_of(env) is not None  # else reseeded per episode (a GymEnv)
+    oracle_rng = None if isinstance(model_env, EnsembleModelEnv) else _generator_of(model_env)
     modules = models.named()
     log = MetricsLog(run_dir, backend=logger)
 
@@ -425,9 +430,9 @@ def _train(cfg: ExperimentConfig, run_dir: Path, resume: bool, logger: str) -> T
                 },
                 "rng": {
                     "streams": rngs.state(),
-                    "env": env.rng.get_state(),
+                    "env": env.rng.get_state() if seeded_by_generator else None,
                     "torch": torch.get_rng_state(),
-                    "model_env_task": model_env.rng.get_state() if isinstance(model_env, PointBotEnv) else None,
+                    "model_env_task": oracle_rng.get_state() if oracle_rng is not None else None,
                 },
                 "metrics": metrics,
             },
@@ -447,22 +452,17 @@ def _train(cfg: ExperimentConfig, run_dir: Path, resume: bool, logger: str) -> T
                     module.optimizer = torch.optim.Adam(module.parameters())
                 _optimizer_of(module).load_state_dict(state["optimizers"][name])
         rngs.load(state["rng"]["streams"])
-        env.rng.set_state(state["rng"]["env"])
-        if isinstance(model_env, PointBotEnv):
-            model_env.rng.set_state(state["rng"]["model_env_task"])
+        if seeded_by_generator:
+            env.rng.set_state(state["rng"]["env"])
+        if oracle_rng is not None:
+            oracle_rng.set_state(state["rng"]["model_env_task"])
         torch.set_rng_state(state["rng"]["torch"])
         metrics = list(state["metrics"])
         start = state["iteration"]
         log.truncate(start)
     else:
-        demos = collect_demonstrations(
-            layout,
-            cfg.env.num_demos,
-            seed=seed,
-            device=device,
-            env_kwargs={"noise_scale": cfg.env.noise_scale, "max_steps": cfg.env.max_steps},
-        )
-        add_episodes(buffer, demos, is_demo=True)
+        demos = task.load_demos(cfg.env.num_demos, seed, device)
+        add_episodes(buffer, demos, is_demo=True, in_goal=task.in_goal)
         refit_safe_set()
         refit_dynamics()
         if value is not None:
@@ -482,15 +482,19 @@ def _train(cfg: ExperimentConfig, run_dir: Path, resume: bool, logger: str) -> T
     )
     for iteration in bar:
         t0 = time.perf_counter()
+        if not seeded_by_generator:  # a stateful env (GymEnv): its start states from the run seed and iteration
+            env.set_seed((seed * 1000 + 15) * 1_000_003 + iteration)
         with _episode_rng(seed, iteration, device):  # TorchRL's CEMPlanner draws from the global RNG
-            episode = run_episode(env, planner, progress=progress, desc=f"episode {iteration + 1}")
+            episode = run_episode(
+                env, planner, max_steps=task.max_steps, progress=progress, desc=f"episode {iteration + 1}"
+            )
         t1 = time.perf_counter()
-        add_episodes(buffer, episode)
+        add_episodes(buffer, episode, in_goal=task.in_goal)
         path = torch.cat([episode["observation"][:1], episode["next", "observation"]])  # [T + 1, 4]
         row = {
             "iteration": iteration + 1,
             "cost": float(-episode["next", "reward"].sum()),
-            **episode_metrics(path, layout),  # success, reached, steps_to_goal, goal_exits, ...
+            **episode_metrics(path, task),  # success, reached, steps_to_goal, goal_exits, ...
             "violation": float(episode["next", "violation"].any() | episode["violation"].any()),
             "fallbacks": float(getattr(planner, "num_fallbacks", 0)),  # reset at episode start
         }
@@ -520,7 +524,7 @@ def _train(cfg: ExperimentConfig, run_dir: Path, resume: bool, logger: str) -> T
     if cfg.train.figures:
         from torchrl_salved.train.figures import write_run_figures
 
-        figures = write_run_figures(run_dir, cfg, buffer, metrics, value=value, planner=planner, env=env)
+        figures = write_run_figures(run_dir, cfg, buffer, metrics, value=value, planner=planner, env=env, task=task)
     log.close()
     return TrainResult(run_dir=run_dir, metrics=metrics, figures=figures)
 
@@ -536,6 +540,12 @@ def _episode_rng(seed: int, iteration: int, device: torch.device):
     with torch.random.fork_rng(devices=devices):
         torch.manual_seed((seed * 1000 + 14) * 1_000_003 + iteration)
         yield
+
+
+def _generator_of(env) -> torch.Generator | None:
+    """The env's own torch generator (``env.rng``, as ``PointBotEnv``'s), or None."""
+    rng = getattr(env, "rng", None)
+    return rng if isinstance(rng, torch.Generator) else None
 
 
 def _optimizer_of(module):

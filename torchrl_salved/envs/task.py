@@ -1,0 +1,437 @@
+"""The task protocol: what SAVED and SALVED need from a task, and the registry of tasks by name.
+
+A :class:`Task` is a small frozen dataclass of batched tensor functions and factories; the
+training loop, the model env, the build layer, the figures and the harness read a task only
+through it. The real env may be stateful (a TorchRL ``GymEnv``): planning happens on the model
+env, which takes the task's cost and constraint. :func:`task_env` gives any TorchRL env the keys
+the loop reads (``observation``, ``step_count``, ``violation``, ``reward = -c(s)``).
+
+Tasks by name: :func:`get_task` / :func:`register_task`; the built-in ones are ``pointbot1`` ...
+``pointbot4`` and ``pendulum``; packages add theirs through the ``torchrl_salved.tasks`` entry
+point group (``name = "module:factory"``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Unbounded
+from torchrl.envs import Compose, EnvBase, RenameTransform, StepCounter, Transform, TransformedEnv
+
+__all__ = [
+    "Task",
+    "TaskOutcome",
+    "check_demos",
+    "get_task",
+    "load_demos",
+    "register_task",
+    "task_env",
+    "task_names",
+]
+
+Fn = Callable[[torch.Tensor], torch.Tensor]
+
+
+@dataclass(frozen=True, eq=False)
+class Task:
+    """What SAVED and SALVED need from a task (see README, Use SALVED on your own env).
+
+    States are the observations ``s`` ``[*B, D]`` (``D = observation_dim``); every function
+    below is batched over any leading shape ``*B``.
+
+    Args:
+        name (str): the task's name (run folders, figure titles).
+        observation_dim (int): ``D``.
+        action_spec (Bounded): the action box ``[A]`` (the planners sample inside it).
+        step_cost (callable): ``c(s)``: ``[*B, D] -> float [*B]``, the cost of the state
+            *before* a step (the reward is ``-c(s)``).
+        violation (callable): ``[*B, D] -> bool [*B]``: the state breaks the constraint.
+        in_goal (callable): ``[*B, D] -> bool [*B]``: the goal set (an episode succeeds when it
+            ends there; the safe set keeps the states of successful episodes).
+        equilibrium (Tensor): ``[D]`` the goal state the Lyapunov error ``e = s - equilibrium``
+            is taken from; it must be in the goal set (and in the observation bounds).
+        max_steps (int): episode length ``T``; an episode is truncated after ``T`` steps.
+        make_env (callable): ``make_env(seed, device) -> EnvBase``, the real env, with the
+            keys of :func:`task_env` (wrap a plain TorchRL env with it); may be stateful.
+        demos (callable or path): a scripted teacher's demos, ``demos(num_demos, seed, device)
+            -> TensorDict [N, T]`` in TorchRL rollout format, or the path of recorded demos in
+            that format (a file of ``torch.save`` or a ``TensorDict.memmap`` folder); see
+            :func:`load_demos`.
+        observation_key (str): the observation's key in the env :func:`task_env` wraps (it is
+            renamed ``"observation"``). Default ``"observation"``.
+        observation_low, observation_high (Tensor, optional): ``[D]`` bounds of the
+            observations (the equilibrium is checked against them). Default unbounded.
+        oracle_env (callable, optional): ``oracle_env(seed, device) -> EnvBase``, a stateless
+            copy of the true dynamics with the same keys, any batch shape (the ``oracle``
+            method plans in it). Default none: ``oracle`` is refused.
+        outcome (callable, optional): ``outcome(s, s_next) -> (reward [*B, 1], violation
+            bool [*B, 1])``, a faster equal form of ``(-c(s), violation(s_next))`` for the
+            model env. Default from ``step_cost`` and ``violation``.
+        episode_metrics (callable, optional): ``path [T + 1, D] -> dict`` of extra
+            per-episode metrics for ``metrics.csv``. Default none.
+        draw (callable, optional): ``draw(ax)`` draws the task map in the plot coordinates
+            (obstacles, goal). Default none: no map under the trajectories.
+        plot_coordinates (callable, optional): ``[*B, D] -> [*B, 2]``, the plane the figures
+            show. Default the first two components.
+        plot_states (callable, optional): ``[*B, 2] -> [*B, D]``, states on that plane for
+            the value heat map. Default none: no value figure.
+        plot_labels (tuple of str): the axis labels. Default ``("x", "y")``.
+
+    Raises:
+        ValueError: naming the field, for a missing or non-callable function, functions that
+            return the wrong shape or dtype, an equilibrium of the wrong dim, outside the
+            observation bounds or outside the goal set, or a bad ``max_steps``.
+    """
+
+    name: str
+    observation_dim: int
+    action_spec: Bounded
+    step_cost: Fn
+    violation: Fn
+    in_goal: Fn
+    equilibrium: torch.Tensor
+    max_steps: int
+    make_env: Callable[..., EnvBase]
+    demos: Callable[..., TensorDictBase] | str | Path
+    observation_key: str = "observation"
+    observation_low: torch.Tensor | None = None
+    observation_high: torch.Tensor | None = None
+    oracle_env: Callable[..., EnvBase] | None = None
+    outcome: Callable | None = None
+    episode_metrics: Callable[[torch.Tensor], dict] | None = None
+    draw: Callable | None = None
+    plot_coordinates: Fn | None = None
+    plot_states: Fn | None = None
+    plot_labels: tuple[str, str] = ("x", "y")
+
+    def __post_init__(self):
+        owner = f"Task {self.name!r}"
+        if not isinstance(self.name, str) or not self.name:
+            raise ValueError(f"Task: name must be a non-empty str, got {self.name!r}")
+        dim = self.observation_dim
+        if isinstance(dim, bool) or not isinstance(dim, int) or dim < 1:
+            raise ValueError(f"{owner}: observation_dim must be an int >= 1, got {dim!r}")
+        if not isinstance(self.action_spec, Bounded) or len(self.action_spec.shape) != 1:
+            raise ValueError(
+                f"{owner}: action_spec must be a torchrl Bounded spec of shape [A] (the planners sample in its box), "
+                f"got {self.action_spec!r}"
+            )
+        for field_name, what in (
+            ("step_cost", "the step cost c(s): [*B, D] -> [*B]"),
+            ("violation", "the constraint violation(s): [*B, D] -> bool [*B]"),
+            ("in_goal", "the goal set in_goal(s): [*B, D] -> bool [*B]"),
+            ("make_env", "make_env(seed, device) -> EnvBase, the real env"),
+        ):
+            if not callable(getattr(self, field_name)):
+                raise ValueError(f"{owner}: {field_name} must be a callable, {what}; got {getattr(self, field_name)!r}")
+        for field_name in ("oracle_env", "outcome", "episode_metrics", "draw", "plot_coordinates", "plot_states"):
+            value = getattr(self, field_name)
+            if value is not None and not callable(value):
+                raise ValueError(f"{owner}: {field_name} must be None or a callable, got {value!r}")
+        if not (callable(self.demos) or isinstance(self.demos, (str, Path))):
+            raise ValueError(
+                f"{owner}: demos must be a scripted teacher demos(num_demos, seed, device) or the path of recorded "
+                f"demos, got {self.demos!r}"
+            )
+        steps = self.max_steps
+        if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
+            raise ValueError(f"{owner}: max_steps must be an int >= 1, got {steps!r}")
+        eq = self.equilibrium
+        if not isinstance(eq, torch.Tensor) or eq.shape != (dim,):
+            shape = tuple(eq.shape) if isinstance(eq, torch.Tensor) else type(eq).__name__
+            raise ValueError(f"{owner}: equilibrium must be a tensor of shape ({dim},) (observation_dim), got {shape}")
+        if not bool(torch.isfinite(eq).all()):
+            raise ValueError(f"{owner}: equilibrium must be finite, got {eq.tolist()}")
+        for bound_name, bound, outside in (
+            ("observation_low", self.observation_low, lambda b: eq < b),
+            ("observation_high", self.observation_high, lambda b: eq > b),
+        ):
+            if bound is None:
+                continue
+            if not isinstance(bound, torch.Tensor) or bound.shape != (dim,):
+                raise ValueError(f"{owner}: {bound_name} must be None or a tensor of shape ({dim},), got {bound!r}")
+            if bool(outside(bound.to(eq)).any()):
+                raise ValueError(
+                    f"{owner}: equilibrium {eq.tolist()} is outside the observation spec "
+                    f"[{self.observation_low.tolist() if self.observation_low is not None else '-inf'}, "
+                    f"{self.observation_high.tolist() if self.observation_high is not None else 'inf'}]"
+                )
+        probe = eq.float().expand(2, dim)
+        for field_name, dtype in (("step_cost", None), ("violation", torch.bool), ("in_goal", torch.bool)):
+            out = getattr(self, field_name)(probe)
+            if not isinstance(out, torch.Tensor) or out.shape != (2,):
+                shape = tuple(out.shape) if isinstance(out, torch.Tensor) else type(out).__name__
+                raise ValueError(f"{owner}: {field_name} must map states [*B, {dim}] to [*B]; [2, {dim}] gave {shape}")
+            if dtype is not None and out.dtype != dtype:
+                raise ValueError(f"{owner}: {field_name} must return bool, got {out.dtype}")
+            if dtype is None and not out.is_floating_point():
+                raise ValueError(f"{owner}: step_cost must return floats, got {out.dtype}")
+        if not bool(self.in_goal(eq.float()[None])[0]):
+            raise ValueError(f"{owner}: equilibrium {eq.tolist()} is not in the goal set (in_goal is False there)")
+
+    @property
+    def action_dim(self) -> int:
+        """``A``, the action size."""
+        return int(self.action_spec.shape[-1])
+
+    def coordinates(self, states: torch.Tensor) -> torch.Tensor:
+        """``[*B, D] -> [*B, 2]``: the figures' plane (:attr:`plot_coordinates`, else ``s[..., :2]``)."""
+        if self.plot_coordinates is not None:
+            return self.plot_coordinates(states)
+        return states[..., :2]
+
+    def outcome_tensors(self, observation: torch.Tensor, next_observation: torch.Tensor):
+        """``(reward [*B, 1], violation bool [*B, 1])`` of steps ``s -> s_next``."""
+        if self.outcome is not None:
+            return self.outcome(observation, next_observation)
+        return -self.step_cost(observation)[..., None], self.violation(next_observation)[..., None]
+
+    def load_demos(self, num_demos: int, seed: int, device=None) -> TensorDictBase:
+        """The demos of :func:`load_demos` for this task."""
+        return load_demos(self, num_demos, seed, device)
+
+
+# -- the keys of the loop on any TorchRL env ----------------------------------------------------
+class TaskOutcome(Transform):
+    """Writes the task's reward ``-c(s)`` (``s`` the state before the step) and ``violation(s')``.
+
+    Reads ``"observation"`` ``[*B, D]``; writes ``("next", "reward")`` float32 ``[*B, 1]`` (the
+    env's own reward is replaced) and ``"violation"`` bool ``[*B, 1]`` (at reset too).
+    """
+
+    def __init__(self, task: Task):
+        super().__init__(in_keys=["observation"], out_keys=["violation"])
+        self.task = task
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        obs = tensordict_reset.get("observation")
+        return tensordict_reset.set("violation", self.task.violation(obs)[..., None])
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        obs, next_obs = tensordict.get("observation"), next_tensordict.get("observation")
+        next_tensordict.set("reward", (-self.task.step_cost(obs))[..., None].to(torch.float32))
+        return next_tensordict.set("violation", self.task.violation(next_obs)[..., None])
+
+    def transform_observation_spec(self, observation_spec):
+        observation_spec["violation"] = Categorical(
+            n=2, shape=(*observation_spec.shape, 1), dtype=torch.bool, device=observation_spec.device
+        )
+        return observation_spec
+
+    def transform_reward_spec(self, reward_spec):
+        key = self.parent.reward_key if self.parent is not None else "reward"
+        reward_spec[key] = Unbounded(shape=(*reward_spec.shape, 1), dtype=torch.float32, device=reward_spec.device)
+        return reward_spec
+
+
+def task_env(env: EnvBase, task: Task) -> TransformedEnv:
+    """``env`` with the keys the loop reads: ``observation``, ``step_count``, ``violation``, ``reward = -c(s)``.
+
+    Renames ``task.observation_key`` to ``"observation"``, counts steps (truncating after
+    ``task.max_steps``, TorchRL's ``StepCounter``) and adds :class:`TaskOutcome`.
+
+    Raises:
+        ValueError: when the env's observation or action sizes are not the task's.
+    """
+    key = task.observation_key
+    obs_spec = env.observation_spec
+    if key not in obs_spec.keys(True):
+        raise ValueError(
+            f"task_env: the env has no observation {key!r} (task.observation_key); it has {list(obs_spec.keys(True))}"
+        )
+    if obs_spec[key].shape[-1] != task.observation_dim or env.action_spec.shape[-1] != task.action_dim:
+        raise ValueError(
+            f"task_env: task {task.name!r} has observation_dim {task.observation_dim} and action dim "
+            f"{task.action_dim}; the env has {obs_spec[key].shape[-1]} and {env.action_spec.shape[-1]}"
+        )
+    transforms = [] if key == "observation" else [RenameTransform([key], ["observation"], create_copy=False)]
+    return TransformedEnv(env, Compose(*transforms, StepCounter(max_steps=task.max_steps), TaskOutcome(task)))
+
+
+# -- demonstrations ------------------------------------------------------------------------
+def check_demos(demos, task: Task, num_demos: int | None = None, where: str = "demos") -> TensorDictBase:
+    """Check demos against the task: ``[N, T]`` rollouts with ``T = task.max_steps``.
+
+    Needs ``observation`` and ``("next", "observation")`` ``[N, T, D]`` and ``action``
+    ``[N, T, A]``, finite; ``N >= num_demos`` when given (the first ``num_demos`` are kept).
+
+    Raises:
+        ValueError: naming ``where``, the key and the expected and actual shapes.
+    """
+    if not isinstance(demos, TensorDictBase):
+        raise ValueError(
+            f"{where}: demos must be a TensorDict [N, T] in TorchRL rollout format, got {type(demos).__name__}"
+        )
+    T, D, A = task.max_steps, task.observation_dim, task.action_dim
+    if demos.batch_dims != 2 or demos.batch_size[1] != T:
+        raise ValueError(
+            f"{where}: demos must have batch shape [N, T] with T = task.max_steps = {T}, got {tuple(demos.batch_size)}"
+        )
+    keys = demos.keys(include_nested=True)
+    for key, dim in (("observation", D), (("next", "observation"), D), ("action", A)):
+        if key not in keys:
+            raise ValueError(
+                f"{where}: demos have no {key!r} entry (need observation, action, ('next', 'observation'))"
+            )
+        value = demos.get(key)
+        if value.shape[2:] != (dim,):
+            raise ValueError(
+                f"{where}: demos[{key!r}] must be [N, T, {dim}] for task {task.name!r}, got {tuple(value.shape)}"
+            )
+        if not bool(torch.isfinite(value).all()):
+            raise ValueError(f"{where}: demos[{key!r}] holds NaN or inf")
+    if num_demos is not None:
+        if demos.batch_size[0] < num_demos:
+            raise ValueError(f"{where}: {num_demos} demos asked for, only {demos.batch_size[0]} there")
+        demos = demos[:num_demos]
+    return demos
+
+
+def load_demos(task: Task, num_demos: int, seed: int, device=None) -> TensorDictBase:
+    """The task's first ``num_demos`` demonstrations, checked (:func:`check_demos`).
+
+    A scripted teacher's demos are used as they come (seeded by ``seed``). Recorded demos
+    (``task.demos`` a path) get the task's keys written from their observations: ``("next",
+    "reward") = -c(s)``, ``violation`` of both states, ``step_count`` and the truncation at
+    the last step (so a recording with its env's own reward is read as the task defines it).
+
+    Raises:
+        ValueError: for a missing file or demos of the wrong shape.
+    """
+    source = task.demos
+    if callable(source):
+        demos = source(num_demos, seed, device)
+        return check_demos(demos, task, num_demos, where=f"task {task.name!r} teacher")
+    path = Path(source)
+    where = f"task {task.name!r} demos {str(path)!r}"
+    if not path.exists():
+        raise ValueError(f"{where}: no such file or folder")
+    demos = TensorDict.load_memmap(path) if path.is_dir() else torch.load(path, weights_only=False)
+    demos = check_demos(demos, task, num_demos, where=where).to(device).clone()
+    obs, next_obs = demos["observation"].float(), demos["next", "observation"].float()
+    N, T = demos.batch_size
+    count = torch.arange(T, device=obs.device).expand(N, T)[..., None]
+    last = (count + 1) >= T
+    reward, next_violation = task.outcome_tensors(obs, next_obs)
+    out = TensorDict(
+        {
+            "observation": obs,
+            "action": demos["action"].float(),
+            "step_count": count.clone(),
+            "violation": task.violation(obs)[..., None],
+            "done": torch.zeros_like(last),
+            "terminated": torch.zeros_like(last),
+            "truncated": torch.zeros_like(last),
+            "next": {
+                "observation": next_obs,
+                "reward": reward.float(),
+                "violation": next_violation,
+                "step_count": count + 1,
+                "done": last.clone(),
+                "terminated": torch.zeros_like(last),
+                "truncated": last.clone(),
+            },
+        },
+        batch_size=[N, T],
+        device=obs.device,
+    )
+    return out
+
+
+# -- the registry --------------------------------------------------------------------------
+_REGISTRY: dict[str, Callable[..., Task]] = {}
+ENTRY_POINT_GROUP = "torchrl_salved.tasks"
+"""The entry point group a package registers its task factories under (``name = "module:factory"``)."""
+
+
+def register_task(name: str, task_factory: Callable[..., Task], *, overwrite: bool = False) -> None:
+    """Register ``task_factory`` under ``name`` (then ``salved-train --env name`` runs it).
+
+    The factory is called as ``task_factory(max_steps=..., noise_scale=...)`` with the run's
+    ``env`` config fields and returns a :class:`Task`; it may ignore ``noise_scale``.
+
+    Raises:
+        ValueError: for an empty name, a non-callable factory, or a name taken (unless ``overwrite``).
+    """
+    if not isinstance(name, str) or not name or any(c.isspace() for c in name):
+        raise ValueError(f"register_task: name must be a non-empty str without spaces, got {name!r}")
+    if not callable(task_factory):
+        raise ValueError(f"register_task: task_factory must be a callable returning a Task, got {task_factory!r}")
+    _builtin()
+    if name in _REGISTRY and not overwrite:
+        raise ValueError(f"register_task: {name!r} is registered already; pass overwrite=True to replace it")
+    _REGISTRY[name] = task_factory
+
+
+def task_names() -> list[str]:
+    """The registered task names (built-in, registered, and those of installed entry points)."""
+    _builtin()
+    return sorted(set(_REGISTRY) | set(_entry_points()))
+
+
+def get_task(name: str, **options) -> Task:
+    """The task registered as ``name``, built with ``options`` (``max_steps``, ``noise_scale``).
+
+    Raises:
+        ValueError: for an unknown name (listing the known ones) or a factory that does not
+            return a :class:`Task`.
+
+    Examples:
+        >>> get_task("pointbot2").observation_dim, get_task("pendulum").action_dim
+        (4, 1)
+    """
+    factory = task_factory(name)
+    task = factory(**options)
+    if not isinstance(task, Task):
+        raise ValueError(f"get_task: the factory of {name!r} returned {type(task).__name__}, not a Task")
+    return task
+
+
+def task_factory(name: str) -> Callable[..., Task]:
+    """The factory registered as ``name``.
+
+    Raises:
+        ValueError: for an unknown name, listing the known ones.
+    """
+    _builtin()
+    if name in _REGISTRY:
+        return _REGISTRY[name]
+    points = _entry_points()
+    if name in points:
+        factory = points[name].load()
+        _REGISTRY[name] = factory
+        return factory
+    raise ValueError(f"unknown task {name!r}; registered tasks are {task_names()} (register_task adds one)")
+
+
+def _entry_points() -> dict:
+    from importlib.metadata import entry_points
+
+    return {ep.name: ep for ep in entry_points(group=ENTRY_POINT_GROUP)}
+
+
+def _pointbot_factory(layout: int):
+    def factory(max_steps: int = 100, noise_scale: float = 0.05) -> Task:
+        from torchrl_salved.envs.pointbot import pointbot_task
+
+        return pointbot_task(layout, max_steps=max_steps, noise_scale=noise_scale)
+
+    return factory
+
+
+def _pendulum_factory(max_steps: int = 100, noise_scale: float | None = None) -> Task:
+    from torchrl_salved.envs.pendulum import pendulum_task
+
+    return pendulum_task(max_steps=max_steps)
+
+
+def _builtin() -> None:
+    if "pointbot1" in _REGISTRY:
+        return
+    for layout in (1, 2, 3, 4):
+        _REGISTRY.setdefault(f"pointbot{layout}", _pointbot_factory(layout))
+    _REGISTRY.setdefault("pendulum", _pendulum_factory)
