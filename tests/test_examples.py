@@ -12,7 +12,7 @@ import pytest
 import torch
 
 EXAMPLES = pathlib.Path(__file__).resolve().parents[1] / "examples"
-NAMES = ["drop_in_planner", "oracle_planning", "lyapunov_value", "salved_pointbot"]
+NAMES = ["drop_in_planner", "oracle_planning", "lyapunov_value", "salved_pointbot", "own_task"]
 
 
 def load(name: str):
@@ -158,3 +158,13 @@ def test_salved_pointbot_runs_its_iterations_and_grows_the_safe_set(capsys):
         assert row["value_finite"] and 0 <= row["fallbacks"] <= 100
     assert m["mean_cost"] == pytest.approx(sum(r["cost"] for r in rows) / len(rows))
     assert 70.0 < m["demo_cost"] < 90.0  # SPEC §2: about 78 on layout 2
+
+
+# -- own_task -----------------------------------------------------------------------------------
+def test_own_task_trains_salved_on_a_users_gymnasium_env(tmp_path, capsys):
+    module = load("own_task")
+    m = run(module, dataclasses.replace(module.SMOKE, logdir=str(tmp_path)), capsys)
+    assert m["task"] == "cart" and m["iterations"] == module.SMOKE.iterations
+    assert all(0 <= c <= 40 for c in m["costs"]) and 0 <= m["success_rate"] <= 1
+    run_dir = pathlib.Path(m["run_dir"])
+    assert run_dir.parent == tmp_path and json.loads((run_dir / "config.json").read_text())["env"]["task"] == "cart"

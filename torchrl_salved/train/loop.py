@@ -361,7 +361,9 @@ def train(
         RunRefused: before anything is written (see README, Run folders): a folder holding
             another run or another program's files, a folder in use by another process,
             ``resume`` without a run, a corrupt checkpoint, a ``cuda`` device when none is
-            available, a logger whose package is missing, a ``logdir`` that is not writable.
+            available, a logger whose package is missing, a ``logdir`` that is not writable, a
+            task that cannot be built (:func:`~torchrl_salved.build.make_task`), demos of the
+            wrong shape (:func:`~torchrl_salved.envs.task.check_demos`).
         OSError: a checkpoint that could not be written (a full disk); the previous one is intact.
     """
     # --- everything checked before the run folder is touched ---
@@ -375,21 +377,28 @@ def train(
         raise RunRefused(f"train: --resume given but {run_dir} holds no run (no {CONFIG})")
     if not run_dir.exists():
         ensure_writable_dir(logdir, "train: --logdir")
-    with RunFolder.acquire(run_dir, valid_config=_is_valid_config) as folder:
-        resume = _prepare_run_dir(folder, cfg, resume)
-        return _train(cfg, run_dir, resume, logger)
-
-
-def _train(cfg: ExperimentConfig, run_dir: Path, resume: bool, logger: str) -> TrainResult:
-    """The loop of :func:`train` in the locked, checked ``run_dir``."""
+    # the task and its demos before the run folder: a bad task or bad demos write nothing
     if cfg.train.threads > 0:
         torch.set_num_threads(cfg.train.threads)
+    task = make_task(cfg)
+    demos = None
+    if not (resume or (run_dir / CHECKPOINT).exists()):
+        try:
+            demos = task.load_demos(cfg.env.num_demos, cfg.train.seed, torch.device(cfg.train.device))
+        except ValueError as err:
+            raise RunRefused(f"train: {err}") from None
+    with RunFolder.acquire(run_dir, valid_config=_is_valid_config) as folder:
+        resume = _prepare_run_dir(folder, cfg, resume)
+        return _train(cfg, run_dir, resume, logger, task, demos)
+
+
+def _train(cfg: ExperimentConfig, run_dir: Path, resume: bool, logger: str, task: Task, demos) -> TrainResult:
+    """The loop of :func:`train` in the locked, checked ``run_dir`` (``demos`` loaded unless resuming)."""
     device = torch.device(cfg.train.device)
     seed, method, progress = cfg.train.seed, cfg.train.method, cfg.train.progress
     rngs = _Rngs.from_seed(seed, device)
 
-    # --- the task, its real env, and the models (weights drawn from the run seed) ---
-    task = make_task(cfg)
+    # --- the real env of the task, and the models (weights drawn from the run seed) ---
     env = make_task_env(cfg, seed=seed, device=device, task=task)
     models = make_models(cfg, device, task=task)
     value, ensemble, safe_set = models
@@ -461,7 +470,8 @@ def _train(cfg: ExperimentConfig, run_dir: Path, resume: bool, logger: str) -> T
         start = state["iteration"]
         log.truncate(start)
     else:
-        demos = task.load_demos(cfg.env.num_demos, seed, device)
+        if demos is None:  # a checkpoint without its config was found and cleared
+            demos = task.load_demos(cfg.env.num_demos, seed, device)
         add_episodes(buffer, demos, is_demo=True, in_goal=task.in_goal)
         refit_safe_set()
         refit_dynamics()

@@ -1,0 +1,182 @@
+"""SALVED on your own env: a gymnasium env of your own, a cost, a constraint, a teacher, and ``train()``.
+
+What a user writes (README, Use SALVED on your own env):
+
+1. the env: here ``Cart``, a ``gymnasium.Env`` of a cart on a rail (position ``x``, speed ``v``,
+   force in ``[-1, 1]``, ``dt = 0.2``), wrapped with TorchRL's ``GymWrapper``; it is stateful,
+   the planner never steps it;
+2. the task (:class:`~torchrl_salved.envs.task.Task`): the step cost ``c(s) = 1`` outside the
+   goal box ``|x| < 0.1, |v| < 0.1``, the constraint (the rail ends at ``x = 0.3``: a cart past it
+   violates), the equilibrium ``(0, 0)``, the episode length, and a scripted teacher (a PD
+   controller with noise, slow and sub-optimal) whose demos are collected on the real env;
+3. ``register_task("cart", make_cart_task)``, then the ``salved`` method runs through
+   ``train(cfg)`` exactly as ``salved-train --env cart`` would (the same run folder, metrics
+   and figures). A package can register the task for the command line with the entry point
+   group ``torchrl_salved.tasks`` (``cart = "mypackage.tasks:make_cart_task"``).
+
+Run::
+
+    python examples/own_task.py            # 5 iterations, about a minute
+    python examples/own_task.py --smoke    # a few seconds
+
+The last line printed is the metrics as one JSON object.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import tempfile
+from dataclasses import dataclass
+
+import gymnasium as gym
+import numpy as np
+import torch
+from torchrl.data import Bounded
+from torchrl.envs import GymWrapper
+
+from torchrl_salved.cli_args import parse_dataclass
+from torchrl_salved.config import get_preset
+from torchrl_salved.envs.task import Task, register_task, task_env
+from torchrl_salved.train import train
+
+DT, WALL, GOAL = 0.2, 0.3, 0.1
+
+
+class Cart(gym.Env):
+    """A cart on a rail: ``x' = x + v' dt``, ``v' = v + a dt``; starts at ``x ~ U(-2.5, -1.5)`` at rest."""
+
+    def __init__(self):
+        self.observation_space = gym.spaces.Box(-10.0, 10.0, shape=(2,), dtype=np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
+        self.state = np.zeros(2)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.state = np.array([self.np_random.uniform(-2.5, -1.5), 0.0])
+        return self.state.astype(np.float32), {}
+
+    def step(self, action):
+        x, v = self.state
+        v = v + float(np.clip(action[0], -1.0, 1.0)) * DT
+        x = float(np.clip(x + v * DT, -10.0, 10.0))
+        self.state = np.array([x, v])
+        return self.state.astype(np.float32), 0.0, False, False, {}
+
+
+# -- the task: tensor functions on states [*B, 2] ------------------------------------------------
+def in_goal(s: torch.Tensor) -> torch.Tensor:
+    return (s[..., 0].abs() < GOAL) & (s[..., 1].abs() < GOAL)
+
+
+def step_cost(s: torch.Tensor) -> torch.Tensor:
+    return (~in_goal(s)).to(s.dtype)
+
+
+def violation(s: torch.Tensor) -> torch.Tensor:
+    return s[..., 0] > WALL
+
+
+class PDTeacher(torch.nn.Module):
+    """``a = -kp x - kd v`` plus noise: slow, sub-optimal demos."""
+
+    def __init__(self, generator: torch.Generator, noise: float = 0.3):
+        super().__init__()
+        self.generator, self.noise = generator, noise
+
+    def forward(self, td):
+        s = td["observation"]
+        a = -0.6 * s[..., :1] - 1.2 * s[..., 1:]
+        a = a + self.noise * torch.randn(a.shape, generator=self.generator)
+        return td.set("action", a.clamp(-1.0, 1.0))
+
+
+def make_cart_task(max_steps: int = 40, noise_scale: float | None = None) -> Task:
+    """The cart as a :class:`Task` (``noise_scale`` does not apply: the cart is deterministic)."""
+
+    def make_env(seed: int, device=None):
+        env = task_env(GymWrapper(Cart(), device=device), task)
+        env.set_seed(seed)
+        return env
+
+    def demos(num_demos: int, seed: int, device=None):
+        env, teacher = make_env(seed, device), PDTeacher(torch.Generator().manual_seed(seed + 1))
+        kept = []
+        while len(kept) < num_demos:  # keep the demos that end in the goal without a violation
+            rollout = env.rollout(max_steps, teacher, break_when_any_done=False)
+            if bool(in_goal(rollout["next", "observation"][-1])) and not bool(rollout["next", "violation"].any()):
+                kept.append(rollout)
+        return torch.stack(kept)
+
+    task = Task(
+        name="cart",
+        observation_dim=2,
+        action_spec=Bounded(-1.0, 1.0, shape=(1,)),
+        step_cost=step_cost,
+        violation=violation,
+        in_goal=in_goal,
+        equilibrium=torch.zeros(2),
+        max_steps=max_steps,
+        make_env=make_env,
+        demos=demos,
+        plot_states=lambda plane: plane,  # the figures' plane is the whole state (x, v)
+        plot_labels=("position x", "speed v"),
+    )
+    return task
+
+
+# -- the command line ------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Args:
+    """SALVED on a user's own cart task."""
+
+    iterations: int = 5
+    """Real episodes after the demos."""
+    num_demos: int = 20
+    """Teacher demonstrations."""
+    seed: int = 0
+    """Seeds every random draw."""
+    logdir: str = ""
+    """Parent of the run folder (default: a temporary folder)."""
+    preset: str = "fast"
+    """The sizes: a ``salved-train`` preset."""
+
+
+SMOKE = Args(iterations=2, num_demos=5, preset="quick")
+"""A few-second run (``--smoke``): the ``quick`` sizes, five demos, two iterations."""
+
+
+def parse_args(argv=None) -> Args:
+    """``--field value`` for every field of :class:`Args`; ``--smoke`` starts from :data:`SMOKE`."""
+    return parse_dataclass(Args, argv, description=__doc__.splitlines()[0], alternates={"smoke": SMOKE})
+
+
+def main(args: Args) -> dict:
+    torch.set_num_threads(1)
+    register_task("cart", make_cart_task, overwrite=True)
+    base = get_preset(args.preset)
+    cfg = dataclasses.replace(
+        base,
+        env=dataclasses.replace(base.env, task="cart", num_demos=args.num_demos, max_steps=40),
+        safe_set=dataclasses.replace(base.safe_set, threshold=0.3),
+        planner=dataclasses.replace(base.planner, planning_horizon=min(base.planner.planning_horizon, 10)),
+        train=dataclasses.replace(base.train, method="salved", iterations=args.iterations, seed=args.seed),
+    )
+    logdir = args.logdir or tempfile.mkdtemp(prefix="own_task_")
+    result = train(cfg, logdir, preset=args.preset)
+    print(result.summary())
+    metrics = {
+        "task": "cart",
+        "iterations": len(result.metrics),
+        "costs": result.column("cost"),
+        "mean_cost": result.mean_cost,
+        "success_rate": result.success_rate,
+        "violation_rate": result.violation_rate,
+        "run_dir": str(result.run_dir),
+    }
+    print(json.dumps(metrics))
+    return metrics
+
+
+if __name__ == "__main__":
+    main(parse_args())
