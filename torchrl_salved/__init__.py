@@ -18,9 +18,13 @@ _EXPORTS = {
     "torchrl_salved.envs": (
         "PointBotEnv",
         "PointBotGymEnv",
+        "Task",
         "collect_demonstrations",
+        "get_task",
         "make_pointbot",
         "register_gym_envs",
+        "register_task",
+        "task_env",
     ),
     "torchrl_salved.data": ("add_episodes", "make_replay_buffer"),
     "torchrl_salved.models": (

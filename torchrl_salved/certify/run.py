@@ -143,6 +143,13 @@ class RunCertificate:
     """The closed-loop check on the true task, with its trajectories."""
 
 
+def _pointbot_layout(task: str, owner: str) -> int:
+    """The Pointbot layout of ``task``; other tasks are refused (the certificate's goal is Pointbot's ball)."""
+    if not task.startswith("pointbot"):
+        raise RunRefused(f"{owner}: the certificate supports the Pointbot tasks only, the run's task is {task!r}")
+    return resolve_layout(task)
+
+
 def load_run_models(run_dir, *, device=None) -> RunModels:
     """Rebuild a run's value, dynamics ensemble and safe set from ``config.json`` and ``checkpoint.pt``.
 
@@ -180,7 +187,7 @@ def load_run_models(run_dir, *, device=None) -> RunModels:
         config=cfg,
         iteration=int(state["iteration"]),
         method=cfg.train.method,
-        layout=resolve_layout(cfg.env.task),
+        layout=_pointbot_layout(cfg.env.task, owner),
         transitions=transitions(state["buffer"]).to(device),
         value=models.value,
         ensemble=models.ensemble,

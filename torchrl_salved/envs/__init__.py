@@ -1,9 +1,11 @@
-"""Pointbot tasks, the LQR teacher that demonstrates them, and their native gymnasium envs.
+"""The task protocol and its registry; the Pointbot tasks, the LQR teacher that demonstrates them,
+their native gymnasium envs; gymnasium's Pendulum as a second task.
 
 Importing this package registers nothing with gymnasium: call :func:`register_gym_envs`.
 """
 
 from torchrl_salved.envs.gym_env import GYM_IDS, PointBotGymEnv, register_gym_envs
+from torchrl_salved.envs.pendulum import PendulumDynamicsEnv, PendulumTeacher, collect_pendulum_demos, pendulum_task
 from torchrl_salved.envs.pointbot import (
     LAYOUTS,
     START_STATES,
@@ -14,26 +16,39 @@ from torchrl_salved.envs.pointbot import (
     in_obstacle,
     make_pointbot,
     obstacle_boxes,
+    pointbot_task,
     step_cost,
 )
 from torchrl_salved.envs.render import draw_task
+from torchrl_salved.envs.task import Task, get_task, load_demos, register_task, task_env, task_names
 from torchrl_salved.envs.teacher import LQRTeacher, collect_demonstrations
 
 __all__ = [
     "GYM_IDS",
     "LAYOUTS",
     "LQRTeacher",
+    "PendulumDynamicsEnv",
+    "PendulumTeacher",
     "START_STATES",
     "TASK_NAMES",
+    "Task",
     "PointBotEnv",
     "PointBotGymEnv",
     "collect_demonstrations",
+    "collect_pendulum_demos",
     "draw_task",
+    "get_task",
     "in_goal",
     "in_layout_difference",
     "in_obstacle",
+    "load_demos",
     "make_pointbot",
     "obstacle_boxes",
+    "pendulum_task",
+    "pointbot_task",
     "register_gym_envs",
+    "register_task",
     "step_cost",
+    "task_env",
+    "task_names",
 ]
