@@ -102,7 +102,7 @@ class EnvConfig:
         names = task_names()
         if self.task not in names:
             raise ValueError(
-                f"EnvConfig.task must be a registered task, one of {names} (register_task adds one), got {self.task!r}"
+                f"EnvConfig.task must be one of the registered tasks {names} (register_task adds one), got {self.task!r}"
             )
         _positive_int("EnvConfig", "num_demos", self.num_demos)
         _positive_float("EnvConfig", "noise_scale", self.noise_scale, allow_zero=True)

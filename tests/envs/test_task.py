@@ -22,6 +22,15 @@ from torchrl_salved.envs.task import (
 from torchrl_salved.train.loop import episode_metrics, train
 
 
+@pytest.fixture(autouse=True)
+def _registry_restored(monkeypatch):
+    """Tasks a test registers are gone after it."""
+    import torchrl_salved.envs.task as task_module
+
+    task_module.task_names()  # the built-in ones in place
+    monkeypatch.setattr(task_module, "_REGISTRY", dict(task_module._REGISTRY))
+
+
 def box_task(**overrides) -> Task:
     """A 2-D task with a goal box around the origin: every field valid unless overridden."""
     fields = dict(
@@ -109,7 +118,7 @@ def test_recorded_demos_from_a_file_take_the_tasks_cost(tmp_path):
 def test_registry_adds_a_task_for_the_config_and_refuses_unknown_names():
     with pytest.raises(ValueError, match="unknown task 'nope'; registered tasks are"):
         get_task("nope")
-    with pytest.raises(ValueError, match="EnvConfig.task must be a registered task"):
+    with pytest.raises(ValueError, match="EnvConfig.task must be one of the registered tasks"):
         EnvConfig(task="nope")
     with pytest.raises(ValueError, match="registered already"):
         register_task("pointbot1", lambda **kw: None)
