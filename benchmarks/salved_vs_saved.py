@@ -9,7 +9,7 @@ per-seed difference SALVED minus each SAVED recipe.
 Usage::
 
     python benchmarks/salved_vs_saved.py --tasks pointbot1 pointbot2 --seeds 3 \\
-        --recipes tuned saved-rl --cache benchmarks/cache/saved_loop --out benchmarks/results/salved_vs_saved
+        --recipes tuned saved-rl --cache benchmarks/cache/saved_loop --out benchmarks/results/salved_vs_saved/results
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ from pathlib import Path
 import torch
 
 from torchrl_salved.harness import aggregate, make_grid, parse_seeds, run_cells, run_summary, t_interval
-from torchrl_salved.harness.report import format_interval, markdown_report
+from torchrl_salved.harness.report import format_interval, markdown_report, plot_cost_curves
 
 METRICS = ("cost", "cost_last", "success", "reached", "violation")
 
@@ -40,7 +40,7 @@ def main(argv=None) -> None:
     p.add_argument("--seeds", default="3", help="a count (3: seeds 0,1,2) or a comma list")
     p.add_argument("--recipes", nargs="+", default=["tuned", "saved-rl"], help="recipe[:option=value,...]")
     p.add_argument("--cache", default="benchmarks/cache/cells")
-    p.add_argument("--out", default="benchmarks/results/salved_vs_saved")
+    p.add_argument("--out", default="benchmarks/results/salved_vs_saved/results")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     seeds = parse_seeds(args.seeds)
@@ -80,6 +80,10 @@ def main(argv=None) -> None:
         {"task": r.task, "method": r.method, "seed": r.seed, "key": r.key, "metrics": r.metrics} for r in results
     ]
     out.with_suffix(".json").write_text(json.dumps({"args": vars(args), "paired": paired, "cells": per_cell}, indent=1))
+    try:
+        plot_cost_curves(results, out.with_name(out.name + "_cost_curves.png"))
+    except ImportError:  # matplotlib is the plot extra
+        pass
     print(text)
 
 

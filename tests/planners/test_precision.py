@@ -96,7 +96,7 @@ def test_an_unknown_precision_is_refused_naming_the_argument(make, bad):
 @pytest.mark.parametrize("cls", [PlannerConfig, DynamicsConfig, ValueConfig])
 def test_config_precision_fields(cls):
     assert cls().precision == "fp32" and cls(precision="bf16").precision == "bf16"
-    with pytest.raises(ValueError, match=rf"{cls.__name__}.precision must be fp32 or bf16"):
+    with pytest.raises(ValueError, match=rf"{cls.__name__}: precision must be one of"):
         cls(precision="half")
 
 

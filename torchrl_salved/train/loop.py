@@ -19,15 +19,15 @@ from tensordict import TensorDict
 from torchrl.envs.utils import step_mdp
 from tqdm.auto import tqdm
 
-from torchrl_salved.build import load_weights, make_model_env, make_models, make_planner, make_task_env
+from torchrl_salved.build import load_weights, make_model_env, make_models, make_planner, make_task, make_task_env
 from torchrl_salved.certify import certify_run
 from torchrl_salved.config import ExperimentConfig, RunRefused, config_from_dict, config_to_dict
 from torchrl_salved.data.buffer import add_episodes, goal_metrics, make_replay_buffer, transitions
-from torchrl_salved.envs.pointbot import PointBotEnv, in_layout_difference, resolve_layout
-from torchrl_salved.envs.teacher import collect_demonstrations
+from torchrl_salved.envs.task import Task, get_task
 from torchrl_salved.models.ensemble import fit_ensemble
 from torchrl_salved.models.ensemble_value import EnsembleValue, fit_value_mc, fit_value_td, target_lambda
 from torchrl_salved.models.lyapunov import LyapunovValue, fit_lyapunov
+from torchrl_salved.models.model_env import EnsembleModelEnv
 from torchrl_salved.models.safe_set import safe_states
 from torchrl_salved.run_dir import (
     CHECKPOINT,
@@ -283,17 +283,20 @@ def _fit_value(cfg: ExperimentConfig, value, buffer, rng: torch.Generator, *, fi
     return {}
 
 
-def run_episode(env: PointBotEnv, planner, *, progress: bool = False, desc: str = "episode") -> TensorDict:
-    """One real episode of ``env.max_steps`` steps with ``planner`` as the policy.
+def run_episode(
+    env, planner, *, max_steps: int | None = None, progress: bool = False, desc: str = "episode"
+) -> TensorDict:
+    """One real episode of ``max_steps`` steps (default ``env.max_steps``) with ``planner`` as the policy.
 
     Returns:
         TensorDict ``[T]`` in TorchRL's rollout format.
     """
+    steps_total = env.max_steps if max_steps is None else max_steps
     if hasattr(planner, "reset"):
         planner.reset()
     td = env.reset()
     steps = []
-    for _ in tqdm(range(env.max_steps), desc=desc, leave=False, disable=not progress):
+    for _ in tqdm(range(steps_total), desc=desc, leave=False, disable=not progress):
         td = planner(td)
         td = env.step(td)
         steps.append(td.exclude(*[k for k in td.keys() if k not in _ROLLOUT_KEYS]))
@@ -303,21 +306,19 @@ def run_episode(env: PointBotEnv, planner, *, progress: bool = False, desc: str 
 
 _ROLLOUT_KEYS = ("observation", "action", "step_count", "violation", "done", "terminated", "truncated", "next")
 
-DIFFERENCE_LAYOUTS = (2, 3)
-"""Layouts whose episodes report ``entered_layout_difference`` (where layouts 3 and 2 differ)."""
 
-
-def episode_metrics(path: torch.Tensor, layout: int | str) -> dict[str, float]:
+def episode_metrics(path: torch.Tensor, task: Task | int | str) -> dict[str, float]:
     """The goal metrics of one episode as floats, for a ``metrics.csv`` row.
 
     Args:
-        path (Tensor): ``[T + 1, 4]`` states ``s_0 .. s_T`` of the episode.
-        layout (int or str): its task.
+        path (Tensor): ``[T + 1, D]`` states ``s_0 .. s_T`` of the episode.
+        task (Task, int or str): its task (a Pointbot layout ``1..4`` or a registered name).
 
     Returns:
         dict: ``success``, ``reached`` (0/1), ``steps_to_goal`` (NaN if never) and
-        ``goal_exits`` of :func:`~torchrl_salved.data.buffer.goal_metrics`; for layouts 2 and 3
-        also ``entered_layout_difference`` (0/1: some ``s_t`` where layouts 3 and 2 differ,
+        ``goal_exits`` of :func:`~torchrl_salved.data.buffer.goal_metrics` in the task's goal
+        set, then the task's ``episode_metrics`` (for Pointbot layouts 2 and 3
+        ``entered_layout_difference``, 0/1: some ``s_t`` where layouts 3 and 2 differ,
         :func:`~torchrl_salved.envs.pointbot.in_layout_difference`).
 
     Examples:
@@ -325,9 +326,11 @@ def episode_metrics(path: torch.Tensor, layout: int | str) -> dict[str, float]:
         >>> episode_metrics(path, 3)
         {'success': 0.0, 'reached': 1.0, 'steps_to_goal': 1.0, 'goal_exits': 1.0, 'entered_layout_difference': 1.0}
     """
-    row = {k: float(v) for k, v in goal_metrics(path).items()}
-    if resolve_layout(layout) in DIFFERENCE_LAYOUTS:
-        row["entered_layout_difference"] = float(in_layout_difference(path).any())
+    if not isinstance(task, Task):
+        task = get_task(f"pointbot{task}" if isinstance(task, int) and not isinstance(task, bool) else task)
+    row = {k: float(v) for k, v in goal_metrics(path, task.in_goal).items()}
+    if task.episode_metrics is not None:
+        row.update(task.episode_metrics(path))
     return row
 
 
@@ -359,7 +362,9 @@ def train(
         RunRefused: before anything is written (see README, Run folders): a folder holding
             another run or another program's files, a folder in use by another process,
             ``resume`` without a run, a corrupt checkpoint, a ``cuda`` device when none is
-            available, a logger whose package is missing, a ``logdir`` that is not writable.
+            available, a logger whose package is missing, a ``logdir`` that is not writable, a
+            task that cannot be built (:func:`~torchrl_salved.build.make_task`), demos of the
+            wrong shape (:func:`~torchrl_salved.envs.task.check_demos`).
         OSError: a checkpoint that could not be written (a full disk); the previous one is intact.
     """
     # --- everything checked before the run folder is touched ---
@@ -373,25 +378,34 @@ def train(
         raise RunRefused(f"train: --resume given but {run_dir} holds no run (no {CONFIG})")
     if not run_dir.exists():
         ensure_writable_dir(logdir, "train: --logdir")
-    with RunFolder.acquire(run_dir, valid_config=_is_valid_config) as folder:
-        resume = _prepare_run_dir(folder, cfg, resume)
-        return _train(cfg, run_dir, resume, logger)
-
-
-def _train(cfg: ExperimentConfig, run_dir: Path, resume: bool, logger: str) -> TrainResult:
-    """The loop of :func:`train` in the locked, checked ``run_dir``."""
+    # the task and its demos before the run folder: a bad task or bad demos write nothing
     if cfg.train.threads > 0:
         torch.set_num_threads(cfg.train.threads)
+    task = make_task(cfg)
+    demos = None
+    if not (resume or (run_dir / CHECKPOINT).exists()):
+        try:
+            demos = task.load_demos(cfg.env.num_demos, cfg.train.seed, torch.device(cfg.train.device))
+        except ValueError as err:
+            raise RunRefused(f"train: {err}") from None
+    with RunFolder.acquire(run_dir, valid_config=_is_valid_config) as folder:
+        resume = _prepare_run_dir(folder, cfg, resume)
+        return _train(cfg, run_dir, resume, logger, task, demos)
+
+
+def _train(cfg: ExperimentConfig, run_dir: Path, resume: bool, logger: str, task: Task, demos) -> TrainResult:
+    """The loop of :func:`train` in the locked, checked ``run_dir`` (``demos`` loaded unless resuming)."""
     device = torch.device(cfg.train.device)
     seed, method, progress = cfg.train.seed, cfg.train.method, cfg.train.progress
-    layout = resolve_layout(cfg.env.task)
     rngs = _Rngs.from_seed(seed, device)
 
-    # --- the real task, and the models (weights drawn from the run seed) ---
-    env = make_task_env(cfg, seed=seed, device=device)
-    models = make_models(cfg, device)
+    # --- the real env of the task, and the models (weights drawn from the run seed) ---
+    env = make_task_env(cfg, seed=seed, device=device, task=task)
+    models = make_models(cfg, device, task=task)
     value, ensemble, safe_set = models
-    model_env = make_model_env(cfg, ensemble, env, rngs.model_env, seed=seed + 1)  # oracle: its own noise
+    model_env = make_model_env(cfg, ensemble, env, rngs.model_env, seed=seed + 1, task=task)  # oracle: own noise
+    seeded_by_generator = _generator_of(env) is not None  # else reseeded per episode (a GymEnv)
+    oracle_rng = None if isinstance(model_env, EnsembleModelEnv) else _generator_of(model_env)
     modules = models.named()
     log = MetricsLog(run_dir, backend=logger)
 
@@ -426,9 +440,9 @@ def _train(cfg: ExperimentConfig, run_dir: Path, resume: bool, logger: str) -> T
                 },
                 "rng": {
                     "streams": rngs.state(),
-                    "env": env.rng.get_state(),
+                    "env": env.rng.get_state() if seeded_by_generator else None,
                     "torch": torch.get_rng_state(),
-                    "model_env_task": model_env.rng.get_state() if isinstance(model_env, PointBotEnv) else None,
+                    "model_env_task": oracle_rng.get_state() if oracle_rng is not None else None,
                 },
                 "metrics": metrics,
             },
@@ -448,22 +462,18 @@ def _train(cfg: ExperimentConfig, run_dir: Path, resume: bool, logger: str) -> T
                     module.optimizer = torch.optim.Adam(module.parameters())
                 _optimizer_of(module).load_state_dict(state["optimizers"][name])
         rngs.load(state["rng"]["streams"])
-        env.rng.set_state(state["rng"]["env"])
-        if isinstance(model_env, PointBotEnv):
-            model_env.rng.set_state(state["rng"]["model_env_task"])
+        if seeded_by_generator:
+            env.rng.set_state(state["rng"]["env"])
+        if oracle_rng is not None:
+            oracle_rng.set_state(state["rng"]["model_env_task"])
         torch.set_rng_state(state["rng"]["torch"])
         metrics = list(state["metrics"])
         start = state["iteration"]
         log.truncate(start)
     else:
-        demos = collect_demonstrations(
-            layout,
-            cfg.env.num_demos,
-            seed=seed,
-            device=device,
-            env_kwargs={"noise_scale": cfg.env.noise_scale, "max_steps": cfg.env.max_steps},
-        )
-        add_episodes(buffer, demos, is_demo=True)
+        if demos is None:  # a checkpoint without its config was found and cleared
+            demos = task.load_demos(cfg.env.num_demos, seed, device)
+        add_episodes(buffer, demos, is_demo=True, in_goal=task.in_goal)
         refit_safe_set()
         refit_dynamics()
         if value is not None:
@@ -483,15 +493,19 @@ def _train(cfg: ExperimentConfig, run_dir: Path, resume: bool, logger: str) -> T
     )
     for iteration in bar:
         t0 = time.perf_counter()
+        if not seeded_by_generator:  # a stateful env (GymEnv): its start states from the run seed and iteration
+            env.set_seed((seed * 1000 + 15) * 1_000_003 + iteration)
         with _episode_rng(seed, iteration, device):  # TorchRL's CEMPlanner draws from the global RNG
-            episode = run_episode(env, planner, progress=progress, desc=f"episode {iteration + 1}")
+            episode = run_episode(
+                env, planner, max_steps=task.max_steps, progress=progress, desc=f"episode {iteration + 1}"
+            )
         t1 = time.perf_counter()
-        add_episodes(buffer, episode)
+        add_episodes(buffer, episode, in_goal=task.in_goal)
         path = torch.cat([episode["observation"][:1], episode["next", "observation"]])  # [T + 1, 4]
         row = {
             "iteration": iteration + 1,
             "cost": float(-episode["next", "reward"].sum()),
-            **episode_metrics(path, layout),  # success, reached, steps_to_goal, goal_exits, ...
+            **episode_metrics(path, task),  # success, reached, steps_to_goal, goal_exits, ...
             "violation": float(episode["next", "violation"].any() | episode["violation"].any()),
             "fallbacks": float(getattr(planner, "num_fallbacks", 0)),  # reset at episode start
         }
@@ -521,7 +535,7 @@ def _train(cfg: ExperimentConfig, run_dir: Path, resume: bool, logger: str) -> T
     if cfg.train.figures:
         from torchrl_salved.train.figures import write_run_figures
 
-        figures = write_run_figures(run_dir, cfg, buffer, metrics, value=value, planner=planner, env=env)
+        figures = write_run_figures(run_dir, cfg, buffer, metrics, value=value, planner=planner, env=env, task=task)
     log.close()
     return TrainResult(run_dir=run_dir, metrics=metrics, figures=figures)
 
@@ -537,6 +551,12 @@ def _episode_rng(seed: int, iteration: int, device: torch.device):
     with torch.random.fork_rng(devices=devices):
         torch.manual_seed((seed * 1000 + 14) * 1_000_003 + iteration)
         yield
+
+
+def _generator_of(env) -> torch.Generator | None:
+    """The env's own torch generator (``env.rng``, as ``PointBotEnv``'s), or None."""
+    rng = getattr(env, "rng", None)
+    return rng if isinstance(rng, torch.Generator) else None
 
 
 def _optimizer_of(module):
