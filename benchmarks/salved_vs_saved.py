@@ -38,7 +38,7 @@ def main(argv=None) -> None:
     p.add_argument("--preset", default="fast")
     p.add_argument("--tasks", nargs="+", default=["pointbot1", "pointbot2"])
     p.add_argument("--seeds", default="3", help="a count (3: seeds 0,1,2) or a comma list")
-    p.add_argument("--recipes", nargs="+", default=["tuned", "saved-rl"], help="recipe[:option=value,...]")
+    p.add_argument("--recipes", nargs="+", default=["saved-rl", "tuned"], help="recipe[:option=value,...]")
     p.add_argument("--cache", default="benchmarks/cache/cells")
     p.add_argument("--out", default="benchmarks/results/salved_vs_saved/results")
     args = p.parse_args(argv)

@@ -159,10 +159,12 @@ class ValueConfig:
     """SAVED's ``mean + (pessimism / sqrt(K)) std`` over members."""
     precision: Literal[PRECISIONS] = "fp32"
     """Products of the value fits: ``fp32`` | ``bf16`` (bf16 autocast of the forward passes)."""
-    recipe: str = "tuned"
-    """SAVED's value fit: ``saved-rl`` (the reference code literally) or ``tuned`` (the default,
-    chosen by benchmarks/saved_value_ablation.py). The fields below left ``None`` take the
-    recipe's value (``RECIPE_DEFAULTS`` in :mod:`torchrl_salved.models.ensemble_value`)."""
+    recipe: str = "saved-rl"
+    """SAVED's value fit: ``saved-rl`` (the reference code literally; the default: the only
+    recipe measured not to collapse in the loop, benchmarks/results/saved_value_ablation.md) or
+    ``tuned`` (the best offline on held-out demos; it collapses in the loop). The fields below
+    left ``None`` take the recipe's value (``RECIPE_DEFAULTS`` in
+    :mod:`torchrl_salved.models.ensemble_value`)."""
     target: str | None = None
     """Targets of SAVED's later fits: ``td0``, ``lambda`` (with ``td_lambda``) or ``mc``; a
     truncated episode bootstraps ``V(s_T)``, a terminated one stops (saved-rl: td0)."""

@@ -401,7 +401,7 @@ def test_value_config_recipes_and_equal_optimiser_steps(demos):
     add_episodes(rb, demos, is_demo=True)
     quick = get_preset("quick")
     steps = {}
-    for method, recipe in (("salved", "tuned"), ("saved", "tuned"), ("saved", "saved-rl")):
+    for method, recipe in (("salved", "saved-rl"), ("saved", "tuned"), ("saved", "saved-rl")):
         cfg = replace(quick, train=replace(quick.train, method=method), value=replace(quick.value, recipe=recipe))
         value = make_models(cfg, "cpu").value
         gen = torch.Generator().manual_seed(0)

@@ -29,8 +29,9 @@ ending) the target bootstraps, ``c_{T-1} + V(s_T)``. Pointbot episodes never ter
 Recipes (:data:`RECIPE_DEFAULTS`): ``saved-rl`` is the reference code's value fit literally
 (TD(0) targets from the target copy's ensemble mean, every episode's last state added with
 target 0, per-layer weight decay, a Gaussian negative log-likelihood head, 10% of the rows
-held out, the input scaler refit at every fit); ``tuned`` is the default, chosen by
-``benchmarks/saved_value_ablation.py`` (:data:`RECIPE_DEFAULTS`).
+held out, the input scaler refit at every fit), the default: in the loop it was the only
+recipe that did not collapse (``benchmarks/results/saved_value_ablation.md``); ``tuned`` was
+the best offline (:data:`RECIPE_DEFAULTS`).
 """
 
 from __future__ import annotations
@@ -124,7 +125,9 @@ RECIPE_DEFAULTS: dict[str, dict] = {
 differs from ``saved-rl`` in its targets (Monte-Carlo returns that bootstrap ``V(s_T)`` at a
 time limit, each member from its own target member), its loss (MSE), and it adds no terminal
 states and holds no rows out: the variant of ``benchmarks/saved_value_ablation.py`` that left
-no low-value basin off the demos' path."""
+no low-value basin off the demos' path offline, but collapsed in the loop (its bootstrapped
+targets grow where the planner parks); ``saved-rl`` is the default of
+:class:`~torchrl_salved.config.ValueConfig`."""
 
 SAVED_RL_WEIGHT_DECAYS = (1e-4, 2.5e-4, 2.5e-4, 5e-4)
 """The reference code's L2 decay per layer of the 3-hidden-layer value net, applied as
@@ -134,7 +137,7 @@ SAVED_RL_WEIGHT_DECAYS = (1e-4, 2.5e-4, 2.5e-4, 5e-4)
 _MAX_LOGVAR_INIT, _MIN_LOGVAR_INIT, _LOGVAR_BOUND_WEIGHT = 0.5, -10.0, 0.01  # the reference BNN
 
 
-def resolve_recipe(recipe: str = "tuned", **options) -> dict:
+def resolve_recipe(recipe: str = "saved-rl", **options) -> dict:
     """The recipe's options with any given (not ``None``) value in ``options`` overriding it.
 
     Args:
