@@ -16,8 +16,16 @@ What a user writes (README, Use SALVED on your own env):
 
 Run::
 
-    python examples/own_task.py            # 5 iterations, about a minute
+    python examples/own_task.py            # 5 iterations, about 30 s
     python examples/own_task.py --smoke    # a few seconds
+
+Expected outcome (measured, seed 0, defaults, one torch thread on a shared 2-core CPU, 27 s)::
+
+    iterations: 5  mean cost: 35.00  last-10 cost: 35.00  success: 0.40  violations: 0.00
+
+episode costs 40, 40, 40, 36, 19 (the demos cost 29.1): the first three episodes stop short of
+the goal (a 2 s horizon and a value fit on 20 slow demos), the fourth reaches it late and the
+fifth at 19, below the demos, with no episode touching the wall. A short run, not a result.
 
 The last line printed is the metrics as one JSON object.
 """
@@ -38,7 +46,7 @@ from torchrl.envs import GymWrapper
 from torchrl_salved.cli_args import parse_dataclass
 from torchrl_salved.config import get_preset
 from torchrl_salved.envs.task import Task, register_task, task_env
-from torchrl_salved.train import train
+from torchrl_salved.train.loop import load_run, train
 
 DT, WALL, GOAL = 0.2, 0.3, 0.1
 
@@ -165,11 +173,14 @@ def main(args: Args) -> dict:
     logdir = args.logdir or tempfile.mkdtemp(prefix="own_task_")
     result = train(cfg, logdir, preset=args.preset)
     print(result.summary())
+    rows = load_run(result.run_dir).transitions
+    demo_cost = float(-rows["next", "reward"][rows["is_demo"]].sum()) / args.num_demos
     metrics = {
         "task": "cart",
         "iterations": len(result.metrics),
         "costs": result.column("cost"),
         "mean_cost": result.mean_cost,
+        "demo_cost": demo_cost,
         "success_rate": result.success_rate,
         "violation_rate": result.violation_rate,
         "run_dir": str(result.run_dir),

@@ -166,5 +166,6 @@ def test_own_task_trains_salved_on_a_users_gymnasium_env(tmp_path, capsys):
     m = run(module, dataclasses.replace(module.SMOKE, logdir=str(tmp_path)), capsys)
     assert m["task"] == "cart" and m["iterations"] == module.SMOKE.iterations
     assert all(0 <= c <= 40 for c in m["costs"]) and 0 <= m["success_rate"] <= 1
+    assert 0 < m["demo_cost"] < 40  # the teacher's demos end in the goal
     run_dir = pathlib.Path(m["run_dir"])
     assert run_dir.parent == tmp_path and json.loads((run_dir / "config.json").read_text())["env"]["task"] == "cart"
