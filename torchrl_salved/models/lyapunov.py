@@ -60,6 +60,7 @@ import torch.nn.functional as F
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
+from tqdm.auto import tqdm
 
 from torchrl_salved.data.buffer import DEMO_KEY, cost_to_go, transitions
 from torchrl_salved.envs.pointbot import GOAL_RADIUS
@@ -588,7 +589,8 @@ def fit_lyapunov(
     good = _snapshot(value, optimizer)
     history: list[dict] = []
     steps, last_loss, last_terms, reason = 0, float("nan"), {}, None
-    for epoch in range(1, epochs + 1):
+    bar = tqdm(range(1, epochs + 1), desc=f"fit_lyapunov[{formulation}]", disable=not progress, leave=False)
+    for epoch in bar:
         sums, count, steps, reason = _fit_epoch(
             value, optimizer, pairs, gen, batch_size, margin, terms, decays, precision, epoch, steps
         )
@@ -601,11 +603,7 @@ def fit_lyapunov(
         l_s_now = float(value.l_s.detach())
         history.append({"epoch": epoch, "loss": last_loss, "v_median": v_med, "l_s": l_s_now})
         good = _snapshot(value, optimizer)
-        if progress:
-            print(
-                f"fit_lyapunov[{formulation}] epoch {epoch}/{epochs}: loss {last_loss:.4g}, "
-                f"median V {v_med:.4g}, l_s {l_s_now:.4g}"
-            )
+        bar.set_postfix(loss=f"{last_loss:.4g}", median_v=f"{v_med:.4g}", l_s=f"{l_s_now:.4g}")
     diverged = reason is not None
     if diverged:
         value.load_state_dict(good[0])

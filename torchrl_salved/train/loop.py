@@ -75,6 +75,12 @@ class TrainResult:
         return sum(vals) / len(vals) if vals else math.nan
 
     @property
+    def reached_rate(self) -> float:
+        """Fraction of the episodes that were in the goal at some step."""
+        vals = [row["reached"] for row in self.metrics if "reached" in row]  # runs logged before it: none
+        return sum(vals) / len(vals) if vals else math.nan
+
+    @property
     def violation_rate(self) -> float:
         vals = self.column("violation")
         return sum(vals) / len(vals) if vals else math.nan
@@ -87,7 +93,7 @@ class TrainResult:
             f"run folder: {self.run_dir}",
             f"iterations: {len(self.metrics)}  mean cost: {self.mean_cost:.2f}  "
             f"last-10 cost: {last_mean:.2f}  success: {self.success_rate:.2f}  "
-            f"violations: {self.violation_rate:.2f}",
+            f"reached: {self.reached_rate:.2f}  violations: {self.violation_rate:.2f}",
             f"metrics: {self.run_dir / METRICS}"
             if self.metrics
             else f"metrics: none (no iteration ran; {self.run_dir / CHECKPOINT} holds the first fit)",
