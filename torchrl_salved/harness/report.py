@@ -182,7 +182,7 @@ def markdown_report(agg: Aggregate, *, title: str = "Benchmark results", notes: 
         "",
         f"- Per seed: mean iteration cost over all iterations and over the last {agg.last}; success, "
         "reached and violation rates = fraction of iterations whose episode ended in the goal "
-        "(the paper's success) / was in the goal at some step / entered an obstacle.",
+        "(the paper's success) / was in the goal at some step / violated the task's constraint (on Pointbot: entered an obstacle).",
         f"- Over seeds: mean +- t_({0.5 + agg.confidence / 2:g}, n-1) s / sqrt(n), s the sample std "
         "(n - 1). With one seed the interval is undefined and the table says `(1 seed)`.",
         "- The intervals assume the per-seed values are i.i.d. normal; with few seeds they are wide, "
