@@ -27,7 +27,7 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from torchrl_salved.envs.pointbot import TENSOR_STEP_KEYS, StepTensors
-from torchrl_salved.envs.teacher import lqr_gains
+from torchrl_salved.envs.teacher import demo_accepted, lqr_gains
 from torchrl_salved.validation import check_finite, check_int
 
 __all__ = [
@@ -312,11 +312,7 @@ def collect_pendulum_demos(
     for _ in range(max_attempts):
         rollout = env.rollout(max_steps, teacher, auto_reset=True)
         drawn += num_demos
-        ok = (
-            in_goal(rollout["next", "observation"][:, -1])
-            & ~rollout["next", "violation"].any(-2).squeeze(-1)
-            & ~rollout["violation"].any(-2).squeeze(-1)
-        )
+        ok = demo_accepted(rollout, in_goal)
         accepted.append(rollout[ok])
         if sum(a.shape[0] for a in accepted) >= num_demos:
             break

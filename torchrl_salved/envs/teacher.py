@@ -135,6 +135,16 @@ class LQRTeacher(TensorDictModuleBase):
         return tensordict.set("action", action.clamp(-1.0, 1.0))
 
 
+def demo_accepted(rollout: TensorDictBase, in_goal) -> torch.Tensor:
+    """``[N]`` bool: which of the ``N`` rollouts ``[N, T]`` end in the goal (``in_goal`` of the last
+    next observation) and never violate the constraint (``violation`` at no step, before or after)."""
+    return (
+        in_goal(rollout["next", "observation"][:, -1])
+        & ~rollout["next", "violation"].any(-2).squeeze(-1)
+        & ~rollout["violation"].any(-2).squeeze(-1)
+    )
+
+
 def collect_demonstrations(
     layout: int | str,
     num_demos: int = 100,
@@ -186,12 +196,7 @@ def collect_demonstrations(
     for _ in range(max_attempts):
         rollout = env.rollout(env.max_steps, teacher, auto_reset=True)
         drawn += batch
-        final = rollout["next", "observation"][:, -1]
-        ok = (
-            in_goal(final)
-            & ~rollout["next", "violation"].any(-2).squeeze(-1)
-            & ~rollout["violation"].any(-2).squeeze(-1)
-        )
+        ok = demo_accepted(rollout, in_goal)
         accepted.append(rollout[ok])
         if sum(a.shape[0] for a in accepted) >= num_demos:
             break
