@@ -14,6 +14,7 @@ from torchrl_salved.harness import (
     apply_overrides,
     config_hash,
     make_grid,
+    parse_method,
     parse_seeds,
     run_benchmark,
     run_cells,
@@ -200,6 +201,68 @@ def test_grid_refuses_bad_input():
         make_grid("quick", methods=["ppo"])
     with pytest.raises(ValueError, match="unknown preset"):
         make_grid("huge")
+
+
+def test_method_variants_parse_and_refuse_bad_input():
+    assert parse_method("cem") == ("cem", ())
+    assert parse_method(" saved:value.recipe=tuned, value.target_cap=100 ") == (
+        "saved",
+        ("value.recipe=tuned", "value.target_cap=100"),
+    )
+    for bad, match in (
+        ("ppo:value.recipe=tuned", "unknown methods"),
+        ("saved:", "give section.field=value"),
+        ("saved:value.nope=1", "no field 'nope'"),
+        ("saved:train.seed=3", "use --seeds"),
+        ("saved:planner.horizon=5", "renamed planner.planning_horizon"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            parse_method(bad)
+
+
+def test_grid_method_variant_is_its_own_cell_with_its_overrides():
+    plain, tuned = make_grid("quick", tasks=["pointbot1"], methods=["saved", "saved:value.recipe=tuned"], seeds=[0])
+    assert (plain.method, tuned.method) == ("saved", "saved:value.recipe=tuned")
+    assert tuned.config.train.method == "saved" and tuned.label() == "pointbot1/saved:value.recipe=tuned/s0"
+    assert (plain.config.value.recipe, tuned.config.value.recipe) == ("saved-rl", "tuned")
+    # the variant's config is the plain config with its override, so the same key as --set gives
+    (by_set,) = make_grid("quick", tasks=["pointbot1"], methods=["saved"], seeds=[0], overrides=["value.recipe=tuned"])
+    assert tuned.key == by_set.key != plain.key
+    with pytest.raises(ValueError, match="method 'saved:value.recipe=best': ValueConfig: value recipe must be"):
+        make_grid("quick", tasks=["pointbot1"], methods=["saved:value.recipe=best"], seeds=[0])
+    with pytest.raises(ValueError, match="resolve to the same config"):
+        make_grid("quick", tasks=["pointbot1"], methods=["saved", "saved:value.recipe=saved-rl"], seeds=[0])
+
+
+def test_aggregate_pairs_salved_with_every_saved_variant(tmp_path):
+    cells = _hand_made_cells(tmp_path)
+    variant = "saved:value.recipe=tuned"
+    for seed, base in {0: 50.0, 1: 80.0}.items():  # seeds 0 and 1 only
+        path = _write_metric_file(tmp_path / f"tuned-{seed}" / "metrics.csv", base, {1}, ())
+        cells.append(CellResult("pointbot2", variant, seed, f"t{seed}", str(path.parent), "ran", read_metrics(path)))
+    agg = aggregate(cells)
+    assert [(p.a, p.b) for p in agg.paired] == [("salved", "saved"), ("salved", variant)]
+    other = agg.paired[1]
+    # salved 65.5, 75.5 against 55.5, 85.5: +10, -10 on the two seeds both have
+    assert other.seeds == [0, 1] and other.diffs["cost"] == pytest.approx([10.0, -10.0])
+    md = markdown_report(agg)
+    assert "## salved - saved, paired by seed" in md and f"## salved - {variant}, paired by seed" in md
+    assert "| pointbot2 | 2 | 0.0 [-127.1, 127.1] | 0.0 [-127.1, 127.1] |" in md
+    assert aggregate(cells, pairs=[(variant, "saved")]).paired[0].diffs["cost"] == pytest.approx([-20.0, 8.0])
+
+
+def test_cli_joins_a_variant_split_at_its_commas(tmp_path, capsys):
+    from torchrl_salved.harness.cli import _method_names
+
+    assert _method_names(["salved,saved:value.recipe=tuned,value.target_cap=100", "cem"]) == [
+        "salved",
+        "saved:value.recipe=tuned,value.target_cap=100",
+        "cem",
+    ]
+    with pytest.raises(SystemExit) as info:
+        main(["--methods", "saved:value.nope=1", "--cache", str(tmp_path / "c"), "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert info.value.code == 2 and len(err) == 1 and "no field 'nope'" in err[0]
 
 
 def test_cli_usage_errors_exit_2(tmp_path, capsys):

@@ -20,7 +20,15 @@ from torchrl_salved.harness.aggregate import (
 from torchrl_salved.harness.benchmark import BenchmarkResult, run_benchmark
 from torchrl_salved.harness.cell import cached_result, run_cell
 from torchrl_salved.harness.cli import main  # noqa: F401 -- for console scripts installed before setup.cfg named the cli module
-from torchrl_salved.harness.grid import Cell, CellResult, apply_overrides, config_hash, make_grid, parse_seeds
+from torchrl_salved.harness.grid import (
+    Cell,
+    CellResult,
+    apply_overrides,
+    config_hash,
+    make_grid,
+    parse_method,
+    parse_seeds,
+)
 from torchrl_salved.harness.report import write_report
 from torchrl_salved.harness.runners import execute_cell, run_cells
 from torchrl_salved.harness.stats import Interval, t_interval, t_quantile
@@ -41,6 +49,7 @@ __all__ = [
     "iteration_curves",
     "make_grid",
     "paired_difference",
+    "parse_method",
     "parse_seeds",
     "run_benchmark",
     "run_cell",

@@ -13,7 +13,7 @@ import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 
-from torchrl_salved.harness.grid import CellResult
+from torchrl_salved.harness.grid import CellResult, method_base
 from torchrl_salved.harness.stats import Interval, t_interval
 from torchrl_salved.validation import check_int
 
@@ -25,6 +25,7 @@ __all__ = [
     "MethodSummary",
     "PairedComparison",
     "aggregate",
+    "default_pairs",
     "iteration_curves",
     "paired_difference",
     "run_summary",
@@ -214,12 +215,27 @@ def paired_difference(
     return out
 
 
+def default_pairs(methods: Iterable[str]) -> list[tuple[str, str]]:
+    """``("salved", m)`` for every ``m`` among ``methods`` whose base method is ``saved``.
+
+    Examples:
+        >>> default_pairs(["salved", "saved", "cem", "saved:value.recipe=tuned"])
+        [('salved', 'saved'), ('salved', 'saved:value.recipe=tuned')]
+        >>> default_pairs(["saved", "cem"])
+        []
+    """
+    methods = list(dict.fromkeys(methods))
+    if "salved" not in methods:
+        return []
+    return [("salved", m) for m in methods if method_base(m) == "saved"]
+
+
 def aggregate(
     results: Iterable[CellResult],
     *,
     confidence: float = 0.95,
     last: int = LAST_ITERATIONS,
-    pair: tuple[str, str] = ("salved", "saved"),
+    pairs: Sequence[tuple[str, str]] | None = None,
 ) -> Aggregate:
     """Summaries per task and method over seeds, the paired comparison, and the failed cells.
 
@@ -227,8 +243,8 @@ def aggregate(
         results (iterable of CellResult): every cell of the grid, failed ones included.
         confidence (float): two-sided coverage of the t intervals. Default 0.95.
         last (int): iterations averaged by ``cost_last``. Default :data:`LAST_ITERATIONS`.
-        pair (tuple of str): the methods compared seed by seed, ``a - b``. Default
-            ``("salved", "saved")``.
+        pairs (sequence of (str, str), optional): the methods compared seed by seed, ``a - b``.
+            Default :func:`default_pairs`: ``salved`` against ``saved`` and each of its variants.
 
     Returns:
         Aggregate: ``methods`` (one :class:`MethodSummary` per task and method, in order of
@@ -254,7 +270,9 @@ def aggregate(
         per_seed = {m: [s.get(m, math.nan) for s in summaries] for m in names}
         intervals = {m: t_interval(_finite(v), confidence=confidence) for m, v in per_seed.items()}
         methods.append(MethodSummary(task, method, [r.seed for r in rs], per_seed, intervals))
-    paired = paired_difference(results, *pair, confidence=confidence, last=last)
+    if pairs is None:
+        pairs = default_pairs([m for _, m in groups])
+    paired = [p for a, b in pairs for p in paired_difference(results, a, b, confidence=confidence, last=last)]
     return Aggregate(methods=methods, paired=paired, failed=failed, confidence=confidence, last=last)
 
 

@@ -24,6 +24,21 @@ def _names(values: list[str]) -> list[str]:
     return [v for text in values for v in text.split(",") if v]
 
 
+def _method_names(values: list[str]) -> list[str]:
+    """Like :func:`_names`, but a piece holding ``=`` continues the variant before it.
+
+    ``["salved,saved:value.recipe=tuned,value.target_cap=100"]`` ->
+    ``["salved", "saved:value.recipe=tuned,value.target_cap=100"]``.
+    """
+    out: list[str] = []
+    for piece in _names(values):
+        if "=" in piece and ":" not in piece and out and ":" in out[-1]:
+            out[-1] += "," + piece
+        else:
+            out.append(piece)
+    return out
+
+
 class _Parser(argparse.ArgumentParser):
     """An ``ArgumentParser`` whose errors are one line, ``salved-bench: error: ...``, exit 2."""
 
@@ -52,7 +67,8 @@ def build_parser() -> argparse.ArgumentParser:
         nargs="+",
         default=list(DEFAULT_METHODS),
         metavar="METHOD",
-        help=f"methods among {', '.join(METHODS)} (default: {', '.join(DEFAULT_METHODS)})",
+        help=f"methods among {', '.join(METHODS)}, each optionally a variant with its own overrides, "
+        f"e.g. saved:value.recipe=tuned (default: {', '.join(DEFAULT_METHODS)})",
     )
     parser.add_argument(
         "--seeds",
@@ -109,7 +125,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     out = args.out or f"runs/bench-{args.preset}"
     command = ["salved-bench", *(sys.argv[1:] if argv is None else argv)]
-    tasks, methods = _names(args.tasks), _names(args.methods)
+    tasks, methods = _names(args.tasks), _method_names(args.methods)
     # --- check everything before any cell runs: a usage error exits 2 ---
     try:
         seeds = parse_seeds(args.seeds)

@@ -28,6 +28,8 @@ __all__ = [
     "apply_overrides",
     "config_hash",
     "make_grid",
+    "method_base",
+    "parse_method",
     "parse_override",
     "parse_seeds",
 ]
@@ -137,6 +139,54 @@ def apply_overrides(cfg: ExperimentConfig, overrides: Iterable[str]) -> Experime
     return cfg
 
 
+def parse_method(spec: str) -> tuple[str, tuple[str, ...]]:
+    """Split a method of ``--methods`` into its base method and the overrides of its variant.
+
+    A method is a name of :data:`~torchrl_salved.config.METHODS`, optionally followed by ``:``
+    and comma-separated ``section.field=value`` overrides that apply to its cells only, e.g.
+    ``saved:value.recipe=tuned`` (SAVED with the other value recipe beside plain ``saved``).
+    A value that itself holds a comma cannot be given this way (use ``--set``).
+
+    Args:
+        spec (str): ``method`` or ``method:section.field=value[,section.field=value...]``.
+
+    Returns:
+        tuple: ``(method, overrides)``.
+
+    Raises:
+        ValueError: for an unknown method, an empty variant, a malformed or unknown override,
+            or an override of a grid axis.
+
+    Examples:
+        >>> parse_method("saved")
+        ('saved', ())
+        >>> parse_method("saved:value.recipe=tuned,value.target_cap=100")
+        ('saved', ('value.recipe=tuned', 'value.target_cap=100'))
+    """
+    if not isinstance(spec, str) or not spec.strip():
+        raise ValueError(f"method must be a non-empty string, got {spec!r}")
+    base, sep, rest = spec.strip().partition(":")
+    if base not in METHODS:
+        raise ValueError(f"unknown methods [{base!r}] (in {spec!r}); valid methods are {list(METHODS)}")
+    overrides = tuple(o.strip() for o in rest.split(",") if o.strip())
+    if sep and not overrides:
+        raise ValueError(f"method {spec!r}: give section.field=value overrides after ':' (or drop the ':')")
+    for text in overrides:
+        try:
+            section, fname, _ = parse_override(text)
+        except ValueError as err:
+            raise ValueError(f"method {spec!r}: {err}") from None
+        flag = GRID_AXES.get(f"{section}.{fname}")
+        if flag is not None:
+            raise ValueError(f"method {spec!r}: override {text!r} sets a grid axis; use {flag} instead")
+    return base, overrides
+
+
+def method_base(label: str) -> str:
+    """The base method of a method label: ``"saved:value.recipe=tuned"`` -> ``"saved"``."""
+    return label.partition(":")[0]
+
+
 def parse_seeds(text) -> list[int]:
     """Seeds from ``--seeds``: one int ``n`` means seeds ``0..n-1``; a comma list means those seeds.
 
@@ -197,6 +247,9 @@ class Cell:
     """The resolved configuration of the run."""
     preset: str = "custom"
     """Name of the preset it was made from (recorded only; not part of the key)."""
+    name: str | None = None
+    """Method label of a variant (``saved:value.recipe=tuned``, see :func:`parse_method`);
+    None: the config's ``train.method``. Recorded only; not part of the key."""
 
     @property
     def task(self) -> str:
@@ -204,7 +257,8 @@ class Cell:
 
     @property
     def method(self) -> str:
-        return self.config.train.method
+        """The method label in tables: :attr:`name`, or the config's ``train.method``."""
+        return self.name or self.config.train.method
 
     @property
     def seed(self) -> int:
@@ -277,13 +331,14 @@ def make_grid(
     """The cells tasks x methods x seeds (task outermost, seed innermost).
 
     Each cell's config is the preset, then :data:`HARNESS_DEFAULTS`, then ``overrides``, then
-    its task, method and seed.
+    its method variant's overrides (:func:`parse_method`), then its task, method and seed.
 
     Args:
         preset (str): preset name (``paper``, ``fast``, ``quick``). Default ``fast``.
         tasks (sequence of str): registered task names. Default the four Pointbot tasks.
-        methods (sequence of str): methods (``salved``, ``saved``, ``cem``, ``oracle``).
-            Default :data:`DEFAULT_METHODS`.
+        methods (sequence of str): methods (``salved``, ``saved``, ``cem``, ``oracle``), each
+            optionally a variant such as ``saved:value.recipe=tuned``. Default
+            :data:`DEFAULT_METHODS`.
         seeds (sequence of int): run seeds. Default ``(0, 1, 2)``.
         overrides (sequence of str): ``section.field=value`` applied to every cell.
 
@@ -292,23 +347,31 @@ def make_grid(
 
     Raises:
         ValueError: for an unknown preset, task or method, an empty or repeated axis, an
-            override of a grid axis (``env.task``, ``train.method``, ``train.seed``) or an
-            invalid override.
+            override of a grid axis (``env.task``, ``train.method``, ``train.seed``), an
+            invalid override, or two methods that resolve to the same config.
 
     Examples:
         >>> cells = make_grid("quick", tasks=["pointbot1"], methods=["salved", "saved"], seeds=[0, 1])
         >>> [c.label() for c in cells][:2]
         ['pointbot1/salved/s0', 'pointbot1/salved/s1']
+        >>> cell = make_grid("quick", tasks=["pointbot1"], methods=["saved:value.recipe=tuned"], seeds=[0])[0]
+        >>> cell.method, cell.config.train.method, cell.config.value.recipe
+        ('saved:value.recipe=tuned', 'saved', 'tuned')
     """
     tasks, methods, seeds = list(tasks), list(methods), list(seeds)
-    for name, values, valid in (("tasks", tasks, task_names()), ("methods", methods, list(METHODS))):
+    for name, values in (("tasks", tasks), ("methods", methods)):
         if not values:
+            valid = task_names() if name == "tasks" else list(METHODS)
             raise ValueError(f"make_grid: {name} must not be empty; valid values are {valid}")
-        unknown = [v for v in values if v not in valid]
-        if unknown:
-            raise ValueError(f"make_grid: unknown {name} {unknown}; valid values are {valid}")
         if len(set(values)) != len(values):
             raise ValueError(f"make_grid: {name} must not repeat, got {values}")
+    unknown = [t for t in tasks if t not in task_names()]
+    if unknown:
+        raise ValueError(f"make_grid: unknown tasks {unknown}; valid values are {task_names()}")
+    try:
+        variants = {spec: parse_method(spec) for spec in methods}
+    except ValueError as err:
+        raise ValueError(f"make_grid: {err}") from None
     seeds = parse_seeds(seeds)
     for text in overrides:
         section, fname, _ = parse_override(text)
@@ -318,12 +381,26 @@ def make_grid(
     base = apply_overrides(get_preset(preset), [*HARNESS_DEFAULTS, *overrides])
     cells = []
     for task in tasks:
-        for method in methods:
+        for spec, (method, extra) in variants.items():
+            try:
+                cfg = apply_overrides(base, extra)
+            except ValueError as err:
+                raise ValueError(f"make_grid: method {spec!r}: {err}") from None
             for seed in seeds:
-                cfg = dataclasses.replace(
-                    base,
-                    env=dataclasses.replace(base.env, task=task),
-                    train=dataclasses.replace(base.train, method=method, seed=seed),
+                cells.append(
+                    Cell(
+                        config=dataclasses.replace(
+                            cfg,
+                            env=dataclasses.replace(cfg.env, task=task),
+                            train=dataclasses.replace(cfg.train, method=method, seed=seed),
+                        ),
+                        preset=preset,
+                        name=spec if extra else None,
+                    )
                 )
-                cells.append(Cell(config=cfg, preset=preset))
+    seen: dict[str, str] = {}
+    for cell in cells:
+        other = seen.setdefault(cell.key, cell.method)
+        if other != cell.method:
+            raise ValueError(f"make_grid: methods {other!r} and {cell.method!r} resolve to the same config")
     return cells

@@ -129,8 +129,7 @@ def markdown_report(agg: Aggregate, *, title: str = "Benchmark results", notes: 
     for row in agg.methods:
         cells = [format_interval(row.intervals[m], DIGITS[m]) for m in SUMMARY_METRICS]
         lines.append(f"| {row.task} | {row.method} | {row.n_seeds} | " + " | ".join(cells) + " |")
-    if agg.paired:
-        a, b = agg.paired[0].a, agg.paired[0].b
+    for a, b in dict.fromkeys((p.a, p.b) for p in agg.paired):
         heads = [METRIC_TITLES[m].format(last=agg.last) for m in PAIRED_METRICS]
         lines += [
             "",
@@ -143,8 +142,9 @@ def markdown_report(agg: Aggregate, *, title: str = "Benchmark results", notes: 
             "|---|---:|" + "---:|" * len(heads),
         ]
         for p in agg.paired:
-            cells = [format_interval(p.intervals[m], DIGITS[m]) for m in PAIRED_METRICS]
-            lines.append(f"| {p.task} | {p.n_seeds} | " + " | ".join(cells) + " |")
+            if (p.a, p.b) == (a, b):
+                cells = [format_interval(p.intervals[m], DIGITS[m]) for m in PAIRED_METRICS]
+                lines.append(f"| {p.task} | {p.n_seeds} | " + " | ".join(cells) + " |")
     entered = [row for row in agg.methods if DIFFERENCE_METRIC in row.intervals]
     if entered:
         lines += [
