@@ -2,6 +2,7 @@
 
 Reference: Thananjeyan et al., SAVED, arXiv:1905.13402 (Alg. 1, the constrained CEM);
 Chua et al., PETS, arXiv:1805.12114 (TSinf particles, truncated-normal CEM); SPEC §4.
+What the planner does, in full: ``docs/planner.md``.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.modules.planners.common import MPCPlannerBase
 
 from torchrl_salved.models.precision import check_precision, precision_context
+from torchrl_salved.planners.checks import check_objects, nonfinite_error, reset_rows
 from torchrl_salved.planners.rollout import (
     StepRolloutKeys,
     TensorRollout,
@@ -47,140 +49,76 @@ def _finite(x: torch.Tensor) -> torch.Tensor:
     return x.abs() < math.inf
 
 
+def _action_prior(spec, action_shape: torch.Size, init_std: float | None):
+    """Bounds, initial mean and initial variance ``[*A]`` of the sampling distribution (SPEC §4).
+
+    The mean is the middle of the bounds (0 where a component is unbounded), the variance
+    ``init_std^2``, else ``(ub - lb)^2 / 16`` (bounded) or 1 (unbounded, as ``CEMPlanner``).
+    """
+    dtype = spec.dtype if spec.dtype.is_floating_point else torch.get_default_dtype()
+    low = getattr(getattr(spec, "space", None), "low", None)
+    high = getattr(getattr(spec, "space", None), "high", None)
+    if low is None or high is None:
+        low = torch.full(spec.shape, -math.inf)
+        high = torch.full(spec.shape, math.inf)
+    low = low.to(dtype).expand(spec.shape).reshape(-1, *action_shape)[0]
+    high = high.to(dtype).expand(spec.shape).reshape(-1, *action_shape)[0]
+    # TorchRL's Unbounded specs store the dtype's extreme values as bounds: read as infinite
+    big = torch.finfo(dtype).max
+    low = torch.where(low <= -big, torch.full_like(low, -math.inf), low)
+    high = torch.where(high >= big, torch.full_like(high, math.inf), high)
+    bounded = torch.isfinite(low) & torch.isfinite(high)
+    init_mean = torch.where(bounded, (low + high) / 2, torch.zeros_like(low))
+    if init_std is not None:
+        init_var = torch.full_like(low, init_std**2)
+    else:
+        init_var = torch.where(bounded, (high - low) ** 2 / 16, torch.ones_like(low))
+    return low, high, init_mean, init_var
+
+
 class SafeCEMPlanner(MPCPlannerBase):
     """CEM over action sequences with particles, a terminal value, a safe set and a chance constraint.
 
     A drop-in for TorchRL's :class:`~torchrl.modules.CEMPlanner` (same positional arguments,
-    same output keys by default) that implements the planner of SAVED and SALVED (SPEC §4).
-    For every batch element it keeps a mean ``[*B, H, D_act]`` and a variance over action
-    sequences of horizon ``H`` (``planning_horizon``) and runs ``optim_steps`` iterations:
+    same output keys by default) implementing the planner of SAVED and SALVED (SPEC §4). Per
+    batch element and call it runs ``optim_steps`` iterations on a mean and a variance
+    ``[*B, H, D_act]``: sample ``N`` sequences from a normal truncated at +-2 sigma inside the
+    action bounds, roll each out with ``P`` particles in ``env`` (TSinf members for an
+    ensemble), score ``sum_t c_t + Vhat(s_H) + infeasible_cost * 1[s_H not safe]`` averaged
+    over particles (``infeasible_cost`` when more than ``1 - beta`` of the particles violate
+    the constraint), and move the statistics towards those of the ``K`` best feasible
+    candidates with momentum ``alpha``. It returns the first step of the final mean and keeps
+    the mean, shifted by one step, as the next call's warm start.
 
-    1. sample ``N`` (``num_candidates``) sequences from a normal truncated at +-2 sigma whose
-       variance is limited to ``min(var, ((mu - lb)/2)^2, ((ub - mu)/2)^2)``, so samples stay
-       inside the action bounds (or, with ``truncated_normal=False``, a plain normal clipped to
-       the bounds, as ``CEMPlanner`` does);
-    2. roll every candidate out with ``P`` (``num_particles``) particles in ``env`` (the
-       tensordict is expanded to ``[*B, N, P]``; if the env has a ``member_key`` attribute in its
-       state spec, particle ``p`` gets ensemble member ``p % env.num_members`` for the whole
-       horizon: TSinf);
-    3. score each particle ``sum_{t=1..H} c_t + Vhat(s_H) + infeasible_cost * 1[s_H not in
-       the safe set]`` with ``c = -reward`` and average over particles; if more than a fraction
-       ``1 - beta`` of the particles is in violation (``constraint_key`` true) at any step
-       ``0..H``, the candidate costs ``infeasible_cost`` instead;
-    4. take the ``K`` (``top_k``) best candidates and move the mean and the variance towards
-       their mean and (population) variance: ``new = alpha * old + (1 - alpha) * elite_stat``;
-       stop early once the largest variance of the whole batch is below ``min_variance``.
-
-    The action returned is the first step of the final mean; the base class projects it onto
-    the action spec.
-
-    **Rollouts** (:mod:`torchrl_salved.planners.rollout`). Envs with a tensor step
-    (:class:`~torchrl_salved.planners.rollout.TensorStepEnv`:
-    :class:`~torchrl_salved.envs.PointBotEnv`, :class:`~torchrl_salved.models.EnsembleModelEnv`)
-    are rolled out on plain tensors, the rewards and violations of all ``H`` steps in one call;
-    any other env (a ``TransformedEnv``, a subclass that overrides ``_step``, an env whose keys
-    differ from its tensor step's) through ``env._step`` on the ``[*B, N, P]`` tensordict, or,
-    for a TorchRL ``ModelBasedEnvBase`` around a ``WorldModelWrapper`` of plain
-    ``TensorDictModule`` s, through its modules called on the tensors
-    (:func:`~torchrl_salved.planners.world_model_step.world_model_step`). All paths give the
-    same numbers (tested, bit for bit) and the costs ``env.rollout`` gives (tested), transforms
-    of a ``TransformedEnv`` included. The keys the env returns that are in its observation or
-    state spec are carried to the next step; every other key of the input (a stateless env's
-    extra state, the ensemble ``member`` index) stays as it was.
-
-    **Time limits are not terminations** (Pardo et al. 2018). An imagined rollout always
-    counts all ``H`` steps' costs, the constraint and the terminal value, however close the
-    real episode is to its time limit: a ``truncated`` (or ``done`` without ``terminated``)
-    flag of the env is ignored, and neither the step count nor the env's truncation changes
-    the plan (from the same state and seed, the plan at step 99 equals the plan at step 0;
-    tested). Only a termination ends an imagined episode: rewards after the first
-    ``terminated`` (each done group's ``terminated`` key; its ``done`` when it has none) are
-    masked, as ``torchrl.modules.planners.common._mask_post_done_reward`` masks them after
-    ``done``, and the carried state is frozen from that step on, so the terminal value, the
-    safe set and the constraint see the state in which the imagined episode ended. Missing
-    termination keys mean "not terminated"; flags with trailing dimensions (multi-agent)
-    count when any is set.
-
-    **Feasibility and fallback.** A candidate is feasible when its cost is finite, its final
-    observation is finite, no particle leaves the safe set and the chance constraint holds.
-    Elites are ranked first by an infeasibility count and only then by cost: ``0`` for a
-    feasible candidate; otherwise (particles in violation, when the constraint fails) plus
-    (particles outside the safe set); non-finite candidates come last. With at least ``K``
-    feasible candidates this is exactly "the K lowest costs" of SPEC §4; when every candidate
-    of a batch element is infeasible (the reference code has no answer for that and averages
-    ``1e6``-cost samples) the CEM keeps moving towards fewer violations and misses, then lower
-    cost. Such a planning step is "blind": it is flagged in the diagnostics and counted in
-    :attr:`num_fallbacks`. Non-finite costs (NaN/inf rewards, values or final observations)
-    are infeasible and counted in :attr:`num_nonfinite`; if every candidate of a batch element
-    is non-finite the planner raises.
-
-    **Warm start and episodes.** Between calls the final mean of each batch element is kept,
-    shifted by one step (the last step filled with the initial mean) and used as the next
-    initial mean; the variance is reset. :meth:`reset` must be called at each episode start so
-    that one episode's plan does not leak into the next; it happens automatically for the
-    elements whose input has ``step_count == 0`` or ``is_init`` set, and for all elements when
-    the batch shape changes. A reset of every element also zeroes the counters, which
-    therefore count the current episode.
-
-    **Precision.** With ``precision="bf16"`` the model's steps and the terminal value run
-    under a bf16 :func:`torch.autocast` of the env's device
-    (:func:`~torchrl_salved.models.precision.precision_context`): the matrix products of the
-    networks in bfloat16 (the ensemble layers of :mod:`torchrl_salved.models.layers` on bf16
-    copies of their weights; any other network, a user's world model included, through
-    autocast), everything else in fp32: the carried states and the rewards are cast back to
-    their spec dtypes after every step, and the costs, scores, feasibility, the safe set and
-    the CEM statistics never leave fp32. On CUDA, ``"fp32"`` lets the products use TF32.
-
-    **Diagnostics** (``diagnostics=True``), written into the input tensordict under
-    ``diagnostics_key`` (default ``"planner"``): ``cost`` (float ``[*B, 1]``, the SPEC §4 cost
-    of the best candidate of the last iteration), ``feasible_fraction`` (float ``[*B, 1]``, of
-    the last iteration's candidates), ``fallback`` (bool ``[*B, 1]``), ``num_nonfinite`` (int64
-    ``[*B, 1]``, non-finite candidates over all iterations) and ``num_iterations`` (int64
-    ``[*B, 1]``). With ``return_plan=True`` also ``plan`` (``[*B, H, *A]``, the final mean) and
-    ``predicted_observation`` (``[*B, H, D_obs]``, the particle mean of the states the final
-    mean reaches, from one extra rollout, which also draws from a stochastic env's generator).
-    By default the output has exactly the keys of ``CEMPlanner``'s output.
-
-    Everything runs without autograd (``torch.inference_mode()`` by default, or
-    ``torch.no_grad()``) and is vectorised over batch x candidates x particles; on an
-    accelerator the host synchronises once per call (episode-start test) and once per
-    iteration (early stop and the all-non-finite check), never inside a tensor-step rollout
-    (a ``_step`` rollout synchronises wherever the env's ``_step`` does).
-
-    Reference: Thananjeyan et al., SAVED, arXiv:1905.13402; Chua et al., PETS,
-    arXiv:1805.12114; SPEC §4.
+    Constraint semantics, the ranking and fallback when no candidate is feasible, time limits
+    (never terminations), the rollout paths, precision and the diagnostics keys are described
+    in ``docs/planner.md``.
 
     Args:
         env (EnvBase): the model to plan in; stateless and not batch-locked (a
             ``ModelBasedEnvBase``, the true :class:`~torchrl_salved.envs.PointBotEnv`, ...).
         planning_horizon (int): ``H``, imagined steps per candidate. SPEC §4 uses 15.
-        optim_steps (int): CEM iterations. SPEC §4 uses 5.
+        optim_steps (int): CEM iterations per call. SPEC §4 uses 5.
         num_candidates (int): ``N``, sequences sampled per iteration. SPEC §4 uses 400.
         top_k (int): ``K``, elites per iteration, ``1 <= K <= N``. SPEC §4 uses 40.
         reward_key (NestedKey): reward, under ``"next"``. Default ``("next", "reward")``.
         action_key (NestedKey): where the action is written. Default ``"action"``.
-        value (TensorDictModuleBase or callable, optional): terminal value ``Vhat``. A
-            tensordict module is called on the final ``[*B*N*P]`` tensordict and ``value_key``
-            is read; any other callable gets the final observations ``[M, D_obs]`` and returns
-            ``[M, 1]`` or ``[M]``. Default none (no terminal value, as ``CEMPlanner``).
-        value_key (NestedKey): output key of a tensordict-module value. Default
-            ``"state_value"`` (TorchRL's value key).
+        value (TensorDictModuleBase or callable, optional): terminal value ``Vhat``: a
+            tensordict module called on the final ``[*B*N*P]`` tensordict (``value_key`` read),
+            or a callable ``[M, D_obs] -> [M, 1]`` or ``[M]``. Default none.
+        value_key (NestedKey): output key of a tensordict-module value. Default ``"state_value"``.
         value_is_cost (bool): the value is a cost-to-go (SAVED, SALVED); ``False`` for a
             reward-to-go, which is subtracted. Default ``True``.
         safe_set (TensorDictModuleBase or object with ``contains``, optional): a tensordict
             module writing ``safe_key`` (bool ``[*, 1]``), or an object whose
             ``contains(states [M, D_obs]) -> bool [M]`` tells safe states. Default none.
-        safe_key (NestedKey): output key of a tensordict-module safe set. Default
-            ``"in_safe_set"``.
-        constraint_key (NestedKey, optional): bool key that flags a violation (e.g.
-            ``"violation"``), read from the root state at step 0 and from each step's output at
-            steps ``1..H``. Default none (no chance constraint).
+        safe_key (NestedKey): output key of a tensordict-module safe set. Default ``"in_safe_set"``.
+        constraint_key (NestedKey, optional): bool violation key (e.g. ``"violation"``), read
+            at steps ``0..H``. Default none (no chance constraint).
         num_particles (int): ``P``, rollouts per candidate. Default 1; SPEC §3 uses 20.
         beta (float): chance-constraint level in ``[0, 1]``: at most a fraction ``1 - beta`` of
-            the particles may violate. Default 1.0 (SPEC §4: one violating particle makes the
-            candidate infeasible).
-        alpha (float): momentum in ``[0, 1)`` of the mean and variance updates. Default 0.1
-            (SPEC §4).
+            the particles may violate. Default 1.0 (SPEC §4).
+        alpha (float): momentum in ``[0, 1)`` of the mean and variance updates. Default 0.1 (SPEC §4).
         truncated_normal (bool): truncated-normal sampling with bounded variance (SPEC §4);
             ``False`` for a normal clipped to the bounds. Default ``True``.
         warm_start (bool): start each call from the previous shifted mean. Default ``True``.
@@ -189,24 +127,20 @@ class SafeCEMPlanner(MPCPlannerBase):
         infeasible_cost (float): cost of an infeasible candidate and the safe-set penalty.
             Default 1e6 (SPEC §4).
         init_std (float, optional): initial standard deviation of every action component.
-            Default: ``(ub - lb) / 4`` for bounded components (variance 0.25 on ``[-1, 1]``,
-            SPEC §4), 1.0 for unbounded ones (as ``CEMPlanner``).
-        diagnostics (bool): write the diagnostics keys listed above. Default ``False``.
-        return_plan (bool): also write the plan and its predicted observations. Default
-            ``False``.
+            Default ``(ub - lb) / 4`` for bounded components (SPEC §4), 1.0 for unbounded ones.
+        diagnostics (bool): write the diagnostics keys (``docs/planner.md``). Default ``False``.
+        return_plan (bool): also write the plan ``[*B, H, *A]`` and its predicted observations
+            ``[*B, H, D_obs]``. Default ``False``.
         diagnostics_key (str): prefix of the diagnostics keys. Default ``"planner"``.
         generator (torch.Generator, optional): the generator of all sampling (on the env's
             device); the same seed gives the same plans. Default: torch's global generator.
         observation_key (NestedKey): the state key used for callables, the finiteness test and
             ``predicted_observation``. Default ``"observation"``.
-        inference_mode (bool): plan under :func:`torch.inference_mode` (no version counters
-            or view tracking; timed in ``benchmarks/planner_speed.py``); the action, the diagnostics and the warm start
-            are copied out as ordinary tensors. ``False`` plans under :func:`torch.no_grad`,
-            for an env that creates tensors while it is stepped and updates them in place
-            later (inference tensors cannot be updated in place outside inference mode).
+        inference_mode (bool): plan under :func:`torch.inference_mode`; ``False`` plans under
+            :func:`torch.no_grad`, for an env that updates tensors in place across steps.
             Default ``True``.
         precision (str): ``"fp32"`` or ``"bf16"``, the precision of the networks' products
-            while planning (see **Precision** above). Default ``"fp32"``.
+            while planning. Default ``"fp32"``.
 
     Raises:
         TypeError: for arguments of the wrong type.
@@ -256,7 +190,7 @@ class SafeCEMPlanner(MPCPlannerBase):
         precision: str = "fp32",
     ):
         super().__init__(env=env, action_key=action_key)
-        self.precision = check_precision("SafeCEMPlanner", precision)
+        self.precision = check_precision(_OWNER, precision)
         self.planning_horizon = check_int(_OWNER, "planning_horizon", planning_horizon)
         self.optim_steps = check_int(_OWNER, "optim_steps", optim_steps)
         self.num_candidates = check_int(_OWNER, "num_candidates", num_candidates)
@@ -267,34 +201,10 @@ class SafeCEMPlanner(MPCPlannerBase):
         self.beta = check_float(_OWNER, "beta", beta, 0.0, 1.0)
         self.alpha = check_float(_OWNER, "alpha", alpha, 0.0, 1.0, high_open=True)
         self.min_variance = check_float(_OWNER, "min_variance", min_variance, 0.0, math.inf, high_open=True)
-        self.infeasible_cost = check_float(
-            _OWNER, "infeasible_cost", infeasible_cost, 0.0, math.inf, low_open=True, high_open=True
-        )
-        if init_std is not None:
-            init_std = check_float(_OWNER, "init_std", init_std, 0.0, math.inf, low_open=True, high_open=True)
-        self.init_std = init_std
-        if value is not None and not callable(value):
-            raise TypeError(f"SafeCEMPlanner: value must be a TensorDictModule or callable, got {value!r}")
-        if safe_set is not None and not (
-            isinstance(safe_set, TensorDictModuleBase) or callable(getattr(safe_set, "contains", None))
-        ):
-            raise TypeError(
-                "SafeCEMPlanner: safe_set must be a TensorDictModule writing safe_key or an object "
-                f"with contains(states) -> bool, got {safe_set!r}"
-            )
-        if generator is not None and not isinstance(generator, torch.Generator):
-            raise TypeError(f"SafeCEMPlanner: generator must be a torch.Generator, got {generator!r}")
-        if (
-            generator is not None
-            and env.device is not None
-            and (torch.device(generator.device).type != torch.device(env.device).type)
-        ):
-            raise ValueError(
-                f"SafeCEMPlanner: generator must be on the env's device {env.device}, got one on "
-                f"{generator.device}; make it with torch.Generator(device=env.device)"
-            )
-        if not isinstance(diagnostics_key, str):
-            raise TypeError(f"SafeCEMPlanner: diagnostics_key must be a str, got {diagnostics_key!r}")
+        positive = {"low": 0.0, "high": math.inf, "low_open": True, "high_open": True}
+        self.infeasible_cost = check_float(_OWNER, "infeasible_cost", infeasible_cost, **positive)
+        self.init_std = None if init_std is None else check_float(_OWNER, "init_std", init_std, **positive)
+        check_objects(env, value, safe_set, generator, diagnostics_key)
         self.reward_key = reward_key
         self._reward_out_key = strip_next(reward_key, "reward_key")
         self._done_out_keys = [strip_next(k, "done key") for k in termination_keys(env)]
@@ -316,16 +226,10 @@ class SafeCEMPlanner(MPCPlannerBase):
         self._allowed_violations = math.floor((1.0 - self.beta) * self.num_particles + 1e-6)
 
         # the rollouts (planners/rollout.py): carried keys, TSinf members, the fast path
-        env_batch_dims = len(env.batch_size)
         self._carry_keys = carry_keys(env, action_key, self._reward_out_key)
         self._member = member_layout(env)
         self._step_rollout_keys = StepRolloutKeys(
-            action_key,
-            self._reward_out_key,
-            self._done_out_keys,
-            self._carry_keys,
-            constraint_key,
-            observation_key,
+            action_key, self._reward_out_key, self._done_out_keys, self._carry_keys, constraint_key, observation_key
         )
         self._tensor_step = find_tensor_step(
             env,
@@ -345,26 +249,8 @@ class SafeCEMPlanner(MPCPlannerBase):
             self._step_dtypes = spec_dtypes(env, [*self._carry_keys, unravel_key(self._reward_out_key)])
 
         # action bounds and the prior of the sampling distribution, [*A]
-        spec = self.action_spec
-        self._action_shape = torch.Size(spec.shape[env_batch_dims:])
-        dtype = spec.dtype if spec.dtype.is_floating_point else torch.get_default_dtype()
-        low = getattr(getattr(spec, "space", None), "low", None)
-        high = getattr(getattr(spec, "space", None), "high", None)
-        if low is None or high is None:
-            low = torch.full(spec.shape, -math.inf)
-            high = torch.full(spec.shape, math.inf)
-        low = low.to(dtype).expand(spec.shape).reshape(-1, *self._action_shape)[0]
-        high = high.to(dtype).expand(spec.shape).reshape(-1, *self._action_shape)[0]
-        # TorchRL's Unbounded specs store the dtype's extreme values as bounds: read as infinite
-        big = torch.finfo(dtype).max
-        low = torch.where(low <= -big, torch.full_like(low, -math.inf), low)
-        high = torch.where(high >= big, torch.full_like(high, math.inf), high)
-        bounded = torch.isfinite(low) & torch.isfinite(high)
-        init_mean = torch.where(bounded, (low + high) / 2, torch.zeros_like(low))
-        if init_std is not None:
-            init_var = torch.full_like(low, init_std**2)
-        else:
-            init_var = torch.where(bounded, (high - low) ** 2 / 16, torch.ones_like(low))
+        self._action_shape = torch.Size(self.action_spec.shape[len(env.batch_size) :])
+        low, high, init_mean, init_var = _action_prior(self.action_spec, self._action_shape, self.init_std)
         device = env.device
         self.register_buffer("_low", low.reshape(-1).to(device), persistent=False)
         self.register_buffer("_high", high.reshape(-1).to(device), persistent=False)
@@ -425,22 +311,8 @@ class SafeCEMPlanner(MPCPlannerBase):
             return
         if self._prev_mean is None:
             return
-        batch = self._prev_mean.shape[:-2]
         flat = self._prev_mean.reshape(-1, *self._prev_mean.shape[-2:])
-        ids = torch.as_tensor(env_ids, device=flat.device)
-        if ids.dtype == torch.bool:
-            if ids.shape == (*batch, 1):
-                ids = ids.squeeze(-1)
-            if ids.shape != batch:
-                raise ValueError(
-                    f"SafeCEMPlanner.reset: a mask must have the batch shape {tuple(batch)}, got {tuple(ids.shape)}"
-                )
-            ids = ids.reshape(-1)
-        elif ids.numel() and (ids.min() < -flat.shape[0] or ids.max() >= flat.shape[0]):
-            raise ValueError(
-                f"SafeCEMPlanner.reset: env_ids must index the {flat.shape[0]} elements of the "
-                f"last batch {tuple(batch)}, got {ids.tolist()}"
-            )
+        ids = reset_rows(env_ids, self._prev_mean.shape[:-2], flat.device)
         flat[ids] = self._init_mean
         self._prev_mean = flat.reshape(self._prev_mean.shape)
 
@@ -705,18 +577,7 @@ class SafeCEMPlanner(MPCPlannerBase):
                 all_nonfinite, converged = bool(all_nonfinite), False
             if all_nonfinite:
                 count = int((bad == self.num_candidates).sum())
-                obs = tensordict.get(self.observation_key, None)
-                if isinstance(obs, torch.Tensor) and not torch.isfinite(obs).all():
-                    raise ValueError(
-                        f"SafeCEMPlanner: the observation {self.observation_key!r} given to the planner "
-                        "contains NaN or inf; check what produced it (the env or the caller)"
-                    )
-                raise RuntimeError(
-                    f"SafeCEMPlanner: every one of the {self.num_candidates} candidates has a "
-                    f"non-finite cost for {count} of {max(batch.numel(), 1)} batch element(s); the "
-                    "model (or value function) has most likely diverged: check its predictions "
-                    "and its last fit."
-                )
+                raise nonfinite_error(tensordict, self.observation_key, self.num_candidates, count)
             if converged:
                 break
         fallback = ~feasible.any(-1)  # [*B]
