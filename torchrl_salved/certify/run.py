@@ -37,17 +37,11 @@ import torch
 from tensordict import TensorDictBase
 
 from torchrl_salved.build import load_weights, make_model_env, make_models, make_planner, make_task_env
-from torchrl_salved.certify.certificate import (
-    DRAWS,
-    Certificate,
-    ClosedLoopCheck,
-    certify,
-    closed_loop_check,
-    closed_loop_step,
-    decrease_margin,
-    format_table,
-    region_from_states,
-)
+from torchrl_salved.certify.certificate import certify
+from torchrl_salved.certify.closed_loop import closed_loop_check, closed_loop_step
+from torchrl_salved.certify.condition import DRAWS, decrease_margin
+from torchrl_salved.certify.region import region_from_states
+from torchrl_salved.certify.report import Certificate, ClosedLoopCheck, format_table
 from torchrl_salved.cli_args import ArgumentParser
 from torchrl_salved.config import ExperimentConfig, RunRefused
 from torchrl_salved.data.buffer import DEMO_KEY, transitions

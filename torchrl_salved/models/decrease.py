@@ -2,7 +2,7 @@
 
 Reference: Mittal et al. 2020 (Eq. 12-14); SALVED paper Sec. 3.3; SPEC §7. The one definition
 used by the value's loss and fit (:mod:`torchrl_salved.models.lyapunov`) and by the
-certificate (:mod:`torchrl_salved.certify.certificate`).
+certificate (:mod:`torchrl_salved.certify.condition`).
 """
 
 from __future__ import annotations
