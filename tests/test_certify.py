@@ -11,7 +11,7 @@ condition fails exactly on the shell ``1 < ||x|| < sqrt(w)`` and the verified le
 import csv
 import json
 import math
-from dataclasses import replace
+from dataclasses import fields, replace
 
 import pytest
 import torch
@@ -487,3 +487,28 @@ def test_old_certify_flags_are_refused_naming_the_new_one(old, new, capsys):
         main(["some-run", old, "3"])
     err = capsys.readouterr().err.strip().splitlines()
     assert stop.value.code == 2 and err == [f"salved-certify: error: {old} was renamed {new}"]
+
+
+def test_cli_help_lists_every_option_with_its_doc(capsys):
+    from torchrl_salved.certify.run import CertifyArgs
+    from torchrl_salved.cli_args import field_docs
+
+    with pytest.raises(SystemExit) as stop:
+        main(["--help"])
+    assert stop.value.code == 0
+    out = " ".join(capsys.readouterr().out.split())
+    docs = field_docs(CertifyArgs)
+    assert len(docs) == len(fields(CertifyArgs))
+    for name, doc in docs.items():
+        assert doc in out, name
+    for flag in ("--samples SAMPLES", "--starts STARTS", "--draw-reduction {mean,worst,none}", "--grid NX NY"):
+        assert flag in out, flag
+    assert "(default: 2048)" in out and "--no-figure" in out
+
+
+@pytest.mark.parametrize("argv", [["run", "--nope", "1"], ["run", "--num_samples", "3"], ["run", "--grid", "4"]])
+def test_cli_unknown_flags_and_bad_values_are_one_error_line(argv, capsys):
+    with pytest.raises(SystemExit) as stop:
+        main(argv)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert stop.value.code == 2 and len(err) == 1 and err[0].startswith("salved-certify: error: "), err

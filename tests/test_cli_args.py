@@ -90,3 +90,28 @@ def test_parse_dataclass_with_an_alternate_base(capsys):
     with pytest.raises(SystemExit):
         parse_dataclass(Opts, ["--tiny", "--help"], alternates={"tiny": tiny}, prog="p")
     assert "(tiny: 1)" in " ".join(capsys.readouterr().out.split())
+
+
+@dataclasses.dataclass(frozen=True)
+class Named:
+    num_samples: int = dataclasses.field(default=8, metadata={"flag": "samples"})
+    """States."""
+    grid: tuple[int, int] = dataclasses.field(default=(4, 2), metadata={"metavar": ("NX", "NY")})
+    """Grid."""
+    draws: typing.Literal["mean", "worst"] | None = None
+    """Reduction."""
+    chunk_size: int = 3
+    """Chunk."""
+
+
+def test_named_dashed_flags_fixed_tuples_and_optional_choices():
+    parser = ArgumentParser(prog="p")
+    add_fields(parser, Named, dashes=True)
+    ns = parser.parse_args(["--samples", "5", "--grid", "6", "7", "--draws", "worst", "--chunk-size", "9"])
+    assert read_fields(ns, Named, None) == Named(num_samples=5, grid=(6, 7), draws="worst", chunk_size=9)
+    assert read_fields(parser.parse_args(["--draws", "none"]), Named, Named(draws="mean")).draws is None
+    usage = " ".join(parser.format_usage().split())
+    assert "--samples SAMPLES" in usage and "--grid NX NY" in usage and "--draws {mean,worst,none}" in usage
+    for argv in (["--num_samples", "5"], ["--chunk_size", "1"], ["--grid", "6"], ["--draws", "best"]):
+        with pytest.raises(SystemExit):
+            parser.parse_args(argv)

@@ -8,7 +8,8 @@
   the default; :func:`read_fields` applies the given ones to a base instance.
 - :func:`converter`: ``str -> value`` for ``bool`` (true/false), ``int``, ``float``, ``str``,
   ``X | None`` (``none``), ``Literal[...]`` (one of the choices) and ``tuple[X, ...]``
-  (comma separated).
+  (comma separated); a fixed-length ``tuple[X, X]`` field takes one word per item on the
+  command line (``--grid 48 32``).
 """
 
 from __future__ import annotations
@@ -157,11 +158,14 @@ def add_fields(
     base_name: str = "default",
     aliases: Mapping[str, str] | None = None,
     no_flags: bool = False,
+    dashes: bool = False,
 ) -> None:
     """Add a flag ``--<prefix><field>`` for every field of the dataclass ``cls`` to ``parser`` (or a group).
 
     A flag not given leaves no attribute on the namespace (``argparse.SUPPRESS``), so ``none``
-    can set an optional field; :func:`read_fields` applies the given ones.
+    can set an optional field; :func:`read_fields` applies the given ones. A field's
+    ``metadata`` may name its flag (``{"flag": "samples"}``: ``--<prefix>samples``) and its
+    ``metavar``.
 
     Args:
         parser: an ``ArgumentParser`` or an argument group.
@@ -171,6 +175,7 @@ def add_fields(
         base_name (str): how the help names ``base`` (``"default"``, ``"preset quick"``).
         aliases (Mapping, optional): extra flag -> field name (``{"--seed": "seed"}``).
         no_flags (bool): a bool field ``x`` also gets ``--no-x``; ``--x`` alone means true.
+        dashes (bool): spell the flags with ``-`` for ``_`` (``--chunk-size``).
     """
     hints = typing.get_type_hints(cls)
     docs = field_docs(cls)
@@ -179,26 +184,48 @@ def add_fields(
         extra.setdefault(name, []).append(flag)
     for f in dataclasses.fields(cls):
         kind, dest = hints[f.name], f"{prefix}{f.name}"
+        name = f"{prefix}{f.metadata.get('flag', f.name)}"
+        name = name.replace("_", "-") if dashes else name
         help_text = docs.get(f.name, "").replace("%", "%%")
         if base is not None:
             help_text += f" ({base_name}: {getattr(base, f.name)!r})".replace("%", "%%")
-        choices = typing.get_args(kind) if typing.get_origin(kind) is typing.Literal else None
         kwargs = dict(dest=dest, default=argparse.SUPPRESS, type=_argparse_type(converter(kind)), help=help_text)
+        choices = _choices(kind)
         if choices:
             kwargs["metavar"] = "{" + ",".join(map(str, choices)) + "}"
-        flags = [f"--{dest}", *extra.get(f.name, [])]
+        items = typing.get_args(kind)
+        if typing.get_origin(kind) is tuple and items and Ellipsis not in items:  # one word per item
+            if len(set(items)) != 1:
+                raise TypeError(f"add_fields: {cls.__name__}.{f.name}: a fixed-length tuple needs one item type")
+            kwargs.update(nargs=len(items), type=_argparse_type(converter(items[0])))
+        if "metavar" in f.metadata:
+            kwargs["metavar"] = f.metadata["metavar"]
+        elif "flag" in f.metadata and "metavar" not in kwargs:  # named after the flag, not the field
+            kwargs["metavar"] = f"{prefix}{f.metadata['flag']}".upper()
+        flags = [f"--{name}", *extra.get(f.name, [])]
         if kind is bool:
             parser.add_argument(*flags, nargs="?", const=True, **kwargs)
             if no_flags:
                 parser.add_argument(
-                    f"--no-{dest}",
+                    f"--no-{name}",
                     dest=dest,
                     action="store_false",
                     default=argparse.SUPPRESS,
-                    help=f"same as --{dest} false",
+                    help=f"same as --{name} false",
                 )
         else:
             parser.add_argument(*flags, **kwargs)
+
+
+def _choices(kind) -> tuple | None:
+    """The choices of a ``Literal[...]`` field (with ``"none"`` for ``Literal[...] | None``), else None."""
+    if typing.get_origin(kind) is typing.Literal:
+        return typing.get_args(kind)
+    if typing.get_origin(kind) in (typing.Union, types.UnionType):
+        inner = [a for a in typing.get_args(kind) if a is not type(None)]
+        if len(inner) == 1 and typing.get_origin(inner[0]) is typing.Literal:
+            return (*typing.get_args(inner[0]), "none")
+    return None
 
 
 def read_fields(namespace: argparse.Namespace, cls, base, *, prefix: str = ""):
@@ -210,6 +237,7 @@ def read_fields(namespace: argparse.Namespace, cls, base, *, prefix: str = ""):
         for f in dataclasses.fields(cls)
         if hasattr(namespace, f"{prefix}{f.name}")
     }
+    changes = {k: tuple(v) if isinstance(v, list) else v for k, v in changes.items()}  # nargs gives lists
     return dataclasses.replace(base, **changes) if changes else base
 
 

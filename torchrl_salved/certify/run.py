@@ -30,8 +30,9 @@ import re
 import sys
 import tempfile
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field, fields
 from pathlib import Path
+from typing import Literal
 
 import torch
 from tensordict import TensorDictBase
@@ -42,7 +43,7 @@ from torchrl_salved.certify.closed_loop import closed_loop_check, closed_loop_st
 from torchrl_salved.certify.condition import DRAWS, decrease_margin
 from torchrl_salved.certify.region import region_from_states
 from torchrl_salved.certify.report import Certificate, ClosedLoopCheck, format_table
-from torchrl_salved.cli_args import ArgumentParser
+from torchrl_salved.cli_args import ArgumentParser, add_fields, read_fields
 from torchrl_salved.config import ExperimentConfig, RunRefused
 from torchrl_salved.data.buffer import DEMO_KEY, transitions
 from torchrl_salved.envs.pointbot import resolve_layout
@@ -54,7 +55,9 @@ from torchrl_salved.run_dir import CHECKPOINT, load_checkpoint, read_config
 from torchrl_salved.validation import check_choice, check_finite, check_float, check_int
 
 __all__ = [
+    "DYNAMICS",
     "RENAMED_FLAGS",
+    "CertifyArgs",
     "RunCertificate",
     "RunModels",
     "build_parser",
@@ -98,6 +101,63 @@ CSV_COLUMNS = (
     "time_s",
 )
 """Columns of ``certificate.csv``, one row per :func:`certify_run`."""
+
+DYNAMICS = ("task", "model")
+"""The one-step dynamics of a certificate: the true task or the run's learned model."""
+
+
+@dataclass(frozen=True)
+class CertifyArgs:
+    """The options of ``salved-certify``, one flag each (``--<field>`` with dashes, or the
+    ``flag`` named in its metadata); all but ``threads`` are :func:`certify_run`'s, whose
+    defaults they are."""
+
+    num_samples: int = field(default=2048, metadata={"flag": "samples"})
+    """N uniform states of the region, on which c* is chosen."""
+    validation_samples: int | None = None
+    """N_v fresh uniform states, independent of the first, on which the bound is computed (none: as many as
+    --samples)."""
+    delta: float = 0.05
+    """Confidence 1 - delta of the bound."""
+    num_starts: int = field(default=8, metadata={"flag": "starts"})
+    """M real closed-loop trajectories."""
+    steps: int | None = None
+    """T steps per trajectory (none: the run's episode)."""
+    lam: float = 1.0
+    """Contraction lambda."""
+    margin: Literal[STATE_MARGINS] = "cost"
+    """m(x): the step cost or none."""
+    margin_weight: float = 1.0
+    """Weight w of the margin."""
+    level: str | None = None
+    """Certify this level (a number, or l_s) instead of c*."""
+    num_draws: int = 5
+    """Successors per state, E[V(x')]."""
+    dynamics: Literal[DYNAMICS] = "task"
+    """One-step dynamics: the true task or the learned model."""
+    draws: Literal[DRAWS] | None = field(default=None, metadata={"flag": "draw_reduction"})
+    """mean: E[V(x')] over the draws; worst: the largest V(x'), the condition for every draw (none: mean for
+    --dynamics task, worst for model: every ensemble member)."""
+    num_candidates: int | None = None
+    """Planner candidates N (none: the run's; the elites keep the run's fraction)."""
+    num_particles: int | None = None
+    """Planner particles P (none: the run's)."""
+    pad: float = 0.1
+    """Padding of the demos' bounding box, a fraction of its extent."""
+    grid: tuple[int, int] = field(default=(48, 32), metadata={"metavar": ("NX", "NY")})
+    """Heat-map grid points along x and y."""
+    tolerance: float = 0.0
+    """Slack of the monotone test."""
+    seed: int = 0
+    """Seed of samples, planner and envs."""
+    chunk_size: int | None = 256
+    """States per planning call (none: all at once)."""
+    figure: bool = True
+    """Write the heat map (--no-figure skips it)."""
+    device: str = "cpu"
+    """cpu or cuda[:N]."""
+    threads: int = 0
+    """Torch CPU threads; 0 leaves torch's setting."""
 
 
 @dataclass
@@ -290,7 +350,7 @@ def plot_certificate(
 
 def _check_options(dynamics, margin, draws, grid, pad, tolerance, lam, margin_weight, delta) -> None:
     owner = "certify_run"
-    check_choice(owner, "dynamics", dynamics, ("task", "model"))
+    check_choice(owner, "dynamics", dynamics, DYNAMICS)
     check_choice(owner, "margin", margin, STATE_MARGINS)
     check_choice(owner, "draws", draws, DRAWS)
     if not (isinstance(grid, (tuple, list)) and len(grid) == 2):
@@ -305,26 +365,26 @@ def _check_options(dynamics, margin, draws, grid, pad, tolerance, lam, margin_we
 def certify_run(
     run_dir,
     *,
-    num_samples: int = 2048,
-    validation_samples: int | None = None,
-    delta: float = 0.05,
-    num_starts: int = 8,
-    steps: int | None = None,
-    lam: float = 1.0,
-    margin: str = "cost",
-    margin_weight: float = 1.0,
-    level: float | str | None = None,
-    num_draws: int = 5,
-    draws: str | None = None,
-    dynamics: str = "task",
-    num_candidates: int | None = None,
-    num_particles: int | None = None,
-    pad: float = 0.1,
-    grid: tuple[int, int] = (48, 32),
-    tolerance: float = 0.0,
-    seed: int = 0,
-    chunk_size: int | None = 256,
-    figure: bool = True,
+    num_samples: int = CertifyArgs.num_samples,
+    validation_samples: int | None = CertifyArgs.validation_samples,
+    delta: float = CertifyArgs.delta,
+    num_starts: int = CertifyArgs.num_starts,
+    steps: int | None = CertifyArgs.steps,
+    lam: float = CertifyArgs.lam,
+    margin: str = CertifyArgs.margin,
+    margin_weight: float = CertifyArgs.margin_weight,
+    level: float | str | None = CertifyArgs.level,
+    num_draws: int = CertifyArgs.num_draws,
+    draws: str | None = CertifyArgs.draws,
+    dynamics: str = CertifyArgs.dynamics,
+    num_candidates: int | None = CertifyArgs.num_candidates,
+    num_particles: int | None = CertifyArgs.num_particles,
+    pad: float = CertifyArgs.pad,
+    grid: tuple[int, int] = CertifyArgs.grid,
+    tolerance: float = CertifyArgs.tolerance,
+    seed: int = CertifyArgs.seed,
+    chunk_size: int | None = CertifyArgs.chunk_size,
+    figure: bool = CertifyArgs.figure,
     write: bool = True,
     device=None,
 ) -> RunCertificate:
@@ -562,7 +622,7 @@ RENAMED_FLAGS = {"--candidates": "--num-candidates", "--particles": "--num-parti
 
 
 def build_parser() -> ArgumentParser:
-    """The ``salved-certify`` parser."""
+    """The ``salved-certify`` parser: the run folders, then a flag per field of :class:`CertifyArgs`."""
     p = ArgumentParser(
         prog="salved-certify",
         renamed=RENAMED_FLAGS,
@@ -570,54 +630,7 @@ def build_parser() -> ArgumentParser:
         "certificate.json, certificate.png and a row of certificate.csv into each run folder.",
     )
     p.add_argument("run_dirs", nargs="+", metavar="RUN_DIR", help="run folder(s) written by salved-train")
-    p.add_argument(
-        "--samples", type=int, default=2048, help="N uniform states of the region, on which c* is chosen (default 2048)"
-    )
-    p.add_argument(
-        "--validation-samples",
-        type=int,
-        default=None,
-        help="N_v fresh uniform states, independent of the first, on which the bound is computed "
-        "(default the same as --samples)",
-    )
-    p.add_argument("--delta", type=float, default=0.05, help="confidence 1 - delta of the bound (default 0.05)")
-    p.add_argument("--starts", type=int, default=8, help="M real closed-loop trajectories (default 8)")
-    p.add_argument("--steps", type=int, default=None, help="T steps per trajectory (default the run's episode)")
-    p.add_argument("--lam", type=float, default=1.0, help="contraction lambda (default 1)")
-    p.add_argument("--margin", choices=STATE_MARGINS, default="cost", help="m(x): the step cost or none (default cost)")
-    p.add_argument("--margin-weight", type=float, default=1.0, help="weight w of the margin (default 1)")
-    p.add_argument("--level", default=None, help="certify this level (a number, or l_s) instead of c*")
-    p.add_argument("--num-draws", type=int, default=5, help="successors per state, E[V(x')] (default 5)")
-    p.add_argument(
-        "--dynamics",
-        choices=("task", "model"),
-        default="task",
-        help="one-step dynamics: the true task (default) or the learned model",
-    )
-    p.add_argument(
-        "--draw-reduction",
-        choices=DRAWS,
-        default=None,
-        help="mean: E[V(x')] over the draws; worst: the largest V(x'), the condition for every draw "
-        "(default mean for --dynamics task, worst for model: every ensemble member)",
-    )
-    p.add_argument(
-        "--num-candidates",
-        type=int,
-        default=None,
-        help="planner candidates N (default the run's; the elites keep the run's fraction)",
-    )
-    p.add_argument("--num-particles", type=int, default=None, help="planner particles P (default the run's)")
-    p.add_argument("--pad", type=float, default=0.1, help="padding of the demos' bounding box (default 0.1)")
-    p.add_argument(
-        "--grid", type=int, nargs=2, default=(48, 32), metavar=("NX", "NY"), help="heat-map grid (default 48 32)"
-    )
-    p.add_argument("--tolerance", type=float, default=0.0, help="slack of the monotone test (default 0)")
-    p.add_argument("--seed", type=int, default=0, help="seed of samples, planner and envs (default 0)")
-    p.add_argument("--chunk-size", type=int, default=256, help="states per planning call (default 256)")
-    p.add_argument("--no-figure", action="store_true", help="skip the heat map")
-    p.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
-    p.add_argument("--threads", type=int, default=0, help="torch CPU threads; 0 leaves torch's setting")
+    add_fields(p, CertifyArgs, base=CertifyArgs(), no_flags=True, dashes=True)
     return p
 
 
@@ -636,7 +649,8 @@ def main(argv=None) -> int:
     Prints each run's certificate and closed-loop check, then the runs side by side.
     """
     parser = build_parser()
-    args = parser.parse_args(argv)
+    namespace = parser.parse_args(argv)
+    args = read_fields(namespace, CertifyArgs, None)
     if args.threads < 0:
         parser.error(f"--threads must be >= 0, got {args.threads}")
     if not re.fullmatch(r"cpu|cuda(:\d+)?", args.device):
@@ -647,33 +661,11 @@ def main(argv=None) -> int:
         parser.error(f"--grid NX NY must be two ints >= 2, got {args.grid[0]} {args.grid[1]}")
     if args.threads > 0:
         torch.set_num_threads(args.threads)
+    options = {f.name: getattr(args, f.name) for f in fields(CertifyArgs) if f.name != "threads"}
     certificates = {}
-    for run_dir in args.run_dirs:
+    for run_dir in namespace.run_dirs:
         try:
-            result = certify_run(
-                run_dir,
-                num_samples=args.samples,
-                validation_samples=args.validation_samples,
-                delta=args.delta,
-                num_starts=args.starts,
-                steps=args.steps,
-                lam=args.lam,
-                margin=args.margin,
-                margin_weight=args.margin_weight,
-                level=_parse_level(args.level),
-                num_draws=args.num_draws,
-                draws=args.draw_reduction,
-                dynamics=args.dynamics,
-                num_candidates=args.num_candidates,
-                num_particles=args.num_particles,
-                pad=args.pad,
-                grid=tuple(args.grid),
-                tolerance=args.tolerance,
-                seed=args.seed,
-                chunk_size=args.chunk_size,
-                figure=not args.no_figure,
-                device=args.device,
-            )
+            result = certify_run(run_dir, **{**options, "level": _parse_level(args.level)})
         except RunRefused as err:  # a refusal: this run folder is as it was
             where = "" if str(run_dir) in str(err) else f"{run_dir}: "
             print(f"{parser.prog}: error: {where}{err}", file=sys.stderr)
