@@ -1,0 +1,106 @@
+"""The certificate's figure: the decrease margin over ``(x, y)`` at zero velocity, the verified
+level set ``{V = c*}``, the failing samples and the obstacles.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import torch
+
+from torchrl_salved.certify.closed_loop import closed_loop_step
+from torchrl_salved.certify.condition import decrease_margin
+from torchrl_salved.certify.report import Certificate
+
+__all__ = ["plot_certificate"]
+
+
+@torch.no_grad()
+def plot_certificate(
+    path,
+    value,
+    controller,
+    env,
+    region: torch.Tensor,
+    layout: int,
+    certificate: Certificate,
+    *,
+    lam: float = 1.0,
+    margin="cost",
+    margin_weight: float = 1.0,
+    grid=(48, 32),
+    num_draws: int = 1,
+    chunk_size: int | None = None,
+    title: str | None = None,
+) -> Path | None:
+    """Heat map of the decrease margin over ``(x, y)`` at zero velocity, ``{V <= c*}`` and the obstacles.
+
+    The margin ``E[V(x')] - lambda V(x) + m(x)`` (blue: the condition holds, red: it fails) is
+    computed on a ``grid[0] x grid[1]`` grid of the region's ``(x, y)`` box with ``vx = vy = 0``;
+    the black contour is the slice of the verified level set ``{V = c*}``; the failing sampled
+    states are drawn at their ``(x, y)`` (their velocities are not zero: a projection).
+
+    Args:
+        path (str or Path): the PNG to write.
+        value, controller, env: as for :func:`~torchrl_salved.certify.certify`.
+        region (Tensor): ``[2, 4]`` box.
+        layout (int): the Pointbot layout (obstacles drawn with ``envs.render.draw_task``).
+        certificate (Certificate): gives ``c*`` and the failing states.
+        lam, margin, margin_weight: the condition (:func:`~torchrl_salved.certify.decrease_margin`).
+        grid (tuple of int): grid points along ``x`` and ``y``. Default ``(48, 32)``.
+        num_draws (int): successors per grid state. Default 1.
+        chunk_size (int, optional): states per controller call.
+        title (str, optional): the figure title.
+
+    Returns:
+        The path written, or None when matplotlib is not installed.
+    """
+    try:
+        from torchrl_salved.envs.render import draw_task, require_matplotlib
+
+        plt = require_matplotlib()
+        from matplotlib.colors import TwoSlopeNorm
+    except ImportError:
+        return None
+    device = env.device if env.device is not None else torch.device("cpu")
+    region = region.to(device)
+    xs = torch.linspace(float(region[0, 0]), float(region[1, 0]), grid[0], device=device)
+    ys = torch.linspace(float(region[0, 1]), float(region[1, 1]), grid[1], device=device)
+    gx, gy = torch.meshgrid(xs, ys, indexing="xy")  # [ny, nx]
+    states = torch.stack([gx, gy, torch.zeros_like(gx), torch.zeros_like(gx)], -1).reshape(-1, 4)
+    nxt = closed_loop_step(controller, env, states, num_draws=num_draws, chunk_size=chunk_size)
+    d, v = decrease_margin(value, states, nxt, lam=lam, margin=margin, margin_weight=margin_weight)
+    d = d.reshape(gx.shape).cpu().numpy()
+    v = v.reshape(gx.shape).cpu().numpy()
+    fig, ax = plt.subplots(figsize=(7, 5))
+    finite = d[~(d != d)]
+    lo, hi = (float(finite.min()), float(finite.max())) if finite.size else (-1.0, 1.0)
+    norm = TwoSlopeNorm(vmin=min(lo, -1e-6), vcenter=0.0, vmax=max(hi, 1e-6))
+    mesh = ax.pcolormesh(gx.cpu().numpy(), gy.cpu().numpy(), d, cmap="RdBu_r", norm=norm, shading="auto", zorder=0)
+    fig.colorbar(mesh, ax=ax, label=r"$E[V(x')] - \lambda V(x) + m(x)$ at $v = 0$")
+    c_star = certificate.c_star
+    if math.isfinite(c_star) and v.min() < c_star < v.max():
+        ax.contour(gx.cpu().numpy(), gy.cpu().numpy(), v, levels=[c_star], colors="k", linewidths=1.5, zorder=2)
+    ax.plot([], [], color="k", label=f"$V = c^* = {c_star:.3g}$")
+    fails = certificate.failing_states.cpu()
+    if fails.shape[0]:
+        ax.scatter(
+            fails[:, 0],
+            fails[:, 1],
+            s=3,
+            color="tab:orange",
+            alpha=0.6,
+            zorder=2,
+            label=f"failing samples ({fails.shape[0]}, projected)",
+        )
+    draw_task(ax, layout)
+    ax.set_aspect("equal", adjustable="box")  # keep the region's limits (draw_task adjusts the data limits)
+    ax.set_xlim(float(region[0, 0]), float(region[1, 0]))
+    ax.set_ylim(float(region[0, 1]), float(region[1, 1]))
+    ax.legend(loc="upper right", fontsize=7)
+    ax.set_title(title or f"decrease margin; holds on {certificate.fraction:.1%} of samples")
+    path = Path(path)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    return path
