@@ -519,11 +519,27 @@ def td_targets(
     return states, targets
 
 
-def _check_fit_args(where: str, epochs, batch_size, steps_per_epoch=None) -> None:
-    for name, val in (("epochs", epochs), ("batch_size", batch_size), ("steps_per_epoch", steps_per_epoch)):
-        if name == "steps_per_epoch" and val is None:
-            continue
-        check_int(where, name, val)
+@dataclass(frozen=True)
+class _FitOptions:
+    """The schedule, regularisers and precision of a value fit, checked once, naming ``where``
+    (the public fit: :func:`fit_value_mc`, :func:`fit_value_td`)."""
+
+    where: str
+    epochs: int
+    batch_size: int
+    steps_per_epoch: int | None
+    weight_decay: float
+    holdout_frac: float
+    precision: str
+
+    def __post_init__(self):
+        check_int(self.where, "epochs", self.epochs)
+        check_int(self.where, "batch_size", self.batch_size)
+        if self.steps_per_epoch is not None:
+            check_int(self.where, "steps_per_epoch", self.steps_per_epoch)
+        check_finite(self.where, "weight_decay", self.weight_decay, minimum=0)
+        check_float(self.where, "holdout_frac", self.holdout_frac, 0.0, 0.5)
+        check_precision(self.where, self.precision)
 
 
 def _weight_decay_term(value: EnsembleValue, weight_decay: float) -> torch.Tensor | float:
@@ -540,17 +556,11 @@ def _regress(
     value: EnsembleValue,
     states: torch.Tensor,
     targets: torch.Tensor,
+    fit: _FitOptions,
     *,
-    epochs: int,
-    batch_size: int,
     bootstrap: bool,
     generator: torch.Generator | None,
     progress: bool,
-    where: str,
-    precision: str = "fp32",
-    weight_decay: float = 0.0,
-    holdout_frac: float = 0.0,
-    steps_per_epoch: int | None = None,
 ) -> ValueFitStats:
     """Fit every member to ``targets [K, M]`` on ``states [M, D]`` by minibatch Adam, then refresh the target.
 
@@ -563,7 +573,8 @@ def _regress(
     loss is the mean over members. ``precision="bf16"`` runs
     each forward pass under a bf16 autocast (weights, gradients and loss stay fp32).
     """
-    check_precision(where, precision)
+    where, epochs, batch_size, steps_per_epoch = fit.where, fit.epochs, fit.batch_size, fit.steps_per_epoch
+    precision, weight_decay, holdout_frac = fit.precision, fit.weight_decay, fit.holdout_frac
     device = value.norm.mean.device
     states = states.to(device)
     targets = targets.to(device=device, dtype=states.dtype)
@@ -693,25 +704,10 @@ def fit_value_mc(
         >>> len(stats.epoch_losses), stats.num_samples
         (2, 200)
     """
-    _check_fit_args("fit_value_mc", epochs, batch_size, steps_per_epoch)
-    _check_regularisers("fit_value_mc", weight_decay, holdout_frac)
+    fit = _FitOptions("fit_value_mc", epochs, batch_size, steps_per_epoch, weight_decay, holdout_frac, precision)
     states, targets = cost_to_go(demos, observation_key=value.in_keys[0])
     targets = targets.expand(value.num_members, -1)
-    return _regress(
-        value,
-        states,
-        targets,
-        epochs=epochs,
-        batch_size=batch_size,
-        bootstrap=bootstrap,
-        generator=generator,
-        progress=progress,
-        where="fit_value_mc",
-        precision=precision,
-        weight_decay=weight_decay,
-        holdout_frac=holdout_frac,
-        steps_per_epoch=steps_per_epoch,
-    )
+    return _regress(value, states, targets, fit, bootstrap=bootstrap, generator=generator, progress=progress)
 
 
 def fit_value_td(
@@ -769,28 +765,8 @@ def fit_value_td(
         >>> fit_value_td(value, demos, epochs=1).num_updates
         7
     """
-    _check_fit_args("fit_value_td", epochs, batch_size, steps_per_epoch)
-    _check_regularisers("fit_value_td", weight_decay, holdout_frac)
+    fit = _FitOptions("fit_value_td", epochs, batch_size, steps_per_epoch, weight_decay, holdout_frac, precision)
     states, targets = td_targets(
         value, data, lam=lam, bootstrap_from=bootstrap_from, terminal_states=terminal_states, target_cap=target_cap
     )
-    return _regress(
-        value,
-        states,
-        targets,
-        epochs=epochs,
-        batch_size=batch_size,
-        bootstrap=bootstrap,
-        generator=generator,
-        progress=progress,
-        where="fit_value_td",
-        precision=precision,
-        weight_decay=weight_decay,
-        holdout_frac=holdout_frac,
-        steps_per_epoch=steps_per_epoch,
-    )
-
-
-def _check_regularisers(where: str, weight_decay, holdout_frac) -> None:
-    check_finite(where, "weight_decay", weight_decay, minimum=0)
-    check_float(where, "holdout_frac", holdout_frac, 0.0, 0.5)
+    return _regress(value, states, targets, fit, bootstrap=bootstrap, generator=generator, progress=progress)
