@@ -23,10 +23,11 @@ import math
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
-from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.data import Bounded
 from torchrl.envs import EnvBase
 
 from torchrl_salved.envs.pointbot import TENSOR_STEP_KEYS, StepTensors
+from torchrl_salved.envs.stateless import seeded_generator, set_task_specs
 from torchrl_salved.envs.teacher import demo_accepted, lqr_gains
 from torchrl_salved.validation import check_finite, check_int
 
@@ -127,42 +128,26 @@ class PendulumDynamicsEnv(EnvBase):
         check_int("PendulumDynamicsEnv", "max_steps", max_steps)
         super().__init__(device=device, batch_size=torch.Size(batch_size))
         self.max_steps = max_steps
-        batch = self.batch_size
+        self._make_spec()
+        self._set_seed(seed)
+
+    def _make_spec(self) -> None:
+        batch, device = self.batch_size, self.device
         high = torch.tensor([1.0, 1.0, MAX_SPEED])
-        self.observation_spec = Composite(
+        set_task_specs(
+            self,
             observation=Bounded(
                 low=-high.expand(*batch, 3),
                 high=high.expand(*batch, 3),
                 shape=(*batch, 3),
                 dtype=torch.float32,
-                device=self.device,
+                device=device,
             ),
-            step_count=Bounded(low=0, high=max_steps, shape=(*batch, 1), dtype=torch.int64, device=self.device),
-            violation=Categorical(n=2, shape=(*batch, 1), dtype=torch.bool, device=self.device),
-            shape=batch,
-            device=self.device,
+            action=Bounded(low=-MAX_TORQUE, high=MAX_TORQUE, shape=(*batch, 1), dtype=torch.float32, device=device),
         )
-        self.state_spec = Composite(
-            observation=self.observation_spec["observation"].clone(),
-            step_count=self.observation_spec["step_count"].clone(),
-            shape=batch,
-            device=self.device,
-        )
-        self.action_spec = Bounded(
-            low=-MAX_TORQUE, high=MAX_TORQUE, shape=(*batch, 1), dtype=torch.float32, device=self.device
-        )
-        self.reward_spec = Unbounded(shape=(*batch, 1), dtype=torch.float32, device=self.device)
-        flag = Categorical(n=2, shape=(*batch, 1), dtype=torch.bool, device=self.device)
-        self.done_spec = Composite(
-            done=flag.clone(), terminated=flag.clone(), truncated=flag.clone(), shape=batch, device=self.device
-        )
-        self._set_seed(seed)
 
     def _set_seed(self, seed: int | None) -> None:
-        self.rng = torch.Generator(device=self.device)
-        if seed is None:
-            seed = int(torch.empty((), dtype=torch.int64).random_().item())
-        self.rng.manual_seed(int(seed))
+        self.rng = seeded_generator(seed, self.device)
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         batch = self.batch_size if tensordict is None else tensordict.batch_size

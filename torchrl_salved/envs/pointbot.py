@@ -14,9 +14,10 @@ from typing import NamedTuple
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.data import Bounded, Unbounded
 from torchrl.envs import EnvBase
 
+from torchrl_salved.envs.stateless import seeded_generator, set_task_specs
 from torchrl_salved.validation import check_finite, check_int
 
 __all__ = [
@@ -357,38 +358,14 @@ class PointBotEnv(EnvBase):
 
     def _make_spec(self) -> None:
         batch = self.batch_size
-        self.observation_spec = Composite(
+        set_task_specs(
+            self,
             observation=Unbounded(shape=(*batch, STATE_DIM), dtype=torch.float32, device=self.device),
-            step_count=Bounded(low=0, high=self.max_steps, shape=(*batch, 1), dtype=torch.int64, device=self.device),
-            violation=Categorical(n=2, shape=(*batch, 1), dtype=torch.bool, device=self.device),
-            shape=batch,
-            device=self.device,
-        )
-        # Stateless: what a step reads is both observed and input state (TorchRL's pendulum
-        # pattern), so wrappers that carry only the state keys (e.g. gymnasium's) still work.
-        self.state_spec = Composite(
-            observation=self.observation_spec["observation"].clone(),
-            step_count=self.observation_spec["step_count"].clone(),
-            shape=batch,
-            device=self.device,
-        )
-        self.action_spec = Bounded(
-            low=-1.0, high=1.0, shape=(*batch, ACTION_DIM), dtype=torch.float32, device=self.device
-        )
-        self.reward_spec = Unbounded(shape=(*batch, 1), dtype=torch.float32, device=self.device)
-        self.done_spec = Composite(
-            done=Categorical(n=2, shape=(*batch, 1), dtype=torch.bool, device=self.device),
-            terminated=Categorical(n=2, shape=(*batch, 1), dtype=torch.bool, device=self.device),
-            truncated=Categorical(n=2, shape=(*batch, 1), dtype=torch.bool, device=self.device),
-            shape=batch,
-            device=self.device,
+            action=Bounded(low=-1.0, high=1.0, shape=(*batch, ACTION_DIM), dtype=torch.float32, device=self.device),
         )
 
     def _set_seed(self, seed: int | None) -> None:
-        self.rng = torch.Generator(device=self.device)
-        if seed is None:
-            seed = int(torch.empty((), dtype=torch.int64).random_().item())
-        self.rng.manual_seed(int(seed))
+        self.rng = seeded_generator(seed, self.device)
 
     # -- task geometry bound to this layout ----------------------------------------------
     def in_obstacle(self, states: torch.Tensor) -> torch.Tensor:

@@ -17,6 +17,7 @@ from torchrl.envs import EnvBase
 from torchrl.envs.model_based import ModelBasedEnvBase
 
 from torchrl_salved.envs.pointbot import TENSOR_STEP_KEYS, StepTensors
+from torchrl_salved.envs.stateless import seeded_generator
 from torchrl_salved.envs.task import Task
 from torchrl_salved.models.ensemble import ProbabilisticEnsemble
 from torchrl_salved.models.members import ts1_members, tsinf_members
@@ -241,10 +242,7 @@ class EnsembleModelEnv(ModelBasedEnvBase):
 
     # -- EnvBase --------------------------------------------------------------------------
     def _set_seed(self, seed: int | None) -> None:
-        self.rng = torch.Generator(device=self.device)
-        if seed is None:
-            seed = int(torch.empty((), dtype=torch.int64).random_().item())
-        self.rng.manual_seed(int(seed))
+        self.rng = seeded_generator(seed, self.device)
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         batch = self.batch_size if tensordict is None else tensordict.batch_size
