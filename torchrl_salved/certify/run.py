@@ -11,7 +11,8 @@ ensemble, the safe set and the run's planner as the training loop does
 - ``certificate.csv``: one row appended per call (the run's certificate metrics line);
 - ``certificate.png``: a heat map of the decrease margin ``E[V(x')] - lambda V(x) + m(x)`` over
   ``(x, y)`` at zero velocity, with the verified level set ``{V <= c*}`` and the obstacles
-  (skipped, with a note in the JSON, when matplotlib is missing);
+  (:func:`~torchrl_salved.certify.plot_certificate`; skipped, with a note in the JSON, when
+  matplotlib is missing);
 - ``certificate_failures.pt``: the failing states ``[F, 4]``, to plot or to train on.
 
 By default the controller is the run's own planner (its model, value, safe set and planner
@@ -24,31 +25,26 @@ from __future__ import annotations
 
 import csv
 import json
-import math
 import os
 import re
 import sys
 import tempfile
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field, fields
 from pathlib import Path
+from typing import Literal
 
 import torch
 from tensordict import TensorDictBase
 
 from torchrl_salved.build import load_weights, make_model_env, make_models, make_planner, make_task_env
-from torchrl_salved.certify.certificate import (
-    DRAWS,
-    Certificate,
-    ClosedLoopCheck,
-    certify,
-    closed_loop_check,
-    closed_loop_step,
-    decrease_margin,
-    format_table,
-    region_from_states,
-)
-from torchrl_salved.cli_args import ArgumentParser
+from torchrl_salved.certify.certificate import certify
+from torchrl_salved.certify.closed_loop import closed_loop_check
+from torchrl_salved.certify.condition import DRAWS
+from torchrl_salved.certify.figure import plot_certificate
+from torchrl_salved.certify.region import region_from_states
+from torchrl_salved.certify.report import Certificate, ClosedLoopCheck, format_table
+from torchrl_salved.cli_args import ArgumentParser, add_fields, read_fields
 from torchrl_salved.config import ExperimentConfig, RunRefused
 from torchrl_salved.data.buffer import DEMO_KEY, transitions
 from torchrl_salved.envs.pointbot import resolve_layout
@@ -60,14 +56,15 @@ from torchrl_salved.run_dir import CHECKPOINT, load_checkpoint, read_config
 from torchrl_salved.validation import check_choice, check_finite, check_float, check_int
 
 __all__ = [
+    "DYNAMICS",
     "RENAMED_FLAGS",
+    "CertifyArgs",
     "RunCertificate",
     "RunModels",
     "build_parser",
     "certify_run",
     "load_run_models",
     "main",
-    "plot_certificate",
 ]
 
 REPORT = "certificate.json"
@@ -104,6 +101,63 @@ CSV_COLUMNS = (
     "time_s",
 )
 """Columns of ``certificate.csv``, one row per :func:`certify_run`."""
+
+DYNAMICS = ("task", "model")
+"""The one-step dynamics of a certificate: the true task or the run's learned model."""
+
+
+@dataclass(frozen=True)
+class CertifyArgs:
+    """The options of ``salved-certify``, one flag each (``--<field>`` with dashes, or the
+    ``flag`` named in its metadata); all but ``threads`` are :func:`certify_run`'s, whose
+    defaults they are."""
+
+    num_samples: int = field(default=2048, metadata={"flag": "samples"})
+    """N uniform states of the region, on which c* is chosen."""
+    validation_samples: int | None = None
+    """N_v fresh uniform states, independent of the first, on which the bound is computed (none: as many as
+    --samples)."""
+    delta: float = 0.05
+    """Confidence 1 - delta of the bound."""
+    num_starts: int = field(default=8, metadata={"flag": "starts"})
+    """M real closed-loop trajectories."""
+    steps: int | None = None
+    """T steps per trajectory (none: the run's episode)."""
+    lam: float = 1.0
+    """Contraction lambda."""
+    margin: Literal[STATE_MARGINS] = "cost"
+    """m(x): the step cost or none."""
+    margin_weight: float = 1.0
+    """Weight w of the margin."""
+    level: str | None = None
+    """Certify this level (a number, or l_s) instead of c*."""
+    num_draws: int = 5
+    """Successors per state, E[V(x')]."""
+    dynamics: Literal[DYNAMICS] = "task"
+    """One-step dynamics: the true task or the learned model."""
+    draws: Literal[DRAWS] | None = field(default=None, metadata={"flag": "draw_reduction"})
+    """mean: E[V(x')] over the draws; worst: the largest V(x'), the condition for every draw (none: mean for
+    --dynamics task, worst for model: every ensemble member)."""
+    num_candidates: int | None = None
+    """Planner candidates N (none: the run's; the elites keep the run's fraction)."""
+    num_particles: int | None = None
+    """Planner particles P (none: the run's)."""
+    pad: float = 0.1
+    """Padding of the demos' bounding box, a fraction of its extent."""
+    grid: tuple[int, int] = field(default=(48, 32), metadata={"metavar": ("NX", "NY")})
+    """Heat-map grid points along x and y."""
+    tolerance: float = 0.0
+    """Slack of the monotone test."""
+    seed: int = 0
+    """Seed of samples, planner and envs."""
+    chunk_size: int | None = 256
+    """States per planning call (none: all at once)."""
+    figure: bool = True
+    """Write the heat map (--no-figure skips it)."""
+    device: str = "cpu"
+    """cpu or cuda[:N]."""
+    threads: int = 0
+    """Torch CPU threads; 0 leaves torch's setting."""
 
 
 @dataclass
@@ -204,99 +258,9 @@ def _model_env(models: RunModels, seed: int, device):
     )
 
 
-@torch.no_grad()
-def plot_certificate(
-    path,
-    value,
-    controller,
-    env,
-    region: torch.Tensor,
-    layout: int,
-    certificate: Certificate,
-    *,
-    lam: float = 1.0,
-    margin="cost",
-    margin_weight: float = 1.0,
-    grid=(48, 32),
-    num_draws: int = 1,
-    chunk_size: int | None = None,
-    title: str | None = None,
-) -> Path | None:
-    """Heat map of the decrease margin over ``(x, y)`` at zero velocity, ``{V <= c*}`` and the obstacles.
-
-    The margin ``E[V(x')] - lambda V(x) + m(x)`` (blue: the condition holds, red: it fails) is
-    computed on a ``grid[0] x grid[1]`` grid of the region's ``(x, y)`` box with ``vx = vy = 0``;
-    the black contour is the slice of the verified level set ``{V = c*}``; the failing sampled
-    states are drawn at their ``(x, y)`` (their velocities are not zero: a projection).
-
-    Args:
-        path (str or Path): the PNG to write.
-        value, controller, env: as for :func:`~torchrl_salved.certify.certify`.
-        region (Tensor): ``[2, 4]`` box.
-        layout (int): the Pointbot layout (obstacles drawn with ``envs.render.draw_task``).
-        certificate (Certificate): gives ``c*`` and the failing states.
-        lam, margin, margin_weight: the condition (:func:`~torchrl_salved.certify.decrease_margin`).
-        grid (tuple of int): grid points along ``x`` and ``y``. Default ``(48, 32)``.
-        num_draws (int): successors per grid state. Default 1.
-        chunk_size (int, optional): states per controller call.
-        title (str, optional): the figure title.
-
-    Returns:
-        The path written, or None when matplotlib is not installed.
-    """
-    try:
-        from torchrl_salved.envs.render import draw_task, require_matplotlib
-
-        plt = require_matplotlib()
-        from matplotlib.colors import TwoSlopeNorm
-    except ImportError:
-        return None
-    device = env.device if env.device is not None else torch.device("cpu")
-    region = region.to(device)
-    xs = torch.linspace(float(region[0, 0]), float(region[1, 0]), grid[0], device=device)
-    ys = torch.linspace(float(region[0, 1]), float(region[1, 1]), grid[1], device=device)
-    gx, gy = torch.meshgrid(xs, ys, indexing="xy")  # [ny, nx]
-    states = torch.stack([gx, gy, torch.zeros_like(gx), torch.zeros_like(gx)], -1).reshape(-1, 4)
-    nxt = closed_loop_step(controller, env, states, num_draws=num_draws, chunk_size=chunk_size)
-    d, v = decrease_margin(value, states, nxt, lam=lam, margin=margin, margin_weight=margin_weight)
-    d = d.reshape(gx.shape).cpu().numpy()
-    v = v.reshape(gx.shape).cpu().numpy()
-    fig, ax = plt.subplots(figsize=(7, 5))
-    finite = d[~(d != d)]
-    lo, hi = (float(finite.min()), float(finite.max())) if finite.size else (-1.0, 1.0)
-    norm = TwoSlopeNorm(vmin=min(lo, -1e-6), vcenter=0.0, vmax=max(hi, 1e-6))
-    mesh = ax.pcolormesh(gx.cpu().numpy(), gy.cpu().numpy(), d, cmap="RdBu_r", norm=norm, shading="auto", zorder=0)
-    fig.colorbar(mesh, ax=ax, label=r"$E[V(x')] - \lambda V(x) + m(x)$ at $v = 0$")
-    c_star = certificate.c_star
-    if math.isfinite(c_star) and v.min() < c_star < v.max():
-        ax.contour(gx.cpu().numpy(), gy.cpu().numpy(), v, levels=[c_star], colors="k", linewidths=1.5, zorder=2)
-    ax.plot([], [], color="k", label=f"$V = c^* = {c_star:.3g}$")
-    fails = certificate.failing_states.cpu()
-    if fails.shape[0]:
-        ax.scatter(
-            fails[:, 0],
-            fails[:, 1],
-            s=3,
-            color="tab:orange",
-            alpha=0.6,
-            zorder=2,
-            label=f"failing samples ({fails.shape[0]}, projected)",
-        )
-    draw_task(ax, layout)
-    ax.set_aspect("equal", adjustable="box")  # keep the region's limits (draw_task adjusts the data limits)
-    ax.set_xlim(float(region[0, 0]), float(region[1, 0]))
-    ax.set_ylim(float(region[0, 1]), float(region[1, 1]))
-    ax.legend(loc="upper right", fontsize=7)
-    ax.set_title(title or f"decrease margin; holds on {certificate.fraction:.1%} of samples")
-    path = Path(path)
-    fig.savefig(path, dpi=110, bbox_inches="tight")
-    plt.close(fig)
-    return path
-
-
 def _check_options(dynamics, margin, draws, grid, pad, tolerance, lam, margin_weight, delta) -> None:
     owner = "certify_run"
-    check_choice(owner, "dynamics", dynamics, ("task", "model"))
+    check_choice(owner, "dynamics", dynamics, DYNAMICS)
     check_choice(owner, "margin", margin, STATE_MARGINS)
     check_choice(owner, "draws", draws, DRAWS)
     if not (isinstance(grid, (tuple, list)) and len(grid) == 2):
@@ -311,26 +275,26 @@ def _check_options(dynamics, margin, draws, grid, pad, tolerance, lam, margin_we
 def certify_run(
     run_dir,
     *,
-    num_samples: int = 2048,
-    validation_samples: int | None = None,
-    delta: float = 0.05,
-    num_starts: int = 8,
-    steps: int | None = None,
-    lam: float = 1.0,
-    margin: str = "cost",
-    margin_weight: float = 1.0,
-    level: float | str | None = None,
-    num_draws: int = 5,
-    draws: str | None = None,
-    dynamics: str = "task",
-    num_candidates: int | None = None,
-    num_particles: int | None = None,
-    pad: float = 0.1,
-    grid: tuple[int, int] = (48, 32),
-    tolerance: float = 0.0,
-    seed: int = 0,
-    chunk_size: int | None = 256,
-    figure: bool = True,
+    num_samples: int = CertifyArgs.num_samples,
+    validation_samples: int | None = CertifyArgs.validation_samples,
+    delta: float = CertifyArgs.delta,
+    num_starts: int = CertifyArgs.num_starts,
+    steps: int | None = CertifyArgs.steps,
+    lam: float = CertifyArgs.lam,
+    margin: str = CertifyArgs.margin,
+    margin_weight: float = CertifyArgs.margin_weight,
+    level: float | str | None = CertifyArgs.level,
+    num_draws: int = CertifyArgs.num_draws,
+    draws: str | None = CertifyArgs.draws,
+    dynamics: str = CertifyArgs.dynamics,
+    num_candidates: int | None = CertifyArgs.num_candidates,
+    num_particles: int | None = CertifyArgs.num_particles,
+    pad: float = CertifyArgs.pad,
+    grid: tuple[int, int] = CertifyArgs.grid,
+    tolerance: float = CertifyArgs.tolerance,
+    seed: int = CertifyArgs.seed,
+    chunk_size: int | None = CertifyArgs.chunk_size,
+    figure: bool = CertifyArgs.figure,
     write: bool = True,
     device=None,
 ) -> RunCertificate:
@@ -568,7 +532,7 @@ RENAMED_FLAGS = {"--candidates": "--num-candidates", "--particles": "--num-parti
 
 
 def build_parser() -> ArgumentParser:
-    """The ``salved-certify`` parser."""
+    """The ``salved-certify`` parser: the run folders, then a flag per field of :class:`CertifyArgs`."""
     p = ArgumentParser(
         prog="salved-certify",
         renamed=RENAMED_FLAGS,
@@ -576,54 +540,7 @@ def build_parser() -> ArgumentParser:
         "certificate.json, certificate.png and a row of certificate.csv into each run folder.",
     )
     p.add_argument("run_dirs", nargs="+", metavar="RUN_DIR", help="run folder(s) written by salved-train")
-    p.add_argument(
-        "--samples", type=int, default=2048, help="N uniform states of the region, on which c* is chosen (default 2048)"
-    )
-    p.add_argument(
-        "--validation-samples",
-        type=int,
-        default=None,
-        help="N_v fresh uniform states, independent of the first, on which the bound is computed "
-        "(default the same as --samples)",
-    )
-    p.add_argument("--delta", type=float, default=0.05, help="confidence 1 - delta of the bound (default 0.05)")
-    p.add_argument("--starts", type=int, default=8, help="M real closed-loop trajectories (default 8)")
-    p.add_argument("--steps", type=int, default=None, help="T steps per trajectory (default the run's episode)")
-    p.add_argument("--lam", type=float, default=1.0, help="contraction lambda (default 1)")
-    p.add_argument("--margin", choices=STATE_MARGINS, default="cost", help="m(x): the step cost or none (default cost)")
-    p.add_argument("--margin-weight", type=float, default=1.0, help="weight w of the margin (default 1)")
-    p.add_argument("--level", default=None, help="certify this level (a number, or l_s) instead of c*")
-    p.add_argument("--num-draws", type=int, default=5, help="successors per state, E[V(x')] (default 5)")
-    p.add_argument(
-        "--dynamics",
-        choices=("task", "model"),
-        default="task",
-        help="one-step dynamics: the true task (default) or the learned model",
-    )
-    p.add_argument(
-        "--draw-reduction",
-        choices=DRAWS,
-        default=None,
-        help="mean: E[V(x')] over the draws; worst: the largest V(x'), the condition for every draw "
-        "(default mean for --dynamics task, worst for model: every ensemble member)",
-    )
-    p.add_argument(
-        "--num-candidates",
-        type=int,
-        default=None,
-        help="planner candidates N (default the run's; the elites keep the run's fraction)",
-    )
-    p.add_argument("--num-particles", type=int, default=None, help="planner particles P (default the run's)")
-    p.add_argument("--pad", type=float, default=0.1, help="padding of the demos' bounding box (default 0.1)")
-    p.add_argument(
-        "--grid", type=int, nargs=2, default=(48, 32), metavar=("NX", "NY"), help="heat-map grid (default 48 32)"
-    )
-    p.add_argument("--tolerance", type=float, default=0.0, help="slack of the monotone test (default 0)")
-    p.add_argument("--seed", type=int, default=0, help="seed of samples, planner and envs (default 0)")
-    p.add_argument("--chunk-size", type=int, default=256, help="states per planning call (default 256)")
-    p.add_argument("--no-figure", action="store_true", help="skip the heat map")
-    p.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
-    p.add_argument("--threads", type=int, default=0, help="torch CPU threads; 0 leaves torch's setting")
+    add_fields(p, CertifyArgs, base=CertifyArgs(), no_flags=True, dashes=True)
     return p
 
 
@@ -642,7 +559,8 @@ def main(argv=None) -> int:
     Prints each run's certificate and closed-loop check, then the runs side by side.
     """
     parser = build_parser()
-    args = parser.parse_args(argv)
+    namespace = parser.parse_args(argv)
+    args = read_fields(namespace, CertifyArgs, None)
     if args.threads < 0:
         parser.error(f"--threads must be >= 0, got {args.threads}")
     if not re.fullmatch(r"cpu|cuda(:\d+)?", args.device):
@@ -653,33 +571,11 @@ def main(argv=None) -> int:
         parser.error(f"--grid NX NY must be two ints >= 2, got {args.grid[0]} {args.grid[1]}")
     if args.threads > 0:
         torch.set_num_threads(args.threads)
+    options = {f.name: getattr(args, f.name) for f in fields(CertifyArgs) if f.name != "threads"}
     certificates = {}
-    for run_dir in args.run_dirs:
+    for run_dir in namespace.run_dirs:
         try:
-            result = certify_run(
-                run_dir,
-                num_samples=args.samples,
-                validation_samples=args.validation_samples,
-                delta=args.delta,
-                num_starts=args.starts,
-                steps=args.steps,
-                lam=args.lam,
-                margin=args.margin,
-                margin_weight=args.margin_weight,
-                level=_parse_level(args.level),
-                num_draws=args.num_draws,
-                draws=args.draw_reduction,
-                dynamics=args.dynamics,
-                num_candidates=args.num_candidates,
-                num_particles=args.num_particles,
-                pad=args.pad,
-                grid=tuple(args.grid),
-                tolerance=args.tolerance,
-                seed=args.seed,
-                chunk_size=args.chunk_size,
-                figure=not args.no_figure,
-                device=args.device,
-            )
+            result = certify_run(run_dir, **{**options, "level": _parse_level(args.level)})
         except RunRefused as err:  # a refusal: this run folder is as it was
             where = "" if str(run_dir) in str(err) else f"{run_dir}: "
             print(f"{parser.prog}: error: {where}{err}", file=sys.stderr)
