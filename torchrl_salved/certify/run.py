@@ -368,7 +368,7 @@ def certify_run(
     if level == "l_s":
         if not isinstance(models.value, LyapunovValue):
             raise RunRefused(f"certify_run: level 'l_s' needs a Lyapunov value; method {models.method!r} has none")
-        level = float(models.value.l_s)
+        level = float(models.value.l_s.detach())
     rows = models.transitions
     demo = rows.get(DEMO_KEY).reshape(-1) if DEMO_KEY in rows.keys() else None
     if demo is None or not demo.any():  # no row marked as a demo: every stored state
