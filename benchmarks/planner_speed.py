@@ -64,6 +64,7 @@ import platform
 import statistics
 import time
 from dataclasses import asdict, dataclass
+from typing import Literal
 
 import tensordict
 import torch
@@ -110,6 +111,15 @@ class Args:
     """optional path of a JSON file for the rows and the summary."""
     seed: int = 0
     """seed of the models, the start state and the planners' generators."""
+    sections: tuple[Literal["rollout", "planner", "user", "paper_config", "layers", "precision"], ...] = (
+        "rollout",
+        "planner",
+        "user",
+        "paper_config",
+        "layers",
+        "precision",
+    )
+    """the sections to run (comma separated; the summary has the keys of these only)."""
 
 
 def parse_args() -> Args:
@@ -242,7 +252,9 @@ def autocast_bf16(fn):
     return run
 
 
-def user_planner_times(env, start, size: dict, args: Args, repeats: int) -> dict:
+def user_planner_times(env, start, size: dict, args: Args, repeats: int, peaks: dict | None = None) -> dict:
+    """Interleaved times of the four user-style planners; with ``peaks`` (``{"fp32": [], "bf16": []}``)
+    the matmul peak of each precision is measured once per round too (appended to its list)."""
     h, n, k, it = args.planning_horizon, size["candidates"], size["elites"], args.optim_steps
     stock = CEMPlanner(env, h, it, n, k)
     ours = {
@@ -257,7 +269,22 @@ def user_planner_times(env, start, size: dict, args: Args, repeats: int) -> dict
         "SafeCEMPlanner fp32": lambda: ours["fp32"](start.clone()),
         "SafeCEMPlanner bf16": lambda: ours["bf16"](start.clone()),
     }
-    return interleaved_times(fns, repeats, args.warmup)
+    dtypes = {"fp32": torch.float32, "bf16": torch.bfloat16}
+    for precision in peaks or {}:
+        fns[f"peak {precision}"] = lambda precision=precision: peaks[precision].append(
+            matmul_peak(args.threads, 256 if args.quick else 2048, 3, dtypes[precision])
+        )
+    times = interleaved_times(fns, repeats, args.warmup)
+    for precision in peaks or {}:
+        del times[f"peak {precision}"]
+        del peaks[precision][: len(peaks[precision]) - repeats]  # the warm-up rounds'
+    return times
+
+
+def user_model_flops(env: UserModelEnv, rows: int) -> float:
+    """Multiply-add FLOPs of one pass of ``rows`` rows through the user-style MLP."""
+    net = env.world_model[0].module
+    return sum(2.0 * layer.in_features * layer.out_features * rows for layer in net if isinstance(layer, nn.Linear))
 
 
 # -- 1. rollout strategies -----------------------------------------------------------------------
@@ -562,17 +589,72 @@ def main() -> None:
     except (OSError, StopIteration):
         pass
     rows = []
+    summary = {}
+    sections = set(args.sections)
     load_start = load_average()
     print(
         f"# planner_speed on {device}, {args.threads} thread(s), torch {torch.__version__}, "
         f"torchrl {torchrl.__version__}; the CPU may be shared, numbers are noisy"
     )
+    print(f"# sections: {', '.join(args.sections)}")
     print(f"# load average at the start (1, 5, 15 min): {load_start}")
 
     peak = matmul_peak(args.threads, 256 if args.quick else 2048, 3 if args.quick else 10)
     peak_bf16 = matmul_peak(args.threads, 256 if args.quick else 2048, 3 if args.quick else 10, torch.bfloat16)
     print(f"\nmatmul peak (square product): float32 {peak:.1f} GFLOP/s, bfloat16 {peak_bf16:.1f} GFLOP/s")
 
+    if "rollout" in sections:
+        rollout_section(sizes, args, rows)
+    if "planner" in sections:
+        summary.update(planner_section(sizes, args, rows))
+    if "user" in sections:
+        summary.update(user_section(sizes, args, rows))
+    if "paper_config" in sections:
+        summary.update(paper_config_section(sizes, args, rows))
+    if "layers" in sections:
+        print(f"\n{'layer product':28s} {'row-major ms':>13s} {'column-major ms':>16s}")
+        for row in layer_choices(args, args.quick):
+            rows.append(row)
+            if row["section"] == "layout":
+                print(f"{row['shape']:28s} {row['row_major'] * 1e3:13.3f} {row['column_major'] * 1e3:16.3f}")
+            else:
+                print(
+                    f"MLP {row['shape']}: blocks of {row['block_rows']} rows {row['blocked'] * 1e3:.1f} ms, "
+                    f"one pass {row['one_pass'] * 1e3:.1f} ms"
+                )
+    if "precision" in sections:
+        print(f"\n{'network pass, no autograd':40s} {'fp32 ms':>8s} {'autocast ms':>12s} {'bf16 weights ms':>16s}")
+        for row in precision_choices(args, args.quick):
+            rows.append(row)
+            print(
+                f"{row['shape']:40s} {row['fp32'] * 1e3:8.2f} {row['autocast'] * 1e3:12.2f} "
+                f"{row['bf16_weights'] * 1e3:16.2f}"
+            )
+    load_end = load_average()
+    print(f"\n# load average at the end (1, 5, 15 min): {load_end}")
+
+    summary = {key: round(value, 3) if isinstance(value, float) else value for key, value in summary.items()}
+    summary.update(
+        matmul_peak_fp32_start=round(peak, 1),
+        matmul_peak_bf16_start=round(peak_bf16, 1),
+        device=device,
+        threads=args.threads,
+        torch=torch.__version__,
+        torchrl=torchrl.__version__,
+        tensordict=tensordict.__version__,
+        quick=args.quick,
+        sections=list(args.sections),
+        load_average_start=load_start,
+        load_average_end=load_end,
+    )
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump(dict(args=asdict(args), rows=rows, summary=summary), f, indent=1)
+    print(json.dumps(summary))
+
+
+def rollout_section(sizes: dict, args: Args, rows: list) -> None:
+    """Section 1: the ways of imagining a rollout, on the ensemble env."""
     print(f"\n{'size':8s} {'rollout of H steps':24s} {'median ms':>10s} {'min ms':>9s}")
     for name, size in sizes.items():
         if name == "small_E5":
@@ -597,6 +679,9 @@ def main() -> None:
             dict(section="rollout", size=name, method="env._step x H", seconds=step["step"][0] * args.planning_horizon)
         )
 
+
+def planner_section(sizes: dict, args: Args, rows: list) -> dict:
+    """Section 2: ``CEMPlanner`` against ``SafeCEMPlanner`` on the ensemble env; the summary keys."""
     print(f"\n{'size':8s} {'planner':26s} {'median ms':>10s} {'min ms':>9s} {'SafeCEM speedup':>16s}")
     speedups = {}
     for name, size in sizes.items():
@@ -614,17 +699,36 @@ def main() -> None:
         speedups[name + "_bound"] = times["CEMPlanner (autograd on)"][0] / times["model alone (floor)"][0]
         if "SafeCEMPlanner bf16" in times:
             speedups[name + "_bf16"] = ours / times["SafeCEMPlanner bf16"][0]
+    return dict(
+        speedup_small=speedups["small"],
+        speedup_paper=speedups["paper"],
+        speedup_small_vs_no_grad=speedups["small_no_grad"],
+        speedup_paper_vs_no_grad=speedups["paper_no_grad"],
+        speedup_small_of_min_times=speedups["small_min"],
+        speedup_small_paired=speedups["small_paired"],
+        speedup_paper_paired=speedups["paper_paired"],
+        speedup_paper_of_min_times=speedups["paper_min"],
+        speedup_small_bound=speedups["small_bound"],
+        speedup_paper_bound=speedups["paper_bound"],
+        paper_bf16_speedup=speedups["paper_bf16"],
+    )
 
+
+def user_section(sizes: dict, args: Args, rows: list) -> dict:
+    """Section 3: the planners on the user-style world model; at the paper size also the achieved
+    GFLOP/s of the MLP's products against the matmul peak of each row's precision, measured in
+    every round. Returns the summary keys."""
     print(
         f"\n{'size':8s} {'user-style model (no tensor step)':34s} {'median ms':>10s} {'min ms':>9s} "
         f"{'vs SafeCEM bf16':>16s}"
     )
-    user = {}
+    user, fractions = {}, []
     for name in ("small", "paper"):
         size = sizes[name]
         env, start = make_user_env(size["hidden"], args.seed)
         repeats = args.repeats if name == "small" else max(3, args.repeats // 3)
-        times = user_planner_times(env, start, size, args, repeats)
+        peaks = {"fp32": [], "bf16": []} if name == "paper" else None
+        times = user_planner_times(env, start, size, args, repeats, peaks)
         fast = times["SafeCEMPlanner bf16"][0]
         for how, (t, t_min, _) in times.items():
             print(f"{name:8s} {how:34s} {t * 1e3:10.1f} {t_min * 1e3:9.1f} {t / fast:15.2f}x")
@@ -636,12 +740,49 @@ def main() -> None:
             user[f"{name}_{tag}_vs_fp32_stock_paired"] = paired_ratio(times, stock, ours)
             user[f"{name}_{tag}_vs_autocast_stock"] = times[stock_ac][0] / times[ours][0]
             user[f"{name}_{tag}_vs_autocast_stock_paired"] = paired_ratio(times, stock_ac, ours)
+        if peaks is not None:
+            # the MLP's products of one call: iterations x H steps of N rows
+            gflop = args.optim_steps * args.planning_horizon * user_model_flops(env, size["candidates"]) / 1e9
+            for how in times:
+                precision = "fp32" if how.endswith("fp32") else "bf16"
+                per_round = [gflop / t / p for t, p in zip(times[how][2], peaks[precision])]
+                fractions.append(
+                    dict(
+                        method=how,
+                        precision=precision,
+                        gflops=gflop / times[how][0],
+                        peak_gflops=statistics.median(peaks[precision]),
+                        peak_fraction=statistics.median(per_round),
+                    )
+                )
+            print(f"{name:8s} MLP products {gflop:.1f} GFLOP per call; peaks measured in every round:")
+            for f in fractions:
+                print(
+                    f"{name:8s}   {f['method']:32s} {f['gflops']:6.1f} GFLOP/s, {100 * f['peak_fraction']:3.0f}% "
+                    f"of the {f['precision']} matmul peak (median {f['peak_gflops']:.1f} GFLOP/s)"
+                )
+                rows.append(dict(section="user_peak", size=name, gflop=gflop, **f))
+    out = dict(
+        user_small_speedup=user["small_fp32_vs_fp32_stock"],
+        user_small_speedup_paired=user["small_fp32_vs_fp32_stock_paired"],
+        user_paper_bf16_vs_fp32_stock=user["paper_bf16_vs_fp32_stock"],
+        user_paper_bf16_vs_fp32_stock_paired=user["paper_bf16_vs_fp32_stock_paired"],
+        user_paper_bf16_vs_autocast_stock=user["paper_bf16_vs_autocast_stock"],
+        user_paper_bf16_vs_autocast_stock_paired=user["paper_bf16_vs_autocast_stock_paired"],
+        user_paper_fp32_vs_fp32_stock=user["paper_fp32_vs_fp32_stock"],
+    )
+    for f in fractions:
+        if f["method"].startswith("SafeCEMPlanner"):
+            out[f"user_paper_peak_fraction_{f['precision']}"] = f["peak_fraction"]
+    return out
 
+
+def paper_config_section(sizes: dict, args: Args, rows: list) -> dict:
+    """Section 4: the paper configuration in fp32 and bf16; the summary keys."""
     size = dict(sizes["paper"], members=5)
     env, start = make_model_env(size["hidden"], args.seed, size["members"])
     both = paper_configuration(env, start, size, args)
     paper, paper_bf16 = both["fp32"], both["bf16"]
-    fraction = paper["peak_fraction"]
     print(
         f"\npaper configuration: {size['candidates']} candidates x {args.num_particles} particles x "
         f"H {args.planning_horizon} x {args.optim_steps} iterations + terminal EnsembleValue"
@@ -658,72 +799,18 @@ def main() -> None:
         rows.append(dict(section="paper_configuration", precision=precision, **stats))
     bf16_speedup = paper["seconds"] / paper_bf16["seconds"]
     print(f"  bf16 speedup {bf16_speedup:.2f}x (paired {both['bf16_speedup_paired']:.2f}x)")
-
-    print(f"\n{'layer product':28s} {'row-major ms':>13s} {'column-major ms':>16s}")
-    for row in layer_choices(args, args.quick):
-        rows.append(row)
-        if row["section"] == "layout":
-            print(f"{row['shape']:28s} {row['row_major'] * 1e3:13.3f} {row['column_major'] * 1e3:16.3f}")
-        else:
-            print(
-                f"MLP {row['shape']}: blocks of {row['block_rows']} rows {row['blocked'] * 1e3:.1f} ms, "
-                f"one pass {row['one_pass'] * 1e3:.1f} ms"
-            )
-
-    print(f"\n{'network pass, no autograd':40s} {'fp32 ms':>8s} {'autocast ms':>12s} {'bf16 weights ms':>16s}")
-    for row in precision_choices(args, args.quick):
-        rows.append(row)
-        print(
-            f"{row['shape']:40s} {row['fp32'] * 1e3:8.2f} {row['autocast'] * 1e3:12.2f} "
-            f"{row['bf16_weights'] * 1e3:16.2f}"
-        )
-    load_end = load_average()
-    print(f"\n# load average at the end (1, 5, 15 min): {load_end}")
-
-    summary = dict(
-        speedup_small=round(speedups["small"], 3),
-        speedup_paper=round(speedups["paper"], 3),
-        speedup_small_vs_no_grad=round(speedups["small_no_grad"], 3),
-        speedup_paper_vs_no_grad=round(speedups["paper_no_grad"], 3),
-        speedup_small_of_min_times=round(speedups["small_min"], 3),
-        speedup_small_paired=round(speedups["small_paired"], 3),
-        speedup_paper_paired=round(speedups["paper_paired"], 3),
-        speedup_paper_of_min_times=round(speedups["paper_min"], 3),
-        speedup_small_bound=round(speedups["small_bound"], 3),
-        speedup_paper_bound=round(speedups["paper_bound"], 3),
-        peak_fraction=round(fraction, 3),
+    return dict(
+        peak_fraction=paper["peak_fraction"],
         peak_gflops=round(paper["peak_gflops"], 1),
         paper_config_gflops=round(paper["gflops"], 1),
-        paper_bf16_speedup=round(speedups["paper_bf16"], 3),
-        user_small_speedup=round(user["small_fp32_vs_fp32_stock"], 3),
-        user_small_speedup_paired=round(user["small_fp32_vs_fp32_stock_paired"], 3),
-        user_paper_bf16_vs_fp32_stock=round(user["paper_bf16_vs_fp32_stock"], 3),
-        user_paper_bf16_vs_fp32_stock_paired=round(user["paper_bf16_vs_fp32_stock_paired"], 3),
-        user_paper_bf16_vs_autocast_stock=round(user["paper_bf16_vs_autocast_stock"], 3),
-        user_paper_bf16_vs_autocast_stock_paired=round(user["paper_bf16_vs_autocast_stock_paired"], 3),
-        user_paper_fp32_vs_fp32_stock=round(user["paper_fp32_vs_fp32_stock"], 3),
-        paper_config_seconds_fp32=round(paper["seconds"], 3),
-        paper_config_seconds_bf16=round(paper_bf16["seconds"], 3),
-        paper_config_bf16_speedup=round(bf16_speedup, 3),
-        paper_config_bf16_speedup_paired=round(both["bf16_speedup_paired"], 3),
-        peak_fraction_bf16=round(paper_bf16["peak_fraction"], 3),
+        paper_config_seconds_fp32=paper["seconds"],
+        paper_config_seconds_bf16=paper_bf16["seconds"],
+        paper_config_bf16_speedup=bf16_speedup,
+        paper_config_bf16_speedup_paired=both["bf16_speedup_paired"],
+        peak_fraction_bf16=paper_bf16["peak_fraction"],
         peak_gflops_bf16=round(paper_bf16["peak_gflops"], 1),
         paper_config_gflops_bf16=round(paper_bf16["gflops"], 1),
-        matmul_peak_fp32_start=round(peak, 1),
-        matmul_peak_bf16_start=round(peak_bf16, 1),
-        device=device,
-        threads=args.threads,
-        torch=torch.__version__,
-        torchrl=torchrl.__version__,
-        tensordict=tensordict.__version__,
-        quick=args.quick,
-        load_average_start=load_start,
-        load_average_end=load_end,
     )
-    if args.out:
-        with open(args.out, "w") as f:
-            json.dump(dict(args=asdict(args), rows=rows, summary=summary), f, indent=1)
-    print(json.dumps(summary))
 
 
 if __name__ == "__main__":

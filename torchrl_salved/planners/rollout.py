@@ -34,7 +34,7 @@ import torch
 from tensordict import NestedKey, TensorDictBase, unravel_key
 
 from torchrl_salved.models.members import tsinf_members
-from torchrl_salved.planners.world_model_step import world_model_step
+from torchrl_salved.planners.world_model_step import WorldModelStep, world_model_step
 from torchrl_salved.validation import check_int
 
 __all__ = [
@@ -386,6 +386,33 @@ def make_step(env, start: TensorDictBase, required: list, dtypes: dict, selected
     return restored
 
 
+def _fast_state(step: WorldModelStep, start: TensorDictBase, keys: StepRolloutKeys, lazy_done: bool):
+    """The start state of a :class:`WorldModelStep` rollout and the keys it reads from each step.
+
+    Returns ``(state, done, carry)``: ``{key: tensor}`` of the start entries the rollout and the
+    step read; the termination and carried keys of ``keys`` the step returns (a key outside its
+    :attr:`~WorldModelStep.selected` keys is never in ``env._step``'s output). A termination key
+    the step passes through unchanged from a start where it is false everywhere is left out
+    (``lazy_done``, CPU only: one host check per rollout instead of one per step).
+    """
+    selected = set(step.selected)
+    carry = [k for k in keys.carry if k in selected]
+    state = {}
+    for key in (*step.reads, *carry, keys.observation):
+        value = start.get(key, None)
+        if value is not None:
+            state[key] = value
+    done = []
+    for key in keys.done:
+        if key not in selected:
+            continue
+        constant = key not in step.written and key not in carry and key in state
+        if constant and lazy_done and not bool(state[key].any()):
+            continue
+        done.append(key)
+    return state, done, carry
+
+
 def step_rollout(
     step: Callable,
     start: TensorDictBase,
@@ -397,6 +424,10 @@ def step_rollout(
     record: bool = False,
 ):
     """Roll ``actions [*B, N, H, D]`` out from ``start [*B, N, P]`` with ``step`` (:func:`make_step`).
+
+    With a :class:`~torchrl_salved.planners.world_model_step.WorldModelStep` the state is kept
+    in a dict of tensors from step to step and the final tensordict is written once (the
+    numbers and the final entries are those of the tensordict loop).
 
     Returns:
         cost ``[*B, N, P]`` (sum of ``-reward``, masked after the first termination), violated
@@ -412,7 +443,13 @@ def step_rollout(
     # on CPU a host check is cheap and spares the freezing until something terminates;
     # elsewhere the done mask is kept from the start, without synchronisation
     lazy_done = actions.device.type == "cpu"
-    td = start.copy()
+    fast = isinstance(step, WorldModelStep)
+    if fast:  # the state in a dict, stepped by the modules' tensors
+        state, done_keys, carry_keys = _fast_state(step, start, keys, lazy_done)
+        get, put, run = state.get, state.__setitem__, step.values
+    else:
+        state = start.copy()
+        get, put, run = state.get, state.set, step
     rewards, dones, flags, observations = [], [], [], []
     if constraint_key is not None:
         flag = start.get(constraint_key, None)
@@ -421,18 +458,18 @@ def step_rollout(
     done = None  # [*B, N, P], terminated at an earlier step: the carried state is frozen
     # one view per step, shared by the particles of a candidate: [*B, N, P, *A] each
     per_step = actions.unsqueeze(-3).expand(*bnp, *actions.shape[-2:]).unbind(-2)
+    if per_step[0].shape != action_shape:
+        per_step = [action.reshape(action_shape) for action in per_step]
     for action in per_step:
-        if action.shape != action_shape:
-            action = action.reshape(action_shape)
-        td.set(action_key, action)
-        out = step(td)
+        put(action_key, action)
+        out = run(state)
         rewards.append(out.get(reward_key))
         if constraint_key is not None:
             flag = out.get(constraint_key, None)
             if flag is None:
                 raise KeyError(
                     f"SafeCEMPlanner: constraint_key {constraint_key!r} is not in the "
-                    f"output of {env_name}._step; keys: {list(out.keys(True, True))}"
+                    f"output of {env_name}._step; keys: {list(out if fast else out.keys(True, True))}"
                 )
             if done is not None:  # no violation after the imagined episode terminated
                 flag = flag.reshape(*bnp, -1) & ~done.unsqueeze(-1)
@@ -448,8 +485,8 @@ def step_rollout(
                 continue
             if done is not None:
                 mask = done.view(*bnp, *(1,) * (new.ndim - nd))
-                new = torch.where(mask, td.get(key), new)
-            td.set(key, new)
+                new = torch.where(mask, get(key), new)
+            put(key, new)
         if step_done is not None:
             step_done = step_done.reshape(*bnp, -1)
             dones.append(step_done)
@@ -458,7 +495,14 @@ def step_rollout(
             elif not lazy_done or bool(step_done.any()):
                 done = step_done.any(-1)
         if record:
-            observations.append(td.get(observation_key))
+            observations.append(get(observation_key))
+    if fast:  # the entries the tensordict loop leaves: the start's, the last action, the carried state
+        td = start.copy().set(action_key, state[action_key])
+        for key in carry_keys:
+            if key in state:
+                td.set(key, state[key])
+    else:
+        td = state
     # costs of all steps at once, rewards after the first done masked (TorchRL's rule)
     cost = -torch.stack(rewards, dim=nd).reshape(*bnp, len(rewards), -1).sum(-1)  # [*B, N, P, H]
     if dones:
