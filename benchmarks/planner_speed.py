@@ -4,6 +4,7 @@ Run (the CPU is shared on the development machine, so the numbers are noisy; run
 
     python benchmarks/planner_speed.py                 # full run, a few minutes on 2 cores
     python benchmarks/planner_speed.py --quick         # smoke test, seconds
+    python benchmarks/planner_speed.py --sections user --threads 2   # one section, 2 threads
 
 What it measures (SPEC §4, §10), each as the median (and the minimum) time of one call over
 repeated calls after warm-up, the candidates compared taken in turn, on the ensemble
@@ -32,7 +33,9 @@ with 3 hidden swish layers, its input standardiser at the identity, on Pointbot 
    observation, and a sparse reward module), no tensor step. ``CEMPlanner`` in fp32 and under
    ``torch.autocast("cpu", dtype=torch.bfloat16)`` against ``SafeCEMPlanner`` in fp32 and
    with ``precision="bf16"``, at the "small" and "paper" sizes of 2 (same work, one
-   particle, all iterations).
+   particle, all iterations). At the paper size also the achieved GFLOP/s of the MLP's
+   products in each of the four, against the matmul peak of its precision (fp32 or bf16)
+   measured once in every round of calls.
 4. The paper configuration of ``SafeCEMPlanner`` with 20 particles (TSinf) and SAVED's terminal
    value (``EnsembleValue``, 5 members, 3 x 500), in fp32 and in bf16, calls taken in turn:
    achieved GFLOP/s of the matrix products (counted from the layer shapes, padded rows
@@ -48,10 +51,13 @@ It prints a table and, last, one JSON line with ``speedup_small``, ``speedup_pap
 of the median times) and ``peak_fraction``, and ``speedup_*_paired``, the median of the
 per-round ratios of neighbouring calls (less sensitive to bursts of load on a shared CPU), the
 user-style ratios ``user_small_speedup``, ``user_paper_bf16_vs_fp32_stock``,
-``user_paper_bf16_vs_autocast_stock`` (and ``*_paired``), and the paper configuration's
-``paper_config_bf16_speedup``, ``peak_fraction_bf16``; with ``--out`` it also writes the rows
-and the summary as JSON. The load average of the machine (``/proc/loadavg``) is recorded at
-the start and the end. Targets on the development CPU: ``speedup_small >= 3``,
+``user_paper_bf16_vs_autocast_stock`` (and ``*_paired``), ``user_paper_peak_fraction_fp32`` /
+``_bf16`` (``SafeCEMPlanner``'s), and the paper configuration's ``paper_config_bf16_speedup``,
+``peak_fraction_bf16``; with ``--out`` it also writes the rows and the summary as JSON.
+``--sections`` runs some of the sections (``rollout``, ``planner``, ``user``, ``paper_config``,
+``layers``, ``precision``: 1-5 above, the last two being 5's two parts); the summary then has
+the keys of these only. ``--threads`` sets torch's intra-op threads. The load average of the
+machine (``/proc/loadavg``) is recorded at the start and the end. Targets on the development CPU: ``speedup_small >= 3``,
 ``speedup_paper >= 1.3``, ``peak_fraction >= 0.6``; ``user_small_speedup >= 3``,
 ``user_paper_bf16_vs_fp32_stock >= 2.5``, ``user_paper_bf16_vs_autocast_stock >= 1.3``,
 ``paper_config_bf16_speedup >= 3``.
