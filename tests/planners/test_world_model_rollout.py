@@ -255,3 +255,15 @@ def test_plain_sequential_gives_the_module_numbers_for_any_input_layout(shape, c
     other = torch.randn(*shape[:-1], 2)
     with torch.no_grad():
         assert torch.equal(plain_sequential(mlp, 2)(x, other), mlp(x, other))
+
+
+@pytest.mark.filterwarnings("ignore::DeprecationWarning")  # torch.jit, imported by compile()
+def test_compiled_modules_are_called_not_bypassed():
+    env = UserEnv()
+    begin = _planner(env)._expand(_start(env), 4)
+    reward = env.world_model.module[1]
+    reward.module.compile()  # its call runs the compiled code, not its forward
+    step = _planner(env)._step_fn(begin)
+    assert isinstance(step, WorldModelStep) and step._calls[1][2] is reward.module
+    reward.compile()  # the TensorDictModule's own call is compiled: the env's _step runs it
+    assert not isinstance(_planner(env)._step_fn(begin), WorldModelStep)

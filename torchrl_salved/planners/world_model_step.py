@@ -36,7 +36,8 @@ _INPLACE = {nn.SiLU: torch._C._nn.silu_, nn.ReLU: torch.relu_, nn.Tanh: torch.ta
 
 
 def _no_hooks(module: nn.Module) -> bool:
-    return not (module._forward_hooks or module._forward_pre_hooks)
+    """No forward hooks, and not compiled (``module.compile()``: its call runs the compiled code)."""
+    return not (module._forward_hooks or module._forward_pre_hooks or module._compiled_call_impl is not None)
 
 
 def _no_global_hooks() -> bool:
