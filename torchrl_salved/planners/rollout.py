@@ -15,11 +15,11 @@ Two engines give the same numbers (tested bit for bit):
   ``env._step`` loop, the last is the fastest when the model is cheap), or, for a plain
   TorchRL world-model env, its modules called on the tensors directly
   (:func:`~torchrl_salved.planners.world_model_step.world_model_step`, made by
-  :func:`make_step`; the state kept in a dict of tensors from step to step). The keys the env returns that are in its observation or state spec are
-  carried to the next step (:func:`carry_keys`); every other key of the start (a stateless
-  env's extra state, the ensemble ``member`` index) stays as it was. Rewards after the first
-  termination (:func:`termination_keys`) are masked and the carried state is frozen from that
-  step on.
+  :func:`make_step`; the state kept in a dict of tensors from step to step). The keys the
+  env returns that are in its observation or state spec are carried to the next step
+  (:func:`carry_keys`); every other key of the start (a stateless env's extra state, the
+  ensemble ``member`` index) stays as it was. Rewards after the first termination
+  (:func:`termination_keys`) are masked and the carried state is frozen from that step on.
 
 Under ``precision="bf16"`` the steps run in the planner's precision context and their floating
 outputs are cast back to their spec dtypes (:func:`spec_dtypes`).

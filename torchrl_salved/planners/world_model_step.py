@@ -51,8 +51,8 @@ def plain_sequential(module: nn.Module, num_inputs: int, bf16: bool = False):
     last dim; no reshaped output) of exact ``nn.Linear``, ``nn.SiLU``, ``nn.ReLU``,
     ``nn.Tanh``, ``nn.Sigmoid`` and ``nn.Identity`` layers without hooks: the same calls
     (the products ``F.linear`` makes, and the activations, in place on the fresh output of a
-    product), without the module calls. Parameters are read now; with ``bf16`` they are copied to bfloat16,
-    the input is cast to it and the output is bf16.
+    product), without the module calls. Parameters are read now; with ``bf16`` they are
+    copied to bfloat16, the input is cast to it and the output is bf16.
     """
     kind = type(module)
     if kind is MLP:
