@@ -689,7 +689,7 @@ def rollout_section(sizes: dict, args: Args, rows: list) -> None:
 def planner_section(sizes: dict, args: Args, rows: list) -> dict:
     """Section 2: ``CEMPlanner`` against ``SafeCEMPlanner`` on the ensemble env; the summary keys."""
     print(f"\n{'size':8s} {'planner':26s} {'median ms':>10s} {'min ms':>9s} {'SafeCEM speedup':>16s}")
-    speedups = {}
+    out = {}
     for name, size in sizes.items():
         env, start = make_model_env(size["hidden"], args.seed, size["members"])
         times = planner_times(env, start, size, args)
@@ -697,27 +697,18 @@ def planner_section(sizes: dict, args: Args, rows: list) -> dict:
         for how, (t, t_min, _) in times.items():
             print(f"{name:8s} {how:26s} {t * 1e3:10.1f} {t_min * 1e3:9.1f} {t / ours:15.2f}x")
             rows.append(dict(section="planner", size=name, method=how, seconds=t, seconds_min=t_min, **size))
-        speedups[name] = times["CEMPlanner (autograd on)"][0] / ours
-        speedups[name + "_no_grad"] = times["CEMPlanner (no_grad)"][0] / ours
-        speedups[name + "_min"] = times["CEMPlanner (autograd on)"][1] / times["SafeCEMPlanner"][1]
-        speedups[name + "_paired"] = paired_ratio(times, "CEMPlanner (autograd on)", "SafeCEMPlanner")
+        if name == "small_E5":
+            continue
+        stock = times["CEMPlanner (autograd on)"]
+        out[f"speedup_{name}"] = stock[0] / ours
+        out[f"speedup_{name}_vs_no_grad"] = times["CEMPlanner (no_grad)"][0] / ours
+        out[f"speedup_{name}_of_min_times"] = stock[1] / times["SafeCEMPlanner"][1]
+        out[f"speedup_{name}_paired"] = paired_ratio(times, "CEMPlanner (autograd on)", "SafeCEMPlanner")
         # the best any planner could do on this model: the stock time over the model floor
-        speedups[name + "_bound"] = times["CEMPlanner (autograd on)"][0] / times["model alone (floor)"][0]
+        out[f"speedup_{name}_bound"] = stock[0] / times["model alone (floor)"][0]
         if "SafeCEMPlanner bf16" in times:
-            speedups[name + "_bf16"] = ours / times["SafeCEMPlanner bf16"][0]
-    return dict(
-        speedup_small=speedups["small"],
-        speedup_paper=speedups["paper"],
-        speedup_small_vs_no_grad=speedups["small_no_grad"],
-        speedup_paper_vs_no_grad=speedups["paper_no_grad"],
-        speedup_small_of_min_times=speedups["small_min"],
-        speedup_small_paired=speedups["small_paired"],
-        speedup_paper_paired=speedups["paper_paired"],
-        speedup_paper_of_min_times=speedups["paper_min"],
-        speedup_small_bound=speedups["small_bound"],
-        speedup_paper_bound=speedups["paper_bound"],
-        paper_bf16_speedup=speedups["paper_bf16"],
-    )
+            out[f"{name}_bf16_speedup"] = ours / times["SafeCEMPlanner bf16"][0]
+    return out
 
 
 def user_section(sizes: dict, args: Args, rows: list) -> dict:
@@ -728,7 +719,7 @@ def user_section(sizes: dict, args: Args, rows: list) -> dict:
         f"\n{'size':8s} {'user-style model (no tensor step)':34s} {'median ms':>10s} {'min ms':>9s} "
         f"{'vs SafeCEM bf16':>16s}"
     )
-    user, fractions = {}, []
+    out, fractions = {}, []
     for name in ("small", "paper"):
         size = sizes[name]
         env, start = make_user_env(size["hidden"], args.seed)
@@ -740,12 +731,14 @@ def user_section(sizes: dict, args: Args, rows: list) -> dict:
             print(f"{name:8s} {how:34s} {t * 1e3:10.1f} {t_min * 1e3:9.1f} {t / fast:15.2f}x")
             rows.append(dict(section="user_planner", size=name, method=how, seconds=t, seconds_min=t_min, **size))
         stock, stock_ac = "CEMPlanner fp32", "CEMPlanner autocast bf16"
-        for ours in ("SafeCEMPlanner fp32", "SafeCEMPlanner bf16"):
-            tag = ours.split()[-1]
-            user[f"{name}_{tag}_vs_fp32_stock"] = times[stock][0] / times[ours][0]
-            user[f"{name}_{tag}_vs_fp32_stock_paired"] = paired_ratio(times, stock, ours)
-            user[f"{name}_{tag}_vs_autocast_stock"] = times[stock_ac][0] / times[ours][0]
-            user[f"{name}_{tag}_vs_autocast_stock_paired"] = paired_ratio(times, stock_ac, ours)
+        if name == "small":
+            out["user_small_speedup"] = times[stock][0] / times["SafeCEMPlanner fp32"][0]
+            out["user_small_speedup_paired"] = paired_ratio(times, stock, "SafeCEMPlanner fp32")
+        else:
+            for slow, tag in ((stock, "fp32_stock"), (stock_ac, "autocast_stock")):
+                out[f"user_paper_bf16_vs_{tag}"] = times[slow][0] / times["SafeCEMPlanner bf16"][0]
+                out[f"user_paper_bf16_vs_{tag}_paired"] = paired_ratio(times, slow, "SafeCEMPlanner bf16")
+            out["user_paper_fp32_vs_fp32_stock"] = times[stock][0] / times["SafeCEMPlanner fp32"][0]
         if peaks is not None:
             # the MLP's products of one call: iterations x H steps of N rows
             gflop = args.optim_steps * args.planning_horizon * user_model_flops(env, size["candidates"]) / 1e9
@@ -768,15 +761,6 @@ def user_section(sizes: dict, args: Args, rows: list) -> dict:
                     f"of the {f['precision']} matmul peak (median {f['peak_gflops']:.1f} GFLOP/s)"
                 )
                 rows.append(dict(section="user_peak", size=name, gflop=gflop, **f))
-    out = dict(
-        user_small_speedup=user["small_fp32_vs_fp32_stock"],
-        user_small_speedup_paired=user["small_fp32_vs_fp32_stock_paired"],
-        user_paper_bf16_vs_fp32_stock=user["paper_bf16_vs_fp32_stock"],
-        user_paper_bf16_vs_fp32_stock_paired=user["paper_bf16_vs_fp32_stock_paired"],
-        user_paper_bf16_vs_autocast_stock=user["paper_bf16_vs_autocast_stock"],
-        user_paper_bf16_vs_autocast_stock_paired=user["paper_bf16_vs_autocast_stock_paired"],
-        user_paper_fp32_vs_fp32_stock=user["paper_fp32_vs_fp32_stock"],
-    )
     for f in fractions:
         if f["method"].startswith("SafeCEMPlanner"):
             out[f"user_paper_peak_fraction_{f['precision']}"] = f["peak_fraction"]
