@@ -33,7 +33,9 @@ with 3 hidden swish layers, its input standardiser at the identity, on Pointbot 
    observation, and a sparse reward module), no tensor step. ``CEMPlanner`` in fp32 and under
    ``torch.autocast("cpu", dtype=torch.bfloat16)`` against ``SafeCEMPlanner`` in fp32 and
    with ``precision="bf16"``, at the "small" and "paper" sizes of 2 (same work, one
-   particle, all iterations). At the paper size also the achieved GFLOP/s of the MLP's
+   particle, all iterations), and the model floor of the call (the ``iterations x H``
+   steps of the MLP's layers, as functional calls, and of the reward module, alone). At the
+   paper size also the achieved GFLOP/s of the MLP's
    products in each of the four, against the matmul peak of its precision (fp32 or bf16)
    measured once in every round of calls.
 4. The paper configuration of ``SafeCEMPlanner`` with 20 particles (TSinf) and SAVED's terminal
@@ -275,6 +277,19 @@ def user_planner_times(env, start, size: dict, args: Args, repeats: int, peaks: 
         "SafeCEMPlanner fp32": lambda: ours["fp32"](start.clone()),
         "SafeCEMPlanner bf16": lambda: ours["bf16"](start.clone()),
     }
+    run, reward = plain_sequential(env.world_model[0].module, 2), env.world_model[1].module
+    obs0 = start.get("observation").expand(n, 1, start.get("observation").shape[-1])
+    action = torch.zeros(n, 1, 2)
+
+    def model_only():  # the iterations x H model steps of a call, nothing else (as SafeCEM runs them)
+        with torch.inference_mode():
+            for _ in range(it):
+                obs = obs0
+                for _ in range(h):
+                    obs = run(obs, action)
+                    reward(obs)
+
+    fns["model alone (floor)"] = model_only
     dtypes = {"fp32": torch.float32, "bf16": torch.bfloat16}
     for precision in peaks or {}:
         fns[f"peak {precision}"] = lambda precision=precision: peaks[precision].append(
@@ -734,6 +749,8 @@ def user_section(sizes: dict, args: Args, rows: list) -> dict:
         if name == "small":
             out["user_small_speedup"] = times[stock][0] / times["SafeCEMPlanner fp32"][0]
             out["user_small_speedup_paired"] = paired_ratio(times, stock, "SafeCEMPlanner fp32")
+            # the best any planner could do on this model: the stock time over the model floor
+            out["user_small_bound"] = times[stock][0] / times["model alone (floor)"][0]
         else:
             for slow, tag in ((stock, "fp32_stock"), (stock_ac, "autocast_stock")):
                 out[f"user_paper_bf16_vs_{tag}"] = times[slow][0] / times["SafeCEMPlanner bf16"][0]
@@ -742,7 +759,7 @@ def user_section(sizes: dict, args: Args, rows: list) -> dict:
         if peaks is not None:
             # the MLP's products of one call: iterations x H steps of N rows
             gflop = args.optim_steps * args.planning_horizon * user_model_flops(env, size["candidates"]) / 1e9
-            for how in times:
+            for how in (stock, stock_ac, "SafeCEMPlanner fp32", "SafeCEMPlanner bf16"):
                 precision = "fp32" if how.endswith("fp32") else "bf16"
                 per_round = [gflop / t / p for t, p in zip(times[how][2], peaks[precision])]
                 fractions.append(
