@@ -388,29 +388,34 @@ class ExperimentConfig:
 # at the first refit; fast 30 x 40 = 1,200, then 5 x 40 = 200 (5 x 47 = 235 at iteration 20);
 # quick (10 demos) 2 x 4 = 8, then 1 x 5 = 5.
 
-PAPER = ExperimentConfig()
-"""Every number of SPEC.md. Seconds per planning step on a CPU: meant for a GPU. Value fits:
-9,390 Adam steps first, then 15 x ceil(rows / 32), for both methods."""
+SPEC = ExperimentConfig()
+"""Every number of SPEC.md, all in fp32: the base of every preset."""
+
+PAPER = replace(SPEC, planner=replace(SPEC.planner, precision="bf16"))
+"""Every number of SPEC.md, planning in bf16 (``planner.precision``; 2.6-3.4x faster than fp32 at
+this size on an AMX-BF16 CPU, and no loss in the loop at the ``fast`` size: README, Precision);
+the fits stay fp32. Seconds per planning step on a CPU: meant for a GPU. Value fits: 9,390 Adam
+steps first, then 15 x ceil(rows / 32), for both methods."""
 
 FAST = replace(
-    PAPER,
-    dynamics=replace(PAPER.dynamics, hidden=128, batch_size=256, epochs=5),
-    value=replace(PAPER.value, hidden=128, batch_size=256, first_epochs=30, epochs=5),
-    planner=replace(PAPER.planner, num_candidates=100, top_k=10, num_particles=5, optim_steps=3),
-    train=replace(PAPER.train, iterations=20, threads=1),
+    SPEC,
+    dynamics=replace(SPEC.dynamics, hidden=128, batch_size=256, epochs=5),
+    value=replace(SPEC.value, hidden=128, batch_size=256, first_epochs=30, epochs=5),
+    planner=replace(SPEC.planner, num_candidates=100, top_k=10, num_particles=5, optim_steps=3),
+    train=replace(SPEC.train, iterations=20, threads=1),
 )
 """CPU-sized: minutes for one run of one task on one core (timings in the README, Presets). Value
 fits: 1,200 Adam steps first, then 5 x ceil(rows / 256) (200-235), for both methods."""
 
 QUICK = replace(
-    PAPER,
-    env=replace(PAPER.env, num_demos=10),
-    dynamics=replace(PAPER.dynamics, num_members=2, hidden=16, depth=2, batch_size=256, epochs=1),
-    value=replace(PAPER.value, hidden=16, depth=2, batch_size=256, first_epochs=2, epochs=1, num_members=2),
-    lyapunov=replace(PAPER.lyapunov, n_v=2),
-    safe_set=replace(PAPER.safe_set, capacity=5_000),
-    planner=replace(PAPER.planner, planning_horizon=5, num_candidates=20, top_k=2, num_particles=2, optim_steps=2),
-    train=replace(PAPER.train, iterations=2, threads=1),
+    SPEC,
+    env=replace(SPEC.env, num_demos=10),
+    dynamics=replace(SPEC.dynamics, num_members=2, hidden=16, depth=2, batch_size=256, epochs=1),
+    value=replace(SPEC.value, hidden=16, depth=2, batch_size=256, first_epochs=2, epochs=1, num_members=2),
+    lyapunov=replace(SPEC.lyapunov, n_v=2),
+    safe_set=replace(SPEC.safe_set, capacity=5_000),
+    planner=replace(SPEC.planner, planning_horizon=5, num_candidates=20, top_k=2, num_particles=2, optim_steps=2),
+    train=replace(SPEC.train, iterations=2, threads=1),
 )
 """A smoke run of a few seconds: tiny networks, two iterations. Value fits: 8 Adam steps first,
 then 5, for both methods."""
