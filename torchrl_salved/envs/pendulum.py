@@ -28,7 +28,7 @@ from torchrl.envs import EnvBase
 
 from torchrl_salved.envs.pointbot import TENSOR_STEP_KEYS, StepTensors
 from torchrl_salved.envs.stateless import seeded_generator, set_task_specs
-from torchrl_salved.envs.teacher import demo_accepted, lqr_gains
+from torchrl_salved.envs.teacher import accepted_rollouts, lqr_gains
 from torchrl_salved.validation import check_finite, check_int
 
 __all__ = [
@@ -293,18 +293,9 @@ def collect_pendulum_demos(
     check_int("collect_pendulum_demos", "num_demos", num_demos)
     env = PendulumDynamicsEnv(max_steps=max_steps, batch_size=(num_demos,), device=device, seed=seed)
     teacher = PendulumTeacher(action_noise=action_noise, generator=torch.Generator().manual_seed(seed + 1))
-    accepted, drawn = [], 0
-    for _ in range(max_attempts):
-        rollout = env.rollout(max_steps, teacher, auto_reset=True)
-        drawn += num_demos
-        ok = demo_accepted(rollout, in_goal)
-        accepted.append(rollout[ok])
-        if sum(a.shape[0] for a in accepted) >= num_demos:
-            break
-    else:
-        got = sum(a.shape[0] for a in accepted)
-        raise RuntimeError(f"collect_pendulum_demos: only {got} of {num_demos} accepted after {drawn} rollouts")
-    demos = torch.cat(accepted, 0)[:num_demos]
+    demos, drawn, _ = accepted_rollouts(
+        env, teacher, max_steps, num_demos, in_goal, max_attempts, "collect_pendulum_demos"
+    )
     demos.set_non_tensor("attempts", drawn)
     return demos
 

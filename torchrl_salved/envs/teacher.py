@@ -145,6 +145,35 @@ def demo_accepted(rollout: TensorDictBase, in_goal) -> torch.Tensor:
     )
 
 
+def accepted_rollouts(env, policy, steps: int, num_demos: int, in_goal, max_attempts: int, owner: str):
+    """Roll ``policy`` out in ``env`` (batch ``[B]``, ``steps`` steps) round after round until
+    ``num_demos`` rollouts pass :func:`demo_accepted`.
+
+    Returns:
+        tuple: the first ``num_demos`` accepted rollouts ``[num_demos, steps]``, the number of
+        rollouts drawn, and the number drawn up to and including the ``num_demos``-th accepted one.
+
+    Raises:
+        RuntimeError: naming ``owner``, if fewer than ``num_demos`` are accepted in ``max_attempts`` rounds.
+    """
+    batch = env.batch_size[0]
+    accepted, drawn = [], 0
+    for _ in range(max_attempts):
+        rollout = env.rollout(steps, policy, auto_reset=True)
+        drawn += batch
+        ok = demo_accepted(rollout, in_goal)
+        accepted.append(rollout[ok])
+        if sum(a.shape[0] for a in accepted) >= num_demos:
+            break
+    else:
+        got = sum(a.shape[0] for a in accepted)
+        raise RuntimeError(f"{owner}: only {got} of {num_demos} demos accepted after {drawn} rollouts")
+    n_before = sum(a.shape[0] for a in accepted[:-1])
+    last_ok = ok.nonzero().squeeze(-1)
+    until_last = drawn - batch + int(last_ok[num_demos - n_before - 1]) + 1
+    return torch.cat(accepted, 0)[:num_demos], drawn, until_last
+
+
 def collect_demonstrations(
     layout: int | str,
     num_demos: int = 100,
@@ -192,21 +221,8 @@ def collect_demonstrations(
     batch = num_demos if batch is None else batch
     env = PointBotEnv(layout, batch_size=(batch,), device=device, seed=seed, **(env_kwargs or {}))
     teacher = LQRTeacher(layout, horizon=env.max_steps, generator=torch.Generator().manual_seed(seed + 1))
-    accepted, drawn = [], 0
-    for _ in range(max_attempts):
-        rollout = env.rollout(env.max_steps, teacher, auto_reset=True)
-        drawn += batch
-        ok = demo_accepted(rollout, in_goal)
-        accepted.append(rollout[ok])
-        if sum(a.shape[0] for a in accepted) >= num_demos:
-            break
-    else:
-        got = sum(a.shape[0] for a in accepted)
-        raise RuntimeError(f"collect_demonstrations: only {got} of {num_demos} demos accepted after {drawn} rollouts")
-    demos = torch.cat(accepted, 0)[:num_demos]
-    # attempts until the num_demos-th acceptance, counted exactly
-    n_before = sum(a.shape[0] for a in accepted[:-1])
-    last_ok = ok.nonzero().squeeze(-1)
-    attempts = drawn - batch + int(last_ok[num_demos - n_before - 1]) + 1
+    demos, _, attempts = accepted_rollouts(
+        env, teacher, env.max_steps, num_demos, in_goal, max_attempts, "collect_demonstrations"
+    )
     demos.set_non_tensor("attempts", attempts)
     return demos
