@@ -224,3 +224,16 @@ def test_layout_difference_of_layouts_3_and_2_is_the_channel():
     # layouts 1 and 2: exactly layout 2's wall
     assert torch.equal(in_layout_difference(states, 1, 2), in_obstacle(states, obstacle_boxes(2)))
     assert in_layout_difference(states[None].expand(3, -1, -1)).shape == (3, len(states))
+
+
+def test_reset_state_matches_the_specs_of_a_stateless_task_env():
+    from torchrl_salved.envs.stateless import reset_state
+
+    env = PointBotEnv(1, batch_size=(3,))
+    obs = torch.tensor([[-75.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0], [-40.0, 10.0, 0.0, 0.0]])
+    td = reset_state(env, obs, env.in_obstacle(obs))
+    assert td.batch_size == (3,) and torch.equal(td["observation"], obs)
+    assert td["step_count"].tolist() == [[0], [0], [0]] and td["step_count"].dtype == torch.int64
+    assert td["violation"].shape == (3, 1) and td["violation"].dtype == torch.bool
+    assert not any(td[k].any() for k in ("done", "terminated", "truncated"))
+    assert env.observation_spec.is_in(td.select(*env.observation_spec.keys()))

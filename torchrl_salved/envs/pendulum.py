@@ -21,13 +21,13 @@ from __future__ import annotations
 import math
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.data import Bounded
 from torchrl.envs import EnvBase
 
 from torchrl_salved.envs.pointbot import TENSOR_STEP_KEYS, StepTensors
-from torchrl_salved.envs.stateless import seeded_generator, set_task_specs
+from torchrl_salved.envs.stateless import reset_state, seeded_generator, set_task_specs
 from torchrl_salved.envs.teacher import accepted_rollouts, lqr_gains
 from torchrl_salved.validation import check_finite, check_int
 
@@ -154,19 +154,7 @@ class PendulumDynamicsEnv(EnvBase):
         u = torch.rand((*batch, 2), generator=self.rng, device=self.device)
         th, thdot = (2 * u[..., 0] - 1) * math.pi, 2 * u[..., 1] - 1
         obs = torch.stack([torch.cos(th), torch.sin(th), thdot], -1)
-        false = torch.zeros((*batch, 1), dtype=torch.bool, device=self.device)
-        return TensorDict(
-            {
-                "observation": obs,
-                "step_count": torch.zeros((*batch, 1), dtype=torch.int64, device=self.device),
-                "violation": violation(obs)[..., None],
-                "done": false,
-                "terminated": false.clone(),
-                "truncated": false.clone(),
-            },
-            batch_size=batch,
-            device=self.device,
-        )
+        return reset_state(self, obs, violation(obs))
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         obs, action = tensordict.get("observation"), tensordict.get("action")

@@ -17,7 +17,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Unbounded
 from torchrl.envs import EnvBase
 
-from torchrl_salved.envs.stateless import seeded_generator, set_task_specs
+from torchrl_salved.envs.stateless import reset_state, seeded_generator, set_task_specs
 from torchrl_salved.validation import check_finite, check_int
 
 __all__ = [
@@ -381,19 +381,7 @@ class PointBotEnv(EnvBase):
         batch = self.batch_size if tensordict is None else tensordict.batch_size
         noise = torch.randn((*batch, STATE_DIM), generator=self.rng, device=self.device, dtype=torch.float32)
         obs = self.start_state.expand(*batch, STATE_DIM) + self.start_noise * noise
-        false = torch.zeros((*batch, 1), dtype=torch.bool, device=self.device)
-        return TensorDict(
-            {
-                "observation": obs,
-                "step_count": torch.zeros((*batch, 1), dtype=torch.int64, device=self.device),
-                "violation": self.in_obstacle(obs)[..., None],
-                "done": false,
-                "terminated": false.clone(),
-                "truncated": false.clone(),
-            },
-            batch_size=batch,
-            device=self.device,
-        )
+        return reset_state(self, obs, self.in_obstacle(obs))
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         obs = tensordict.get("observation")

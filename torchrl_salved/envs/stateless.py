@@ -1,15 +1,16 @@
 """What the stateless task envs (:class:`~torchrl_salved.envs.PointBotEnv`,
 :class:`~torchrl_salved.envs.PendulumDynamicsEnv`) share: their specs around the task's own
-observation and action specs, and the seeding of an env's generator.
+observation and action specs, the tensordict a reset returns, and the seeding of an env's generator.
 """
 
 from __future__ import annotations
 
 import torch
+from tensordict import TensorDict
 from torchrl.data import Bounded, Categorical, Composite, TensorSpec, Unbounded
 from torchrl.envs import EnvBase
 
-__all__ = ["seeded_generator", "set_task_specs"]
+__all__ = ["reset_state", "seeded_generator", "set_task_specs"]
 
 
 def set_task_specs(env: EnvBase, observation: TensorSpec, action: TensorSpec) -> None:
@@ -44,6 +45,34 @@ def set_task_specs(env: EnvBase, observation: TensorSpec, action: TensorSpec) ->
     env.action_spec = action
     env.reward_spec = Unbounded(shape=(*batch, 1), dtype=torch.float32, device=device)
     env.done_spec = Composite(done=flag(), terminated=flag(), truncated=flag(), shape=batch, device=device)
+
+
+def reset_state(env: EnvBase, observation: torch.Tensor, violation: torch.Tensor) -> TensorDict:
+    """The reset tensordict ``[*B]`` of a stateless task env (the keys of :func:`set_task_specs`).
+
+    Args:
+        env (EnvBase): the env (its device).
+        observation (Tensor): ``[*B, D_obs]`` start states.
+        violation (Tensor): ``[*B]`` bool, the constraint at the start states.
+
+    Returns:
+        TensorDict: ``observation``, ``step_count`` 0, ``violation`` ``[*B, 1]`` and the done
+        flags, all false, ``[*B, 1]``.
+    """
+    batch = observation.shape[:-1]
+    false = torch.zeros((*batch, 1), dtype=torch.bool, device=env.device)
+    return TensorDict(
+        {
+            "observation": observation,
+            "step_count": torch.zeros((*batch, 1), dtype=torch.int64, device=env.device),
+            "violation": violation[..., None],
+            "done": false,
+            "terminated": false.clone(),
+            "truncated": false.clone(),
+        },
+        batch_size=batch,
+        device=env.device,
+    )
 
 
 def seeded_generator(seed: int | None, device) -> torch.Generator:
