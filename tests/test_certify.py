@@ -11,6 +11,7 @@ condition fails exactly on the shell ``1 < ||x|| < sqrt(w)`` and the verified le
 import csv
 import json
 import math
+import os
 from dataclasses import fields, replace
 
 import pytest
@@ -441,6 +442,22 @@ def test_run_models_rebuild_the_trained_value(tiny_runs):
     assert salved.transitions.shape[0] == state["buffer"].shape[0]
     assert salved.safe_set.contains(salved.transitions["observation"][:5]).all()
     assert main([str(tiny_runs["salved"]) + "-missing"]) == 2
+
+
+def test_certify_refuses_a_run_folder_in_use_and_leaves_it_untouched(tiny_runs, capsys):
+    from torchrl_salved.run_dir import LOCK, RunFolder
+
+    run = tiny_runs["saved"]
+    before = {p.name: p.stat().st_mtime_ns for p in run.iterdir() if p.name != LOCK}
+    argv = [str(run), "--samples", "8", "--starts", "1", "--steps", "1", "--no-figure"]
+    with RunFolder.acquire(run):  # a training run holds the folder
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert f"in use by pid {os.getpid()}" in err and len(err.strip().splitlines()) == 1
+    assert {p.name: p.stat().st_mtime_ns for p in run.iterdir() if p.name != LOCK} == before
+    assert main(argv) == 0  # released: certify runs, and releases the folder in turn
+    with RunFolder.acquire(run):
+        pass
 
 
 def test_cli_refusals_are_one_line(tiny_runs, tmp_path, capsys):

@@ -184,24 +184,11 @@ class RunFolder:
                 )
         try:
             path.mkdir(parents=True, exist_ok=True)
-            lock_fd = os.open(path / LOCK, os.O_RDWR | os.O_CREAT, 0o644)
         except OSError as err:
             raise RunRefused(
                 f"{owner}: cannot create the run folder {path} ({err.strerror or err}); check --logdir"
             ) from None
-        if fcntl is not None:
-            try:
-                fcntl.flock(lock_fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except OSError:
-                pid = os.read(lock_fd, 32).decode(errors="replace").strip() or "unknown"
-                os.close(lock_fd)
-                raise RunRefused(
-                    f"{owner}: run folder {path} is in use by pid {pid}; wait for that run to "
-                    "finish or choose another --run-name"
-                ) from None
-        os.ftruncate(lock_fd, 0)
-        os.pwrite(lock_fd, f"{os.getpid()}\n".encode(), 0)
-        folder = cls(path, lock_fd)
+        folder = cls(path, _take_lock(path, owner, "choose another --run-name"))
         if is_run_folder(path):  # ours and locked: a temporary file is a dead writer's (a kill mid-write)
             for stale in path.rglob(".*.tmp"):
                 stale.unlink(missing_ok=True)
@@ -221,6 +208,19 @@ class RunFolder:
                 folder.release()
                 raise RunRefused(f"{owner}: cannot write into the run folder {path} ({err.strerror or err})") from None
         return folder
+
+    @classmethod
+    def lock_existing(cls, path, *, owner: str) -> RunFolder:
+        """Hold the lock of the existing folder ``path`` (a reader that writes into a run folder).
+
+        Nothing is created, marked or removed but :data:`LOCK`'s pid: the lock only keeps a
+        training run, or another such reader, out of the folder meanwhile.
+
+        Raises:
+            RunRefused: the folder is not writable or is in use by another process (its pid named).
+        """
+        path = Path(path)
+        return cls(path, _take_lock(path, owner, "try again when it is done"))
 
     def clear(self) -> None:
         """Remove everything in the folder but the marker and the lock (a run with no checkpoint)."""
@@ -245,6 +245,26 @@ class RunFolder:
 
     def __exit__(self, *exc) -> None:
         self.release()
+
+
+def _take_lock(path: Path, owner: str, advice: str) -> int | None:
+    """Open :data:`LOCK` in ``path``, take its exclusive lock and write this pid into it."""
+    try:
+        lock_fd = os.open(path / LOCK, os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError as err:
+        raise RunRefused(f"{owner}: cannot write into the run folder {path} ({err.strerror or err})") from None
+    if fcntl is not None:
+        try:
+            fcntl.flock(lock_fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            pid = os.read(lock_fd, 32).decode(errors="replace").strip() or "unknown"
+            os.close(lock_fd)
+            raise RunRefused(
+                f"{owner}: run folder {path} is in use by pid {pid}; wait for that run to finish or {advice}"
+            ) from None
+    os.ftruncate(lock_fd, 0)
+    os.pwrite(lock_fd, f"{os.getpid()}\n".encode(), 0)
+    return lock_fd
 
 
 def read_config(run_dir, owner: str) -> ExperimentConfig:

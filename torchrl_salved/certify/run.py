@@ -15,6 +15,10 @@ ensemble, the safe set and the run's planner as the training loop does
   matplotlib is missing);
 - ``certificate_failures.pt``: the failing states ``[F, 4]``, to plot or to train on.
 
+While it writes, it holds the run folder's lock (:meth:`~torchrl_salved.run_dir.RunFolder.lock_existing`):
+a folder a training run still holds is refused ("in use by pid N") untouched, and a training
+run cannot start on the folder meanwhile. Files are replaced atomically.
+
 By default the controller is the run's own planner (its model, value, safe set and planner
 config; ``--num-candidates``/``--num-particles`` shrink it), the one-step dynamics is the true
 task (``--dynamics model`` uses the learned model, averaged over ``--num-draws`` successors), and the
@@ -52,7 +56,7 @@ from torchrl_salved.models.decrease import STATE_MARGINS
 from torchrl_salved.models.ensemble import ProbabilisticEnsemble
 from torchrl_salved.models.lyapunov import LyapunovValue
 from torchrl_salved.models.safe_set import SafeSet
-from torchrl_salved.run_dir import CHECKPOINT, load_checkpoint, read_config
+from torchrl_salved.run_dir import CHECKPOINT, RunFolder, atomic_write, atomic_write_text, load_checkpoint, read_config
 from torchrl_salved.validation import check_choice, check_finite, check_float, check_int
 
 __all__ = [
@@ -363,126 +367,133 @@ def certify_run(
     models = load_run_models(run_dir, device=device)
     if write:
         _check_writable(Path(run_dir))
-    if models.value is None:
-        raise RunRefused(f"certify_run: method {models.method!r} learns no value function; nothing to certify")
-    if level == "l_s":
-        if not isinstance(models.value, LyapunovValue):
-            raise RunRefused(f"certify_run: level 'l_s' needs a Lyapunov value; method {models.method!r} has none")
-        level = float(models.value.l_s.detach())
-    rows = models.transitions
-    demo = rows.get(DEMO_KEY).reshape(-1) if DEMO_KEY in rows.keys() else None
-    if demo is None or not demo.any():  # no row marked as a demo: every stored state
-        demo = torch.ones(rows.shape[0], dtype=torch.bool, device=device)
-    demo_states = torch.cat([rows.get("observation")[demo], rows.get(("next", "observation"))[demo]])
-    region = region_from_states(demo_states, pad=pad)
+        lock = RunFolder.lock_existing(run_dir, owner="certify_run")  # no training run writes meanwhile
+    try:
+        if models.value is None:
+            raise RunRefused(f"certify_run: method {models.method!r} learns no value function; nothing to certify")
+        if level == "l_s":
+            if not isinstance(models.value, LyapunovValue):
+                raise RunRefused(f"certify_run: level 'l_s' needs a Lyapunov value; method {models.method!r} has none")
+            level = float(models.value.l_s.detach())
+        rows = models.transitions
+        demo = rows.get(DEMO_KEY).reshape(-1) if DEMO_KEY in rows.keys() else None
+        if demo is None or not demo.any():  # no row marked as a demo: every stored state
+            demo = torch.ones(rows.shape[0], dtype=torch.bool, device=device)
+        demo_states = torch.cat([rows.get("observation")[demo], rows.get(("next", "observation"))[demo]])
+        region = region_from_states(demo_states, pad=pad)
 
-    planner = make_planner(
-        models.config,
-        _model_env(models, seed + 1, device),
-        models.value,
-        models.safe_set,
-        torch.Generator(device=device).manual_seed(seed + 2),
-        num_candidates=num_candidates,
-        num_particles=num_particles,
-    )
-    step_env = (
-        make_task_env(models.config, seed=seed + 3, device=device)
-        if dynamics == "task"
-        else _model_env(models, seed + 4, device)
-    )
-    condition = {"lam": lam, "margin": margin, "margin_weight": margin_weight}
-    name = models.method
-    cert = certify(
-        models.value,
-        planner,
-        step_env,
-        name=name,
-        level=level,
-        region=region,
-        num_samples=num_samples,
-        validation_samples=validation_samples,
-        num_draws=num_draws,
-        draws=draws,
-        delta=delta,
-        chunk_size=chunk_size,
-        generator=torch.Generator(device=device).manual_seed(seed),
-        **condition,
-    )
-    check = closed_loop_check(
-        models.value,
-        planner,
-        make_task_env(models.config, seed=seed + 5, device=device),
-        num_starts=num_starts,
-        steps=steps,
-        tolerance=tolerance,
-        name=name,
-    )
-    run_dir = Path(run_dir)
-    notes = []
-    figure_name = None
-    if figure and write:
-        title = (
-            f"{models.config.env.task} {name}, iteration {models.iteration}: "
-            f"holds on {cert.fraction:.1%}, c* = {cert.c_star:.3g}"
+        planner = make_planner(
+            models.config,
+            _model_env(models, seed + 1, device),
+            models.value,
+            models.safe_set,
+            torch.Generator(device=device).manual_seed(seed + 2),
+            num_candidates=num_candidates,
+            num_particles=num_particles,
         )
-        path = plot_certificate(
-            run_dir / FIGURE,
+        step_env = (
+            make_task_env(models.config, seed=seed + 3, device=device)
+            if dynamics == "task"
+            else _model_env(models, seed + 4, device)
+        )
+        condition = {"lam": lam, "margin": margin, "margin_weight": margin_weight}
+        name = models.method
+        cert = certify(
             models.value,
             planner,
             step_env,
-            region,
-            models.layout,
-            cert,
-            grid=grid,
+            name=name,
+            level=level,
+            region=region,
+            num_samples=num_samples,
+            validation_samples=validation_samples,
             num_draws=num_draws,
+            draws=draws,
+            delta=delta,
             chunk_size=chunk_size,
-            title=title,
+            generator=torch.Generator(device=device).manual_seed(seed),
             **condition,
         )
-        if path is None:
-            notes.append("figure skipped: matplotlib is not installed (pip install 'torchrl_salved[plot]')")
-        else:
-            figure_name = path.name
-    elapsed = time.perf_counter() - t0
-    report = {
-        "run": run_dir.name,
-        "iteration": models.iteration,
-        "method": models.method,
-        "task": models.config.env.task,
-        "options": {
-            "num_samples": num_samples,
-            "validation_samples": validation_samples or num_samples,
-            "delta": delta,
-            "num_starts": num_starts,
-            "steps": check.steps,
-            "num_draws": num_draws,
-            "draws": draws,
-            "dynamics": dynamics,
-            "pad": pad,
-            "seed": seed,
-            "tolerance": tolerance,
-            "level": level,
-            "num_candidates": planner.num_candidates,
-            "num_particles": planner.num_particles,
-            **condition,
-        },
-        "region": {"low": region[0].tolist(), "high": region[1].tolist()},
-        "selection_samples": cert.selection_samples,
-        "validation_samples": cert.validation_samples,
-        "certificate": cert.to_dict(),
-        "closed_loop": check.to_dict(),
-        "figure": figure_name,
-        "notes": notes,
-        "time_s": elapsed,
-    }
-    if write:
-        (run_dir / REPORT).write_text(json.dumps(report, indent=2))
-        torch.save(
-            {"failing_states": cert.failing_states.cpu(), "c_star": cert.c_star, "options": report["options"]},
-            run_dir / FAILURES,
+        check = closed_loop_check(
+            models.value,
+            planner,
+            make_task_env(models.config, seed=seed + 5, device=device),
+            num_starts=num_starts,
+            steps=steps,
+            tolerance=tolerance,
+            name=name,
         )
-        _append_row(run_dir / TABLE, report)
-    return RunCertificate(run_dir=run_dir, report=report, certificate=cert, closed_loop=check)
+        run_dir = Path(run_dir)
+        notes = []
+        figure_name = None
+        if figure and write:
+            title = (
+                f"{models.config.env.task} {name}, iteration {models.iteration}: "
+                f"holds on {cert.fraction:.1%}, c* = {cert.c_star:.3g}"
+            )
+            path = plot_certificate(
+                run_dir / FIGURE,
+                models.value,
+                planner,
+                step_env,
+                region,
+                models.layout,
+                cert,
+                grid=grid,
+                num_draws=num_draws,
+                chunk_size=chunk_size,
+                title=title,
+                **condition,
+            )
+            if path is None:
+                notes.append("figure skipped: matplotlib is not installed (pip install 'torchrl_salved[plot]')")
+            else:
+                figure_name = path.name
+        elapsed = time.perf_counter() - t0
+        report = {
+            "run": run_dir.name,
+            "iteration": models.iteration,
+            "method": models.method,
+            "task": models.config.env.task,
+            "options": {
+                "num_samples": num_samples,
+                "validation_samples": validation_samples or num_samples,
+                "delta": delta,
+                "num_starts": num_starts,
+                "steps": check.steps,
+                "num_draws": num_draws,
+                "draws": draws,
+                "dynamics": dynamics,
+                "pad": pad,
+                "seed": seed,
+                "tolerance": tolerance,
+                "level": level,
+                "num_candidates": planner.num_candidates,
+                "num_particles": planner.num_particles,
+                **condition,
+            },
+            "region": {"low": region[0].tolist(), "high": region[1].tolist()},
+            "selection_samples": cert.selection_samples,
+            "validation_samples": cert.validation_samples,
+            "certificate": cert.to_dict(),
+            "closed_loop": check.to_dict(),
+            "figure": figure_name,
+            "notes": notes,
+            "time_s": elapsed,
+        }
+        if write:
+            atomic_write_text(run_dir / REPORT, json.dumps(report, indent=2))
+            failures = {
+                "failing_states": cert.failing_states.cpu(),
+                "c_star": cert.c_star,
+                "options": report["options"],
+            }
+            atomic_write(run_dir / FAILURES, lambda path: torch.save(failures, path))
+            _append_row(run_dir / TABLE, report)
+        return RunCertificate(run_dir=run_dir, report=report, certificate=cert, closed_loop=check)
+    finally:
+        if write:
+            lock.release()
 
 
 def _check_writable(run_dir: Path) -> None:
