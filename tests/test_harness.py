@@ -129,6 +129,12 @@ def test_aggregate_gives_the_hand_computed_table(tmp_path):
     assert pair.intervals["cost"].mean == pytest.approx(-22.0 / 3)
     assert pair.intervals["cost"].half_width == pytest.approx(T_975_2 * 8.0 / 3.0, rel=1e-6)
     assert pair.diffs["cost_last"] == pytest.approx([-10.0, -2.0, -10.0])
+    # rates, paired: success 6/12 - 3/12, 9/12 - 3/12, 12/12 - 3/12; reached 9/12 - 9/12 twice,
+    # then 12/12 - 9/12; violations on the same iterations for both methods
+    assert pair.diffs["success"] == pytest.approx([0.25, 0.5, 0.75])
+    assert pair.diffs["reached"] == pytest.approx([0.0, 0.0, 0.25])
+    assert pair.diffs["violation"] == pytest.approx([0.0, 0.0, 0.0])
+    assert pair.intervals["success"].mean == pytest.approx(0.5)
 
 
 def test_report_tables_show_the_hand_computed_numbers(tmp_path):
@@ -141,7 +147,10 @@ def test_report_tables_show_the_hand_computed_numbers(tmp_path):
     # the layout difference: 0, 0.25, 0 -> mean 1/12, s = 0.144338, half = 0.358554
     assert "| pointbot2 | salved | 3 | 0.08 [-0.28, 0.44] | 1 of 3 |" in md
     assert "| pointbot2 | saved | 3 | 0.00 [0.00, 0.00] | 0 of 3 |" in md
-    assert "| pointbot2 | 3 | -7.3 [-18.8, 4.1] | -7.3 [-18.8, 4.1] |" in md
+    assert (
+        "| pointbot2 | 3 | -7.3 [-18.8, 4.1] | -7.3 [-18.8, 4.1] | 0.50 [-0.12, 1.12] | 0.08 [-0.28, 0.44] "
+        "| 0.00 [0.00, 0.00] |"
+    ) in md
     assert "Student t" in md
     rows = {(r["kind"], r["method"], r["metric"]): r for r in csv_rows(agg)}
     assert rows["method", "saved", "cost"]["mean"] == pytest.approx(233.5 / 3)

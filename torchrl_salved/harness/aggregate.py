@@ -44,8 +44,9 @@ DIFFERENCE_METRIC = "entered_layout_difference"
 """Rate of the episodes that entered where layouts 3 and 2 differ: a summary value only for
 runs whose rows have it (``pointbot2``, ``pointbot3``)."""
 
-PAIRED_METRICS = ("cost", "cost_last")
-"""Summary metrics compared seed by seed between two methods."""
+PAIRED_METRICS = SUMMARY_METRICS
+"""Summary metrics compared seed by seed between two methods: costs and the success, reached and
+violation rates (the rates show where a cost difference comes from: failed episodes cost 100)."""
 
 
 def _mean(values: Sequence[float]) -> float:

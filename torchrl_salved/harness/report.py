@@ -135,8 +135,9 @@ def markdown_report(agg: Aggregate, *, title: str = "Benchmark results", notes: 
             "",
             f"## {a} - {b}, paired by seed",
             "",
-            f"Per-seed difference of the mean iteration cost ({a} minus {b}; negative: {a} is "
-            f"cheaper), its mean and {pct} t interval over the seeds both finished.",
+            f"Per-seed difference of each summary value ({a} minus {b}; a negative cost: {a} is "
+            f"cheaper; a positive success or reached rate: {a} ends in or reaches the goal more "
+            f"often), its mean and {pct} t interval over the seeds both finished.",
             "",
             "| task | seeds | " + " | ".join(f"diff {h}" for h in heads) + " |",
             "|---|---:|" + "---:|" * len(heads),
