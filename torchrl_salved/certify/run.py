@@ -300,6 +300,7 @@ def certify_run(
     chunk_size: int | None = CertifyArgs.chunk_size,
     figure: bool = CertifyArgs.figure,
     write: bool = True,
+    lock: bool = True,
     device=None,
 ) -> RunCertificate:
     """Certify a finished run's value under its own planner; write the report into its folder.
@@ -334,6 +335,9 @@ def certify_run(
         chunk_size (int, optional): states per planning call. Default 256.
         figure (bool): write the heat map. Default True.
         write (bool): write ``certificate.json``, the CSV row and the failing states. Default True.
+        lock (bool): hold the run folder's lock while writing (refusing a folder in use). False
+            only for a caller that holds it already (the training loop's ``certify_every``).
+            Default True.
         device (torch.device, optional): Default CPU.
 
     Returns:
@@ -365,9 +369,11 @@ def certify_run(
     t0 = time.perf_counter()
     device = torch.device("cpu" if device is None else device)
     models = load_run_models(run_dir, device=device)
+    held = None
     if write:
         _check_writable(Path(run_dir))
-        lock = RunFolder.lock_existing(run_dir, owner="certify_run")  # no training run writes meanwhile
+        if lock:  # no training run writes meanwhile
+            held = RunFolder.lock_existing(run_dir, owner="certify_run")
     try:
         if models.value is None:
             raise RunRefused(f"certify_run: method {models.method!r} learns no value function; nothing to certify")
@@ -492,8 +498,8 @@ def certify_run(
             _append_row(run_dir / TABLE, report)
         return RunCertificate(run_dir=run_dir, report=report, certificate=cert, closed_loop=check)
     finally:
-        if write:
-            lock.release()
+        if held is not None:
+            held.release()
 
 
 def _check_writable(run_dir: Path) -> None:

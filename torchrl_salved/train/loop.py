@@ -533,7 +533,7 @@ def _train(cfg: ExperimentConfig, run_dir: Path, resume: bool, logger: str, task
         log.write(row)
         write_checkpoint(iteration + 1)
         if cfg.train.certify_every and (iteration + 1) % cfg.train.certify_every == 0:
-            certify_run(run_dir, num_samples=512, num_starts=2, figure=False, seed=seed, device=device)
+            certify_run(run_dir, num_samples=512, num_starts=2, figure=False, seed=seed, device=device, lock=False)
         bar.set_postfix(cost=row["cost"], success=row["success"])
 
     # --- figures ---
