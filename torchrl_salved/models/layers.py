@@ -132,10 +132,13 @@ class EnsembleMLP(nn.Module):
     the cache) blocking keeps each block's activations in cache (timed in
     ``benchmarks/planner_speed.py``)."""
 
-    bf16_block_rows: int = 512
+    bf16_block_rows: int = 800
     """Rows per member of one block in the bf16 path on CPU: bf16 products gain from more rows
-    than fp32 ones (on the development CPU, blocks of 512 rows beat blocks of 256 and one pass
-    at 1,600 and at 8,000 rows per member)."""
+    than fp32 ones. In the paper configuration's planning call (the dynamics at 1,600 rows per
+    member, one pass at 800; the terminal value at 8,000, in blocks) on the development CPU
+    (``benchmarks/bf16_blocks.py``, medians of 6 interleaved calls), 800 rows took 2.03-2.14 s
+    against 2.38 s at 512 and 2.69 s at 256; 1,200-2,400 and one pass at 8,000 were as fast or
+    slower (2.13-2.27 s) in three of four runs, 1,600 faster (1.85 s against 2.07) in one."""
 
     precision: str = "fp32"
     """Precision of the products without autograd: ``"fp32"`` (bf16 only under a bf16

@@ -1,0 +1,65 @@
+"""Block size of the bf16 path (``EnsembleMLP.bf16_block_rows``) in the paper configuration's call.
+
+One ``SafeCEMPlanner(precision="bf16")`` planning call of the paper configuration (the
+ensemble 5 x 3 x 500 at 400 candidates x 20 particles = 1,600 rows per member, the terminal
+``EnsembleValue`` 5 x 3 x 500 at 8,000 rows, H 15, 5 CEM iterations; the models of
+``planner_speed.py``), timed at each block size in turn, ``--rounds`` rounds; median and all
+times per size. Command (about a minute on one core)::
+
+    python benchmarks/bf16_blocks.py --sizes 256,512,800,1600,8000
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+from dataclasses import dataclass
+
+import torch
+from planner_speed import make_model_env
+
+from torchrl_salved.cli_args import parse_dataclass
+from torchrl_salved.models import EnsembleValue
+from torchrl_salved.models.layers import EnsembleMLP
+from torchrl_salved.planners import SafeCEMPlanner
+
+
+@dataclass
+class Args:
+    sizes: str = "256,512,800,1600,8000"
+    """block sizes to time (rows per member, comma separated)."""
+    rounds: int = 6
+    """calls per size, the sizes taken in turn."""
+    threads: int = 1
+    """torch intra-op threads."""
+
+
+def main() -> None:
+    args = parse_dataclass(Args, description=__doc__.splitlines()[0])
+    torch.set_num_threads(args.threads)
+    sizes = [int(s) for s in args.sizes.split(",")]
+    env, start = make_model_env(500, 0, 5)
+    value = EnsembleValue(4, num_members=5, hidden=500, depth=3)
+    planner = SafeCEMPlanner(
+        env, 15, 5, 400, 40, value=value, num_particles=20, min_variance=0.0, precision="bf16",
+        generator=torch.Generator().manual_seed(0),
+    )  # fmt: skip
+    planner(start.clone())  # warm-up
+    default = EnsembleMLP.bf16_block_rows
+    seconds = {size: [] for size in sizes}
+    try:
+        for _ in range(args.rounds):
+            for size in sizes:
+                EnsembleMLP.bf16_block_rows = size
+                t0 = time.perf_counter()
+                planner(start.clone())
+                seconds[size].append(time.perf_counter() - t0)
+    finally:
+        EnsembleMLP.bf16_block_rows = default
+    print(f"# bf16 block rows in the paper configuration's call, {args.threads} thread(s); default {default}")
+    for size, ts in seconds.items():
+        print(f"{size:6d} rows: median {statistics.median(ts):.3f} s  ({' '.join(f'{t:.3f}' for t in sorted(ts))})")
+
+
+if __name__ == "__main__":
+    main()
