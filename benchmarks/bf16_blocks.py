@@ -4,9 +4,10 @@ One ``SafeCEMPlanner(precision="bf16")`` planning call of the paper configuratio
 ensemble 5 x 3 x 500 at 400 candidates x 20 particles = 1,600 rows per member, the terminal
 ``EnsembleValue`` 5 x 3 x 500 at 8,000 rows, H 15, 5 CEM iterations; the models of
 ``planner_speed.py``), timed at each block size in turn, ``--rounds`` rounds; median and all
-times per size. Command (about a minute on one core)::
+times per size. ``--profile`` then prints where one call's time goes at the default size
+(``torch.profiler``, operators by self CPU time). Command (about a minute on one core)::
 
-    python benchmarks/bf16_blocks.py --sizes 256,512,800,1600,8000
+    python benchmarks/bf16_blocks.py --sizes 256,512,800,1600,8000 --profile
 """
 
 from __future__ import annotations
@@ -32,6 +33,8 @@ class Args:
     """calls per size, the sizes taken in turn."""
     threads: int = 1
     """torch intra-op threads."""
+    profile: bool = False
+    """also profile one call at the default block size."""
 
 
 def main() -> None:
@@ -59,6 +62,13 @@ def main() -> None:
     print(f"# bf16 block rows in the paper configuration's call, {args.threads} thread(s); default {default}")
     for size, ts in seconds.items():
         print(f"{size:6d} rows: median {statistics.median(ts):.3f} s  ({' '.join(f'{t:.3f}' for t in sorted(ts))})")
+    if args.profile:
+        from torch.profiler import ProfilerActivity, profile
+
+        with profile(activities=[ProfilerActivity.CPU]) as prof:
+            planner(start.clone())
+        print(f"\n# one call at {default} rows, operators by self CPU time")
+        print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=8))
 
 
 if __name__ == "__main__":

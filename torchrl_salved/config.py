@@ -392,10 +392,10 @@ SPEC = ExperimentConfig()
 """Every number of SPEC.md, all in fp32: the base of every preset."""
 
 PAPER = replace(SPEC, planner=replace(SPEC.planner, precision="bf16"))
-"""Every number of SPEC.md, planning in bf16 (``planner.precision``; 2.6-3.4x faster than fp32 at
+"""Every number of SPEC.md, planning in bf16 (``planner.precision``; 2.6-3.7x faster than fp32 at
 this size on an AMX-BF16 CPU, and no loss in the loop at the ``fast`` size: README, Precision);
-the fits stay fp32. Seconds per planning step on a CPU: meant for a GPU. Value fits: 9,390 Adam
-steps first, then 15 x ceil(rows / 32), for both methods."""
+the fits stay fp32 (bf16 is no faster at their batch of 32). Seconds per planning step on a CPU:
+meant for a GPU. Value fits: 9,390 Adam steps first, then 15 x ceil(rows / 32), for both methods."""
 
 FAST = replace(
     SPEC,
