@@ -213,8 +213,9 @@ class RunFolder:
     def lock_existing(cls, path, *, owner: str) -> RunFolder:
         """Hold the lock of the existing folder ``path`` (a reader that writes into a run folder).
 
-        Nothing is created, marked or removed but :data:`LOCK`'s pid: the lock only keeps a
-        training run, or another such reader, out of the folder meanwhile.
+        Nothing is written but :data:`LOCK` (made if missing; it gets this pid) and nothing is
+        marked or removed: the lock only keeps a training run, or another such reader, out of
+        the folder meanwhile.
 
         Raises:
             RunRefused: the folder is not writable or is in use by another process (its pid named).
