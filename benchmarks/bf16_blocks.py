@@ -69,6 +69,29 @@ def main() -> None:
             planner(start.clone())
         print(f"\n# one call at {default} rows, operators by self CPU time")
         print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=8))
+        elementwise(default)
+
+
+def elementwise(rows: int, repeats: int = 30) -> None:
+    """ns per element of the call's elementwise work on one block ``[5, rows, 500]``, fp32 and bf16."""
+    print(f"# elementwise work of one block [5, {rows}, 500], median of {repeats}: ns per element")
+    for dtype in (torch.float32, torch.bfloat16):
+        x = torch.randn(5, rows, 500, dtype=dtype)
+        bias = torch.randn(5, 1, 500, dtype=dtype)
+        ops = {
+            "silu_ (in place)": lambda: torch.nn.functional.silu(x, inplace=True),
+            "bias broadcast copy": lambda: x.copy_(bias.expand_as(x)),
+        }
+        for name, op in ops.items():
+            op()
+            times = []
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                op()
+                times.append(time.perf_counter() - t0)
+            print(
+                f"  {str(dtype).removeprefix('torch.'):9s} {name:20s} {statistics.median(times) / x.numel() * 1e9:.3f}"
+            )
 
 
 if __name__ == "__main__":

@@ -87,6 +87,23 @@ def test_cache_blocking_splits_large_batches_without_changing_the_result():
     assert blocked.shape == (2, 70, 8)
 
 
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_reused_hidden_buffers_leave_earlier_outputs_and_numbers_alone(precision):
+    """One inference_fn called on several inputs (a rollout's steps, blocks, other members): each
+    output equals a fresh forward pass, and an output stays what it was after later calls."""
+    mlp, x = mlp_and_input(num_members=2, hidden=32, rows=70)
+    mlp.block_rows = mlp.bf16_block_rows = 16  # blocked: the blocks share the buffers
+    run = mlp.inference_fn(precision)
+    with torch.no_grad():
+        first = run(x)
+        kept = first.clone()
+        second = run(x * 2.0)
+        third = run(x[:1, :30], slice(1, 2))  # another shape and member
+        assert torch.equal(first, kept) and not torch.equal(first, second)
+        for out, inp, members in ((first, x, None), (second, x * 2.0, None), (third, x[:1, :30], slice(1, 2))):
+            assert torch.equal(out, mlp.inference_fn(precision)(inp, members))
+
+
 def test_standardizer_fit_and_forward():
     norm = Standardizer(2)
     norm.fit(torch.tensor([[0.0, 1.0], [2.0, 1.0], [4.0, 1.0]]))

@@ -98,7 +98,10 @@ class EnsembleMLP(nn.Module):
     blocks of about ``block_rows`` rows, so that a block's activations stay in the cache from
     one layer to the next and no product allocates a large output. A blocked result can
     differ from an unblocked one in the last bit (the matrix-product kernels round by block
-    size); the same input always gives the same numbers.
+    size); the same input always gives the same numbers. The hidden layers write into
+    buffers that one :meth:`inference_fn` keeps from call to call (one per layer and shape),
+    so the steps of a rollout do not touch fresh memory at every product: a function from
+    :meth:`inference_fn` is for one thread at a time.
 
     **bf16.** Without autograd, with :attr:`precision` ``"bf16"`` or under a bf16
     :func:`torch.autocast` (:func:`~torchrl_salved.models.precision.precision_context`),
@@ -210,6 +213,7 @@ class EnsembleMLP(nn.Module):
         on_cpu = device_type == "cpu"
         fp32_block, bf16_block = self.block_rows, self.bf16_block_rows
         low = {}  # the bf16 copy of the weights and the parameter versions it was made from
+        buffers = {}  # (layer, shape, dtype) -> the hidden layers' outputs without autograd
 
         def bf16_params():
             versions = [t._version for t in all_weights + all_biases]
@@ -236,11 +240,13 @@ class EnsembleMLP(nn.Module):
             if members is not None:
                 weights, biases = _select(weights, biases, members)
             rows = x.shape[1]
+            if len(buffers) > 8 * len(weights):  # many shapes seen: start again
+                buffers.clear()
             if rows <= 2 * block or not on_cpu:
-                out = _forward(x, weights, biases, act)
+                out = _forward(x, weights, biases, act, buffers)
             else:  # cache blocking: all the layers on one block of rows, then the next block
                 parts = x.tensor_split(-(-rows // block), dim=1)
-                out = torch.cat([_forward(part, weights, biases, act) for part in parts], dim=1)
+                out = torch.cat([_forward(part, weights, biases, act, buffers) for part in parts], dim=1)
             return out.float() if low_precision else out
 
         return run
@@ -259,8 +265,19 @@ def _select(weights, biases, members):
     return [w.index_select(0, members) for w in weights], [b.index_select(0, members) for b in biases]
 
 
-def _forward(x, weights, biases, act) -> torch.Tensor:
-    """The stacked layers on ``x [E, M, I]``, activations by ``act`` (in place without autograd)."""
-    for w, b in zip(weights[:-1], biases[:-1]):
-        x = act(torch.baddbmm(b, x, w))
+def _forward(x, weights, biases, act, buffers: dict | None = None) -> torch.Tensor:
+    """The stacked layers on ``x [E, M, I]``, activations by ``act`` (in place without autograd).
+
+    With ``buffers`` (no autograd) hidden layer ``i`` writes into ``buffers[i, shape, dtype]``,
+    made on first use; the output is always a fresh tensor.
+    """
+    for i, (w, b) in enumerate(zip(weights[:-1], biases[:-1])):
+        out = None
+        if buffers is not None:
+            shape = (x.shape[0], x.shape[1], w.shape[-1])
+            key = (i, shape, x.dtype)
+            out = buffers.get(key)
+            if out is None:
+                out = buffers[key] = x.new_empty(shape)
+        x = act(torch.baddbmm(b, x, w, out=out))
     return torch.baddbmm(biases[-1], x, weights[-1])
