@@ -17,7 +17,7 @@ import time
 from dataclasses import dataclass
 
 import torch
-from planner_speed import make_model_env
+from planner_speed import make_model_env, median_time
 
 from torchrl_salved.cli_args import parse_dataclass
 from torchrl_salved.models import EnsembleValue
@@ -83,15 +83,8 @@ def elementwise(rows: int, repeats: int = 30) -> None:
             "bias broadcast copy": lambda: x.copy_(bias.expand_as(x)),
         }
         for name, op in ops.items():
-            op()
-            times = []
-            for _ in range(repeats):
-                t0 = time.perf_counter()
-                op()
-                times.append(time.perf_counter() - t0)
-            print(
-                f"  {str(dtype).removeprefix('torch.'):9s} {name:20s} {statistics.median(times) / x.numel() * 1e9:.3f}"
-            )
+            per_element = median_time(op, repeats, warmup=1) / x.numel() * 1e9
+            print(f"  {str(dtype).removeprefix('torch.'):9s} {name:20s} {per_element:.3f}")
 
 
 if __name__ == "__main__":
