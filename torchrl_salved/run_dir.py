@@ -248,7 +248,7 @@ class RunFolder:
         self.release()
 
 
-def _take_lock(path: Path, owner: str, advice: str) -> int | None:
+def _take_lock(path: Path, owner: str, advice: str) -> int:
     """Open :data:`LOCK` in ``path``, take its exclusive lock and write this pid into it."""
     try:
         lock_fd = os.open(path / LOCK, os.O_RDWR | os.O_CREAT, 0o644)

@@ -139,9 +139,10 @@ class EnsembleMLP(nn.Module):
     """Rows per member of one block in the bf16 path on CPU: bf16 products gain from more rows
     than fp32 ones. In the paper configuration's planning call (the dynamics at 1,600 rows per
     member, one pass at 800; the terminal value at 8,000, in blocks) on the development CPU
-    (``benchmarks/bf16_blocks.py``, medians of 6 interleaved calls), 800 rows took 2.03-2.14 s
-    against 2.38 s at 512 and 2.69 s at 256; 1,200-2,400 and one pass at 8,000 were as fast or
-    slower (2.13-2.27 s) in three of four runs, 1,600 faster (1.85 s against 2.07) in one."""
+    (``benchmarks/bf16_blocks.py``, medians of 4-6 interleaved calls, five runs), 800 rows took
+    2.03-2.27 s against 2.36-2.50 s at 512 and 2.68-2.69 s at 256; 1,600 was faster than 800 in
+    two runs (1.85 and 1.95 s against 2.07 and 2.06), as fast or slower in three (one of them
+    beside a bf16 job), and one pass of the value at 8,000 was as fast as 800 or slower."""
 
     precision: str = "fp32"
     """Precision of the products without autograd: ``"fp32"`` (bf16 only under a bf16
