@@ -24,6 +24,7 @@ from torchrl_salved.models.lyapunov import (
 )
 from torchrl_salved.models.model_env import PROPAGATIONS, EnsembleModelEnv
 from torchrl_salved.models.safe_set import SafeSet, safe_states
+from torchrl_salved.models.witness import WitnessFitStats, WitnessPolicy, fit_witness
 
 __all__ = [
     "FORMULATION_DEFAULTS",
@@ -40,10 +41,13 @@ __all__ = [
     "ProbabilisticEnsemble",
     "SafeSet",
     "ValueFitStats",
+    "WitnessFitStats",
+    "WitnessPolicy",
     "fit_ensemble",
     "fit_lyapunov",
     "fit_value_mc",
     "fit_value_td",
+    "fit_witness",
     "lyapunov_loss",
     "lyapunov_margin",
     "resolve_recipe",
