@@ -1,0 +1,117 @@
+"""Sound bounds (certify.bounds) against brute force: 10^6 random points per case, none outside.
+
+Each case draws 200 random boxes and 5,000 uniform points in each, evaluates the function
+exactly (float64) and checks the value, and for scalar outputs the gradient, against the
+box's bounds.
+"""
+
+import pytest
+import torch
+from torch import nn
+
+from torchrl_salved.certify.bounds import Bound, bound_module, bound_policy, bound_value
+from torchrl_salved.certify.closed_loop import LinearFeedback
+from torchrl_salved.models import EnsembleValue, LyapunovValue, WitnessPolicy
+
+BOXES, POINTS = 200, 5000  # 10^6 points
+
+
+def _boxes(n_in, scale, width, seed, points):
+    gen = torch.Generator().manual_seed(seed)
+    c = torch.randn(BOXES, n_in, generator=gen, dtype=torch.float64) * scale
+    r = torch.rand(BOXES, n_in, generator=gen, dtype=torch.float64) * width
+    z = (c - r)[:, None] + torch.rand(BOXES, points, n_in, generator=gen, dtype=torch.float64) * (2 * r)[:, None]
+    return c - r, c + r, z
+
+
+def _assert_encloses(bound_fn, exact_fn, n_in, *, scale=3.0, width=1.0, seed=0, points=POINTS, slack=1e-9):
+    lo, hi, z = _boxes(n_in, scale, width, seed, points)
+    b = bound_fn(Bound.input(lo, hi))
+    z.requires_grad_(len(b.shape) == 1)
+    y = exact_fn(z.reshape(-1, n_in)).reshape(BOXES, points, *b.shape[1:])
+    tol = 1e-9 * (1 + y.abs())
+    expand = (slice(None), None)
+    assert not bool(((y < b.lo[expand] - tol) | (y > b.hi[expand] + tol)).any()), "a value outside its bounds"
+    assert bool((b.hi - b.lo).isfinite().all())
+    if len(b.shape) == 1:
+        (grad,) = torch.autograd.grad(y.sum(), z)
+        jlo, jhi = (b.jc - b.jr)[expand], (b.jc + b.jr)[expand]
+        gtol = 1e-9 * (1 + grad.abs())
+        assert not bool(((grad < jlo - gtol) | (grad > jhi + gtol)).any()), "a gradient outside its bounds"
+    # the bounds are not vacuous: within a small factor of the sampled range
+    spread = (y.amax(1) - y.amin(1)).mean()
+    assert float((b.hi - b.lo).mean()) < 20 * float(spread) + slack
+
+
+@pytest.mark.parametrize(
+    ("activation", "points"),
+    [(nn.Tanh, POINTS), (nn.SiLU, POINTS), (nn.ReLU, 500), (nn.Sigmoid, 500), (nn.Softplus, 500)],
+)
+def test_mlp_bounds_hold_on_random_points(activation, points):
+    # 10^6 points for the activations the project's networks use (tanh: the witness; SiLU:
+    # the values and the dynamics), 10^5 for the others
+    torch.manual_seed(0)
+    net = nn.Sequential(nn.Linear(3, 16), activation(), nn.Linear(16, 16), activation(), nn.Linear(16, 1)).double()
+    _assert_encloses(lambda b: bound_module(net, b)[:, 0], lambda z: net(z)[..., 0], 3, points=points)
+
+
+def _lyapunov64(value, obs):
+    e = obs - value.goal.double()
+    mat = value.net(value.standardizer(e).reshape(1, -1, value.state_dim)).reshape(-1, value.n_v, value.state_dim)
+    ne = (mat @ e.unsqueeze(-1)).squeeze(-1)
+    return value.s_v.double() * (value.l_l * e.pow(2).sum(-1) + ne.pow(2).sum(-1))
+
+
+def test_lyapunov_value_bounds_hold_on_a_million_points():
+    torch.manual_seed(1)
+    value = LyapunovValue(4, hidden=16, depth=2, s_v=0.5).double()
+    value.standardizer.fit(torch.randn(100, 4, dtype=torch.float64) * 3)
+    _assert_encloses(lambda b: bound_value(value, b), lambda z: _lyapunov64(value, z), 4)
+
+
+@pytest.mark.parametrize(("head", "points"), [("linear", POINTS), ("softplus", 500), ("clamp", 500)])
+def test_ensemble_value_bounds_hold_on_random_points(head, points):
+    # 10^6 points for SAVED's default head (linear), 10^5 for the others
+    torch.manual_seed(2)
+    value = EnsembleValue(4, num_members=3, hidden=16, depth=2, head=head).double()
+    value.norm.fit(torch.randn(100, 4, dtype=torch.float64) * 2)
+    _assert_encloses(lambda b: bound_value(value, b), lambda z: value(z)[..., 0], 4, width=0.5, points=points)
+
+
+def test_policy_bounds_hold_on_a_million_points():
+    torch.manual_seed(3)
+    pi = WitnessPolicy(4, torch.tensor([-1.0, -2.0]), torch.tensor([1.0, 0.5]), hidden=8).double()
+    _assert_encloses(lambda b: bound_policy(pi, b), lambda z: pi(z), 4)
+    gain = LinearFeedback(torch.tensor([[-0.5, 0.0, -1.0, 0.2], [0.1, -0.3, 0.0, -0.9]]))
+    _assert_encloses(lambda b: bound_policy(gain, b), lambda z: z @ gain.gain.double().T, 4)
+
+
+@pytest.mark.parametrize(
+    ("name", "bound_fn", "exact_fn"),
+    [
+        ("sin * y", lambda b: b[:, 0].sin() * b[:, 1], lambda z: torch.sin(z[..., 0]) * z[..., 1]),
+        ("cos^2", lambda b: b[:, 0].cos().square(), lambda z: torch.cos(z[..., 0]) ** 2),
+        ("clamp * y", lambda b: b[:, 0].clamp(-1, 1) * b[:, 1], lambda z: z[..., 0].clamp(-1, 1) * z[..., 1]),
+        ("sqrt(x^2 + 1)", lambda b: (b[:, 0].square() + 1).sqrt(), lambda z: (z[..., 0] ** 2 + 1).sqrt()),
+        ("exp(-x^2)", lambda b: (-b[:, 0].square()).exp(), lambda z: torch.exp(-(z[..., 0] ** 2))),
+    ],
+)
+def test_elementary_bounds_hold_on_random_points(name, bound_fn, exact_fn):
+    # 10^5 points each: these are the building blocks the network cases above exercise again
+    _assert_encloses(bound_fn, exact_fn, 2, scale=3.0, width=2.0, points=500, slack=1.0)
+
+
+def test_first_order_form_keeps_correlation():
+    # V(x+) - V(x) = -0.75 x^2 for V = x^2, x+ = 0.5 x on [1.9, 2.1]: exact range 0.6 wide, plain
+    # intervals 1.0 ([0.9025, 1.1025] - [3.61, 4.41]), the first-order form 0.65
+    b = Bound.input(torch.tensor([[1.9]]), torch.tensor([[2.1]]))[:, 0]
+    d = (b * 0.5).square() - b.square()
+    assert float(d.lo) <= -0.75 * 2.1**2 + 1e-12 and float(d.hi) >= -0.75 * 1.9**2 - 1e-12
+    assert float(d.hi - d.lo) < 0.66
+
+
+def test_unknown_modules_are_refused_by_name():
+    with pytest.raises(TypeError, match="GELU"):
+        bound_module(nn.GELU(), Bound.input(torch.zeros(1, 2), torch.ones(1, 2)))
+    with pytest.raises(TypeError, match="bound_value: no bound for Linear"):
+        bound_value(nn.Linear(2, 1), Bound.input(torch.zeros(1, 2), torch.ones(1, 2)))

@@ -1,0 +1,419 @@
+"""The exact certificate: branch and bound over boxes proves the decrease condition for every state.
+
+Reference: SPEC §11; Berkenkamp et al. 2017 (a region of attraction certified with bounds),
+Yang et al. 2024 (bound propagation with input splitting). For the closed loop
+``x+ = f(x, pi_w(x)) + w``, every ``|w_i| <= w_bar_i``, :func:`verify_level` proves, or refutes
+with a concrete state, that on ``S_rho = {x in B : V(x) <= rho} \\ G``:
+
+- ``V(x+) - lambda V(x) + w_m <= 0`` (the cost ``c = 1`` outside the goal; the set holds no
+  unsafe state, so no obstacle cost);
+- ``x+`` lies in ``B`` (and so, with ``lambda <= 1``, in ``S_rho`` or ``G``);
+- no state of ``S_rho`` is unsafe;
+- from every ``x`` of ``G ∩ B``: ``x+`` lies in ``B`` and has ``V(x+) <= rho`` or lies in ``G``.
+
+Each box of ``B x [-w_bar, w_bar]`` gets sound bounds (:mod:`~torchrl_salved.certify.bounds`);
+a box whose bounds settle every clause that can apply to it is proven, a box whose centre (or a
+worst-case disturbance at the centre) breaks a clause is a counterexample, and any other box is
+split in two along the coordinate that contributes most to the bound's width. With ``lambda =
+1`` and ``w_m = 1`` the result proves: from any state of ``S_rho ∪ G`` the closed loop reaches
+``G`` within ``rho`` steps, never leaves ``S_rho ∪ G`` and never violates a constraint.
+
+:func:`exact_level` searches the largest proven ``rho``; every level it reports was proven by
+:func:`verify_level`, whatever the search tried in between.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import torch
+from torch import nn
+
+from torchrl_salved.certify.bounds import Bound, bound_policy, bound_value
+from torchrl_salved.certify.systems import System
+from torchrl_salved.validation import check_finite, check_int
+
+__all__ = ["ExactCertificate", "LevelCheck", "closed_loop_bounds", "exact_level", "recheck", "verify_level"]
+
+TOLERANCE = 1e-6
+"""The decrease must hold with this much to spare (covers float64 rounding, ~1e-13 here)."""
+
+
+@dataclass
+class LevelCheck:
+    """The outcome of :func:`verify_level` at one level.
+
+    Attributes:
+        level (float): ``rho``. status (str): ``"proven"``, ``"refuted"`` or ``"unknown"`` (the
+            box budget or the smallest box was reached first).
+        boxes (int): boxes bounded. seconds (float): wall time.
+        counterexample (Tensor or None): ``[D]`` a state (certificate coordinates) breaking a
+            clause, with ``disturbance`` ``[D]`` the ``w`` that breaks it.
+        reason (str or None): which clause it breaks, and by how much.
+        counterexample_value (float): ``V`` there (``nan`` if none).
+    """
+
+    level: float
+    status: str
+    boxes: int
+    seconds: float
+    counterexample: torch.Tensor | None = None
+    disturbance: torch.Tensor | None = None
+    reason: str | None = None
+    counterexample_value: float = math.nan
+
+
+@dataclass
+class ExactCertificate:
+    """What :func:`exact_level` proved (see the module docstring for the statement).
+
+    Attributes:
+        level (float): ``rho*``, the largest proven level (``nan`` when none was proven).
+        proven (bool): some level was proven.
+        volume_fraction (float): fraction of ``B`` with ``V <= rho*`` (uniform samples, so an
+            estimate of a proven set's size, not part of the proof), with ``volume_samples``.
+        starts_inside (list of bool): each start (certificate coordinates) lies in ``B`` and
+            has ``V <= rho*`` (a point evaluation in float64).
+        disturbance (list of float): ``w_bar``. lam, margin_weight (float): the condition.
+        checks (list of LevelCheck): every level tried, in order.
+        seconds (float): wall time. boxes (int): boxes bounded, all levels.
+        assumptions (list of str): what the proof assumes.
+    """
+
+    level: float
+    proven: bool
+    volume_fraction: float
+    volume_samples: int
+    starts_inside: list[bool]
+    disturbance: list[float]
+    lam: float
+    margin_weight: float
+    checks: list[LevelCheck] = field(default_factory=list)
+    seconds: float = 0.0
+    boxes: int = 0
+    assumptions: list[str] = field(default_factory=list)
+
+
+def closed_loop_bounds(system: System, value: nn.Module, policy: nn.Module, lo: torch.Tensor, hi: torch.Tensor):
+    """Bounds over boxes ``[lo, hi]`` ``[N, 2D]`` of ``(x, w)``: ``V(x)``, ``x+``, ``V(x+)`` and
+    ``g = V(x+) - lambda V(x)`` are built by the caller from these three."""
+    z = Bound.input(lo, hi)
+    d = system.dim
+    x = z[:, :d]
+    w = z[:, d:] if z.shape[1] > d else None  # no disturbance dims when w_bar = 0
+    obs = system.observe(x)
+    v_x = bound_value(value, obs)
+    u = bound_policy(policy, obs)
+    x_next = system.step(x, u, w)
+    v_next = bound_value(value, system.observe(x_next))
+    return v_x, x_next, v_next
+
+
+def _classify(system, value, policy, lo, hi, rho, lam, margin_weight, tol):
+    """For boxes ``[N, 2D]``: proven mask, violated mask (for zero-width boxes: points), the
+    decrease bound ``g`` (for splitting) and a reason per box."""
+    d = system.dim
+    v_x, x_next, v_next = closed_loop_bounds(system, value, policy, lo, hi)
+    g = v_next - v_x * lam + margin_weight
+    g_in, g_out = system.goal(lo[:, :d], hi[:, :d])
+    u_in, u_out = system.unsafe(lo[:, :d], hi[:, :d])
+    low, high = system.low.to(lo), system.high.to(lo)
+    next_in_box = (x_next.lo >= low).all(-1) & (x_next.hi <= high).all(-1)
+    next_in_goal, _ = system.goal(x_next.lo, x_next.hi)
+    below = v_x.hi <= rho
+    next_below = v_next.hi <= rho
+    decrease = (g.hi <= -tol) & next_in_box & ((lam <= 1) | next_below)
+    # clauses: S_rho part (outside G, V <= rho) and the G part
+    need_set = ~g_in & (v_x.lo <= rho)
+    set_ok = ~need_set | (decrease & u_out)
+    need_goal = ~g_out
+    goal_ok = ~need_goal | (next_in_box & (next_below | next_in_goal)) | (decrease & below)
+    proven = set_ok & goal_ok
+    # for points (lo == hi) the bounds are exact: a clause that fails is a counterexample
+    in_set = g_out & (v_x.hi <= rho)
+    bad_decrease = in_set & (g.lo > tol)
+    bad_box = (in_set | g_in) & ~((x_next.hi >= low).all(-1) & (x_next.lo <= high).all(-1))
+    bad_unsafe = in_set & u_in
+    bad_goal = g_in & ((x_next.lo >= low).all(-1) & (x_next.hi <= high).all(-1)) & (v_next.lo > rho) & ~next_in_goal
+    _, next_out_goal = system.goal(x_next.lo, x_next.hi)
+    bad_goal &= next_out_goal
+    violated = bad_decrease | bad_box | bad_unsafe | bad_goal
+    reasons = (bad_decrease, bad_box, bad_unsafe, bad_goal)
+    return proven, violated, reasons, g, v_x
+
+
+_REASONS = (
+    "decrease fails: V(x+) - lambda V(x) + w_m = {g:.4g} > 0",
+    "x+ leaves the box B",
+    "an unsafe state in the set",
+    "from the goal, x+ leaves G with V(x+) > rho",
+)
+
+
+def _point_check(system, value, policy, x, w, rho, lam, margin_weight, tol):
+    """Exact checks at points ``x`` ``[M, D]`` with disturbances ``w`` ``[M, D]``."""
+    z = torch.cat([x, w], -1) if bool((system.disturbance > 0).any()) else x
+    _, violated, reasons, g, v_x = _classify(system, value, policy, z, z, rho, lam, margin_weight, tol)
+    return violated, reasons, g.mid, v_x.mid
+
+
+def _split(lo, hi, g: Bound, d: int):
+    """Bisect each box along the state coordinate with the largest ``r_j (|J_j|)`` of ``g``."""
+    rad = (hi - lo)[:, :d] / 2
+    score = rad * torch.nan_to_num(g.jc[:, :d].abs() + g.jr[:, :d], nan=math.inf, posinf=1e300)
+    score = score + rad * 1e-12 / (rad.amax(-1, keepdim=True) + 1e-300)  # ties: the widest
+    score = torch.where(rad > 0, score, torch.full_like(score, -1.0))
+    dim = score.argmax(-1)
+    rows = torch.arange(lo.shape[0], device=lo.device)
+    midpoint = (lo[rows, dim] + hi[rows, dim]) / 2
+    hi_a, lo_b = hi.clone(), lo.clone()
+    hi_a[rows, dim] = midpoint
+    lo_b[rows, dim] = midpoint
+    return torch.cat([lo, lo_b]), torch.cat([hi_a, hi])
+
+
+def initial_boxes(system: System, cells: int | None = None):
+    """A grid of ``cells`` per state coordinate over ``B``, times ``[-w_bar, w_bar]``: ``(lo, hi)``
+    ``[C^D, 2D]`` (``[C^D, D]`` when ``w_bar = 0``: no disturbance coordinates)."""
+    d = system.dim
+    cells = cells if cells is not None else max(2, round(4096 ** (1 / d)))
+    edges = [
+        torch.linspace(float(system.low[i]), float(system.high[i]), cells + 1, dtype=torch.float64) for i in range(d)
+    ]
+    grids = torch.meshgrid(*[torch.arange(cells)] * d, indexing="ij")
+    idx = torch.stack([g.reshape(-1) for g in grids], -1)
+    lo = torch.stack([edges[i][idx[:, i]] for i in range(d)], -1)
+    hi = torch.stack([edges[i][idx[:, i] + 1] for i in range(d)], -1)
+    if not bool((system.disturbance > 0).any()):
+        return lo, hi
+    wbar = system.disturbance.expand(lo.shape[0], d)
+    return torch.cat([lo, -wbar], -1), torch.cat([hi, wbar], -1)
+
+
+@torch.no_grad()
+def verify_level(
+    system: System,
+    value: nn.Module,
+    policy: nn.Module,
+    rho: float,
+    *,
+    lam: float = 1.0,
+    margin_weight: float = 1.0,
+    max_boxes: int = 2_000_000,
+    batch_size: int = 16384,
+    min_width: float = 1e-6,
+    tolerance: float = TOLERANCE,
+) -> LevelCheck:
+    """Prove or refute the condition (module docstring) at the level ``rho``.
+
+    Args:
+        system (System): the closed loop's dynamics, box and sets.
+        value (nn.Module): ``V`` (see :func:`~torchrl_salved.certify.bounds.bound_value`).
+        policy (nn.Module): ``pi_w`` (see :func:`~torchrl_salved.certify.bounds.bound_policy`).
+        rho (float): the level.
+        lam (float): ``lambda``. Default 1. margin_weight (float): ``w_m``. Default 1.
+        max_boxes (int): budget of bounded boxes; past it the result is ``"unknown"``.
+        batch_size (int): boxes bounded together.
+        min_width (float): a box narrower than this fraction of ``B`` in every coordinate is
+            not split (``"unknown"`` if unresolved).
+        tolerance (float): the slack the decrease must hold with. Default :data:`TOLERANCE`.
+
+    Returns:
+        LevelCheck.
+    """
+    check_finite("verify_level", "rho", rho, minimum=0)
+    check_finite("verify_level", "lam", lam, minimum=0)
+    check_finite("verify_level", "margin_weight", margin_weight, minimum=0)
+    check_int("verify_level", "max_boxes", max_boxes)
+    check_int("verify_level", "batch_size", batch_size)
+    start = time.perf_counter()
+    d = system.dim
+    lo_all, hi_all = initial_boxes(system)
+    floor = (system.high - system.low) * min_width / 2
+    boxes = 0
+    stack_lo, stack_hi = [lo_all], [hi_all]
+    unknown = False
+    while stack_lo:
+        lo, hi = stack_lo.pop(), stack_hi.pop()
+        if lo.shape[0] > batch_size:
+            stack_lo.extend([lo[batch_size:], lo[:batch_size]])
+            stack_hi.extend([hi[batch_size:], hi[:batch_size]])
+            continue
+        boxes += lo.shape[0]
+        proven, _, _, g, _ = _classify(system, value, policy, lo, hi, rho, lam, margin_weight, tolerance)
+        open_ = ~proven
+        if not bool(open_.any()):
+            continue
+        lo, hi, g = lo[open_], hi[open_], g[open_]
+        cex = _find_counterexample(system, value, policy, lo, hi, g, rho, lam, margin_weight, tolerance)
+        if cex is not None:
+            x, w, reason, v = cex
+            return LevelCheck(rho, "refuted", boxes, time.perf_counter() - start, x, w, reason, v)
+        splittable = ((hi - lo)[:, :d] / 2 > floor).any(-1)
+        if not bool(splittable.all()) or boxes >= max_boxes:
+            unknown = True
+            break
+        new_lo, new_hi = _split(lo, hi, g, d)
+        stack_lo.append(new_lo)
+        stack_hi.append(new_hi)
+    status = "unknown" if unknown else "proven"
+    return LevelCheck(rho, status, boxes, time.perf_counter() - start)
+
+
+def _find_counterexample(system, value, policy, lo, hi, g, rho, lam, margin_weight, tol):
+    """Each open box's centre, with ``w = 0`` and with the worst-case sign of ``w``: a state
+    breaking a clause, or None."""
+    d = system.dim
+    x = (lo[:, :d] + hi[:, :d]) / 2
+    wbar = system.disturbance.to(x).expand_as(x)
+    worst = wbar * torch.sign(g.jc[:, d:]) if g.jc.shape[-1] > d else torch.zeros_like(x)
+    for w in (torch.zeros_like(x), worst):
+        violated, reasons, g_mid, v_mid = _point_check(system, value, policy, x, w, rho, lam, margin_weight, tol)
+        if bool(violated.any()):
+            i = int(violated.nonzero()[0, 0])
+            k = next(j for j, r in enumerate(reasons) if bool(r[i]))
+            return x[i], w[i], _REASONS[k].format(g=float(g_mid[i])), float(v_mid[i])
+    return None
+
+
+@torch.no_grad()
+def exact_level(
+    system: System,
+    value: nn.Module,
+    policy: nn.Module,
+    *,
+    lam: float = 1.0,
+    margin_weight: float = 1.0,
+    starts: torch.Tensor | None = None,
+    levels: int = 10,
+    rel_tol: float = 0.02,
+    search_samples: int = 4096,
+    volume_samples: int = 100_000,
+    seed: int = 0,
+    **verify_options,
+) -> ExactCertificate:
+    """The largest level ``rho*`` that :func:`verify_level` proves, by a search over levels.
+
+    The search starts from an upper bracket: the smallest ``V`` of a uniform sample of ``B``
+    that breaks a clause at a point (no proof can go past it), and the largest sampled ``V``
+    otherwise. It then bisects (geometrically while the bracket spans more than a factor 4) for
+    at most ``levels`` levels, or until the bracket is within ``rel_tol``. A refutation by a
+    goal exit raises the lower end (larger levels may pass); any other refutation lowers the
+    upper end to the counterexample's ``V``; an ``"unknown"`` lowers it to the level tried.
+
+    Args:
+        system, value, policy: as :func:`verify_level`.
+        lam, margin_weight (float): the condition. Default 1, 1 (SPEC §11).
+        starts (Tensor, optional): ``[M, D]`` start states (certificate coordinates) to report.
+        levels (int): most levels tried. Default 10.
+        rel_tol (float): stop when the bracket's ends are within this ratio. Default 0.02.
+        search_samples (int): uniform states for the bracket. Default 4096.
+        volume_samples (int): uniform states for the volume estimate. Default 100,000.
+        seed (int): the samples' seed. Default 0.
+        **verify_options: ``max_boxes``, ``batch_size``, ``min_width``, ``tolerance``.
+
+    Returns:
+        ExactCertificate.
+    """
+    check_int("exact_level", "levels", levels)
+    start = time.perf_counter()
+    gen = torch.Generator().manual_seed(seed)
+    d = system.dim
+    low, high = system.low, system.high
+    tol = verify_options.get("tolerance", TOLERANCE)
+    sample = low + torch.rand(search_samples, d, generator=gen, dtype=torch.float64) * (high - low)
+    violated, reasons, _, v_s = _point_check(
+        system, value, policy, sample, torch.zeros_like(sample), math.inf, lam, margin_weight, tol
+    )
+    hard = violated & ~reasons[3]
+    top = float(v_s.max())
+    hi = float(v_s[hard].min()) if bool(hard.any()) else top
+    lo = 0.0
+    best = math.nan
+    checks: list[LevelCheck] = []
+    rho = hi
+    for _ in range(levels):
+        check = verify_level(system, value, policy, rho, lam=lam, margin_weight=margin_weight, **verify_options)
+        checks.append(check)
+        if check.status == "proven":
+            best = rho if math.isnan(best) else max(best, rho)
+            lo = rho
+        elif check.status == "refuted" and check.reason is not None and check.reason.startswith("from the goal"):
+            lo = max(lo, rho)
+        elif check.status == "refuted":
+            hi = min(rho, check.counterexample_value)
+        else:
+            hi = rho
+        if hi <= lo * (1 + rel_tol) or hi <= 0:
+            break
+        if lo == 0:
+            rho = hi / 4  # nothing proven yet: shrink geometrically
+        elif hi > 4 * lo:
+            rho = math.sqrt(lo * hi)
+        else:
+            rho = (lo + hi) / 2
+    level = best
+    inside = []
+    if starts is not None and starts.numel() > 0:
+        s = starts.double().reshape(-1, d)
+        v = bound_value(value, system.observe(Bound.input(s, s))).mid
+        in_box = ((s >= low) & (s <= high)).all(-1)
+        inside = [bool(b) for b in (in_box & (v <= level))] if not math.isnan(level) else [False] * s.shape[0]
+    vol = low + torch.rand(volume_samples, d, generator=gen, dtype=torch.float64) * (high - low)
+    v_vol = torch.cat([bound_value(value, system.observe(Bound.input(p, p))).mid for p in vol.split(8192)])
+    fraction = float((v_vol <= level).double().mean()) if not math.isnan(level) else 0.0
+    assumptions = [
+        *system.assumptions,
+        "V, pi_w and f evaluated in real (float64) arithmetic; the deployed float32/bf16 networks differ by rounding",
+        f"the decrease holds with a slack of {tol:g}",
+    ]
+    return ExactCertificate(
+        level=level,
+        proven=not math.isnan(best),
+        volume_fraction=fraction,
+        volume_samples=volume_samples,
+        starts_inside=inside,
+        disturbance=[float(w) for w in system.disturbance],
+        lam=float(lam),
+        margin_weight=float(margin_weight),
+        checks=checks,
+        seconds=time.perf_counter() - start,
+        boxes=sum(c.boxes for c in checks),
+        assumptions=assumptions,
+    )
+
+
+@torch.no_grad()
+def recheck(
+    system: System,
+    value: nn.Module,
+    policy: nn.Module,
+    rho: float,
+    num_samples: int = 100_000,
+    *,
+    lam: float = 1.0,
+    margin_weight: float = 1.0,
+    seed: int = 0,
+) -> int:
+    """Re-check a proven level by sampling: uniform states of ``B`` and uniform disturbances in
+    ``[-w_bar, w_bar]``; the number of sampled points that break a clause (0 for a sound proof).
+
+    Examples:
+        >>> from torchrl_salved.certify.quadratic import QuadraticValue
+        >>> from torchrl_salved.certify.closed_loop import LinearFeedback
+        >>> from torchrl_salved.certify.systems import pointbot_system
+        >>> s = pointbot_system(1, -torch.full((4,), 3.0), torch.full((4,), 3.0), disturbance=0.0)
+        >>> recheck(s, QuadraticValue(torch.eye(4)), LinearFeedback(torch.zeros(2, 4)), 2.0, 1000) > 0  # no control
+        True
+    """
+    gen = torch.Generator().manual_seed(seed)
+    d = system.dim
+    x = system.low + torch.rand(num_samples, d, generator=gen, dtype=torch.float64) * (system.high - system.low)
+    w = (2 * torch.rand(num_samples, d, generator=gen, dtype=torch.float64) - 1) * system.disturbance
+    failures = 0
+    for xs, ws in zip(x.split(16384), w.split(16384)):
+        violated, _, _, _ = _point_check(system, value, policy, xs, ws, rho, lam, margin_weight, 0.0)
+        failures += int(violated.sum())
+    return failures
