@@ -55,18 +55,11 @@ def test_mlp_bounds_hold_on_random_points(activation, points):
     _assert_encloses(lambda b: bound_module(net, b)[:, 0], lambda z: net(z)[..., 0], 3, points=points)
 
 
-def _lyapunov64(value, obs):
-    e = obs - value.goal.double()
-    mat = value.net(value.standardizer(e).reshape(1, -1, value.state_dim)).reshape(-1, value.n_v, value.state_dim)
-    ne = (mat @ e.unsqueeze(-1)).squeeze(-1)
-    return value.s_v.double() * (value.l_l * e.pow(2).sum(-1) + ne.pow(2).sum(-1))
-
-
-def test_lyapunov_value_bounds_hold_on_a_million_points():
+def test_lyapunov_value_bounds_hold_on_a_million_points(lyapunov64):
     torch.manual_seed(1)
     value = LyapunovValue(4, hidden=16, depth=2, s_v=0.5).double()
     value.standardizer.fit(torch.randn(100, 4, dtype=torch.float64) * 3)
-    _assert_encloses(lambda b: bound_value(value, b), lambda z: _lyapunov64(value, z), 4)
+    _assert_encloses(lambda b: bound_value(value, b), lambda z: lyapunov64(value, z), 4)
 
 
 @pytest.mark.parametrize(("head", "points"), [("linear", POINTS), ("softplus", 500), ("clamp", 500)])

@@ -166,10 +166,11 @@ def pendulum_system(low, high, *, disturbance: float = 0.0) -> System:
 
     low = torch.as_tensor(low, dtype=torch.float64).reshape(2)
     high = torch.as_tensor(high, dtype=torch.float64).reshape(2)
-    if low[0] < -math.pi or high[0] > math.pi:
+    if low[0] < -math.pi - 1e-6 or high[0] > math.pi + 1e-6:
         raise ValueError(
             f"pendulum_system: the theta range must lie in [-pi, pi], got [{float(low[0])}, {float(high[0])}]"
         )
+    low[0], high[0] = max(float(low[0]), -math.pi), min(float(high[0]), math.pi)  # float32 pi is past pi
     return System(
         name="pendulum",
         low=low,
