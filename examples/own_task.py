@@ -45,7 +45,7 @@ from torchrl.envs import GymWrapper
 
 from torchrl_salved.cli_args import parse_dataclass
 from torchrl_salved.config import get_preset
-from torchrl_salved.envs.task import Task, register_task, task_env
+from torchrl_salved.envs import Task, register_task, task_env
 from torchrl_salved.train.loop import load_run, train
 
 DT, WALL, GOAL = 0.2, 0.3, 0.1

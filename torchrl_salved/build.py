@@ -19,7 +19,8 @@ import torch
 from torchrl.modules import CEMPlanner
 
 from torchrl_salved.config import ExperimentConfig, RunRefused
-from torchrl_salved.envs.task import Task, get_task
+from torchrl_salved.envs.registry import get_task
+from torchrl_salved.envs.task import Task
 from torchrl_salved.models.ensemble import ProbabilisticEnsemble
 from torchrl_salved.models.ensemble_value import EnsembleValue
 from torchrl_salved.models.lyapunov import LyapunovValue

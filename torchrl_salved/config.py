@@ -13,7 +13,7 @@ import re
 from dataclasses import dataclass, field, replace
 from typing import Literal
 
-from torchrl_salved.envs.task import task_names
+from torchrl_salved.envs.registry import is_task_name, task_names
 from torchrl_salved.models.lyapunov import FIRST_FIT_EPOCHS, FORMULATIONS, MARGINS, REFIT_EPOCHS
 from torchrl_salved.models.model_env import PROPAGATIONS
 from torchrl_salved.models.precision import PRECISIONS
@@ -82,8 +82,9 @@ class EnvConfig:
     """The task and its demonstrations (SPEC §1-2)."""
 
     task: str = "pointbot2"
-    """A registered task (``torchrl_salved.envs.task.get_task``): ``pointbot1`` ... ``pointbot4``,
-    ``pendulum``, or one added with ``register_task``."""
+    """A registered task (``torchrl_salved.envs.get_task``): ``pointbot1`` ... ``pointbot4``,
+    ``pendulum``, one added with ``register_task``, or ``module:factory``, a task factory of an
+    importable module (as gymnasium's ``module:id``)."""
     num_demos: int = 100
     """Teacher demonstrations collected before the first fit (SPEC §2)."""
     noise_scale: float = 0.05
@@ -93,10 +94,10 @@ class EnvConfig:
     """Episode length ``T`` (SPEC §1)."""
 
     def __post_init__(self):
-        names = task_names()
-        if self.task not in names:
+        if not is_task_name(self.task):
             raise ValueError(
-                f"EnvConfig.task must be one of the registered tasks {names} (register_task adds one), got {self.task!r}"
+                f"EnvConfig.task must be one of the registered tasks {task_names()} (register_task adds one) or "
+                f"'module:factory' of an importable module, got {self.task!r}"
             )
         _positive_int("EnvConfig", "num_demos", self.num_demos)
         _positive_float("EnvConfig", "noise_scale", self.noise_scale, allow_zero=True)

@@ -18,7 +18,7 @@ from torchrl_salved.envs.pendulum import (
     step_cost,
     violation,
 )
-from torchrl_salved.envs.task import get_task
+from torchrl_salved.envs.registry import get_task
 from torchrl_salved.train.loop import train
 
 

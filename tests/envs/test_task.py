@@ -10,25 +10,18 @@ from torchrl.envs.utils import check_env_specs
 from torchrl_salved.build import make_models, make_task
 from torchrl_salved.config import EnvConfig, ExperimentConfig, RunRefused, get_preset
 from torchrl_salved.envs import PointBotEnv, collect_demonstrations, in_goal, in_obstacle, obstacle_boxes, step_cost
-from torchrl_salved.envs.task import (
-    Task,
-    check_demos,
-    get_task,
-    load_demos,
-    register_task,
-    task_env,
-    task_names,
-)
+from torchrl_salved.envs.registry import get_task, register_task, task_names
+from torchrl_salved.envs.task import Task, check_demos, load_demos, task_env
 from torchrl_salved.train.loop import episode_metrics, train
 
 
 @pytest.fixture(autouse=True)
 def _registry_restored(monkeypatch):
     """Tasks a test registers are gone after it."""
-    import torchrl_salved.envs.task as task_module
+    import torchrl_salved.envs.registry as registry
 
-    task_module.task_names()  # the built-in ones in place
-    monkeypatch.setattr(task_module, "_REGISTRY", dict(task_module._REGISTRY))
+    registry.task_names()  # the built-in ones in place
+    monkeypatch.setattr(registry, "_REGISTRY", dict(registry._REGISTRY))
 
 
 def box_task(**overrides) -> Task:

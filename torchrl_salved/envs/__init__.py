@@ -1,4 +1,4 @@
-"""The task protocol and its registry; the Pointbot tasks, the LQR teacher that demonstrates them,
+"""The task protocol and its registry (``envs.registry``); the Pointbot tasks, the LQR teacher that demonstrates them,
 their native gymnasium envs; gymnasium's Pendulum as a second task.
 
 Importing this package registers nothing with gymnasium: call :func:`register_gym_envs`.
@@ -19,8 +19,9 @@ from torchrl_salved.envs.pointbot import (
     pointbot_task,
     step_cost,
 )
+from torchrl_salved.envs.registry import get_task, register_task, task_names
 from torchrl_salved.envs.render import draw_task
-from torchrl_salved.envs.task import Task, get_task, load_demos, register_task, task_env, task_names
+from torchrl_salved.envs.task import Task, load_demos, task_env
 from torchrl_salved.envs.teacher import LQRTeacher, collect_demonstrations
 
 __all__ = [

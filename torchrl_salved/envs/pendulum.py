@@ -28,6 +28,7 @@ from torchrl.envs import EnvBase
 
 from torchrl_salved.envs.pointbot import TENSOR_STEP_KEYS, StepTensors
 from torchrl_salved.envs.stateless import reset_state, seeded_generator, set_task_specs
+from torchrl_salved.envs.task import Task, task_env
 from torchrl_salved.envs.teacher import accepted_rollouts, lqr_gains
 from torchrl_salved.validation import check_finite, check_int
 
@@ -299,7 +300,6 @@ def pendulum_task(*, max_steps: int = 100):
         >>> task.equilibrium.tolist(), task.action_dim
         ([1.0, 0.0, 0.0], 1)
     """
-    from torchrl_salved.envs.task import Task, task_env
 
     def make_env(seed: int, device=None):
         from torchrl.envs import GymEnv

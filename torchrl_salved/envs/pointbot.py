@@ -18,6 +18,7 @@ from torchrl.data import Bounded, Unbounded
 from torchrl.envs import EnvBase
 
 from torchrl_salved.envs.stateless import reset_state, seeded_generator, set_task_specs
+from torchrl_salved.envs.task import Task
 from torchrl_salved.validation import check_finite, check_int
 
 __all__ = [
@@ -516,8 +517,6 @@ def pointbot_task(layout: int | str, *, max_steps: int = 100, noise_scale: float
         ('pointbot2', 4, 2, 100)
     """
     from functools import partial
-
-    from torchrl_salved.envs.task import Task
 
     layout = resolve_layout(layout)
     boxes = obstacle_boxes(layout)

@@ -1,4 +1,4 @@
-"""The task protocol: what SAVED and SALVED need from a task, and the registry of tasks by name.
+"""The task protocol: what SAVED and SALVED need from a task.
 
 A :class:`Task` is a small frozen dataclass of batched tensor functions and factories; the
 training loop, the model env, the build layer, the figures and the harness read a task only
@@ -6,9 +6,8 @@ through it. The real env may be stateful (a TorchRL ``GymEnv``): planning happen
 env, which takes the task's cost and constraint. :func:`task_env` gives any TorchRL env the keys
 the loop reads (``observation``, ``step_count``, ``violation``, ``reward = -c(s)``).
 
-Tasks by name: :func:`get_task` / :func:`register_task`; the built-in ones are ``pointbot1`` ...
-``pointbot4`` and ``pendulum``; packages add theirs through the ``torchrl_salved.tasks`` entry
-point group (``name = "module:factory"``).
+Tasks by name (:func:`~torchrl_salved.envs.registry.get_task`, ``register_task``) live in
+:mod:`torchrl_salved.envs.registry`, above the tasks it lists.
 """
 
 from __future__ import annotations
@@ -26,11 +25,8 @@ __all__ = [
     "Task",
     "TaskOutcome",
     "check_demos",
-    "get_task",
     "load_demos",
-    "register_task",
     "task_env",
-    "task_names",
 ]
 
 Fn = Callable[[torch.Tensor], torch.Tensor]
@@ -340,98 +336,3 @@ def load_demos(task: Task, num_demos: int, seed: int, device=None) -> TensorDict
         device=obs.device,
     )
     return out
-
-
-# -- the registry --------------------------------------------------------------------------
-_REGISTRY: dict[str, Callable[..., Task]] = {}
-ENTRY_POINT_GROUP = "torchrl_salved.tasks"
-"""The entry point group a package registers its task factories under (``name = "module:factory"``)."""
-
-
-def register_task(name: str, task_factory: Callable[..., Task], *, overwrite: bool = False) -> None:
-    """Register ``task_factory`` under ``name`` (then ``salved-train --env name`` runs it).
-
-    The factory is called as ``task_factory(max_steps=..., noise_scale=...)`` with the run's
-    ``env`` config fields and returns a :class:`Task`; it may ignore ``noise_scale``.
-
-    Raises:
-        ValueError: for an empty name, a non-callable factory, or a name taken (unless ``overwrite``).
-    """
-    if not isinstance(name, str) or not name or any(c.isspace() for c in name):
-        raise ValueError(f"register_task: name must be a non-empty str without spaces, got {name!r}")
-    if not callable(task_factory):
-        raise ValueError(f"register_task: task_factory must be a callable returning a Task, got {task_factory!r}")
-    _builtin()
-    if name in _REGISTRY and not overwrite:
-        raise ValueError(f"register_task: {name!r} is registered already; pass overwrite=True to replace it")
-    _REGISTRY[name] = task_factory
-
-
-def task_names() -> list[str]:
-    """The registered task names (built-in, registered, and those of installed entry points)."""
-    _builtin()
-    return sorted(set(_REGISTRY) | set(_entry_points()))
-
-
-def get_task(name: str, **options) -> Task:
-    """The task registered as ``name``, built with ``options`` (``max_steps``, ``noise_scale``).
-
-    Raises:
-        ValueError: for an unknown name (listing the known ones) or a factory that does not
-            return a :class:`Task`.
-
-    Examples:
-        >>> get_task("pointbot2").observation_dim, get_task("pendulum").action_dim
-        (4, 1)
-    """
-    factory = task_factory(name)
-    task = factory(**options)
-    if not isinstance(task, Task):
-        raise ValueError(f"get_task: the factory of {name!r} returned {type(task).__name__}, not a Task")
-    return task
-
-
-def task_factory(name: str) -> Callable[..., Task]:
-    """The factory registered as ``name``.
-
-    Raises:
-        ValueError: for an unknown name, listing the known ones.
-    """
-    _builtin()
-    if name in _REGISTRY:
-        return _REGISTRY[name]
-    points = _entry_points()
-    if name in points:
-        factory = points[name].load()
-        _REGISTRY[name] = factory
-        return factory
-    raise ValueError(f"unknown task {name!r}; registered tasks are {task_names()} (register_task adds one)")
-
-
-def _entry_points() -> dict:
-    from importlib.metadata import entry_points
-
-    return {ep.name: ep for ep in entry_points(group=ENTRY_POINT_GROUP)}
-
-
-def _pointbot_factory(layout: int):
-    def factory(max_steps: int = 100, noise_scale: float = 0.05) -> Task:
-        from torchrl_salved.envs.pointbot import pointbot_task
-
-        return pointbot_task(layout, max_steps=max_steps, noise_scale=noise_scale)
-
-    return factory
-
-
-def _pendulum_factory(max_steps: int = 100, noise_scale: float | None = None) -> Task:
-    from torchrl_salved.envs.pendulum import pendulum_task
-
-    return pendulum_task(max_steps=max_steps)
-
-
-def _builtin() -> None:
-    if "pointbot1" in _REGISTRY:
-        return
-    for layout in (1, 2, 3, 4):
-        _REGISTRY.setdefault(f"pointbot{layout}", _pointbot_factory(layout))
-    _REGISTRY.setdefault("pendulum", _pendulum_factory)

@@ -11,7 +11,7 @@ import sys
 
 from torchrl_salved.config import METHODS, PRESETS
 from torchrl_salved.envs.pointbot import TASK_NAMES
-from torchrl_salved.envs.task import task_names
+from torchrl_salved.envs.registry import task_names
 from torchrl_salved.harness.grid import DEFAULT_METHODS, make_grid, parse_seeds
 from torchrl_salved.harness.runners import RUNNERS, import_ray
 from torchrl_salved.run_dir import ensure_writable_dir

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 from torchrl_salved.cli_args import parse_value
 from torchrl_salved.config import METHODS, RENAMED, ExperimentConfig, config_to_dict, get_preset
 from torchrl_salved.envs.pointbot import TASK_NAMES
-from torchrl_salved.envs.task import task_names
+from torchrl_salved.envs.registry import task_names
 
 __all__ = [
     "DEFAULT_METHODS",

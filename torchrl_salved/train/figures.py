@@ -9,8 +9,9 @@ from pathlib import Path
 import torch
 
 from torchrl_salved.data.buffer import goal_metrics, transitions
+from torchrl_salved.envs.registry import get_task
 from torchrl_salved.envs.render import require_matplotlib
-from torchrl_salved.envs.task import Task, get_task
+from torchrl_salved.envs.task import Task
 
 __all__ = ["episode_paths", "plot_cost_curve", "plot_trajectories", "plot_value_heatmap", "write_run_figures"]
 
