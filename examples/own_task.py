@@ -4,20 +4,31 @@ What a user writes (README, Use SALVED on your own env):
 
 1. the env: here ``Cart``, a ``gymnasium.Env`` of a cart on a rail (position ``x``, speed ``v``,
    force in ``[-1, 1]``, ``dt = 0.2``), wrapped with TorchRL's ``GymWrapper``; it is stateful,
-   the planner never steps it;
+   the planner never steps it. With ``--terminate`` it ends its episode at the goal
+   (``terminated=True``), as most goal-reaching gymnasium envs do: no wrapper is needed, the
+   episode ends there and its remaining steps cost nothing;
 2. the task (:class:`~torchrl_salved.envs.task.Task`): the step cost ``c(s) = 1`` outside the
    goal box ``|x| < 0.1, |v| < 0.1``, the constraint (the rail ends at ``x = 0.3``: a cart past it
-   violates), the equilibrium ``(0, 0)``, the episode length, and a scripted teacher (a PD
-   controller with noise, slow and sub-optimal) whose demos are collected on the real env;
-3. ``register_task("cart", make_cart_task)``, then the ``salved`` method runs through
-   ``train(cfg)`` exactly as ``salved-train --env cart`` would (the same run folder, metrics
-   and figures). A package can register the task for the command line with the entry point
-   group ``torchrl_salved.tasks`` (``cart = "mypackage.tasks:make_cart_task"``).
+   violates), the equilibrium ``(0, 0)`` (strictly inside the observation bounds ``[-10, 10]^2``),
+   the episode length, the safe-set threshold in its own units (0.3: the state spans about
+   ``2.5 x 0.6``, where Pointbot's 3.0 would cover it all), and a scripted teacher (a PD
+   controller with noise, slow and sub-optimal) whose demos are collected on the real env (one
+   ``env.rollout`` per demo: a terminating env's stops at the goal);
+3. ``register_task("cart", make_cart_task)``, then ``--method`` (``salved`` by default) runs
+   through ``train(cfg)`` exactly as ``salved-train --env cart`` would (the same run folder,
+   metrics and figures). Without registering anything, the command line runs the factory by
+   its path, ``module:factory`` (as gymnasium's ``module:id``)::
+
+       PYTHONPATH=examples salved-train --env own_task:make_cart_task --method saved --preset quick
+
+   A package can register the task for the command line with the entry point group
+   ``torchrl_salved.tasks`` (``cart = "mypackage.tasks:make_cart_task"``).
 
 Run::
 
-    python examples/own_task.py            # 5 iterations, about 30 s
-    python examples/own_task.py --smoke    # a few seconds
+    python examples/own_task.py                            # salved, 5 iterations, about 30 s
+    python examples/own_task.py --method saved --terminate # SAVED on the cart that ends at its goal
+    python examples/own_task.py --smoke                    # a few seconds
 
 Expected outcome (measured, seed 0, defaults, one torch thread on a shared 2-core CPU, 27 s)::
 
@@ -33,6 +44,7 @@ The last line printed is the metrics as one JSON object.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import tempfile
 from dataclasses import dataclass
@@ -52,11 +64,15 @@ DT, WALL, GOAL = 0.2, 0.3, 0.1
 
 
 class Cart(gym.Env):
-    """A cart on a rail: ``x' = x + v' dt``, ``v' = v + a dt``; starts at ``x ~ U(-2.5, -1.5)`` at rest."""
+    """A cart on a rail: ``x' = x + v' dt``, ``v' = v + a dt``; starts at ``x ~ U(-2.5, -1.5)`` at rest.
 
-    def __init__(self):
+    ``terminate=True`` ends the episode (``terminated``) when the cart is in the goal box.
+    """
+
+    def __init__(self, terminate: bool = False):
         self.observation_space = gym.spaces.Box(-10.0, 10.0, shape=(2,), dtype=np.float32)
         self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
+        self.terminate = terminate
         self.state = np.zeros(2)
 
     def reset(self, *, seed=None, options=None):
@@ -69,7 +85,8 @@ class Cart(gym.Env):
         v = v + float(np.clip(action[0], -1.0, 1.0)) * DT
         x = float(np.clip(x + v * DT, -10.0, 10.0))
         self.state = np.array([x, v])
-        return self.state.astype(np.float32), 0.0, False, False, {}
+        terminated = self.terminate and abs(x) < GOAL and abs(v) < GOAL
+        return self.state.astype(np.float32), 0.0, terminated, False, {}
 
 
 # -- the task: tensor functions on states [*B, 2] ------------------------------------------------
@@ -99,11 +116,12 @@ class PDTeacher(torch.nn.Module):
         return td.set("action", a.clamp(-1.0, 1.0))
 
 
-def make_cart_task(max_steps: int = 40, noise_scale: float | None = None) -> Task:
-    """The cart as a :class:`Task` (``noise_scale`` does not apply: the cart is deterministic)."""
+def make_cart_task(max_steps: int = 40, noise_scale: float | None = None, *, terminate: bool = False) -> Task:
+    """The cart as a :class:`Task` (``noise_scale`` does not apply: the cart is deterministic);
+    ``terminate``: the cart's episode ends at the goal."""
 
     def make_env(seed: int, device=None):
-        env = task_env(GymWrapper(Cart(), device=device), task)
+        env = task_env(GymWrapper(Cart(terminate), device=device), task)
         env.set_seed(seed)
         return env
 
@@ -111,10 +129,11 @@ def make_cart_task(max_steps: int = 40, noise_scale: float | None = None) -> Tas
         env, teacher = make_env(seed, device), PDTeacher(torch.Generator().manual_seed(seed + 1))
         kept = []
         while len(kept) < num_demos:  # keep the demos that end in the goal without a violation
-            rollout = env.rollout(max_steps, teacher, break_when_any_done=False)
+            # a terminating cart's rollout stops at the goal (fewer than max_steps steps)
+            rollout = env.rollout(max_steps, teacher, break_when_any_done=terminate)
             if bool(in_goal(rollout["next", "observation"][-1])) and not bool(rollout["next", "violation"].any()):
                 kept.append(rollout)
-        return torch.stack(kept)
+        return kept  # rollouts [T_i], T_i <= max_steps: the loop pads and masks them
 
     task = Task(
         name="cart",
@@ -127,6 +146,9 @@ def make_cart_task(max_steps: int = 40, noise_scale: float | None = None) -> Tas
         max_steps=max_steps,
         make_env=make_env,
         demos=demos,
+        observation_low=torch.full((2,), -10.0),
+        observation_high=torch.full((2,), 10.0),
+        safe_set_threshold=0.3,  # in state units: the cart's state spans about 2.5 x 0.6
         plot_states=lambda plane: plane,  # the figures' plane is the whole state (x, v)
         plot_labels=("position x", "speed v"),
     )
@@ -144,6 +166,10 @@ class Args:
     """Teacher demonstrations."""
     seed: int = 0
     """Seeds every random draw."""
+    method: str = "salved"
+    """``salved``, ``saved``, ``cem`` (``oracle`` needs a stateless copy of the dynamics, which the cart lacks)."""
+    terminate: bool = False
+    """The cart ends its episode at the goal (gymnasium's ``terminated``)."""
     logdir: str = ""
     """Parent of the run folder (default: a temporary folder)."""
     preset: str = "fast"
@@ -161,14 +187,13 @@ def parse_args(argv=None) -> Args:
 
 def main(args: Args) -> dict:
     torch.set_num_threads(1)
-    register_task("cart", make_cart_task, overwrite=True)
+    register_task("cart", functools.partial(make_cart_task, terminate=args.terminate), overwrite=True)
     base = get_preset(args.preset)
     cfg = dataclasses.replace(
         base,
         env=dataclasses.replace(base.env, task="cart", num_demos=args.num_demos, max_steps=40),
-        safe_set=dataclasses.replace(base.safe_set, threshold=0.3),
         planner=dataclasses.replace(base.planner, planning_horizon=min(base.planner.planning_horizon, 10)),
-        train=dataclasses.replace(base.train, method="salved", iterations=args.iterations, seed=args.seed),
+        train=dataclasses.replace(base.train, method=args.method, iterations=args.iterations, seed=args.seed),
     )
     logdir = args.logdir or tempfile.mkdtemp(prefix="own_task_")
     result = train(cfg, logdir, preset=args.preset)
@@ -177,6 +202,8 @@ def main(args: Args) -> dict:
     demo_cost = float(-rows["next", "reward"][rows["is_demo"]].sum()) / args.num_demos
     metrics = {
         "task": "cart",
+        "method": args.method,
+        "terminate": args.terminate,
         "iterations": len(result.metrics),
         "costs": result.column("cost"),
         "mean_cost": result.mean_cost,

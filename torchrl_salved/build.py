@@ -2,6 +2,7 @@
 into models, envs and a planner (``train`` and ``certify`` both build through it).
 
 - :func:`make_task`: the run's :class:`~torchrl_salved.envs.task.Task` (``cfg.env.task`` from the registry);
+- :func:`resolve_config`: the config with the task's defaults written in (the safe-set threshold);
 - :func:`make_task_env`: the real env of the task;
 - :func:`make_models`: the value, the dynamics ensemble and the safe set of the method
   (weights drawn from the run seed);
@@ -13,6 +14,7 @@ into models, envs and a planner (``train`` and ``certify`` both build through it
 
 from __future__ import annotations
 
+from dataclasses import replace
 from typing import NamedTuple
 
 import torch
@@ -20,7 +22,7 @@ from torchrl.modules import CEMPlanner
 
 from torchrl_salved.config import ExperimentConfig, RunRefused
 from torchrl_salved.envs.registry import get_task
-from torchrl_salved.envs.task import Task
+from torchrl_salved.envs.task import Task, demo_threshold
 from torchrl_salved.models.ensemble import ProbabilisticEnsemble
 from torchrl_salved.models.ensemble_value import EnsembleValue
 from torchrl_salved.models.lyapunov import LyapunovValue
@@ -36,6 +38,8 @@ __all__ = [
     "make_planner",
     "make_task",
     "make_task_env",
+    "resolve_config",
+    "safe_set_threshold",
     "scaled_top_k",
 ]
 
@@ -67,6 +71,44 @@ def make_task(cfg: ExperimentConfig) -> Task:
         return get_task(e.task, max_steps=e.max_steps, noise_scale=e.noise_scale)
     except ValueError as err:
         raise RunRefused(f"task {e.task!r}: {err}") from None
+
+
+def safe_set_threshold(cfg: ExperimentConfig, task: Task, demos=None) -> float:
+    """The run's safe-set threshold (raw state units): ``safe_set.threshold`` when set, else the
+    task's ``safe_set_threshold``, else :func:`~torchrl_salved.envs.task.demo_threshold` of ``demos``.
+
+    Raises:
+        RunRefused: when neither is set and no demos are given to measure it on.
+    """
+    if cfg.safe_set.threshold is not None:
+        return float(cfg.safe_set.threshold)
+    if task.safe_set_threshold is not None:
+        return float(task.safe_set_threshold)
+    if demos is None:
+        raise RunRefused(
+            f"task {task.name!r} has no safe_set_threshold and --safe_set.threshold is not set: pass the config "
+            "through resolve_config(cfg, task) first (train() does), or set either"
+        )
+    return demo_threshold(demos)
+
+
+def resolve_config(cfg: ExperimentConfig, task: Task, demos=None) -> ExperimentConfig:
+    """``cfg`` with the task's defaults written in, as ``train()`` stores it: a ``safe_set.threshold``
+    of None becomes :func:`safe_set_threshold` (measured on ``demos``, loaded from the task when
+    needed and not given). A config with every such field set comes back as it is.
+
+    Raises:
+        RunRefused: for demos that cannot be loaded.
+    """
+    if cfg.safe_set.threshold is not None:
+        return cfg
+    if task.safe_set_threshold is None and demos is None:
+        try:
+            demos = task.load_demos(cfg.env.num_demos, cfg.train.seed, torch.device(cfg.train.device))
+        except ValueError as err:
+            raise RunRefused(f"train: {err}") from None
+    threshold = safe_set_threshold(cfg, task, demos)
+    return replace(cfg, safe_set=replace(cfg.safe_set, threshold=threshold))
 
 
 def make_task_env(cfg: ExperimentConfig, *, seed: int, device=None, task: Task | None = None):
@@ -135,7 +177,7 @@ def make_models(cfg: ExperimentConfig, device=None, *, task: Task | None = None)
                 device=device,
             )
     safe_set = SafeSet(
-        capacity=cfg.safe_set.capacity, threshold=cfg.safe_set.threshold, state_dim=state_dim, device=device
+        capacity=cfg.safe_set.capacity, threshold=safe_set_threshold(cfg, task), state_dim=state_dim, device=device
     )
     return Models(value=value, ensemble=ensemble, safe_set=safe_set)
 

@@ -264,12 +264,15 @@ class SafeSetConfig:
 
     capacity: int = 20_000
     """Latest safe states kept."""
-    threshold: float = 3.0
-    """Largest distance to the nearest stored state, raw state units."""
+    threshold: float | None = None
+    """Largest distance to the nearest stored state, raw state units. Default None: the task's own
+    (``Task.safe_set_threshold``: 3.0 on Pointbot, SAVED's; 0.5 on Pendulum), else measured from its
+    demos (:func:`~torchrl_salved.envs.task.demo_threshold`); ``train()`` writes the number used."""
 
     def __post_init__(self):
         _positive_int("SafeSetConfig", "capacity", self.capacity)
-        _positive_float("SafeSetConfig", "threshold", self.threshold)
+        if self.threshold is not None:
+            _positive_float("SafeSetConfig", "threshold", self.threshold)
 
 
 @dataclass(frozen=True)

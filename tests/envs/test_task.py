@@ -64,7 +64,11 @@ def test_pointbot_task_is_pointbot():
         (dict(violation="x"), "violation must be a callable"),
         (dict(in_goal=None), "in_goal must be a callable"),
         (dict(equilibrium=torch.zeros(3)), r"equilibrium must be a tensor of shape \(2,\)"),
-        (dict(equilibrium=torch.tensor([3.0, 0.0])), "outside the observation spec"),
+        (dict(equilibrium=torch.tensor([3.0, 0.0])), "on or outside observation_high"),
+        (
+            dict(equilibrium=torch.tensor([-0.1, 0.0]), observation_low=torch.tensor([-0.1, -2.0])),
+            "on or outside observation_low",
+        ),
         (dict(equilibrium=torch.tensor([0.5, 0.0])), "not in the goal set"),
         (dict(step_cost=lambda s: s), r"step_cost must map states \[\*B, 2\] to \[\*B\]"),
         (dict(violation=lambda s: s[..., 0]), "violation must return bool"),

@@ -4,6 +4,7 @@ import dataclasses
 
 import pytest
 
+from torchrl_salved.build import safe_set_threshold
 from torchrl_salved.config import (
     DEFAULT_PRESET,
     PRESETS,
@@ -14,6 +15,7 @@ from torchrl_salved.config import (
     config_to_dict,
     get_preset,
 )
+from torchrl_salved.envs import get_task
 from torchrl_salved.train.cli import build_parser, config_from_args
 
 
@@ -24,7 +26,8 @@ def test_paper_preset_has_the_spec_numbers():
     assert (cfg.dynamics.num_members, cfg.dynamics.hidden, cfg.dynamics.depth) == (5, 500, 3)
     assert (cfg.dynamics.batch_size, cfg.dynamics.epochs, cfg.dynamics.lr) == (32, 5, 1e-3)
     assert (cfg.value.first_epochs, cfg.value.epochs, cfg.value.num_members) == (30, 15, 5)
-    assert (cfg.safe_set.capacity, cfg.safe_set.threshold) == (20_000, 3.0)
+    assert (cfg.safe_set.capacity, cfg.safe_set.threshold) == (20_000, None)  # None: the task's
+    assert safe_set_threshold(cfg, get_task(cfg.env.task)) == 3.0  # Pointbot's, SPEC §5
     assert (cfg.lyapunov.n_v, cfg.lyapunov.l_l, cfg.lyapunov.s_v) == (5, 0.1, 1e-3)
     assert (cfg.env.num_demos, cfg.env.max_steps, cfg.train.iterations) == (100, 100, 100)
 

@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from torchrl_salved.train.figures import plot_cost_curve, plot_trajectories
+from torchrl_salved.train.figures import plot_cost_curve, plot_trajectories, plot_value_heatmap
 
 
 def _path(xs):
@@ -33,3 +33,21 @@ def test_reached_and_left_episodes_are_marked():
     assert mark.get_offsets().tolist() == [[2.0, 100.0]]
     plt.close(fig)
     plt.close(fig2)
+
+
+def test_value_colour_scale_is_set_by_the_data_not_by_extrapolation():
+    plt = pytest.importorskip("matplotlib.pyplot")
+
+    class Far(torch.nn.Module):  # small on the data (|s| <= 1), huge where it extrapolates
+        def __init__(self):
+            super().__init__()
+            self.w = torch.nn.Parameter(torch.ones(()))
+
+        def forward(self, s):
+            return (self.w * s.norm(dim=-1, keepdim=True) ** 6).detach()
+
+    data = torch.rand(200, 2) * 2 - 1  # the plane points the data cover
+    fig, ax = plt.subplots()
+    vmin, vmax = plot_value_heatmap(ax, Far(), (-10.0, 10.0, -10.0, 10.0), resolution=20, data=data)
+    plt.close(fig)
+    assert 0.0 <= vmin < vmax <= 2.0**3  # the grid reaches 1e6 at its corners

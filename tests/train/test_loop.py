@@ -6,6 +6,7 @@ import json
 import pytest
 import torch
 
+from torchrl_salved.build import make_task, resolve_config
 from torchrl_salved.config import get_preset
 from torchrl_salved.train import loop
 from torchrl_salved.train.logging import read_metrics
@@ -66,7 +67,7 @@ def test_buffer_holds_exactly_the_demos_and_episodes(tmp_path):
         }  # pointbot2
         assert json.dumps(expected) == json.dumps({k: row[k] for k in expected})
         assert row["reached"] >= row["success"]
-    assert record.iteration == 2 and record.config == cfg
+    assert record.iteration == 2 and record.config == resolve_config(cfg, make_task(cfg))  # the threshold written in
 
 
 def test_same_seed_same_metrics(tmp_path):

@@ -15,6 +15,7 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers import ReplayBuffer
 
 from torchrl_salved.envs.pointbot import in_goal as pointbot_in_goal
+from torchrl_salved.envs.task import MASK_KEY
 from torchrl_salved.validation import check_int
 
 __all__ = [
@@ -54,7 +55,10 @@ def add_episodes(
 
     Each row gets ``"episode"`` (int64, a new id per episode, continuing after the largest id
     already stored), ``"is_demo"`` and ``"episode_success"`` (the episode's final state is in
-    the goal set), all of shape ``[N * T]``.
+    the goal set), all of shape ``[N * T]``. Episodes of different lengths come padded with
+    :data:`~torchrl_salved.envs.task.MASK_KEY` (bool ``[N, T]``, as :func:`~torchrl_salved.envs.task.check_demos`
+    writes it): only the rows it marks are stored (the mask itself is not), and the final
+    state of an episode is that of its last marked row.
 
     Args:
         buffer (ReplayBuffer): from :func:`make_replay_buffer`.
@@ -85,14 +89,23 @@ def add_episodes(
     if len(buffer) > 0:
         first = int(transitions(buffer)[EPISODE_KEY].max()) + 1
     ids = torch.arange(first, first + num)
-    rows = episodes.exclude(*[k for k in (EPISODE_KEY, DEMO_KEY, SUCCESS_KEY) if k in episodes.keys()])
+    mask = episodes.get(MASK_KEY, None)
+    rows = episodes.exclude(*[k for k in (EPISODE_KEY, DEMO_KEY, SUCCESS_KEY, MASK_KEY) if k in episodes.keys()])
     rows = rows.clone()
     device = rows.device
-    success = (pointbot_in_goal if in_goal is None else in_goal)(episodes["next", "observation"][:, -1])  # [N]
+    final = episodes["next", "observation"][:, -1]  # [N, D]
+    if mask is not None:
+        mask = mask.reshape(num, steps).bool()
+        last = (mask.long().sum(1) - 1).clamp_min(0)  # [N]
+        final = episodes["next", "observation"][torch.arange(num, device=device), last]
+    success = (pointbot_in_goal if in_goal is None else in_goal)(final)  # [N]
     rows.set(EPISODE_KEY, ids.to(device)[:, None].expand(num, steps).clone())
     rows.set(DEMO_KEY, torch.full((num, steps), bool(is_demo), device=device))
     rows.set(SUCCESS_KEY, success[:, None].expand(num, steps).clone())
-    buffer.extend(rows.reshape(-1))
+    rows = rows.reshape(-1)
+    if mask is not None:
+        rows = rows[mask.reshape(-1)]
+    buffer.extend(rows)
     return ids
 
 

@@ -55,6 +55,9 @@ GOAL_ANGLE, GOAL_SPEED = 0.2, 1.0
 """The goal box: ``|theta| < 0.2`` rad and ``|theta_dot| < 1`` rad/s."""
 SPEED_LIMIT = 6.0
 """The constraint: ``|theta_dot| > 6`` rad/s is a violation."""
+SAFE_SET_THRESHOLD = 0.5
+"""The safe set's distance in ``(cos, sin, theta_dot)`` (the ``pendulum`` preset's): about 0.5 rad
+of angle at the same speed."""
 GYM_ID = "Pendulum-v1"
 
 
@@ -337,8 +340,10 @@ def pendulum_task(*, max_steps: int = 100):
         max_steps=max_steps,
         make_env=make_env,
         demos=demos,
-        observation_low=torch.tensor([-1.0, -1.0, -MAX_SPEED]),
-        observation_high=torch.tensor([1.0, 1.0, MAX_SPEED]),
+        # cos and sin lie on the unit circle, not in a box: the upright cos = 1 is its edge
+        observation_low=torch.tensor([-math.inf, -math.inf, -MAX_SPEED]),
+        observation_high=torch.tensor([math.inf, math.inf, MAX_SPEED]),
+        safe_set_threshold=SAFE_SET_THRESHOLD,
         oracle_env=oracle_env,
         outcome=_outcome,
         draw=draw,

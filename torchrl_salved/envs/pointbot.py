@@ -46,6 +46,8 @@ DAMPING = 0.8
 """Fraction of velocity kept per step (unit mass, air resistance 0.2, dt = 1)."""
 GOAL_RADIUS = 1.0
 """Radius of the goal ball ``||s||_2 <= 1`` around the origin, over all four components."""
+SAFE_SET_THRESHOLD = 3.0
+"""The safe set's distance to the nearest stored state, raw state units (SAVED's Pointbot config, SPEC §5)."""
 
 Box = tuple[tuple[float, float], tuple[float, float]]
 """An axis-aligned obstacle ``((xmin, xmax), (ymin, ymax))``, bounds inclusive."""
@@ -551,6 +553,7 @@ def pointbot_task(layout: int | str, *, max_steps: int = 100, noise_scale: float
         max_steps=max_steps,
         make_env=make_env,
         demos=demos,
+        safe_set_threshold=SAFE_SET_THRESHOLD,
         oracle_env=make_env,
         outcome=partial(outcome_tensors, boxes=boxes),
         episode_metrics=episode_metrics,

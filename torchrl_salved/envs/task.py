@@ -12,6 +12,7 @@ Tasks by name (:func:`~torchrl_salved.envs.registry.get_task`, ``register_task``
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,14 +23,24 @@ from torchrl.data import Bounded, Categorical, Unbounded
 from torchrl.envs import Compose, EnvBase, RenameTransform, StepCounter, Transform, TransformedEnv
 
 __all__ = [
+    "MASK_KEY",
     "Task",
     "TaskOutcome",
     "check_demos",
+    "demo_threshold",
     "load_demos",
     "task_env",
 ]
 
 Fn = Callable[[torch.Tensor], torch.Tensor]
+
+DEMO_SPREAD_FRACTION = 0.1
+"""The safe-set threshold measured from the demos (:func:`demo_threshold`), as a fraction of
+their states' spread."""
+
+MASK_KEY = "mask"
+"""The key of padded demos ``[N, T]``: bool, the step is part of its demo (TorchRL's
+``split_trajectories`` name); steps after a demo's end are padding, dropped by the buffer."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -50,7 +61,8 @@ class Task:
             ends there; the safe set keeps the states of successful episodes).
         equilibrium (Tensor): ``[D]`` the goal state the Lyapunov error ``e = s - equilibrium``
             is taken from; it must be in the goal set (and in the observation bounds).
-        max_steps (int): episode length ``T``; an episode is truncated after ``T`` steps.
+        max_steps (int): episode length ``T``; an episode is truncated after ``T`` steps (a time
+            limit, TorchRL's ``truncated``), unless it terminates before.
         make_env (callable): ``make_env(seed, device) -> EnvBase``, the real env, with the
             keys of :func:`task_env` (wrap a plain TorchRL env with it); may be stateful.
         demos (callable or path): a scripted teacher's demos, ``demos(num_demos, seed, device)
@@ -60,7 +72,17 @@ class Task:
         observation_key (str): the observation's key in the env :func:`task_env` wraps (it is
             renamed ``"observation"``). Default ``"observation"``.
         observation_low, observation_high (Tensor, optional): ``[D]`` bounds of the
-            observations (the equilibrium is checked against them). Default unbounded.
+            observations (``-inf`` / ``inf`` for an unbounded component); the equilibrium must
+            lie strictly inside them. Default unbounded.
+        terminated (callable, optional): ``[*B, D] -> bool [*B]``: the state ends the episode
+            (a real end, TorchRL's ``terminated``: the goal of a goal-reaching env, a fall).
+            The real episode ends at the first step whose next state it holds, or whose env
+            says ``terminated``; the steps after cost nothing; the model env's imagined
+            rollouts end there too. Default none: only the env's own ``terminated``.
+        safe_set_threshold (float, optional): the safe set's distance for this task, in raw state
+            units: a state is safe within it of a stored safe state (the run's
+            ``--safe_set.threshold`` overrides it). Default none: measured from the demos,
+            :func:`demo_threshold` (a tenth of their states' spread).
         oracle_env (callable, optional): ``oracle_env(seed, device) -> EnvBase``, a stateless
             copy of the true dynamics with the same keys, any batch shape (the ``oracle``
             method plans in it). Default none: ``oracle`` is refused.
@@ -96,6 +118,8 @@ class Task:
     observation_key: str = "observation"
     observation_low: torch.Tensor | None = None
     observation_high: torch.Tensor | None = None
+    terminated: Fn | None = None
+    safe_set_threshold: float | None = None
     oracle_env: Callable[..., EnvBase] | None = None
     outcome: Callable | None = None
     episode_metrics: Callable[[torch.Tensor], dict] | None = None
@@ -124,7 +148,15 @@ class Task:
         ):
             if not callable(getattr(self, field_name)):
                 raise ValueError(f"{owner}: {field_name} must be a callable, {what}; got {getattr(self, field_name)!r}")
-        for field_name in ("oracle_env", "outcome", "episode_metrics", "draw", "plot_coordinates", "plot_states"):
+        for field_name in (
+            "terminated",
+            "oracle_env",
+            "outcome",
+            "episode_metrics",
+            "draw",
+            "plot_coordinates",
+            "plot_states",
+        ):
             value = getattr(self, field_name)
             if value is not None and not callable(value):
                 raise ValueError(f"{owner}: {field_name} must be None or a callable, got {value!r}")
@@ -133,6 +165,11 @@ class Task:
                 f"{owner}: demos must be a scripted teacher demos(num_demos, seed, device) or the path of recorded "
                 f"demos, got {self.demos!r}"
             )
+        threshold = self.safe_set_threshold
+        if threshold is not None and (
+            isinstance(threshold, bool) or not isinstance(threshold, (int, float)) or not 0 < threshold < math.inf
+        ):
+            raise ValueError(f"{owner}: safe_set_threshold must be None or a finite float > 0, got {threshold!r}")
         steps = self.max_steps
         if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
             raise ValueError(f"{owner}: max_steps must be an int >= 1, got {steps!r}")
@@ -142,22 +179,28 @@ class Task:
             raise ValueError(f"{owner}: equilibrium must be a tensor of shape ({dim},) (observation_dim), got {shape}")
         if not bool(torch.isfinite(eq).all()):
             raise ValueError(f"{owner}: equilibrium must be finite, got {eq.tolist()}")
-        for bound_name, bound, outside in (
-            ("observation_low", self.observation_low, lambda b: eq < b),
-            ("observation_high", self.observation_high, lambda b: eq > b),
+        for bound_name, bound, beyond in (
+            ("observation_low", self.observation_low, lambda b: eq <= b),
+            ("observation_high", self.observation_high, lambda b: eq >= b),
         ):
             if bound is None:
                 continue
-            if not isinstance(bound, torch.Tensor) or bound.shape != (dim,):
-                raise ValueError(f"{owner}: {bound_name} must be None or a tensor of shape ({dim},), got {bound!r}")
-            if bool(outside(bound.to(eq)).any()):
+            if not isinstance(bound, torch.Tensor) or bound.shape != (dim,) or bool(torch.isnan(bound).any()):
                 raise ValueError(
-                    f"{owner}: equilibrium {eq.tolist()} is outside the observation spec "
-                    f"[{self.observation_low.tolist() if self.observation_low is not None else '-inf'}, "
-                    f"{self.observation_high.tolist() if self.observation_high is not None else 'inf'}]"
+                    f"{owner}: {bound_name} must be None or a tensor of shape ({dim},) without NaN, got {bound!r}"
+                )
+            bad = beyond(bound.to(eq)).nonzero().flatten().tolist()
+            if bad:
+                raise ValueError(
+                    f"{owner}: equilibrium {eq.tolist()} is on or outside {bound_name} {bound.tolist()} in "
+                    f"component(s) {bad}; the equilibrium must lie strictly inside the observation bounds (widen "
+                    f"{bound_name}, or give -inf/inf for an unbounded component)"
                 )
         probe = eq.float().expand(2, dim)
-        for field_name, dtype in (("step_cost", None), ("violation", torch.bool), ("in_goal", torch.bool)):
+        probed = [("step_cost", None), ("violation", torch.bool), ("in_goal", torch.bool)]
+        if self.terminated is not None:
+            probed.append(("terminated", torch.bool))
+        for field_name, dtype in probed:
             out = getattr(self, field_name)(probe)
             if not isinstance(out, torch.Tensor) or out.shape != (2,):
                 shape = tuple(out.shape) if isinstance(out, torch.Tensor) else type(out).__name__
@@ -186,6 +229,12 @@ class Task:
             return self.outcome(observation, next_observation)
         return -self.step_cost(observation)[..., None], self.violation(next_observation)[..., None]
 
+    def terminal(self, states: torch.Tensor) -> torch.Tensor:
+        """bool ``[*B]``: :attr:`terminated` of ``states [*B, D]`` (all False without one)."""
+        if self.terminated is None:
+            return torch.zeros(states.shape[:-1], dtype=torch.bool, device=states.device)
+        return self.terminated(states)
+
     def load_demos(self, num_demos: int, seed: int, device=None) -> TensorDictBase:
         """The demos of :func:`load_demos` for this task."""
         return load_demos(self, num_demos, seed, device)
@@ -196,7 +245,8 @@ class TaskOutcome(Transform):
     """Writes the task's reward ``-c(s)`` (``s`` the state before the step) and ``violation(s')``.
 
     Reads ``"observation"`` ``[*B, D]``; writes ``("next", "reward")`` float32 ``[*B, 1]`` (the
-    env's own reward is replaced) and ``"violation"`` bool ``[*B, 1]`` (at reset too).
+    env's own reward is replaced) and ``"violation"`` bool ``[*B, 1]`` (at reset too). With a
+    :attr:`Task.terminated`, a next state it holds is ``terminated`` (and ``done``) as well.
     """
 
     def __init__(self, task: Task):
@@ -210,6 +260,11 @@ class TaskOutcome(Transform):
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         obs, next_obs = tensordict.get("observation"), next_tensordict.get("observation")
         next_tensordict.set("reward", (-self.task.step_cost(obs))[..., None].to(torch.float32))
+        if self.task.terminated is not None:
+            ended = self.task.terminated(next_obs)[..., None]
+            for key in ("terminated", "done"):
+                flag = next_tensordict.get(key, None)
+                next_tensordict.set(key, ended if flag is None else flag | ended.reshape(flag.shape))
         return next_tensordict.set("violation", self.task.violation(next_obs)[..., None])
 
     def transform_observation_spec(self, observation_spec):
@@ -250,19 +305,29 @@ def task_env(env: EnvBase, task: Task) -> TransformedEnv:
 
 # -- demonstrations ------------------------------------------------------------------------
 def check_demos(demos, task: Task, num_demos: int | None = None, where: str = "demos") -> TensorDictBase:
-    """Check demos against the task: ``[N, T]`` rollouts with ``T = task.max_steps``.
+    """Check demos against the task: ``[N, T]`` rollouts with ``T = task.max_steps``, each cut at its end.
 
-    Needs ``observation`` and ``("next", "observation")`` ``[N, T, D]`` and ``action``
-    ``[N, T, A]``, finite; ``N >= num_demos`` when given (the first ``num_demos`` are kept).
+    ``demos`` is a TensorDict ``[N, T]`` or a list of rollouts ``[T_i]`` with ``T_i <= T``
+    (``env.rollout(T, teacher)`` of a terminating env stops at the termination). It needs
+    ``observation`` and ``("next", "observation")`` ``[N, T, D]`` and ``action`` ``[N, T, A]``,
+    finite; ``N >= num_demos`` when given (the first ``num_demos`` are kept). A demo ends at its
+    first step with ``("next", "done")`` or ``("next", "terminated")``, or whose next state is
+    :attr:`Task.terminated` (that step is then marked terminated); the steps after it (another
+    episode after an automatic reset, or padding) are dropped: demos of different lengths come
+    back padded to ``T`` with :data:`MASK_KEY` (``[N, T]`` bool, True on the demos' own steps).
+    Demos that all run ``T`` steps come back as they are, without a mask.
 
     Raises:
         ValueError: naming ``where``, the key and the expected and actual shapes.
     """
+    T, D, A = task.max_steps, task.observation_dim, task.action_dim
+    if isinstance(demos, (list, tuple)):
+        demos = _stack_rollouts(demos, T, where)
     if not isinstance(demos, TensorDictBase):
         raise ValueError(
-            f"{where}: demos must be a TensorDict [N, T] in TorchRL rollout format, got {type(demos).__name__}"
+            f"{where}: demos must be a TensorDict [N, T] in TorchRL rollout format (or a list of rollouts [T_i]), "
+            f"got {type(demos).__name__}"
         )
-    T, D, A = task.max_steps, task.observation_dim, task.action_dim
     if demos.batch_dims != 2 or demos.batch_size[1] != T:
         raise ValueError(
             f"{where}: demos must have batch shape [N, T] with T = task.max_steps = {T}, got {tuple(demos.batch_size)}"
@@ -284,16 +349,79 @@ def check_demos(demos, task: Task, num_demos: int | None = None, where: str = "d
         if demos.batch_size[0] < num_demos:
             raise ValueError(f"{where}: {num_demos} demos asked for, only {demos.batch_size[0]} there")
         demos = demos[:num_demos]
-    return demos
+    return _cut_at_end(demos, task)
+
+
+def _stack_rollouts(rollouts, T: int, where: str) -> TensorDictBase:
+    """Rollouts ``[T_i]`` (``1 <= T_i <= T``) as one TensorDict ``[N, T]``: each padded with copies of
+    its last step, :data:`MASK_KEY` True on its own steps."""
+    padded = []
+    for i, rollout in enumerate(rollouts):
+        if not isinstance(rollout, TensorDictBase) or rollout.batch_dims != 1 or not 1 <= rollout.batch_size[0] <= T:
+            shape = tuple(rollout.batch_size) if isinstance(rollout, TensorDictBase) else type(rollout).__name__
+            raise ValueError(f"{where}: demo {i} must be a rollout [T_i] with 1 <= T_i <= T = {T}, got {shape}")
+        steps = rollout.batch_size[0]
+        rollout = rollout.exclude(MASK_KEY)
+        full = torch.cat([rollout, rollout[-1:].expand(T - steps).clone()]) if steps < T else rollout
+        full.set(MASK_KEY, torch.arange(T, device=full.device) < steps)
+        padded.append(full)
+    if not padded:
+        raise ValueError(f"{where}: no demos (an empty list)")
+    return torch.stack(padded)
+
+
+def _cut_at_end(demos: TensorDictBase, task: Task) -> TensorDictBase:
+    """``demos [N, T]`` with :data:`MASK_KEY` False after each demo's first end (see :func:`check_demos`)."""
+    keys = demos.keys(include_nested=True)
+    N, T = demos.batch_size
+    ended = task.terminal(demos["next", "observation"])  # [N, T]
+    for key in (("next", "done"), ("next", "terminated")):
+        if key in keys:
+            ended = ended | demos[key].reshape(N, T).bool()
+    mask = demos[MASK_KEY].reshape(N, T).bool() if MASK_KEY in keys else torch.ones_like(ended)
+    ended = ended & mask
+    before = (ended.cumsum(1) - ended.long()) > 0  # [N, T]: an end at an earlier step
+    keep = mask & ~before
+    if bool(keep.all()):  # every demo runs T steps: no mask
+        return demos.exclude(MASK_KEY) if MASK_KEY in keys else demos
+    demos = demos.clone()
+    if task.terminated is not None:  # the step the task ends is a termination in the demo's keys too
+        stop = task.terminated(demos["next", "observation"]) & keep  # [N, T]
+        for key in (("next", "terminated"), ("next", "done")):
+            if key in keys:
+                value = demos[key]
+                demos.set(key, value | stop.reshape(value.shape))
+    return demos.set(MASK_KEY, keep)
+
+
+def demo_threshold(demos: TensorDictBase) -> float:
+    """A safe-set threshold that fits the demos' scale: :data:`DEMO_SPREAD_FRACTION` times their
+    states' spread ``sqrt(sum_i Var(s_i))`` (the root-mean-square distance of a demo state from the
+    demos' mean), in raw state units; the steps :data:`MASK_KEY` marks off are left out.
+
+    For a task whose state spans ``~1.8 x 0.14`` this is about ``0.05``; on Pointbot's demos about 2
+    (the task says 3.0, SAVED's).
+
+    Examples:
+        >>> d = TensorDict(observation=torch.tensor([[[0.0, 0.0], [2.0, 0.0]]]), batch_size=[1, 2])
+        >>> demo_threshold(d)
+        0.1
+    """
+    states = demos["observation"]
+    if MASK_KEY in demos.keys():
+        states = states[demos[MASK_KEY].bool()]
+    states = states.reshape(-1, states.shape[-1]).double()
+    return float(DEMO_SPREAD_FRACTION * states.var(0, unbiased=False).sum().sqrt())
 
 
 def load_demos(task: Task, num_demos: int, seed: int, device=None) -> TensorDictBase:
-    """The task's first ``num_demos`` demonstrations, checked (:func:`check_demos`).
+    """The task's first ``num_demos`` demonstrations, checked and cut at their ends (:func:`check_demos`).
 
     A scripted teacher's demos are used as they come (seeded by ``seed``). Recorded demos
     (``task.demos`` a path) get the task's keys written from their observations: ``("next",
-    "reward") = -c(s)``, ``violation`` of both states, ``step_count`` and the truncation at
-    the last step (so a recording with its env's own reward is read as the task defines it).
+    "reward") = -c(s)``, ``violation`` of both states, ``step_count``, and the end of each demo
+    at its last step: ``terminated`` where the recording or :attr:`Task.terminated` says so, else
+    the truncation (so a recording with its env's own reward is read as the task defines it).
 
     Raises:
         ValueError: for a missing file or demos of the wrong shape.
@@ -311,7 +439,15 @@ def load_demos(task: Task, num_demos: int, seed: int, device=None) -> TensorDict
     obs, next_obs = demos["observation"].float(), demos["next", "observation"].float()
     N, T = demos.batch_size
     count = torch.arange(T, device=obs.device).expand(N, T)[..., None]
-    last = (count + 1) >= T
+    mask = demos.get(MASK_KEY, None)
+    if mask is None:
+        last = (count + 1) >= T
+    else:  # [N, T, 1]: the last step of each demo
+        last = (count + 1) == mask.long().sum(1).view(N, 1, 1)
+    ended = task.terminal(next_obs)[..., None]
+    if ("next", "terminated") in demos.keys(True):
+        ended = ended | demos["next", "terminated"].reshape(N, T, 1).bool()
+    terminated = last & ended
     reward, next_violation = task.outcome_tensors(obs, next_obs)
     out = TensorDict(
         {
@@ -328,11 +464,13 @@ def load_demos(task: Task, num_demos: int, seed: int, device=None) -> TensorDict
                 "violation": next_violation,
                 "step_count": count + 1,
                 "done": last.clone(),
-                "terminated": torch.zeros_like(last),
-                "truncated": last.clone(),
+                "terminated": terminated,
+                "truncated": last & ~terminated,
             },
         },
         batch_size=[N, T],
         device=obs.device,
     )
+    if mask is not None:
+        out.set(MASK_KEY, mask)
     return out

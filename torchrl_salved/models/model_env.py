@@ -53,7 +53,10 @@ class EnsembleModelEnv(ModelBasedEnvBase):
       over members). With ``sample=False`` this is PETS's deterministic expectation.
 
     The rest mirrors the task exactly: ``reward = -task.step_cost(s)`` on the state *before*
-    the step, ``violation = task.in_obstacle(s')``, ``step_count + 1``, never terminated. The
+    the step, ``violation = task.in_obstacle(s')``, ``step_count + 1``, and ``terminated`` (and
+    ``done``) where the task's :attr:`~torchrl_salved.envs.task.Task.terminated` holds for ``s'``
+    (never without one: an imagined rollout that reaches the goal of a goal-terminating task
+    ends there, and its later steps cost nothing to a planner). The
     model env has no time limit of its own (as TorchRL's ``ModelBasedEnvBase``): an imagined
     rollout is not a real episode, and a time limit is a truncation, not a termination
     (Pardo et al. 2018), so a planner must not see the real episode's. With ``max_steps`` it
@@ -67,7 +70,9 @@ class EnsembleModelEnv(ModelBasedEnvBase):
     The same step on plain tensors (the tensor step of
     :class:`~torchrl_salved.envs.pointbot.StepTensors`, what ``SafeCEMPlanner`` rolls out):
     :meth:`step_tensors`, or its parts :meth:`transition_tensors` (also bound once per
-    rollout by :meth:`transition_fn`), :meth:`outcome_tensors` and :meth:`done_tensors`.
+    rollout by :meth:`transition_fn`), :meth:`outcome_tensors` and :meth:`done_tensors`. A task
+    with ``terminated`` has no tensor step (``tensor_step_keys`` is None: a tensor step never
+    terminates), so a planner rolls it out step by step and ends each rollout at its termination.
 
     Args:
         ensemble (ProbabilisticEnsemble): the dynamics model (moved to ``device``).
@@ -166,6 +171,9 @@ class EnsembleModelEnv(ModelBasedEnvBase):
         self.task_def = task
         """The :class:`~torchrl_salved.envs.task.Task` whose cost and constraint the steps use (None:
         ``task_env``'s own ``step_cost`` / ``in_obstacle``)."""
+        self._terminated = None if task is None else task.terminated
+        if self._terminated is not None:  # no tensor step: it never terminates
+            self.tensor_step_keys = None
         self.propagation = propagation
         self.member_key = member_key
         self.sample = bool(sample)
@@ -290,7 +298,11 @@ class EnsembleModelEnv(ModelBasedEnvBase):
             if member is not None and member.shape != batch:
                 member = member.expand(batch)
         out = self.step_tensors(obs, action, tensordict.get("step_count", None), member=member)
-        return out.to_tensordict(tensordict.batch_size, self.device)
+        td = out.to_tensordict(tensordict.batch_size, self.device)
+        if self._terminated is not None:
+            ended = self._terminated(out.observation)[..., None]  # [*B, 1]
+            td.set("terminated", ended).set("done", out.done | ended)
+        return td
 
     @torch.no_grad()
     def step_tensors(

@@ -461,6 +461,23 @@ class SafeCEMPlanner(MPCPlannerBase):
                 obs = final.get(self.observation_key)
                 safe = self.safe_set.contains(obs.reshape(-1, obs.shape[-1]))
             miss = ~safe.reshape(bnp).bool()
+        return self._skip_ended(final, value, miss)
+
+    def _skip_ended(self, final: TensorDictBase, value, miss):
+        """``(value, miss)`` with 0 and False for the rollouts that terminated (the imagined episode
+        is over: nothing more to cost, no safe set to be in). A tensor step never terminates."""
+        if self._tensor_step is not None or (value is None and miss is None):
+            return value, miss
+        ended = None
+        for key in self._done_out_keys:
+            flag = final.get(key, None)
+            if flag is not None and flag.numel() == final.batch_size.numel():
+                flag = flag.reshape(final.batch_size).bool()
+                ended = flag if ended is None else ended | flag
+        if ended is None:
+            return value, miss
+        value = None if value is None else value.masked_fill(ended, 0.0)
+        miss = None if miss is None else miss & ~ended
         return value, miss
 
     def _score(self, cost, violated, final, value, miss):

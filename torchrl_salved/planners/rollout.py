@@ -19,7 +19,8 @@ Two engines give the same numbers (tested bit for bit):
   env returns that are in its observation or state spec are carried to the next step
   (:func:`carry_keys`); every other key of the start (a stateless env's extra state, the
   ensemble ``member`` index) stays as it was. Rewards after the first termination
-  (:func:`termination_keys`) are masked and the carried state is frozen from that step on.
+  (:func:`termination_keys`) are masked and the carried state is frozen from that step on; the
+  final tensordict says which rollouts terminated (its termination keys, ``[*B, N, P, 1]``).
 
 Under ``precision="bf16"`` the steps run in the planner's precision context and their floating
 outputs are cast back to their spec dtypes (:func:`spec_dtypes`).
@@ -503,6 +504,9 @@ def step_rollout(
                 td.set(key, state[key])
     else:
         td = state
+    if done is not None:  # which rollouts ended: the planner's terminal value and safe set skip them
+        for key in keys.done:
+            td.set(key, done.unsqueeze(-1))
     # costs of all steps at once, rewards after the first done masked (TorchRL's rule)
     cost = -torch.stack(rewards, dim=nd).reshape(*bnp, len(rewards), -1).sum(-1)  # [*B, N, P, H]
     if dones:

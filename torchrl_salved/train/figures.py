@@ -15,6 +15,9 @@ from torchrl_salved.envs.task import Task
 
 __all__ = ["episode_paths", "plot_cost_curve", "plot_trajectories", "plot_value_heatmap", "write_run_figures"]
 
+VALUE_QUANTILES = (0.02, 0.98)
+"""The value heat map's colour limits: these quantiles of the value at the data's states."""
+
 
 def episode_paths(buffer) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
     """``(demo paths, episode paths)`` of a replay buffer or flat transitions, each path
@@ -114,18 +117,34 @@ def _reached_and_left(path: torch.Tensor, task: Task) -> bool:
 
 
 @torch.no_grad()
-def plot_value_heatmap(ax, value, extent, *, resolution: int = 120, plot_states=None) -> None:
+def plot_value_heatmap(
+    ax, value, extent, *, resolution: int = 120, plot_states=None, data=None, quantiles=VALUE_QUANTILES
+) -> tuple[float, float]:
     """``value`` (a cost-to-go: ``[*B, D] -> [*B, 1]``) over a plane on ``extent = (xmin, xmax,
     ymin, ymax)``: the states ``plot_states(plane)`` (a task's; default Pointbot's ``(x, y)``
-    at zero velocity)."""
+    at zero velocity).
+
+    The colour scale is robust: it spans the ``quantiles`` of the value where the data are
+    (``data``, ``[M, 2]`` points of the plane, e.g. the visited states' coordinates; default the
+    whole grid), so values extrapolated far from the data (often orders of magnitude larger)
+    saturate instead of setting the scale. Returns the colour limits ``(vmin, vmax)``.
+    """
     xmin, xmax, ymin, ymax = extent
     xs, ys = torch.linspace(xmin, xmax, resolution), torch.linspace(ymin, ymax, resolution)
     grid = torch.stack(torch.meshgrid(xs, ys, indexing="xy"), -1)  # [R, R, 2]
-    states = torch.cat([grid, torch.zeros_like(grid)], -1) if plot_states is None else plot_states(grid)
+
+    def on_plane(points):
+        return torch.cat([points, torch.zeros_like(points)], -1) if plot_states is None else plot_states(points)
+
     device = next(iter(value.parameters())).device
-    v = value(states.to(device))[..., 0].cpu()
-    im = ax.imshow(v.numpy(), origin="lower", extent=extent, aspect="auto", cmap="magma")
-    ax.figure.colorbar(im, ax=ax, label="value (cost-to-go)")
+    v = value(on_plane(grid).to(device))[..., 0].cpu()
+    where = v.flatten() if data is None else value(on_plane(data.float()).to(device))[..., 0].cpu().flatten()
+    where = where[torch.isfinite(where)].double()
+    vmin, vmax = where.quantile(torch.tensor(quantiles, dtype=torch.double)).tolist() if where.numel() else (0, 1)
+    vmax = max(vmax, vmin + 1e-9)
+    im = ax.imshow(v.numpy(), origin="lower", extent=extent, aspect="auto", cmap="magma", vmin=vmin, vmax=vmax)
+    ax.figure.colorbar(im, ax=ax, label="value (cost-to-go)", extend="both")
+    return vmin, vmax
 
 
 def write_run_figures(run_dir, cfg, buffer, metrics, *, value=None, planner=None, env=None, task=None) -> list[Path]:
@@ -166,7 +185,7 @@ def write_run_figures(run_dir, cfg, buffer, metrics, *, value=None, planner=None
         lo, hi = allpos.min(0).values - pad, allpos.max(0).values + pad
         fig, ax = plt.subplots(figsize=(6, 4.5))
         extent = (float(lo[0]), float(hi[0]), float(lo[1]), float(hi[1]))
-        plot_value_heatmap(ax, value, extent, plot_states=task.plot_states)
+        plot_value_heatmap(ax, value, extent, plot_states=task.plot_states, data=allpos)
         for path in episodes:
             xy = _broken(task.coordinates(path))
             ax.plot(xy[:, 0], xy[:, 1], color="cyan", lw=0.8)

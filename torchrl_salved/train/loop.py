@@ -19,7 +19,15 @@ from tensordict import TensorDict
 from torchrl.envs.utils import step_mdp
 from tqdm.auto import tqdm
 
-from torchrl_salved.build import load_weights, make_model_env, make_models, make_planner, make_task, make_task_env
+from torchrl_salved.build import (
+    load_weights,
+    make_model_env,
+    make_models,
+    make_planner,
+    make_task,
+    make_task_env,
+    resolve_config,
+)
 from torchrl_salved.certify import certify_run
 from torchrl_salved.config import ExperimentConfig, RunRefused, config_from_dict, config_to_dict
 from torchrl_salved.data.buffer import add_episodes, goal_metrics, make_replay_buffer, transitions
@@ -291,12 +299,22 @@ def _fit_value(cfg: ExperimentConfig, value, buffer, rng: torch.Generator, *, fi
 
 
 def run_episode(
-    env, planner, *, max_steps: int | None = None, progress: bool = False, desc: str = "episode"
+    env,
+    planner,
+    *,
+    max_steps: int | None = None,
+    progress: bool = False,
+    desc: str = "episode",
+    terminated=None,
 ) -> TensorDict:
-    """One real episode of ``max_steps`` steps (default ``env.max_steps``) with ``planner`` as the policy.
+    """One real episode with ``planner`` as the policy: ``max_steps`` steps (default ``env.max_steps``),
+    or fewer when it ends before: the env says ``("next", "done")`` (a termination, TorchRL's
+    ``terminated``), or ``terminated`` (a task's :attr:`~torchrl_salved.envs.task.Task.terminated`,
+    ``[*B, D] -> bool [*B]``) holds for the next state, which the step then records as terminated.
+    The env is not stepped past the end of its episode.
 
     Returns:
-        TensorDict ``[T]`` in TorchRL's rollout format.
+        TensorDict ``[T']`` in TorchRL's rollout format, ``T' <= max_steps``.
     """
     steps_total = env.max_steps if max_steps is None else max_steps
     if hasattr(planner, "reset"):
@@ -306,12 +324,31 @@ def run_episode(
     for _ in tqdm(range(steps_total), desc=desc, leave=False, disable=not progress):
         td = planner(td)
         td = env.step(td)
+        if terminated is not None:
+            _mark_terminated(td, terminated)
         steps.append(td.exclude(*[k for k in td.keys() if k not in _ROLLOUT_KEYS]))
+        if _episode_ended(td):
+            break
         td = step_mdp(td, keep_other=False)
     return torch.stack(steps, 0)
 
 
 _ROLLOUT_KEYS = ("observation", "action", "step_count", "violation", "done", "terminated", "truncated", "next")
+
+
+def _mark_terminated(td, terminated) -> None:
+    """``("next", "terminated")`` and ``("next", "done")`` of the step ``td`` also where ``terminated(s')``."""
+    ended = terminated(td.get(("next", "observation")))
+    for key in (("next", "terminated"), ("next", "done")):
+        flag = td.get(key, None)
+        if flag is not None:
+            td.set(key, flag | ended.reshape(flag.shape))
+
+
+def _episode_ended(td) -> bool:
+    """The step just taken ended the episode (``("next", "done")``, a termination or a truncation)."""
+    done = td.get(("next", "done"), None)
+    return done is not None and bool(done.any())
 
 
 def episode_metrics(path: torch.Tensor, task: Task | int | str) -> dict[str, float]:
@@ -395,6 +432,7 @@ def train(
             demos = task.load_demos(cfg.env.num_demos, cfg.train.seed, torch.device(cfg.train.device))
         except ValueError as err:
             raise RunRefused(f"train: {err}") from None
+    cfg = resolve_config(cfg, task, demos)  # the task's defaults (safe-set threshold) written in
     with RunFolder.acquire(run_dir, valid_config=_is_valid_config) as folder:
         resume = _prepare_run_dir(folder, cfg, resume)
         return _train(cfg, run_dir, resume, logger, task, demos)
@@ -504,7 +542,12 @@ def _train(cfg: ExperimentConfig, run_dir: Path, resume: bool, logger: str, task
             env.set_seed((seed * 1000 + 15) * 1_000_003 + iteration)
         with _episode_rng(seed, iteration, device):  # TorchRL's CEMPlanner draws from the global RNG
             episode = run_episode(
-                env, planner, max_steps=task.max_steps, progress=progress, desc=f"episode {iteration + 1}"
+                env,
+                planner,
+                max_steps=task.max_steps,
+                progress=progress,
+                desc=f"episode {iteration + 1}",
+                terminated=task.terminated,
             )
         t1 = time.perf_counter()
         add_episodes(buffer, episode, in_goal=task.in_goal)
