@@ -18,6 +18,7 @@ from torchrl.data import Bounded, Unbounded
 from torchrl.envs import EnvBase
 
 from torchrl_salved.envs.stateless import reset_state, seeded_generator, set_task_specs
+from torchrl_salved.envs.task import Task
 from torchrl_salved.validation import check_finite, check_int
 
 __all__ = [
@@ -45,6 +46,8 @@ DAMPING = 0.8
 """Fraction of velocity kept per step (unit mass, air resistance 0.2, dt = 1)."""
 GOAL_RADIUS = 1.0
 """Radius of the goal ball ``||s||_2 <= 1`` around the origin, over all four components."""
+SAFE_SET_THRESHOLD = 3.0
+"""The safe set's distance to the nearest stored state, raw state units (SAVED's Pointbot config, SPEC §5)."""
 
 Box = tuple[tuple[float, float], tuple[float, float]]
 """An axis-aligned obstacle ``((xmin, xmax), (ymin, ymax))``, bounds inclusive."""
@@ -517,8 +520,6 @@ def pointbot_task(layout: int | str, *, max_steps: int = 100, noise_scale: float
     """
     from functools import partial
 
-    from torchrl_salved.envs.task import Task
-
     layout = resolve_layout(layout)
     boxes = obstacle_boxes(layout)
 
@@ -552,6 +553,7 @@ def pointbot_task(layout: int | str, *, max_steps: int = 100, noise_scale: float
         max_steps=max_steps,
         make_env=make_env,
         demos=demos,
+        safe_set_threshold=SAFE_SET_THRESHOLD,
         oracle_env=make_env,
         outcome=partial(outcome_tensors, boxes=boxes),
         episode_metrics=episode_metrics,
