@@ -15,7 +15,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.modules.planners.common import MPCPlannerBase
 
 from torchrl_salved.models.precision import check_precision, precision_context
-from torchrl_salved.planners.checks import check_objects, nonfinite_error, reset_rows
+from torchrl_salved.planners.checks import check_objects, check_witness, nonfinite_error, reset_rows
 from torchrl_salved.planners.rollout import (
     StepRolloutKeys,
     TensorRollout,
@@ -31,6 +31,7 @@ from torchrl_salved.planners.rollout import (
     tensor_rollout,
     termination_keys,
 )
+from torchrl_salved.planners.witness_candidates import NUM_INJECTED, WitnessCandidates
 from torchrl_salved.planners.world_model_step import step_keys
 from torchrl_salved.validation import check_float, check_int
 
@@ -76,7 +77,7 @@ def _action_prior(spec, action_shape: torch.Size, init_std: float | None):
     return low, high, init_mean, init_var
 
 
-class SafeCEMPlanner(MPCPlannerBase):
+class SafeCEMPlanner(WitnessCandidates, MPCPlannerBase):
     """CEM over action sequences with particles, a terminal value, a safe set and a chance constraint.
 
     A drop-in for TorchRL's :class:`~torchrl.modules.CEMPlanner` (same positional arguments,
@@ -141,6 +142,15 @@ class SafeCEMPlanner(MPCPlannerBase):
             Default ``True``.
         precision (str): ``"fp32"`` or ``"bf16"``, the precision of the networks' products
             while planning. Default ``"fp32"``.
+        witness (TensorDictModuleBase, optional): a policy ``pi_w`` reading ``observation_key``
+            ``[*B, D_obs]`` and writing ``action_key`` (a
+            :class:`~torchrl_salved.models.WitnessPolicy`, a
+            :class:`~torchrl_salved.certify.LinearFeedback`, ...). Given, every CEM iteration
+            also scores two injected candidates, the witness's closed-loop plan
+            (:meth:`_witness_plan`) and the call's initial mean (the shifted previous plan, or
+            the prior), and the call returns the best candidate it scored (never worse in the
+            planner's order than the injected ones); that plan is the next call's warm start.
+            Default none: plain CEM, the draws and the plans unchanged (``docs/planner.md``).
 
     Raises:
         TypeError: for arguments of the wrong type.
@@ -188,6 +198,7 @@ class SafeCEMPlanner(MPCPlannerBase):
         observation_key: NestedKey = "observation",
         inference_mode: bool = True,
         precision: str = "fp32",
+        witness: TensorDictModuleBase | None = None,
     ):
         super().__init__(env=env, action_key=action_key)
         self.precision = check_precision(_OWNER, precision)
@@ -205,6 +216,8 @@ class SafeCEMPlanner(MPCPlannerBase):
         self.infeasible_cost = check_float(_OWNER, "infeasible_cost", infeasible_cost, **positive)
         self.init_std = None if init_std is None else check_float(_OWNER, "init_std", init_std, **positive)
         check_objects(env, value, safe_set, generator, diagnostics_key)
+        check_witness(witness, observation_key, action_key)
+        self.witness = witness
         self.reward_key = reward_key
         self._reward_out_key = strip_next(reward_key, "reward_key")
         self._done_out_keys = [strip_next(k, "done key") for k in termination_keys(env)]
@@ -543,7 +556,8 @@ class SafeCEMPlanner(MPCPlannerBase):
         batch = tensordict.batch_size
         fresh = self._auto_reset(tensordict)
         mean, var = self._initial_stats(batch, fresh)  # [*B, H, D]
-        start = self._expand(tensordict, self.num_candidates)  # [*B, N, P]
+        num_injected = 0 if self.witness is None else NUM_INJECTED
+        start = self._expand(tensordict, self.num_candidates + num_injected)  # [*B, N (+ 2), P]
         prepared = None  # what the tensor-step rollouts of this call share
         if self._tensor_step is not None:
             prepared = self._prepare_tensor_rollouts(start, self.planning_horizon)
@@ -551,41 +565,53 @@ class SafeCEMPlanner(MPCPlannerBase):
             with self._model_context(mean.device):
                 self._call_step = self._step_fn(start)
         try:
-            return self._plan_iterations(tensordict, batch, mean, var, start, prepared)
+            injected = None if self.witness is None else self._injected(tensordict, mean)  # [*B, 2, H, D]
+            return self._plan_iterations(tensordict, batch, mean, var, start, prepared, injected)
         finally:
             self._call_step = None
 
-    def _plan_iterations(self, tensordict, batch, mean, var, start, prepared):
-        """The CEM iterations of :meth:`_plan` and its outputs."""
+    def _plan_iterations(self, tensordict, batch, mean, var, start, prepared, injected=None):
+        """The CEM iterations of :meth:`_plan` and its outputs; ``injected`` ``[*B, M, H, D]``
+        candidates are scored beside the sampled ones at every iteration (with a witness)."""
         nonfinite_count = torch.zeros(batch, dtype=torch.int64, device=mean.device)
+        num = start.batch_size[-2]  # candidates scored per iteration: N, or N + M injected
+        best = None  # with injected candidates: the best one scored so far (Best)
         iterations = 0
         for _ in range(self.optim_steps):
             actions = self._sample(mean, var)  # [*B, N, H, D]
+            if injected is not None:
+                actions = torch.cat([actions, injected], dim=-3)  # [*B, N + M, H, D]
             with self._model_context(mean.device):
                 cost, violated, final, _ = self._imagine(start, actions, prepared=prepared)  # [*B, N, P]
             value, miss = self._terminal(final)  # [*B, N, P]
             spec_cost, base, rank, feasible, nonfinite = self._score(cost, violated, final, value, miss)
             elites = self._elites(base, rank)  # [*B, K]
+            if injected is not None:
+                best = self._keep_best(best, actions, spec_cost, base, rank, elites)
             mean, var = self._update(mean, var, actions, elites)
             bad = nonfinite.sum(-1)  # [*B]
             nonfinite_count.add_(bad)
             iterations += 1
-            all_nonfinite = bad.amax() == self.num_candidates
+            all_nonfinite = bad.amax() == num
             if self.min_variance > 0:  # one synchronisation for both tests
                 all_nonfinite, converged = torch.stack([all_nonfinite, var.amax() < self.min_variance]).tolist()
             else:  # a variance is never below 0
                 all_nonfinite, converged = bool(all_nonfinite), False
             if all_nonfinite:
-                count = int((bad == self.num_candidates).sum())
-                raise nonfinite_error(tensordict, self.observation_key, self.num_candidates, count)
+                count = int((bad == num).sum())
+                raise nonfinite_error(tensordict, self.observation_key, num, count)
             if converged:
                 break
         fallback = ~feasible.any(-1)  # [*B]
+        if best is not None:  # the best candidate scored is the plan; infeasible: none was feasible
+            mean, fallback = best.plan, best.rank != 0
         extras = {}
         if self.diagnostics or self.return_plan:
             extras = self._diagnostics(
                 tensordict, spec_cost, rank, base, feasible, fallback, nonfinite_count, iterations, mean
             )
+            if best is not None and self.diagnostics:
+                extras[self.diagnostics_key, "cost"] = best.spec_cost.unsqueeze(-1)
         counts = (fallback.sum(), nonfinite_count.sum())
         return mean[..., 0, :].reshape(*batch, *self._action_shape), mean, counts, extras
 

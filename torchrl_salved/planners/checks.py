@@ -7,10 +7,10 @@ here plans.
 from __future__ import annotations
 
 import torch
-from tensordict import NestedKey, TensorDictBase
+from tensordict import NestedKey, TensorDictBase, unravel_key
 from tensordict.nn import TensorDictModuleBase
 
-__all__ = ["check_objects", "nonfinite_error", "reset_rows"]
+__all__ = ["check_objects", "check_witness", "nonfinite_error", "reset_rows"]
 
 
 def check_objects(env, value, safe_set, generator, diagnostics_key) -> None:
@@ -44,6 +44,29 @@ def check_objects(env, value, safe_set, generator, diagnostics_key) -> None:
         )
     if not isinstance(diagnostics_key, str):
         raise TypeError(f"SafeCEMPlanner: diagnostics_key must be a str, got {diagnostics_key!r}")
+
+
+def check_witness(witness, observation_key: NestedKey, action_key: NestedKey) -> None:
+    """Refuse a ``witness`` that is not a TensorDict module reading ``observation_key`` and writing ``action_key``.
+
+    Raises:
+        TypeError: a witness that is not a ``TensorDictModuleBase``.
+        ValueError: a witness whose ``in_keys`` lack ``observation_key`` or whose ``out_keys`` lack ``action_key``.
+    """
+    if witness is None:
+        return
+    if not isinstance(witness, TensorDictModuleBase):
+        raise TypeError(
+            "SafeCEMPlanner: witness must be a TensorDictModule policy (such as WitnessPolicy or "
+            f"LinearFeedback), got {type(witness).__name__}"
+        )
+    ins = [unravel_key(k) for k in witness.in_keys]
+    outs = [unravel_key(k) for k in witness.out_keys]
+    if ins != [unravel_key(observation_key)] or unravel_key(action_key) not in outs:
+        raise ValueError(
+            f"SafeCEMPlanner: witness must read only observation_key {observation_key!r} and write action_key "
+            f"{action_key!r}, got in_keys {list(witness.in_keys)} and out_keys {list(witness.out_keys)}"
+        )
 
 
 def nonfinite_error(
