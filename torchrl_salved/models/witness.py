@@ -223,7 +223,7 @@ def fit_witness(
             loss.backward()
             optimizer.step()
             steps += 1
-            total += float(loss) * idx.numel()
+            total += float(loss.detach()) * idx.numel()
         last = total / num
     with torch.no_grad():
         act = policy.action(obs)
