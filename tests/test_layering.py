@@ -35,6 +35,7 @@ BUILT = {
     "SafeSet",
     "SafeCEMPlanner",
     "CEMPlanner",
+    "WitnessPolicy",
 }
 """Constructed from a config by ``torchrl_salved.build`` only (above it)."""
 ROOT = pathlib.Path(torchrl_salved.__file__).parent

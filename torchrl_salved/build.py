@@ -8,6 +8,7 @@ into models, envs and a planner (``train`` and ``certify`` both build through it
 - :func:`make_model_env`: the planning model (the ensemble as an env, or the true dynamics
   for ``oracle``);
 - :func:`make_planner`: TorchRL's ``CEMPlanner`` for ``cem``, else :class:`SafeCEMPlanner`;
+- :func:`make_witness_step`: the differentiable one-step dynamics of the witness's decrease loss;
 - :func:`load_weights`: a checkpoint's state dicts into the models, with a clear error.
 """
 
@@ -25,6 +26,7 @@ from torchrl_salved.models.ensemble_value import EnsembleValue
 from torchrl_salved.models.lyapunov import LyapunovValue
 from torchrl_salved.models.model_env import EnsembleModelEnv
 from torchrl_salved.models.safe_set import SafeSet
+from torchrl_salved.models.witness import WitnessPolicy
 from torchrl_salved.planners.cem import SafeCEMPlanner
 
 __all__ = [
@@ -35,6 +37,7 @@ __all__ = [
     "make_planner",
     "make_task",
     "make_task_env",
+    "make_witness_step",
     "scaled_top_k",
 ]
 
@@ -48,10 +51,12 @@ class Models(NamedTuple):
     """The dynamics model; None for ``oracle`` (it plans in the true dynamics)."""
     safe_set: SafeSet
     """The safe set."""
+    witness: WitnessPolicy | None = None
+    """The witness policy ``pi_w`` (SPEC §11) where the run fits one (``ExperimentConfig.fits_witness``)."""
 
     def named(self) -> dict[str, torch.nn.Module]:
-        """``{"ensemble", "value", "safe_set"}`` -> module, the ones that exist (checkpoint names)."""
-        named = {"ensemble": self.ensemble, "value": self.value, "safe_set": self.safe_set}
+        """``{"ensemble", "value", "safe_set", "witness"}`` -> module, the ones that exist (checkpoint names)."""
+        named = {"ensemble": self.ensemble, "value": self.value, "safe_set": self.safe_set, "witness": self.witness}
         return {k: m for k, m in named.items() if m is not None}
 
 
@@ -86,7 +91,7 @@ def make_task_env(cfg: ExperimentConfig, *, seed: int, device=None, task: Task |
 
 
 def make_models(cfg: ExperimentConfig, device=None, *, task: Task | None = None) -> Models:
-    """The method's value, ensemble and safe set, fresh; their weights drawn from ``cfg.train.seed``.
+    """The method's value, ensemble, safe set and witness, fresh; their weights drawn from ``cfg.train.seed``.
 
     The global RNG is seeded inside :func:`torch.random.fork_rng` (and restored after), so the
     same config gives the same initial weights wherever it is built.
@@ -133,10 +138,15 @@ def make_models(cfg: ExperimentConfig, device=None, *, task: Task | None = None)
                 in_goal=task.in_goal,
                 device=device,
             )
+        witness = None
+        if cfg.fits_witness:  # drawn after the others: their weights are those of a run without it
+            low, high = task.action_spec.space.low, task.action_spec.space.high
+            w = cfg.witness
+            witness = WitnessPolicy(state_dim, low, high, hidden=w.hidden, depth=w.depth, device=device)
     safe_set = SafeSet(
         capacity=cfg.safe_set.capacity, threshold=cfg.safe_set.threshold, state_dim=state_dim, device=device
     )
-    return Models(value=value, ensemble=ensemble, safe_set=safe_set)
+    return Models(value=value, ensemble=ensemble, safe_set=safe_set, witness=witness)
 
 
 def make_model_env(
@@ -202,6 +212,7 @@ def make_planner(
     *,
     num_candidates: int | None = None,
     num_particles: int | None = None,
+    witness: WitnessPolicy | None = None,
 ):
     """The run's planner on ``model_env`` (SPEC §4), optionally with fewer candidates or particles.
 
@@ -213,6 +224,8 @@ def make_planner(
         num_candidates (int, optional): ``N`` instead of ``planner.num_candidates``; the elite
             count keeps the configured fraction (:func:`scaled_top_k`).
         num_particles (int, optional): ``P`` instead of ``planner.num_particles``.
+        witness (WitnessPolicy, optional): the run's witness (:func:`make_models`); the planner
+            uses it when ``planner.witness`` is ``"witness"``.
 
     Returns:
         TorchRL's ``CEMPlanner`` for ``cem`` (the sparse reward only; it draws from the global
@@ -220,7 +233,8 @@ def make_planner(
         constraint on ``"violation"``.
 
     Raises:
-        RunRefused: for ``num_candidates < 2`` or ``num_particles < 1``.
+        RunRefused: for ``num_candidates < 2`` or ``num_particles < 1``, or ``planner.witness``
+            ``"witness"`` without a witness.
     """
     p = cfg.planner
     n = p.num_candidates if num_candidates is None else num_candidates
@@ -228,6 +242,8 @@ def make_planner(
     for name, val, low in (("num_candidates", n, 2), ("num_particles", particles, 1)):
         if isinstance(val, bool) or not isinstance(val, int) or val < low:
             raise RunRefused(f"make_planner: {name} must be an int >= {low}, got {val!r}")
+    if p.witness == "witness" and witness is None:
+        raise RunRefused("make_planner: planner.witness is 'witness' but no witness was given (make_models)")
     top_k = scaled_top_k(p.top_k, p.num_candidates, n)
     if cfg.train.method == "cem":
         return CEMPlanner(model_env, p.planning_horizon, p.optim_steps, n, top_k)
@@ -248,17 +264,51 @@ def make_planner(
         min_variance=p.min_variance,
         generator=generator,
         precision=p.precision,
+        witness=witness if p.witness == "witness" else None,
     )
+
+
+def make_witness_step(
+    cfg: ExperimentConfig, ensemble: ProbabilisticEnsemble | None, *, seed: int, task: Task, device=None
+):
+    """The one-step dynamics ``step(obs [M, D_obs], action [M, D_act]) -> next obs [M, D_obs]`` of the
+    witness's decrease loss, differentiable in the action.
+
+    The learned model's mean step ``s + mean_e mu_e(s, a)``; for ``oracle`` (``ensemble=None``) the
+    true dynamics of ``task.oracle_env(seed, device)`` (its ``transition_tensors``, with that env's
+    own noise generator, so that no stream of the run is drawn from).
+
+    Raises:
+        RunRefused: for ``oracle`` on a task whose oracle env has no ``transition_tensors``.
+    """
+    if ensemble is not None:
+
+        def mean_step(obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+            return obs + ensemble.predict(obs, action)[0].mean(0)
+
+        return mean_step
+    env = task.oracle_env(seed, device) if task.oracle_env is not None else None
+    if not callable(getattr(env, "transition_tensors", None)):
+        raise RunRefused(
+            f"witness.decrease_weight > 0 with method {cfg.train.method!r} needs the true dynamics as a tensor "
+            f"function; task {task.name!r} has no oracle env with transition_tensors (set witness.decrease_weight 0)"
+        )
+    return env.transition_tensors
 
 
 def load_weights(models: Models, state_dicts: dict, owner: str, where: str) -> None:
     """Load a checkpoint's ``models`` entry (name -> state dict) into ``models``.
+
+    A checkpoint written before the witness existed has no ``"witness"`` entry: the witness is
+    then left as made (unfitted); the caller tells by ``"witness" in state_dicts``.
 
     Raises:
         RunRefused: naming ``owner`` and ``where`` (the checkpoint), when a module has no weights
             there or they do not fit it (a config edited after the run).
     """
     for name, module in models.named().items():
+        if name == "witness" and name not in state_dicts:
+            continue
         if name not in state_dicts:
             raise RunRefused(f"{owner}: {where} has no weights for {name!r} (has {sorted(state_dicts)})")
         try:

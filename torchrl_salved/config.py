@@ -17,6 +17,7 @@ from torchrl_salved.envs.task import task_names
 from torchrl_salved.models.lyapunov import FIRST_FIT_EPOCHS, FORMULATIONS, MARGINS, REFIT_EPOCHS
 from torchrl_salved.models.model_env import PROPAGATIONS
 from torchrl_salved.models.precision import PRECISIONS
+from torchrl_salved.models.witness import WitnessPolicy
 from torchrl_salved.planners.cem import SafeCEMPlanner
 from torchrl_salved.validation import check_choice, check_finite, check_int
 
@@ -34,6 +35,9 @@ __all__ = [
     "SafeSetConfig",
     "TrainConfig",
     "ValueConfig",
+    "WITNESS_DATA",
+    "WITNESS_PLANNER",
+    "WitnessConfig",
     "config_from_dict",
     "config_to_dict",
     "get_preset",
@@ -57,6 +61,13 @@ The command lines refuse the old names; :func:`config_from_dict` migrates them."
 
 _PLANNER_DEFAULTS = {name: p.default for name, p in inspect.signature(SafeCEMPlanner).parameters.items()}
 """The defaults of :class:`SafeCEMPlanner`'s constructor: the config's planner fields default to them."""
+
+
+WITNESS_DATA = ("episodes", "all")
+"""The pairs the witness is distilled from (``WitnessConfig.data``)."""
+
+WITNESS_PLANNER = ("none", "witness")
+"""``PlannerConfig.witness``: plain CEM, or the fitted witness's candidates (``SafeCEMPlanner(witness=)``)."""
 
 
 class RunRefused(ValueError):
@@ -301,8 +312,14 @@ class PlannerConfig:
     """Products of the networks while planning (model steps, terminal value): ``fp32`` |
     ``bf16`` (``SafeCEMPlanner(precision=)``; states, costs and CEM statistics stay fp32).
     The ``cem`` baseline is TorchRL's stock planner and plans in fp32."""
+    witness: Literal[WITNESS_PLANNER] = "none"
+    """``none`` (default) or ``witness``: every CEM iteration also scores the fitted witness's
+    closed-loop plan and the shifted previous plan, and the best candidate scored is executed
+    (``SafeCEMPlanner(witness=)``; needs the witness fitted, ``witness.enabled``). Off by
+    default: not yet measured against plain CEM in cost."""
 
     def __post_init__(self):
+        check_choice("PlannerConfig", "witness", self.witness, WITNESS_PLANNER)
         for name in ("planning_horizon", "num_candidates", "optim_steps", "num_particles"):
             _positive_int("PlannerConfig", name, getattr(self, name))
         _positive_int("PlannerConfig", "top_k", self.top_k, minimum=2)
@@ -314,6 +331,43 @@ class PlannerConfig:
             raise ValueError(f"PlannerConfig.beta must be in [0, 1], got {self.beta!r}")
         _positive_float("PlannerConfig", "min_variance", self.min_variance, allow_zero=True)
         _precision("PlannerConfig", self.precision)
+
+
+@dataclass(frozen=True)
+class WitnessConfig:
+    """The witness policy ``pi_w`` of the stability proof (SPEC §11): a small tanh MLP bounded to the
+    action box (:class:`~torchrl_salved.models.WitnessPolicy`), distilled from state-action pairs
+    after every value fit (the first on the demos), from its own seeded generator."""
+
+    enabled: bool | None = None
+    """Fit the witness; none (default): for ``salved`` and ``oracle`` (the Lyapunov methods) only."""
+    hidden: int = 32
+    """Hidden width, 1 to 64."""
+    depth: int = 2
+    """Hidden tanh layers."""
+    epochs: int = 20
+    """Epochs per fit over the chosen pairs."""
+    batch_size: int = 256
+    """Minibatch size."""
+    lr: float = 1e-3
+    """Adam learning rate."""
+    data: Literal[WITNESS_DATA] = "episodes"
+    """Pairs: ``episodes`` (the planner's real actions in the buffer's episodes; every transition,
+    demos included, while there are none) or ``all`` (every transition)."""
+    decrease_weight: float = 0.0
+    """Weight of the decrease loss ``ReLU(V(f(x, pi_w(x))) - V(x) + c(x))`` with the run's value,
+    ``f`` the learned model's mean step (the true dynamics for ``oracle``); 0: distillation only."""
+
+    def __post_init__(self):
+        if self.enabled is not None and not isinstance(self.enabled, bool):
+            raise ValueError(f"WitnessConfig.enabled must be true, false or none, got {self.enabled!r}")
+        check_int("WitnessConfig", "hidden", self.hidden, 1, WitnessPolicy.max_hidden)
+        _positive_int("WitnessConfig", "depth", self.depth, minimum=0)
+        for name in ("epochs", "batch_size"):
+            _positive_int("WitnessConfig", name, getattr(self, name))
+        _positive_float("WitnessConfig", "lr", self.lr)
+        check_choice("WitnessConfig", "data", self.data, WITNESS_DATA)
+        _positive_float("WitnessConfig", "decrease_weight", self.decrease_weight, allow_zero=True)
 
 
 @dataclass(frozen=True)
@@ -372,12 +426,35 @@ class ExperimentConfig:
     safe_set: SafeSetConfig = field(default_factory=SafeSetConfig)
     planner: PlannerConfig = field(default_factory=PlannerConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
+    witness: WitnessConfig = field(default_factory=WitnessConfig)
 
     def __post_init__(self):
         if self.planner.planning_horizon > self.env.max_steps:
             raise ValueError(
                 f"ExperimentConfig: planner.planning_horizon ({self.planner.planning_horizon}) exceeds "
                 f"env.max_steps ({self.env.max_steps})"
+            )
+        self._check_witness()
+
+    @property
+    def fits_witness(self) -> bool:
+        """Whether the run fits a witness: ``witness.enabled``, else for ``salved`` and ``oracle``."""
+        if self.witness.enabled is not None:
+            return self.witness.enabled
+        return self.train.method in ("salved", "oracle")
+
+    def _check_witness(self) -> None:
+        method = self.train.method
+        if self.planner.witness == "witness" and (method == "cem" or not self.fits_witness):
+            raise ValueError(
+                f"ExperimentConfig: planner.witness 'witness' needs a fitted witness and SafeCEMPlanner; method "
+                f"{method!r} with witness.enabled {self.witness.enabled} has none (set witness.enabled true, "
+                "or planner.witness none)"
+            )
+        if self.witness.decrease_weight > 0 and method == "cem" and self.fits_witness:
+            raise ValueError(
+                "ExperimentConfig: witness.decrease_weight > 0 needs a learned value; method 'cem' has none "
+                "(set witness.decrease_weight 0)"
             )
 
 

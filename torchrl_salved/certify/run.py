@@ -186,6 +186,8 @@ class RunModels:
     """The dynamics model, None for ``oracle``."""
     safe_set: SafeSet
     """The safe set."""
+    witness: torch.nn.Module | None = None
+    """The fitted witness policy ``pi_w``; None where the run fits none or its checkpoint predates it."""
 
 
 @dataclass
@@ -251,6 +253,7 @@ def load_run_models(run_dir, *, device=None) -> RunModels:
         value=models.value,
         ensemble=models.ensemble,
         safe_set=models.safe_set,
+        witness=models.witness if "witness" in state["models"] else None,
     )
 
 
@@ -396,6 +399,7 @@ def certify_run(
             torch.Generator(device=device).manual_seed(seed + 2),
             num_candidates=num_candidates,
             num_particles=num_particles,
+            witness=models.witness,
         )
         step_env = (
             make_task_env(models.config, seed=seed + 3, device=device)

@@ -19,16 +19,25 @@ from tensordict import TensorDict
 from torchrl.envs.utils import step_mdp
 from tqdm.auto import tqdm
 
-from torchrl_salved.build import load_weights, make_model_env, make_models, make_planner, make_task, make_task_env
+from torchrl_salved.build import (
+    load_weights,
+    make_model_env,
+    make_models,
+    make_planner,
+    make_task,
+    make_task_env,
+    make_witness_step,
+)
 from torchrl_salved.certify import certify_run
 from torchrl_salved.config import ExperimentConfig, RunRefused, config_from_dict, config_to_dict
-from torchrl_salved.data.buffer import add_episodes, goal_metrics, make_replay_buffer, transitions
+from torchrl_salved.data.buffer import DEMO_KEY, add_episodes, goal_metrics, make_replay_buffer, transitions
 from torchrl_salved.envs.task import Task, get_task
 from torchrl_salved.models.ensemble import fit_ensemble
 from torchrl_salved.models.ensemble_value import EnsembleValue, fit_value_mc, fit_value_td, target_lambda
 from torchrl_salved.models.lyapunov import LyapunovValue, fit_lyapunov
 from torchrl_salved.models.model_env import EnsembleModelEnv
 from torchrl_salved.models.safe_set import safe_states
+from torchrl_salved.models.witness import fit_witness
 from torchrl_salved.run_dir import (
     CHECKPOINT,
     CONFIG,
@@ -44,7 +53,14 @@ from torchrl_salved.train.logging import MetricsLog, check_backend
 
 __all__ = ["RunRecord", "TrainResult", "episode_metrics", "load_run", "run_episode", "train"]
 
-TIME_KEYS = ("time_episode", "time_fit_dynamics", "time_fit_value", "time_safe_set", "time_iteration")
+TIME_KEYS = (
+    "time_episode",
+    "time_fit_dynamics",
+    "time_fit_value",
+    "time_fit_witness",
+    "time_safe_set",
+    "time_iteration",
+)
 """Metrics that measure wall time: they differ between otherwise identical runs."""
 
 
@@ -289,6 +305,40 @@ def _fit_value(cfg: ExperimentConfig, value, buffer, rng: torch.Generator, *, fi
     return {}
 
 
+def _fit_witness(
+    cfg: ExperimentConfig, witness, buffer, rng: torch.Generator, *, value=None, step=None, cost=None
+) -> dict:
+    """Distil the witness from the buffer (``witness.data``); returns its loggable diagnostics.
+
+    ``episodes``: the pairs of the episodes (the planner's real actions), every pair (the
+    demos) while there is none; ``all``: every pair. ``value``, ``step`` and ``cost`` feed the
+    decrease loss when ``witness.decrease_weight > 0``.
+    """
+    w = cfg.witness
+    rows = transitions(buffer)
+    if w.data == "episodes" and DEMO_KEY in rows.keys():
+        episodes = ~rows.get(DEMO_KEY).reshape(-1).bool()
+        if episodes.any():
+            rows = rows[episodes]
+    decrease = {}
+    if w.decrease_weight > 0:
+        decrease = {"value": value, "step": step, "cost": cost, "decrease_weight": w.decrease_weight}
+    stats = fit_witness(
+        witness,
+        rows.get("observation"),
+        rows.get("action"),
+        epochs=w.epochs,
+        batch_size=w.batch_size,
+        lr=w.lr,
+        generator=rng,
+        **decrease,
+    )
+    row = {"witness_action_mse": stats.action_mse, "witness_steps": float(stats.steps)}
+    if w.decrease_weight > 0:
+        row["witness_decrease_fraction"] = stats.decrease_fraction
+    return row
+
+
 def run_episode(
     env, planner, *, max_steps: int | None = None, progress: bool = False, desc: str = "episode"
 ) -> TensorDict:
@@ -408,7 +458,7 @@ def _train(cfg: ExperimentConfig, run_dir: Path, resume: bool, logger: str, task
     # --- the real env of the task, and the models (weights drawn from the run seed) ---
     env = make_task_env(cfg, seed=seed, device=device, task=task)
     models = make_models(cfg, device, task=task)
-    value, ensemble, safe_set = models
+    value, ensemble, safe_set, witness = models
     model_env = make_model_env(cfg, ensemble, env, rngs.model_env, seed=seed + 1, task=task)  # oracle: own noise
     seeded_by_generator = _generator_of(env) is not None  # else reseeded per episode (a GymEnv)
     oracle_rng = None if isinstance(model_env, EnsembleModelEnv) else _generator_of(model_env)
@@ -433,6 +483,16 @@ def _train(cfg: ExperimentConfig, run_dir: Path, resume: bool, logger: str, task
             precision=d.precision,
         )
         return {"model_holdout_mse": stats.holdout_mse, "model_holdout_nll": stats.holdout_nll}
+
+    witness_step = None  # the decrease loss's one-step dynamics, made once
+    if witness is not None and cfg.witness.decrease_weight > 0:
+        witness_step = make_witness_step(cfg, ensemble, seed=_witness_seed(seed, -1), task=task, device=device)
+
+    def refit_witness(fit: int) -> dict:  # fit 0 on the demos, then one per iteration
+        if witness is None:
+            return {}
+        rng = _witness_rng(seed, fit, device)
+        return _fit_witness(cfg, witness, buffer, rng, value=value, step=witness_step, cost=task.step_cost)
 
     def write_checkpoint(completed: int) -> None:
         save_checkpoint(
@@ -462,6 +522,8 @@ def _train(cfg: ExperimentConfig, run_dir: Path, resume: bool, logger: str, task
         state = load_checkpoint(run_dir / CHECKPOINT, "train")
         buffer.extend(state["buffer"].to(device))
         load_weights(models, state["models"], "train", str(run_dir / CHECKPOINT))
+        if witness is not None and "witness" not in state["models"]:  # a checkpoint from before the witness
+            refit_witness(state["iteration"])
         for name, module in modules.items():
             if name in state["optimizers"]:
                 if _optimizer_of(module) is None:  # made lazily by its first fit; the lr is the checkpoint's
@@ -484,10 +546,11 @@ def _train(cfg: ExperimentConfig, run_dir: Path, resume: bool, logger: str, task
         refit_dynamics()
         if value is not None:
             _fit_value(cfg, value, buffer, rngs.fit, first=True, progress=progress)
+        refit_witness(0)
         metrics, start = [], 0
         write_checkpoint(0)
 
-    planner = make_planner(cfg, model_env, value, safe_set, rngs.planner)
+    planner = make_planner(cfg, model_env, value, safe_set, rngs.planner, witness=witness)
 
     # --- iterations: one real episode, add it, refit, log, checkpoint ---
     bar = tqdm(
@@ -520,13 +583,16 @@ def _train(cfg: ExperimentConfig, run_dir: Path, resume: bool, logger: str, task
         if value is not None:
             row.update(_fit_value(cfg, value, buffer, rngs.fit, first=False, progress=False))
         t3 = time.perf_counter()
+        row.update(refit_witness(iteration + 1))
+        t3w = time.perf_counter()
         refit_safe_set()
         t4 = time.perf_counter()
         row.update(
             time_episode=t1 - t0,
             time_fit_dynamics=t2 - t1,
             time_fit_value=t3 - t2,
-            time_safe_set=t4 - t3,
+            time_fit_witness=t3w - t3,
+            time_safe_set=t4 - t3w,
             time_iteration=t4 - t0,
         )
         metrics.append(row)
@@ -557,6 +623,17 @@ def _episode_rng(seed: int, iteration: int, device: torch.device):
     with torch.random.fork_rng(devices=devices):
         torch.manual_seed((seed * 1000 + 14) * 1_000_003 + iteration)
         yield
+
+
+def _witness_seed(seed: int, fit: int) -> int:
+    """The seed of the witness's fit number ``fit`` (-1: its decrease loss's oracle env), from the run seed."""
+    return (seed * 1000 + 16) * 1_000_003 + fit + 1
+
+
+def _witness_rng(seed: int, fit: int, device: torch.device) -> torch.Generator:
+    """The witness's own generator for one fit: no draw of another stream of the run, and a
+    resumed run fits it as the uninterrupted one did, without storing its state."""
+    return torch.Generator(device=device).manual_seed(_witness_seed(seed, fit))
 
 
 def _generator_of(env) -> torch.Generator | None:
