@@ -5,7 +5,7 @@ per row) by three things, each computed in float64:
 
 - ``lo``, ``hi``: an interval of ``y`` over the box (interval arithmetic, ``[N, *S]``);
 - ``mid``: the exact value at the box's centre ``c`` (a point evaluation);
-- ``jc``, ``jr``: the centre and radius of an interval matrix ``[N, *S, n]`` that holds every
+- ``jc``, ``jr``: the centre and radius of an interval matrix ``[N, n, *S]`` that holds every
   (generalised) Jacobian ``dy/dz`` of the box.
 
 By the mean-value theorem (Lebourg's, for the locally Lipschitz functions built here: products,
@@ -50,21 +50,17 @@ _SLACK = 1e-9
 
 def interval_product(alo, ahi, blo, bhi):
     """``[alo, ahi] * [blo, bhi]`` elementwise (broadcast): the min and max of the four products."""
-    p = torch.stack(torch.broadcast_tensors(alo * blo, alo * bhi, ahi * blo, ahi * bhi))
-    return p.amin(0), p.amax(0)
+    p1, p2, p3, p4 = alo * blo, alo * bhi, ahi * blo, ahi * bhi
+    return torch.minimum(torch.minimum(p1, p2), torch.minimum(p3, p4)), torch.maximum(
+        torch.maximum(p1, p2), torch.maximum(p3, p4)
+    )
 
 
-def _clean_all(lo, hi, mid, jc, jr):
-    return (lo, hi, mid, *_clean(jc, jr))
-
-
-def _clean(jc: torch.Tensor, jr: torch.Tensor):
-    """Unknown Jacobian entries (NaN from ``0 * inf``) become unbounded."""
-    bad = torch.isnan(jc) | torch.isnan(jr)
-    if bool(bad.any()):
-        jc = torch.where(bad, torch.zeros_like(jc), jc)
-        jr = torch.where(bad, torch.full_like(jr, math.inf), jr)
-    return jc, jr
+def _scale_jacobian(alo, ahi, jc, jr):
+    """``[alo, ahi] * (jc +- jr)`` in midpoint-radius form (``a`` ``[N, *S]``, ``j`` ``[N, n, *S]``):
+    centre ``ac jc``, radius ``|ac| jr + ar (|jc| + jr)`` (encloses every product)."""
+    ac, ar = ((alo + ahi) / 2).unsqueeze(1), ((ahi - alo) / 2).unsqueeze(1)
+    return ac * jc, ac.abs() * jr + ar * (jc.abs() + jr)
 
 
 class Bound:
@@ -72,19 +68,26 @@ class Bound:
     Jacobian interval ``jc +- jr`` (see the module docstring).
 
     Args:
-        lo, hi, mid (Tensor): ``[N, *S]``. jc, jr (Tensor): ``[N, *S, n]``.
+        lo, hi, mid (Tensor): ``[N, *S]``. jc, jr (Tensor): ``[N, n, *S]`` (the input
+            coordinate second, so that a linear layer is one matrix product).
         rad (Tensor): ``[N, n]`` half widths of the input boxes.
+        finite (bool): the Jacobian bounds are finite (False after an unbounded derivative,
+            e.g. ``sqrt`` at 0: unknown entries are then made unbounded, never NaN).
 
     Examples:
         >>> z = Bound.input(torch.tensor([[0.0, 1.0]]), torch.tensor([[1.0, 3.0]]))
         >>> x, y = z[:, 0], z[:, 1]
-        >>> d = (x * y - x * y)  # interval arithmetic alone: [-3, 3]; the mean-value form: 0
+        >>> d = x * y - x * y  # interval arithmetic alone: [-3, 3]; with the first-order form:
         >>> float(d.lo), float(d.hi)
-        (0.0, 0.0)
+        (-2.0, 2.0)
     """
 
-    def __init__(self, lo, hi, mid, jc, jr, rad):
-        self.lo, self.hi, self.mid, self.jc, self.jr, self.rad = lo, hi, mid, jc, jr, rad
+    def __init__(self, lo, hi, mid, jc, jr, rad, finite: bool = True):
+        if not finite:
+            bad = torch.isnan(jc) | torch.isnan(jr)
+            jc = torch.where(bad, torch.zeros_like(jc), jc)
+            jr = torch.where(bad, torch.full_like(jr, math.inf), jr)
+        self.lo, self.hi, self.mid, self.jc, self.jr, self.rad, self.finite = lo, hi, mid, jc, jr, rad, finite
         self._tighten()
 
     # construction ---------------------------------------------------------------------------
@@ -100,14 +103,15 @@ class Bound:
         eye = torch.eye(n, dtype=lo.dtype, device=lo.device).expand(lo.shape[0], n, n)
         return cls(lo, hi, (lo + hi) / 2, eye.clone(), torch.zeros_like(eye), (hi - lo) / 2)
 
-    def _new(self, lo, hi, mid, jc, jr) -> Bound:
-        jc, jr = _clean(jc, jr)
-        return Bound(lo, hi, mid, jc, jr, self.rad)
+    def _new(self, lo, hi, mid, jc, jr, finite: bool | None = None) -> Bound:
+        return Bound(lo, hi, mid, jc, jr, self.rad, self.finite if finite is None else finite)
 
     def _tighten(self) -> None:
         """Intersect ``[lo, hi]`` with the first-order enclosure ``mid +- sum r (|jc| + jr)``."""
-        rad = self.rad.reshape(self.rad.shape[0], *([1] * (self.mid.ndim - 1)), self.rad.shape[1])
-        spread = torch.nan_to_num((rad * (self.jc.abs() + self.jr)).sum(-1), nan=math.inf)
+        rad = self.rad.reshape(*self.rad.shape, *([1] * (self.mid.ndim - 1)))
+        spread = (rad * (self.jc.abs() + self.jr)).sum(1)
+        if not self.finite:
+            spread = torch.nan_to_num(spread, nan=math.inf)
         self.lo = torch.maximum(self.lo, self.mid - spread)
         self.hi = torch.minimum(self.hi, self.mid + spread)
 
@@ -116,25 +120,41 @@ class Bound:
     def shape(self) -> torch.Size:
         return self.mid.shape
 
+    def extend(self, rad: torch.Tensor) -> Bound:
+        """The same function of more inputs: the boxes' half widths become ``rad`` ``[N, n']``
+        (``n' >= n``, the new inputs last) and the Jacobian is zero in the new coordinates."""
+        extra = rad.shape[1] - self.rad.shape[1]
+        if extra < 0 or not torch.equal(rad[:, : self.rad.shape[1]], self.rad):
+            raise ValueError("Bound.extend: rad must start with the bound's own half widths")
+        pad = torch.zeros(self.jc.shape[0], extra, *self.jc.shape[2:], dtype=self.jc.dtype, device=self.jc.device)
+        return Bound(
+            self.lo, self.hi, self.mid, torch.cat([self.jc, pad], 1), torch.cat([self.jr, pad], 1), rad, self.finite
+        )
+
+    def jacobian(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(jc, jr)`` with the input coordinate last, ``[N, *S, n]``."""
+        return self.jc.movedim(1, -1), self.jr.movedim(1, -1)
+
     def __getitem__(self, index) -> Bound:
-        """Index the value dims ``[N, *S]`` (basic indexing from the front; keep dim 0 whole)."""
-        rows = index[0] if isinstance(index, tuple) else index
+        """Index the value dims ``[N, *S]`` (basic indexing from the front, or a row mask)."""
+        index = index if isinstance(index, tuple) else (index,)
+        rows, rest = index[0], index[1:]
         rad = self.rad if isinstance(rows, slice) and rows == slice(None) else self.rad[rows]
         if rad.ndim != 2:
             raise IndexError("Bound: an index must keep the box dim (dim 0)")
-        out = (self.lo[index], self.hi[index], self.mid[index], self.jc[index], self.jr[index])
-        return Bound(*_clean_all(*out), rad)
+        jindex = (rows, slice(None), *rest)
+        out = (self.lo[index], self.hi[index], self.mid[index], self.jc[jindex], self.jr[jindex])
+        return Bound(*out, rad, self.finite)
 
     def reshape(self, *shape) -> Bound:
         """Reshape the value dims ``[N, *S] -> [N, *shape]``."""
-        n = self.jc.shape[-1]
-        first = self.mid.shape[0]
+        first, n = self.mid.shape[0], self.jc.shape[1]
         return self._new(
             self.lo.reshape(first, *shape),
             self.hi.reshape(first, *shape),
             self.mid.reshape(first, *shape),
-            self.jc.reshape(first, *shape, n),
-            self.jr.reshape(first, *shape, n),
+            self.jc.reshape(first, n, *shape),
+            self.jr.reshape(first, n, *shape),
         )
 
     def unsqueeze(self, dim: int) -> Bound:
@@ -145,33 +165,41 @@ class Bound:
             self.lo.unsqueeze(dim),
             self.hi.unsqueeze(dim),
             self.mid.unsqueeze(dim),
-            self.jc.unsqueeze(dim),
-            self.jr.unsqueeze(dim),
+            self.jc.unsqueeze(dim + 1),
+            self.jr.unsqueeze(dim + 1),
         )
 
     @staticmethod
     def cat(bounds: list[Bound], dim: int = -1) -> Bound:
         """Concatenate along a value dim (default the last)."""
-        jdim = dim - 1 if dim < 0 else dim
+        if dim >= 0:
+            raise ValueError("Bound.cat: give dim counted from the end")
         first = bounds[0]
         return first._new(
             torch.cat([b.lo for b in bounds], dim),
             torch.cat([b.hi for b in bounds], dim),
             torch.cat([b.mid for b in bounds], dim),
-            torch.cat([b.jc for b in bounds], jdim),
-            torch.cat([b.jr for b in bounds], jdim),
+            torch.cat([b.jc for b in bounds], dim),
+            torch.cat([b.jr for b in bounds], dim),
+            all(b.finite for b in bounds),
         )
 
     def sum(self, dim: int = -1) -> Bound:
-        """Sum over a value dim."""
-        jdim = dim - 1 if dim < 0 else dim
-        return self._new(self.lo.sum(dim), self.hi.sum(dim), self.mid.sum(dim), self.jc.sum(jdim), self.jr.sum(jdim))
+        """Sum over a value dim, counted from the end (default the last)."""
+        if dim >= 0:
+            raise ValueError("Bound.sum: give dim counted from the end")
+        return self._new(self.lo.sum(dim), self.hi.sum(dim), self.mid.sum(dim), self.jc.sum(dim), self.jr.sum(dim))
 
     # arithmetic -----------------------------------------------------------------------------
     def __add__(self, other) -> Bound:
         if isinstance(other, Bound):
             return self._new(
-                self.lo + other.lo, self.hi + other.hi, self.mid + other.mid, self.jc + other.jc, self.jr + other.jr
+                self.lo + other.lo,
+                self.hi + other.hi,
+                self.mid + other.mid,
+                self.jc + other.jc,
+                self.jr + other.jr,
+                self.finite and other.finite,
             )
         c = torch.as_tensor(other, dtype=self.mid.dtype, device=self.mid.device)
         return self._new(self.lo + c, self.hi + c, self.mid + c, self.jc, self.jr)
@@ -192,21 +220,16 @@ class Bound:
             return self._mul_bound(other)
         c = torch.as_tensor(other, dtype=self.mid.dtype, device=self.mid.device)
         lo, hi = torch.minimum(self.lo * c, self.hi * c), torch.maximum(self.lo * c, self.hi * c)
-        return self._new(lo, hi, self.mid * c, self.jc * c.unsqueeze(-1), self.jr * c.abs().unsqueeze(-1))
+        return self._new(lo, hi, self.mid * c, self.jc * c, self.jr * c.abs())
 
     __rmul__ = __mul__
 
     def _mul_bound(self, other: Bound) -> Bound:
         """``y = a b``: ``dy = a db + b da`` with ``a``, ``b`` over the box."""
         lo, hi = interval_product(self.lo, self.hi, other.lo, other.hi)
-        jlo1, jhi1 = interval_product(
-            self.lo.unsqueeze(-1), self.hi.unsqueeze(-1), other.jc - other.jr, other.jc + other.jr
-        )
-        jlo2, jhi2 = interval_product(
-            other.lo.unsqueeze(-1), other.hi.unsqueeze(-1), self.jc - self.jr, self.jc + self.jr
-        )
-        jlo, jhi = jlo1 + jlo2, jhi1 + jhi2
-        return self._new(lo, hi, self.mid * other.mid, (jlo + jhi) / 2, (jhi - jlo) / 2)
+        c1, r1 = _scale_jacobian(self.lo, self.hi, other.jc, other.jr)
+        c2, r2 = _scale_jacobian(other.lo, other.hi, self.jc, self.jr)
+        return self._new(lo, hi, self.mid * other.mid, c1 + c2, r1 + r2, self.finite and other.finite)
 
     def square(self) -> Bound:
         """``y = a^2`` (tighter than ``a * a``: never negative)."""
@@ -220,30 +243,26 @@ class Bound:
         """``y = x W^T + b`` over the last value dim; ``weight`` ``[O, I]`` or member-stacked
         ``[E, O, I]`` applied to ``x`` ``[N, E, I]`` (``b`` ``[O]`` or ``[E, O]``)."""
         w = weight.to(self.mid)
+        c, r = (self.lo + self.hi) / 2, (self.hi - self.lo) / 2
         if w.ndim == 2:
-            c, r = (self.lo + self.hi) / 2, (self.hi - self.lo) / 2
-            yc, yr = c @ w.T, r @ w.abs().T
-            mid, jc, jr = (
-                self.mid @ w.T,
-                torch.einsum("...in,oi->...on", self.jc, w),
-                torch.einsum("...in,oi->...on", self.jr, w.abs()),
-            )
-        else:
-            c, r = (self.lo + self.hi) / 2, (self.hi - self.lo) / 2
-            yc, yr = torch.einsum("nei,eoi->neo", c, w), torch.einsum("nei,eoi->neo", r, w.abs())
-            mid = torch.einsum("nei,eoi->neo", self.mid, w)
-            jc = torch.einsum("neik,eoi->neok", self.jc, w)
-            jr = torch.einsum("neik,eoi->neok", self.jr, w.abs())
+            wt, at = w.T, w.abs().T
+            yc, yr, mid = c @ wt, r @ at, self.mid @ wt
+            jc, jr = self.jc @ wt, self.jr @ at
+        else:  # x [N, E, I], jacobian [N, n, E, I]; members as the batch of a product
+            wt, at = w.transpose(1, 2), w.abs().transpose(1, 2)  # [E, I, O]
+            yc, yr = _members(c, wt), _members(r, at)
+            mid = _members(self.mid, wt)
+            jc, jr = _members(self.jc, wt), _members(self.jr, at)
         if bias is not None:
             b = bias.to(self.mid)
             yc, mid = yc + b, mid + b
         return self._new(yc - yr, yc + yr, mid, jc, jr)
 
     # elementwise functions ------------------------------------------------------------------
-    def _chain(self, lo, hi, mid, dlo, dhi) -> Bound:
+    def _chain(self, lo, hi, mid, dlo, dhi, finite: bool | None = None) -> Bound:
         """``y = f(a)`` with ``f(a)`` in ``[lo, hi]`` and ``f'`` in ``[dlo, dhi]`` over the box."""
-        jlo, jhi = interval_product(dlo.unsqueeze(-1), dhi.unsqueeze(-1), self.jc - self.jr, self.jc + self.jr)
-        return self._new(lo, hi, mid, (jlo + jhi) / 2, (jhi - jlo) / 2)
+        jc, jr = _scale_jacobian(dlo, dhi, self.jc, self.jr)
+        return self._new(lo, hi, mid, jc, jr, finite)
 
     def _monotone(self, f, df_range) -> Bound:
         dlo, dhi = df_range(self.lo, self.hi)
@@ -309,10 +328,20 @@ class Bound:
         lo, hi = self.lo.clamp_min(0), self.hi.clamp_min(0)
         dlo = 0.5 / torch.sqrt(hi)
         dhi = 0.5 / torch.sqrt(lo)
-        return self._chain(torch.sqrt(lo), torch.sqrt(hi), torch.sqrt(self.mid.clamp_min(0)), dlo, dhi)
+        finite = self.finite and bool((lo > 0).all())
+        return self._chain(torch.sqrt(lo), torch.sqrt(hi), torch.sqrt(self.mid.clamp_min(0)), dlo, dhi, finite)
 
     def width(self) -> torch.Tensor:
         return self.hi - self.lo
+
+
+def _members(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """``x [..., E, I] @ w [E, I, O] -> [..., E, O]``: each member's product, as one batched product."""
+    lead = x.shape[:-2]
+    e, i = x.shape[-2], x.shape[-1]
+    flat = x.reshape(-1, e, i).transpose(0, 1)  # [E, M, I]
+    out = torch.bmm(flat, w)  # [E, M, O]
+    return out.transpose(0, 1).reshape(*lead, e, w.shape[-1])
 
 
 def _bell_range(fprime):
@@ -381,8 +410,10 @@ def _bound_ensemble_mlp(mlp: EnsembleMLP, x: Bound) -> Bound:
     if act is None:
         raise TypeError(f"bound_module: no bound for the activation {type(mlp.activation).__name__} of EnsembleMLP")
     num = mlp.num_members
-    h = x.unsqueeze(1)
-    h = Bound(*(t.expand(t.shape[0], num, *t.shape[2:]) for t in (h.lo, h.hi, h.mid, h.jc, h.jr)), h.rad)
+    h = x.unsqueeze(1)  # [N, 1, I], jacobian [N, n, 1, I]
+    values = (t.expand(t.shape[0], num, t.shape[-1]) for t in (h.lo, h.hi, h.mid))
+    jacobians = (t.expand(t.shape[0], t.shape[1], num, t.shape[-1]) for t in (h.jc, h.jr))
+    h = Bound(*values, *jacobians, h.rad, h.finite)
     for i, layer in enumerate(mlp.layers):
         w = layer.weight.detach().transpose(1, 2)  # [E, O, I]
         h = h.linear(w, layer.bias.detach()[:, 0, :])

@@ -99,13 +99,15 @@ class ExactCertificate:
 def closed_loop_bounds(system: System, value: nn.Module, policy: nn.Module, lo: torch.Tensor, hi: torch.Tensor):
     """Bounds over boxes ``[lo, hi]`` ``[N, 2D]`` of ``(x, w)``: ``V(x)``, ``x+``, ``V(x+)`` and
     ``g = V(x+) - lambda V(x)`` are built by the caller from these three."""
-    z = Bound.input(lo, hi)
     d = system.dim
-    x = z[:, :d]
-    w = z[:, d:] if z.shape[1] > d else None  # no disturbance dims when w_bar = 0
+    x = Bound.input(lo[:, :d], hi[:, :d])  # V(x) and pi_w(x) do not depend on w: d inputs only
     obs = system.observe(x)
     v_x = bound_value(value, obs)
     u = bound_policy(policy, obs)
+    w = None
+    if lo.shape[1] > d:  # disturbance coordinates (none when w_bar = 0)
+        z = Bound.input(lo, hi)
+        x, u, v_x, w = x.extend(z.rad), u.extend(z.rad), v_x.extend(z.rad), z[:, d:]
     x_next = system.step(x, u, w)
     v_next = bound_value(value, system.observe(x_next))
     return v_x, x_next, v_next
