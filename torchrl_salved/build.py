@@ -19,9 +19,11 @@ from dataclasses import replace
 from typing import NamedTuple
 
 import torch
+from tensordict import TensorDictBase
 from torchrl.modules import CEMPlanner
 
 from torchrl_salved.config import ExperimentConfig, RunRefused
+from torchrl_salved.data.buffer import DEMO_KEY
 from torchrl_salved.envs.registry import get_task
 from torchrl_salved.envs.task import Task, demo_threshold
 from torchrl_salved.models.ensemble import ProbabilisticEnsemble
@@ -40,7 +42,9 @@ __all__ = [
     "make_planner",
     "make_task",
     "make_task_env",
+    "make_witness",
     "make_witness_step",
+    "witness_pairs",
     "resolve_config",
     "safe_set_threshold",
     "scaled_top_k",
@@ -183,9 +187,7 @@ def make_models(cfg: ExperimentConfig, device=None, *, task: Task | None = None)
             )
         witness = None
         if cfg.fits_witness:  # drawn after the others: their weights are those of a run without it
-            low, high = task.action_spec.space.low, task.action_spec.space.high
-            w = cfg.witness
-            witness = WitnessPolicy(state_dim, low, high, hidden=w.hidden, depth=w.depth, device=device)
+            witness = make_witness(cfg, task, device)
     safe_set = SafeSet(
         capacity=cfg.safe_set.capacity, threshold=safe_set_threshold(cfg, task), state_dim=state_dim, device=device
     )
@@ -361,3 +363,25 @@ def load_weights(models: Models, state_dicts: dict, owner: str, where: str) -> N
             raise RunRefused(
                 f"{owner}: the weights of {name!r} in {where} do not fit its config ({first}); was the config edited?"
             ) from None
+
+
+def witness_pairs(cfg: ExperimentConfig, rows: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+    """The ``(observations [M, D_obs], actions [M, D_act])`` a witness is distilled from (``witness.data``).
+
+    ``episodes``: the pairs of the episodes (the planner's real actions), every pair (the demos)
+    while there is none; ``all``: every pair of ``rows`` (stored transitions ``[M]``).
+    """
+    if cfg.witness.data == "episodes" and DEMO_KEY in rows.keys():
+        episodes = ~rows.get(DEMO_KEY).reshape(-1).bool()
+        if episodes.any():
+            rows = rows[episodes]
+    return rows.get("observation"), rows.get("action")
+
+
+def make_witness(cfg: ExperimentConfig, task: Task | None = None, device=None) -> WitnessPolicy:
+    """A fresh witness policy of the run's ``witness`` settings on the task's action box (weights
+    from torch's global generator)."""
+    task = make_task(cfg) if task is None else task
+    low, high = task.action_spec.space.low, task.action_spec.space.high
+    w = cfg.witness
+    return WitnessPolicy(task.observation_dim, low, high, hidden=w.hidden, depth=w.depth, device=device)

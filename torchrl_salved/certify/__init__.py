@@ -1,10 +1,16 @@
-"""Certify what was learned: a sampled Lyapunov certificate of a value under a controller."""
+"""Certify what was learned: a sampled Lyapunov certificate of a value under a controller, and an
+exact one (every state of a level set, on the true dynamics, under a witness policy)."""
 
 from torchrl_salved.certify.bound import sampled_bound, verified_level
+from torchrl_salved.certify.bounds import Bound, bound_module, bound_policy, bound_value
 from torchrl_salved.certify.certificate import certificate_from_step, certify, certify_values
+from torchrl_salved.certify.certified import Certified, load_certified
 from torchrl_salved.certify.closed_loop import LinearFeedback, closed_loop_check, closed_loop_step
 from torchrl_salved.certify.condition import decrease_margin
+from torchrl_salved.certify.exact import ExactCertificate, LevelCheck, exact_level, recheck, verify_level
+from torchrl_salved.certify.exact_run import exact_section, run_witness
 from torchrl_salved.certify.figure import plot_certificate
+from torchrl_salved.certify.quadratic import QuadraticValue, discrete_lyapunov, saturation_level
 from torchrl_salved.certify.region import region_from_states, sample_states
 from torchrl_salved.certify.report import Certificate, ClosedLoopCheck, format_table
 from torchrl_salved.certify.run import (
@@ -14,13 +20,23 @@ from torchrl_salved.certify.run import (
     load_run_models,
     main,  # noqa: F401 -- for console scripts installed before setup.cfg named the cli module
 )
+from torchrl_salved.certify.systems import System, pendulum_system, pointbot_system, system_for_task
 
 __all__ = [
+    "Bound",
     "Certificate",
+    "Certified",
+    "ExactCertificate",
+    "LevelCheck",
+    "QuadraticValue",
+    "System",
     "ClosedLoopCheck",
     "LinearFeedback",
     "RunCertificate",
     "RunModels",
+    "bound_module",
+    "bound_policy",
+    "bound_value",
     "certificate_from_step",
     "certify",
     "certify_run",
@@ -28,11 +44,22 @@ __all__ = [
     "closed_loop_check",
     "closed_loop_step",
     "decrease_margin",
+    "discrete_lyapunov",
+    "exact_level",
+    "exact_section",
     "format_table",
+    "load_certified",
     "load_run_models",
+    "pendulum_system",
     "plot_certificate",
+    "pointbot_system",
+    "recheck",
     "region_from_states",
+    "run_witness",
     "sample_states",
     "sampled_bound",
+    "saturation_level",
+    "system_for_task",
     "verified_level",
+    "verify_level",
 ]

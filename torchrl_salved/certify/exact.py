@@ -225,7 +225,7 @@ def verify_level(
     Returns:
         LevelCheck.
     """
-    check_finite("verify_level", "rho", rho, minimum=0)
+    check_finite("verify_level", "rho", rho)  # any finite level: a SAVED value may be negative
     check_finite("verify_level", "lam", lam, minimum=0)
     check_finite("verify_level", "margin_weight", margin_weight, minimum=0)
     check_int("verify_level", "max_boxes", max_boxes)

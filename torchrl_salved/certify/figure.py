@@ -33,6 +33,7 @@ def plot_certificate(
     num_draws: int = 1,
     chunk_size: int | None = None,
     title: str | None = None,
+    exact_level: float | None = None,
 ) -> Path | None:
     """Heat map of the decrease margin over ``(x, y)`` at zero velocity, ``{V <= c*}`` and the obstacles.
 
@@ -52,6 +53,8 @@ def plot_certificate(
         num_draws (int): successors per grid state. Default 1.
         chunk_size (int, optional): states per controller call.
         title (str, optional): the figure title.
+        exact_level (float, optional): ``rho*`` of the exact certificate: its level set is drawn
+            too (green, dashed). Default none.
 
     Returns:
         The path written, or None when matplotlib is not installed.
@@ -82,7 +85,20 @@ def plot_certificate(
     c_star = certificate.c_star
     if math.isfinite(c_star) and v.min() < c_star < v.max():
         ax.contour(gx.cpu().numpy(), gy.cpu().numpy(), v, levels=[c_star], colors="k", linewidths=1.5, zorder=2)
-    ax.plot([], [], color="k", label=f"$V = c^* = {c_star:.3g}$")
+    ax.plot([], [], color="k", label=f"$V = c^* = {c_star:.3g}$ (sampled)")
+    if exact_level is not None and math.isfinite(exact_level):
+        if v.min() < exact_level < v.max():
+            ax.contour(
+                gx.cpu().numpy(),
+                gy.cpu().numpy(),
+                v,
+                levels=[exact_level],
+                colors="tab:green",
+                linewidths=2,
+                linestyles="--",
+                zorder=3,
+            )
+        ax.plot([], [], color="tab:green", ls="--", label=f"$V = \\rho^* = {exact_level:.3g}$ (proven)")
     fails = certificate.failing_states.cpu()
     if fails.shape[0]:
         ax.scatter(

@@ -45,6 +45,7 @@ from torchrl_salved.build import load_weights, make_model_env, make_models, make
 from torchrl_salved.certify.certificate import certify
 from torchrl_salved.certify.closed_loop import closed_loop_check
 from torchrl_salved.certify.condition import DRAWS
+from torchrl_salved.certify.exact_run import exact_section
 from torchrl_salved.certify.figure import plot_certificate
 from torchrl_salved.certify.region import region_from_states
 from torchrl_salved.certify.report import Certificate, ClosedLoopCheck, format_table
@@ -162,6 +163,15 @@ class CertifyArgs:
     """cpu or cuda[:N]."""
     threads: int = 0
     """Torch CPU threads; 0 leaves torch's setting."""
+    exact: bool = False
+    """Also prove the condition for every state (the exact certificate, SPEC §11): the witness on the true
+    dynamics, branch and bound over the demos' box; writes the exact section (Pointbot, Pendulum)."""
+    disturbance: float | None = None
+    """w_bar of the exact certificate, per component (none: 3 noise std; Pointbot 0.15, Pendulum 0)."""
+    exact_levels: int = 10
+    """Most levels the exact search tries."""
+    exact_max_boxes: int = 2_000_000
+    """Box budget of one exact level check (past it the level is not proven)."""
 
 
 @dataclass
@@ -176,8 +186,8 @@ class RunModels:
     """Completed iterations of the checkpoint."""
     method: str
     """``salved``, ``saved``, ``cem`` or ``oracle``."""
-    layout: int
-    """The Pointbot layout, ``1..4``."""
+    layout: int | None
+    """The Pointbot layout, ``1..4``; None for another task (only the exact certificate)."""
     transitions: TensorDictBase
     """Every stored transition ``[M]`` (demos flagged ``is_demo``)."""
     value: torch.nn.Module | None
@@ -198,16 +208,17 @@ class RunCertificate:
     """The run folder."""
     report: dict
     """The JSON report (what ``certificate.json`` holds)."""
-    certificate: Certificate
-    """The sampled certificate, with its tensors (failing states, ...)."""
-    closed_loop: ClosedLoopCheck
-    """The closed-loop check on the true task, with its trajectories."""
+    certificate: Certificate | None
+    """The sampled certificate, with its tensors (failing states, ...); None for a task other than Pointbot."""
+    closed_loop: ClosedLoopCheck | None
+    """The closed-loop check on the true task, with its trajectories; None with ``certificate``."""
 
 
-def _pointbot_layout(task: str, owner: str) -> int:
-    """The Pointbot layout of ``task``; other tasks are refused (the certificate's goal is Pointbot's ball)."""
+def _pointbot_layout(task: str, owner: str) -> int | None:
+    """The Pointbot layout of ``task``; None for another task (the sampled certificate's goal is
+    Pointbot's ball: other tasks get the exact certificate only, :func:`certify_run`)."""
     if not task.startswith("pointbot"):
-        raise RunRefused(f"{owner}: the certificate supports the Pointbot tasks only, the run's task is {task!r}")
+        return None
     return resolve_layout(task)
 
 
@@ -302,6 +313,10 @@ def certify_run(
     seed: int = CertifyArgs.seed,
     chunk_size: int | None = CertifyArgs.chunk_size,
     figure: bool = CertifyArgs.figure,
+    exact: bool = CertifyArgs.exact,
+    disturbance: float | None = CertifyArgs.disturbance,
+    exact_levels: int = CertifyArgs.exact_levels,
+    exact_max_boxes: int = CertifyArgs.exact_max_boxes,
     write: bool = True,
     lock: bool = True,
     device=None,
@@ -337,6 +352,11 @@ def certify_run(
         seed (int): seeds the samples, the planner and the envs. Default 0.
         chunk_size (int, optional): states per planning call. Default 256.
         figure (bool): write the heat map. Default True.
+        exact (bool): also compute the exact certificate (:func:`~torchrl_salved.certify.exact_section`)
+            into the report's ``exact`` section. Default False. The only certificate of a task
+            other than Pointbot (its sampled certificate is Pointbot's for now).
+        disturbance (float, optional): its ``w_bar``. Default 3 noise std.
+        exact_levels, exact_max_boxes (int): its level search and box budget.
         write (bool): write ``certificate.json``, the CSV row and the failing states. Default True.
         lock (bool): hold the run folder's lock while writing (refusing a folder in use). False
             only for a caller that holds it already (the training loop's ``certify_every``).
@@ -357,6 +377,10 @@ def certify_run(
         _check_options(dynamics, margin, draws, grid, pad, tolerance, lam, margin_weight, delta)
         for name, val in {"num_samples": num_samples, "num_starts": num_starts, "num_draws": num_draws}.items():
             check_int("certify_run", name, val)
+        check_int("certify_run", "exact_levels", exact_levels)
+        check_int("certify_run", "exact_max_boxes", exact_max_boxes)
+        if disturbance is not None:
+            check_finite("certify_run", "disturbance", disturbance, minimum=0)
         optional = {
             "validation_samples": validation_samples,
             "steps": steps,
@@ -380,6 +404,15 @@ def certify_run(
     try:
         if models.value is None:
             raise RunRefused(f"certify_run: method {models.method!r} learns no value function; nothing to certify")
+        exact_options = {"disturbance": disturbance, "lam": lam, "margin_weight": margin_weight, "pad": pad}
+        exact_options.update(levels=exact_levels, max_boxes=exact_max_boxes, seed=seed, write=write)
+        if models.layout is None:  # another task: the exact certificate only
+            if not exact:
+                raise RunRefused(
+                    f"certify_run: the sampled certificate supports the Pointbot tasks only, the run's task is "
+                    f"{models.config.env.task!r}; --exact proves the condition on its true dynamics"
+                )
+            return _exact_only(models, exact_options, t0, write)
         if level == "l_s":
             if not isinstance(models.value, LyapunovValue):
                 raise RunRefused(f"certify_run: level 'l_s' needs a Lyapunov value; method {models.method!r} has none")
@@ -436,6 +469,7 @@ def certify_run(
         run_dir = Path(run_dir)
         notes = []
         figure_name = None
+        exact_report = exact_section(models, **exact_options)[0] if exact else None
         if figure and write:
             title = (
                 f"{models.config.env.task} {name}, iteration {models.iteration}: "
@@ -453,6 +487,7 @@ def certify_run(
                 num_draws=num_draws,
                 chunk_size=chunk_size,
                 title=title,
+                exact_level=None if exact_report is None else exact_report["level"],
                 **condition,
             )
             if path is None:
@@ -491,6 +526,8 @@ def certify_run(
             "notes": notes,
             "time_s": elapsed,
         }
+        if exact_report is not None:
+            report["exact"] = exact_report
         if write:
             atomic_write_text(run_dir / REPORT, json.dumps(report, indent=2))
             failures = {
@@ -504,6 +541,23 @@ def certify_run(
     finally:
         if held is not None:
             held.release()
+
+
+def _exact_only(models: RunModels, exact_options: dict, t0: float, write: bool) -> RunCertificate:
+    """The report of a run whose task has no sampled certificate: the exact section alone."""
+    section = exact_section(models, **exact_options)[0]
+    report = {
+        "run": models.run_dir.name,
+        "iteration": models.iteration,
+        "method": models.method,
+        "task": models.config.env.task,
+        "exact": section,
+        "notes": ["the sampled certificate supports the Pointbot tasks only: exact certificate alone"],
+        "time_s": time.perf_counter() - t0,
+    }
+    if write:
+        atomic_write_text(models.run_dir / REPORT, json.dumps(report, indent=2))
+    return RunCertificate(run_dir=models.run_dir, report=report, certificate=None, closed_loop=None)
 
 
 def _check_writable(run_dir: Path) -> None:
@@ -605,6 +659,11 @@ def main(argv=None) -> int:
             print(f"{parser.prog}: error: {run_dir}: {err}", file=sys.stderr)
             return 1
         report = result.report
+        if result.certificate is None:  # the exact certificate alone
+            print(f"{run_dir}: {report['method']} on {report['task']}, iteration {report['iteration']}")
+            print(_exact_line(report["exact"]))
+            print(f"  wrote {REPORT}" + "".join(f"; {n}" for n in report["notes"]))
+            continue
         cert, check = report["certificate"], report["closed_loop"]
         print(f"{run_dir}: {report['method']} on {report['task']}, iteration {report['iteration']}")
         print(
@@ -620,14 +679,34 @@ def main(argv=None) -> int:
             f"  closed loop ({check['num_starts']} starts x {check['steps']} steps): V monotone on "
             f"{check['monotone_fraction']:.2f}, goal reached on {check['goal_fraction']:.2f}"
         )
+        if "exact" in report:
+            print(_exact_line(report["exact"]))
         print(
             f"  wrote {REPORT}, {TABLE}"
             + (f", {report['figure']}" if report["figure"] else "")
             + "".join(f"; {n}" for n in report["notes"])
         )
         certificates[Path(run_dir).name] = result.certificate
-    print(format_table(certificates))
+    if certificates:
+        print(format_table(certificates))
     return 0
+
+
+def _exact_line(section: dict) -> str:
+    """One line of the exact certificate, for the terminal."""
+    wbar = max(section["disturbance"])
+    if not section["proven"]:
+        last = section["checks"][-1] if section["checks"] else {}
+        return (
+            f"  exact (w_bar {wbar:g}, witness {section['witness']}): no level proven in "
+            f"{len(section['checks'])} tries ({section['seconds']:.0f} s); last: {last.get('status')} at "
+            f"{last.get('level', float('nan')):.3g} ({last.get('reason') or 'box budget'})"
+        )
+    return (
+        f"  exact (w_bar {wbar:g}, witness {section['witness']}): proven for every state of {{V <= {section['level']:.4g}}}: "
+        f"{section['volume_fraction']:.4f} of the box, {section['starts_inside']} of {section['num_starts']} starts inside "
+        f"({section['boxes']} boxes, {section['seconds']:.0f} s)"
+    )
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -28,10 +28,11 @@ from torchrl_salved.build import (
     make_task_env,
     make_witness_step,
     resolve_config,
+    witness_pairs,
 )
 from torchrl_salved.certify import certify_run
 from torchrl_salved.config import ExperimentConfig, RunRefused, config_from_dict, config_to_dict
-from torchrl_salved.data.buffer import DEMO_KEY, add_episodes, goal_metrics, make_replay_buffer, transitions
+from torchrl_salved.data.buffer import add_episodes, goal_metrics, make_replay_buffer, transitions
 from torchrl_salved.envs.registry import get_task
 from torchrl_salved.envs.task import Task
 from torchrl_salved.models.ensemble import fit_ensemble
@@ -317,18 +318,14 @@ def _fit_witness(
     decrease loss when ``witness.decrease_weight > 0``.
     """
     w = cfg.witness
-    rows = transitions(buffer)
-    if w.data == "episodes" and DEMO_KEY in rows.keys():
-        episodes = ~rows.get(DEMO_KEY).reshape(-1).bool()
-        if episodes.any():
-            rows = rows[episodes]
+    observations, actions = witness_pairs(cfg, transitions(buffer))
     decrease = {}
     if w.decrease_weight > 0:
         decrease = {"value": value, "step": step, "cost": cost, "decrease_weight": w.decrease_weight}
     stats = fit_witness(
         witness,
-        rows.get("observation"),
-        rows.get("action"),
+        observations,
+        actions,
         epochs=w.epochs,
         batch_size=w.batch_size,
         lr=w.lr,

@@ -1,0 +1,109 @@
+"""``salved-certify RUN --exact`` and ``load_certified`` on tiny trained runs."""
+
+import json
+import math
+from dataclasses import replace
+
+import pytest
+import torch
+
+from torchrl_salved.certify import load_certified
+from torchrl_salved.certify.exact_run import WITNESS_FILE
+from torchrl_salved.certify.run import main
+from torchrl_salved.config import RunRefused, get_preset
+
+EXACT = ["--exact", "--exact-levels", "2", "--exact-max-boxes", "20000"]
+SMALL = ["--samples", "64", "--starts", "1", "--steps", "3", "--grid", "6", "4", "--num-candidates", "8"]
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    from torchrl_salved.train.loop import train
+
+    logdir = tmp_path_factory.mktemp("exact-runs")
+    quick = get_preset("quick")
+    out = {}
+    for method, task in (("salved", "pointbot2"), ("saved", "pointbot2"), ("salved", "pendulum")):
+        cfg = replace(
+            quick,
+            env=replace(quick.env, task=task),
+            train=replace(quick.train, method=method, iterations=1, progress=False, figures=False),
+        )
+        out[(method, task)] = train(cfg, logdir, run_name=f"{method}-{task}").run_dir
+    return out
+
+
+def _section(run):
+    return json.loads((run / "certificate.json").read_text())["exact"]
+
+
+def test_exact_section_figure_and_load_certified(runs, capsys):
+    run = runs[("salved", "pointbot2")]
+    assert main([str(run), *SMALL, *EXACT]) == 0
+    out = capsys.readouterr().out
+    assert "exact (w_bar 0.15, witness checkpoint)" in out
+    section = _section(run)
+    for key in (
+        "proven",
+        "level",
+        "volume_fraction",
+        "starts_inside",
+        "num_starts",
+        "disturbance",
+        "condition",
+        "seconds",
+    ):
+        assert key in section
+    assert section["disturbance"] == [0.15] * 4 and section["witness"] == "checkpoint"
+    assert section["num_starts"] == 1 + 10  # the nominal start and the quick preset's 10 demos
+    assert len(section["checks"]) <= 2 and all(
+        c["status"] in ("proven", "refuted", "unknown") for c in section["checks"]
+    )
+    for check in section["checks"]:
+        if check["status"] == "refuted":  # a refutation names a state of the box
+            x = torch.tensor(check["counterexample"])
+            assert bool(
+                ((x >= torch.tensor(section["box"]["low"])) & (x <= torch.tensor(section["box"]["high"]))).all()
+            )
+    cert = load_certified(run)
+    assert cert.task == "pointbot2" and (math.isnan(cert.level) == (not section["proven"]))
+    obs = torch.zeros(3, 5, 4)
+    assert cert.value(obs).shape == (3, 5) and cert.witness(obs).shape == (3, 5, 2)
+    assert float(cert.value(torch.zeros(1, 4))[0]) == 0.0  # V(goal) = 0
+    if section["proven"]:
+        assert cert.recheck(20_000) == 0
+    pytest.importorskip("matplotlib")
+    assert (run / "certificate.png").stat().st_size > 0
+
+
+def test_a_run_without_a_witness_gets_one_distilled_and_saved(runs, capsys):
+    run = runs[("saved", "pointbot2")]  # SAVED fits no witness in the loop
+    assert main([str(run), *SMALL, *EXACT, "--disturbance", "0"]) == 0
+    section = _section(run)
+    assert section["witness"] == "distilled at certification" and section["disturbance"] == [0.0] * 4
+    assert (run / WITNESS_FILE).is_file()
+    cert = load_certified(run)
+    a = cert.witness(torch.randn(16, 4) * 10)
+    assert a.shape == (16, 2) and bool((a.abs() <= 1).all())
+    first = cert.witness(torch.ones(2, 4))
+    assert main([str(run), *SMALL, *EXACT, "--disturbance", "0"]) == 0  # the same witness again: same seed
+    assert torch.equal(load_certified(run).witness(torch.ones(2, 4)), first)
+
+
+def test_pendulum_gets_the_exact_certificate_alone(runs, capsys):
+    run = runs[("salved", "pendulum")]
+    assert main([str(run), *EXACT]) == 0
+    section = _section(run)
+    assert section["coordinates"] == "(theta, theta_dot)" and section["disturbance"] == [0.0, 0.0]
+    low, high = section["box"]["low"], section["box"]["high"]
+    assert -math.pi <= low[0] < high[0] <= math.pi and -8 <= low[1] < high[1] <= 8
+    assert load_certified(run).coordinates == "(theta, theta_dot)"
+    capsys.readouterr()
+    assert main([str(run)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "Pointbot tasks only" in err[0] and "--exact" in err[0]
+
+
+def test_load_certified_refuses_a_folder_without_an_exact_section(tmp_path):
+    with pytest.raises(RunRefused, match="no certificate.json with an exact section"):
+        load_certified(tmp_path)

@@ -1,0 +1,177 @@
+"""The exact certificate of a run folder (``salved-certify RUN --exact``).
+
+The proof is about the run's value ``V`` and its witness policy ``pi_w`` on the task's true
+dynamics (:func:`~torchrl_salved.certify.systems.system_for_task`: Pointbot and Pendulum), over
+the padded box of the demos' states. The witness is the checkpoint's (fitted in the loop); a
+run without one (an older checkpoint, or ``witness.enabled false``) gets one distilled here from
+the buffer's episodes (the planner's real actions) with the run's ``witness`` settings and a
+seed of its own, saved as ``certificate_witness.pt`` so that the claim can be re-checked.
+
+:func:`~torchrl_salved.certify.load_certified` rebuilds what was proven as plain functions.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import asdict
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from torchrl_salved.build import make_witness, witness_pairs
+from torchrl_salved.certify.exact import ExactCertificate, exact_level
+from torchrl_salved.certify.systems import System, system_for_task
+from torchrl_salved.config import RunRefused
+from torchrl_salved.data.buffer import DEMO_KEY
+from torchrl_salved.envs.pointbot import START_STATES, resolve_layout
+from torchrl_salved.models.witness import WitnessPolicy, fit_witness
+from torchrl_salved.run_dir import atomic_write
+
+__all__ = ["WITNESS_FILE", "demo_states", "exact_section", "float64_copy", "run_witness"]
+
+WITNESS_FILE = "certificate_witness.pt"
+"""The witness distilled at certification time, for runs whose checkpoint has none."""
+WITNESS_SEED_OFFSET = 7_919
+"""Seed of that distillation: the run's seed plus this."""
+
+
+def run_witness(models, *, device=None) -> tuple[WitnessPolicy, str]:
+    """The witness of a run (:class:`~torchrl_salved.certify.RunModels`) and where it comes from.
+
+    Returns ``(policy, source)``, ``source`` ``"checkpoint"`` or ``"distilled at certification"``.
+    """
+    if models.witness is not None:
+        return models.witness, "checkpoint"
+    cfg = models.config
+    obs, act = witness_pairs(cfg, models.transitions)
+    torch.manual_seed(cfg.train.seed + WITNESS_SEED_OFFSET)  # the witness's initial weights
+    policy = make_witness(cfg)
+    w = cfg.witness
+    fit_witness(
+        policy,
+        obs.cpu(),
+        act.cpu(),
+        epochs=w.epochs,
+        batch_size=w.batch_size,
+        lr=w.lr,
+        generator=torch.Generator().manual_seed(cfg.train.seed + WITNESS_SEED_OFFSET),
+    )
+    return policy.eval().to(device if device is not None else "cpu"), "distilled at certification"
+
+
+def demo_states(models) -> torch.Tensor:
+    """Every state of the run's demos ``[M, D_obs]`` (and their successors), on the CPU: the box's source."""
+    rows = models.transitions
+    demo = _demo_mask(rows)
+    return torch.cat([rows.get("observation")[demo], rows.get(("next", "observation"))[demo]]).cpu()
+
+
+def _demo_mask(rows) -> torch.Tensor:
+    if DEMO_KEY in rows.keys():
+        return rows.get(DEMO_KEY).reshape(-1).bool()
+    return torch.ones(rows.shape[0], dtype=torch.bool, device=rows.device)
+
+
+def _starts(models, system: System) -> tuple[torch.Tensor, list[str]]:
+    """The demos' first states and the task's nominal start, in certificate coordinates."""
+    rows = models.transitions
+    first = _demo_mask(rows) & (rows.get("step_count").reshape(-1) == 0)
+    states = system.to_coordinates(rows.get("observation")[first].cpu())
+    names = [f"demo {i}" for i in range(states.shape[0])]
+    task = models.config.env.task
+    if task.startswith("pointbot"):
+        nominal = torch.tensor([START_STATES[resolve_layout(task)]], dtype=torch.float64)
+        states = torch.cat([nominal, states])
+        names = ["nominal start", *names]
+    return states, names
+
+
+def exact_section(
+    models,
+    *,
+    disturbance: float | None = None,
+    lam: float = 1.0,
+    margin_weight: float = 1.0,
+    pad: float = 0.1,
+    levels: int = 10,
+    max_boxes: int = 2_000_000,
+    seed: int = 0,
+    write: bool = True,
+) -> tuple[dict, ExactCertificate, System, WitnessPolicy]:
+    """The exact certificate of a run: the ``exact`` section of ``certificate.json`` and its parts.
+
+    Args:
+        models (RunModels): the run (:func:`~torchrl_salved.certify.load_run_models`).
+        disturbance (float, optional): ``w_bar``. Default 3 noise std (Pointbot 0.15, Pendulum 0).
+        lam, margin_weight (float): the condition (SPEC §11). Default 1, 1.
+        pad (float): padding of the demos' box. Default 0.1.
+        levels (int): most levels tried. max_boxes (int): box budget per level.
+        seed (int): seed of the search's samples.
+        write (bool): save a witness distilled here as ``certificate_witness.pt``. Default True.
+
+    Raises:
+        RunRefused: for a run without a value or a task without built-in true dynamics.
+    """
+    if models.value is None:
+        raise RunRefused(f"certify_run: method {models.method!r} learns no value function; nothing to prove")
+    task = models.config.env.task
+    try:
+        system = system_for_task(task, demo_states(models), pad=pad, disturbance=disturbance)
+    except ValueError as err:
+        raise RunRefused(f"certify_run: --exact: {err}") from None
+    policy, source = run_witness(models)
+    if write and source != "checkpoint":
+        payload = {
+            "state_dict": policy.state_dict(),
+            "hidden": models.config.witness.hidden,
+            "depth": models.config.witness.depth,
+        }
+        atomic_write(Path(models.run_dir) / WITNESS_FILE, lambda path: torch.save(payload, path))
+    value64 = float64_copy(models.value)
+    policy64 = float64_copy(policy)
+    starts, names = _starts(models, system)
+    cert = exact_level(
+        system,
+        value64,
+        policy64,
+        lam=lam,
+        margin_weight=margin_weight,
+        starts=starts,
+        levels=levels,
+        max_boxes=max_boxes,
+        seed=seed,
+    )
+    section = {
+        "proven": cert.proven,
+        "level": None if math.isnan(cert.level) else cert.level,
+        "volume_fraction": cert.volume_fraction,
+        "volume_samples": cert.volume_samples,
+        "starts_inside": int(sum(cert.starts_inside)),
+        "num_starts": len(cert.starts_inside),
+        "nominal_start_inside": bool(cert.starts_inside[0]) if names and names[0] == "nominal start" else None,
+        "disturbance": cert.disturbance,
+        "condition": {
+            "statement": "for every x in S = {x in B: V(x) <= level} outside G and every |w_i| <= w_bar_i: "
+            "V(x+) - lam V(x) + margin_weight <= 0 and x+ in B; S holds no unsafe state; for every x in G: "
+            "x+ in S or G; x+ = f(x, pi_w(x)) + w on the true dynamics",
+            "lam": cert.lam,
+            "margin_weight": cert.margin_weight,
+        },
+        "box": {"low": system.low.tolist(), "high": system.high.tolist()},
+        "coordinates": "observation" if task.startswith("pointbot") else "(theta, theta_dot)",
+        "witness": source,
+        "checks": [
+            {k: (v.tolist() if isinstance(v, torch.Tensor) else v) for k, v in asdict(c).items()} for c in cert.checks
+        ],
+        "boxes": cert.boxes,
+        "assumptions": cert.assumptions,
+        "seconds": cert.seconds,
+    }
+    return section, cert, system, policy
+
+
+def float64_copy(module: nn.Module) -> nn.Module:
+    """A float64 copy, in eval mode (the proof is about the real-valued function of the weights)."""
+    return copy.deepcopy(module).double().eval()
