@@ -139,6 +139,7 @@ def test_closed_loop_bounds_hold_on_a_million_points_with_disturbance(lyapunov64
     lo = torch.cat([centre - rad, -system.disturbance.expand(n, 4)], -1)
     hi = torch.cat([centre + rad, system.disturbance.expand(n, 4)], -1)
     v_x, x_next, v_next = closed_loop_bounds(system, value, policy, lo, hi)
+    x_next, v_next = x_next[:, 0], v_next[:, 0]  # one successor: the true dynamics
     z = lo[:, None] + torch.rand(n, m, 8, generator=gen, dtype=torch.float64) * (hi - lo)[:, None]
     x, w = z[..., :4].reshape(-1, 4), z[..., 4:].reshape(-1, 4)
     with torch.no_grad():
@@ -166,6 +167,7 @@ def test_pendulum_closed_loop_bounds_hold_and_refutations_are_real():
     centre = system.low + torch.rand(n, 2, generator=gen, dtype=torch.float64) * (system.high - system.low)
     rad = torch.rand(n, 2, generator=gen, dtype=torch.float64) * 0.3
     v_x, x_next, v_next = closed_loop_bounds(system, value, policy, centre - rad, centre + rad)
+    x_next, v_next = x_next[:, 0], v_next[:, 0]
     z = (centre - rad)[:, None] + torch.rand(n, m, 2, generator=gen, dtype=torch.float64) * (2 * rad)[:, None]
     obs = torch.stack([torch.cos(z[..., 0]), torch.sin(z[..., 0]), z[..., 1]], -1).reshape(-1, 3)
     nxt_obs = pend.dynamics(obs, (obs - policy.goal) @ policy.gain.T)

@@ -131,6 +131,21 @@ class Bound:
             self.lo, self.hi, self.mid, torch.cat([self.jc, pad], 1), torch.cat([self.jr, pad], 1), rad, self.finite
         )
 
+    def rows(self) -> Bound:
+        """``[N, K, *S] -> [N K, *S]``: the ``K`` entries of each box as boxes of their own (the
+        same box repeated), so that a function of ``[M, D]`` rows can bound them."""
+        n, k = self.mid.shape[0], self.mid.shape[1]
+        flat = [t.reshape(n * k, *t.shape[2:]) for t in (self.lo, self.hi, self.mid)]
+        jac = [t.movedim(2, 1).reshape(n * k, t.shape[1], *t.shape[3:]) for t in (self.jc, self.jr)]
+        return Bound(*flat, *jac, self.rad.repeat_interleave(k, 0), self.finite)
+
+    def unrows(self, k: int) -> Bound:
+        """The inverse of :meth:`rows`: ``[N K, *S] -> [N, K, *S]``."""
+        n = self.mid.shape[0] // k
+        vals = [t.reshape(n, k, *t.shape[1:]) for t in (self.lo, self.hi, self.mid)]
+        jac = [t.reshape(n, k, *t.shape[1:]).movedim(1, 2) for t in (self.jc, self.jr)]
+        return Bound(*vals, *jac, self.rad[::k], self.finite)
+
     def jacobian(self) -> tuple[torch.Tensor, torch.Tensor]:
         """``(jc, jr)`` with the input coordinate last, ``[N, *S, n]``."""
         return self.jc.movedim(1, -1), self.jr.movedim(1, -1)

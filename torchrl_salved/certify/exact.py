@@ -27,6 +27,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import torch
 from torch import nn
@@ -97,8 +98,9 @@ class ExactCertificate:
 
 
 def closed_loop_bounds(system: System, value: nn.Module, policy: nn.Module, lo: torch.Tensor, hi: torch.Tensor):
-    """Bounds over boxes ``[lo, hi]`` ``[N, 2D]`` of ``(x, w)``: ``V(x)``, ``x+``, ``V(x+)`` and
-    ``g = V(x+) - lambda V(x)`` are built by the caller from these three."""
+    """Bounds over boxes ``[lo, hi]`` ``[N, 2D]`` of ``(x, w)`` (``[N, D]`` without disturbance):
+    ``V(x)`` ``[N]``, the successors ``x+`` ``[N, K, D]`` and ``V(x+)`` ``[N, K]`` (``K = 1`` for a
+    true dynamics; ``K`` members for a model, :mod:`~torchrl_salved.certify.model_system`)."""
     d = system.dim
     x = Bound.input(lo[:, :d], hi[:, :d])  # V(x) and pi_w(x) do not depend on w: d inputs only
     obs = system.observe(x)
@@ -109,41 +111,64 @@ def closed_loop_bounds(system: System, value: nn.Module, policy: nn.Module, lo: 
         z = Bound.input(lo, hi)
         x, u, v_x, w = x.extend(z.rad), u.extend(z.rad), v_x.extend(z.rad), z[:, d:]
     x_next = system.step(x, u, w)
-    v_next = bound_value(value, system.observe(x_next))
+    if x_next.mid.ndim == 2:
+        x_next = x_next.unsqueeze(1)
+    k = x_next.shape[1]
+    v_next = bound_value(value, system.observe(x_next.rows())).unrows(k)
     return v_x, x_next, v_next
 
 
-def _classify(system, value, policy, lo, hi, rho, lam, margin_weight, tol):
-    """For boxes ``[N, 2D]``: proven mask, violated mask (for zero-width boxes: points), the
-    decrease bound ``g`` (for splitting) and a reason per box."""
+class _Verdict(NamedTuple):
+    proven: torch.Tensor  # [N] every clause that applies to the box is settled
+    violated: torch.Tensor  # [N] (for points) some clause fails
+    reasons: tuple  # four [N] masks, in the order of _REASONS
+    score: torch.Tensor  # [N, n] r_j (|J_j| + radius) of the decrease bound, the worst successor's
+    sign: torch.Tensor  # [N, n] sign of the decrease's Jacobian centre, summed over successors
+    g_mid: torch.Tensor  # [N] the decrease at the centre, the worst successor
+    v_mid: torch.Tensor  # [N] V at the centre
+
+
+def _classify(system, value, policy, lo, hi, rho, lam, margin_weight, tol) -> _Verdict:
+    """Settle or refute each clause on each box ``[N, 2D]`` (for zero-width boxes: points)."""
     d = system.dim
+    n = lo.shape[0]
     v_x, x_next, v_next = closed_loop_bounds(system, value, policy, lo, hi)
-    g = v_next - v_x * lam + margin_weight
+    k = x_next.shape[1]
+    g = v_next - v_x.unsqueeze(1) * lam + margin_weight  # [N, K]
     g_in, g_out = system.goal(lo[:, :d], hi[:, :d])
     u_in, u_out = system.unsafe(lo[:, :d], hi[:, :d])
     low, high = system.low.to(lo), system.high.to(lo)
-    next_in_box = (x_next.lo >= low).all(-1) & (x_next.hi <= high).all(-1)
-    next_in_goal, _ = system.goal(x_next.lo, x_next.hi)
-    below = v_x.hi <= rho
-    next_below = v_next.hi <= rho
-    decrease = (g.hi <= -tol) & next_in_box & ((lam <= 1) | next_below)
-    # clauses: S_rho part (outside G, V <= rho) and the G part
+    nlo, nhi = x_next.lo, x_next.hi  # [N, K, D]
+    next_in_box = ((nlo >= low) & (nhi <= high)).all(-1)  # [N, K]
+    next_out_box = ((nhi < low) | (nlo > high)).any(-1)
+    n_in_goal, n_out_goal = (t.reshape(n, k) for t in system.goal(nlo.reshape(n * k, d), nhi.reshape(n * k, d)))
+    next_below = v_next.hi <= rho  # [N, K]
+    decrease = (g.hi.amax(-1) <= -tol) & next_in_box.all(-1) & ((lam <= 1) | next_below.all(-1))
+    # the clauses: the S_rho part (outside G, V <= rho) and the G part
     need_set = ~g_in & (v_x.lo <= rho)
     set_ok = ~need_set | (decrease & u_out)
     need_goal = ~g_out
-    goal_ok = ~need_goal | (next_in_box & (next_below | next_in_goal)) | (decrease & below)
-    proven = set_ok & goal_ok
-    # for points (lo == hi) the bounds are exact: a clause that fails is a counterexample
+    goal_ok = ~need_goal | (next_in_box & (next_below | n_in_goal)).all(-1) | (decrease & (v_x.hi <= rho))
+    # for points the bounds are exact: a clause that fails is a counterexample
     in_set = g_out & (v_x.hi <= rho)
-    bad_decrease = in_set & (g.lo > tol)
-    bad_box = (in_set | g_in) & ~((x_next.hi >= low).all(-1) & (x_next.lo <= high).all(-1))
+    bad_decrease = in_set & (g.lo.amax(-1) > tol)
+    bad_box = (in_set | g_in) & next_out_box.any(-1)
     bad_unsafe = in_set & u_in
-    bad_goal = g_in & ((x_next.lo >= low).all(-1) & (x_next.hi <= high).all(-1)) & (v_next.lo > rho) & ~next_in_goal
-    _, next_out_goal = system.goal(x_next.lo, x_next.hi)
-    bad_goal &= next_out_goal
-    violated = bad_decrease | bad_box | bad_unsafe | bad_goal
+    bad_goal = g_in & (next_in_box & (v_next.lo > rho) & n_out_goal).any(-1)
     reasons = (bad_decrease, bad_box, bad_unsafe, bad_goal)
-    return proven, violated, reasons, g, v_x
+    rad = (hi - lo) / 2
+    spread = torch.nan_to_num(g.jc.abs() + g.jr, nan=math.inf, posinf=1e300)  # [N, n, K]
+    worst = g.hi.argmax(-1)  # [N]
+    score = rad * spread[torch.arange(n, device=lo.device), :, worst]
+    return _Verdict(
+        set_ok & goal_ok,
+        bad_decrease | bad_box | bad_unsafe | bad_goal,
+        reasons,
+        score,
+        torch.sign(g.jc.sum(-1)),
+        g.mid.amax(-1),
+        v_x.mid,
+    )
 
 
 _REASONS = (
@@ -154,18 +179,16 @@ _REASONS = (
 )
 
 
-def _point_check(system, value, policy, x, w, rho, lam, margin_weight, tol):
+def _point_check(system, value, policy, x, w, rho, lam, margin_weight, tol) -> _Verdict:
     """Exact checks at points ``x`` ``[M, D]`` with disturbances ``w`` ``[M, D]``."""
     z = torch.cat([x, w], -1) if bool((system.disturbance > 0).any()) else x
-    _, violated, reasons, g, v_x = _classify(system, value, policy, z, z, rho, lam, margin_weight, tol)
-    return violated, reasons, g.mid, v_x.mid
+    return _classify(system, value, policy, z, z, rho, lam, margin_weight, tol)
 
 
-def _split(lo, hi, g: Bound, d: int):
-    """Bisect each box along the state coordinate with the largest ``r_j (|J_j|)`` of ``g``."""
+def _split(lo, hi, score: torch.Tensor, d: int):
+    """Bisect each box along the state coordinate with the largest ``score`` (``r_j |J_j|`` of the decrease)."""
     rad = (hi - lo)[:, :d] / 2
-    score = rad * torch.nan_to_num(g.jc[:, :d].abs() + g.jr[:, :d], nan=math.inf, posinf=1e300)
-    score = score + rad * 1e-12 / (rad.amax(-1, keepdim=True) + 1e-300)  # ties: the widest
+    score = score[:, :d] + rad * 1e-12 / (rad.amax(-1, keepdim=True) + 1e-300)  # ties: the widest
     score = torch.where(rad > 0, score, torch.full_like(score, -1.0))
     dim = score.argmax(-1)
     rows = torch.arange(lo.shape[0], device=lo.device)
@@ -244,12 +267,12 @@ def verify_level(
             stack_hi.extend([hi[batch_size:], hi[:batch_size]])
             continue
         boxes += lo.shape[0]
-        proven, _, _, g, _ = _classify(system, value, policy, lo, hi, rho, lam, margin_weight, tolerance)
-        open_ = ~proven
+        verdict = _classify(system, value, policy, lo, hi, rho, lam, margin_weight, tolerance)
+        open_ = ~verdict.proven
         if not bool(open_.any()):
             continue
-        lo, hi, g = lo[open_], hi[open_], g[open_]
-        cex = _find_counterexample(system, value, policy, lo, hi, g, rho, lam, margin_weight, tolerance)
+        lo, hi, score, sign = lo[open_], hi[open_], verdict.score[open_], verdict.sign[open_]
+        cex = _find_counterexample(system, value, policy, lo, hi, sign, rho, lam, margin_weight, tolerance)
         if cex is not None:
             x, w, reason, v = cex
             return LevelCheck(rho, "refuted", boxes, time.perf_counter() - start, x, w, reason, v)
@@ -257,26 +280,26 @@ def verify_level(
         if not bool(splittable.all()) or boxes >= max_boxes:
             unknown = True
             break
-        new_lo, new_hi = _split(lo, hi, g, d)
+        new_lo, new_hi = _split(lo, hi, score, d)
         stack_lo.append(new_lo)
         stack_hi.append(new_hi)
     status = "unknown" if unknown else "proven"
     return LevelCheck(rho, status, boxes, time.perf_counter() - start)
 
 
-def _find_counterexample(system, value, policy, lo, hi, g, rho, lam, margin_weight, tol):
+def _find_counterexample(system, value, policy, lo, hi, sign, rho, lam, margin_weight, tol):
     """Each open box's centre, with ``w = 0`` and with the worst-case sign of ``w``: a state
     breaking a clause, or None."""
     d = system.dim
     x = (lo[:, :d] + hi[:, :d]) / 2
     wbar = system.disturbance.to(x).expand_as(x)
-    worst = wbar * torch.sign(g.jc[:, d:]) if g.jc.shape[-1] > d else torch.zeros_like(x)
+    worst = wbar * sign[:, d:] if sign.shape[-1] > d else torch.zeros_like(x)
     for w in (torch.zeros_like(x), worst):
-        violated, reasons, g_mid, v_mid = _point_check(system, value, policy, x, w, rho, lam, margin_weight, tol)
-        if bool(violated.any()):
-            i = int(violated.nonzero()[0, 0])
-            k = next(j for j, r in enumerate(reasons) if bool(r[i]))
-            return x[i], w[i], _REASONS[k].format(g=float(g_mid[i])), float(v_mid[i])
+        verdict = _point_check(system, value, policy, x, w, rho, lam, margin_weight, tol)
+        if bool(verdict.violated.any()):
+            i = int(verdict.violated.nonzero()[0, 0])
+            k = next(j for j, r in enumerate(verdict.reasons) if bool(r[i]))
+            return x[i], w[i], _REASONS[k].format(g=float(verdict.g_mid[i])), float(verdict.v_mid[i])
     return None
 
 
@@ -326,10 +349,9 @@ def exact_level(
     low, high = system.low, system.high
     tol = verify_options.get("tolerance", TOLERANCE)
     sample = low + torch.rand(search_samples, d, generator=gen, dtype=torch.float64) * (high - low)
-    violated, reasons, _, v_s = _point_check(
-        system, value, policy, sample, torch.zeros_like(sample), math.inf, lam, margin_weight, tol
-    )
-    hard = violated & ~reasons[3]
+    verdict = _point_check(system, value, policy, sample, torch.zeros_like(sample), math.inf, lam, margin_weight, tol)
+    hard = verdict.violated & ~verdict.reasons[3]
+    v_s = verdict.v_mid
     top = float(v_s.max())
     hi = float(v_s[hard].min()) if bool(hard.any()) else top
     lo = 0.0
@@ -416,6 +438,5 @@ def recheck(
     w = (2 * torch.rand(num_samples, d, generator=gen, dtype=torch.float64) - 1) * system.disturbance
     failures = 0
     for xs, ws in zip(x.split(16384), w.split(16384)):
-        violated, _, _, _ = _point_check(system, value, policy, xs, ws, rho, lam, margin_weight, 0.0)
-        failures += int(violated.sum())
+        failures += int(_point_check(system, value, policy, xs, ws, rho, lam, margin_weight, 0.0).violated.sum())
     return failures
