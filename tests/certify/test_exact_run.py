@@ -76,6 +76,19 @@ def test_exact_section_figure_and_load_certified(runs, capsys):
     assert (run / "certificate.png").stat().st_size > 0
 
 
+def test_the_model_certificate_is_reported_beside_the_exact_one(runs, capsys):
+    run = runs[("salved", "pointbot2")]
+    argv = [str(run), *SMALL, *EXACT, "--exact-model", "--model-mode", "mean", "--model-beta", "1"]
+    assert main(argv) == 0
+    assert "on the model (mean, beta 1, witness checkpoint)" in capsys.readouterr().out
+    report = json.loads((run / "certificate.json").read_text())
+    model = report["exact_model"]
+    assert model["mode"] == "mean" and model["beta"] == 1.0 and "exact" in report
+    assert "a statement about the model, not the task" in model["assumptions"][0]
+    assert main([str(runs[("salved", "pendulum")]), "--exact", "--exact-model"]) == 2
+    assert "--exact-model supports the Pointbot tasks only" in capsys.readouterr().err
+
+
 def test_a_run_without_a_witness_gets_one_distilled_and_saved(runs, capsys):
     run = runs[("saved", "pointbot2")]  # SAVED fits no witness in the loop
     assert main([str(run), *SMALL, *EXACT, "--disturbance", "0"]) == 0

@@ -8,8 +8,9 @@ from torchrl_salved.certify.certified import Certified, load_certified
 from torchrl_salved.certify.closed_loop import LinearFeedback, closed_loop_check, closed_loop_step
 from torchrl_salved.certify.condition import decrease_margin
 from torchrl_salved.certify.exact import ExactCertificate, LevelCheck, exact_level, recheck, verify_level
-from torchrl_salved.certify.exact_run import exact_section, run_witness
+from torchrl_salved.certify.exact_run import exact_section, model_section, run_witness
 from torchrl_salved.certify.figure import plot_certificate
+from torchrl_salved.certify.model_system import MODEL_MODES, model_system
 from torchrl_salved.certify.quadratic import QuadraticValue, discrete_lyapunov, saturation_level
 from torchrl_salved.certify.region import region_from_states, sample_states
 from torchrl_salved.certify.report import Certificate, ClosedLoopCheck, format_table
@@ -23,6 +24,7 @@ from torchrl_salved.certify.run import (
 from torchrl_salved.certify.systems import System, pendulum_system, pointbot_system, system_for_task
 
 __all__ = [
+    "MODEL_MODES",
     "Bound",
     "Certificate",
     "Certified",
@@ -50,6 +52,8 @@ __all__ = [
     "format_table",
     "load_certified",
     "load_run_models",
+    "model_section",
+    "model_system",
     "pendulum_system",
     "plot_certificate",
     "pointbot_system",

@@ -20,8 +20,9 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from torchrl_salved.build import make_witness, witness_pairs
+from torchrl_salved.build import make_task, make_witness, witness_pairs
 from torchrl_salved.certify.exact import ExactCertificate, exact_level
+from torchrl_salved.certify.model_system import model_system
 from torchrl_salved.certify.systems import System, system_for_task
 from torchrl_salved.config import RunRefused
 from torchrl_salved.data.buffer import DEMO_KEY
@@ -29,7 +30,7 @@ from torchrl_salved.envs.pointbot import START_STATES, resolve_layout
 from torchrl_salved.models.witness import WitnessPolicy, fit_witness
 from torchrl_salved.run_dir import atomic_write
 
-__all__ = ["WITNESS_FILE", "demo_states", "exact_section", "float64_copy", "run_witness"]
+__all__ = ["WITNESS_FILE", "demo_states", "exact_section", "float64_copy", "model_section", "run_witness"]
 
 WITNESS_FILE = "certificate_witness.pt"
 """The witness distilled at certification time, for runs whose checkpoint has none."""
@@ -170,6 +171,68 @@ def exact_section(
         "seconds": cert.seconds,
     }
     return section, cert, system, policy
+
+
+def model_section(
+    models,
+    *,
+    mode: str = "members",
+    beta: float = 0.0,
+    lam: float = 1.0,
+    margin_weight: float = 1.0,
+    pad: float = 0.1,
+    levels: int = 10,
+    max_boxes: int = 2_000_000,
+    seed: int = 0,
+) -> dict:
+    """The same certificate on the run's learned model (:func:`~torchrl_salved.certify.model_system`):
+    the ``exact_model`` section of ``certificate.json``. A statement about the model's confidence
+    set (every member, or the mean within ``beta`` of the spread), never about the task itself.
+
+    Raises:
+        RunRefused: for a run without a model (``oracle``) or whose coordinates are not observations.
+    """
+    if models.ensemble is None:
+        raise RunRefused(f"certify_run: --exact-model: method {models.method!r} learns no dynamics model")
+    task = models.config.env.task
+    try:
+        base = system_for_task(task, demo_states(models), pad=pad, disturbance=0.0)
+        low, high = _action_box(models)
+        system = model_system(base, float64_copy(models.ensemble), low, high, mode=mode, beta=beta)
+    except ValueError as err:
+        raise RunRefused(f"certify_run: --exact-model: {err}") from None
+    policy, source = run_witness(models)
+    starts, names = _starts(models, base)
+    cert = exact_level(
+        system,
+        float64_copy(models.value),
+        float64_copy(policy),
+        lam=lam,
+        margin_weight=margin_weight,
+        starts=starts,
+        levels=levels,
+        max_boxes=max_boxes,
+        seed=seed,
+    )
+    return {
+        "proven": cert.proven,
+        "level": None if math.isnan(cert.level) else cert.level,
+        "volume_fraction": cert.volume_fraction,
+        "starts_inside": int(sum(cert.starts_inside)),
+        "num_starts": len(cert.starts_inside),
+        "mode": mode,
+        "beta": beta,
+        "witness": source,
+        "checks": [{k: v for k, v in asdict(c).items() if not isinstance(v, torch.Tensor)} for c in cert.checks],
+        "boxes": cert.boxes,
+        "assumptions": cert.assumptions,
+        "seconds": cert.seconds,
+    }
+
+
+def _action_box(models) -> tuple[torch.Tensor, torch.Tensor]:
+    spec = make_task(models.config).action_spec.space
+    return spec.low.reshape(-1).double().cpu(), spec.high.reshape(-1).double().cpu()
 
 
 def float64_copy(module: nn.Module) -> nn.Module:

@@ -54,7 +54,8 @@ def plot_certificate(
         chunk_size (int, optional): states per controller call.
         title (str, optional): the figure title.
         exact_level (float, optional): ``rho*`` of the exact certificate: its level set is drawn
-            too (green, dashed). Default none.
+            too (green, dashed); NaN: the legend says no level was proven. Default none (no exact
+            certificate).
 
     Returns:
         The path written, or None when matplotlib is not installed.
@@ -86,7 +87,9 @@ def plot_certificate(
     if math.isfinite(c_star) and v.min() < c_star < v.max():
         ax.contour(gx.cpu().numpy(), gy.cpu().numpy(), v, levels=[c_star], colors="k", linewidths=1.5, zorder=2)
     ax.plot([], [], color="k", label=f"$V = c^* = {c_star:.3g}$ (sampled)")
-    if exact_level is not None and math.isfinite(exact_level):
+    if exact_level is not None and not math.isfinite(exact_level):
+        ax.plot([], [], color="tab:green", ls="--", label="exact: no level proven")
+    elif exact_level is not None:
         if v.min() < exact_level < v.max():
             ax.contour(
                 gx.cpu().numpy(),

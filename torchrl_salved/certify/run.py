@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import os
 import re
 import sys
@@ -45,8 +46,9 @@ from torchrl_salved.build import load_weights, make_model_env, make_models, make
 from torchrl_salved.certify.certificate import certify
 from torchrl_salved.certify.closed_loop import closed_loop_check
 from torchrl_salved.certify.condition import DRAWS
-from torchrl_salved.certify.exact_run import exact_section
+from torchrl_salved.certify.exact_run import exact_section, model_section
 from torchrl_salved.certify.figure import plot_certificate
+from torchrl_salved.certify.model_system import MODEL_MODES
 from torchrl_salved.certify.region import region_from_states
 from torchrl_salved.certify.report import Certificate, ClosedLoopCheck, format_table
 from torchrl_salved.cli_args import ArgumentParser, add_fields, read_fields
@@ -172,6 +174,13 @@ class CertifyArgs:
     """Most levels the exact search tries."""
     exact_max_boxes: int = 2_000_000
     """Box budget of one exact level check (past it the level is not proven)."""
+    exact_model: bool = False
+    """Also prove it on the learned model (every member, or the mean within beta of the spread): a statement
+    about the model, reported beside the exact one (Pointbot)."""
+    model_mode: Literal[MODEL_MODES] = "members"
+    """The model's confidence set: every member's prediction, or the members' mean."""
+    model_beta: float = 0.0
+    """Width of the model's confidence set in standard deviations (0: the means)."""
 
 
 @dataclass
@@ -317,6 +326,9 @@ def certify_run(
     disturbance: float | None = CertifyArgs.disturbance,
     exact_levels: int = CertifyArgs.exact_levels,
     exact_max_boxes: int = CertifyArgs.exact_max_boxes,
+    exact_model: bool = CertifyArgs.exact_model,
+    model_mode: str = CertifyArgs.model_mode,
+    model_beta: float = CertifyArgs.model_beta,
     write: bool = True,
     lock: bool = True,
     device=None,
@@ -357,6 +369,9 @@ def certify_run(
             other than Pointbot (its sampled certificate is Pointbot's for now).
         disturbance (float, optional): its ``w_bar``. Default 3 noise std.
         exact_levels, exact_max_boxes (int): its level search and box budget.
+        exact_model (bool): also the certificate on the learned model
+            (:func:`~torchrl_salved.certify.exact_run.model_section`), the ``exact_model`` section.
+        model_mode (str), model_beta (float): its confidence set.
         write (bool): write ``certificate.json``, the CSV row and the failing states. Default True.
         lock (bool): hold the run folder's lock while writing (refusing a folder in use). False
             only for a caller that holds it already (the training loop's ``certify_every``).
@@ -381,6 +396,8 @@ def certify_run(
         check_int("certify_run", "exact_max_boxes", exact_max_boxes)
         if disturbance is not None:
             check_finite("certify_run", "disturbance", disturbance, minimum=0)
+        check_choice("certify_run", "model_mode", model_mode, MODEL_MODES)
+        check_finite("certify_run", "model_beta", model_beta, minimum=0)
         optional = {
             "validation_samples": validation_samples,
             "steps": steps,
@@ -407,6 +424,11 @@ def certify_run(
         exact_options = {"disturbance": disturbance, "lam": lam, "margin_weight": margin_weight, "pad": pad}
         exact_options.update(levels=exact_levels, max_boxes=exact_max_boxes, seed=seed, write=write)
         if models.layout is None:  # another task: the exact certificate only
+            if exact_model:
+                raise RunRefused(
+                    f"certify_run: --exact-model supports the Pointbot tasks only (its coordinates are the observations), "
+                    f"the run's task is {models.config.env.task!r}"
+                )
             if not exact:
                 raise RunRefused(
                     f"certify_run: the sampled certificate supports the Pointbot tasks only, the run's task is "
@@ -470,6 +492,8 @@ def certify_run(
         notes = []
         figure_name = None
         exact_report = exact_section(models, **exact_options)[0] if exact else None
+        model_options = {k: v for k, v in exact_options.items() if k not in ("disturbance", "write")}
+        model_report = model_section(models, mode=model_mode, beta=model_beta, **model_options) if exact_model else None
         if figure and write:
             title = (
                 f"{models.config.env.task} {name}, iteration {models.iteration}: "
@@ -487,7 +511,7 @@ def certify_run(
                 num_draws=num_draws,
                 chunk_size=chunk_size,
                 title=title,
-                exact_level=None if exact_report is None else exact_report["level"],
+                exact_level=_exact_level(exact_report),
                 **condition,
             )
             if path is None:
@@ -528,6 +552,8 @@ def certify_run(
         }
         if exact_report is not None:
             report["exact"] = exact_report
+        if model_report is not None:
+            report["exact_model"] = model_report
         if write:
             atomic_write_text(run_dir / REPORT, json.dumps(report, indent=2))
             failures = {
@@ -541,6 +567,13 @@ def certify_run(
     finally:
         if held is not None:
             held.release()
+
+
+def _exact_level(section: dict | None) -> float | None:
+    """The proven level of an exact section for the figure: None without one, NaN when nothing was proven."""
+    if section is None:
+        return None
+    return math.nan if section["level"] is None else section["level"]
 
 
 def _exact_only(models: RunModels, exact_options: dict, t0: float, write: bool) -> RunCertificate:
@@ -681,6 +714,8 @@ def main(argv=None) -> int:
         )
         if "exact" in report:
             print(_exact_line(report["exact"]))
+        if "exact_model" in report:
+            print(_exact_line(report["exact_model"], "on the model"))
         print(
             f"  wrote {REPORT}, {TABLE}"
             + (f", {report['figure']}" if report["figure"] else "")
@@ -692,18 +727,21 @@ def main(argv=None) -> int:
     return 0
 
 
-def _exact_line(section: dict) -> str:
-    """One line of the exact certificate, for the terminal."""
-    wbar = max(section["disturbance"])
+def _exact_line(section: dict, what: str = "exact") -> str:
+    """One line of the exact certificate (or the model's), for the terminal."""
+    if "mode" in section:
+        what = f"{what} ({section['mode']}, beta {section['beta']:g}, witness {section['witness']})"
+    else:
+        what = f"{what} (w_bar {max(section['disturbance']):g}, witness {section['witness']})"
     if not section["proven"]:
         last = section["checks"][-1] if section["checks"] else {}
         return (
-            f"  exact (w_bar {wbar:g}, witness {section['witness']}): no level proven in "
+            f"  {what}: no level proven in "
             f"{len(section['checks'])} tries ({section['seconds']:.0f} s); last: {last.get('status')} at "
             f"{last.get('level', float('nan')):.3g} ({last.get('reason') or 'box budget'})"
         )
     return (
-        f"  exact (w_bar {wbar:g}, witness {section['witness']}): proven for every state of {{V <= {section['level']:.4g}}}: "
+        f"  {what}: proven for every state of {{V <= {section['level']:.4g}}}: "
         f"{section['volume_fraction']:.4f} of the box, {section['starts_inside']} of {section['num_starts']} starts inside "
         f"({section['boxes']} boxes, {section['seconds']:.0f} s)"
     )

@@ -233,7 +233,8 @@ class LyapunovValue(TensorDictModuleBase):
         z = self.standardizer(e).reshape(1, -1, self.state_dim)  # [1, M, D]
         mat = self.net(z).reshape(*batch, self.n_v, self.state_dim)  # [*B, n_V, D]
         with torch.autocast(e.device.type, enabled=False):  # the quadratic form in fp32 under bf16
-            ne = (mat.float() @ e.unsqueeze(-1)).squeeze(-1)  # [*B, n_V]
+            wide = torch.float64 if e.dtype == torch.float64 else torch.float32  # a float64 copy stays float64
+            ne = (mat.to(wide) @ e.unsqueeze(-1)).squeeze(-1)  # [*B, n_V]
         quad = self.l_l * e.pow(2).sum(-1) + ne.pow(2).sum(-1)  # [*B]
         return (self.s_v * quad).unsqueeze(-1)
 
