@@ -143,7 +143,8 @@ def _classify(system, value, policy, lo, hi, rho, lam, margin_weight, tol) -> _V
     next_out_box = ((nhi < low) | (nlo > high)).any(-1)
     n_in_goal, n_out_goal = (t.reshape(n, k) for t in system.goal(nlo.reshape(n * k, d), nhi.reshape(n * k, d)))
     next_below = v_next.hi <= rho  # [N, K]
-    decrease = (g.hi.amax(-1) <= -tol) & next_in_box.all(-1) & ((lam <= 1) | next_below.all(-1))
+    implied = lam <= 1 and rho >= 0  # then V(x+) <= lam V(x) - w_m <= rho follows from the decrease
+    decrease = (g.hi.amax(-1) <= -tol) & next_in_box.all(-1) & (implied | next_below.all(-1))
     # the clauses: the S_rho part (outside G, V <= rho) and the G part
     need_set = ~g_in & (v_x.lo <= rho)
     set_ok = ~need_set | (decrease & u_out)

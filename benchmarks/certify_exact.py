@@ -1,0 +1,127 @@
+"""The exact certificate of trained runs: ``rho*``, the proven volume and the starts inside.
+
+Reads the run folders of a ``salved-bench`` cells cache (each holds ``cell.json`` with its task,
+method and seed), proves the condition of SPEC §11 for each run's value under its witness on the
+true dynamics (:func:`torchrl_salved.certify.exact_section`; a run whose checkpoint has no witness
+gets one distilled from its episodes), at each disturbance asked (default ``w_bar`` 0.15 = 3
+noise std, and 0: nominal), and writes one JSON record per (run, disturbance) into ``--out``
+(resumable: a record already there is kept), then ``results.md``.
+
+    python benchmarks/run_grid.py ...          # or salved-bench: trains the cells
+    python benchmarks/certify_exact.py --cache benchmarks/cache/cells --tasks pointbot1 pointbot2 pointbot4 \\
+        --methods salved saved --seeds 0 1 2 --out benchmarks/results/certified
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import platform
+import subprocess
+import time
+from pathlib import Path
+
+import torch
+from tqdm import tqdm
+
+from torchrl_salved.certify import exact_section, load_run_models
+
+
+def _cells(cache: Path, tasks, methods, seeds):
+    for path in sorted(cache.iterdir()):
+        meta = path / "cell.json"
+        if not meta.is_file():
+            continue
+        cell = json.loads(meta.read_text())
+        if cell.get("status") not in ("ran", "cached") or not (path / "checkpoint.pt").is_file():
+            continue
+        if cell["task"] in tasks and cell["method"] in methods and cell["seed"] in seeds:
+            yield cell, path
+
+
+def _machine() -> str:
+    try:
+        out = subprocess.run(["lscpu"], capture_output=True, text=True, check=False).stdout
+        name = next((line.split(":", 1)[1].strip() for line in out.splitlines() if line.startswith("Model name")), "")
+    except OSError:
+        name = ""
+    return f"{name or platform.processor()}, {torch.get_num_threads()} torch thread(s), torch {torch.__version__}"
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--cache", default="benchmarks/cache/cells")
+    p.add_argument("--tasks", nargs="+", default=["pointbot1", "pointbot2", "pointbot4"])
+    p.add_argument("--methods", nargs="+", default=["salved", "saved"])
+    p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    p.add_argument("--disturbances", nargs="+", type=float, default=[0.15, 0.0])
+    p.add_argument("--levels", type=int, default=10)
+    p.add_argument("--max-boxes", type=int, default=2_000_000)
+    p.add_argument("--out", default="benchmarks/results/certified")
+    args = p.parse_args()
+    torch.set_num_threads(1)
+    out = Path(args.out)
+    records_dir = out / "records"
+    records_dir.mkdir(parents=True, exist_ok=True)
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
+    jobs = [
+        (cell, path, w)
+        for cell, path in _cells(Path(args.cache), args.tasks, args.methods, args.seeds)
+        for w in args.disturbances
+    ]
+    for cell, path, w in tqdm(jobs, desc="exact certificates"):
+        name = f"{cell['task']}-{cell['method']}-s{cell['seed']}-w{w:g}.json"
+        if (records_dir / name).is_file():
+            continue
+        t0 = time.perf_counter()
+        models = load_run_models(path)
+        section = exact_section(models, disturbance=w, levels=args.levels, max_boxes=args.max_boxes, write=False)[0]
+        record = {
+            **{k: cell[k] for k in ("task", "method", "seed", "preset", "iterations")},
+            "cell": path.name,
+            "disturbance": w,
+            "exact": section,
+            "seconds": time.perf_counter() - t0,
+            "commit": commit,
+            "machine": _machine(),
+        }
+        (records_dir / name).write_text(json.dumps(record, indent=2))
+    write_report(records_dir, out / "results.md")
+
+
+def write_report(records_dir: Path, path: Path) -> None:
+    """``results.md``: one row per (task, method, seed, w_bar), then the counts per (task, method, w_bar)."""
+    records = [json.loads(f.read_text()) for f in sorted(records_dir.glob("*.json"))]
+    lines = [
+        "| task | method | seed | w_bar | witness | proven | rho* | volume fraction | starts inside | last level tried | why not higher | s |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in sorted(records, key=lambda r: (r["task"], r["method"], -r["disturbance"], r["seed"])):
+        e = r["exact"]
+        last = e["checks"][-1] if e["checks"] else {}
+        refuted = [c for c in e["checks"] if c["status"] != "proven"]
+        why = refuted[-1]["reason"] or refuted[-1]["status"] if refuted else ""
+        level = "-" if e["level"] is None else f"{e['level']:.4g}"
+        lines.append(
+            f"| {r['task']} | {r['method']} | {r['seed']} | {r['disturbance']:g} | {e['witness']} | {e['proven']} | {level} "
+            f"| {e['volume_fraction']:.2e} | {e['starts_inside']}/{e['num_starts']} | {last.get('level', math.nan):.3g} "
+            f"| {why} | {r['seconds']:.0f} |"
+        )
+    lines += ["", "| task | method | w_bar | runs | proven | starts inside (all runs) |", "|---|---|---|---|---|---|"]
+    groups: dict = {}
+    for r in records:
+        groups.setdefault((r["task"], r["method"], r["disturbance"]), []).append(r)
+    for (task, method, w), rs in sorted(groups.items(), key=lambda kv: (kv[0][0], kv[0][1], -kv[0][2])):
+        proven = sum(r["exact"]["proven"] for r in rs)
+        inside = sum(r["exact"]["starts_inside"] for r in rs)
+        total = sum(r["exact"]["num_starts"] for r in rs)
+        lines.append(f"| {task} | {method} | {w:g} | {len(rs)} | {proven} | {inside}/{total} |")
+    commits = sorted({r["commit"] for r in records})
+    machines = sorted({r["machine"] for r in records})
+    lines += ["", f"Commits: {', '.join(commits)}. Machines: {'; '.join(machines)}."]
+    path.write_text("\n".join(lines) + "\n")
+
+
+if __name__ == "__main__":
+    main()
