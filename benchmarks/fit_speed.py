@@ -31,7 +31,7 @@ from torchrl_salved.cli_args import parse_dataclass
 from torchrl_salved.config import get_preset
 from torchrl_salved.data.buffer import add_episodes, make_replay_buffer
 from torchrl_salved.harness.benchmark import environment_info
-from torchrl_salved.models.ensemble import fit_ensemble
+from torchrl_salved.models.ensemble_fit import fit_ensemble
 from torchrl_salved.train.loop import _fit_value
 
 

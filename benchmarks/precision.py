@@ -38,11 +38,8 @@ import torch
 from torchrl_salved.config import get_preset
 from torchrl_salved.data.buffer import cost_to_go, transitions
 from torchrl_salved.envs import collect_demonstrations
-from torchrl_salved.models.ensemble import (
-    ProbabilisticEnsemble,
-    fit_ensemble,
-    gaussian_nll,
-)
+from torchrl_salved.models.ensemble import ProbabilisticEnsemble, gaussian_nll
+from torchrl_salved.models.ensemble_fit import fit_ensemble
 from torchrl_salved.models.ensemble_value import EnsembleValue, fit_value_mc
 
 

@@ -2,9 +2,11 @@
 -> train -> harness (STYLE §2).
 
 A module may import only from layers to its left (or its own layer); this test parses every
-module's imports with ``ast`` and fails on any arrow that points back. ``cli_args`` (the
-dataclass-to-command-line parser) imports nothing of the package. Runs are built from a config
-in ``build`` only: ``certify`` and ``train`` construct no model, env or planner themselves.
+module's imports with ``ast`` and fails on any arrow that points back. Inside a layer the imports
+form no circle either (a lazy import inside a function counts: it hides a circle, it does not
+remove it). ``cli_args`` (the dataclass-to-command-line parser) imports nothing of the package.
+Runs are built from a config in ``build`` only: ``certify`` and ``train`` construct no model, env
+or planner themselves.
 """
 
 import ast
@@ -38,6 +40,9 @@ BUILT = {
 }
 """Constructed from a config by ``torchrl_salved.build`` only (above it)."""
 ROOT = pathlib.Path(torchrl_salved.__file__).parent
+KNOWN_CIRCLE = {f"envs.{m}" for m in ("task", "pointbot", "pendulum", "teacher", "render")}  # removed separately
+"""Modules of a circle tolerated until its own fix lands (``envs/task.py`` <-> ``envs/pointbot.py``,
+``envs/pendulum.py``, through the Pointbot task factory's lazy imports); delete it then."""
 
 
 def _layer(module: str) -> str | None:
@@ -69,6 +74,70 @@ def test_every_import_points_left():
             if target is not None and LAYERS.index(target) > LAYERS.index(own):
                 bad.append(f"{rel} imports {module}")
     assert not bad, "imports pointing back: " + "; ".join(bad)
+
+
+def _module_graph() -> dict[str, set[str]]:
+    """``module -> modules of the package it imports`` (``envs.task``, ...; a package is its ``__init__``),
+    every import counted, at the top of the file or inside a function."""
+    names = {}
+    for path in ROOT.rglob("*.py"):
+        parts = path.relative_to(ROOT).with_suffix("").parts
+        names[".".join(parts[:-1] if parts[-1] == "__init__" else parts)] = path
+    graph = {}
+    for name, path in names.items():
+        out = set()
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Import):
+                out.update(_short(alias.name) for alias in node.names)
+            elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+                for alias in node.names:  # ``from pkg import module``: the module; ``import name``: the package
+                    sub = _short(f"{node.module}.{alias.name}")
+                    out.add(sub if sub in names else _short(node.module))
+        graph[name] = {m for m in out if m in names} - {name}
+    return graph
+
+
+def _short(module: str) -> str:
+    """``torchrl_salved.envs.task`` -> ``envs.task``; another package's module keeps its name."""
+    first, _, rest = module.partition(".")
+    return rest if first == "torchrl_salved" else module
+
+
+def _circles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The strongly connected components of more than one module (Tarjan)."""
+    index, low, stack, found = {}, {}, [], []
+
+    def visit(v):
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        for w in graph[v]:
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            part = stack[stack.index(v) :]
+            del stack[stack.index(v) :]
+            if len(part) > 1:
+                found.append(sorted(part))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return found
+
+
+def test_no_import_circle_inside_a_package():
+    circles = [c for c in _circles(_module_graph()) if not set(c) <= KNOWN_CIRCLE]
+    assert not circles, "import circles (move the shared part into a module both import): " + "; ".join(
+        " <-> ".join(c) for c in circles
+    )
+
+
+def test_the_circle_check_finds_a_circle():
+    assert _circles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
+    assert _circles({"a": {"b"}, "b": set()}) == []
 
 
 def test_certify_and_train_build_runs_through_build():

@@ -10,12 +10,8 @@ from tensordict import TensorDict
 from torchrl_salved.data.buffer import add_episodes, make_replay_buffer
 from torchrl_salved.envs import PointBotEnv
 from torchrl_salved.envs.teacher import collect_demonstrations
-from torchrl_salved.models.ensemble import (
-    EnsembleFitStats,
-    ProbabilisticEnsemble,
-    fit_ensemble,
-    gaussian_nll,
-)
+from torchrl_salved.models.ensemble import ProbabilisticEnsemble, gaussian_nll
+from torchrl_salved.models.ensemble_fit import EnsembleFitStats, fit_ensemble
 
 NOISE = 0.05  # std of the Pointbot process noise per component (SPEC §1)
 

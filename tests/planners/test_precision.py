@@ -12,7 +12,8 @@ from torchrl.modules import MLP, SafeModule, WorldModelWrapper
 
 from torchrl_salved.config import DynamicsConfig, PlannerConfig, ValueConfig
 from torchrl_salved.envs import PointBotEnv, collect_demonstrations
-from torchrl_salved.models.ensemble import ProbabilisticEnsemble, fit_ensemble
+from torchrl_salved.models.ensemble import ProbabilisticEnsemble
+from torchrl_salved.models.ensemble_fit import fit_ensemble
 from torchrl_salved.models.ensemble_value import EnsembleValue, fit_value_mc
 from torchrl_salved.models.layers import EnsembleMLP
 from torchrl_salved.models.lyapunov import LyapunovValue, fit_lyapunov

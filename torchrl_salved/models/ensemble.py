@@ -10,8 +10,8 @@ handful of batched matrix products; :meth:`ProbabilisticEnsemble.predict_members
 one member per row (what trajectory sampling needs) without looping in Python, and
 :meth:`ProbabilisticEnsemble.predict_structured` does the same for the TSinf particle layout
 without sorting (both route the rows through :mod:`torchrl_salved.models.members`).
-:func:`~torchrl_salved.models.ensemble_fit.fit_ensemble` (in ``ensemble_fit.py``, re-exported
-here) fits it.
+:func:`~torchrl_salved.models.ensemble_fit.fit_ensemble` (in ``ensemble_fit.py``, which imports
+this module and not the other way round) fits it.
 """
 
 from __future__ import annotations
@@ -29,9 +29,7 @@ from torchrl_salved.models.precision import check_precision
 from torchrl_salved.validation import check_int
 
 __all__ = [
-    "EnsembleFitStats",
     "ProbabilisticEnsemble",
-    "fit_ensemble",
     "gaussian_nll",
 ]
 
@@ -478,7 +476,3 @@ class _OneMemberPerRow(nn.Module):
 
     def forward(self, states, actions, member):
         return self.model.predict_members(states, actions, member)
-
-
-# the fit lives in ensemble_fit.py; re-exported here (it imports the model from this module)
-from torchrl_salved.models.ensemble_fit import EnsembleFitStats, fit_ensemble  # noqa: E402

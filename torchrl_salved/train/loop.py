@@ -24,7 +24,7 @@ from torchrl_salved.certify import certify_run
 from torchrl_salved.config import ExperimentConfig, RunRefused, config_from_dict, config_to_dict
 from torchrl_salved.data.buffer import add_episodes, goal_metrics, make_replay_buffer, transitions
 from torchrl_salved.envs.task import Task, get_task
-from torchrl_salved.models.ensemble import fit_ensemble
+from torchrl_salved.models.ensemble_fit import fit_ensemble
 from torchrl_salved.models.ensemble_value import EnsembleValue, fit_value_mc, fit_value_td, target_lambda
 from torchrl_salved.models.lyapunov import LyapunovValue, fit_lyapunov
 from torchrl_salved.models.model_env import EnsembleModelEnv
