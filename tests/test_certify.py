@@ -496,6 +496,56 @@ def test_cli_refusals_are_one_line(tiny_runs, tmp_path, capsys):
         assert code == 2 and len(err.strip().splitlines()) == 1 and needle in err, (argv, err)
 
 
+def _files(folder):
+    return {p.name: p.read_bytes() for p in sorted(folder.iterdir()) if p.is_file() and p.name != "salved-run.lock"}
+
+
+@pytest.mark.parametrize("second", ["missing", "no value", "l_s of saved", "in use"])
+def test_every_folder_is_checked_before_the_first_computation(tiny_runs, tmp_path, capsys, second):
+    """``salved-certify A B`` with B refused: A is not certified either (nothing written into it)."""
+    import contextlib
+
+    from torchrl_salved.config import get_preset
+    from torchrl_salved.run_dir import RunFolder
+    from torchrl_salved.train.loop import train
+
+    first, level = tiny_runs["salved"], []
+    if second == "missing":
+        other = tmp_path / "missing"
+    elif second == "no value":
+        quick = get_preset("quick")
+        cfg = replace(quick, train=replace(quick.train, method="cem", iterations=1, progress=False, figures=False))
+        other = train(cfg, tmp_path, run_name="cem").run_dir
+    elif second == "l_s of saved":
+        other, level = tiny_runs["saved"], ["--level", "l_s"]
+    else:
+        other = tiny_runs["saved"]
+    before = _files(first)
+    argv = [str(first), str(other), *level, "--samples", "8", "--starts", "1", "--steps", "1", "--no-figure"]
+    with RunFolder.acquire(other) if second == "in use" else contextlib.nullcontext():  # a training run holds it
+        assert main(argv) == 2
+    err = capsys.readouterr()
+    assert len(err.err.strip().splitlines()) == 1 and str(other) in err.err and err.out == ""
+    assert _files(first) == before
+
+
+@pytest.mark.parametrize(
+    "argv,line",
+    [
+        (["--samples", "0"], "salved-certify: error: --samples must be >= 1, got 0"),
+        (["--starts", "0"], "salved-certify: error: --starts must be >= 1, got 0"),
+        (["--num-candidates", "1"], "salved-certify: error: --num-candidates must be >= 2, got 1"),
+        (["--chunk-size", "0"], "salved-certify: error: --chunk-size must be >= 1, got 0"),
+        (["--seed", str(2**64)], f"salved-certify: error: --seed must be >= 0 and <= {2**63 - 1}, got {2**64}"),
+        (["--seed", "-1"], f"salved-certify: error: --seed must be >= 0 and <= {2**63 - 1}, got -1"),
+    ],
+)
+def test_an_option_refusal_names_its_flag_before_any_folder_is_read(argv, line, tmp_path, capsys):
+    with pytest.raises(SystemExit) as stop:
+        main([str(tmp_path / "no-such-run"), *argv])
+    assert stop.value.code == 2 and capsys.readouterr().err.strip().splitlines() == [line]
+
+
 @pytest.mark.parametrize(
     "old,new", [("--candidates", "--num-candidates"), ("--particles", "--num-particles"), ("--draws", "--num-draws")]
 )

@@ -237,7 +237,9 @@ def test_grid_method_variant_is_its_own_cell_with_its_overrides():
     # the variant's config is the plain config with its override, so the same key as --set gives
     (by_set,) = make_grid("quick", tasks=["pointbot1"], methods=["saved"], seeds=[0], overrides=["value.recipe=tuned"])
     assert tuned.key == by_set.key != plain.key
-    with pytest.raises(ValueError, match="method 'saved:value.recipe=best': ValueConfig: value recipe must be"):
+    with pytest.raises(
+        ValueError, match="method 'saved:value.recipe=best': override 'value.recipe=best': ValueConfig: value"
+    ):
         make_grid("quick", tasks=["pointbot1"], methods=["saved:value.recipe=best"], seeds=[0])
     with pytest.raises(ValueError, match="resolve to the same config"):
         make_grid("quick", tasks=["pointbot1"], methods=["saved", "saved:value.recipe=saved-rl"], seeds=[0])

@@ -16,6 +16,7 @@ import torchrl_salved
 
 LAYERS = [
     "validation",
+    "seeds",
     "cli_args",
     "envs",
     "data",

@@ -40,6 +40,18 @@ class ArgumentParser(argparse.ArgumentParser):
     def error(self, message):
         self.exit(2, f"{self.prog}: error: {' '.join(str(message).split())}\n")
 
+    def given_flags(self, args=None) -> dict[str, str]:
+        """``dest -> flag as typed`` for each option in ``args`` (default ``sys.argv[1:]``), so that a
+        message names the spelling the user typed (an alias such as ``--seed``, or the full name)."""
+        given = {}
+        for arg in sys.argv[1:] if args is None else args:
+            if arg == "--":
+                break
+            action = self._option_string_actions.get(arg.split("=", 1)[0]) if arg.startswith("--") else None
+            if action is not None:
+                given[action.dest] = arg.split("=", 1)[0]
+        return given
+
     def parse_known_args(self, args=None, namespace=None):
         args = sys.argv[1:] if args is None else list(args)
         for arg in args:

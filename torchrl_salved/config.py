@@ -18,6 +18,7 @@ from torchrl_salved.models.lyapunov import FIRST_FIT_EPOCHS, FORMULATIONS, MARGI
 from torchrl_salved.models.model_env import PROPAGATIONS
 from torchrl_salved.models.precision import PRECISIONS
 from torchrl_salved.planners.cem import SafeCEMPlanner
+from torchrl_salved.seeds import MAX_SEED
 from torchrl_salved.validation import check_choice, check_finite, check_int
 
 __all__ = [
@@ -325,7 +326,7 @@ class TrainConfig:
     iterations: int = 100
     """Real episodes after the demos; the models are refit after each."""
     seed: int = 0
-    """Seeds every random draw of the run."""
+    """Seeds every random draw of the run; an int in [0, 2**63 - 1]."""
     device: str = "cpu"
     """``cpu`` or ``cuda`` (``cuda:N``)."""
     progress: bool = True
@@ -345,7 +346,7 @@ class TrainConfig:
         if self.method not in METHODS:
             raise ValueError(f"TrainConfig.method must be one of {list(METHODS)}, got {self.method!r}")
         _positive_int("TrainConfig", "iterations", self.iterations, minimum=0)
-        _positive_int("TrainConfig", "seed", self.seed, minimum=0)
+        check_int("TrainConfig", "seed", self.seed, minimum=0, maximum=MAX_SEED)
         if not isinstance(self.device, str) or not re.fullmatch(r"cpu|cuda(:\d+)?", self.device):
             raise ValueError(f"TrainConfig.device must be 'cpu' or 'cuda[:N]', got {self.device!r}")
         if self.certify_every and self.method == "cem":

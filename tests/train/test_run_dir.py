@@ -249,7 +249,7 @@ def _refusals(logdir: Path):
         ([*base, "--dynamics.lr", "nan"], "--dynamics.lr"),
         ([*base, "--planner.min_variance", "inf"], "--planner.min_variance"),
         ([*base, "--train.certify_every", "1"], "--train.certify_every"),
-        ([*base, "--device", "cuda:x"], "--train.device"),
+        ([*base, "--device", "cuda:x"], "error: --device: "),  # the flag as typed
         ([*base, "--preset", "huge"], "--preset"),
     ]
     if not torch.cuda.is_available():
@@ -269,6 +269,27 @@ def test_every_refusal_is_one_error_line_with_exit_2(finished_run, capsys):
         assert needle in _one_error_line(err), (argv, err)
     assert _snapshot(finished_run / "done") == before
     assert not (finished_run / "nothing").exists()
+
+
+@pytest.mark.parametrize(
+    "argv,start,then",
+    [
+        (["--planner.num_candidates", "1"], "--planner.num_candidates: ", "planner.top_k = 2 is preset quick's"),
+        (["--planner.top_k", "30"], "--planner.top_k: ", "num_candidates = 20"),
+        (["--seed=-1"], "--seed: ", "seed must be >= 0"),
+        (["--iterations", "-1"], "--iterations: ", "iterations must be >= 0"),
+        (["--train.iterations", "-1"], "--train.iterations: ", "iterations must be >= 0"),
+        (["--planner.planning_horizon", "101"], "--planner.planning_horizon: ", "exceeds env.max_steps (100)"),
+        (["--env.max_steps", "3"], "--env.max_steps: ", "planner.planning_horizon = 5 is preset quick's"),
+    ],
+)
+def test_a_refusal_names_the_flag_the_user_typed(tmp_path, capsys, argv, start, then):
+    """The flag as typed (``--seed``, not ``--train.seed``), and for a check between two fields the
+    one the user gave, not the preset's other one."""
+    assert main(["--logdir", str(tmp_path), "--method", "cem", *FAST_FLAGS, *argv]) == 2
+    line = _one_error_line(capsys.readouterr().err)
+    assert line.startswith(f"salved-train: error: {start}") and then in line, line
+    assert list(tmp_path.iterdir()) == []
 
 
 @pytest.mark.skipif(os.name != "posix" or os.geteuid() == 0, reason="needs a user a read-only folder stops")

@@ -57,6 +57,7 @@ from torchrl_salved.models.ensemble import ProbabilisticEnsemble
 from torchrl_salved.models.lyapunov import LyapunovValue
 from torchrl_salved.models.safe_set import SafeSet
 from torchrl_salved.run_dir import CHECKPOINT, RunFolder, atomic_write, atomic_write_text, load_checkpoint, read_config
+from torchrl_salved.seeds import MAX_SEED
 from torchrl_salved.validation import check_choice, check_finite, check_float, check_int
 
 __all__ = [
@@ -67,6 +68,8 @@ __all__ = [
     "RunModels",
     "build_parser",
     "certify_run",
+    "check_certify_options",
+    "check_run_folder",
     "load_run_models",
     "main",
 ]
@@ -153,7 +156,7 @@ class CertifyArgs:
     tolerance: float = 0.0
     """Slack of the monotone test."""
     seed: int = 0
-    """Seed of samples, planner and envs."""
+    """Seed of samples, planner and envs, in [0, 2**63 - 1]."""
     chunk_size: int | None = 256
     """States per planning call (none: all at once)."""
     figure: bool = True
@@ -350,22 +353,28 @@ def certify_run(
     """
     if draws is None:
         draws = "worst" if dynamics == "model" else "mean"
-    try:  # every option checked before any work
-        _check_options(dynamics, margin, draws, grid, pad, tolerance, lam, margin_weight, delta)
-        for name, val in {"num_samples": num_samples, "num_starts": num_starts, "num_draws": num_draws}.items():
-            check_int("certify_run", name, val)
-        optional = {
-            "validation_samples": validation_samples,
-            "steps": steps,
-            "chunk_size": chunk_size,
-            "num_candidates": num_candidates,
-            "num_particles": num_particles,
-        }
-        for name, val in optional.items():
-            if val is not None:
-                check_int("certify_run", name, val, minimum=2 if name == "num_candidates" else 1)
-    except ValueError as err:
-        raise RunRefused(str(err)) from None
+    check_certify_options(  # every option checked before any work
+        dict(
+            dynamics=dynamics,
+            margin=margin,
+            draws=draws,
+            grid=grid,
+            pad=pad,
+            tolerance=tolerance,
+            lam=lam,
+            margin_weight=margin_weight,
+            delta=delta,
+            num_samples=num_samples,
+            num_starts=num_starts,
+            num_draws=num_draws,
+            validation_samples=validation_samples,
+            steps=steps,
+            chunk_size=chunk_size,
+            num_candidates=num_candidates,
+            num_particles=num_particles,
+            seed=seed,
+        )
+    )
     t0 = time.perf_counter()
     device = torch.device("cpu" if device is None else device)
     models = load_run_models(run_dir, device=device)
@@ -375,12 +384,7 @@ def certify_run(
         if lock:  # no training run writes meanwhile
             held = RunFolder.lock_existing(run_dir, owner="certify_run")
     try:
-        if models.value is None:
-            raise RunRefused(f"certify_run: method {models.method!r} learns no value function; nothing to certify")
-        if level == "l_s":
-            if not isinstance(models.value, LyapunovValue):
-                raise RunRefused(f"certify_run: level 'l_s' needs a Lyapunov value; method {models.method!r} has none")
-            level = float(models.value.l_s.detach())
+        level = _certified_level(models, level)
         rows = models.transitions
         demo = rows.get(DEMO_KEY).reshape(-1) if DEMO_KEY in rows.keys() else None
         if demo is None or not demo.any():  # no row marked as a demo: every stored state
@@ -502,6 +506,65 @@ def certify_run(
             held.release()
 
 
+def check_certify_options(options: dict) -> None:
+    """Check the options of :func:`certify_run` (its keyword arguments, by name), before any work.
+
+    Keys it does not know are ignored; ``draws`` may be None (the default of ``dynamics``).
+
+    Raises:
+        RunRefused: naming the first invalid option (``certify_run: num_samples must be ...``).
+    """
+    o = {**options, "draws": options.get("draws") or ("worst" if options.get("dynamics") == "model" else "mean")}
+    owner = "certify_run"
+    try:
+        _check_options(
+            o["dynamics"],
+            o["margin"],
+            o["draws"],
+            o["grid"],
+            o["pad"],
+            o["tolerance"],
+            o["lam"],
+            o["margin_weight"],
+            o["delta"],
+        )
+        for name in ("num_samples", "num_starts", "num_draws"):
+            check_int(owner, name, o[name])
+        for name in ("validation_samples", "steps", "chunk_size", "num_candidates", "num_particles"):
+            if o[name] is not None:
+                check_int(owner, name, o[name], minimum=2 if name == "num_candidates" else 1)
+        check_int(owner, "seed", o["seed"], minimum=0, maximum=MAX_SEED)
+    except ValueError as err:
+        raise RunRefused(str(err)) from None
+
+
+def _certified_level(models: RunModels, level):
+    """The level to certify (``"l_s"`` resolved), or a refusal when the run has no value to certify."""
+    if models.value is None:
+        raise RunRefused(f"certify_run: method {models.method!r} learns no value function; nothing to certify")
+    if level == "l_s":
+        if not isinstance(models.value, LyapunovValue):
+            raise RunRefused(f"certify_run: level 'l_s' needs a Lyapunov value; method {models.method!r} has none")
+        return float(models.value.l_s.detach())
+    return level
+
+
+def check_run_folder(run_dir, *, level=None, write: bool = True, device=None) -> None:
+    """Refuse a run folder :func:`certify_run` would refuse for what it holds, without computing anything.
+
+    Its config and checkpoint are read and its models rebuilt (:func:`load_run_models`); it must
+    have a value to certify (one with ``l_s`` for ``level="l_s"``) and, with ``write``, be
+    writable. (Whether another process holds it is for its lock to say:
+    :meth:`~torchrl_salved.run_dir.RunFolder.lock_existing`.)
+
+    Raises:
+        RunRefused: naming the folder and the reason.
+    """
+    _certified_level(load_run_models(run_dir, device=device), level)
+    if write:
+        _check_writable(Path(run_dir))
+
+
 def _check_writable(run_dir: Path) -> None:
     """Refuse a run folder the report cannot be written into, before any work."""
     try:
@@ -570,6 +633,43 @@ def _parse_level(text: str | None):
         raise RunRefused(f"--level must be a number or l_s, got {text!r}") from err
 
 
+_FLAGS = {f.name: "--" + f.metadata.get("flag", f.name).replace("_", "-") for f in fields(CertifyArgs)}
+"""The flag of each option of :func:`certify_run` (``num_samples`` is ``--samples``)."""
+
+
+def _flag_named(message: str) -> str:
+    """``certify_run: num_samples must be ...`` -> ``--samples must be ...``: the option as the user typed it."""
+    found = re.match(r"certify_run: (\w+)", message)
+    if found and found.group(1) in _FLAGS:
+        return _FLAGS[found.group(1)] + message[found.end() :]
+    return message
+
+
+def _refuse(prog: str, run_dir, err: RunRefused) -> int:
+    """Print the refusal of ``run_dir`` as one line; exit status 2."""
+    where = "" if str(run_dir) in str(err) else f"{run_dir}: "
+    print(f"{prog}: error: {where}{err}", file=sys.stderr)
+    return 2
+
+
+def _check_before_computing(parser, run_dirs, options: dict, level: str | None, device: str) -> int:
+    """Check every option (``options["level"]`` set from ``level``), then every run folder: what it
+    holds, that it can be written and that no other process holds it; 0, or the exit status of the
+    first refusal (a bad option exits through ``parser.error``)."""
+    try:
+        options["level"] = _parse_level(level)
+        check_certify_options(options)
+    except RunRefused as err:
+        parser.error(_flag_named(str(err)))
+    for run_dir in dict.fromkeys(run_dirs):
+        try:
+            check_run_folder(run_dir, level=options["level"], device=device)
+            RunFolder.lock_existing(run_dir, owner="certify_run").release()  # in use now: refused now
+        except RunRefused as err:
+            return _refuse(parser.prog, run_dir, err)
+    return 0
+
+
 def main(argv=None) -> int:
     """``salved-certify RUN_DIR [RUN_DIR ...] [options]``; returns the exit status.
 
@@ -589,14 +689,15 @@ def main(argv=None) -> int:
     if args.threads > 0:
         torch.set_num_threads(args.threads)
     options = {f.name: getattr(args, f.name) for f in fields(CertifyArgs) if f.name != "threads"}
+    refused = _check_before_computing(parser, namespace.run_dirs, options, args.level, args.device)
+    if refused:
+        return refused
     certificates = {}
-    for run_dir in namespace.run_dirs:
+    for run_dir in dict.fromkeys(namespace.run_dirs):  # a folder named twice is certified once
         try:
-            result = certify_run(run_dir, **{**options, "level": _parse_level(args.level)})
+            result = certify_run(run_dir, **options)
         except RunRefused as err:  # a refusal: this run folder is as it was
-            where = "" if str(run_dir) in str(err) else f"{run_dir}: "
-            print(f"{parser.prog}: error: {where}{err}", file=sys.stderr)
-            return 2
+            return _refuse(parser.prog, run_dir, err)
         except OSError as err:  # a failed write (a full disk)
             print(f"{parser.prog}: error: {run_dir}: {err}", file=sys.stderr)
             return 1

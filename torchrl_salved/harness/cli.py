@@ -7,6 +7,7 @@ results); 2 bad arguments (nothing ran).
 from __future__ import annotations
 
 import argparse
+import re
 import sys
 
 from torchrl_salved.config import METHODS, PRESETS
@@ -37,6 +38,24 @@ def _method_names(values: list[str]) -> list[str]:
         else:
             out.append(piece)
     return out
+
+
+_FLAG_OF = (
+    (r"^make_grid: method '([^']*)'", r"--methods \1"),
+    (r"^(?:make_grid: )?override '([^']*)'", r"--set \1"),
+    (r"^make_grid: methods ", "--methods: methods "),
+    (r"^make_grid: (unknown )?tasks", r"--tasks: \1tasks"),
+)
+"""How the grid's messages name what the user typed: ``override 'x=1'`` is ``--set x=1``, ..."""
+
+
+def _flag_named(message: str) -> str:
+    """A message of :func:`~torchrl_salved.harness.grid.make_grid` with its subject named by its flag."""
+    for pattern, flag in _FLAG_OF:
+        message, found = re.subn(pattern, flag, message)
+        if found:
+            break
+    return message
 
 
 class _Parser(argparse.ArgumentParser):
@@ -128,7 +147,10 @@ def main(argv: list[str] | None = None) -> int:
     tasks, methods = _names(args.tasks), _method_names(args.methods)
     # --- check everything before any cell runs: a usage error exits 2 ---
     try:
-        seeds = parse_seeds(args.seeds)
+        try:
+            seeds = parse_seeds(args.seeds)
+        except ValueError as err:
+            raise ValueError(f"--seeds {args.seeds}: {err}") from None
         make_grid(args.preset, tasks, methods, seeds, args.overrides)
         if args.workers is not None and args.workers < 1:
             raise ValueError(f"--workers must be >= 1, got {args.workers}")
@@ -139,7 +161,7 @@ def main(argv: list[str] | None = None) -> int:
         ensure_writable_dir(out, "--out")  # found before any cell runs
         ensure_writable_dir(args.cache, "--cache")
     except (ValueError, ImportError) as err:
-        parser.error(str(err))
+        parser.error(_flag_named(str(err)))
     result = run_benchmark(
         args.preset,
         tasks,

@@ -18,6 +18,7 @@ from torchrl_salved.cli_args import parse_value
 from torchrl_salved.config import METHODS, RENAMED, ExperimentConfig, config_to_dict, get_preset
 from torchrl_salved.envs.pointbot import TASK_NAMES
 from torchrl_salved.envs.task import task_names
+from torchrl_salved.seeds import MAX_SEED
 
 __all__ = [
     "DEFAULT_METHODS",
@@ -134,8 +135,11 @@ def apply_overrides(cfg: ExperimentConfig, overrides: Iterable[str]) -> Experime
     """
     for text in overrides:
         section, fname, value = parse_override(text)
-        part = dataclasses.replace(getattr(cfg, section), **{fname: value})
-        cfg = dataclasses.replace(cfg, **{section: part})
+        try:
+            part = dataclasses.replace(getattr(cfg, section), **{fname: value})
+            cfg = dataclasses.replace(cfg, **{section: part})
+        except ValueError as err:  # the config's check, named after the override that failed it
+            raise ValueError(f"override {text!r}: {err}") from None
     return cfg
 
 
@@ -196,10 +200,11 @@ def parse_seeds(text) -> list[int]:
         text (str or int or sequence of int): ``"3"``, ``3``, ``"0,5,7"``, ``"7,"`` or ``[0, 5]``.
 
     Returns:
-        list[int]: distinct seeds >= 0, in the given order.
+        list[int]: distinct seeds in ``[0, MAX_SEED]`` (:data:`~torchrl_salved.seeds.MAX_SEED`), in
+        the given order.
 
     Raises:
-        ValueError: on a count < 1, a negative or repeated seed, or text that is not integers.
+        ValueError: on a count < 1, a negative, too large or repeated seed, or text that is not integers.
 
     Examples:
         >>> parse_seeds("3")
@@ -227,8 +232,8 @@ def parse_seeds(text) -> list[int]:
         nums = list(text)
         if not all(isinstance(s, int) and not isinstance(s, bool) for s in nums) or not nums:
             raise ValueError(f"seeds must be a non-empty list of ints, got {text!r}")
-    if any(s < 0 for s in nums) or len(set(nums)) != len(nums):
-        raise ValueError(f"seeds must be distinct ints >= 0, got {nums}")
+    if any(not 0 <= s <= MAX_SEED for s in nums) or len(set(nums)) != len(nums):
+        raise ValueError(f"seeds must be distinct ints in [0, 2**63 - 1], got {nums}")
     return nums
 
 

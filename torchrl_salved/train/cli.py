@@ -11,6 +11,7 @@ import dataclasses
 import logging
 import re
 import sys
+from collections.abc import Mapping
 
 from torchrl_salved.cli_args import ArgumentParser, add_fields, read_fields
 from torchrl_salved.config import DEFAULT_PRESET, PRESETS, RENAMED, ExperimentConfig, RunRefused, get_preset
@@ -85,11 +86,18 @@ def build_parser(preset: str = DEFAULT_PRESET) -> ArgumentParser:
     return parser
 
 
-def config_from_args(args) -> ExperimentConfig:
+def config_from_args(args, given: Mapping[str, str] | None = None) -> ExperimentConfig:
     """The preset named by ``args.preset`` with every given flag applied (validated).
 
+    Args:
+        args: the parsed command line.
+        given (Mapping, optional): ``"section.field" -> flag as typed`` (``{"train.seed": "--seed"}``,
+            :meth:`~torchrl_salved.cli_args.ArgumentParser.given_flags`): a refusal names the flag
+            the user typed. Default none typed: ``--section.field``.
+
     Raises:
-        RunRefused: naming the flag (``--section.field``) of an invalid value.
+        RunRefused: naming the flag of an invalid value; for a check between two fields (``top_k <=
+            num_candidates``), the one the user typed, with the other's value.
     """
     try:
         cfg = get_preset(args.preset)
@@ -98,11 +106,39 @@ def config_from_args(args) -> ExperimentConfig:
             cfg = dataclasses.replace(cfg, **{section: part})
         return dataclasses.replace(cfg)  # re-runs ExperimentConfig's cross-field checks
     except ValueError as err:  # "LyapunovConfig: lam must ..." -> "--lyapunov.lam: LyapunovConfig: lam must ..."
-        flags = {cls.__name__: section for section, cls in _sections()}
-        found = re.search(r"\b(\w+Config)(?:\.|: )(\w+)", str(err))
-        if found and found.group(1) in flags:
-            raise RunRefused(f"--{flags[found.group(1)]}.{found.group(2)}: {err}") from None
-        raise RunRefused(str(err)) from None
+        given = dict(given or {})
+        named = _fields_named(str(err))
+        if not named:
+            raise RunRefused(str(err)) from None
+        dest = next((d for d in named if d in given), named[0])
+        message = f"{given.get(dest, '--' + dest)}: {err}"
+        if dest != named[0]:  # the check names a field the user did not type: say where its value came from
+            section, name = named[0].split(".")
+            value = getattr(getattr(get_preset(args.preset), section), name)
+            message += f" ({named[0]} = {value!r} is preset {args.preset}'s; give --{named[0]} too)"
+        raise RunRefused(message) from None
+
+
+def _fields_named(message: str) -> list[str]:
+    """The config fields a check's message names, ``"section.field"``, the one it is about first.
+
+    ``PlannerConfig.top_k must be <= num_candidates = 1`` -> ``["planner.top_k",
+    "planner.num_candidates"]``; ``ExperimentConfig: planner.planning_horizon (20) exceeds
+    env.max_steps (10)`` -> ``["planner.planning_horizon", "env.max_steps"]``.
+    """
+    fields_of = {section: [f.name for f in dataclasses.fields(cls)] for section, cls in _sections()}
+    section_of = {cls.__name__: section for section, cls in _sections()}
+    found = []
+    for cls_name, name in re.findall(r"\b(\w+Config)(?:\.|: )(\w+)", message):
+        if name in fields_of.get(section_of.get(cls_name), ()):
+            found.append(f"{section_of[cls_name]}.{name}")
+    found += [
+        f"{sec}.{name}" for sec, name in re.findall(r"\b(\w+)\.(\w+)\b", message) if name in fields_of.get(sec, ())
+    ]
+    if found:  # the other fields of the same section that the message names: "<= num_candidates"
+        section = found[0].split(".")[0]
+        found += [f"{section}.{name}" for name in fields_of[section] if re.search(rf"\b{name}\b", message)]
+    return list(dict.fromkeys(found))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -113,7 +149,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser(_preset_of(argv))
     args = parser.parse_args(argv)
     try:
-        cfg = config_from_args(args)
+        cfg = config_from_args(args, parser.given_flags(argv))
         result = train(
             cfg, logdir=args.logdir, run_name=args.run_name, resume=args.resume, logger=args.logger, preset=args.preset
         )

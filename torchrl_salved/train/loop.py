@@ -40,6 +40,7 @@ from torchrl_salved.run_dir import (
     read_config,
     save_checkpoint,
 )
+from torchrl_salved.seeds import stream_seed
 from torchrl_salved.train.logging import MetricsLog, check_backend
 
 __all__ = ["RunRecord", "TrainResult", "episode_metrics", "load_run", "run_episode", "train"]
@@ -214,7 +215,7 @@ class _Rngs:
     @classmethod
     def from_seed(cls, seed: int, device: torch.device) -> _Rngs:
         def gen(offset):
-            return torch.Generator(device=device).manual_seed(seed * 1000 + offset)
+            return torch.Generator(device=device).manual_seed(stream_seed(seed * 1000 + offset))
 
         return cls(fit=gen(11), planner=gen(12), model_env=gen(13))
 
@@ -500,7 +501,7 @@ def _train(cfg: ExperimentConfig, run_dir: Path, resume: bool, logger: str, task
     for iteration in bar:
         t0 = time.perf_counter()
         if not seeded_by_generator:  # a stateful env (GymEnv): its start states from the run seed and iteration
-            env.set_seed((seed * 1000 + 15) * 1_000_003 + iteration)
+            env.set_seed(stream_seed((seed * 1000 + 15) * 1_000_003 + iteration))
         with _episode_rng(seed, iteration, device):  # TorchRL's CEMPlanner draws from the global RNG
             episode = run_episode(
                 env, planner, max_steps=task.max_steps, progress=progress, desc=f"episode {iteration + 1}"
@@ -555,7 +556,7 @@ def _episode_rng(seed: int, iteration: int, device: torch.device):
     """
     devices = [device] if device.type == "cuda" else []
     with torch.random.fork_rng(devices=devices):
-        torch.manual_seed((seed * 1000 + 14) * 1_000_003 + iteration)
+        torch.manual_seed(stream_seed((seed * 1000 + 14) * 1_000_003 + iteration))
         yield
 
 
