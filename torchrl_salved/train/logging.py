@@ -4,13 +4,14 @@
 from __future__ import annotations
 
 import csv
+import json
 import math
 from pathlib import Path
 
 from torchrl.record.loggers import CSVLogger, get_logger
 
 from torchrl_salved.config import RunRefused
-from torchrl_salved.run_dir import METRICS, atomic_write, atomic_write_text
+from torchrl_salved.run_dir import CHECKPOINT, METRICS, atomic_write, atomic_write_text
 
 __all__ = ["BACKENDS", "MetricsLog", "check_backend", "read_metrics"]
 
@@ -35,12 +36,17 @@ def check_backend(backend: str) -> None:
 
 
 class MetricsLog:
-    """Writes one row of scalars per iteration, and can truncate to a checkpoint on resume.
+    """Writes one row of scalars per iteration; on resume, every file again from the checkpoint's rows.
+
+    The rows live in memory (they come from the checkpoint, the source of truth); ``metrics.csv``
+    and ``logs/scalars/*.csv`` are written from them and never read back, so a damaged, garbage
+    or deleted file is rewritten whole (:meth:`restore`) instead of trusted.
 
     Args:
         run_dir (Path): the run folder.
         backend (str): ``csv`` (only), or ``tensorboard`` / ``wandb`` in addition to CSV,
-            through TorchRL's :func:`~torchrl.record.loggers.get_logger`.
+            through TorchRL's :func:`~torchrl.record.loggers.get_logger` (appended to; a resumed
+            run logs its new iterations there, and what an interrupted iteration logged stays).
     """
 
     def __init__(self, run_dir: Path, backend: str = "csv"):
@@ -51,6 +57,7 @@ class MetricsLog:
         if backend != "csv":
             self.extra = get_logger(backend, logger_name=str(self.run_dir), experiment_name=self.run_dir.name)
         self.path = self.run_dir / METRICS
+        self.rows: list[dict] = []
 
     def write(self, row: dict) -> None:
         """Log ``row`` (``iteration`` is the step) and rewrite ``metrics.csv`` with it appended."""
@@ -61,26 +68,62 @@ class MetricsLog:
             self.csv.log_scalar(name, float(value), step=step)
             if self.extra is not None:
                 self.extra.log_scalar(name, float(value), step=step)
-        rows = read_metrics(self.path) if self.path.exists() else []
-        rows.append(row)
-        _write_rows(self.path, rows)
+        self.rows.append(row)
+        _write_rows(self.path, self.rows)
 
-    def truncate(self, iterations: int) -> None:
-        """Drop every logged row after ``iterations`` (rows of an interrupted iteration)."""
+    def restore(self, rows: list[dict]) -> str:
+        """Rewrite ``metrics.csv`` and ``logs/scalars/*.csv`` from ``rows`` (a checkpoint's), whatever they hold.
+
+        Rows of an interrupted iteration, a cut, garbage or deleted file: each file becomes what
+        an uninterrupted run would have written after these rows.
+
+        Returns:
+            str: what was done and what ``metrics.csv`` held before, for the line a resume prints:
+            ``"metrics.csv and logs/ rewritten from checkpoint.pt (metrics.csv was missing)"`` (or
+            ``matched``, ``held iterations [1, 4]``, ``differed in its values``, ``was unreadable
+            (UnicodeDecodeError)``).
+        """
+        before = f"{METRICS} and logs/ rewritten from {CHECKPOINT} ({_describe(self.path, rows)})"
+        self.close()  # no file of the CSV logger stays open on a file replaced below
+        self.rows = [dict(row) for row in rows]
         scalars = self.run_dir / "logs" / "scalars"
-        if scalars.is_dir():
-            for path in scalars.glob("*.csv"):
-                keep = [
-                    line for line in path.read_text().splitlines() if line and int(line.split(",")[0]) <= iterations
-                ]
-                atomic_write_text(path, "".join(line + "\n" for line in keep))
-        if self.path.exists():
-            _write_rows(self.path, [r for r in read_metrics(self.path) if r["iteration"] <= iterations])
+        lines: dict[str, list[str]] = {}
+        for row in self.rows:
+            for name, value in row.items():
+                if name != "iteration" and value is not None:  # as CSVLogger writes them
+                    lines.setdefault(name, []).append(f"{int(row['iteration'])},{float(value)}\n")
+        scalars.mkdir(parents=True, exist_ok=True)
+        for path in scalars.glob("*.csv"):
+            if path.stem not in lines:
+                path.unlink()
+        for name, text in lines.items():
+            atomic_write_text(scalars / f"{name}.csv", "".join(text))
+        if self.rows:
+            _write_rows(self.path, self.rows)
+        else:
+            self.path.unlink(missing_ok=True)
+        return before
 
     def close(self) -> None:
         for fd in getattr(self.csv.experiment, "files", {}).values():
             fd.close()
         self.csv.experiment.files = {}
+
+
+def _describe(path: Path, rows: list[dict]) -> str:
+    """How the ``metrics.csv`` at ``path`` compares with ``rows``, in a few words."""
+    if not path.exists():
+        return f"{path.name} was missing" if rows else "no iteration yet"
+    try:
+        held = read_metrics(path)
+    except Exception as err:  # noqa: BLE001 - whatever a damaged file raises: it is rewritten anyway
+        return f"{path.name} was unreadable ({type(err).__name__})"
+    if json.dumps(held) == json.dumps([dict(row) for row in rows]):  # as text: NaN equals NaN
+        return f"{path.name} matched"
+    iterations = [row["iteration"] for row in held]
+    if iterations == [row["iteration"] for row in rows]:
+        return f"{path.name} differed in its values"
+    return f"{path.name} held iterations {iterations}"
 
 
 def read_metrics(path) -> list[dict]:

@@ -476,7 +476,8 @@ def _train(cfg: ExperimentConfig, run_dir: Path, resume: bool, logger: str, task
         torch.set_rng_state(state["rng"]["torch"])
         metrics = list(state["metrics"])
         start = state["iteration"]
-        log.truncate(start)
+        note = log.restore(metrics)  # the checkpoint is the source of truth: metrics.csv and logs/ from it
+        print(f"resumed after iteration {start} of {cfg.train.iterations}; {note}", flush=True)
     else:
         if demos is None:  # a checkpoint without its config was found and cleared
             demos = task.load_demos(cfg.env.num_demos, seed, device)
