@@ -9,17 +9,22 @@ A run folder is created with :data:`MARKER` (a small JSON naming it as a ``torch
 run folder). :meth:`RunFolder.acquire` refuses a folder that holds anything else without that
 marker (another program's files), without touching it, and takes an exclusive OS lock on
 :data:`LOCK` (``fcntl.flock``) for the run's lifetime, so a second process on the same folder
-stops at once with "in use by pid N". The lock is the kernel's: a killed process releases it.
-Every file is written through a temporary file of a unique name in the same folder and
-``os.replace``, so a crash or a full disk leaves the previous version whole.
+stops at once with "in use by pid N" (:class:`RunInUse`; :func:`wait_until_free` waits for it
+instead). The lock is taken before the folder is judged, so a folder another process is making
+(its lock and a half-written marker) is "in use", never "another program's". The lock is the
+kernel's: a killed process releases it. Every file is written through a temporary file of a
+unique name in the same folder and ``os.replace``, so a crash or a full disk leaves the previous
+version whole. :func:`folder_lock` serialises writers of a folder that is no run folder (the
+results folder of ``salved-bench``).
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from datetime import datetime, timezone
 from pathlib import Path
 
@@ -41,13 +46,16 @@ __all__ = [
     "MARKER",
     "METRICS",
     "RunFolder",
+    "RunInUse",
     "atomic_write",
     "atomic_write_text",
     "ensure_writable_dir",
+    "folder_lock",
     "is_run_folder",
     "load_checkpoint",
     "read_config",
     "save_checkpoint",
+    "wait_until_free",
 ]
 
 CONFIG = "config.json"
@@ -83,6 +91,14 @@ LEGACY_NAMES = frozenset(
     }
 )
 """What a run folder made before the marker existed can hold (with a valid ``config.json``)."""
+
+
+class RunInUse(RunRefused):
+    """The run folder's lock is held by another process (``pid``, as its lock file says)."""
+
+    def __init__(self, message: str, pid: str):
+        super().__init__(message)
+        self.pid = pid
 
 
 def _file_mode() -> int:
@@ -131,6 +147,7 @@ def ensure_writable_dir(path, what: str) -> Path:
             be created or is read-only.
     """
     path = Path(path)
+    _refuse_dangling(path, what)
     if path.exists() and not path.is_dir():
         raise RunRefused(f"{what} {path} is a file, not a folder")
     try:
@@ -162,39 +179,33 @@ class RunFolder:
         which ``valid_config`` is true; it gets the marker). Anything else is refused untouched.
 
         Raises:
-            RunRefused: the path is a file, a foreign folder, not writable, or in use by another
-                process (its pid named).
+            RunRefused: the path is a file, a dangling symbolic link, a foreign folder or not
+                writable; :class:`RunInUse` (a ``RunRefused``) when another process holds it
+                (its pid named), a folder that process is still making included.
         """
         path = Path(path)
+        _refuse_dangling(path, f"{owner}: the run folder")
         if path.exists() and not path.is_dir():
             raise RunRefused(f"{owner}: {path} is a file, not a run folder; choose another --logdir or --run-name")
-        if path.is_dir() and not is_run_folder(path):
-            names = sorted(p.name for p in path.iterdir() if p.name != LOCK)
-            legacy = (
-                names
-                and set(names) <= LEGACY_NAMES | {path.name}
-                and valid_config is not None
-                and valid_config(path / "config.json")
-            )
-            if names and not legacy:
-                shown = ", ".join(names[:4]) + (", ..." if len(names) > 4 else "")
-                raise RunRefused(
-                    f"{owner}: {path} is not a run folder of this program (it holds {shown} and no {MARKER}); "
-                    "choose another --logdir or --run-name. Nothing was touched."
-                )
+        if path.is_dir() and not is_run_folder(path) and not (path / LOCK).exists():
+            _refuse_foreign(path, owner, valid_config)  # judged untouched: no lock file of ours to take
         try:
             path.mkdir(parents=True, exist_ok=True)
         except OSError as err:
             raise RunRefused(
                 f"{owner}: cannot create the run folder {path} ({err.strerror or err}); check --logdir"
             ) from None
+        made_lock = not (path / LOCK).exists()
         folder = cls(path, _take_lock(path, owner, "choose another --run-name"))
-        if is_run_folder(path):  # ours and locked: a temporary file is a dead writer's (a kill mid-write)
-            for stale in path.rglob(".*.tmp"):
-                stale.unlink(missing_ok=True)
-        else:
-            try:  # a new (empty) or adopted folder gets the marker
-                atomic_write_text(
+        try:  # judged again under the lock: no process of ours writes it meanwhile
+            if is_run_folder(path):  # ours and locked: a temporary file is a dead writer's (a kill mid-write)
+                for stale in path.rglob(".*.tmp"):
+                    stale.unlink(missing_ok=True)
+            else:
+                for stale in path.glob(f".{MARKER}.*.tmp"):  # the marker of a process killed as it made the folder
+                    stale.unlink(missing_ok=True)
+                _refuse_foreign(path, owner, valid_config)
+                atomic_write_text(  # a new (empty) or adopted folder gets the marker
                     path / MARKER,
                     json.dumps(
                         {
@@ -204,9 +215,14 @@ class RunFolder:
                         indent=2,
                     ),
                 )
-            except OSError as err:
-                folder.release()
-                raise RunRefused(f"{owner}: cannot write into the run folder {path} ({err.strerror or err})") from None
+        except RunRefused:
+            folder.release()
+            if made_lock:  # another program's files appeared meanwhile: leave them as they were
+                (path / LOCK).unlink(missing_ok=True)
+            raise
+        except OSError as err:
+            folder.release()
+            raise RunRefused(f"{owner}: cannot write into the run folder {path} ({err.strerror or err})") from None
         return folder
 
     @classmethod
@@ -248,6 +264,64 @@ class RunFolder:
         self.release()
 
 
+def _refuse_dangling(path: Path, what: str) -> None:
+    """Refuse ``path`` when it is a symbolic link to nothing (``mkdir`` would say "File exists")."""
+    if path.is_symlink() and not path.exists():
+        raise RunRefused(
+            f"{what} {path} is a symbolic link to {os.readlink(path)}, which does not exist; remove the link "
+            "or choose another --logdir or --run-name"
+        )
+
+
+def _refuse_foreign(path: Path, owner: str, valid_config: Callable[[Path], bool] | None) -> None:
+    """Refuse the folder ``path`` (no marker) unless it is empty or a run folder of an earlier version."""
+    names = sorted(p.name for p in path.iterdir() if p.name != LOCK)
+    legacy = (
+        names
+        and set(names) <= LEGACY_NAMES | {path.name}
+        and valid_config is not None
+        and valid_config(path / "config.json")
+    )
+    if names and not legacy:
+        shown = ", ".join(names[:4]) + (", ..." if len(names) > 4 else "")
+        raise RunRefused(
+            f"{owner}: {path} is not a run folder of this program (it holds {shown} and no {MARKER}); "
+            "choose another --logdir or --run-name. Nothing was touched."
+        )
+
+
+def wait_until_free(path) -> None:
+    """Return once no process holds the lock of the run folder ``path`` (at once if none does).
+
+    Waits on a shared lock of :data:`LOCK`, which the kernel grants when the holder's exclusive
+    one goes (the holder ends, however it ends); nothing is written.
+    """
+    try:
+        fd = os.open(Path(path) / LOCK, os.O_RDONLY)
+    except FileNotFoundError:
+        return
+    try:
+        if fcntl is not None:
+            fcntl.flock(fd, fcntl.LOCK_SH)
+    finally:
+        os.close(fd)
+
+
+@contextlib.contextmanager
+def folder_lock(path) -> Iterator[Path]:
+    """Hold an exclusive lock on the folder ``path`` itself (made if missing) for the ``with`` block,
+    waiting while another process holds it: writers of one folder take turns. No file is made."""
+    path = Path(path)
+    path.mkdir(parents=True, exist_ok=True)
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        if fcntl is not None:
+            fcntl.flock(fd, fcntl.LOCK_EX)
+        yield path
+    finally:
+        os.close(fd)
+
+
 def _take_lock(path: Path, owner: str, advice: str) -> int:
     """Open :data:`LOCK` in ``path``, take its exclusive lock and write this pid into it."""
     try:
@@ -260,8 +334,8 @@ def _take_lock(path: Path, owner: str, advice: str) -> int:
         except OSError:
             pid = os.read(lock_fd, 32).decode(errors="replace").strip() or "unknown"
             os.close(lock_fd)
-            raise RunRefused(
-                f"{owner}: run folder {path} is in use by pid {pid}; wait for that run to finish or {advice}"
+            raise RunInUse(
+                f"{owner}: run folder {path} is in use by pid {pid}; wait for that run to finish or {advice}", pid
             ) from None
     os.ftruncate(lock_fd, 0)
     os.pwrite(lock_fd, f"{os.getpid()}\n".encode(), 0)

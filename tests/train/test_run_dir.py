@@ -292,6 +292,18 @@ def test_a_refusal_names_the_flag_the_user_typed(tmp_path, capsys, argv, start, 
     assert list(tmp_path.iterdir()) == []
 
 
+def test_a_dangling_symbolic_link_is_refused_as_one(tmp_path, capsys):
+    (tmp_path / "r").symlink_to(tmp_path / "gone")
+    assert main(["--logdir", str(tmp_path), "--run-name", "r", "--method", "cem", *FAST_FLAGS]) == 2
+    line = _one_error_line(capsys.readouterr().err)
+    assert "is a symbolic link to" in line and "gone" in line and "--run-name" in line and "File exists" not in line
+    (tmp_path / "logs").symlink_to(tmp_path / "nowhere")
+    assert main(["--logdir", str(tmp_path / "logs"), "--method", "cem", *FAST_FLAGS]) == 2
+    line = _one_error_line(capsys.readouterr().err)
+    assert "--logdir" in line and "is a symbolic link to" in line and "File exists" not in line
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["logs", "r"] and not (tmp_path / "gone").exists()
+
+
 @pytest.mark.skipif(os.name != "posix" or os.geteuid() == 0, reason="needs a user a read-only folder stops")
 def test_a_read_only_logdir_is_refused_before_any_work(tmp_path, capsys):
     logdir = tmp_path / "ro"

@@ -2,7 +2,10 @@
 
 Reads top to bottom: the grid (preset + overrides, tasks x methods x seeds), the runner (the
 cached cells skipped), the aggregate over seeds, the report files with the run's metadata
-(command line, machine, versions, git commit, wall time).
+(command line, machine, versions, git commit, wall time). Two grids may share a cells cache (a
+cell another process holds is waited for, :func:`~torchrl_salved.harness.cell.run_cell`) and a
+results folder (its report is written under a lock on the folder, each file atomically: the
+report of the grid that finished last, whole).
 """
 
 from __future__ import annotations
@@ -23,7 +26,7 @@ from torchrl_salved.harness.cell import run_cell
 from torchrl_salved.harness.grid import DEFAULT_METHODS, HARNESS_DEFAULTS, CellResult, make_grid, parse_seeds
 from torchrl_salved.harness.report import write_report
 from torchrl_salved.harness.runners import CellFn, run_cells
-from torchrl_salved.run_dir import ensure_writable_dir
+from torchrl_salved.run_dir import ensure_writable_dir, folder_lock
 
 __all__ = ["BenchmarkResult", "environment_info", "run_benchmark"]
 
@@ -191,5 +194,6 @@ def run_benchmark(
         **environment_info(cells[0].config.train.device),
     }
     meta["wall_time_s"] = time.perf_counter() - t0  # before the report; the figures add a little
-    files = write_report(out, results, agg, meta, figures=figures, band=band)
+    with folder_lock(out):  # another grid writing into the same --out waits: one report, whole, at a time
+        files = write_report(out, results, agg, meta, figures=figures, band=band)
     return BenchmarkResult(out_dir=Path(out), results=results, aggregate=agg, files=files, meta=meta)

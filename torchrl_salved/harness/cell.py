@@ -7,7 +7,9 @@ A cell's run folder is ``<cache>/<config hash>``. Before training it looks at th
   (``resumed``);
 - a folder with a config but no checkpoint (it died before its first checkpoint): cleared and
   trained from scratch by ``train`` (``ran``), as is a missing folder. A folder that is not a
-  run folder (see :mod:`torchrl_salved.run_dir`) is refused by ``train``, untouched.
+  run folder (see :mod:`torchrl_salved.run_dir`) is refused by ``train``, untouched;
+- a folder another process holds (a second ``salved-bench`` on the same cache): waited for,
+  then looked at again (it is usually complete by then: ``cached``).
 
 Runs logged before the per-episode goal metrics existed (``reached``, ``steps_to_goal``,
 ``goal_exits``, ``entered_layout_difference``) get them from the episodes stored in their
@@ -20,11 +22,13 @@ failed :class:`CellResult` and writes the traceback into the folder.
 from __future__ import annotations
 
 import json
+import sys
 import time
 from pathlib import Path
 
+from torchrl_salved.config import RunRefused
 from torchrl_salved.harness.grid import Cell, CellResult
-from torchrl_salved.run_dir import atomic_write_text, is_run_folder
+from torchrl_salved.run_dir import RunInUse, atomic_write_text, is_run_folder, wait_until_free
 
 __all__ = ["CELL_FILE", "ERROR_FILE", "cached_result", "cell_dir", "cell_state", "run_cell", "with_goal_metrics"]
 
@@ -137,6 +141,9 @@ def cached_result(cell: Cell, cache_dir) -> CellResult | None:
 def run_cell(cell: Cell, cache_dir) -> CellResult:
     """Run one cell with :func:`~torchrl_salved.train.loop.train`, or take it from the cache.
 
+    A cell whose folder another process holds (another ``salved-bench`` on the same cache) is
+    waited for, then looked at again: usually it is complete by then and read from the cache.
+
     Args:
         cell (Cell): the cell (its config is trained as it is).
         cache_dir (str or Path): the cells cache folder; the run folder is
@@ -148,11 +155,28 @@ def run_cell(cell: Cell, cache_dir) -> CellResult:
     Raises:
         Exception: whatever ``train`` raises (a bad config, a diverged model, ...).
     """
+    while True:
+        seen = cell_state(cell, cache_dir)
+        try:
+            return _run_cell(cell, cache_dir, seen[0])
+        except RunInUse as busy:
+            print(
+                f"{cell.label()}: {cell_dir(cell, cache_dir)} is in use by pid {busy.pid}; waiting for it",
+                file=sys.stderr,
+                flush=True,
+            )
+            wait_until_free(cell_dir(cell, cache_dir))
+        except RunRefused:
+            if cell_state(cell, cache_dir) == seen:  # not another process moving the cell on: a real refusal
+                raise
+
+
+def _run_cell(cell: Cell, cache_dir, state: str) -> CellResult:
+    """:func:`run_cell` for a cell in ``state`` (``new``, ``partial`` or ``done``) when it was looked at."""
     from torchrl_salved.train.loop import train
 
     t0 = time.perf_counter()
     run_dir = cell_dir(cell, cache_dir)
-    state, _ = cell_state(cell, cache_dir)
     if state == "done":  # finished by another grid in the meantime
         return cached_result(cell, cache_dir)
     if state == "new" and run_dir.is_dir() and not is_run_folder(run_dir):

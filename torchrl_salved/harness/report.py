@@ -32,6 +32,7 @@ from torchrl_salved.harness.aggregate import (
 )
 from torchrl_salved.harness.grid import CellResult
 from torchrl_salved.harness.stats import Interval
+from torchrl_salved.run_dir import atomic_write, atomic_write_text
 
 __all__ = [
     "CSV_FIELDS",
@@ -428,7 +429,7 @@ def _save(fig, path: Path) -> Path:
     import matplotlib.pyplot as plt
 
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
     plt.close(fig)
     return path
 
@@ -447,8 +448,9 @@ def write_report(
         band (str): band of the cost curves, ``t`` or ``minmax``. Default ``t``.
 
     Returns:
-        list[Path]: the files written. Without matplotlib the figures are skipped with a
-        warning and a note in ``results.md`` and the JSON.
+        list[Path]: the files written, each atomically (a temporary file and ``os.replace``).
+        Without matplotlib the figures are skipped with a warning and a note in ``results.md``
+        and the JSON.
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -482,18 +484,22 @@ def write_report(
             notes.append(f"{key}: `{value}`")
 
     md = out_dir / "results.md"
-    md.write_text(markdown_report(agg, notes=notes))
+    atomic_write_text(md, markdown_report(agg, notes=notes))
     csv_path = out_dir / "results.csv"
-    with open(csv_path, "w", newline="") as fd:
-        writer = csv.DictWriter(fd, fieldnames=CSV_FIELDS)
-        writer.writeheader()
-        for row in csv_rows(agg):
-            writer.writerow({k: ("nan" if isinstance(v, float) and math.isnan(v) else v) for k, v in row.items()})
+
+    def write_csv(tmp: Path) -> None:
+        with open(tmp, "w", newline="") as fd:
+            writer = csv.DictWriter(fd, fieldnames=CSV_FIELDS)
+            writer.writeheader()
+            for row in csv_rows(agg):
+                writer.writerow({k: ("nan" if isinstance(v, float) and math.isnan(v) else v) for k, v in row.items()})
+
+    atomic_write(csv_path, write_csv)
     js = out_dir / "results.json"
     payload = {
         "meta": {**meta, "figures": [p.name for p in written], "figure_note": figure_note},
         "aggregate": _aggregate_json(agg),
         "cells": [_cell_json(r, agg.last) for r in results],
     }
-    js.write_text(json.dumps(to_jsonable(payload), indent=2, allow_nan=False))
+    atomic_write_text(js, json.dumps(to_jsonable(payload), indent=2, allow_nan=False))
     return [md, csv_path, js, *written]
