@@ -15,6 +15,7 @@ from collections.abc import Mapping
 
 from torchrl_salved.cli_args import ArgumentParser, add_fields, read_fields
 from torchrl_salved.config import DEFAULT_PRESET, PRESETS, RENAMED, ExperimentConfig, RunRefused, get_preset
+from torchrl_salved.train.interrupt import RunInterrupted, exit_code, terminate_as_interrupt
 
 __all__ = ["build_parser", "config_from_args", "main"]
 
@@ -150,9 +151,15 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         cfg = config_from_args(args, parser.given_flags(argv))
-        result = train(
-            cfg, logdir=args.logdir, run_name=args.run_name, resume=args.resume, logger=args.logger, preset=args.preset
-        )
+        where = dict(logdir=args.logdir, run_name=args.run_name, resume=args.resume, preset=args.preset)
+        with terminate_as_interrupt():  # SIGTERM stops the run as Ctrl-C does
+            result = train(cfg, logger=args.logger, **where)
+    except RunInterrupted as stop:  # Ctrl-C or SIGTERM in the run: one line, 130 / 143
+        print(f"{parser.prog}: {stop}", file=sys.stderr)
+        return stop.exit_code
+    except KeyboardInterrupt as stop:  # before the run folder was taken
+        print(f"{parser.prog}: interrupted before the run started; nothing was written", file=sys.stderr)
+        return exit_code(stop)
     except RunRefused as err:  # a refusal: nothing was run (or the folder is as it was)
         print(f"{parser.prog}: error: {err}", file=sys.stderr)
         return 2

@@ -41,6 +41,7 @@ from torchrl_salved.run_dir import (
     save_checkpoint,
 )
 from torchrl_salved.seeds import stream_seed
+from torchrl_salved.train.interrupt import on_interrupt
 from torchrl_salved.train.logging import MetricsLog, check_backend
 
 __all__ = ["RunRecord", "TrainResult", "episode_metrics", "load_run", "run_episode", "train"]
@@ -366,6 +367,8 @@ def train(
         violation, fallbacks, model and value diagnostics, wall time per phase) and the run folder.
 
     Raises:
+        RunInterrupted: a ``KeyboardInterrupt`` (Ctrl-C, or SIGTERM under the command line) during
+            the run, its text the line to print (the iteration and the last checkpoint).
         RunRefused: before anything is written (see README, Run folders): a folder holding
             another run or another program's files, a folder in use by another process,
             ``resume`` without a run, a corrupt checkpoint, a ``cuda`` device when none is
@@ -395,7 +398,10 @@ def train(
             demos = task.load_demos(cfg.env.num_demos, cfg.train.seed, torch.device(cfg.train.device))
         except ValueError as err:
             raise RunRefused(f"train: {err}") from None
-    with RunFolder.acquire(run_dir, valid_config=_is_valid_config) as folder:
+    with (
+        RunFolder.acquire(run_dir, valid_config=_is_valid_config) as folder,
+        on_interrupt(run_dir, cfg.train.iterations),
+    ):
         resume = _prepare_run_dir(folder, cfg, resume)
         return _train(cfg, run_dir, resume, logger, task, demos)
 
