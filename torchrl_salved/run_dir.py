@@ -295,6 +295,12 @@ def wait_until_free(path) -> None:
 
     Waits on a shared lock of :data:`LOCK`, which the kernel grants when the holder's exclusive
     one goes (the holder ends, however it ends); nothing is written.
+
+    Args:
+        path (str or Path): the run folder (it need not exist).
+
+    Examples:
+        >>> wait_until_free("no-such-run")  # no lock file: nobody holds it
     """
     try:
         fd = os.open(Path(path) / LOCK, os.O_RDONLY)
@@ -310,7 +316,20 @@ def wait_until_free(path) -> None:
 @contextlib.contextmanager
 def folder_lock(path) -> Iterator[Path]:
     """Hold an exclusive lock on the folder ``path`` itself (made if missing) for the ``with`` block,
-    waiting while another process holds it: writers of one folder take turns. No file is made."""
+    waiting while another process holds it: writers of one folder take turns. No file is made.
+
+    Args:
+        path (str or Path): the folder.
+
+    Returns:
+        a context manager giving ``Path(path)``.
+
+    Examples:
+        >>> import tempfile
+        >>> with folder_lock(tempfile.mkdtemp()) as out:
+        ...     out.is_dir()
+        True
+    """
     path = Path(path)
     path.mkdir(parents=True, exist_ok=True)
     fd = os.open(path, os.O_RDONLY)

@@ -509,10 +509,21 @@ def certify_run(
 def check_certify_options(options: dict) -> None:
     """Check the options of :func:`certify_run` (its keyword arguments, by name), before any work.
 
-    Keys it does not know are ignored; ``draws`` may be None (the default of ``dynamics``).
+    Args:
+        options (dict): every option of :class:`CertifyArgs` but ``threads``, by name (the
+            ``salved-certify`` command line's); keys it does not know are ignored, and ``draws``
+            may be None (the default of ``dynamics``).
 
     Raises:
         RunRefused: naming the first invalid option (``certify_run: num_samples must be ...``).
+
+    Examples:
+        >>> options = {f.name: getattr(CertifyArgs(), f.name) for f in fields(CertifyArgs)}
+        >>> check_certify_options(options)
+        >>> check_certify_options({**options, "num_samples": 0})
+        Traceback (most recent call last):
+        ...
+        torchrl_salved.config.RunRefused: certify_run: num_samples must be >= 1, got 0
     """
     o = {**options, "draws": options.get("draws") or ("worst" if options.get("dynamics") == "model" else "mean")}
     owner = "certify_run"
@@ -557,8 +568,20 @@ def check_run_folder(run_dir, *, level=None, write: bool = True, device=None) ->
     writable. (Whether another process holds it is for its lock to say:
     :meth:`~torchrl_salved.run_dir.RunFolder.lock_existing`.)
 
+    Args:
+        run_dir (str or Path): the run folder.
+        level (float or "l_s", optional): the level :func:`certify_run` will be given.
+        write (bool): the report will be written into the folder. Default True.
+        device (torch.device, optional): where the models are rebuilt. Default CPU.
+
     Raises:
         RunRefused: naming the folder and the reason.
+
+    Examples:
+        >>> check_run_folder("no-such-run")
+        Traceback (most recent call last):
+        ...
+        torchrl_salved.config.RunRefused: load_run_models: no-such-run holds no run (config.json missing)
     """
     _certified_level(load_run_models(run_dir, device=device), level)
     if write:
