@@ -29,6 +29,7 @@ from torchrl_salved.data.buffer import DEMO_KEY
 from torchrl_salved.envs.pointbot import START_STATES, resolve_layout
 from torchrl_salved.models.witness import WitnessPolicy, fit_witness
 from torchrl_salved.run_dir import atomic_write
+from torchrl_salved.seeds import stream_seed
 
 __all__ = ["WITNESS_FILE", "demo_states", "exact_section", "float64_copy", "model_section", "run_witness"]
 
@@ -47,7 +48,8 @@ def run_witness(models, *, device=None) -> tuple[WitnessPolicy, str]:
         return models.witness, "checkpoint"
     cfg = models.config
     obs, act = witness_pairs(cfg, models.transitions)
-    torch.manual_seed(cfg.train.seed + WITNESS_SEED_OFFSET)  # the witness's initial weights
+    seed = stream_seed(cfg.train.seed + WITNESS_SEED_OFFSET)
+    torch.manual_seed(seed)  # the witness's initial weights
     policy = make_witness(cfg)
     w = cfg.witness
     fit_witness(
@@ -57,7 +59,7 @@ def run_witness(models, *, device=None) -> tuple[WitnessPolicy, str]:
         epochs=w.epochs,
         batch_size=w.batch_size,
         lr=w.lr,
-        generator=torch.Generator().manual_seed(cfg.train.seed + WITNESS_SEED_OFFSET),
+        generator=torch.Generator().manual_seed(seed),
     )
     return policy.eval().to(device if device is not None else "cpu"), "distilled at certification"
 

@@ -16,9 +16,9 @@ from torchrl_salved.envs.pointbot import (
     in_obstacle,
     make_pointbot,
     obstacle_boxes,
-    pointbot_task,
     step_cost,
 )
+from torchrl_salved.envs.pointbot_task import pointbot_task
 from torchrl_salved.envs.registry import get_task, register_task, task_names
 from torchrl_salved.envs.render import draw_task
 from torchrl_salved.envs.task import Task, load_demos, task_env

@@ -14,7 +14,7 @@ import importlib
 from collections.abc import Callable
 
 from torchrl_salved.envs.pendulum import pendulum_task
-from torchrl_salved.envs.pointbot import pointbot_task
+from torchrl_salved.envs.pointbot_task import pointbot_task
 from torchrl_salved.envs.task import Task
 
 __all__ = ["ENTRY_POINT_GROUP", "get_task", "is_task_name", "register_task", "task_factory", "task_names"]

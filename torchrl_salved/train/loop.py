@@ -35,7 +35,7 @@ from torchrl_salved.config import ExperimentConfig, RunRefused, config_from_dict
 from torchrl_salved.data.buffer import add_episodes, goal_metrics, make_replay_buffer, transitions
 from torchrl_salved.envs.registry import get_task
 from torchrl_salved.envs.task import Task
-from torchrl_salved.models.ensemble import fit_ensemble
+from torchrl_salved.models.ensemble_fit import fit_ensemble
 from torchrl_salved.models.ensemble_value import EnsembleValue, fit_value_mc, fit_value_td, target_lambda
 from torchrl_salved.models.lyapunov import LyapunovValue, fit_lyapunov
 from torchrl_salved.models.model_env import EnsembleModelEnv
@@ -52,6 +52,8 @@ from torchrl_salved.run_dir import (
     read_config,
     save_checkpoint,
 )
+from torchrl_salved.seeds import stream_seed
+from torchrl_salved.train.interrupt import on_interrupt
 from torchrl_salved.train.logging import MetricsLog, check_backend
 
 __all__ = ["RunRecord", "TrainResult", "episode_metrics", "load_run", "run_episode", "train"]
@@ -233,7 +235,7 @@ class _Rngs:
     @classmethod
     def from_seed(cls, seed: int, device: torch.device) -> _Rngs:
         def gen(offset):
-            return torch.Generator(device=device).manual_seed(seed * 1000 + offset)
+            return torch.Generator(device=device).manual_seed(stream_seed(seed * 1000 + offset))
 
         return cls(fit=gen(11), planner=gen(12), model_env=gen(13))
 
@@ -443,6 +445,8 @@ def train(
         violation, fallbacks, model and value diagnostics, wall time per phase) and the run folder.
 
     Raises:
+        RunInterrupted: a ``KeyboardInterrupt`` (Ctrl-C, or SIGTERM under the command line) during
+            the run, its text the line to print (the iteration and the last checkpoint).
         RunRefused: before anything is written (see README, Run folders): a folder holding
             another run or another program's files, a folder in use by another process,
             ``resume`` without a run, a corrupt checkpoint, a ``cuda`` device when none is
@@ -473,7 +477,10 @@ def train(
         except ValueError as err:
             raise RunRefused(f"train: {err}") from None
     cfg = resolve_config(cfg, task, demos)  # the task's defaults (safe-set threshold) written in
-    with RunFolder.acquire(run_dir, valid_config=_is_valid_config) as folder:
+    with (
+        RunFolder.acquire(run_dir, valid_config=_is_valid_config) as folder,
+        on_interrupt(run_dir, cfg.train.iterations),
+    ):
         resume = _prepare_run_dir(folder, cfg, resume)
         return _train(cfg, run_dir, resume, logger, task, demos)
 
@@ -566,7 +573,8 @@ def _train(cfg: ExperimentConfig, run_dir: Path, resume: bool, logger: str, task
         torch.set_rng_state(state["rng"]["torch"])
         metrics = list(state["metrics"])
         start = state["iteration"]
-        log.truncate(start)
+        note = log.restore(metrics)  # the checkpoint is the source of truth: metrics.csv and logs/ from it
+        print(f"resumed after iteration {start} of {cfg.train.iterations}; {note}", flush=True)
     else:
         if demos is None:  # a checkpoint without its config was found and cleared
             demos = task.load_demos(cfg.env.num_demos, seed, device)
@@ -592,7 +600,7 @@ def _train(cfg: ExperimentConfig, run_dir: Path, resume: bool, logger: str, task
     for iteration in bar:
         t0 = time.perf_counter()
         if not seeded_by_generator:  # a stateful env (GymEnv): its start states from the run seed and iteration
-            env.set_seed((seed * 1000 + 15) * 1_000_003 + iteration)
+            env.set_seed(stream_seed((seed * 1000 + 15) * 1_000_003 + iteration))
         with _episode_rng(seed, iteration, device):  # TorchRL's CEMPlanner draws from the global RNG
             episode = run_episode(
                 env,
@@ -655,13 +663,13 @@ def _episode_rng(seed: int, iteration: int, device: torch.device):
     """
     devices = [device] if device.type == "cuda" else []
     with torch.random.fork_rng(devices=devices):
-        torch.manual_seed((seed * 1000 + 14) * 1_000_003 + iteration)
+        torch.manual_seed(stream_seed((seed * 1000 + 14) * 1_000_003 + iteration))
         yield
 
 
 def _witness_seed(seed: int, fit: int) -> int:
     """The seed of the witness's fit number ``fit`` (-1: its decrease loss's oracle env), from the run seed."""
-    return (seed * 1000 + 16) * 1_000_003 + fit + 1
+    return stream_seed((seed * 1000 + 16) * 1_000_003 + fit + 1)
 
 
 def _witness_rng(seed: int, fit: int, device: torch.device) -> torch.Generator:
