@@ -32,7 +32,7 @@ from torchrl_salved.certify import (
     sampled_bound,
     verified_level,
 )
-from torchrl_salved.certify.run import main
+from torchrl_salved.certify.cli import main
 from torchrl_salved.envs import PointBotEnv
 from torchrl_salved.models import EnsembleModelEnv, ProbabilisticEnsemble
 

@@ -8,8 +8,8 @@ import pytest
 import torch
 
 from torchrl_salved.certify import load_certified
+from torchrl_salved.certify.cli import main
 from torchrl_salved.certify.exact_run import WITNESS_FILE
-from torchrl_salved.certify.run import main
 from torchrl_salved.config import RunRefused, get_preset
 
 EXACT = ["--exact", "--exact-levels", "2", "--exact-max-boxes", "20000"]

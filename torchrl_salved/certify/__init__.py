@@ -5,6 +5,7 @@ from torchrl_salved.certify.bound import sampled_bound, verified_level
 from torchrl_salved.certify.bounds import Bound, bound_module, bound_policy, bound_value
 from torchrl_salved.certify.certificate import certificate_from_step, certify, certify_values
 from torchrl_salved.certify.certified import Certified, load_certified
+from torchrl_salved.certify.cli import main  # noqa: F401 -- for console scripts naming the package
 from torchrl_salved.certify.closed_loop import LinearFeedback, closed_loop_check, closed_loop_step
 from torchrl_salved.certify.condition import decrease_margin
 from torchrl_salved.certify.exact import ExactCertificate, LevelCheck, exact_level, recheck, verify_level
@@ -19,7 +20,6 @@ from torchrl_salved.certify.run import (
     RunModels,
     certify_run,
     load_run_models,
-    main,  # noqa: F401 -- for console scripts installed before setup.cfg named the cli module
 )
 from torchrl_salved.certify.systems import System, pendulum_system, pointbot_system, system_for_task
 

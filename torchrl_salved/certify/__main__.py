@@ -2,6 +2,6 @@
 
 import sys
 
-from torchrl_salved.certify.run import main
+from torchrl_salved.certify.cli import main
 
 sys.exit(main())
