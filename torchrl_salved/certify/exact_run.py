@@ -147,12 +147,8 @@ def exact_section(
         seed=seed,
     )
     section = {
-        "proven": cert.proven,
-        "level": None if math.isnan(cert.level) else cert.level,
-        "volume_fraction": cert.volume_fraction,
+        **_common(cert),
         "volume_samples": cert.volume_samples,
-        "starts_inside": int(sum(cert.starts_inside)),
-        "num_starts": len(cert.starts_inside),
         "nominal_start_inside": bool(cert.starts_inside[0]) if names and names[0] == "nominal start" else None,
         "disturbance": cert.disturbance,
         "condition": {
@@ -165,12 +161,6 @@ def exact_section(
         "box": {"low": system.low.tolist(), "high": system.high.tolist()},
         "coordinates": "observation" if task.startswith("pointbot") else "(theta, theta_dot)",
         "witness": source,
-        "checks": [
-            {k: (v.tolist() if isinstance(v, torch.Tensor) else v) for k, v in asdict(c).items()} for c in cert.checks
-        ],
-        "boxes": cert.boxes,
-        "assumptions": cert.assumptions,
-        "seconds": cert.seconds,
     }
     return section, cert, system, policy
 
@@ -216,16 +206,20 @@ def model_section(
         max_boxes=max_boxes,
         seed=seed,
     )
+    return {**_common(cert), "mode": mode, "beta": beta, "witness": source}
+
+
+def _common(cert: ExactCertificate) -> dict:
+    """The fields every exact section has: the outcome, the starts, every level tried, the cost."""
     return {
         "proven": cert.proven,
         "level": None if math.isnan(cert.level) else cert.level,
         "volume_fraction": cert.volume_fraction,
         "starts_inside": int(sum(cert.starts_inside)),
         "num_starts": len(cert.starts_inside),
-        "mode": mode,
-        "beta": beta,
-        "witness": source,
-        "checks": [{k: v for k, v in asdict(c).items() if not isinstance(v, torch.Tensor)} for c in cert.checks],
+        "checks": [
+            {k: (v.tolist() if isinstance(v, torch.Tensor) else v) for k, v in asdict(c).items()} for c in cert.checks
+        ],
         "boxes": cert.boxes,
         "assumptions": cert.assumptions,
         "seconds": cert.seconds,
