@@ -5,7 +5,8 @@ method and seed), proves the condition of SPEC §11 for each run's value under i
 true dynamics (:func:`torchrl_salved.certify.exact_section`; a run whose checkpoint has no witness
 gets one distilled from its episodes), at each disturbance asked (default ``w_bar`` 0.15 = 3
 noise std, and 0: nominal), and writes one JSON record per (run, disturbance) into ``--out``
-(resumable: a record already there is kept), then ``results.md``.
+(resumable: a record already there is kept; ``--reverse`` lets a second process share the work),
+then ``results.md``.
 
     python benchmarks/run_grid.py ...          # or salved-bench: trains the cells
     python benchmarks/certify_exact.py --cache benchmarks/cache/cells --tasks pointbot1 pointbot2 pointbot4 \\
@@ -59,6 +60,7 @@ def main() -> None:
     p.add_argument("--levels", type=int, default=10)
     p.add_argument("--max-boxes", type=int, default=2_000_000)
     p.add_argument("--out", default="benchmarks/results/certified")
+    p.add_argument("--reverse", action="store_true", help="take the runs in reverse order (a second process)")
     args = p.parse_args()
     torch.set_num_threads(1)
     out = Path(args.out)
@@ -70,7 +72,7 @@ def main() -> None:
         for cell, path in _cells(Path(args.cache), args.tasks, args.methods, args.seeds)
         for w in args.disturbances
     ]
-    for cell, path, w in tqdm(jobs, desc="exact certificates"):
+    for cell, path, w in tqdm(jobs[::-1] if args.reverse else jobs, desc="exact certificates"):
         name = f"{cell['task']}-{cell['method']}-s{cell['seed']}-w{w:g}.json"
         if (records_dir / name).is_file():
             continue
@@ -83,19 +85,39 @@ def main() -> None:
             "disturbance": w,
             "exact": section,
             "seconds": time.perf_counter() - t0,
+            "levels": args.levels,
+            "max_boxes": args.max_boxes,
             "commit": commit,
             "machine": _machine(),
         }
         (records_dir / name).write_text(json.dumps(record, indent=2))
-    write_report(records_dir, out / "results.md")
+    write_report(records_dir, out / "results.md", Path(args.cache))
 
 
-def write_report(records_dir: Path, path: Path) -> None:
+def below_margin_fraction(cell: Path, radius: float = 1.05, num: int = 20_000) -> float:
+    """Fraction of the sphere ``||x|| = radius`` just outside Pointbot's goal where ``V(x) < 1``
+    (uniform directions, a sampled diagnostic): there ``V(x+) - V(x) + 1 <= 0`` would need
+    ``V(x+) < 0``, so no controller decreases such a ``V`` by one cost unit, and no level that
+    holds those states can be proven."""
+    models = load_run_models(cell)
+    x = torch.randn(num, 4, generator=torch.Generator().manual_seed(0))
+    x = x / x.norm(dim=-1, keepdim=True) * radius
+    with torch.no_grad():
+        return float((models.value(x)[:, 0] < 1).float().mean())
+
+
+def write_report(records_dir: Path, path: Path, cache: Path | None = None) -> None:
     """``results.md``: one row per (task, method, seed, w_bar), then the counts per (task, method, w_bar)."""
     records = [json.loads(f.read_text()) for f in sorted(records_dir.glob("*.json"))]
+    below = {}
+    if cache is not None:
+        for r in records:
+            if r["task"].startswith("pointbot") and r["cell"] not in below and (cache / r["cell"]).is_dir():
+                below[r["cell"]] = below_margin_fraction(cache / r["cell"])
     lines = [
-        "| task | method | seed | w_bar | witness | proven | rho* | volume fraction | starts inside | last level tried | why not higher | s |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| task | method | seed | w_bar | witness | proven | rho* | volume fraction | starts inside | last level tried "
+        "| why not higher | V < 1 at norm 1.05 | s |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in sorted(records, key=lambda r: (r["task"], r["method"], -r["disturbance"], r["seed"])):
         e = r["exact"]
@@ -106,7 +128,7 @@ def write_report(records_dir: Path, path: Path) -> None:
         lines.append(
             f"| {r['task']} | {r['method']} | {r['seed']} | {r['disturbance']:g} | {e['witness']} | {e['proven']} | {level} "
             f"| {e['volume_fraction']:.2e} | {e['starts_inside']}/{e['num_starts']} | {last.get('level', math.nan):.3g} "
-            f"| {why} | {r['seconds']:.0f} |"
+            f"| {why} | {below.get(r['cell'], math.nan):.2f} | {r['seconds']:.0f} |"
         )
     lines += ["", "| task | method | w_bar | runs | proven | starts inside (all runs) |", "|---|---|---|---|---|---|"]
     groups: dict = {}
