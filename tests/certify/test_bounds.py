@@ -39,7 +39,7 @@ def _assert_encloses(bound_fn, exact_fn, n_in, *, scale=3.0, width=1.0, seed=0, 
         gtol = 1e-9 * (1 + grad.abs())
         assert not bool(((grad < jlo - gtol) | (grad > jhi + gtol)).any()), "a gradient outside its bounds"
     # the bounds are not vacuous: within a small factor of the sampled range
-    spread = (y.amax(1) - y.amin(1)).mean()
+    spread = (y.amax(1) - y.amin(1)).mean().detach()
     assert float((b.hi - b.lo).mean()) < 20 * float(spread) + slack
 
 
