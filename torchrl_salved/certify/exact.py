@@ -383,12 +383,14 @@ def exact_level(
     inside = []
     if starts is not None and starts.numel() > 0:
         s = starts.double().reshape(-1, d)
-        v = bound_value(value, system.observe(Bound.input(s, s))).mid
+        v = _point_values(system, value, s)
         in_box = ((s >= low) & (s <= high)).all(-1)
         inside = [bool(b) for b in (in_box & (v <= level))] if not math.isnan(level) else [False] * s.shape[0]
-    vol = low + torch.rand(volume_samples, d, generator=gen, dtype=torch.float64) * (high - low)
-    v_vol = torch.cat([bound_value(value, system.observe(Bound.input(p, p))).mid for p in vol.split(8192)])
-    fraction = float((v_vol <= level).double().mean()) if not math.isnan(level) else 0.0
+    fraction = 0.0  # nothing proven: an empty set, no samples needed
+    if not math.isnan(level):
+        vol = low + torch.rand(volume_samples, d, generator=gen, dtype=torch.float64) * (high - low)
+        v_vol = torch.cat([_point_values(system, value, p) for p in vol.split(8192)])
+        fraction = float((v_vol <= level).double().mean())
     assumptions = [
         *system.assumptions,
         "V, pi_w and f evaluated in real (float64) arithmetic; the deployed float32/bf16 networks differ by rounding",
@@ -408,6 +410,13 @@ def exact_level(
         boxes=sum(c.boxes for c in checks),
         assumptions=assumptions,
     )
+
+
+def _point_values(system: System, value: nn.Module, coords: torch.Tensor) -> torch.Tensor:
+    """``V`` at points ``[M, D]`` of the certificate's coordinates, through the same float64 bound
+    code as the proof (a module's own forward may run in bf16), ``[M]``."""
+    obs = system.observe(Bound.input(coords, coords)).mid
+    return bound_value(value, Bound.input(obs, obs)).mid
 
 
 @torch.no_grad()
