@@ -120,3 +120,39 @@ def test_pendulum_gets_the_exact_certificate_alone(runs, capsys):
 def test_load_certified_refuses_a_folder_without_an_exact_section(tmp_path):
     with pytest.raises(RunRefused, match="no certificate.json with an exact section"):
         load_certified(tmp_path)
+
+
+def test_certified_recheck_finds_no_failure_on_a_proven_level_and_some_past_it():
+    # Certified on a known answer: the quadratic V of an LQR gain (tests/certify/test_exact.py)
+    from torchrl_salved.certify import Certified, LinearFeedback, QuadraticValue, discrete_lyapunov, saturation_level
+    from torchrl_salved.certify.exact import verify_level
+    from torchrl_salved.certify.systems import pointbot_system
+
+    a = torch.tensor([[1, 0, 1, 0], [0, 1, 0, 1], [0, 0, 0.8, 0], [0, 0, 0, 0.8]], dtype=torch.float64)
+    b = torch.tensor([[0, 0], [0, 0], [1, 0], [0, 1]], dtype=torch.float64)
+    k = torch.tensor([[-0.1155, 0.0, -0.3816, 0.0], [0.0, -0.1155, 0.0, -0.3816]], dtype=torch.float64)
+    p = discrete_lyapunov(a + b @ k, 2 * torch.eye(4))
+    policy = LinearFeedback(k.float())
+    policy.gain = k
+    system = pointbot_system(1, -torch.tensor([12.0, 12, 6, 6]), torch.tensor([12.0, 12, 6, 6]), disturbance=0.0)
+    level = 0.5 * saturation_level(p, k)
+    assert verify_level(system, QuadraticValue(p), policy, level).status == "proven"
+
+    def certified(rho):
+        return Certified(
+            "pointbot1",
+            rho,
+            system.low,
+            system.high,
+            system.disturbance,
+            1.0,
+            1.0,
+            "observation",
+            system,
+            QuadraticValue(p),
+            policy,
+        )
+
+    assert certified(level).recheck(50_000) == 0
+    assert certified(4 * level).recheck(50_000) > 0  # past saturation the decrease fails somewhere
+    assert certified(level).value(torch.zeros(2, 3, 4)).shape == (2, 3)
