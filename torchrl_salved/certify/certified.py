@@ -105,7 +105,7 @@ def load_certified(run_dir, *, device=None) -> Certified:
         witness = make_witness(models.config)  # the run's settings, as run_witness made it
         witness.load_state_dict(torch.load(run_dir / WITNESS_FILE, weights_only=True)["state_dict"])
     disturbance = torch.tensor(section["disturbance"], dtype=torch.float64)
-    system = system_for_task(models.config.env.task, demo_states(models), disturbance=disturbance)
+    system = system_for_task(models.config.env.task, demo_states(models).cpu(), disturbance=disturbance)
     low = torch.tensor(section["box"]["low"], dtype=torch.float64)
     high = torch.tensor(section["box"]["high"], dtype=torch.float64)
     system = replace(system, low=low, high=high, disturbance=disturbance)

@@ -65,15 +65,19 @@ def run_witness(models, *, device=None) -> tuple[WitnessPolicy, str]:
 
 
 def demo_states(models) -> torch.Tensor:
-    """Every state of the run's demos ``[M, D_obs]`` (and their successors), on the CPU: the box's source."""
+    """Every state of the run's demos and their successors ``[M, D_obs]`` (every stored state when
+    no row is marked a demo), on the models' device: the box of both certificates."""
     rows = models.transitions
     demo = _demo_mask(rows)
-    return torch.cat([rows.get("observation")[demo], rows.get(("next", "observation"))[demo]]).cpu()
+    return torch.cat([rows.get("observation")[demo], rows.get(("next", "observation"))[demo]])
 
 
 def _demo_mask(rows) -> torch.Tensor:
+    """``[M]`` the rows marked a demo, or every row when none is."""
     if DEMO_KEY in rows.keys():
-        return rows.get(DEMO_KEY).reshape(-1).bool()
+        demo = rows.get(DEMO_KEY).reshape(-1).bool()
+        if bool(demo.any()):
+            return demo
     return torch.ones(rows.shape[0], dtype=torch.bool, device=rows.device)
 
 
@@ -121,7 +125,7 @@ def exact_section(
         raise RunRefused(f"certify_run: method {models.method!r} learns no value function; nothing to prove")
     task = models.config.env.task
     try:
-        system = system_for_task(task, demo_states(models), pad=pad, disturbance=disturbance)
+        system = system_for_task(task, demo_states(models).cpu(), pad=pad, disturbance=disturbance)
     except ValueError as err:
         raise RunRefused(f"certify_run: --exact: {err}") from None
     policy, source = run_witness(models)
@@ -188,7 +192,7 @@ def model_section(
         raise RunRefused(f"certify_run: --exact-model: method {models.method!r} learns no dynamics model")
     task = models.config.env.task
     try:
-        base = system_for_task(task, demo_states(models), pad=pad, disturbance=0.0)
+        base = system_for_task(task, demo_states(models).cpu(), pad=pad, disturbance=0.0)
         low, high = _action_box(models)
         system = model_system(base, float64_copy(models.ensemble), low, high, mode=mode, beta=beta)
     except ValueError as err:

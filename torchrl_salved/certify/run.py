@@ -44,13 +44,13 @@ from torchrl_salved.build import load_weights, make_model_env, make_models, make
 from torchrl_salved.certify.certificate import certify
 from torchrl_salved.certify.closed_loop import closed_loop_check
 from torchrl_salved.certify.condition import DRAWS
-from torchrl_salved.certify.exact_run import exact_section, model_section
+from torchrl_salved.certify.exact_run import demo_states, exact_section, model_section
 from torchrl_salved.certify.figure import plot_certificate
 from torchrl_salved.certify.model_system import MODEL_MODES
 from torchrl_salved.certify.region import region_from_states
 from torchrl_salved.certify.report import Certificate, ClosedLoopCheck
 from torchrl_salved.config import ExperimentConfig, RunRefused
-from torchrl_salved.data.buffer import DEMO_KEY, transitions
+from torchrl_salved.data.buffer import transitions
 from torchrl_salved.envs.pointbot import resolve_layout
 from torchrl_salved.models.decrease import STATE_MARGINS
 from torchrl_salved.models.ensemble import ProbabilisticEnsemble
@@ -427,12 +427,7 @@ def certify_run(
         if models.layout is None:  # another task: the exact certificate only
             _check_exact_task(models, exact, exact_model)
             return _exact_only(models, exact_options, t0, write)
-        rows = models.transitions
-        demo = rows.get(DEMO_KEY).reshape(-1) if DEMO_KEY in rows.keys() else None
-        if demo is None or not demo.any():  # no row marked as a demo: every stored state
-            demo = torch.ones(rows.shape[0], dtype=torch.bool, device=device)
-        demo_states = torch.cat([rows.get("observation")[demo], rows.get(("next", "observation"))[demo]])
-        region = region_from_states(demo_states, pad=pad)
+        region = region_from_states(demo_states(models), pad=pad)
 
         planner = make_planner(
             models.config,
