@@ -39,6 +39,8 @@ __all__ = [
     "WITNESS_DATA",
     "WITNESS_PLANNER",
     "WitnessConfig",
+    "CertifiedConfig",
+    "CERTIFIED_DYNAMICS",
     "config_from_dict",
     "config_to_dict",
     "get_preset",
@@ -375,6 +377,72 @@ class WitnessConfig:
         _positive_float("WitnessConfig", "decrease_weight", self.decrease_weight, allow_zero=True)
 
 
+CERTIFIED_DYNAMICS = ("true", "model")
+"""``CertifiedConfig.dynamics``: the closed loop certified training searches and trains on."""
+
+
+@dataclass(frozen=True)
+class CertifiedConfig:
+    """Certified SALVED: counterexample-guided training of ``V`` and the witness after every value
+    fit (:func:`~torchrl_salved.certify.fit_certified`), and the exact verifier in the loop."""
+
+    enabled: bool = False
+    """Train ``V`` and ``pi_w`` on the condition of SPEC §11 (needs ``salved`` or ``oracle`` and the
+    witness); off (default): today's SALVED, bit for bit."""
+    dynamics: Literal[CERTIFIED_DYNAMICS] = "true"
+    """``true``: the task's true dynamics (built in for Pointbot and Pendulum, as the exact
+    certificate); ``model``: the learned ensemble's mean step (Pointbot only)."""
+    disturbance: float | None = None
+    """``w_bar`` per coordinate; none: the exact certificate's default (Pointbot 0.15 = 3 noise std,
+    Pendulum 0)."""
+    level_factor: float = 1.25
+    """``rho = level_factor * max(margin_weight * T(s_0))`` over the demos' starts (cost units)."""
+    steps: int = 300
+    """Joint Adam steps on ``V`` and ``pi_w`` per fit."""
+    batch_size: int = 256
+    """States per term and step."""
+    lr: float = 1e-3
+    """Adam learning rate of the joint steps."""
+    slack: float = 0.5
+    """The condition is trained with this margin (cost units); the proof asks for 0."""
+    pgd_samples: int = 4096
+    """Fresh states per counterexample search (half uniform in ``B``, half near the goal)."""
+    pgd_steps: int = 10
+    """Sign-gradient ascent steps of the search."""
+    pgd_step_size: float = 0.02
+    """Ascent step, a fraction of ``B``'s width."""
+    buffer_size: int = 4096
+    """The worst states kept across fits."""
+    ce_weight: float = 1.0
+    """Weight of the counterexamples' violation."""
+    start_weight: float = 1.0
+    """Weight of the term pulling the starts inside ``{V <= rho}``."""
+    data_weight: float = 1.0
+    """Weight of the data's Lyapunov loss (the cost-to-go anchor)."""
+    distill_weight: float = 1.0
+    """Weight of the witness's distillation from the planner's actions."""
+    exit_weight: float = 10.0
+    """Cost units per box width of a successor outside ``B``."""
+    verify_every: int = 5
+    """Run the exact verifier at ``rho`` every this many iterations (its counterexample joins the
+    buffer; a proof sets the planner's proven level); 0: never."""
+    verify_max_boxes: int = 20_000
+    """Box budget of each in-loop verification."""
+
+    def __post_init__(self):
+        check_choice("CertifiedConfig", "dynamics", self.dynamics, CERTIFIED_DYNAMICS)
+        if self.disturbance is not None:
+            _positive_float("CertifiedConfig", "disturbance", self.disturbance, allow_zero=True)
+        for name in ("steps", "pgd_steps", "verify_every"):
+            _positive_int("CertifiedConfig", name, getattr(self, name), minimum=0)
+        for name in ("batch_size", "pgd_samples", "buffer_size", "verify_max_boxes"):
+            _positive_int("CertifiedConfig", name, getattr(self, name))
+        for name in ("level_factor", "lr", "pgd_step_size"):
+            _positive_float("CertifiedConfig", name, getattr(self, name))
+        for name in ("slack", "ce_weight", "start_weight", "data_weight", "distill_weight", "exit_weight"):
+            _positive_float("CertifiedConfig", name, getattr(self, name), allow_zero=True)
+
+
 @dataclass(frozen=True)
 class TrainConfig:
     """The iterative learning-MPC loop (SPEC §8)."""
@@ -432,6 +500,7 @@ class ExperimentConfig:
     planner: PlannerConfig = field(default_factory=PlannerConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     witness: WitnessConfig = field(default_factory=WitnessConfig)
+    certified: CertifiedConfig = field(default_factory=CertifiedConfig)
 
     def __post_init__(self):
         if self.planner.planning_horizon > self.env.max_steps:
@@ -455,6 +524,15 @@ class ExperimentConfig:
                 f"ExperimentConfig: planner.witness 'witness' needs a fitted witness and SafeCEMPlanner; method "
                 f"{method!r} with witness.enabled {self.witness.enabled} has none (set witness.enabled true, "
                 "or planner.witness none)"
+            )
+        if self.certified.enabled and (method not in ("salved", "oracle") or not self.fits_witness):
+            raise ValueError(
+                f"ExperimentConfig: certified.enabled needs the Lyapunov value and a fitted witness (method salved or "
+                f"oracle, witness.enabled not false); got method {method!r}, witness.enabled {self.witness.enabled}"
+            )
+        if self.certified.enabled and self.certified.dynamics == "model" and method == "oracle":
+            raise ValueError(
+                "ExperimentConfig: certified.dynamics 'model' needs a learned model; method 'oracle' has none"
             )
         if self.witness.decrease_weight > 0 and method == "cem" and self.fits_witness:
             raise ValueError(

@@ -41,6 +41,10 @@ class System:
         goal (BoxTest): the goal set ``G``. unsafe (BoxTest): the unsafe set.
         to_coordinates (callable): observations ``[M, D_obs]`` -> coordinates ``[M, D]``.
         assumptions (tuple of str): what the dynamics model assumes, for the report.
+        observe_points (callable, optional): ``observe`` on plain tensors, ``[*M, D] -> [*M, D_obs]``,
+            differentiable (the counterexample search and certified training use it).
+        step_points (callable, optional): ``step`` on plain tensors, ``(x [*M, D], u [*M, D_act],
+            w [*M, D]) -> x+ [*M, D]``, differentiable in ``x``, ``u`` and ``w``.
     """
 
     name: str
@@ -53,6 +57,8 @@ class System:
     unsafe: BoxTest
     to_coordinates: Callable[[torch.Tensor], torch.Tensor]
     assumptions: tuple[str, ...] = ()
+    observe_points: Callable[[torch.Tensor], torch.Tensor] | None = None
+    step_points: Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor] | None = None
 
     @property
     def dim(self) -> int:
@@ -110,6 +116,10 @@ def pointbot_system(layout, low, high, *, disturbance: float = 0.15) -> System:
         nxt = Bound.cat([pos + vel, vel * DAMPING + u.clamp(-1.0, 1.0)])
         return nxt if w is None else nxt + w
 
+    def step_points(x: torch.Tensor, u: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+        pos, vel = x[..., :2], x[..., 2:]
+        return torch.cat([pos + vel, vel * DAMPING + u.clamp(-1.0, 1.0)], -1) + w
+
     return System(
         name=f"pointbot{layout}",
         low=torch.as_tensor(low, dtype=torch.float64).reshape(4),
@@ -121,6 +131,8 @@ def pointbot_system(layout, low, high, *, disturbance: float = 0.15) -> System:
         unsafe=_obstacle_test(obstacle_boxes(layout).double()),
         to_coordinates=lambda obs: obs.double(),
         assumptions=("true Pointbot dynamics (SPEC §1), additive disturbance |w_i| <= w_bar_i",),
+        observe_points=lambda x: x,
+        step_points=step_points,
     )
 
 
@@ -153,6 +165,15 @@ def pendulum_system(low, high, *, disturbance: float = 0.0) -> System:
         nxt = Bound.cat([new_th.unsqueeze(1), new_thdot.unsqueeze(1)])
         return nxt if w is None else nxt + w
 
+    def observe_points(x: torch.Tensor) -> torch.Tensor:
+        return torch.stack([x[..., 0].cos(), x[..., 0].sin(), x[..., 1]], -1)
+
+    def step_points(x: torch.Tensor, u: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+        th, thdot = x[..., 0], x[..., 1]
+        tau = u[..., 0].clamp(-pend.MAX_TORQUE, pend.MAX_TORQUE)
+        new_thdot = (thdot + (th.sin() * gain + tau * torque) * dt).clamp(-pend.MAX_SPEED, pend.MAX_SPEED)
+        return torch.stack([th + new_thdot * dt, new_thdot], -1) + w
+
     def goal(lo, hi):
         inside = (lo[:, 0] > -pend.GOAL_ANGLE) & (hi[:, 0] < pend.GOAL_ANGLE)
         inside &= (lo[:, 1] > -pend.GOAL_SPEED) & (hi[:, 1] < pend.GOAL_SPEED)
@@ -182,6 +203,8 @@ def pendulum_system(low, high, *, disturbance: float = 0.0) -> System:
         unsafe=unsafe,
         to_coordinates=lambda obs: torch.stack([pend.angle(obs.double()), obs[..., 2].double()], -1),
         assumptions=("gymnasium Pendulum-v1 dynamics (g = 10, dt = 0.05), theta not wrapped inside the box",),
+        observe_points=observe_points,
+        step_points=step_points,
     )
 
 

@@ -45,8 +45,27 @@ HARNESS_DEFAULTS = ("train.progress=false",)
 """Overrides applied before the user's: no progress bars from parallel workers."""
 
 
+HASH_OMITTED_AT_DEFAULT = (("certified",), ("planner", "proven_set"))
+"""Config entries (a section, or a section's field) added after cells were cached: left out of
+:func:`config_hash` while at their defaults, which reproduce the runs made before them bit for bit,
+so that those cells stay valid."""
+
+
+def _hashed_dict(cfg: ExperimentConfig) -> dict:
+    data = config_to_dict(cfg)
+    default = config_to_dict(ExperimentConfig())
+    for path in HASH_OMITTED_AT_DEFAULT:
+        where, here = data, default
+        for key in path[:-1]:
+            where, here = where.get(key, {}), here.get(key, {})
+        if path[-1] in where and where[path[-1]] == here.get(path[-1]):
+            del where[path[-1]]
+    return data
+
+
 def config_hash(cfg: ExperimentConfig) -> str:
-    """sha256 (hex) of the resolved config as JSON with sorted keys: the cell's cache key.
+    """sha256 (hex) of the resolved config as JSON with sorted keys: the cell's cache key
+    (the entries of :data:`HASH_OMITTED_AT_DEFAULT` left out while at their defaults).
 
     Args:
         cfg (ExperimentConfig): the resolved configuration.
@@ -66,7 +85,7 @@ def config_hash(cfg: ExperimentConfig) -> str:
     """
     if not isinstance(cfg, ExperimentConfig):
         raise TypeError(f"config_hash: cfg must be an ExperimentConfig, got {type(cfg).__name__}")
-    text = json.dumps(config_to_dict(cfg), sort_keys=True, separators=(",", ":"))
+    text = json.dumps(_hashed_dict(cfg), sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(text.encode()).hexdigest()
 
 

@@ -76,9 +76,11 @@ __all__ = [
     "FORMULATIONS",
     "FORMULATION_DEFAULTS",
     "MARGINS",
+    "FitPairs",
     "LyapunovFitStats",
     "LyapunovValue",
     "fit_lyapunov",
+    "fit_pairs",
     "lyapunov_loss",
     "lyapunov_margin",
 ]
@@ -572,7 +574,7 @@ def fit_lyapunov(
     anchor_weight = float(defaults["anchor_weight"]) if anchor_weight is None else float(anchor_weight)
     calibrate = bool(defaults["calibrate"]) if calibrate is None else bool(calibrate)
     decays = _weight_decays(value, weight_decays)
-    pairs = _fit_pairs(value, data, formulation, margin)
+    pairs = fit_pairs(value, data, formulation, margin)
     value.standardizer.fit(value.error(torch.cat([pairs.obs, pairs.next_obs])))
     if calibrate and first_fit and pairs.target is not None:
         _scale_from_demos(value, pairs, margin_weight)
@@ -620,7 +622,7 @@ def fit_lyapunov(
     )
 
 
-class _FitPairs(NamedTuple):
+class FitPairs(NamedTuple):
     """The pairs of one :func:`fit_lyapunov` call, on the value's device."""
 
     obs: torch.Tensor
@@ -637,8 +639,9 @@ class _FitPairs(NamedTuple):
     """bool ``[M]``: ``x`` is outside the goal."""
 
 
-def _fit_pairs(value: LyapunovValue, data, formulation: str, margin: str) -> _FitPairs:
-    """Read the pairs ``(x, x')`` of ``data`` (checked finite) and what the fit needs per pair."""
+def fit_pairs(value: LyapunovValue, data, formulation: str = "stable", margin: str = "cost") -> FitPairs:
+    """Read the pairs ``(x, x')`` of ``data`` (checked finite) and what the fit needs per pair
+    (the targets of a cost-unit ``formulation``, the ``margin``): what :func:`fit_lyapunov` fits on."""
     rows = transitions(data)
     obs_key = value.in_keys[0]
     next_key = ("next", obs_key) if isinstance(obs_key, str) else ("next", *obs_key)
@@ -667,16 +670,16 @@ def _fit_pairs(value: LyapunovValue, data, formulation: str, margin: str) -> _Fi
         outside_goal = ~value.in_goal(obs)  # [M]
         if margin == "cost":
             static_margin = outside_goal.to(obs.dtype)
-        return _FitPairs(obs, next_obs, target, is_demo, static_margin, outside_goal)
+        return FitPairs(obs, next_obs, target, is_demo, static_margin, outside_goal)
     if margin == "cost":
         static_margin = lyapunov_margin(
             obs, obs.new_zeros(num), margin="cost", goal=value.goal, goal_radius=value.goal_radius
         )
     outside_goal = torch.linalg.vector_norm(value.error(obs), dim=-1) > value.goal_radius  # [M]
-    return _FitPairs(obs, next_obs, target, is_demo, static_margin, outside_goal)
+    return FitPairs(obs, next_obs, target, is_demo, static_margin, outside_goal)
 
 
-def _scale_from_demos(value: LyapunovValue, pairs: _FitPairs, margin_weight: float) -> None:
+def _scale_from_demos(value: LyapunovValue, pairs: FitPairs, margin_weight: float) -> None:
     """Rescale ``s_v`` so that the median ``V`` outside the goal equals the median ``margin_weight T`` there."""
     outside_goal = pairs.outside_goal
     with torch.no_grad():
@@ -703,7 +706,7 @@ def _snapshot(value: LyapunovValue, optimizer: torch.optim.Optimizer):
 
 
 def _batch_loss(
-    value: LyapunovValue, pairs: _FitPairs, idx: torch.Tensor, margin: str, terms: dict, decays: list[float]
+    value: LyapunovValue, pairs: FitPairs, idx: torch.Tensor, margin: str, terms: dict, decays: list[float]
 ) -> dict[str, torch.Tensor]:
     """:func:`lyapunov_loss` of the pairs ``idx`` plus the weight decay."""
     obs, next_obs, target = pairs.obs, pairs.next_obs, pairs.target
@@ -723,7 +726,7 @@ def _batch_loss(
 def _fit_epoch(
     value,
     optimizer,
-    pairs: _FitPairs,
+    pairs: FitPairs,
     gen,
     batch_size: int,
     margin: str,
@@ -778,7 +781,7 @@ def _divergence_check(value: LyapunovValue, obs: torch.Tensor, max_value: float,
 
 def _fit_diagnostics(
     value,
-    pairs: _FitPairs,
+    pairs: FitPairs,
     formulation,
     margin,
     lam,

@@ -53,6 +53,7 @@ from torchrl_salved.run_dir import (
     save_checkpoint,
 )
 from torchrl_salved.seeds import stream_seed
+from torchrl_salved.train.certified import CertifiedTraining
 from torchrl_salved.train.interrupt import on_interrupt
 from torchrl_salved.train.logging import MetricsLog, check_backend
 
@@ -547,8 +548,19 @@ def _train(cfg: ExperimentConfig, run_dir: Path, resume: bool, logger: str, task
                     "model_env_task": oracle_rng.get_state() if oracle_rng is not None else None,
                 },
                 "metrics": metrics,
+                **({"certified": certified.state_dict()} if certified is not None else {}),
             },
         )
+
+    certified = None  # CertifiedTraining, made once the demos are in the buffer
+
+    def make_certified() -> CertifiedTraining | None:
+        if not cfg.certified.enabled:
+            return None
+        return CertifiedTraining(cfg, task, value, witness, ensemble, buffer, seed)
+
+    def refit_certified(fit: int) -> dict:
+        return certified.refit(buffer, fit) if certified is not None else {}
 
     # --- demos into the buffer and first fit, or everything back from the checkpoint ---
     buffer = make_replay_buffer(
@@ -573,6 +585,9 @@ def _train(cfg: ExperimentConfig, run_dir: Path, resume: bool, logger: str, task
         torch.set_rng_state(state["rng"]["torch"])
         metrics = list(state["metrics"])
         start = state["iteration"]
+        certified = make_certified()
+        if certified is not None and "certified" in state:
+            certified.load_state_dict(state["certified"])
         note = log.restore(metrics)  # the checkpoint is the source of truth: metrics.csv and logs/ from it
         print(f"resumed after iteration {start} of {cfg.train.iterations}; {note}", flush=True)
     else:
@@ -584,6 +599,8 @@ def _train(cfg: ExperimentConfig, run_dir: Path, resume: bool, logger: str, task
         if value is not None:
             _fit_value(cfg, value, buffer, rngs.fit, first=True, progress=progress)
         refit_witness(0)
+        certified = make_certified()
+        refit_certified(0)
         metrics, start = [], 0
         write_checkpoint(0)
 
@@ -626,6 +643,12 @@ def _train(cfg: ExperimentConfig, run_dir: Path, resume: bool, logger: str, task
             row.update(_fit_value(cfg, value, buffer, rngs.fit, first=False, progress=False))
         t3 = time.perf_counter()
         row.update(refit_witness(iteration + 1))
+        row.update(refit_certified(iteration + 1))
+        every = cfg.certified.verify_every
+        if certified is not None and every and (iteration + 1) % every == 0:
+            row.update(certified.verify())
+            if math.isfinite(certified.proven_level) and callable(getattr(planner, "set_proven_level", None)):
+                planner.set_proven_level(certified.proven_level)
         t3w = time.perf_counter()
         refit_safe_set()
         t4 = time.perf_counter()
@@ -633,7 +656,7 @@ def _train(cfg: ExperimentConfig, run_dir: Path, resume: bool, logger: str, task
             time_episode=t1 - t0,
             time_fit_dynamics=t2 - t1,
             time_fit_value=t3 - t2,
-            time_fit_witness=t3w - t3,
+            time_fit_witness=t3w - t3,  # with the certified fit and verification, when enabled
             time_safe_set=t4 - t3w,
             time_iteration=t4 - t0,
         )
