@@ -78,3 +78,17 @@ def test_load_weights_refuses_missing_or_misfitting_weights():
     wider = make_models(dataclasses.replace(_cfg("salved"), value=dataclasses.replace(_cfg("salved").value, hidden=32)))
     with pytest.raises(RunRefused, match="do not fit"):
         load_weights(wider, state, "t", "ckpt")
+
+
+def test_the_planner_takes_a_proven_level_only_with_proven_set_terminal():
+    base = _cfg("salved")
+    cfg = dataclasses.replace(base, planner=dataclasses.replace(base.planner, witness="witness", proven_set="terminal"))
+    assert base.planner.proven_set == "none"
+    models = make_models(cfg)
+    parts = (make_task_env(cfg, seed=0), models.value, models.safe_set)
+    assert make_planner(cfg, *parts, witness=models.witness).proven_level is None  # nothing proven yet
+    assert make_planner(cfg, *parts, witness=models.witness, proven_level=3.5).proven_level == 3.5
+    plain = dataclasses.replace(cfg, planner=dataclasses.replace(cfg.planner, proven_set="none"))
+    assert make_planner(plain, *parts, witness=models.witness).proven_level is None
+    with pytest.raises(RunRefused, match="proven_level 3.5 needs planner.proven_set 'terminal'"):
+        make_planner(plain, *parts, witness=models.witness, proven_level=3.5)

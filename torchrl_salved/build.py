@@ -258,6 +258,7 @@ def make_planner(
     num_candidates: int | None = None,
     num_particles: int | None = None,
     witness: WitnessPolicy | None = None,
+    proven_level: float | None = None,
 ):
     """The run's planner on ``model_env`` (SPEC §4), optionally with fewer candidates or particles.
 
@@ -270,7 +271,11 @@ def make_planner(
             count keeps the configured fraction (:func:`scaled_top_k`).
         num_particles (int, optional): ``P`` instead of ``planner.num_particles``.
         witness (WitnessPolicy, optional): the run's witness (:func:`make_models`); the planner
-            uses it when ``planner.witness`` is ``"witness"``.
+            uses it when ``planner.witness`` is ``"witness"``; with ``planner.proven_set``
+            ``"terminal"`` also the fallback of a step under a proven level.
+        proven_level (float, optional): ``rho*`` for ``planner.proven_set`` ``"terminal"``
+            (``SafeCEMPlanner(proven_level=)``). Default none: nothing proven yet; the loop sets a
+            level later with :meth:`SafeCEMPlanner.set_proven_level`.
 
     Returns:
         TorchRL's ``CEMPlanner`` for ``cem`` (the sparse reward only; it draws from the global
@@ -278,8 +283,9 @@ def make_planner(
         constraint on ``"violation"``.
 
     Raises:
-        RunRefused: for ``num_candidates < 2`` or ``num_particles < 1``, or ``planner.witness``
-            ``"witness"`` without a witness.
+        RunRefused: for ``num_candidates < 2`` or ``num_particles < 1``, ``planner.witness``
+            ``"witness"`` without a witness, or a ``proven_level`` with ``planner.proven_set``
+            ``"none"``.
     """
     p = cfg.planner
     n = p.num_candidates if num_candidates is None else num_candidates
@@ -289,6 +295,11 @@ def make_planner(
             raise RunRefused(f"make_planner: {name} must be an int >= {low}, got {val!r}")
     if p.witness == "witness" and witness is None:
         raise RunRefused("make_planner: planner.witness is 'witness' but no witness was given (make_models)")
+    if proven_level is not None and p.proven_set != "terminal":
+        raise RunRefused(
+            f"make_planner: proven_level {proven_level!r} needs planner.proven_set 'terminal', got "
+            f"{p.proven_set!r}; set planner.proven_set terminal or pass proven_level None"
+        )
     top_k = scaled_top_k(p.top_k, p.num_candidates, n)
     if cfg.train.method == "cem":
         return CEMPlanner(model_env, p.planning_horizon, p.optim_steps, n, top_k)
@@ -310,6 +321,7 @@ def make_planner(
         generator=generator,
         precision=p.precision,
         witness=witness if p.witness == "witness" else None,
+        proven_level=proven_level,
     )
 
 

@@ -32,6 +32,7 @@ __all__ = [
     "EnvConfig",
     "ExperimentConfig",
     "LyapunovConfig",
+    "PROVEN_SET",
     "PlannerConfig",
     "SafeSetConfig",
     "TrainConfig",
@@ -69,6 +70,10 @@ WITNESS_DATA = ("episodes", "all")
 
 WITNESS_PLANNER = ("none", "witness")
 """``PlannerConfig.witness``: plain CEM, or the fitted witness's candidates (``SafeCEMPlanner(witness=)``)."""
+
+PROVEN_SET = ("none", "terminal")
+"""``PlannerConfig.proven_set``: no level constraint, or the last proven level as the planner's
+terminal constraint beside the safe set (``SafeCEMPlanner.set_proven_level``)."""
 
 
 class RunRefused(ValueError):
@@ -322,9 +327,22 @@ class PlannerConfig:
     closed-loop plan and the shifted previous plan, and the best candidate scored is executed
     (``SafeCEMPlanner(witness=)``; needs the witness fitted, ``witness.enabled``). Off by
     default: not yet measured against plain CEM in cost."""
+    proven_set: Literal[PROVEN_SET] = "none"
+    """``none`` (default) or ``terminal``: once an exact certificate has proven a level ``rho*``
+    (SPEC §11), every plan must end inside ``{V <= rho*}`` beside the safe set, and a step with no
+    feasible candidate executes the witness's action (``SafeCEMPlanner.set_proven_level``). Needs
+    ``witness`` ``witness``. The planner is built with no level (nothing is proven yet); ``train()``
+    does not set one yet."""
 
     def __post_init__(self):
         check_choice("PlannerConfig", "witness", self.witness, WITNESS_PLANNER)
+        check_choice("PlannerConfig", "proven_set", self.proven_set, PROVEN_SET)
+        if self.proven_set == "terminal" and self.witness != "witness":
+            raise ValueError(
+                "PlannerConfig: proven_set 'terminal' needs witness 'witness' (a step with no feasible "
+                f"candidate executes the witness's action), got witness {self.witness!r}; set witness "
+                "'witness' or proven_set 'none'"
+            )
         for name in ("planning_horizon", "num_candidates", "optim_steps", "num_particles"):
             _positive_int("PlannerConfig", name, getattr(self, name))
         _positive_int("PlannerConfig", "top_k", self.top_k, minimum=2)

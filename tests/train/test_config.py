@@ -59,6 +59,8 @@ def test_config_round_trips_through_a_dict():
         (lambda c: dataclasses.replace(c.safe_set, threshold=float("inf")), "threshold must be a finite"),
         (lambda c: dataclasses.replace(c.dynamics, holdout_frac=float("nan")), "holdout_frac"),
         (lambda c: dataclasses.replace(c.train, method="cem", certify_every=1), "certify_every needs a learned value"),
+        (lambda c: dataclasses.replace(c.planner, proven_set="all"), "proven_set must be one of"),
+        (lambda c: dataclasses.replace(c.planner, proven_set="terminal"), "proven_set 'terminal' needs witness"),
     ],
 )
 def test_invalid_values_are_refused_with_the_field_name(change, match):

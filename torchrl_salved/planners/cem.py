@@ -15,7 +15,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.modules.planners.common import MPCPlannerBase
 
 from torchrl_salved.models.precision import check_precision, precision_context
-from torchrl_salved.planners.checks import check_objects, check_witness, nonfinite_error, reset_rows
+from torchrl_salved.planners.checks import check_objects, check_proven_level, check_witness, nonfinite_error, reset_rows
 from torchrl_salved.planners.rollout import (
     StepRolloutKeys,
     TensorRollout,
@@ -151,11 +151,20 @@ class SafeCEMPlanner(WitnessCandidates, MPCPlannerBase):
             the prior), and the call returns the best candidate it scored (never worse in the
             planner's order than the injected ones); that plan is the next call's warm start.
             Default none: plain CEM, the draws and the plans unchanged (``docs/planner.md``).
+        proven_level (float, optional): ``rho*``, a level of the terminal value ``V`` (the
+            ``value``'s units, a cost-to-go), e.g. the last level an exact certificate proved
+            (SPEC §11); changed between calls with :meth:`set_proven_level`. Given, a candidate
+            is feasible only if every particle ends with ``V(s_H) <= rho*`` (and in the safe
+            set), from the value already computed at ``s_H``; a call in which no candidate is
+            feasible returns the witness's action ``pi_w(s)`` and keeps the witness's plan as the
+            warm start (``docs/planner.md``). Needs ``witness`` and ``value``. Default none (NaN
+            too): no level constraint, the plans unchanged.
 
     Raises:
         TypeError: for arguments of the wrong type.
         ValueError: for out-of-range arguments, a reward key not under ``"next"``, a generator
-            on another device than the env, or an env that is batch-locked.
+            on another device than the env, an env that is batch-locked, or a ``proven_level``
+            without a ``witness`` or a cost-to-go ``value``.
 
     Examples:
         >>> from torchrl_salved.envs import PointBotEnv
@@ -199,6 +208,7 @@ class SafeCEMPlanner(WitnessCandidates, MPCPlannerBase):
         inference_mode: bool = True,
         precision: str = "fp32",
         witness: TensorDictModuleBase | None = None,
+        proven_level: float | None = None,
     ):
         super().__init__(env=env, action_key=action_key)
         self.precision = check_precision(_OWNER, precision)
@@ -218,6 +228,7 @@ class SafeCEMPlanner(WitnessCandidates, MPCPlannerBase):
         check_objects(env, value, safe_set, generator, diagnostics_key)
         check_witness(witness, observation_key, action_key)
         self.witness = witness
+        self._proven_level = check_proven_level(proven_level, witness=witness, value=value, value_is_cost=value_is_cost)
         self.reward_key = reward_key
         self._reward_out_key = strip_next(reward_key, "reward_key")
         self._done_out_keys = [strip_next(k, "done key") for k in termination_keys(env)]
@@ -275,12 +286,19 @@ class SafeCEMPlanner(WitnessCandidates, MPCPlannerBase):
         self._prev_mean: torch.Tensor | None = None  # [*B, H, D_act], the last final means
         self._num_fallbacks: torch.Tensor | None = None
         self._num_nonfinite: torch.Tensor | None = None
+        self._num_proven_fallbacks: torch.Tensor | None = None
 
     # -- public state ---------------------------------------------------------------------
     @property
     def num_fallbacks(self) -> int:
         """Batch elements planned blind (every candidate infeasible) since the last full reset."""
         return 0 if self._num_fallbacks is None else int(self._num_fallbacks)
+
+    @property
+    def num_proven_fallbacks(self) -> int:
+        """Batch elements given the witness's action (no feasible candidate under a proven level)
+        since the last full reset."""
+        return 0 if self._num_proven_fallbacks is None else int(self._num_proven_fallbacks)
 
     @property
     def num_nonfinite(self) -> int:
@@ -298,8 +316,8 @@ class SafeCEMPlanner(WitnessCandidates, MPCPlannerBase):
         """Forget the warm start, for all batch elements or some of them.
 
         Call it at the start of every episode (it is automatic for elements whose input has
-        ``step_count == 0`` or ``is_init`` set). A full reset also zeroes :attr:`num_fallbacks`
-        and :attr:`num_nonfinite`.
+        ``step_count == 0`` or ``is_init`` set). A full reset also zeroes :attr:`num_fallbacks`,
+        :attr:`num_proven_fallbacks` and :attr:`num_nonfinite`; the proven level is kept.
 
         Args:
             env_ids (optional): ``None`` for all elements; a bool mask of the batch shape
@@ -321,6 +339,7 @@ class SafeCEMPlanner(WitnessCandidates, MPCPlannerBase):
             self._prev_mean = None
             self._num_fallbacks = None
             self._num_nonfinite = None
+            self._num_proven_fallbacks = None
             return
         if self._prev_mean is None:
             return
@@ -447,7 +466,8 @@ class SafeCEMPlanner(WitnessCandidates, MPCPlannerBase):
         )
 
     def _terminal(self, final: TensorDictBase):
-        """Terminal value ``[*B, N, P]`` (or ``None``) and safe-set miss ``[*B, N, P]`` (or ``None``)."""
+        """Terminal value ``[*B, N, P]`` (or ``None``) and miss ``[*B, N, P]`` (or ``None``): outside
+        the safe set, or (with a proven level) above ``rho*``."""
         bnp = final.batch_size
         value = miss = None
         if self.value is not None:
@@ -474,6 +494,8 @@ class SafeCEMPlanner(WitnessCandidates, MPCPlannerBase):
                 obs = final.get(self.observation_key)
                 safe = self.safe_set.contains(obs.reshape(-1, obs.shape[-1]))
             miss = ~safe.reshape(bnp).bool()
+        if self._proven_level is not None:  # beside the safe set: V(s_H) <= rho* (docs/planner.md)
+            miss = self._outside_level(value, miss)
         return self._skip_ended(final, value, miss)
 
     def _skip_ended(self, final: TensorDictBase, value, miss):
@@ -622,23 +644,30 @@ class SafeCEMPlanner(WitnessCandidates, MPCPlannerBase):
         fallback = ~feasible.any(-1)  # [*B]
         if best is not None:  # the best candidate scored is the plan; infeasible: none was feasible
             mean, fallback = best.plan, best.rank != 0
+        proven_fallback = torch.zeros_like(fallback)  # [*B]: the witness acts
+        if self._proven_level is not None:  # under a proven level, no feasible plan: pi_w(s)
+            mean, proven_fallback = self._witness_fallback(tensordict, mean, fallback, injected), fallback
         extras = {}
         if self.diagnostics or self.return_plan:
             extras = self._diagnostics(
                 tensordict, spec_cost, rank, base, feasible, fallback, nonfinite_count, iterations, mean
             )
-            if best is not None and self.diagnostics:
-                extras[self.diagnostics_key, "cost"] = best.spec_cost.unsqueeze(-1)
-        counts = (fallback.sum(), nonfinite_count.sum())
+            if best is not None and self.diagnostics:  # the returned plan's cost (the witness's: last)
+                cost = torch.where(proven_fallback, spec_cost[..., -1], best.spec_cost)
+                extras[self.diagnostics_key, "cost"] = cost.unsqueeze(-1)
+                extras[self.diagnostics_key, "proven_fallback"] = proven_fallback.unsqueeze(-1)
+        counts = (fallback.sum(), nonfinite_count.sum(), proven_fallback.sum())
         return mean[..., 0, :].reshape(*batch, *self._action_shape), mean, counts, extras
 
-    def _count(self, fallbacks: torch.Tensor, nonfinite: torch.Tensor) -> None:
-        """Add one call's fallbacks and non-finite scores (0-dim int64 each) to the counters."""
+    def _count(self, fallbacks: torch.Tensor, nonfinite: torch.Tensor, proven_fallbacks: torch.Tensor) -> None:
+        """Add one call's fallbacks, non-finite scores and witness fallbacks (0-dim int64 each) to the counters."""
         if self._num_fallbacks is None:
             self._num_fallbacks, self._num_nonfinite = fallbacks, nonfinite
+            self._num_proven_fallbacks = proven_fallbacks
         else:
             self._num_fallbacks = self._num_fallbacks + fallbacks
             self._num_nonfinite = self._num_nonfinite + nonfinite
+            self._num_proven_fallbacks = self._num_proven_fallbacks + proven_fallbacks
 
     def _diagnostics(
         self, tensordict, spec_cost, rank, base, feasible, fallback, nonfinite_count, iterations, mean

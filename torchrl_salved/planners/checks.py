@@ -1,16 +1,19 @@
-"""Checks of :class:`~torchrl_salved.planners.SafeCEMPlanner`'s inputs that are not numbers: the
-objects given to its constructor, the ``env_ids`` of a reset, and the observation of a call
-whose candidates are all non-finite. Each raises an error that names the argument; nothing
+"""Checks of :class:`~torchrl_salved.planners.SafeCEMPlanner`'s inputs that are not plain numbers:
+the objects given to its constructor, the proven level, the ``env_ids`` of a reset, and the
+observation of a call whose candidates are all non-finite. Each raises an error that names the argument; nothing
 here plans.
 """
 
 from __future__ import annotations
 
+import math
+from numbers import Real
+
 import torch
 from tensordict import NestedKey, TensorDictBase, unravel_key
 from tensordict.nn import TensorDictModuleBase
 
-__all__ = ["check_objects", "check_witness", "nonfinite_error", "reset_rows"]
+__all__ = ["check_objects", "check_proven_level", "check_witness", "nonfinite_error", "reset_rows"]
 
 
 def check_objects(env, value, safe_set, generator, diagnostics_key) -> None:
@@ -67,6 +70,49 @@ def check_witness(witness, observation_key: NestedKey, action_key: NestedKey) ->
             f"SafeCEMPlanner: witness must read only observation_key {observation_key!r} and write action_key "
             f"{action_key!r}, got in_keys {list(witness.in_keys)} and out_keys {list(witness.out_keys)}"
         )
+
+
+def check_proven_level(
+    level, *, witness, value, value_is_cost: bool, owner: str = "SafeCEMPlanner", name: str = "proven_level"
+) -> float | None:
+    """``float(level)``, or ``None`` for ``None`` or NaN (nothing proven: no level constraint).
+
+    A level ``rho*`` constrains the planner's terminal value (``V(s_H) <= rho*``) and falls back to
+    the witness's action, so it needs a ``witness`` and a ``value`` that is a cost-to-go.
+
+    Raises:
+        TypeError: a level that is neither ``None`` nor a real number (``bool`` included).
+        ValueError: an infinite level, or a level given to a planner without a ``witness``, without a
+            ``value``, or with ``value_is_cost=False``.
+    """
+    if level is None:
+        return None
+    if isinstance(level, bool) or not isinstance(level, Real):
+        raise TypeError(
+            f"{owner}: {name} must be a float (the proven level rho*) or None, got {level!r}; "
+            "pass a tensor as float(rho)"
+        )
+    level = float(level)
+    if math.isnan(level):
+        return None
+    if math.isinf(level):
+        raise ValueError(f"{owner}: {name} must be finite (or None / NaN for no level), got {level}")
+    if witness is None:
+        raise ValueError(
+            f"{owner}: {name} needs witness: when no candidate is feasible under the level the planner "
+            f"executes the witness's action; build the planner with witness=pi_w, or pass {name} None"
+        )
+    if value is None:
+        raise ValueError(
+            f"{owner}: {name} is a level of the terminal value, so it needs value (a cost-to-go); got value "
+            "None: pass the value the level was proven for"
+        )
+    if not value_is_cost:
+        raise ValueError(
+            f"{owner}: {name} is a level of a cost-to-go value, got value_is_cost=False; pass the "
+            "cost-to-go (value_is_cost=True)"
+        )
+    return level
 
 
 def nonfinite_error(
