@@ -82,7 +82,11 @@ def test_load_weights_refuses_missing_or_misfitting_weights():
 
 def test_the_planner_takes_a_proven_level_only_with_proven_set_terminal():
     base = _cfg("salved")
-    cfg = dataclasses.replace(base, planner=dataclasses.replace(base.planner, witness="witness", proven_set="terminal"))
+    cfg = dataclasses.replace(
+        base,
+        planner=dataclasses.replace(base.planner, witness="witness", proven_set="terminal"),
+        certified=dataclasses.replace(base.certified, enabled=True),
+    )
     assert base.planner.proven_set == "none"
     models = make_models(cfg)
     parts = (make_task_env(cfg, seed=0), models.value, models.safe_set)

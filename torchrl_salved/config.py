@@ -548,6 +548,11 @@ class ExperimentConfig:
                 f"ExperimentConfig: certified.enabled needs the Lyapunov value and a fitted witness (method salved or "
                 f"oracle, witness.enabled not false); got method {method!r}, witness.enabled {self.witness.enabled}"
             )
+        if self.planner.proven_set == "terminal" and not (self.certified.enabled and self.certified.verify_every > 0):
+            raise ValueError(
+                "ExperimentConfig: planner.proven_set 'terminal' takes its level from the exact verifier in the loop; "
+                "set certified.enabled true with certified.verify_every > 0, or planner.proven_set none"
+            )
         if self.certified.enabled and self.certified.dynamics == "model" and method == "oracle":
             raise ValueError(
                 "ExperimentConfig: certified.dynamics 'model' needs a learned model; method 'oracle' has none"

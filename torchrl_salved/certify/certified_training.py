@@ -46,13 +46,16 @@ class CertifiedRegion:
         system (System): the closed loop (box ``B``, goal, unsafe set, point dynamics, ``w_bar``).
         rho (float): the level the set ``{V <= rho}`` is trained at, in cost units.
         starts (Tensor): ``[S, D]`` start states to hold inside the set.
-        near (Tensor): ``[G, D]`` centres of the near-goal samples (the demos' last states).
-        near_scale (Tensor): ``[D]`` half-width of the near-goal samples around those centres.
+        goal_states (Tensor): ``[G, D]`` states in the goal (the demos' last states there).
+        near (Tensor): ``[D]`` the centre of the near-goal samples (the mean of ``goal_states``).
+        near_scale (Tensor): ``[D]`` half-width of the near-goal box (twice the last states' extent
+            around the centre): half of the near-goal samples lie in it, half in a box 4x as wide.
     """
 
     system: System
     rho: float
     starts: torch.Tensor
+    goal_states: torch.Tensor
     near: torch.Tensor
     near_scale: torch.Tensor
 
@@ -72,8 +75,9 @@ def certified_region(
         system (System): the closed loop.
         starts (Tensor): ``[S, D]`` the demos' first states (coordinates). start_targets (Tensor):
             ``[S]`` their Monte-Carlo cost-to-go ``T(s_0)``.
-        ends (Tensor): ``[G, D]`` the demos' last states (coordinates): the near-goal centres;
-            the half-width is twice their spread per coordinate (at least 1e-3 of ``B``'s width).
+        ends (Tensor): ``[G, D]`` the demos' last states in the goal (coordinates): the near-goal
+            box is their mean +- twice their largest distance from it per coordinate (at least
+            1e-3 of ``B``'s width), so that it holds the goal's rim.
         level_factor (float): room above the starts' anchored value. Default 1.25.
         margin_weight (float): ``w`` of the anchor ``V = w T``. Default 2 (``stable``).
 
@@ -98,21 +102,28 @@ def certified_region(
     if not rho > 0:
         raise ValueError(f"certified_region: the starts' cost-to-go gives a level {rho}; it must be > 0")
     width = system.high - system.low
-    spread = ends.double().std(0) if ends.shape[0] > 1 else torch.zeros_like(width)
-    scale = torch.maximum(2 * spread, 1e-3 * width)
-    return CertifiedRegion(system, rho, starts.double(), ends.double(), scale)
+    centre = ends.double().mean(0)
+    scale = torch.maximum(2 * (ends.double() - centre).abs().amax(0), 1e-3 * width)
+    return CertifiedRegion(system, rho, starts.double(), ends.double(), centre, scale)
 
 
 def sample_region(region: CertifiedRegion, num: int, generator: torch.Generator) -> torch.Tensor:
-    """``[num, D]`` states: half uniform in ``B``, half uniform within ``near_scale`` of a random
-    near-goal centre (clipped into ``B``), in float64 on the CPU."""
+    """``[num, D]`` states in float64 on the CPU: half uniform in ``B``; the rest in equal parts
+    uniform in the near-goal box, in that box 4x as wide, and goal states jittered by a tenth of
+    the near-goal box (all clipped into ``B``)."""
     system = region.system
     low, high = system.low, system.high
-    uniform = low + torch.rand(num - num // 2, system.dim, generator=generator, dtype=torch.float64) * (high - low)
-    pick = torch.randint(region.near.shape[0], (num // 2,), generator=generator)
-    offset = (2 * torch.rand(num // 2, system.dim, generator=generator, dtype=torch.float64) - 1) * region.near_scale
-    near = torch.maximum(torch.minimum(region.near[pick] + offset, high), low)
-    return torch.cat([uniform, near])
+    near = (num - num // 2) // 3
+    wide, goal = near, num - num // 2 - 2 * near
+    uniform = low + torch.rand(num // 2, system.dim, generator=generator, dtype=torch.float64) * (high - low)
+    offset = 2 * torch.rand(near + wide + goal, system.dim, generator=generator, dtype=torch.float64) - 1
+    offset[near : near + wide] *= 4
+    offset[near + wide :] *= 0.1
+    centre = region.near.expand(near + wide, -1)
+    pick = torch.randint(region.goal_states.shape[0], (goal,), generator=generator)
+    centre = torch.cat([centre, region.goal_states[pick]])
+    close = torch.maximum(torch.minimum(centre + offset * region.near_scale, high), low)
+    return torch.cat([uniform, close])
 
 
 def _disturbances(system: System, num: int, generator: torch.Generator) -> torch.Tensor:

@@ -112,13 +112,14 @@ def pgd_counterexamples(
     w: torch.Tensor | None = None,
     steps: int = 10,
     step_size: float = 0.02,
+    disturbance_step: float | None = None,
     generator: torch.Generator | None = None,
     **score_options,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Projected sign-gradient ascent of :func:`closed_loop_score` from ``x`` ``[M, D]``.
 
-    Each step moves ``x`` by ``step_size`` times ``B``'s width and ``w`` by ``step_size`` times
-    ``2 w_bar`` in the sign of the score's gradient, then projects them into ``B`` and
+    Each step moves ``x`` by ``step_size`` times ``B``'s width and ``w`` by ``disturbance_step``
+    times ``2 w_bar`` in the sign of the score's gradient, then projects them into ``B`` and
     ``[-w_bar, w_bar]``. The weights of ``value`` and ``policy`` get no gradient.
 
     Args:
@@ -129,6 +130,8 @@ def pgd_counterexamples(
             from ``generator``.
         steps (int): ascent steps (0: score the starts only). Default 10.
         step_size (float): fraction of the box per step. Default 0.02.
+        disturbance_step (float, optional): fraction of the disturbance box per step. Default
+            ``step_size``.
         generator (torch.Generator, optional): for the default ``w``.
         **score_options: ``lam``, ``margin_weight``, ``slack``, ``exit_weight``.
 
@@ -137,6 +140,8 @@ def pgd_counterexamples(
     """
     check_int("pgd_counterexamples", "steps", steps, 0)
     check_finite("pgd_counterexamples", "step_size", step_size, minimum=0)
+    disturbance_step = step_size if disturbance_step is None else disturbance_step
+    check_finite("pgd_counterexamples", "disturbance_step", disturbance_step, minimum=0)
     low, high = system.low.to(x), system.high.to(x)
     wbar = system.disturbance.to(x)
     if w is None:
@@ -155,7 +160,7 @@ def pgd_counterexamples(
             gx, gw = torch.autograd.grad(score.sum(), (x, w))
             with torch.no_grad():
                 x = torch.maximum(torch.minimum(x + step_size * (high - low) * gx.sign(), high), low)
-                w = torch.maximum(torch.minimum(w + step_size * 2 * wbar * gw.sign(), wbar), -wbar)
+                w = torch.maximum(torch.minimum(w + disturbance_step * 2 * wbar * gw.sign(), wbar), -wbar)
         with torch.no_grad():
             score = closed_loop_score(system, value, policy, x, w, rho, **score_options).score
     finally:

@@ -605,6 +605,8 @@ def _train(cfg: ExperimentConfig, run_dir: Path, resume: bool, logger: str, task
         write_checkpoint(0)
 
     planner = make_planner(cfg, model_env, value, safe_set, rngs.planner, witness=witness)
+    if certified is not None and math.isfinite(certified.proven_level) and cfg.planner.proven_set == "terminal":
+        planner.set_proven_level(certified.proven_level)  # resumed after a proof
 
     # --- iterations: one real episode, add it, refit, log, checkpoint ---
     bar = tqdm(
@@ -637,6 +639,8 @@ def _train(cfg: ExperimentConfig, run_dir: Path, resume: bool, logger: str, task
             "violation": float(episode["next", "violation"].any() | episode["violation"].any()),
             "fallbacks": float(getattr(planner, "num_fallbacks", 0)),  # reset at episode start
         }
+        if cfg.planner.proven_set == "terminal":  # steps that took the witness's action: no plan ended proven
+            row["proven_fallbacks"] = float(planner.num_proven_fallbacks)
         row.update(refit_dynamics())
         t2 = time.perf_counter()
         if value is not None:
@@ -647,8 +651,8 @@ def _train(cfg: ExperimentConfig, run_dir: Path, resume: bool, logger: str, task
         every = cfg.certified.verify_every
         if certified is not None and every and (iteration + 1) % every == 0:
             row.update(certified.verify())
-            if math.isfinite(certified.proven_level) and callable(getattr(planner, "set_proven_level", None)):
-                planner.set_proven_level(certified.proven_level)
+            if math.isfinite(certified.proven_level) and cfg.planner.proven_set == "terminal":
+                planner.set_proven_level(certified.proven_level)  # the next episodes stay in the proven set
         t3w = time.perf_counter()
         refit_safe_set()
         t4 = time.perf_counter()
