@@ -1,0 +1,122 @@
+"""Certified SALVED in the loop: off by default (every metric and cache key unchanged), logged when
+on, checkpointed and resumed bit for bit, and refused where it cannot run."""
+
+import dataclasses
+import hashlib
+import itertools
+import json
+
+import pytest
+import torch
+
+from torchrl_salved.config import ExperimentConfig, config_to_dict, get_preset
+from torchrl_salved.harness.grid import config_hash
+from torchrl_salved.train import certified as certified_module
+from torchrl_salved.train.loop import TIME_KEYS, train
+
+CERTIFIED_KEYS = {
+    "certified_found",
+    "certified_violating",
+    "certified_starts_inside",
+    "certified_rho",
+    "certified_loss",
+}
+VERIFY_KEYS = {"certified_verified", "certified_verify_boxes"}
+
+
+def _quick(iterations=2, method="salved", **certified):
+    cfg = get_preset("quick")
+    options = dict(enabled=True, steps=5, pgd_samples=64, pgd_steps=2, buffer_size=32, verify_max_boxes=64)
+    options.update(certified)
+    return dataclasses.replace(
+        cfg,
+        train=dataclasses.replace(cfg.train, method=method, iterations=iterations, progress=False, figures=False),
+        certified=dataclasses.replace(cfg.certified, **options),
+    )
+
+
+def _columns(rows, names):
+    return json.dumps([{k: row[k] for k in names if k not in TIME_KEYS} for row in rows])
+
+
+def test_the_default_config_hashes_as_before_the_certified_options():
+    for cfg in (get_preset("fast"), ExperimentConfig()):
+        data = config_to_dict(cfg)
+        del data["certified"]
+        del data["planner"]["proven_set"]
+        text = json.dumps(data, sort_keys=True, separators=(",", ":"))
+        assert config_hash(cfg) == hashlib.sha256(text.encode()).hexdigest()
+    on = dataclasses.replace(get_preset("fast"), certified=dataclasses.replace(get_preset("fast").certified, enabled=True))
+    assert config_hash(on) != config_hash(get_preset("fast"))
+
+
+def test_a_certified_run_logs_its_search_and_the_verifier_and_leaves_the_episode_metrics_of_iteration_one(tmp_path):
+    plain = train(_quick(enabled=False), logdir=tmp_path / "plain")
+    cert = train(_quick(verify_every=1), logdir=tmp_path / "cert")
+    assert set(cert.metrics[0]) - set(plain.metrics[0]) == CERTIFIED_KEYS | VERIFY_KEYS
+    # the first episode is planned with the value of the first fit, which certified training changed
+    for row in cert.metrics:
+        assert row["certified_rho"] > 0 and 0 <= row["certified_starts_inside"] <= 1
+        assert row["certified_verified"] in (0.0, -1.0, 1.0) and row["certified_verify_boxes"] >= 1
+    state = torch.load(cert.run_dir / "checkpoint.pt", weights_only=False)
+    assert state["certified"]["buffer"]["states"].shape[0] <= 32 + 2  # capped, plus the verifier's finds
+    assert "certified" not in torch.load(plain.run_dir / "checkpoint.pt", weights_only=False)
+
+
+def test_a_certified_run_resumes_to_the_uninterrupted_metrics(tmp_path, monkeypatch):
+    cfg = _quick(iterations=3, verify_every=2)
+    full = train(cfg, logdir=tmp_path, run_name="full")
+    real = certified_module.CertifiedTraining.refit
+    count = itertools.count(1)
+
+    def killed(self, *args, **kwargs):  # killed in the certified fit after iteration 2 (fits: demos, 1, 2)
+        if next(count) == 3:
+            raise KeyboardInterrupt("killed")
+        return real(self, *args, **kwargs)
+
+    monkeypatch.setattr(certified_module.CertifiedTraining, "refit", killed)
+    with pytest.raises(KeyboardInterrupt):
+        train(cfg, logdir=tmp_path, run_name="part")
+    monkeypatch.undo()
+    resumed = train(cfg, logdir=tmp_path, run_name="part", resume=True)
+    assert _columns(resumed.metrics, full.metrics[0]) == _columns(full.metrics, full.metrics[0])
+
+
+@pytest.mark.parametrize(
+    "change, match",
+    [
+        (lambda c: dataclasses.replace(c, train=dataclasses.replace(c.train, method="saved")), "certified.enabled needs"),
+        (
+            lambda c: dataclasses.replace(c, witness=dataclasses.replace(c.witness, enabled=False)),
+            "certified.enabled needs",
+        ),
+        (
+            lambda c: dataclasses.replace(
+                c, train=dataclasses.replace(c.train, method="oracle"), certified=dataclasses.replace(c.certified, dynamics="model")
+            ),
+            "needs a learned model",
+        ),
+        (
+            lambda c: dataclasses.replace(
+                c,
+                planner=dataclasses.replace(c.planner, witness="witness", proven_set="terminal"),
+                certified=dataclasses.replace(c.certified, verify_every=0),
+            ),
+            "takes its level from the exact verifier",
+        ),
+        (lambda c: dataclasses.replace(c.certified, slack=-1.0), "slack"),
+        (lambda c: dataclasses.replace(c.certified, dynamics="learned"), "dynamics must be one of"),
+    ],
+)
+def test_impossible_certified_configs_are_refused_by_name(change, match):
+    with pytest.raises(ValueError, match=match):
+        change(_quick())
+
+
+def test_the_model_dynamics_and_the_proven_set_run_end_to_end(tmp_path):
+    cfg = _quick(dynamics="model", verify_every=1)
+    cfg = dataclasses.replace(cfg, planner=dataclasses.replace(cfg.planner, witness="witness", proven_set="terminal"))
+    result = train(cfg, logdir=tmp_path)
+    assert all("proven_fallbacks" in row and row["proven_fallbacks"] >= 0 for row in result.metrics)
+    assert all(row["certified_verified"] != 1.0 for row in result.metrics)  # quick: nothing is proven
+    assert all(row["proven_fallbacks"] == 0 for row in result.metrics)  # so no level constrains the planner
