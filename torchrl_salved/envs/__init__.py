@@ -21,7 +21,7 @@ from torchrl_salved.envs.pointbot import (
 from torchrl_salved.envs.pointbot_task import pointbot_task
 from torchrl_salved.envs.registry import get_task, register_task, task_names
 from torchrl_salved.envs.render import draw_task
-from torchrl_salved.envs.task import Task, load_demos, task_env
+from torchrl_salved.envs.task import StateCoordinates, Task, load_demos, task_env
 from torchrl_salved.envs.teacher import LQRTeacher, collect_demonstrations
 
 __all__ = [
@@ -31,6 +31,7 @@ __all__ = [
     "PendulumDynamicsEnv",
     "PendulumTeacher",
     "START_STATES",
+    "StateCoordinates",
     "TASK_NAMES",
     "Task",
     "PointBotEnv",

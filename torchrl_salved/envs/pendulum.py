@@ -28,7 +28,7 @@ from torchrl.envs import EnvBase
 
 from torchrl_salved.envs.pointbot import TENSOR_STEP_KEYS, StepTensors
 from torchrl_salved.envs.stateless import reset_state, seeded_generator, set_task_specs
-from torchrl_salved.envs.task import Task, task_env
+from torchrl_salved.envs.task import StateCoordinates, Task, task_env
 from torchrl_salved.envs.teacher import accepted_rollouts, lqr_gains
 from torchrl_salved.validation import check_finite, check_int
 
@@ -44,6 +44,8 @@ __all__ = [
     "in_goal",
     "pendulum_task",
     "step_cost",
+    "to_coordinates",
+    "to_states",
     "violation",
 ]
 
@@ -74,6 +76,22 @@ def in_goal(states: torch.Tensor) -> torch.Tensor:
         tensor([ True, False, False])
     """
     return (angle(states).abs() < GOAL_ANGLE) & (states[..., 2].abs() < GOAL_SPEED)
+
+
+def to_coordinates(states: torch.Tensor) -> torch.Tensor:
+    """``[*B, 3] -> [*B, 2]``: ``(theta, theta_dot)`` of observations ``(cos, sin, theta_dot)``."""
+    return torch.stack([angle(states), states[..., 2]], -1)
+
+
+def to_states(coordinates: torch.Tensor) -> torch.Tensor:
+    """``[*B, 2] -> [*B, 3]``: the observations ``(cos theta, sin theta, theta_dot)`` of ``(theta, theta_dot)``.
+
+    Examples:
+        >>> to_coordinates(to_states(torch.tensor([[0.5, -2.0]])))
+        tensor([[ 0.5000, -2.0000]])
+    """
+    theta = coordinates[..., 0]
+    return torch.stack([torch.cos(theta), torch.sin(theta), coordinates[..., 1]], -1)
 
 
 def step_cost(states: torch.Tensor) -> torch.Tensor:
@@ -347,8 +365,16 @@ def pendulum_task(*, max_steps: int = 100):
         oracle_env=oracle_env,
         outcome=_outcome,
         draw=draw,
-        plot_coordinates=lambda states: torch.stack([angle(states), states[..., 2]], -1),
-        plot_states=lambda plane: torch.stack([torch.cos(plane[..., 0]), torch.sin(plane[..., 0]), plane[..., 1]], -1),
+        plot_coordinates=to_coordinates,
+        plot_states=to_states,
         plot_labels=("angle theta (rad, 0 upright)", "angular speed (rad/s)"),
+        # a box of (cos, sin, theta_dot) leaves the circle: the certificate samples (theta, theta_dot)
+        state_coordinates=StateCoordinates(
+            name="(theta, theta_dot)",
+            to_coordinates=to_coordinates,
+            to_states=to_states,
+            low=torch.tensor([-math.pi, -MAX_SPEED]),
+            high=torch.tensor([math.pi, MAX_SPEED]),
+        ),
     )
     return task

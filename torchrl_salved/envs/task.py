@@ -24,6 +24,7 @@ from torchrl.envs import Compose, EnvBase, RenameTransform, StepCounter, Transfo
 
 __all__ = [
     "MASK_KEY",
+    "StateCoordinates",
     "Task",
     "TaskOutcome",
     "check_demos",
@@ -41,6 +42,67 @@ their states' spread."""
 MASK_KEY = "mask"
 """The key of padded demos ``[N, T]``: bool, the step is part of its demo (TorchRL's
 ``split_trajectories`` name); steps after a demo's end are padding, dropped by the buffer."""
+
+
+@dataclass(frozen=True, eq=False)
+class StateCoordinates:
+    """Coordinates ``z [*B, D_z]`` in which a task's valid states fill a box, and the maps to and from
+    its observations ``s [*B, D]`` (Pendulum: ``z = (theta, theta_dot)``, ``s = (cos, sin, theta_dot)``:
+    a uniform box of observations would leave the circle).
+
+    The sampled certificate's region is the padded box of the demos' ``z``, clipped to
+    ``[low, high]``; its states are uniform in ``z``, mapped to observations by :attr:`to_states`.
+
+    Args:
+        name (str): the coordinates, for reports (``"(theta, theta_dot)"``).
+        to_coordinates (callable): ``s [*B, D] -> z [*B, D_z]``.
+        to_states (callable): ``z [*B, D_z] -> s [*B, D]``, a right inverse of ``to_coordinates``
+            on ``[low, high]``.
+        low, high (Tensor): ``[D_z]`` the box of valid coordinates (``-inf`` / ``inf`` where a
+            component is unbounded); the region is clipped to it.
+
+    Raises:
+        ValueError: naming the field, for a non-callable map or bounds that are not ``[D_z]`` with
+            ``low < high``.
+
+    Examples:
+        >>> polar = StateCoordinates("(theta,)", lambda s: torch.atan2(s[..., 1:], s[..., :1]),
+        ...                          lambda z: torch.cat([z.cos(), z.sin()], -1),
+        ...                          low=torch.tensor([-math.pi]), high=torch.tensor([math.pi]))
+        >>> polar.to_states(torch.zeros(3, 1)).shape, polar.dim
+        (torch.Size([3, 2]), 1)
+    """
+
+    name: str
+    to_coordinates: Fn
+    to_states: Fn
+    low: torch.Tensor
+    high: torch.Tensor
+
+    def __post_init__(self):
+        owner = f"StateCoordinates {self.name!r}"
+        if not isinstance(self.name, str) or not self.name:
+            raise ValueError(f"StateCoordinates: name must be a non-empty str, got {self.name!r}")
+        for field_name in ("to_coordinates", "to_states"):
+            if not callable(getattr(self, field_name)):
+                raise ValueError(f"{owner}: {field_name} must be a callable, got {getattr(self, field_name)!r}")
+        low, high = self.low, self.high
+        if (
+            not isinstance(low, torch.Tensor)
+            or not isinstance(high, torch.Tensor)
+            or low.ndim != 1
+            or low.shape != high.shape
+            or bool(torch.isnan(low).any() | torch.isnan(high).any())
+            or not bool((low < high).all())
+        ):
+            raise ValueError(
+                f"{owner}: low and high must be tensors [D_z] without NaN and with low < high, got {low!r} and {high!r}"
+            )
+
+    @property
+    def dim(self) -> int:
+        """``D_z``."""
+        return int(self.low.numel())
 
 
 @dataclass(frozen=True, eq=False)
@@ -98,6 +160,9 @@ class Task:
         plot_states (callable, optional): ``[*B, 2] -> [*B, D]``, states on that plane for
             the value heat map. Default none: no value figure.
         plot_labels (tuple of str): the axis labels. Default ``("x", "y")``.
+        state_coordinates (StateCoordinates, optional): coordinates in which the valid states
+            fill a box (the sampled certificate samples its region there). Default none: the
+            observations themselves, within ``observation_low`` / ``observation_high``.
 
     Raises:
         ValueError: naming the field, for a missing or non-callable function, functions that
@@ -127,6 +192,7 @@ class Task:
     plot_coordinates: Fn | None = None
     plot_states: Fn | None = None
     plot_labels: tuple[str, str] = ("x", "y")
+    state_coordinates: StateCoordinates | None = None
 
     def __post_init__(self):
         owner = f"Task {self.name!r}"
@@ -211,6 +277,35 @@ class Task:
                 raise ValueError(f"{owner}: step_cost must return floats, got {out.dtype}")
         if not bool(self.in_goal(eq.float()[None])[0]):
             raise ValueError(f"{owner}: equilibrium {eq.tolist()} is not in the goal set (in_goal is False there)")
+        self._check_coordinates(probe)
+
+    def _check_coordinates(self, probe: torch.Tensor) -> None:
+        """Refuse :attr:`state_coordinates` that are not a :class:`StateCoordinates` mapping
+        ``[2, D]`` to ``[2, D_z]`` and back."""
+        coords, owner, dim = self.state_coordinates, f"Task {self.name!r}", self.observation_dim
+        if coords is None:
+            return
+        if not isinstance(coords, StateCoordinates):
+            raise ValueError(f"{owner}: state_coordinates must be None or a StateCoordinates, got {coords!r}")
+        z = coords.to_coordinates(probe)
+        if not isinstance(z, torch.Tensor) or z.shape != (2, coords.dim):
+            shape = tuple(z.shape) if isinstance(z, torch.Tensor) else type(z).__name__
+            raise ValueError(
+                f"{owner}: state_coordinates.to_coordinates must map [*B, {dim}] to [*B, {coords.dim}] (D_z, the "
+                f"size of low and high); [2, {dim}] gave {shape}"
+            )
+        back = coords.to_states(z)
+        if not isinstance(back, torch.Tensor) or back.shape != (2, dim):
+            shape = tuple(back.shape) if isinstance(back, torch.Tensor) else type(back).__name__
+            raise ValueError(
+                f"{owner}: state_coordinates.to_states must map [*B, {coords.dim}] to [*B, {dim}]; "
+                f"[2, {coords.dim}] gave {shape}"
+            )
+        if not torch.allclose(back.float(), probe, atol=1e-5):
+            raise ValueError(
+                f"{owner}: state_coordinates.to_states(to_coordinates(equilibrium)) gave {back[0].tolist()}, not the "
+                f"equilibrium {probe[0].tolist()}: the two maps must invert each other"
+            )
 
     @property
     def action_dim(self) -> int:
