@@ -13,7 +13,7 @@ from torchrl_salved.certify.exact_run import exact_section, model_section, run_w
 from torchrl_salved.certify.figure import plot_certificate
 from torchrl_salved.certify.model_system import MODEL_MODES, model_system
 from torchrl_salved.certify.quadratic import QuadraticValue, discrete_lyapunov, saturation_level
-from torchrl_salved.certify.region import region_from_states, sample_states
+from torchrl_salved.certify.region import region_from_states, sample_states, task_region
 from torchrl_salved.certify.report import Certificate, ClosedLoopCheck, format_table
 from torchrl_salved.certify.run import (
     RunCertificate,
@@ -64,6 +64,7 @@ __all__ = [
     "sampled_bound",
     "saturation_level",
     "system_for_task",
+    "task_region",
     "verified_level",
     "verify_level",
 ]

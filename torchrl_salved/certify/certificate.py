@@ -11,8 +11,9 @@ tests the decrease condition
 
     ``d(x) = E[V(x')] - lambda V(x) + m(x) <= 0``
 
-(``lambda`` ``lam``; ``m(x) = w c(x)`` with ``c(x) = 1[||x - goal|| > goal_radius]`` the step
-cost of SPEC §1 and ``w`` ``margin_weight``, or no margin). It reports:
+(``lambda`` ``lam``; ``m(x) = w c(x)`` with ``c(x) = 1[x not in G]`` the sparse step cost and
+``w`` ``margin_weight``, or no margin; the goal set ``G`` is a task's ``in_goal``, by default
+Pointbot's ball ``||x - goal|| <= goal_radius``, SPEC §1). It reports:
 
 - the fraction of sampled states where the condition holds;
 - the verified level ``c*``: the largest level such that every state of the *selection*
@@ -28,10 +29,10 @@ With ``P > 1`` draws of ``x'`` per state the condition uses their mean ``E[V(x')
 (``draws="mean"``, a claim about the expected decrease, e.g. under process noise) or their
 largest ``V(x')`` (``draws="worst"``, a claim for every draw, e.g. every ensemble member).
 
-States inside the goal set (``||x - goal|| <= goal_radius``) are exempt: they never count as
+States inside the goal set ``G`` are exempt: they never count as
 failures for ``c*``, the bound or the failing states, because near the goal a stochastic
-closed loop cannot decrease ``V`` strictly (the goal set is where the task is done; SPEC §1's
-step cost is zero there). They are still counted, as failing or not, in
+closed loop cannot decrease ``V`` strictly (the goal set is where the task is done; its step
+cost is zero there). They are still counted, as failing or not, in
 :attr:`Certificate.fraction <torchrl_salved.certify.Certificate.fraction>`.
 
 :func:`~torchrl_salved.certify.closed_loop_check` completes the picture on the true task: from
@@ -73,6 +74,7 @@ def certificate_from_step(
     draws: str = "mean",
     validation: tuple[torch.Tensor, torch.Tensor] | None = None,
     name: str = "value",
+    in_goal: Callable | None = None,
 ) -> Certificate:
     """The certificate of ``value`` from sampled states and their closed-loop successors.
 
@@ -83,7 +85,7 @@ def certificate_from_step(
         value (callable): ``V``, ``[*B, D_obs] -> [*B, 1]``.
         states (Tensor): ``[N, D_obs]`` states sampled uniformly from the region (selection).
         next_states (Tensor): ``[N, P, D_obs]`` their successors (:func:`~torchrl_salved.certify.closed_loop_step`).
-        lam, margin, margin_weight, goal, goal_radius, draws: the condition, see
+        lam, margin, margin_weight, goal, goal_radius, draws, in_goal: the condition, see
             :func:`~torchrl_salved.certify.decrease_margin`.
         delta (float): confidence parameter of the bound. Default 0.05.
         level (float, optional): certify this level (e.g. the learned ``l_s``) instead of the
@@ -108,13 +110,12 @@ def certificate_from_step(
         (1.0, 0, 9.0, 2, 0.9986)
     """
     check_float("certificate_from_step", "delta", delta, 0, 1, low_open=True, high_open=True)
-    condition = dict(
-        lam=lam, margin=margin, margin_weight=margin_weight, goal=goal, goal_radius=goal_radius, draws=draws
-    )
+    goal_set = dict(goal=goal, goal_radius=goal_radius, in_goal=in_goal)
+    condition = dict(lam=lam, margin=margin, margin_weight=margin_weight, draws=draws, **goal_set)
     d, v_x = decrease_margin(value, states, next_states, **condition)
     num = states.shape[0]
     holds = d <= 0  # NaN fails
-    exempt = in_goal_set(states, goal, goal_radius)
+    exempt = in_goal_set(states, **goal_set)
     fails = ~holds & ~exempt
     if level is None:
         c_star = verified_level(v_x, fails)
@@ -123,7 +124,7 @@ def certificate_from_step(
     if validation is not None:  # the level is fixed: count on the fresh sample
         val_states, val_next = validation
         d_val, v_val = decrease_margin(value, val_states, val_next, **condition)
-        fails_val = ~(d_val <= 0) & ~in_goal_set(val_states, goal, goal_radius)
+        fails_val = ~(d_val <= 0) & ~in_goal_set(val_states, **goal_set)
     else:
         v_val, fails_val = v_x, fails
     num_val = v_val.shape[0]
@@ -185,6 +186,9 @@ def certify_values(
     exclude_obstacles: bool = True,
     goal: torch.Tensor | None = None,
     goal_radius: float = GOAL_RADIUS,
+    in_goal: Callable | None = None,
+    unsafe: Callable | None = None,
+    to_states: Callable | None = None,
     chunk_size: int | None = None,
     generator: torch.Generator | None = None,
     action_key="action",
@@ -203,8 +207,9 @@ def certify_values(
         controller: one controller for all values, or a Mapping with the same names (e.g. each
             value's own planner). See :func:`~torchrl_salved.certify.closed_loop_step`.
         env (EnvBase): the dynamics, see :func:`~torchrl_salved.certify.closed_loop_step`.
-        region (Tensor, optional): ``[2, D_obs]`` box to sample from; required unless
-            ``states`` is given (e.g. :func:`~torchrl_salved.certify.region_from_states` of the demos' states).
+        region (Tensor, optional): ``[2, D_z]`` box to sample from; required unless
+            ``states`` is given (e.g. :func:`~torchrl_salved.certify.task_region` of the demos'
+            states); in observations (``D_z = D_obs``) unless ``to_states`` maps it.
         states (Tensor, optional): ``[N, D_obs]`` states to test instead of uniform samples
             (a grid, say); the bound then assumes they are i.i.d. uniform.
         num_samples (int): ``N`` drawn from ``region``: the selection sample. Default 4096.
@@ -217,13 +222,21 @@ def certify_values(
             dynamics; use a multiple of the ensemble size for a model env).
         draws (str): ``"mean"`` (``E[V(x')]``, default) or ``"worst"`` (the condition for
             every draw), see :func:`~torchrl_salved.certify.decrease_margin`.
-        lam, margin, margin_weight, goal, goal_radius: the condition (:func:`~torchrl_salved.certify.decrease_margin`).
-            Defaults ``1.0``, ``"cost"``, ``1.0``: SPEC §7's ``V(x') - V(x) <= -c(x)``.
+        lam, margin, margin_weight, goal, goal_radius, in_goal: the condition
+            (:func:`~torchrl_salved.certify.decrease_margin`). Defaults ``1.0``, ``"cost"``, ``1.0``
+            and Pointbot's goal ball: SPEC §7's ``V(x') - V(x) <= -c(x)``; pass a task's
+            ``in_goal`` for its goal set.
         delta (float): confidence parameter of the bound. Default 0.05.
         levels (Mapping[str, float], optional): per name, a level to certify instead of ``c*``.
-        exclude_obstacles (bool): drop sampled states inside an obstacle of the task (the env's
-            or its ``task``'s ``in_obstacle``): the real robot is stuck there, so no value can
-            decrease; ``N`` counts the states kept. Default True.
+        exclude_obstacles (bool): drop sampled states that break the constraint (``unsafe``):
+            a certified set holds no unsafe state (SPEC §11), and Pointbot's robot is stuck in an
+            obstacle, where no value can decrease; ``N`` counts the states kept. Default True.
+        unsafe (callable, optional): the constraint test ``[N, D_obs] -> bool [N]`` (a task's
+            :attr:`~torchrl_salved.envs.Task.violation`); it also gives the controller's input
+            ``"violation"``. Default the env's (or its ``task``'s) ``in_obstacle``, if any.
+        to_states (callable, optional): ``[N, D_z] -> [N, D_obs]``, the observations of the
+            region's coordinates (:attr:`~torchrl_salved.envs.StateCoordinates.to_states`).
+            Default none: the region is of observations.
         chunk_size (int, optional): states per controller call. Default all at once.
         generator (torch.Generator, optional): source of the samples. Default torch's global one.
         action_key (NestedKey): the controller's output key. Default ``"action"``.
@@ -249,11 +262,16 @@ def certify_values(
     """
     if not isinstance(values, Mapping) or not values:
         raise ValueError(f"certify_values: values must be a non-empty mapping name -> V, got {values!r}")
-    check_condition("certify_values", lam, margin, margin_weight, goal_radius, draws)
+    check_condition("certify_values", lam, margin, margin_weight, goal_radius, draws, in_goal)
     if validation_samples is not None:
         check_int("certify_values", "validation_samples", validation_samples)
+    for arg, fn in (("unsafe", unsafe), ("to_states", to_states)):
+        if fn is not None and not callable(fn):
+            raise ValueError(f"certify_values: {arg} must be None or a callable on states [N, D], got {fn!r}")
     device = env.device if env.device is not None else torch.device("cpu")
-    in_obstacle = task_in_obstacle(env) if exclude_obstacles else None
+    if unsafe is None:
+        unsafe = task_in_obstacle(env)
+    in_obstacle = unsafe if exclude_obstacles else None
 
     def prepare(given, count, what):
         if given is None:
@@ -262,14 +280,14 @@ def certify_values(
                     "certify_values: pass a region [2, D_obs] (e.g. region_from_states of the "
                     "demos' states) or the states to test"
                 )
-            given = sample_states(region, count, generator=generator, device=device)
+            given = sample_states(region, count, generator=generator, device=device, to_states=to_states)
         elif not isinstance(given, torch.Tensor) or given.ndim != 2:
             raise ValueError(f"certify_values: {what} must be [N, D_obs], got {getattr(given, 'shape', given)!r}")
         given = given.to(device)
         if in_obstacle is not None:
             given = given[~in_obstacle(given)]
         if given.shape[0] == 0:
-            raise ValueError(f"certify_values: no state left in {what} (all inside obstacles?); widen the region")
+            raise ValueError(f"certify_values: no state left in {what} (all unsafe?); widen the region")
         return given
 
     states = prepare(states, num_samples, "states")  # selection first, then the fresh validation draw
@@ -285,7 +303,7 @@ def certify_values(
     for name, value in values.items():  # a loop over values (a few), each one fully batched
         pi = controllers[name]
         if id(pi) not in successors:
-            step = dict(num_draws=num_draws, chunk_size=chunk_size, action_key=action_key)
+            step = dict(num_draws=num_draws, chunk_size=chunk_size, action_key=action_key, unsafe=unsafe)
             successors[id(pi)] = (
                 closed_loop_step(pi, env, states, **step),
                 None if val_states is None else closed_loop_step(pi, env, val_states, **step),
@@ -303,6 +321,7 @@ def certify_values(
             level=level,
             goal=goal,
             goal_radius=goal_radius,
+            in_goal=in_goal,
             draws=draws,
             validation=None if val_states is None else (val_states, val_next),
             name=name,

@@ -90,6 +90,7 @@ def _check_before_computing(parser, run_dirs, options: dict, level: str | None, 
                 device=device,
                 exact=options["exact"],
                 exact_model=options["exact_model"],
+                dynamics=options["dynamics"],
             )
             RunFolder.lock_existing(run_dir, owner="certify_run").release()  # in use now: refused now
         except RunRefused as err:
@@ -129,15 +130,11 @@ def main(argv=None) -> int:
             print(f"{parser.prog}: error: {run_dir}: {err}", file=sys.stderr)
             return 1
         report = result.report
-        if result.certificate is None:  # the exact certificate alone
-            print(f"{run_dir}: {report['method']} on {report['task']}, iteration {report['iteration']}")
-            print(_exact_line(report["exact"]))
-            print(f"  wrote {REPORT}" + "".join(f"; {n}" for n in report["notes"]))
-            continue
         cert, check = report["certificate"], report["closed_loop"]
         print(f"{run_dir}: {report['method']} on {report['task']}, iteration {report['iteration']}")
+        on_model = " on the learned model" if report["options"]["dynamics"] == "model" else ""
         print(
-            f"  decrease holds on {cert['fraction']:.3f} of {cert['num_samples']} states "
+            f"  decrease holds on {cert['fraction']:.3f} of {cert['num_samples']} states{on_model} "
             f"({cert['num_failures']} failures outside the goal); c* = {cert['c_star']}"
         )
         print(

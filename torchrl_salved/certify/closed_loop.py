@@ -75,10 +75,11 @@ def task_in_obstacle(env) -> Callable | None:
     return None
 
 
-def _state_td(env, states: torch.Tensor) -> TensorDict:
-    """A TensorDict ``[N]`` at ``states``, as a stateless env's reset would write it."""
+def _state_td(env, states: torch.Tensor, unsafe: Callable | None = None) -> TensorDict:
+    """A TensorDict ``[N]`` at ``states``, as a stateless env's reset would write it (``"violation"``
+    from ``unsafe``, else the env's ``in_obstacle``)."""
     batch = states.shape[:-1]
-    in_obstacle = task_in_obstacle(env)
+    in_obstacle = task_in_obstacle(env) if unsafe is None else unsafe
     false = torch.zeros((*batch, 1), dtype=torch.bool, device=states.device)
     violation = false.clone() if in_obstacle is None else in_obstacle(states)[..., None]
     return TensorDict(
@@ -114,6 +115,7 @@ def closed_loop_step(
     num_draws: int = 1,
     chunk_size: int | None = None,
     action_key="action",
+    unsafe: Callable | None = None,
 ) -> torch.Tensor:
     """One closed-loop step ``x' ~ f(x, pi(x))`` from every state, ``num_draws`` times.
 
@@ -132,12 +134,14 @@ def closed_loop_step(
             ``action_key`` (a :class:`~torchrl_salved.planners.SafeCEMPlanner`, a
             :class:`LinearFeedback`), or a callable returning the action tensor ``[N, D_act]``.
         env (EnvBase): stateless, not batch-locked dynamics: the true task
-            (:class:`~torchrl_salved.envs.PointBotEnv`) or a learned model
+            (:class:`~torchrl_salved.envs.PointBotEnv`, a task's ``oracle_env``) or a learned model
             (:class:`~torchrl_salved.models.EnsembleModelEnv`).
         states (Tensor): ``[N, D_obs]`` states ``x``.
         num_draws (int): ``P``, next-state draws per state. Default 1.
         chunk_size (int, optional): states per controller call. Default all at once.
         action_key (NestedKey): the controller's output key. Default ``"action"``.
+        unsafe (callable, optional): the constraint test ``[N, D_obs] -> bool [N]`` that writes the
+            input's ``"violation"``. Default the env's (or its task's) ``in_obstacle``, else False.
 
     Returns:
         Tensor ``[N, P, D_obs]``: the next states.
@@ -161,7 +165,7 @@ def closed_loop_step(
     device = env.device if env.device is not None else states.device
     states = states.to(device)
     num = states.shape[0]
-    td = _state_td(env, states)  # [N]
+    td = _state_td(env, states, unsafe)  # [N]
     if chunk_size is None or chunk_size >= num:
         actions = _act(controller, td.clone(), action_key)  # [N, D_act]
     else:  # a loop over memory-sized chunks, each one batched planning call
@@ -189,6 +193,7 @@ def closed_loop_check(
     tolerance: float = 0.0,
     goal: torch.Tensor | None = None,
     goal_radius: float = GOAL_RADIUS,
+    in_goal: Callable | None = None,
     action_key="action",
     name: str = "value",
 ) -> ClosedLoopCheck:
@@ -201,12 +206,16 @@ def closed_loop_check(
         value (callable): ``V``, ``[*B, D_obs] -> [*B, 1]``.
         controller: see :func:`closed_loop_step`.
         env (EnvBase): the true task, e.g. :class:`~torchrl_salved.envs.PointBotEnv` (its start
-            distribution and its generator give the starts and the noise).
+            distribution and its generator give the starts and the noise): a not batch-locked
+            env, or one of batch size ``[M]`` (TorchRL's ``SerialEnv`` of a stateful env), reset
+            to its own starts.
         num_starts (int): ``M``. Default 16. Ignored when ``starts`` is given.
         steps (int, optional): ``T``. Default the env's ``max_steps`` (100, SPEC §1).
         starts (Tensor, optional): ``[M, D_obs]`` start states instead of the env's reset.
         tolerance (float): slack of the monotone test. Default 0.
-        goal, goal_radius: the goal set (exempt steps). Defaults the origin and 1.0 (SPEC §1).
+        goal, goal_radius: the goal ball (exempt steps). Defaults the origin and 1.0 (SPEC §1).
+        in_goal (callable, optional): the goal set ``[*B, D_obs] -> bool [*B]`` instead (a task's
+            :attr:`~torchrl_salved.envs.Task.in_goal`).
         action_key (NestedKey): the controller's output key. Default ``"action"``.
         name (str): label. Default ``"value"``.
 
@@ -229,9 +238,18 @@ def closed_loop_check(
         steps = int(getattr(env, "max_steps", 100))
     check_int("closed_loop_check", "steps", steps)
     check_float("closed_loop_check", "tolerance", tolerance, 0.0)
+    if in_goal is not None and not callable(in_goal):
+        raise ValueError(
+            f"closed_loop_check: in_goal must be None or a callable [*B, D_obs] -> bool [*B], got {in_goal!r}"
+        )
     device = env.device if env.device is not None else torch.device("cpu")
     if starts is None:
         check_int("closed_loop_check", "num_starts", num_starts)
+        if env.batch_locked and tuple(env.batch_size) != (num_starts,):
+            raise ValueError(
+                f"closed_loop_check: a batch-locked env must have batch size [num_starts] = [{num_starts}], got "
+                f"{list(env.batch_size)}; batch a stateful env with torchrl's SerialEnv(num_starts, make_env)"
+            )
         td = env.reset(TensorDict(batch_size=[num_starts], device=device))
     else:
         if not isinstance(starts, torch.Tensor) or starts.ndim != 2:
@@ -254,8 +272,8 @@ def closed_loop_check(
         td = step_mdp(td, keep_other=False)
     obs = torch.stack(observations, 1)  # [M, T + 1, D]
     v = state_values(value, obs)  # [M, T + 1]
-    in_goal = in_goal_set(obs, goal, goal_radius)  # [M, T + 1]
-    exempt = in_goal[:, :-1]  # the step starts in the goal
+    inside = in_goal_set(obs, goal, goal_radius, in_goal)  # [M, T + 1]
+    exempt = inside[:, :-1]  # the step starts in the goal
     decreasing = (v[:, 1:] <= v[:, :-1] + tolerance) | exempt  # [M, T]; NaN never decreases
     counted = (~exempt).sum()
     step_fraction = float(((v[:, 1:] <= v[:, :-1] + tolerance) & ~exempt).sum() / counted) if counted else math.nan
@@ -266,8 +284,8 @@ def closed_loop_check(
         tolerance=float(tolerance),
         monotone_fraction=float(decreasing.all(1).float().mean()),
         step_decrease_fraction=step_fraction,
-        goal_fraction=float(in_goal.any(1).float().mean()),
-        success_fraction=float(in_goal[:, -1].float().mean()),
+        goal_fraction=float(inside.any(1).float().mean()),
+        success_fraction=float(inside[:, -1].float().mean()),
         violation_fraction=float(torch.stack(violations, 1).reshape(num, -1).any(1).float().mean()),
         mean_cost=float(torch.stack(costs, 1).reshape(num, -1).sum(1).mean()),
         observations=obs,

@@ -4,6 +4,8 @@ and their closed-loop successors (the condition itself: :mod:`torchrl_salved.mod
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 from tensordict import TensorDictBase
 
@@ -32,18 +34,37 @@ def state_values(value, states: torch.Tensor) -> torch.Tensor:
     return out.reshape(batch).detach()
 
 
-def in_goal_set(states: torch.Tensor, goal: torch.Tensor | None, goal_radius: float) -> torch.Tensor:
-    """``||x - goal|| <= goal_radius`` ``[*B, D_obs] -> bool [*B]`` (``goal`` None: the origin); exempt states."""
+def in_goal_set(
+    states: torch.Tensor,
+    goal: torch.Tensor | None,
+    goal_radius: float,
+    in_goal: Callable[[torch.Tensor], torch.Tensor] | None = None,
+) -> torch.Tensor:
+    """The goal set ``G`` ``[*B, D_obs] -> bool [*B]``: the exempt states.
+
+    ``in_goal(states)`` when given (a task's :attr:`~torchrl_salved.envs.Task.in_goal`), else the
+    ball ``||x - goal|| <= goal_radius`` (``goal`` None: the origin).
+    """
+    if in_goal is not None:
+        inside = in_goal(states)
+        if not isinstance(inside, torch.Tensor) or inside.dtype != torch.bool or inside.shape != states.shape[:-1]:
+            shape = (tuple(inside.shape), inside.dtype) if isinstance(inside, torch.Tensor) else type(inside).__name__
+            raise ValueError(
+                f"certify: in_goal must map states {tuple(states.shape)} to bool {tuple(states.shape[:-1])}, got {shape}"
+            )
+        return inside
     e = states if goal is None else states - goal.to(states.device)
     return torch.linalg.vector_norm(e, dim=-1) <= goal_radius
 
 
-def check_condition(owner: str, lam, margin, margin_weight, goal_radius, draws="mean") -> None:
+def check_condition(owner: str, lam, margin, margin_weight, goal_radius, draws="mean", in_goal=None) -> None:
     """Refuse options of the condition (:func:`decrease_margin`) out of range, naming ``owner``."""
     for name, val in (("lam", lam), ("margin_weight", margin_weight), ("goal_radius", goal_radius)):
         check_finite(owner, name, val, minimum=0)
     check_margin(owner, margin, STATE_MARGINS, allow_callable=True)
     check_choice(owner, "draws", draws, DRAWS)
+    if in_goal is not None and not callable(in_goal):
+        raise ValueError(f"{owner}: in_goal must be None or a callable [*B, D_obs] -> bool [*B], got {in_goal!r}")
 
 
 @torch.no_grad()
@@ -58,6 +79,7 @@ def decrease_margin(
     goal: torch.Tensor | None = None,
     goal_radius: float = GOAL_RADIUS,
     draws: str = "mean",
+    in_goal: Callable[[torch.Tensor], torch.Tensor] | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The decrease margin ``d(x) = E[V(x')] - lambda V(x) + m(x)``; the condition holds where ``d <= 0``.
 
@@ -71,14 +93,17 @@ def decrease_margin(
         next_states (Tensor): ``[N, P, D_obs]`` draws of ``x'`` (from :func:`~torchrl_salved.certify.closed_loop_step`);
             ``E[V(x')]`` is their mean ``V``. ``[N, D_obs]`` is read as ``P = 1``.
         lam (float): ``lambda``, contraction. Default 1.0 (SPEC §7's cost-decrease form).
-        margin (str or callable): ``"cost"`` (``m = w 1[||x - goal|| > goal_radius]``),
+        margin (str or callable): ``"cost"`` (``m = w 1[x not in G]``, the goal set ``G`` below),
             ``"none"``, or a callable ``[N, D_obs] -> [N]`` (then ``m = w * margin(x)``).
             Default ``"cost"`` (SPEC §7).
         margin_weight (float): ``w``. Default 1.0 (one cost unit per step, SPEC §7).
-        goal (Tensor, optional): ``[D_obs]``. Default the origin (SPEC §1).
-        goal_radius (float): Default 1.0 (SPEC §1).
+        goal (Tensor, optional): ``[D_obs]``, the centre of the goal ball. Default the origin (SPEC §1).
+        goal_radius (float): its radius. Default 1.0 (SPEC §1).
         draws (str): ``"mean"`` (``E[V(x')]`` over the draws, default) or ``"worst"`` (their
             largest ``V(x')``: the condition for every draw).
+        in_goal (callable, optional): the goal set ``G``, ``[N, D_obs] -> bool [N]`` (a task's
+            :attr:`~torchrl_salved.envs.Task.in_goal`). Default none: the ball ``||x - goal|| <=
+            goal_radius``.
 
     Returns:
         ``(d, v_x)``: Tensors ``[N]``, the decrease margin (NaN where ``V`` is not finite) and
@@ -93,7 +118,7 @@ def decrease_margin(
         >>> d, v_x  # 1 - 4 + 1 (outside the goal)
         (tensor([-2.]), tensor([4.]))
     """
-    check_condition("decrease_margin", lam, margin, margin_weight, goal_radius, draws)
+    check_condition("decrease_margin", lam, margin, margin_weight, goal_radius, draws, in_goal)
     if next_states.ndim == states.ndim:
         next_states = next_states.unsqueeze(-2)
     if states.ndim != 2 or next_states.shape[0] != states.shape[0] or next_states.shape[-1] != states.shape[-1]:
@@ -104,6 +129,9 @@ def decrease_margin(
     v_x = state_values(value, states)  # [N]
     v_all = state_values(value, next_states)  # [N, P]
     v_next = v_all.mean(-1) if draws == "mean" else v_all.amax(-1)  # [N]; amax propagates NaN
-    m = state_margin(margin, states, goal=goal, goal_radius=goal_radius)  # [N]
+    if in_goal is not None and margin == "cost":  # the task's goal set: c(x) = 1 outside it
+        m = (~in_goal_set(states, goal, goal_radius, in_goal)).to(states.dtype)  # [N]
+    else:
+        m = state_margin(margin, states, goal=goal, goal_radius=goal_radius)  # [N]
     d = decrease_residual(v_next, v_x, m, lam=lam, weight=margin_weight)
     return d, v_x

@@ -10,19 +10,24 @@ ensemble, the safe set and the run's planner as the training loop does
   (:class:`~torchrl_salved.certify.ClosedLoopCheck`);
 - ``certificate.csv``: one row appended per call (the run's certificate metrics line);
 - ``certificate.png``: a heat map of the decrease margin ``E[V(x')] - lambda V(x) + m(x)`` over
-  ``(x, y)`` at zero velocity, with the verified level set ``{V <= c*}`` and the obstacles
-  (:func:`~torchrl_salved.certify.plot_certificate`; skipped, with a note in the JSON, when
-  matplotlib is missing);
-- ``certificate_failures.pt``: the failing states ``[F, 4]``, to plot or to train on.
+  the task's plot plane (Pointbot: ``(x, y)`` at zero velocity), with the verified level set
+  ``{V <= c*}`` and the task's map (:func:`~torchrl_salved.certify.plot_certificate`; skipped, with
+  a note in the JSON, when matplotlib is missing or the task has no ``plot_states``);
+- ``certificate_failures.pt``: the failing states ``[F, D_obs]``, to plot or to train on.
 
 While it writes, it holds the run folder's lock (:meth:`~torchrl_salved.run_dir.RunFolder.lock_existing`):
 a folder a training run still holds is refused ("in use by pid N") untouched, and a training
 run cannot start on the folder meanwhile. Files are replaced atomically.
 
-By default the controller is the run's own planner (its model, value, safe set and planner
-config; ``--num-candidates``/``--num-particles`` shrink it), the one-step dynamics is the true
-task (``--dynamics model`` uses the learned model, averaged over ``--num-draws`` successors), and the
-region is the bounding box of the demos' states, padded.
+Any :class:`~torchrl_salved.envs.Task` gets it. By default the controller is the run's own planner
+(its model, value, safe set and planner config; ``--num-candidates``/``--num-particles`` shrink
+it); the one-step dynamics is the true task where the task has a stateless copy of it
+(``Task.oracle_env``), else the learned model (``--dynamics model`` asks for the model on any
+task: every one of ``--num-draws`` successors an ensemble member); the region is the padded
+bounding box of the demos' states, in the task's ``state_coordinates`` where it has them
+(Pendulum: ``(theta, theta_dot)``), without its unsafe states (``Task.violation``); the goal set
+is ``Task.in_goal``. The closed-loop check rolls the planner out on the true dynamics
+(``oracle_env``), else on ``num_starts`` copies of the real env (TorchRL's ``SerialEnv``).
 """
 
 from __future__ import annotations
@@ -34,24 +39,28 @@ import os
 import tempfile
 import time
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Literal
 
 import torch
 from tensordict import TensorDictBase
+from torchrl.envs import SerialEnv
 
-from torchrl_salved.build import load_weights, make_model_env, make_models, make_planner, make_task_env
+from torchrl_salved.build import load_weights, make_model_env, make_models, make_planner, make_task, make_task_env
 from torchrl_salved.certify.certificate import certify
 from torchrl_salved.certify.closed_loop import closed_loop_check
 from torchrl_salved.certify.condition import DRAWS
 from torchrl_salved.certify.exact_run import demo_states, exact_section, model_section
 from torchrl_salved.certify.figure import plot_certificate
 from torchrl_salved.certify.model_system import MODEL_MODES
-from torchrl_salved.certify.region import region_from_states
+from torchrl_salved.certify.region import region_from_states, task_region
 from torchrl_salved.certify.report import Certificate, ClosedLoopCheck
+from torchrl_salved.certify.systems import has_true_system
 from torchrl_salved.config import ExperimentConfig, RunRefused
 from torchrl_salved.data.buffer import transitions
 from torchrl_salved.envs.pointbot import resolve_layout
+from torchrl_salved.envs.task import Task
 from torchrl_salved.models.decrease import STATE_MARGINS
 from torchrl_salved.models.ensemble import ProbabilisticEnsemble
 from torchrl_salved.models.lyapunov import LyapunovValue
@@ -107,7 +116,9 @@ CSV_COLUMNS = (
 """Columns of ``certificate.csv``, one row per :func:`certify_run`."""
 
 DYNAMICS = ("task", "model")
-"""The one-step dynamics of a certificate: the true task or the run's learned model."""
+"""The one-step dynamics of a certificate: the true task (its ``oracle_env``) or the run's learned model."""
+MODEL_NOTE = "the one-step dynamics is the run's learned model: a certificate about the model, not the task"
+"""The report's note when the sampled certificate is on the learned model."""
 
 
 @dataclass(frozen=True)
@@ -137,8 +148,9 @@ class CertifyArgs:
     """Certify this level (a number, or l_s) instead of c*."""
     num_draws: int = 5
     """Successors per state, E[V(x')]."""
-    dynamics: Literal[DYNAMICS] = "task"
-    """One-step dynamics: the true task or the learned model."""
+    dynamics: Literal[DYNAMICS] | None = None
+    """One-step dynamics: the true task (its oracle_env) or the learned model (none: the task where it has an
+    oracle_env, else the model)."""
     draws: Literal[DRAWS] | None = field(default=None, metadata={"flag": "draw_reduction"})
     """mean: E[V(x')] over the draws; worst: the largest V(x'), the condition for every draw (none: mean for
     --dynamics task, worst for model: every ensemble member)."""
@@ -193,7 +205,7 @@ class RunModels:
     method: str
     """``salved``, ``saved``, ``cem`` or ``oracle``."""
     layout: int | None
-    """The Pointbot layout, ``1..4``; None for another task (only the exact certificate)."""
+    """The Pointbot layout, ``1..4``; None for another task."""
     transitions: TensorDictBase
     """Every stored transition ``[M]`` (demos flagged ``is_demo``)."""
     value: torch.nn.Module | None
@@ -204,6 +216,8 @@ class RunModels:
     """The safe set."""
     witness: torch.nn.Module | None = None
     """The fitted witness policy ``pi_w``; None where the run fits none or its checkpoint predates it."""
+    task: Task | None = None
+    """The run's task (:func:`torchrl_salved.build.make_task`)."""
 
 
 @dataclass
@@ -214,15 +228,14 @@ class RunCertificate:
     """The run folder."""
     report: dict
     """The JSON report (what ``certificate.json`` holds)."""
-    certificate: Certificate | None
-    """The sampled certificate, with its tensors (failing states, ...); None for a task other than Pointbot."""
-    closed_loop: ClosedLoopCheck | None
-    """The closed-loop check on the true task, with its trajectories; None with ``certificate``."""
+    certificate: Certificate
+    """The sampled certificate, with its tensors (failing states, ...)."""
+    closed_loop: ClosedLoopCheck
+    """The closed-loop check on the true task, with its trajectories."""
 
 
 def _pointbot_layout(task: str, owner: str) -> int | None:
-    """The Pointbot layout of ``task``; None for another task (the sampled certificate's goal is
-    Pointbot's ball: other tasks get the exact certificate only, :func:`certify_run`)."""
+    """The Pointbot layout of ``task``; None for another task."""
     if not task.startswith("pointbot"):
         return None
     return resolve_layout(task)
@@ -256,7 +269,8 @@ def load_run_models(run_dir, *, device=None) -> RunModels:
     device = torch.device("cpu" if device is None else device)
     cfg = read_config(run_dir, owner)
     state = load_checkpoint(run_dir / CHECKPOINT, owner, keys=("iteration", "buffer", "models"), map_location=device)
-    models = make_models(cfg, device)
+    task = make_task(cfg)
+    models = make_models(cfg, device, task=task)
     load_weights(models, state["models"], owner, str(run_dir / CHECKPOINT))
     for module in models.named().values():
         module.eval()
@@ -271,6 +285,7 @@ def load_run_models(run_dir, *, device=None) -> RunModels:
         ensemble=models.ensemble,
         safe_set=models.safe_set,
         witness=models.witness if "witness" in state["models"] else None,
+        task=task,
     )
 
 
@@ -284,7 +299,8 @@ def _model_env(models: RunModels, seed: int, device):
 
 def _check_options(dynamics, margin, draws, grid, pad, tolerance, lam, margin_weight, delta) -> None:
     owner = "certify_run"
-    check_choice(owner, "dynamics", dynamics, DYNAMICS)
+    if dynamics is not None:
+        check_choice(owner, "dynamics", dynamics, DYNAMICS)
     check_choice(owner, "margin", margin, STATE_MARGINS)
     check_choice(owner, "draws", draws, DRAWS)
     if not (isinstance(grid, (tuple, list)) and len(grid) == 2):
@@ -310,7 +326,7 @@ def certify_run(
     level: float | str | None = CertifyArgs.level,
     num_draws: int = CertifyArgs.num_draws,
     draws: str | None = CertifyArgs.draws,
-    dynamics: str = CertifyArgs.dynamics,
+    dynamics: str | None = CertifyArgs.dynamics,
     num_candidates: int | None = CertifyArgs.num_candidates,
     num_particles: int | None = CertifyArgs.num_particles,
     pad: float = CertifyArgs.pad,
@@ -351,8 +367,10 @@ def certify_run(
             condition for every draw). Default ``"mean"`` for ``dynamics="task"`` (a claim about
             the expected decrease under the task's noise) and ``"worst"`` for ``"model"``
             (each draw is an ensemble member: the claim is for every member).
-        dynamics (str): ``"task"`` (the true Pointbot dynamics, default) or ``"model"`` (the
-            run's learned model; TSinf members ``p % E`` over the draws).
+        dynamics (str, optional): ``"task"`` (the true dynamics, the task's ``oracle_env``) or
+            ``"model"`` (the run's learned model; TSinf members ``p % E`` over the draws; the
+            report notes it). Default ``"task"`` where the task has an ``oracle_env``, else
+            ``"model"``.
         num_candidates, num_particles (int, optional): planner overrides (default the run's
             config; the elites keep the run's fraction, :func:`torchrl_salved.build.scaled_top_k`).
         pad (float): padding of the demos' bounding box, fraction of its extent. Default 0.1.
@@ -362,8 +380,7 @@ def certify_run(
         chunk_size (int, optional): states per planning call. Default 256.
         figure (bool): write the heat map. Default True.
         exact (bool): also compute the exact certificate (:func:`~torchrl_salved.certify.exact_section`)
-            into the report's ``exact`` section. Default False. The only certificate of a task
-            other than Pointbot (its sampled certificate is Pointbot's for now).
+            into the report's ``exact`` section (Pointbot and Pendulum). Default False.
         disturbance (float, optional): its ``w_bar``. Default 3 noise std.
         exact_levels, exact_max_boxes (int): its level search and box budget.
         exact_model (bool): also the certificate on the learned model
@@ -380,11 +397,10 @@ def certify_run(
         closed-loop check.
 
     Raises:
-        RunRefused: for a folder that is not a run, a run without a value (``cem``), or
-            invalid options (all checked before any work).
+        RunRefused: for a folder that is not a run, a run without a value (``cem``),
+            ``dynamics="task"`` on a task without ``oracle_env``, or invalid options (all checked
+            before any work).
     """
-    if draws is None:
-        draws = "worst" if dynamics == "model" else "mean"
     check_certify_options(  # every option checked before any work
         dict(
             dynamics=dynamics,
@@ -415,6 +431,12 @@ def certify_run(
     t0 = time.perf_counter()
     device = torch.device("cpu" if device is None else device)
     models = load_run_models(run_dir, device=device)
+    task = models.task
+    _check_task(models, dynamics, exact, exact_model)
+    if dynamics is None:
+        dynamics = "task" if task.oracle_env is not None else "model"
+    if draws is None:
+        draws = "worst" if dynamics == "model" else "mean"
     held = None
     if write:
         _check_writable(Path(run_dir))
@@ -424,10 +446,9 @@ def certify_run(
         level = _certified_level(models, level)
         exact_options = {"disturbance": disturbance, "lam": lam, "margin_weight": margin_weight, "pad": pad}
         exact_options.update(levels=exact_levels, max_boxes=exact_max_boxes, seed=seed, write=write)
-        if models.layout is None:  # another task: the exact certificate only
-            _check_exact_task(models, exact, exact_model)
-            return _exact_only(models, exact_options, t0, write)
-        region = region_from_states(demo_states(models), pad=pad)
+        states = demo_states(models)
+        region = task_region(task, states, pad=pad)  # [2, D_z]
+        coords = task.state_coordinates
 
         planner = make_planner(
             models.config,
@@ -439,12 +460,9 @@ def certify_run(
             num_particles=num_particles,
             witness=models.witness,
         )
-        step_env = (
-            make_task_env(models.config, seed=seed + 3, device=device)
-            if dynamics == "task"
-            else _model_env(models, seed + 4, device)
-        )
+        step_env = task.oracle_env(seed + 3, device) if dynamics == "task" else _model_env(models, seed + 4, device)
         condition = {"lam": lam, "margin": margin, "margin_weight": margin_weight}
+        task_sets = {"in_goal": task.in_goal, "unsafe": task.violation}
         name = models.method
         cert = certify(
             models.value,
@@ -460,24 +478,32 @@ def certify_run(
             delta=delta,
             chunk_size=chunk_size,
             generator=torch.Generator(device=device).manual_seed(seed),
+            to_states=None if coords is None else coords.to_states,
+            **task_sets,
             **condition,
         )
+        notes = [MODEL_NOTE] if dynamics == "model" else []
+        loop_env = _loop_env(models, num_starts, seed + 5, device)
+        if task.oracle_env is None:
+            notes.append(f"closed loop on {num_starts} copies of the real env (the task has no oracle_env)")
         check = closed_loop_check(
             models.value,
             planner,
-            make_task_env(models.config, seed=seed + 5, device=device),
+            loop_env,
             num_starts=num_starts,
-            steps=steps,
+            steps=task.max_steps if steps is None else steps,
             tolerance=tolerance,
+            in_goal=task.in_goal,
             name=name,
         )
         run_dir = Path(run_dir)
-        notes = []
         figure_name = None
         exact_report = exact_section(models, **exact_options)[0] if exact else None
         model_options = {k: v for k, v in exact_options.items() if k not in ("disturbance", "write")}
         model_report = model_section(models, mode=model_mode, beta=model_beta, **model_options) if exact_model else None
-        if figure and write:
+        if figure and write and task.plot_states is None:
+            notes.append(f"figure skipped: task {task.name!r} has no plot_states (the states of its plot plane)")
+        elif figure and write:
             title = (
                 f"{models.config.env.task} {name}, iteration {models.iteration}: "
                 f"holds on {cert.fraction:.1%}, c* = {cert.c_star:.3g}"
@@ -487,8 +513,8 @@ def certify_run(
                 models.value,
                 planner,
                 step_env,
-                region,
-                models.layout,
+                region_from_states(task.coordinates(states), pad=pad),
+                task,
                 cert,
                 grid=grid,
                 num_draws=num_draws,
@@ -524,7 +550,11 @@ def certify_run(
                 "num_particles": planner.num_particles,
                 **condition,
             },
-            "region": {"low": region[0].tolist(), "high": region[1].tolist()},
+            "region": {
+                "low": region[0].tolist(),
+                "high": region[1].tolist(),
+                **({} if coords is None else {"coordinates": coords.name}),
+            },
             "selection_samples": cert.selection_samples,
             "validation_samples": cert.validation_samples,
             "certificate": cert.to_dict(),
@@ -559,36 +589,40 @@ def _exact_level(section: dict | None) -> float | None:
     return math.nan if section["level"] is None else section["level"]
 
 
-def _check_exact_task(models: RunModels, exact: bool, exact_model: bool) -> None:
-    """Refuse a task other than Pointbot unless ``--exact`` alone is asked (its only certificate)."""
-    task = models.config.env.task
-    if exact_model:
+def _check_task(models: RunModels, dynamics: str | None, exact: bool, exact_model: bool) -> None:
+    """Refuse what the run's task cannot give: the true dynamics without an ``oracle_env``, the
+    exact certificate without built-in bound dynamics, the model's exact certificate off Pointbot."""
+    task = models.task
+    if dynamics == "task" and task.oracle_env is None:
+        raise RunRefused(
+            f"certify_run: --dynamics task steps the true dynamics, a stateless copy of them (Task.oracle_env); "
+            f"task {task.name!r} has none: leave --dynamics out (or give model) for the certificate on the learned model"
+        )
+    if exact and not has_true_system(models.config.env.task):
+        raise RunRefused(
+            f"certify_run: --exact needs the true dynamics as bound functions, built in for pointbot1..4 and "
+            f"pendulum, not task {task.name!r}; the sampled certificate runs without --exact"
+        )
+    if exact_model and models.layout is None:
         raise RunRefused(
             f"certify_run: --exact-model supports the Pointbot tasks only (its coordinates are the observations), "
-            f"the run's task is {task!r}"
-        )
-    if not exact:
-        raise RunRefused(
-            f"certify_run: the sampled certificate supports the Pointbot tasks only, the run's task is {task!r}; "
-            "--exact proves the condition on its true dynamics"
+            f"the run's task is {task.name!r}"
         )
 
 
-def _exact_only(models: RunModels, exact_options: dict, t0: float, write: bool) -> RunCertificate:
-    """The report of a run whose task has no sampled certificate: the exact section alone."""
-    section = exact_section(models, **exact_options)[0]
-    report = {
-        "run": models.run_dir.name,
-        "iteration": models.iteration,
-        "method": models.method,
-        "task": models.config.env.task,
-        "exact": section,
-        "notes": ["the sampled certificate supports the Pointbot tasks only: exact certificate alone"],
-        "time_s": time.perf_counter() - t0,
-    }
-    if write:
-        atomic_write_text(models.run_dir / REPORT, json.dumps(report, indent=2))
-    return RunCertificate(run_dir=models.run_dir, report=report, certificate=None, closed_loop=None)
+def _loop_env(models: RunModels, num_starts: int, seed: int, device):
+    """The env of the closed-loop check: the task's ``oracle_env`` (a stateless copy of the true
+    dynamics), else ``num_starts`` copies of the real env side by side (TorchRL's ``SerialEnv``, seeds
+    ``seed, seed + 1, ...``) when the real env is batch-locked, else the real env itself."""
+    task = models.task
+    if task.oracle_env is not None:
+        return task.oracle_env(seed, device)
+    env = make_task_env(models.config, seed=seed, device=device, task=task)
+    if not env.batch_locked:
+        return env
+    env.close()
+    makers = [partial(make_task_env, models.config, seed=seed + i, device=device, task=task) for i in range(num_starts)]
+    return SerialEnv(num_starts, makers, device=device)
 
 
 def check_certify_options(options: dict) -> None:
@@ -653,22 +687,30 @@ def _certified_level(models: RunModels, level):
 
 
 def check_run_folder(
-    run_dir, *, level=None, write: bool = True, device=None, exact: bool = False, exact_model: bool = False
+    run_dir,
+    *,
+    level=None,
+    write: bool = True,
+    device=None,
+    exact: bool = False,
+    exact_model: bool = False,
+    dynamics: str | None = None,
 ) -> None:
     """Refuse a run folder :func:`certify_run` would refuse for what it holds, without computing anything.
 
     Its config and checkpoint are read and its models rebuilt (:func:`load_run_models`); it must
-    have a value to certify (one with ``l_s`` for ``level="l_s"``) and, with ``write``, be
-    writable. (Whether another process holds it is for its lock to say:
-    :meth:`~torchrl_salved.run_dir.RunFolder.lock_existing`.)
+    have a value to certify (one with ``l_s`` for ``level="l_s"``), a task that gives what is
+    asked (``dynamics="task"``: an ``oracle_env``; ``exact``: built-in bound dynamics;
+    ``exact_model``: Pointbot) and, with ``write``, be writable. (Whether another process holds
+    it is for its lock to say: :meth:`~torchrl_salved.run_dir.RunFolder.lock_existing`.)
 
     Args:
         run_dir (str or Path): the run folder.
         level (float or "l_s", optional): the level :func:`certify_run` will be given.
         write (bool): the report will be written into the folder. Default True.
         device (torch.device, optional): where the models are rebuilt. Default CPU.
-        exact, exact_model (bool): the certificates asked (a task other than Pointbot needs
-            ``exact`` alone).
+        exact, exact_model (bool): the exact certificates asked.
+        dynamics (str, optional): the one-step dynamics asked (None: the task's default).
 
     Raises:
         RunRefused: naming the folder and the reason.
@@ -681,8 +723,7 @@ def check_run_folder(
     """
     models = load_run_models(run_dir, device=device)
     _certified_level(models, level)
-    if models.layout is None:
-        _check_exact_task(models, exact, exact_model)
+    _check_task(models, dynamics, exact, exact_model)
     if write:
         _check_writable(Path(run_dir))
 

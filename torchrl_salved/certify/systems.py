@@ -21,7 +21,7 @@ from torchrl_salved.certify.region import region_from_states
 from torchrl_salved.envs import pendulum as pend
 from torchrl_salved.envs.pointbot import DAMPING, GOAL_RADIUS, obstacle_boxes, resolve_layout
 
-__all__ = ["System", "pendulum_system", "pointbot_system", "system_for_task"]
+__all__ = ["System", "has_true_system", "pendulum_system", "pointbot_system", "system_for_task"]
 
 BoxTest = Callable[[torch.Tensor, torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
 """``(lo, hi) [N, D] -> (inside, outside)``: every state of the box is in the set / none is."""
@@ -185,6 +185,16 @@ def pendulum_system(low, high, *, disturbance: float = 0.0) -> System:
     )
 
 
+def has_true_system(task: str) -> bool:
+    """Whether :func:`system_for_task` has the true dynamics of the task named ``task`` built in.
+
+    Examples:
+        >>> has_true_system("pointbot2"), has_true_system("pendulum"), has_true_system("mypackage:cart")
+        (True, True, False)
+    """
+    return isinstance(task, str) and (task.startswith("pointbot") or task == "pendulum")
+
+
 def system_for_task(
     task: str, states: torch.Tensor, *, pad: float = 0.1, min_pad: float = 1.0, disturbance=None
 ) -> System:
@@ -210,7 +220,7 @@ def system_for_task(
         box[0, 0], box[1, 0] = max(float(box[0, 0]), -math.pi), min(float(box[1, 0]), math.pi)
         box[0, 1], box[1, 1] = max(float(box[0, 1]), -pend.MAX_SPEED), min(float(box[1, 1]), pend.MAX_SPEED)
         return pendulum_system(box[0], box[1], disturbance=0.0 if disturbance is None else disturbance)
-    raise ValueError(
+    raise ValueError(  # has_true_system(task) is False
         f"system_for_task: the exact certificate needs the true dynamics as bound functions; built in for pointbot1..4 "
         f"and pendulum, not {task!r} (use the model certificate)"
     )
