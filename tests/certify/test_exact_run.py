@@ -103,18 +103,26 @@ def test_a_run_without_a_witness_gets_one_distilled_and_saved(runs, capsys):
     assert torch.equal(load_certified(run).witness(torch.ones(2, 4)), first)
 
 
-def test_pendulum_gets_the_exact_certificate_alone(runs, capsys):
+def test_pendulum_gets_the_exact_and_the_sampled_certificate_on_one_box(runs, capsys):
     run = runs[("salved", "pendulum")]
-    assert main([str(run), *EXACT]) == 0
-    section = _section(run)
+    assert main([str(run), *SMALL, *EXACT]) == 0
+    report = json.loads((run / "certificate.json").read_text())
+    section = report["exact"]
     assert section["coordinates"] == "(theta, theta_dot)" and section["disturbance"] == [0.0, 0.0]
     low, high = section["box"]["low"], section["box"]["high"]
     assert -math.pi <= low[0] < high[0] <= math.pi and -8 <= low[1] < high[1] <= 8
     assert load_certified(run).coordinates == "(theta, theta_dot)"
+    # the sampled certificate: the same box of (theta, theta_dot), on the true dynamics (oracle_env)
+    region = report["region"]
+    assert region["coordinates"] == "(theta, theta_dot)"
+    assert region["low"] == pytest.approx(low, abs=1e-6) and region["high"] == pytest.approx(high, abs=1e-6)
+    assert report["options"]["dynamics"] == "task" and report["notes"] == []
+    assert 0 < report["certificate"]["num_samples"] <= 64
+    failures = torch.load(run / "certificate_failures.pt")["failing_states"]
+    assert failures.shape[1] == 3 and torch.allclose(failures[:, :2].pow(2).sum(-1), torch.ones(len(failures)))
     capsys.readouterr()
-    assert main([str(run)]) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "Pointbot tasks only" in err[0] and "--exact" in err[0]
+    assert main([str(run), *SMALL]) == 0  # without --exact too
+    assert "on the learned model" not in capsys.readouterr().out
 
 
 def test_load_certified_refuses_a_folder_without_an_exact_section(tmp_path):
