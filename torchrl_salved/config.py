@@ -401,8 +401,9 @@ CERTIFIED_DYNAMICS = ("true", "model")
 
 @dataclass(frozen=True)
 class CertifiedConfig:
-    """Certified SALVED: counterexample-guided training of ``V`` and the witness after every value
-    fit (:func:`~torchrl_salved.certify.fit_certified`), and the exact verifier in the loop."""
+    """Certified SALVED: counterexample-guided training of ``V`` and the witness together
+    (:func:`~torchrl_salved.certify.certified_training.fit_certified`) after the first fit and in
+    place of every later value and witness refit, and the exact verifier in the loop."""
 
     enabled: bool = False
     """Train ``V`` and ``pi_w`` on the condition of SPEC §11 (needs ``salved`` or ``oracle`` and the

@@ -22,6 +22,17 @@ CERTIFIED_KEYS = {
     "certified_loss",
 }
 VERIFY_KEYS = {"certified_verified", "certified_verify_boxes"}
+REPLACED_KEYS = {
+    "value_loss",
+    "l_s",
+    "decrease_inside",
+    "decrease_outside",
+    "decrease_cost",
+    "value_median",
+    "value_diverged",
+    "witness_action_mse",
+    "witness_steps",
+}
 
 
 def _quick(iterations=2, method="salved", **certified):
@@ -46,7 +57,9 @@ def test_the_default_config_hashes_as_before_the_certified_options():
         del data["planner"]["proven_set"]
         text = json.dumps(data, sort_keys=True, separators=(",", ":"))
         assert config_hash(cfg) == hashlib.sha256(text.encode()).hexdigest()
-    on = dataclasses.replace(get_preset("fast"), certified=dataclasses.replace(get_preset("fast").certified, enabled=True))
+    on = dataclasses.replace(
+        get_preset("fast"), certified=dataclasses.replace(get_preset("fast").certified, enabled=True)
+    )
     assert config_hash(on) != config_hash(get_preset("fast"))
 
 
@@ -54,6 +67,7 @@ def test_a_certified_run_logs_its_search_and_the_verifier_and_leaves_the_episode
     plain = train(_quick(enabled=False), logdir=tmp_path / "plain")
     cert = train(_quick(verify_every=1), logdir=tmp_path / "cert")
     assert set(cert.metrics[0]) - set(plain.metrics[0]) == CERTIFIED_KEYS | VERIFY_KEYS
+    assert set(plain.metrics[0]) - set(cert.metrics[0]) == REPLACED_KEYS  # its fit replaces those refits
     # the first episode is planned with the value of the first fit, which certified training changed
     for row in cert.metrics:
         assert row["certified_rho"] > 0 and 0 <= row["certified_starts_inside"] <= 1
@@ -85,14 +99,19 @@ def test_a_certified_run_resumes_to_the_uninterrupted_metrics(tmp_path, monkeypa
 @pytest.mark.parametrize(
     "change, match",
     [
-        (lambda c: dataclasses.replace(c, train=dataclasses.replace(c.train, method="saved")), "certified.enabled needs"),
+        (
+            lambda c: dataclasses.replace(c, train=dataclasses.replace(c.train, method="saved")),
+            "certified.enabled needs",
+        ),
         (
             lambda c: dataclasses.replace(c, witness=dataclasses.replace(c.witness, enabled=False)),
             "certified.enabled needs",
         ),
         (
             lambda c: dataclasses.replace(
-                c, train=dataclasses.replace(c.train, method="oracle"), certified=dataclasses.replace(c.certified, dynamics="model")
+                c,
+                train=dataclasses.replace(c.train, method="oracle"),
+                certified=dataclasses.replace(c.certified, dynamics="model"),
             ),
             "needs a learned model",
         ),

@@ -5,9 +5,11 @@ from torchrl_salved.certify.bound import sampled_bound, verified_level
 from torchrl_salved.certify.bounds import Bound, bound_module, bound_policy, bound_value
 from torchrl_salved.certify.certificate import certificate_from_step, certify, certify_values
 from torchrl_salved.certify.certified import Certified, load_certified
+from torchrl_salved.certify.certified_training import CertifiedRegion, certified_region, fit_certified
 from torchrl_salved.certify.cli import main  # noqa: F401 -- for console scripts naming the package
 from torchrl_salved.certify.closed_loop import LinearFeedback, closed_loop_check, closed_loop_step
 from torchrl_salved.certify.condition import decrease_margin
+from torchrl_salved.certify.counterexamples import CounterexampleBuffer, closed_loop_score, pgd_counterexamples
 from torchrl_salved.certify.exact import ExactCertificate, LevelCheck, exact_level, recheck, verify_level
 from torchrl_salved.certify.exact_run import exact_section, model_section, run_witness
 from torchrl_salved.certify.figure import plot_certificate
@@ -28,6 +30,8 @@ __all__ = [
     "Bound",
     "Certificate",
     "Certified",
+    "CertifiedRegion",
+    "CounterexampleBuffer",
     "ExactCertificate",
     "LevelCheck",
     "QuadraticValue",
@@ -43,18 +47,22 @@ __all__ = [
     "certify",
     "certify_run",
     "certify_values",
+    "certified_region",
+    "closed_loop_score",
     "closed_loop_check",
     "closed_loop_step",
     "decrease_margin",
     "discrete_lyapunov",
     "exact_level",
     "exact_section",
+    "fit_certified",
     "format_table",
     "load_certified",
     "load_run_models",
     "model_section",
     "model_system",
     "pendulum_system",
+    "pgd_counterexamples",
     "plot_certificate",
     "pointbot_system",
     "recheck",

@@ -4,7 +4,9 @@ Reference: Yang et al., ICML 2024 (PGD counterexamples, the region of attraction
 with candidate states pulled inside it); Chang, Roohi and Gao 2019 (the learner-verifier loop);
 issue "Certified SALVED"; SPEC §7 (the cost-to-go anchor) and §11 (the condition).
 
-:func:`fit_certified` runs after the usual fits of a refit. It searches the region for states where
+In the loop :func:`fit_certified` follows the first fit on the demos (which calibrates ``V``'s scale
+and standardiser and distils the witness) and then replaces the refits of ``V`` and ``pi_w``: their
+losses are its data and distillation terms, so no other fit undoes what it trained. It searches the region for states where
 the condition of SPEC §11 fails under the witness (:func:`~torchrl_salved.certify.counterexamples.
 pgd_counterexamples`, started from uniform states of ``B``, states near the goal and the buffer of
 the worst so far), keeps the worst in a capped :class:`~torchrl_salved.certify.counterexamples.

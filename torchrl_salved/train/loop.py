@@ -643,11 +643,12 @@ def _train(cfg: ExperimentConfig, run_dir: Path, resume: bool, logger: str, task
             row["proven_fallbacks"] = float(planner.num_proven_fallbacks)
         row.update(refit_dynamics())
         t2 = time.perf_counter()
-        if value is not None:
+        if value is not None and certified is None:  # certified: the data's loss is a term of its fit
             row.update(_fit_value(cfg, value, buffer, rngs.fit, first=False, progress=False))
         t3 = time.perf_counter()
-        row.update(refit_witness(iteration + 1))
-        row.update(refit_certified(iteration + 1))
+        if certified is None:
+            row.update(refit_witness(iteration + 1))
+        row.update(refit_certified(iteration + 1))  # V and the witness together, with their data terms
         every = cfg.certified.verify_every
         if certified is not None and every and (iteration + 1) % every == 0:
             row.update(certified.verify())
