@@ -37,7 +37,14 @@ from torchrl_salved.certify.systems import System
 from torchrl_salved.models.lyapunov import FitPairs, lyapunov_loss
 from torchrl_salved.validation import check_finite, check_int
 
-__all__ = ["CertifiedFitStats", "CertifiedRegion", "certified_region", "fit_certified", "sample_region"]
+__all__ = [
+    "CertifiedFitStats",
+    "CertifiedRegion",
+    "certified_region",
+    "fit_certified",
+    "sample_region",
+    "search_scale",
+]
 
 
 @dataclass(frozen=True)
@@ -126,6 +133,14 @@ def sample_region(region: CertifiedRegion, num: int, generator: torch.Generator)
     centre = torch.cat([centre, region.goal_states[pick]])
     close = torch.maximum(torch.minimum(centre + offset * region.near_scale, high), low)
     return torch.cat([uniform, close])
+
+
+def search_scale(region: CertifiedRegion, x: torch.Tensor) -> torch.Tensor:
+    """``[M, D]`` the search's step length per state: twice its distance from the near-goal centre
+    per coordinate, at least ``near_scale`` and at most ``B``'s width (fine steps near the goal,
+    where the level set is thin, coarse ones far out)."""
+    width = region.system.high - region.system.low
+    return torch.minimum(torch.maximum(2 * (x - region.near).abs(), region.near_scale), width)
 
 
 def _disturbances(system: System, num: int, generator: torch.Generator) -> torch.Tensor:
@@ -233,7 +248,16 @@ def fit_certified(
     x0 = torch.cat([sample_region(region, pgd_samples, gen), buffer.states])
     w0 = torch.cat([_disturbances(system, pgd_samples, gen), buffer.disturbances])
     x, w, score = pgd_counterexamples(
-        system, value, policy, x0.to(device), rho, w=w0.to(device), steps=pgd_steps, step_size=pgd_step_size, **opts
+        system,
+        value,
+        policy,
+        x0.to(device),
+        rho,
+        w=w0.to(device),
+        steps=pgd_steps,
+        step_size=pgd_step_size,
+        scale=search_scale(region, x0).to(device),
+        **opts,
     )
     with torch.no_grad():
         found = int((closed_loop_score(system, value, policy, x, w, rho, exit_weight=exit_weight).score > 0).sum())

@@ -113,12 +113,13 @@ def pgd_counterexamples(
     steps: int = 10,
     step_size: float = 0.02,
     disturbance_step: float | None = None,
+    scale: torch.Tensor | None = None,
     generator: torch.Generator | None = None,
     **score_options,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Projected sign-gradient ascent of :func:`closed_loop_score` from ``x`` ``[M, D]``.
 
-    Each step moves ``x`` by ``step_size`` times ``B``'s width and ``w`` by ``disturbance_step``
+    Each step moves ``x`` by ``step_size`` times ``scale`` (default ``B``'s width) and ``w`` by ``disturbance_step``
     times ``2 w_bar`` in the sign of the score's gradient, then projects them into ``B`` and
     ``[-w_bar, w_bar]``. The weights of ``value`` and ``policy`` get no gradient.
 
@@ -132,6 +133,8 @@ def pgd_counterexamples(
         step_size (float): fraction of the box per step. Default 0.02.
         disturbance_step (float, optional): fraction of the disturbance box per step. Default
             ``step_size``.
+        scale (Tensor, optional): ``[M, D]`` or ``[D]`` the length a step is a fraction of, per
+            state and coordinate (e.g. smaller near the goal). Default ``B``'s width.
         generator (torch.Generator, optional): for the default ``w``.
         **score_options: ``lam``, ``margin_weight``, ``slack``, ``exit_weight``.
 
@@ -144,6 +147,7 @@ def pgd_counterexamples(
     check_finite("pgd_counterexamples", "disturbance_step", disturbance_step, minimum=0)
     low, high = system.low.to(x), system.high.to(x)
     wbar = system.disturbance.to(x)
+    scale = (high - low) if scale is None else scale.to(x)
     if w is None:
         u = torch.rand(x.shape, generator=generator, dtype=x.dtype, device=generator.device if generator else None)
         w = (2 * u.to(x.device) - 1) * wbar
@@ -159,7 +163,7 @@ def pgd_counterexamples(
             score = closed_loop_score(system, value, policy, x, w, rho, **score_options).score
             gx, gw = torch.autograd.grad(score.sum(), (x, w))
             with torch.no_grad():
-                x = torch.maximum(torch.minimum(x + step_size * (high - low) * gx.sign(), high), low)
+                x = torch.maximum(torch.minimum(x + step_size * scale * gx.sign(), high), low)
                 w = torch.maximum(torch.minimum(w + disturbance_step * 2 * wbar * gw.sign(), wbar), -wbar)
         with torch.no_grad():
             score = closed_loop_score(system, value, policy, x, w, rho, **score_options).score
