@@ -416,6 +416,9 @@ class CertifiedConfig:
     Pendulum 0)."""
     level_factor: float = 1.25
     """``rho = level_factor * max(margin_weight * T(s_0))`` over the demos' starts (cost units)."""
+    level: float | None = None
+    """``rho`` itself, in cost units (e.g. a set around the goal that need not hold the starts, with
+    ``start_weight`` 0); none: from ``level_factor``."""
     steps: int = 300
     """Joint Adam steps on ``V`` and ``pi_w`` per fit."""
     batch_size: int = 256
@@ -452,6 +455,8 @@ class CertifiedConfig:
         check_choice("CertifiedConfig", "dynamics", self.dynamics, CERTIFIED_DYNAMICS)
         if self.disturbance is not None:
             _positive_float("CertifiedConfig", "disturbance", self.disturbance, allow_zero=True)
+        if self.level is not None:
+            _positive_float("CertifiedConfig", "level", self.level)
         for name in ("steps", "pgd_steps", "verify_every"):
             _positive_int("CertifiedConfig", name, getattr(self, name), minimum=0)
         for name in ("batch_size", "pgd_samples", "buffer_size", "verify_max_boxes"):

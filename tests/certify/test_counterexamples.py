@@ -121,6 +121,7 @@ def test_the_region_samples_the_box_the_goal_and_around_it():
     ends = torch.tensor([[0.5, 0.0, 0.0, 0.0], [-0.5, 0.0, 0.2, -0.2]], dtype=torch.float64)
     region = certified_region(system, torch.tensor([[-30.0, 0, 0, 0]]), torch.tensor([20.0]), ends, level_factor=1.5)
     assert region.rho == 1.5 * 2 * 20.0
+    assert certified_region(system, torch.zeros(1, 4), torch.tensor([20.0]), ends, level=7.0).rho == 7.0
     assert torch.allclose(region.near, ends.mean(0))
     assert torch.allclose(region.near_scale, torch.tensor([1.0, 0.012, 0.2, 0.2], dtype=torch.float64))  # y: 1e-3 of 12
     x = sample_region(region, 6000, torch.Generator().manual_seed(0))

@@ -77,8 +77,9 @@ def certified_region(
     *,
     level_factor: float = 1.25,
     margin_weight: float = 2.0,
+    level: float | None = None,
 ) -> CertifiedRegion:
-    """The region of :func:`fit_certified`: ``rho = level_factor * max(margin_weight * T(s_0))``.
+    """The region of :func:`fit_certified`: ``rho = level_factor * max(margin_weight * T(s_0))``, or ``level``.
 
     Args:
         system (System): the closed loop.
@@ -89,6 +90,7 @@ def certified_region(
             1e-3 of ``B``'s width), so that it holds the goal's rim.
         level_factor (float): room above the starts' anchored value. Default 1.25.
         margin_weight (float): ``w`` of the anchor ``V = w T``. Default 2 (``stable``).
+        level (float, optional): ``rho`` itself (cost units). Default none: from ``level_factor``.
 
     Examples:
         >>> from torchrl_salved.certify.systems import pointbot_system
@@ -107,7 +109,7 @@ def certified_region(
         raise ValueError(
             f"certified_region: start_targets must be [{starts.shape[0]}], got {tuple(start_targets.shape)}"
         )
-    rho = level_factor * float((margin_weight * start_targets.double()).max())
+    rho = level_factor * float((margin_weight * start_targets.double()).max()) if level is None else float(level)
     if not rho > 0:
         raise ValueError(f"certified_region: the starts' cost-to-go gives a level {rho}; it must be > 0")
     width = system.high - system.low

@@ -75,6 +75,7 @@ class CertifiedTraining:
             system.to_coordinates(ends),
             level_factor=c.level_factor,
             margin_weight=margin_weight,
+            level=c.level,
         )
         self.buffer = CounterexampleBuffer(system.dim, c.buffer_size)
         self.proven_level = math.nan
