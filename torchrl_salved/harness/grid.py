@@ -45,9 +45,10 @@ HARNESS_DEFAULTS = ("train.progress=false",)
 """Overrides applied before the user's: no progress bars from parallel workers."""
 
 
-HASH_OMITTED_AT_DEFAULT = (("certified",), ("planner", "proven_set"))
-"""Config entries (a section, or a section's field) added after cells were cached: left out of
-:func:`config_hash` while at their defaults, which reproduce the runs made before them bit for bit,
+HASH_OMITTED_AT_DEFAULT = (("certified", "level"), ("certified",), ("planner", "proven_set"))
+"""Config entries (a section's field, or a whole section) added after cells were cached: left out
+of :func:`config_hash` while at their defaults (in this order: a field first, then its section
+if what is left of it is at its default), which reproduce the runs made before them bit for bit,
 so that those cells stay valid."""
 
 
@@ -60,6 +61,7 @@ def _hashed_dict(cfg: ExperimentConfig) -> dict:
             where, here = where.get(key, {}), here.get(key, {})
         if path[-1] in where and where[path[-1]] == here.get(path[-1]):
             del where[path[-1]]
+            here.pop(path[-1], None)
     return data
 
 
