@@ -147,7 +147,10 @@ def main() -> None:
                 continue
             diffs = []
             for c in COLUMNS:
-                d = [rows[(task, method, s)].get(c, math.nan) - rows[(task, args.baseline, s)].get(c, math.nan) for s in seeds]
+                d = [
+                    rows[(task, method, s)].get(c, math.nan) - rows[(task, args.baseline, s)].get(c, math.nan)
+                    for s in seeds
+                ]
                 diffs.append(_fmt(d))
             lines.append(f"| {task} | {method} | {len(seeds)} | " + " | ".join(diffs) + " |")
     Path(args.out).write_text("\n".join(lines) + "\n")
