@@ -24,6 +24,7 @@ from pathlib import Path
 
 from torchrl_salved.harness.cell import ERROR_FILE, cached_result, cell_dir, run_cell
 from torchrl_salved.harness.grid import Cell, CellResult
+from torchrl_salved.train.interrupt import terminate_as_interrupt
 from torchrl_salved.validation import check_choice, check_int
 
 __all__ = ["RUNNERS", "CellFn", "execute_cell", "import_ray", "run_cells"]
@@ -107,16 +108,22 @@ def _run_local(cells, cache_dir, cell_fn, workers, on_result):
     results: list[CellResult | None] = [None] * len(cells)
     pool = cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_one_thread)
     try:
-        futures = {pool.submit(execute_cell, cell_fn, cell, cache_dir): i for i, cell in enumerate(cells)}
-        for fut in cf.as_completed(futures):
-            i = futures[fut]
-            try:
-                results[i] = fut.result()
-            except Exception:  # noqa: BLE001 - a worker died (killed, out of memory) or pickling failed
-                results[i] = CellResult.failure(cells[i], str(cell_dir(cells[i], cache_dir)), traceback.format_exc())
-            on_result(results[i])
-    except BaseException:  # Ctrl-C: do not wait for the queued cells; checkpoints let them resume
+        with terminate_as_interrupt():  # SIGTERM stops the workers as Ctrl-C does
+            futures = {pool.submit(execute_cell, cell_fn, cell, cache_dir): i for i, cell in enumerate(cells)}
+            for fut in cf.as_completed(futures):
+                i = futures[fut]
+                try:
+                    results[i] = fut.result()
+                except Exception:  # noqa: BLE001 - a worker died (killed, out of memory) or pickling failed
+                    results[i] = CellResult.failure(
+                        cells[i], str(cell_dir(cells[i], cache_dir)), traceback.format_exc()
+                    )
+                on_result(results[i])
+    except BaseException:  # Ctrl-C, SIGTERM: stop the running cells too; their checkpoints let them resume
+        workers_now = list((getattr(pool, "_processes", None) or {}).values())
         pool.shutdown(wait=False, cancel_futures=True)
+        for proc in workers_now:  # a worker left running would train its cell and the queued one
+            proc.terminate()
         raise
     pool.shutdown(wait=True)
     return results
