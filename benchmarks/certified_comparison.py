@@ -28,22 +28,12 @@ import math
 from pathlib import Path
 
 import torch
+from certify_exact import finished_cells  # beside this script
 
 from torchrl_salved.certify import load_run_models
 from torchrl_salved.data.buffer import DEMO_KEY
 from torchrl_salved.envs.registry import get_task
 from torchrl_salved.harness.stats import t_interval
-
-
-def _cells(cache: Path, tasks, methods, seeds):
-    for path in sorted(cache.iterdir()):
-        meta = path / "cell.json"
-        if not meta.is_file():
-            continue
-        cell = json.loads(meta.read_text())
-        if cell.get("status") in ("ran", "cached") and (path / "checkpoint.pt").is_file():
-            if cell["task"] in tasks and cell["method"] in methods and cell["seed"] in seeds:
-                yield cell, path
 
 
 def _episode_decrease(path: Path, task_name: str, last: int = 10) -> tuple[float, float]:
@@ -119,7 +109,7 @@ def main() -> None:
     p.add_argument("--out", default="benchmarks/results/certified/comparison.md")
     args = p.parse_args()
     rows: dict = {}
-    for cell, path in _cells(Path(args.cache), args.tasks, args.methods, args.seeds):
+    for cell, path in finished_cells(Path(args.cache), args.tasks, args.methods, args.seeds):
         rows[(cell["task"], cell["method"], cell["seed"])] = _run_row(cell, path, Path(args.records), args.disturbance)
     head = "| task | method | seeds | " + " | ".join(COLUMNS) + " |"
     lines = [

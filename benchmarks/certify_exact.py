@@ -29,7 +29,8 @@ from tqdm import tqdm
 from torchrl_salved.certify import exact_section, load_run_models
 
 
-def _cells(cache: Path, tasks, methods, seeds):
+def finished_cells(cache: Path, tasks, methods, seeds):
+    """``(cell.json, folder)`` of every finished cell of ``cache`` with a checkpoint, of the tasks, methods and seeds."""
     for path in sorted(cache.iterdir()):
         meta = path / "cell.json"
         if not meta.is_file():
@@ -69,7 +70,7 @@ def main() -> None:
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
     jobs = [
         (cell, path, w)
-        for cell, path in _cells(Path(args.cache), args.tasks, args.methods, args.seeds)
+        for cell, path in finished_cells(Path(args.cache), args.tasks, args.methods, args.seeds)
         for w in args.disturbances
     ]
     for cell, path, w in tqdm(jobs[::-1] if args.reverse else jobs, desc="exact certificates"):

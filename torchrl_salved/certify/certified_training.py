@@ -32,7 +32,12 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from torchrl_salved.certify.counterexamples import CounterexampleBuffer, closed_loop_score, pgd_counterexamples
+from torchrl_salved.certify.counterexamples import (
+    CounterexampleBuffer,
+    closed_loop_score,
+    pgd_counterexamples,
+    uniform_disturbances,
+)
 from torchrl_salved.certify.systems import System
 from torchrl_salved.models.lyapunov import FitPairs, lyapunov_loss
 from torchrl_salved.validation import check_finite, check_int
@@ -145,10 +150,6 @@ def search_scale(region: CertifiedRegion, x: torch.Tensor) -> torch.Tensor:
     return torch.minimum(torch.maximum(2 * (x - region.near).abs(), region.near_scale), width)
 
 
-def _disturbances(system: System, num: int, generator: torch.Generator) -> torch.Tensor:
-    return (2 * torch.rand(num, system.dim, generator=generator, dtype=torch.float64) - 1) * system.disturbance
-
-
 @dataclass
 class CertifiedFitStats:
     """What one :func:`fit_certified` call did.
@@ -248,7 +249,7 @@ def fit_certified(
 
     # --- search: fresh states and the buffer's, pushed up the violation score ---
     x0 = torch.cat([sample_region(region, pgd_samples, gen), buffer.states])
-    w0 = torch.cat([_disturbances(system, pgd_samples, gen), buffer.disturbances])
+    w0 = torch.cat([uniform_disturbances(system, pgd_samples, gen), buffer.disturbances])
     x, w, score = pgd_counterexamples(
         system,
         value,
@@ -277,7 +278,7 @@ def fit_certified(
     for step in range(steps):
         terms: dict[str, torch.Tensor] = {}
         fresh = sample_region(region, batch_size, gen).to(device)
-        xs, ws = fresh, _disturbances(system, batch_size, gen).to(device)
+        xs, ws = fresh, uniform_disturbances(system, batch_size, gen).to(device)
         if len(buffer) > 0:
             pick = torch.randint(len(buffer), (batch_size,), generator=gen).to(device)
             xs, ws = torch.cat([xs, ce_x[pick]]), torch.cat([ws, ce_w[pick]])

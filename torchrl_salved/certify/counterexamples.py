@@ -29,7 +29,13 @@ from torch import nn
 from torchrl_salved.certify.systems import System
 from torchrl_salved.validation import check_finite, check_int
 
-__all__ = ["ClosedLoopScore", "CounterexampleBuffer", "closed_loop_score", "pgd_counterexamples"]
+__all__ = [
+    "ClosedLoopScore",
+    "CounterexampleBuffer",
+    "closed_loop_score",
+    "pgd_counterexamples",
+    "uniform_disturbances",
+]
 
 
 class ClosedLoopScore(NamedTuple):
@@ -45,6 +51,11 @@ class ClosedLoopScore(NamedTuple):
     """bool ``[M]``."""
     unsafe: torch.Tensor
     """bool ``[M]``."""
+
+
+def uniform_disturbances(system: System, num: int, generator: torch.Generator | None = None) -> torch.Tensor:
+    """``[num, D]`` disturbances uniform in ``[-w_bar, w_bar]`` (float64, CPU; zeros where ``w_bar = 0``)."""
+    return (2 * torch.rand(num, system.dim, generator=generator, dtype=torch.float64) - 1) * system.disturbance
 
 
 def _point_test(test, x: torch.Tensor) -> torch.Tensor:
@@ -149,8 +160,7 @@ def pgd_counterexamples(
     wbar = system.disturbance.to(x)
     scale = (high - low) if scale is None else scale.to(x)
     if w is None:
-        u = torch.rand(x.shape, generator=generator, dtype=x.dtype, device=generator.device if generator else None)
-        w = (2 * u.to(x.device) - 1) * wbar
+        w = uniform_disturbances(system, x.shape[0], generator).to(x)
     x, w = x.detach().clone(), w.detach().clone()
     params = [p for m in (value, policy) for p in m.parameters()]
     flags = [p.requires_grad for p in params]

@@ -67,12 +67,16 @@ def run_witness(models, *, device=None) -> tuple[WitnessPolicy, str]:
 def demo_states(models) -> torch.Tensor:
     """Every state of the run's demos and their successors ``[M, D_obs]`` (every stored state when
     no row is marked a demo), on the models' device: the box of both certificates."""
-    rows = models.transitions
-    demo = _demo_mask(rows)
+    return rows_demo_states(models.transitions)
+
+
+def rows_demo_states(rows) -> torch.Tensor:
+    """:func:`demo_states` of transition rows ``[M]`` (e.g. a training buffer's): ``[M', D_obs]``."""
+    demo = demo_mask(rows)
     return torch.cat([rows.get("observation")[demo], rows.get(("next", "observation"))[demo]])
 
 
-def _demo_mask(rows) -> torch.Tensor:
+def demo_mask(rows) -> torch.Tensor:
     """``[M]`` the rows marked a demo, or every row when none is."""
     if DEMO_KEY in rows.keys():
         demo = rows.get(DEMO_KEY).reshape(-1).bool()
@@ -84,7 +88,7 @@ def _demo_mask(rows) -> torch.Tensor:
 def _starts(models, system: System) -> tuple[torch.Tensor, list[str]]:
     """The demos' first states and the task's nominal start, in certificate coordinates."""
     rows = models.transitions
-    first = _demo_mask(rows) & (rows.get("step_count").reshape(-1) == 0)
+    first = demo_mask(rows) & (rows.get("step_count").reshape(-1) == 0)
     states = system.to_coordinates(rows.get("observation")[first].cpu())
     names = [f"demo {i}" for i in range(states.shape[0])]
     task = models.config.env.task

@@ -19,10 +19,10 @@ from torchrl_salved.build import witness_pairs
 from torchrl_salved.certify.certified_training import CertifiedRegion, certified_region, fit_certified
 from torchrl_salved.certify.counterexamples import CounterexampleBuffer
 from torchrl_salved.certify.exact import verify_level
-from torchrl_salved.certify.exact_run import float64_copy
+from torchrl_salved.certify.exact_run import demo_mask, float64_copy, rows_demo_states
 from torchrl_salved.certify.systems import System, system_for_task
 from torchrl_salved.config import ExperimentConfig, RunRefused
-from torchrl_salved.data.buffer import DEMO_KEY, cost_to_go, transitions
+from torchrl_salved.data.buffer import cost_to_go, transitions
 from torchrl_salved.envs.task import Task
 from torchrl_salved.models.lyapunov import FORMULATION_DEFAULTS, fit_pairs
 from torchrl_salved.seeds import stream_seed
@@ -49,12 +49,10 @@ class CertifiedTraining:
         self.cfg, self.task, self.value, self.witness, self.seed = cfg, task, value, witness, seed
         c = cfg.certified
         rows = transitions(demos)
-        demo = (
-            rows.get(DEMO_KEY).reshape(-1).bool() if DEMO_KEY in rows.keys() else torch.ones(rows.shape[0], dtype=bool)
-        )
+        demo = demo_mask(rows)  # the exact certificate's own selection: the same box B
         obs, nxt = rows.get("observation")[demo].cpu(), rows.get(("next", "observation"))[demo].cpu()
         try:
-            system = system_for_task(task.name, torch.cat([obs, nxt]), disturbance=c.disturbance)
+            system = system_for_task(task.name, rows_demo_states(rows).cpu(), disturbance=c.disturbance)
         except ValueError as err:
             raise RunRefused(f"certified.enabled: {err}") from None
         if c.dynamics == "model":
