@@ -28,7 +28,7 @@ import math
 from pathlib import Path
 
 import torch
-from certify_exact import finished_cells  # beside this script
+from certify_exact import finished_cells, record_name  # beside this script
 
 from torchrl_salved.certify import load_run_models
 from torchrl_salved.data.buffer import DEMO_KEY
@@ -72,7 +72,7 @@ def _run_row(cell: dict, path: Path, records: Path, disturbance: float) -> dict:
         "violation": sum(float(r["violation"]) for r in metrics) / len(metrics),
     }
     row["falls"], row["median_dv"] = _episode_decrease(path, cell["task"])
-    record = records / f"{cell['task']}-{cell['method']}-s{cell['seed']}-w{disturbance:g}.json"
+    record = records / record_name(cell, disturbance)
     if record.is_file():
         e = json.loads(record.read_text())["exact"]
         row.update(

@@ -16,6 +16,7 @@ then ``results.md``.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import math
 import platform
@@ -40,6 +41,15 @@ def finished_cells(cache: Path, tasks, methods, seeds):
             continue
         if cell["task"] in tasks and cell["method"] in methods and cell["seed"] in seeds:
             yield cell, path
+
+
+def record_name(cell: dict, w: float) -> str:
+    """``{task}-{method}-s{seed}-w{w}.json``; a method spec too long for a file name is cut and
+    followed by the first 12 hex digits of its sha256 (the record itself holds the whole spec)."""
+    method = cell["method"]
+    if len(method) > 150:
+        method = f"{method[:120]}~{hashlib.sha256(method.encode()).hexdigest()[:12]}"
+    return f"{cell['task']}-{method}-s{cell['seed']}-w{w:g}.json"
 
 
 def _machine() -> str:
@@ -74,7 +84,7 @@ def main() -> None:
         for w in args.disturbances
     ]
     for cell, path, w in tqdm(jobs[::-1] if args.reverse else jobs, desc="exact certificates"):
-        name = f"{cell['task']}-{cell['method']}-s{cell['seed']}-w{w:g}.json"
+        name = record_name(cell, w)
         if (records_dir / name).is_file():
             continue
         t0 = time.perf_counter()

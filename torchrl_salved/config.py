@@ -433,8 +433,14 @@ class CertifiedConfig:
     """Sign-gradient ascent steps of the search."""
     pgd_step_size: float = 0.02
     """Ascent step, a fraction of ``B``'s width."""
+    pgd_disturbance_step: float | None = None
+    """Ascent step of the disturbance, a fraction of ``[-w_bar, w_bar]``; none: ``pgd_step_size``;
+    1: the worst corner of the linearised score at every step."""
     buffer_size: int = 4096
     """The worst states kept across fits."""
+    keep_found: bool = False
+    """The buffer's states stay candidates as they are, beside where the search moved them (a
+    verifier's counterexample is not lost to the ascent); off: only where the search moved them."""
     ce_weight: float = 1.0
     """Weight of the counterexamples' violation."""
     start_weight: float = 1.0
@@ -450,6 +456,13 @@ class CertifiedConfig:
     buffer; a proof sets the planner's proven level); 0: never."""
     verify_max_boxes: int = 20_000
     """Box budget of each in-loop verification."""
+    verify_counterexamples: int = 1
+    """How many breaking states of a refuting verification join the buffer (the refuting batch's
+    first ones)."""
+    level_growth: float = 1.0
+    """1 (default): the trained level stays ``rho``. Above 1: it grows from ``rho`` (set ``level``
+    small, around the goal): multiplied by this after each proof, and raised to this times ``V(x+)``
+    when a goal state's successor refutes it (the set must hold the goal's one-step image)."""
 
     def __post_init__(self):
         check_choice("CertifiedConfig", "dynamics", self.dynamics, CERTIFIED_DYNAMICS)
@@ -459,7 +472,12 @@ class CertifiedConfig:
             _positive_float("CertifiedConfig", "level", self.level)
         for name in ("steps", "pgd_steps", "verify_every"):
             _positive_int("CertifiedConfig", name, getattr(self, name), minimum=0)
-        for name in ("batch_size", "pgd_samples", "buffer_size", "verify_max_boxes"):
+        if self.pgd_disturbance_step is not None:
+            _positive_float("CertifiedConfig", "pgd_disturbance_step", self.pgd_disturbance_step, allow_zero=True)
+        check_finite("CertifiedConfig", "level_growth", self.level_growth, minimum=1)
+        if not isinstance(self.keep_found, bool):
+            raise ValueError(f"CertifiedConfig.keep_found must be true or false, got {self.keep_found!r}")
+        for name in ("batch_size", "pgd_samples", "buffer_size", "verify_max_boxes", "verify_counterexamples"):
             _positive_int("CertifiedConfig", name, getattr(self, name))
         for name in ("level_factor", "lr", "pgd_step_size"):
             _positive_float("CertifiedConfig", name, getattr(self, name))

@@ -176,6 +176,34 @@ def test_certified_training_removes_the_violations_a_fresh_sample_finds():
     assert set(stats.terms) == {"ce", "start", "distill"} and math.isfinite(stats.loss)
 
 
+def test_the_search_disturbance_step_of_one_puts_the_buffer_at_corners_of_the_disturbance_box():
+    system, region, value, policy, pairs, distill = _lqr_setup(wbar=0.1)
+    runs = {}
+    for step in (None, 1.0):
+        buf = CounterexampleBuffer(4, 256)
+        fit_certified(value, policy, region, buf, pairs, steps=0, pgd_samples=256, pgd_steps=3,
+                      pgd_disturbance_step=step, generator=torch.Generator().manual_seed(0))  # fmt: skip
+        runs[step] = buf.disturbances
+    at_corner = lambda w: float((w.abs() > 0.1 - 1e-12).double().mean())  # noqa: E731
+    assert at_corner(runs[1.0]) > 0.7  # one step of 2 w_bar in the sign of a non-zero gradient reaches +-w_bar
+    assert at_corner(runs[None]) < 0.2  # 3 steps of 0.02 x 2 w_bar from uniform draws mostly do not
+
+
+def test_keep_found_keeps_a_buffer_state_where_it_is_beside_where_the_search_moved_it():
+    system, region, value, policy, pairs, distill = _lqr_setup()
+    x = torch.tensor([[-1.5, 0.3, 0.0, 0.0]], dtype=torch.float64)  # V tiny: the decrease fails here
+    with torch.no_grad():
+        assert float(closed_loop_score(system, value, policy, x, torch.zeros_like(x), region.rho).score) > 0
+    rows = {}
+    for keep in (False, True):
+        buf = CounterexampleBuffer(4, 64)
+        buf.add(x, torch.zeros_like(x))
+        fit_certified(value, policy, region, buf, pairs, steps=0, pgd_samples=32, pgd_steps=3, keep_found=keep,
+                      generator=torch.Generator().manual_seed(0))  # fmt: skip
+        rows[keep] = bool((buf.states == x).all(-1).any())
+    assert rows == {False: False, True: True}
+
+
 def test_fit_certified_refuses_bad_options_by_name():
     system, region, value, policy, pairs, distill = _lqr_setup()
     buf = CounterexampleBuffer(4)

@@ -75,6 +75,14 @@ def test_saturation_level_is_proven_and_sound(known):
     v = float(value(past.counterexample[None])[0, 0])
     x_next = pointbot_dynamics(past.counterexample[None], past.counterexample[None] @ k.T)
     assert float(value(x_next)[0, 0]) - v + 1 > 0  # a real counterexample
+    # every state of the refuting batch is returned, each a real counterexample (the first is the one above)
+    xs = past.counterexamples
+    assert xs.shape[1] == 4 and xs.shape[0] >= 1 and torch.equal(xs[0], past.counterexample)
+    assert past.counterexample_disturbances.shape == xs.shape
+    u = torch.clamp(xs @ k.T, -1.0, 1.0)
+    gap = value(pointbot_dynamics(xs, u))[:, 0] - value(xs)[:, 0] + 1
+    inside = value(xs)[:, 0] <= 3.0 * analytic
+    assert bool((inside & (gap > 0)).all()), gap
 
 
 @pytest.mark.slow

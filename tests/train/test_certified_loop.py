@@ -21,7 +21,7 @@ CERTIFIED_KEYS = {
     "certified_rho",
     "certified_loss",
 }
-VERIFY_KEYS = {"certified_verified", "certified_verify_boxes"}
+VERIFY_KEYS = {"certified_verified", "certified_verify_boxes", "certified_level"}
 REPLACED_KEYS = {
     "value_loss",
     "l_s",
@@ -139,3 +139,67 @@ def test_the_model_dynamics_and_the_proven_set_run_end_to_end(tmp_path):
     assert all("proven_fallbacks" in row and row["proven_fallbacks"] >= 0 for row in result.metrics)
     assert all(row["certified_verified"] != 1.0 for row in result.metrics)  # quick: nothing is proven
     assert all(row["proven_fallbacks"] == 0 for row in result.metrics)  # so no level constrains the planner
+
+
+def _fake_verifier(outcomes, calls):
+    """``verify_level`` replaced by a script of outcomes (the bookkeeping under test, not the proof)."""
+    from torchrl_salved.certify.exact import LevelCheck
+
+    def verify(system, value, policy, rho, **kwargs):
+        calls.append(rho)
+        status = outcomes[len(calls) - 1]
+        if status == "proven":
+            return LevelCheck(rho, "proven", 1, 0.0)
+        x = torch.zeros(4, dtype=torch.float64)  # the goal state: its successor refutes the level
+        reason = "from the goal, x+ leaves G with V(x+) > rho"
+        return LevelCheck(rho, "refuted", 1, 0.0, x, x.clone(), reason, 0.0, x[None], x[None].clone())
+
+    return verify
+
+
+def test_a_growing_level_and_a_proof_that_only_holds_until_the_next_fit(tmp_path, monkeypatch):
+    levels, calls = [], []
+    monkeypatch.setattr(certified_module, "verify_level", _fake_verifier(["proven", "refuted", "proven"], calls))
+    monkeypatch.setattr(certified_module, "_successor_value", lambda *args: 5.0)
+    from torchrl_salved.planners import SafeCEMPlanner
+
+    real = SafeCEMPlanner.set_proven_level
+
+    def record(self, level):
+        levels.append(level)
+        return real(self, level)
+
+    monkeypatch.setattr(SafeCEMPlanner, "set_proven_level", record)
+    cfg = _quick(iterations=3, verify_every=1, level=1.0, level_growth=2.0)
+    cfg = dataclasses.replace(cfg, planner=dataclasses.replace(cfg.planner, witness="witness", proven_set="terminal"))
+    result = train(cfg, logdir=tmp_path)
+    # iteration 1 proves 1 (the level doubles), iteration 2 is refuted by a goal state whose successor
+    # has V = 5 (the level rises to 2 x 5), iteration 3 proves 10
+    assert calls == [1.0, 2.0, 10.0]
+    assert [row["certified_level"] for row in result.metrics] == [1.0, 2.0, 10.0]
+    assert [row["certified_rho"] for row in result.metrics] == [1.0, 2.0, 10.0]  # each fit trains at the level
+    # the planner is constrained only by a proof of the V and witness it plans with: after the start
+    # (nothing proven), after each verification; a refit in between voids the proof
+    assert levels == [None, 1.0, None, 10.0]
+    state = torch.load(result.run_dir / "checkpoint.pt", weights_only=False)["certified"]
+    assert state["level"] == 20.0 and state["proven_level"] == 10.0 and state["proof_current"] is True
+
+
+def test_the_successor_value_of_a_counterexample_is_v_after_one_closed_loop_step():
+    from torchrl_salved.certify.exact import LevelCheck
+    from torchrl_salved.certify.quadratic import QuadraticValue
+    from torchrl_salved.certify.systems import pointbot_system
+
+    system = pointbot_system(1, -torch.full((4,), 5.0), torch.full((4,), 5.0), disturbance=0.1)
+    k = torch.tensor([[-0.5, 0.0, -1.0, 0.0], [0.0, -0.5, 0.0, -1.0]], dtype=torch.float64)
+    policy = torch.nn.Linear(4, 2, bias=False).double()  # u = K x, inside the action box here
+    policy.weight.data = k.clone()
+    p = torch.diag(torch.tensor([1.0, 2.0, 3.0, 4.0], dtype=torch.float64))
+    x = torch.tensor([0.5, -0.2, 0.3, 0.1], dtype=torch.float64)
+    w = torch.tensor([0.1, -0.1, 0.1, 0.1], dtype=torch.float64)
+    check = LevelCheck(1.0, "refuted", 1, 0.0, x, w, "from the goal", 0.0)
+    u = k @ x
+    x_next = torch.stack([x[0] + x[2], x[1] + x[3], 0.8 * x[2] + u[0], 0.8 * x[3] + u[1]]) + w
+    expected = float(x_next @ p @ x_next)
+    got = certified_module._successor_value(system, QuadraticValue(p).double(), policy, check)
+    assert got == pytest.approx(expected, rel=1e-12)

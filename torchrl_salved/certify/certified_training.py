@@ -188,8 +188,10 @@ def fit_certified(
     pgd_samples: int = 4096,
     pgd_steps: int = 10,
     pgd_step_size: float = 0.02,
+    pgd_disturbance_step: float | None = None,
     slack: float = 0.5,
     exit_weight: float = 10.0,
+    keep_found: bool = False,
     ce_weight: float = 1.0,
     start_weight: float = 1.0,
     data_weight: float = 1.0,
@@ -214,9 +216,13 @@ def fit_certified(
         rho (float, optional): the level of this fit. Default ``region.rho``.
         steps (int): joint Adam steps. Default 200. batch_size (int): per term. Default 256.
         lr (float): Adam's. Default 1e-3.
-        pgd_samples (int): fresh states of the search. pgd_steps, pgd_step_size: the ascent.
+        pgd_samples (int): fresh states of the search. pgd_steps, pgd_step_size,
+            pgd_disturbance_step: the ascent (:func:`~torchrl_salved.certify.counterexamples.pgd_counterexamples`'s
+            ``steps``, ``step_size``, ``disturbance_step``).
         slack (float): the condition is trained with this margin (cost units). Default 0.5.
         exit_weight (float): ``k`` of the box-exit term. Default 10.
+        keep_found (bool): the buffer's states also stay candidates as they are, beside where the
+            search moved them (a verifier's counterexample is never lost to the ascent). Default False.
         ce_weight, start_weight, data_weight, distill_weight (float): the terms' weights.
         formulation, margin_weight, anchor_weight: the data term (:func:`~torchrl_salved.models.lyapunov_loss`).
         generator (torch.Generator, optional): every draw (CPU). Default a fresh one seeded 0.
@@ -259,11 +265,17 @@ def fit_certified(
         w=w0.to(device),
         steps=pgd_steps,
         step_size=pgd_step_size,
+        disturbance_step=pgd_disturbance_step,
         scale=search_scale(region, x0).to(device),
         **opts,
     )
     with torch.no_grad():
         found = int((closed_loop_score(system, value, policy, x, w, rho, exit_weight=exit_weight).score > 0).sum())
+    if keep_found and len(buffer) > 0:  # the buffer's own states, scored where they are
+        kept_x, kept_w = buffer.states.to(device), buffer.disturbances.to(device)
+        with torch.no_grad():
+            kept = closed_loop_score(system, value, policy, kept_x, kept_w, rho, **opts).score
+        x, w, score = torch.cat([x, kept_x]), torch.cat([w, kept_w]), torch.cat([score, kept])
     buffer.states, buffer.disturbances = buffer.states[:0], buffer.disturbances[:0]
     buffer.add(x, w)
     buffer.keep_worst(score)

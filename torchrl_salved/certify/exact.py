@@ -54,6 +54,9 @@ class LevelCheck:
             clause, with ``disturbance`` ``[D]`` the ``w`` that breaks it.
         reason (str or None): which clause it breaks, and by how much.
         counterexample_value (float): ``V`` there (``nan`` if none).
+        counterexamples (Tensor or None): ``[K, D]`` every state of the refuting batch that breaks
+            a clause (the first is ``counterexample``), with ``counterexample_disturbances``
+            ``[K, D]``: what certified training adds to its buffer.
     """
 
     level: float
@@ -64,6 +67,8 @@ class LevelCheck:
     disturbance: torch.Tensor | None = None
     reason: str | None = None
     counterexample_value: float = math.nan
+    counterexamples: torch.Tensor | None = None
+    counterexample_disturbances: torch.Tensor | None = None
 
 
 @dataclass
@@ -275,8 +280,8 @@ def verify_level(
         lo, hi, score, sign = lo[open_], hi[open_], verdict.score[open_], verdict.sign[open_]
         cex = _find_counterexample(system, value, policy, lo, hi, sign, rho, lam, margin_weight, tolerance)
         if cex is not None:
-            x, w, reason, v = cex
-            return LevelCheck(rho, "refuted", boxes, time.perf_counter() - start, x, w, reason, v)
+            x, w, reason, v, xs, ws = cex
+            return LevelCheck(rho, "refuted", boxes, time.perf_counter() - start, x, w, reason, v, xs, ws)
         splittable = ((hi - lo)[:, :d] / 2 > floor).any(-1)
         if not bool(splittable.all()) or boxes >= max_boxes:
             unknown = True
@@ -289,8 +294,9 @@ def verify_level(
 
 
 def _find_counterexample(system, value, policy, lo, hi, sign, rho, lam, margin_weight, tol):
-    """Each open box's centre, with ``w = 0`` and with the worst-case sign of ``w``: a state
-    breaking a clause, or None."""
+    """Each open box's centre, with ``w = 0`` and with the worst-case sign of ``w``: the first
+    state breaking a clause, its ``w``, the clause, ``V`` there, and every breaking state of that
+    pass ``[K, D]`` with its ``w`` ``[K, D]``; or None."""
     d = system.dim
     x = (lo[:, :d] + hi[:, :d]) / 2
     wbar = system.disturbance.to(x).expand_as(x)
@@ -298,9 +304,11 @@ def _find_counterexample(system, value, policy, lo, hi, sign, rho, lam, margin_w
     for w in (torch.zeros_like(x), worst):
         verdict = _point_check(system, value, policy, x, w, rho, lam, margin_weight, tol)
         if bool(verdict.violated.any()):
-            i = int(verdict.violated.nonzero()[0, 0])
+            rows = verdict.violated.nonzero()[:, 0]
+            i = int(rows[0])
             k = next(j for j, r in enumerate(verdict.reasons) if bool(r[i]))
-            return x[i], w[i], _REASONS[k].format(g=float(verdict.g_mid[i])), float(verdict.v_mid[i])
+            reason = _REASONS[k].format(g=float(verdict.g_mid[i]))
+            return x[i], w[i], reason, float(verdict.v_mid[i]), x[rows], w[rows]
     return None
 
 

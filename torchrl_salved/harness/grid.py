@@ -45,7 +45,15 @@ HARNESS_DEFAULTS = ("train.progress=false",)
 """Overrides applied before the user's: no progress bars from parallel workers."""
 
 
-HASH_OMITTED_AT_DEFAULT = (("certified", "level"), ("certified",), ("planner", "proven_set"))
+HASH_OMITTED_AT_DEFAULT = (
+    ("certified", "level"),
+    ("certified", "pgd_disturbance_step"),
+    ("certified", "verify_counterexamples"),
+    ("certified", "level_growth"),
+    ("certified", "keep_found"),
+    ("certified",),
+    ("planner", "proven_set"),
+)
 """Config entries (a section's field, or a whole section) added after cells were cached: left out
 of :func:`config_hash` while at their defaults (in this order: a field first, then its section
 if what is left of it is at its default), which reproduce the runs made before them bit for bit,

@@ -77,6 +77,9 @@ class CertifiedTraining:
         )
         self.buffer = CounterexampleBuffer(system.dim, c.buffer_size)
         self.proven_level = math.nan
+        self.level = self.region.rho  # the trained level (grows with certified.level_growth > 1)
+        self.proof_current = False  # proven_level was proven for V and pi_w as they are now (no fit since)
+        self.last_check = None  # the last verification's LevelCheck
 
     @staticmethod
     def _model_system(system: System, ensemble, task: Task) -> System:
@@ -97,7 +100,10 @@ class CertifiedTraining:
         return torch.Generator().manual_seed(stream_seed((self.seed * 1000 + 17) * 1_000_003 + fit + 1))
 
     def refit(self, buffer, fit: int) -> dict:
-        """One counterexample-guided fit (after the value's and the witness's); loggable diagnostics."""
+        """One counterexample-guided fit (after the value's and the witness's); loggable diagnostics.
+        It changes ``V`` and ``pi_w``: a proof of the functions before it no longer holds
+        (:attr:`current_level` is then ``None`` until a verification proves the new ones)."""
+        self.proof_current = False
         c, ly = self.cfg.certified, self.cfg.lyapunov
         rows = transitions(buffer)
         pairs = fit_pairs(self.value, rows, ly.formulation, ly.margin)
@@ -115,8 +121,10 @@ class CertifiedTraining:
             pgd_samples=c.pgd_samples,
             pgd_steps=c.pgd_steps,
             pgd_step_size=c.pgd_step_size,
+            pgd_disturbance_step=c.pgd_disturbance_step,
             slack=c.slack,
             exit_weight=c.exit_weight,
+            keep_found=c.keep_found,
             ce_weight=c.ce_weight,
             start_weight=c.start_weight,
             data_weight=c.data_weight,
@@ -124,6 +132,7 @@ class CertifiedTraining:
             formulation=ly.formulation,
             margin_weight=self.margin_weight,
             anchor_weight=ly.anchor_weight,
+            rho=self.level,
             generator=self._generator(fit),
         )
         return {
@@ -135,27 +144,49 @@ class CertifiedTraining:
         }
 
     def verify(self) -> dict:
-        """The exact verifier at ``rho`` (budget ``verify_max_boxes``): a counterexample joins the
-        buffer; a proof sets :attr:`proven_level`. Loggable diagnostics."""
+        """The exact verifier at the trained level (budget ``verify_max_boxes``): the first
+        ``verify_counterexamples`` breaking states of a refuting batch join the buffer; a proof sets
+        :attr:`proven_level` (and, with ``level_growth > 1``, grows the level; a goal state whose
+        successor refutes it raises the level to ``level_growth * V(x+)``). Loggable diagnostics."""
         c = self.cfg.certified
-        check = verify_level(
-            self.region.system,
-            float64_copy(self.value),
-            float64_copy(self.witness),
-            self.region.rho,
-            max_boxes=c.verify_max_boxes,
-        )
-        if check.counterexample is not None:
-            w = check.disturbance if check.disturbance is not None else torch.zeros_like(check.counterexample)
-            self.buffer.add(check.counterexample.reshape(1, -1), w.reshape(1, -1))
+        system, value, witness = self.region.system, float64_copy(self.value), float64_copy(self.witness)
+        level = self.level
+        check = self.last_check = verify_level(system, value, witness, level, max_boxes=c.verify_max_boxes)
+        if check.counterexamples is not None:
+            keep = slice(0, c.verify_counterexamples)
+            self.buffer.add(check.counterexamples[keep], check.counterexample_disturbances[keep])
         if check.status == "proven":
-            self.proven_level = self.region.rho
+            self.proven_level, self.proof_current = level, True
+            self.level = level * c.level_growth
+        elif check.status == "refuted" and c.level_growth > 1 and check.reason.startswith("from the goal"):
+            self.level = max(level, c.level_growth * _successor_value(system, value, witness, check))
         status = {"proven": 1.0, "refuted": 0.0, "unknown": -1.0}[check.status]
-        return {"certified_verified": status, "certified_verify_boxes": float(check.boxes)}
+        return {"certified_verified": status, "certified_verify_boxes": float(check.boxes), "certified_level": level}
+
+    @property
+    def current_level(self) -> float | None:
+        """The level proven for ``V`` and ``pi_w`` as they are now (what the planner may rely on), or None."""
+        return self.proven_level if self.proof_current else None
 
     def state_dict(self) -> dict:
-        return {"buffer": self.buffer.state_dict(), "proven_level": self.proven_level}
+        return {
+            "buffer": self.buffer.state_dict(),
+            "proven_level": self.proven_level,
+            "level": self.level,
+            "proof_current": self.proof_current,
+        }
 
     def load_state_dict(self, state: dict) -> None:
         self.buffer.load_state_dict(state["buffer"])
         self.proven_level = float(state["proven_level"])
+        self.level = float(state.get("level", self.region.rho))  # checkpoints before the growing level
+        self.proof_current = bool(state.get("proof_current", False))
+
+
+@torch.no_grad()
+def _successor_value(system: System, value, witness, check) -> float:
+    """``V(x+)`` at a verifier's counterexample ``x`` under its disturbance (float64 point functions)."""
+    x = check.counterexample.reshape(1, -1)
+    w = check.disturbance.reshape(1, -1) if check.disturbance is not None else torch.zeros_like(x)
+    x_next = system.step_points(x, witness(system.observe_points(x)), w)
+    return float(value(system.observe_points(x_next))[0, 0])

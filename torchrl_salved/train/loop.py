@@ -605,8 +605,8 @@ def _train(cfg: ExperimentConfig, run_dir: Path, resume: bool, logger: str, task
         write_checkpoint(0)
 
     planner = make_planner(cfg, model_env, value, safe_set, rngs.planner, witness=witness)
-    if certified is not None and math.isfinite(certified.proven_level) and cfg.planner.proven_set == "terminal":
-        planner.set_proven_level(certified.proven_level)  # resumed after a proof
+    if certified is not None and cfg.planner.proven_set == "terminal":
+        planner.set_proven_level(certified.current_level)  # resumed right after a proof of these V, pi_w
 
     # --- iterations: one real episode, add it, refit, log, checkpoint ---
     bar = tqdm(
@@ -652,8 +652,9 @@ def _train(cfg: ExperimentConfig, run_dir: Path, resume: bool, logger: str, task
         every = cfg.certified.verify_every
         if certified is not None and every and (iteration + 1) % every == 0:
             row.update(certified.verify())
-            if math.isfinite(certified.proven_level) and cfg.planner.proven_set == "terminal":
-                planner.set_proven_level(certified.proven_level)  # the next episodes stay in the proven set
+        if certified is not None and cfg.planner.proven_set == "terminal":
+            # only a proof of V and pi_w as they are now: the refit above voids an older one
+            planner.set_proven_level(certified.current_level)
         t3w = time.perf_counter()
         refit_safe_set()
         t4 = time.perf_counter()
