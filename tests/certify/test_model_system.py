@@ -65,9 +65,10 @@ def test_every_member_must_decrease():
     assert check.status in ("refuted", "unknown", "proven")
     if check.status == "refuted" and check.reason.startswith("decrease"):
         x = check.counterexample[None]
-        mean, _ = ensemble.predict(x, policy(x))
-        v_next = torch.stack([value(x + mean[e])[0, 0] for e in range(mean.shape[0])])
-        assert float((v_next - value(x)[0, 0]).max()) + 1 > 0
+        with torch.no_grad():
+            mean, _ = ensemble.predict(x, policy(x))
+            v_next = torch.stack([value(x + mean[e])[0, 0] for e in range(mean.shape[0])])
+            assert float((v_next - value(x)[0, 0]).max()) + 1 > 0
 
 
 def test_pendulum_coordinates_are_refused_for_the_model():
