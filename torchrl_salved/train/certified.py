@@ -17,7 +17,7 @@ import torch
 
 from torchrl_salved.build import witness_pairs
 from torchrl_salved.certify.certified_training import CertifiedRegion, certified_region, fit_certified
-from torchrl_salved.certify.counterexamples import CounterexampleBuffer
+from torchrl_salved.certify.counterexamples import CounterexampleBuffer, closed_loop_score
 from torchrl_salved.certify.exact import verify_level
 from torchrl_salved.certify.exact_run import demo_mask, float64_copy, rows_demo_states
 from torchrl_salved.certify.systems import System, system_for_task
@@ -188,5 +188,4 @@ def _successor_value(system: System, value, witness, check) -> float:
     """``V(x+)`` at a verifier's counterexample ``x`` under its disturbance (float64 point functions)."""
     x = check.counterexample.reshape(1, -1)
     w = check.disturbance.reshape(1, -1) if check.disturbance is not None else torch.zeros_like(x)
-    x_next = system.step_points(x, witness(system.observe_points(x)), w)
-    return float(value(system.observe_points(x_next))[0, 0])
+    return float(closed_loop_score(system, value, witness, x, w, check.level).v_next[0])
