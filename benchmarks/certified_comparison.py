@@ -62,7 +62,7 @@ def _episode_decrease(path: Path, task_name: str, last: int = 10) -> tuple[float
     return sum(falls) / len(falls), float(torch.cat(deltas).median())
 
 
-def _run_row(cell: dict, path: Path, records: Path, disturbance: float) -> dict:
+def _run_row(cell: dict, path: Path, records: Path, disturbance: float, goal_terminal: bool = False) -> dict:
     metrics = list(csv.DictReader((path / "metrics.csv").open()))
     cost = [float(r["cost"]) for r in metrics]
     row = {
@@ -72,7 +72,7 @@ def _run_row(cell: dict, path: Path, records: Path, disturbance: float) -> dict:
         "violation": sum(float(r["violation"]) for r in metrics) / len(metrics),
     }
     row["falls"], row["median_dv"] = _episode_decrease(path, cell["task"])
-    record = records / record_name(cell, disturbance)
+    record = records / record_name(cell, disturbance, goal_terminal)
     if record.is_file():
         e = json.loads(record.read_text())["exact"]
         row.update(
@@ -107,15 +107,19 @@ def main() -> None:
     p.add_argument("--records", default="benchmarks/results/certified/records")
     p.add_argument("--disturbance", type=float, default=0.15)
     p.add_argument("--out", default="benchmarks/results/certified/comparison.md")
+    p.add_argument("--goal-terminal", action="store_true", help="read the certificates of the goal-terminal clause")
     args = p.parse_args()
     rows: dict = {}
     for cell, path in finished_cells(Path(args.cache), args.tasks, args.methods, args.seeds):
-        rows[(cell["task"], cell["method"], cell["seed"])] = _run_row(cell, path, Path(args.records), args.disturbance)
+        rows[(cell["task"], cell["method"], cell["seed"])] = _run_row(
+            cell, path, Path(args.records), args.disturbance, args.goal_terminal
+        )
     head = "| task | method | seeds | " + " | ".join(COLUMNS) + " |"
     lines = [
         "Mean over seeds [95% Student t interval]; `falls`: fraction of the last 10 episodes along which the run's "
         "final V strictly falls at every step from outside the goal; `median_dv`: median V(s+) - V(s) over those "
-        f"steps; `proven`, `starts_inside`, `volume`: the exact certificate at w_bar = {args.disturbance:g}.",
+        f"steps; `proven`, `starts_inside`, `volume`: the exact certificate at w_bar = {args.disturbance:g}"
+        f"{' (the goal-terminal clause)' if args.goal_terminal else ''}.",
         "",
         head,
         "|" + "---|" * (3 + len(COLUMNS)),

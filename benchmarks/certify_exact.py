@@ -43,13 +43,14 @@ def finished_cells(cache: Path, tasks, methods, seeds):
             yield cell, path
 
 
-def record_name(cell: dict, w: float) -> str:
-    """``{task}-{method}-s{seed}-w{w}.json``; a method spec too long for a file name is cut and
-    followed by the first 12 hex digits of its sha256 (the record itself holds the whole spec)."""
+def record_name(cell: dict, w: float, goal_terminal: bool = False) -> str:
+    """``{task}-{method}-s{seed}-w{w}.json`` (``-gt`` before ``.json`` for the goal-terminal clause);
+    a method spec too long for a file name is cut and followed by the first 12 hex digits of its
+    sha256 (the record itself holds the whole spec)."""
     method = cell["method"]
     if len(method) > 150:
         method = f"{method[:120]}~{hashlib.sha256(method.encode()).hexdigest()[:12]}"
-    return f"{cell['task']}-{method}-s{cell['seed']}-w{w:g}.json"
+    return f"{cell['task']}-{method}-s{cell['seed']}-w{w:g}{'-gt' if goal_terminal else ''}.json"
 
 
 def _machine() -> str:
@@ -72,6 +73,9 @@ def main() -> None:
     p.add_argument("--max-boxes", type=int, default=2_000_000)
     p.add_argument("--out", default="benchmarks/results/certified")
     p.add_argument("--reverse", action="store_true", help="take the runs in reverse order (a second process)")
+    p.add_argument(
+        "--goal-terminal", action="store_true", help="count V(x+) = 0 for a successor in the goal (exact_level's)"
+    )
     args = p.parse_args()
     torch.set_num_threads(1)
     out = Path(args.out)
@@ -84,12 +88,19 @@ def main() -> None:
         for w in args.disturbances
     ]
     for cell, path, w in tqdm(jobs[::-1] if args.reverse else jobs, desc="exact certificates"):
-        name = record_name(cell, w)
+        name = record_name(cell, w, args.goal_terminal)
         if (records_dir / name).is_file():
             continue
         t0 = time.perf_counter()
         models = load_run_models(path)
-        section = exact_section(models, disturbance=w, levels=args.levels, max_boxes=args.max_boxes, write=False)[0]
+        section = exact_section(
+            models,
+            disturbance=w,
+            levels=args.levels,
+            max_boxes=args.max_boxes,
+            write=False,
+            goal_terminal=args.goal_terminal,
+        )[0]
         record = {
             **{k: cell[k] for k in ("task", "method", "seed", "preset", "iterations")},
             "cell": path.name,
@@ -117,8 +128,15 @@ def below_margin_fraction(cell: Path, radius: float = 1.05, num: int = 20_000) -
         return float((models.value(x)[:, 0] < 1).float().mean())
 
 
+def _clause(record: dict) -> str:
+    """``w_bar`` as the tables show it, marked when the goal-terminal clause was proven."""
+    terminal = record["exact"].get("condition", {}).get("goal_terminal", False)
+    return f"{record['disturbance']:g}{' (G terminal)' if terminal else ''}"
+
+
 def write_report(records_dir: Path, path: Path, cache: Path | None = None) -> None:
-    """``results.md``: one row per (task, method, seed, w_bar), then the counts per (task, method, w_bar)."""
+    """``results.md``: one row per (task, method, seed, w_bar, clause), then the counts per (task,
+    method, w_bar, clause)."""
     records = [json.loads(f.read_text()) for f in sorted(records_dir.glob("*.json"))]
     below = {}
     if cache is not None:
@@ -130,26 +148,26 @@ def write_report(records_dir: Path, path: Path, cache: Path | None = None) -> No
         "| why not higher | V < 1 at norm 1.05 | s |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    for r in sorted(records, key=lambda r: (r["task"], r["method"], -r["disturbance"], r["seed"])):
+    for r in sorted(records, key=lambda r: (r["task"], r["method"], -r["disturbance"], _clause(r), r["seed"])):
         e = r["exact"]
         last = e["checks"][-1] if e["checks"] else {}
         refuted = [c for c in e["checks"] if c["status"] != "proven"]
         why = refuted[-1]["reason"] or refuted[-1]["status"] if refuted else ""
         level = "-" if e["level"] is None else f"{e['level']:.4g}"
         lines.append(
-            f"| {r['task']} | {r['method']} | {r['seed']} | {r['disturbance']:g} | {e['witness']} | {e['proven']} | {level} "
+            f"| {r['task']} | {r['method']} | {r['seed']} | {_clause(r)} | {e['witness']} | {e['proven']} | {level} "
             f"| {e['volume_fraction']:.2e} | {e['starts_inside']}/{e['num_starts']} | {last.get('level', math.nan):.3g} "
             f"| {why} | {below.get(r['cell'], math.nan):.2f} | {r['seconds']:.0f} |"
         )
     lines += ["", "| task | method | w_bar | runs | proven | starts inside (all runs) |", "|---|---|---|---|---|---|"]
     groups: dict = {}
     for r in records:
-        groups.setdefault((r["task"], r["method"], r["disturbance"]), []).append(r)
-    for (task, method, w), rs in sorted(groups.items(), key=lambda kv: (kv[0][0], kv[0][1], -kv[0][2])):
+        groups.setdefault((r["task"], r["method"], r["disturbance"], _clause(r)), []).append(r)
+    for (task, method, _, w), rs in sorted(groups.items(), key=lambda kv: (kv[0][0], kv[0][1], -kv[0][2], kv[0][3])):
         proven = sum(r["exact"]["proven"] for r in rs)
         inside = sum(r["exact"]["starts_inside"] for r in rs)
         total = sum(r["exact"]["num_starts"] for r in rs)
-        lines.append(f"| {task} | {method} | {w:g} | {len(rs)} | {proven} | {inside}/{total} |")
+        lines.append(f"| {task} | {method} | {w} | {len(rs)} | {proven} | {inside}/{total} |")
     commits = sorted({r["commit"] for r in records})
     machines = sorted({r["machine"] for r in records})
     lines += ["", f"Commits: {', '.join(commits)}. Machines: {'; '.join(machines)}."]

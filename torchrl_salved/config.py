@@ -441,6 +441,10 @@ class CertifiedConfig:
     keep_found: bool = False
     """The buffer's states stay candidates as they are, beside where the search moved them (a
     verifier's counterexample is not lost to the ascent); off: only where the search moved them."""
+    goal_terminal: bool = False
+    """The clause trained and verified counts ``V(x+) = 0`` for a successor in the goal (the goal is
+    the target: its cost-to-go is 0), so a step into ``G`` needs only ``V(x) >= 1``; the proof states
+    the same (``G`` within ``rho`` steps). Off: ``V(x+)`` everywhere (SPEC §11 as written)."""
     ce_weight: float = 1.0
     """Weight of the counterexamples' violation."""
     start_weight: float = 1.0
@@ -475,8 +479,9 @@ class CertifiedConfig:
         if self.pgd_disturbance_step is not None:
             _positive_float("CertifiedConfig", "pgd_disturbance_step", self.pgd_disturbance_step, allow_zero=True)
         check_finite("CertifiedConfig", "level_growth", self.level_growth, minimum=1)
-        if not isinstance(self.keep_found, bool):
-            raise ValueError(f"CertifiedConfig.keep_found must be true or false, got {self.keep_found!r}")
+        for name in ("keep_found", "goal_terminal"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"CertifiedConfig.{name} must be true or false, got {getattr(self, name)!r}")
         for name in ("batch_size", "pgd_samples", "buffer_size", "verify_max_boxes", "verify_counterexamples"):
             _positive_int("CertifiedConfig", name, getattr(self, name))
         for name in ("level_factor", "lr", "pgd_step_size"):

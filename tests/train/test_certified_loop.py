@@ -125,6 +125,7 @@ def test_a_certified_run_resumes_to_the_uninterrupted_metrics(tmp_path, monkeypa
         ),
         (lambda c: dataclasses.replace(c.certified, slack=-1.0), "slack"),
         (lambda c: dataclasses.replace(c.certified, dynamics="learned"), "dynamics must be one of"),
+        (lambda c: dataclasses.replace(c.certified, goal_terminal="yes"), "goal_terminal must be true or false"),
     ],
 )
 def test_impossible_certified_configs_are_refused_by_name(change, match):
@@ -203,3 +204,24 @@ def test_the_successor_value_of_a_counterexample_is_v_after_one_closed_loop_step
     expected = float(x_next @ p @ x_next)
     got = certified_module._successor_value(system, QuadraticValue(p).double(), policy, check)
     assert got == pytest.approx(expected, rel=1e-12)
+
+
+def test_the_goal_terminal_clause_is_what_the_loop_trains_and_verifies(tmp_path, monkeypatch):
+    seen = {"fit": [], "verify": []}
+    fake = _fake_verifier(["refuted"], [])
+
+    def verify(*args, **kwargs):
+        seen["verify"].append(kwargs.get("goal_terminal"))
+        return fake(*args, **kwargs)
+
+    real_fit = certified_module.fit_certified
+
+    def fit(*args, **kwargs):
+        seen["fit"].append(kwargs.get("goal_terminal"))
+        return real_fit(*args, **kwargs)
+
+    monkeypatch.setattr(certified_module, "verify_level", verify)
+    monkeypatch.setattr(certified_module, "fit_certified", fit)
+    train(_quick(iterations=1, verify_every=1, goal_terminal=True), logdir=tmp_path)
+    assert seen["fit"] and set(seen["fit"]) == {True}  # every certified fit
+    assert seen["verify"] == [True]

@@ -192,6 +192,7 @@ def fit_certified(
     slack: float = 0.5,
     exit_weight: float = 10.0,
     keep_found: bool = False,
+    goal_terminal: bool = False,
     ce_weight: float = 1.0,
     start_weight: float = 1.0,
     data_weight: float = 1.0,
@@ -223,6 +224,8 @@ def fit_certified(
         exit_weight (float): ``k`` of the box-exit term. Default 10.
         keep_found (bool): the buffer's states also stay candidates as they are, beside where the
             search moved them (a verifier's counterexample is never lost to the ascent). Default False.
+        goal_terminal (bool): the score counts ``V(x+) = 0`` for a successor in ``G``, as the
+            verifier's option of that name (train for the clause that will be proven). Default False.
         ce_weight, start_weight, data_weight, distill_weight (float): the terms' weights.
         formulation, margin_weight, anchor_weight: the data term (:func:`~torchrl_salved.models.lyapunov_loss`).
         generator (torch.Generator, optional): every draw (CPU). Default a fresh one seeded 0.
@@ -251,7 +254,8 @@ def fit_certified(
     check_finite(owner, "rho", rho, minimum=0, strict=True)
     gen = generator if generator is not None else torch.Generator().manual_seed(0)
     device = next(value.parameters()).device
-    opts = dict(slack=slack, exit_weight=exit_weight)
+    opts = dict(slack=slack, exit_weight=exit_weight, goal_terminal=goal_terminal)
+    exact = dict(exit_weight=exit_weight, goal_terminal=goal_terminal)  # the condition at slack 0
 
     # --- search: fresh states and the buffer's, pushed up the violation score ---
     x0 = torch.cat([sample_region(region, pgd_samples, gen), buffer.states])
@@ -270,7 +274,7 @@ def fit_certified(
         **opts,
     )
     with torch.no_grad():
-        found = int((closed_loop_score(system, value, policy, x, w, rho, exit_weight=exit_weight).score > 0).sum())
+        found = int((closed_loop_score(system, value, policy, x, w, rho, **exact).score > 0).sum())
     if keep_found and len(buffer) > 0:  # the buffer's own states, scored where they are
         kept_x, kept_w = buffer.states.to(device), buffer.disturbances.to(device)
         with torch.no_grad():
@@ -331,7 +335,7 @@ def fit_certified(
             for k, t in terms.items():
                 sums[k] = sums.get(k, 0.0) + float(t.detach())
     with torch.no_grad():
-        after = closed_loop_score(system, value, policy, ce_x, ce_w, rho, exit_weight=exit_weight).score
+        after = closed_loop_score(system, value, policy, ce_x, ce_w, rho, **exact).score
         v_starts = value(starts_obs.float())[..., 0]
     n = min(tail, steps)
     mean = {k: s / n for k, s in sums.items()} if steps else {}

@@ -12,6 +12,7 @@ witness ``pi_w``, ``x+ = f(x, pi_w(x)) + w``, ``e(x+)`` the distance of ``x+`` o
 
 - ``x`` outside the goal ``G``: ``min(max(V(x+) - lambda V(x) + w_m + s, k e(x+)), rho - V(x) + s)``
   (either the decrease holds and ``x+`` stays in ``B``, or ``x`` lies outside ``{V <= rho}``);
+  with ``goal_terminal``, ``V(x+)`` is 0 where ``x+`` lies in ``G`` (the verifier's clause of that name);
 - ``x`` in ``G``: ``max(V(x+) - rho + s, k e(x+))`` (from the goal, the set is not left);
 - ``x`` unsafe: ``rho - V(x) + s`` (the set holds no unsafe state; replaces the first line).
 
@@ -76,11 +77,13 @@ def closed_loop_score(
     margin_weight: float = 1.0,
     slack: float = 0.0,
     exit_weight: float = 10.0,
+    goal_terminal: bool = False,
 ) -> ClosedLoopScore:
     """The violation score of states ``x`` ``[M, D]`` under disturbances ``w`` ``[M, D]`` (coordinates).
 
     ``value`` and ``policy`` read observations (``system.observe_points(x)``) and return
-    ``[M, 1]`` and ``[M, D_act]``.
+    ``[M, 1]`` and ``[M, D_act]``. ``goal_terminal``: a successor in ``G`` counts ``V(x+) = 0`` in
+    the decrease (:func:`~torchrl_salved.certify.verify_level`'s option); ``v_next`` is ``V(x+)`` still.
 
     Raises:
         ValueError: for a system without point functions, or mismatched shapes.
@@ -106,6 +109,8 @@ def closed_loop_score(
     unsafe = _point_test(system.unsafe, x) & ~in_goal
     leave = exit_weight * exit_dist
     decrease = v_next - lam * v_x + margin_weight + slack
+    if goal_terminal:  # x+ in G: the clause is lam V(x) >= w_m (+ s)
+        decrease = torch.where(_point_test(system.goal, x_next), margin_weight - lam * v_x + slack, decrease)
     outside = torch.minimum(torch.maximum(decrease, leave), rho - v_x + slack)
     goal = torch.maximum(v_next - rho + slack, leave)
     score = torch.where(in_goal, goal, outside)
@@ -147,7 +152,7 @@ def pgd_counterexamples(
         scale (Tensor, optional): ``[M, D]`` or ``[D]`` the length a step is a fraction of, per
             state and coordinate (e.g. smaller near the goal). Default ``B``'s width.
         generator (torch.Generator, optional): for the default ``w``.
-        **score_options: ``lam``, ``margin_weight``, ``slack``, ``exit_weight``.
+        **score_options: ``lam``, ``margin_weight``, ``slack``, ``exit_weight``, ``goal_terminal``.
 
     Returns:
         ``(x, w, score)``: the final states, disturbances ``[M, D]`` and scores ``[M]`` (detached).

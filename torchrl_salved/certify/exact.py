@@ -18,6 +18,15 @@ split in two along the coordinate that contributes most to the bound's width. Wi
 1`` and ``w_m = 1`` the result proves: from any state of ``S_rho ∪ G`` the closed loop reaches
 ``G`` within ``rho`` steps, never leaves ``S_rho ∪ G`` and never violates a constraint.
 
+``goal_terminal`` weakens the first clause where ``x+`` lies in ``G``: there ``V(x+)`` counts 0
+(the goal is the target, its cost-to-go 0), so the clause reads ``lambda V(x) >= w_m``. The same
+statement follows (``lambda = w_m = 1``): along a trajectory from ``x_0 in S_rho`` every state
+before the first one in ``G`` lies in ``S_rho`` (its successor is in ``G``, or in ``B`` with
+``V(x+) <= V(x) - 1 <= rho``), ``V`` falls by at least 1 per step until then, and the last state
+before ``G`` has ``V >= 1``; so ``G`` is entered at a step ``T <= V(x_0) <= rho``. It needs no sign of
+``V`` on ``G``, where the literal clause asks ``V(x+) <= V(x) - 1`` of a successor that has arrived.
+A box whose successors straddle ``G``'s rim is settled only if both forms of the clause hold on it.
+
 :func:`exact_level` searches the largest proven ``rho``; every level it reports was proven by
 :func:`verify_level`, whatever the search tried in between.
 """
@@ -133,7 +142,7 @@ class _Verdict(NamedTuple):
     v_mid: torch.Tensor  # [N] V at the centre
 
 
-def _classify(system, value, policy, lo, hi, rho, lam, margin_weight, tol) -> _Verdict:
+def _classify(system, value, policy, lo, hi, rho, lam, margin_weight, tol, goal_terminal=False) -> _Verdict:
     """Settle or refute each clause on each box ``[N, 2D]`` (for zero-width boxes: points)."""
     d = system.dim
     n = lo.shape[0]
@@ -147,9 +156,17 @@ def _classify(system, value, policy, lo, hi, rho, lam, margin_weight, tol) -> _V
     next_in_box = ((nlo >= low) & (nhi <= high)).all(-1)  # [N, K]
     next_out_box = ((nhi < low) | (nlo > high)).any(-1)
     n_in_goal, n_out_goal = (t.reshape(n, k) for t in system.goal(nlo.reshape(n * k, d), nhi.reshape(n * k, d)))
-    next_below = v_next.hi <= rho  # [N, K]
+    g_hi, g_lo, g_mid = g.hi, g.lo, g.mid  # [N, K]
+    if goal_terminal:  # a successor in G counts V(x+) = 0: the clause is -lam V(x) + w_m <= 0 there
+        reach_hi = (margin_weight - lam * v_x.lo).unsqueeze(1).expand_as(g_hi)
+        reach_lo = (margin_weight - lam * v_x.hi).unsqueeze(1).expand_as(g_hi)
+        # inside G for sure: the reach bound; outside for sure: g; straddling: the larger upper end
+        g_hi = torch.where(n_in_goal, reach_hi, torch.where(n_out_goal, g_hi, torch.maximum(g_hi, reach_hi)))
+        g_lo = torch.where(n_in_goal, reach_lo, torch.where(n_out_goal, g_lo, torch.minimum(g_lo, reach_lo)))
+        g_mid = torch.where(n_in_goal, (margin_weight - lam * v_x.mid).unsqueeze(1).expand_as(g_mid), g_mid)
+    next_below = (v_next.hi <= rho) | (n_in_goal if goal_terminal else False)  # [N, K]
     implied = lam <= 1 and rho >= 0  # then V(x+) <= lam V(x) - w_m <= rho follows from the decrease
-    decrease = (g.hi.amax(-1) <= -tol) & next_in_box.all(-1) & (implied | next_below.all(-1))
+    decrease = (g_hi.amax(-1) <= -tol) & next_in_box.all(-1) & (implied | next_below.all(-1))
     # the clauses: the S_rho part (outside G, V <= rho) and the G part
     need_set = ~g_in & (v_x.lo <= rho)
     set_ok = ~need_set | (decrease & u_out)
@@ -157,7 +174,7 @@ def _classify(system, value, policy, lo, hi, rho, lam, margin_weight, tol) -> _V
     goal_ok = ~need_goal | (next_in_box & (next_below | n_in_goal)).all(-1) | (decrease & (v_x.hi <= rho))
     # for points the bounds are exact: a clause that fails is a counterexample
     in_set = g_out & (v_x.hi <= rho)
-    bad_decrease = in_set & (g.lo.amax(-1) > tol)
+    bad_decrease = in_set & (g_lo.amax(-1) > tol)
     bad_box = (in_set | g_in) & next_out_box.any(-1)
     bad_unsafe = in_set & u_in
     bad_goal = g_in & (next_in_box & (v_next.lo > rho) & n_out_goal).any(-1)
@@ -172,7 +189,7 @@ def _classify(system, value, policy, lo, hi, rho, lam, margin_weight, tol) -> _V
         reasons,
         score,
         torch.sign(g.jc.sum(-1)),
-        g.mid.amax(-1),
+        g_mid.amax(-1),
         v_x.mid,
     )
 
@@ -185,10 +202,10 @@ _REASONS = (
 )
 
 
-def _point_check(system, value, policy, x, w, rho, lam, margin_weight, tol) -> _Verdict:
+def _point_check(system, value, policy, x, w, rho, lam, margin_weight, tol, goal_terminal=False) -> _Verdict:
     """Exact checks at points ``x`` ``[M, D]`` with disturbances ``w`` ``[M, D]``."""
     z = torch.cat([x, w], -1) if bool((system.disturbance > 0).any()) else x
-    return _classify(system, value, policy, z, z, rho, lam, margin_weight, tol)
+    return _classify(system, value, policy, z, z, rho, lam, margin_weight, tol, goal_terminal)
 
 
 def _split(lo, hi, score: torch.Tensor, d: int):
@@ -236,6 +253,7 @@ def verify_level(
     batch_size: int = 16384,
     min_width: float = 1e-6,
     tolerance: float = TOLERANCE,
+    goal_terminal: bool = False,
 ) -> LevelCheck:
     """Prove or refute the condition (module docstring) at the level ``rho``.
 
@@ -250,6 +268,8 @@ def verify_level(
         min_width (float): a box narrower than this fraction of ``B`` in every coordinate is
             not split (``"unknown"`` if unresolved).
         tolerance (float): the slack the decrease must hold with. Default :data:`TOLERANCE`.
+        goal_terminal (bool): a successor in ``G`` counts as ``V(x+) = 0`` (the module docstring:
+            the same statement, a weaker clause). Default False: ``V(x+)`` everywhere (SPEC §11).
 
     Returns:
         LevelCheck.
@@ -273,12 +293,14 @@ def verify_level(
             stack_hi.extend([hi[batch_size:], hi[:batch_size]])
             continue
         boxes += lo.shape[0]
-        verdict = _classify(system, value, policy, lo, hi, rho, lam, margin_weight, tolerance)
+        verdict = _classify(system, value, policy, lo, hi, rho, lam, margin_weight, tolerance, goal_terminal)
         open_ = ~verdict.proven
         if not bool(open_.any()):
             continue
         lo, hi, score, sign = lo[open_], hi[open_], verdict.score[open_], verdict.sign[open_]
-        cex = _find_counterexample(system, value, policy, lo, hi, sign, rho, lam, margin_weight, tolerance)
+        cex = _find_counterexample(
+            system, value, policy, lo, hi, sign, rho, lam, margin_weight, tolerance, goal_terminal
+        )
         if cex is not None:
             x, w, reason, v, xs, ws = cex
             return LevelCheck(rho, "refuted", boxes, time.perf_counter() - start, x, w, reason, v, xs, ws)
@@ -293,7 +315,7 @@ def verify_level(
     return LevelCheck(rho, status, boxes, time.perf_counter() - start)
 
 
-def _find_counterexample(system, value, policy, lo, hi, sign, rho, lam, margin_weight, tol):
+def _find_counterexample(system, value, policy, lo, hi, sign, rho, lam, margin_weight, tol, goal_terminal):
     """Each open box's centre, with ``w = 0`` and with the worst-case sign of ``w``: the first
     state breaking a clause, its ``w``, the clause, ``V`` there, and every breaking state of that
     pass ``[K, D]`` with its ``w`` ``[K, D]``; or None."""
@@ -302,7 +324,7 @@ def _find_counterexample(system, value, policy, lo, hi, sign, rho, lam, margin_w
     wbar = system.disturbance.to(x).expand_as(x)
     worst = wbar * sign[:, d:] if sign.shape[-1] > d else torch.zeros_like(x)
     for w in (torch.zeros_like(x), worst):
-        verdict = _point_check(system, value, policy, x, w, rho, lam, margin_weight, tol)
+        verdict = _point_check(system, value, policy, x, w, rho, lam, margin_weight, tol, goal_terminal)
         if bool(verdict.violated.any()):
             rows = verdict.violated.nonzero()[:, 0]
             i = int(rows[0])
@@ -326,6 +348,7 @@ def exact_level(
     search_samples: int = 4096,
     volume_samples: int = 100_000,
     seed: int = 0,
+    goal_terminal: bool = False,
     **verify_options,
 ) -> ExactCertificate:
     """The largest level ``rho*`` that :func:`verify_level` proves, by a search over levels.
@@ -346,6 +369,7 @@ def exact_level(
         search_samples (int): uniform states for the bracket. Default 4096.
         volume_samples (int): uniform states for the volume estimate. Default 100,000.
         seed (int): the samples' seed. Default 0.
+        goal_terminal (bool): the clause of :func:`verify_level`. Default False.
         **verify_options: ``max_boxes``, ``batch_size``, ``min_width``, ``tolerance``.
 
     Returns:
@@ -358,7 +382,9 @@ def exact_level(
     low, high = system.low, system.high
     tol = verify_options.get("tolerance", TOLERANCE)
     sample = low + torch.rand(search_samples, d, generator=gen, dtype=torch.float64) * (high - low)
-    verdict = _point_check(system, value, policy, sample, torch.zeros_like(sample), math.inf, lam, margin_weight, tol)
+    verdict = _point_check(
+        system, value, policy, sample, torch.zeros_like(sample), math.inf, lam, margin_weight, tol, goal_terminal
+    )
     hard = verdict.violated & ~verdict.reasons[3]
     v_s = verdict.v_mid
     top = float(v_s.max())
@@ -368,7 +394,16 @@ def exact_level(
     checks: list[LevelCheck] = []
     rho = hi
     for _ in range(levels):
-        check = verify_level(system, value, policy, rho, lam=lam, margin_weight=margin_weight, **verify_options)
+        check = verify_level(
+            system,
+            value,
+            policy,
+            rho,
+            lam=lam,
+            margin_weight=margin_weight,
+            goal_terminal=goal_terminal,
+            **verify_options,
+        )
         checks.append(check)
         if check.status == "proven":
             best = rho if math.isnan(best) else max(best, rho)
@@ -404,6 +439,8 @@ def exact_level(
         "V, pi_w and f evaluated in real (float64) arithmetic; the deployed float32/bf16 networks differ by rounding",
         f"the decrease holds with a slack of {tol:g}",
     ]
+    if goal_terminal:
+        assumptions.append("G is the target: V(x+) counts 0 for a successor in G (the goal-terminal clause)")
     return ExactCertificate(
         level=level,
         proven=not math.isnan(best),
@@ -438,6 +475,7 @@ def recheck(
     lam: float = 1.0,
     margin_weight: float = 1.0,
     seed: int = 0,
+    goal_terminal: bool = False,
 ) -> int:
     """Re-check a proven level by sampling: uniform states of ``B`` and uniform disturbances in
     ``[-w_bar, w_bar]``; the number of sampled points that break a clause (0 for a sound proof).
@@ -456,5 +494,6 @@ def recheck(
     w = (2 * torch.rand(num_samples, d, generator=gen, dtype=torch.float64) - 1) * system.disturbance
     failures = 0
     for xs, ws in zip(x.split(16384), w.split(16384)):
-        failures += int(_point_check(system, value, policy, xs, ws, rho, lam, margin_weight, 0.0).violated.sum())
+        verdict = _point_check(system, value, policy, xs, ws, rho, lam, margin_weight, 0.0, goal_terminal)
+        failures += int(verdict.violated.sum())
     return failures

@@ -110,6 +110,7 @@ def exact_section(
     max_boxes: int = 2_000_000,
     seed: int = 0,
     write: bool = True,
+    goal_terminal: bool = False,
 ) -> tuple[dict, ExactCertificate, System, WitnessPolicy]:
     """The exact certificate of a run: the ``exact`` section of ``certificate.json`` and its parts.
 
@@ -121,6 +122,8 @@ def exact_section(
         levels (int): most levels tried. max_boxes (int): box budget per level.
         seed (int): seed of the search's samples.
         write (bool): save a witness distilled here as ``certificate_witness.pt``. Default True.
+        goal_terminal (bool): a successor in ``G`` counts ``V(x+) = 0``
+            (:func:`~torchrl_salved.certify.verify_level`). Default False.
 
     Raises:
         RunRefused: for a run without a value or a task without built-in true dynamics.
@@ -153,6 +156,7 @@ def exact_section(
         levels=levels,
         max_boxes=max_boxes,
         seed=seed,
+        goal_terminal=goal_terminal,
     )
     section = {
         **_common(cert),
@@ -161,10 +165,12 @@ def exact_section(
         "disturbance": cert.disturbance,
         "condition": {
             "statement": "for every x in S = {x in B: V(x) <= level} outside G and every |w_i| <= w_bar_i: "
-            "V(x+) - lam V(x) + margin_weight <= 0 and x+ in B; S holds no unsafe state; for every x in G: "
-            "x+ in S or G; x+ = f(x, pi_w(x)) + w on the true dynamics",
+            f"{'(0 if x+ in G else V(x+))' if goal_terminal else 'V(x+)'} - lam V(x) + margin_weight <= 0 "
+            "and x+ in B; S holds no unsafe state; for every x in G: x+ in S or G; "
+            "x+ = f(x, pi_w(x)) + w on the true dynamics",
             "lam": cert.lam,
             "margin_weight": cert.margin_weight,
+            "goal_terminal": goal_terminal,
         },
         "box": {"low": system.low.tolist(), "high": system.high.tolist()},
         "coordinates": "observation" if task.startswith("pointbot") else "(theta, theta_dot)",
@@ -184,6 +190,7 @@ def model_section(
     levels: int = 10,
     max_boxes: int = 2_000_000,
     seed: int = 0,
+    goal_terminal: bool = False,
 ) -> dict:
     """The same certificate on the run's learned model (:func:`~torchrl_salved.certify.model_system`):
     the ``exact_model`` section of ``certificate.json``. A statement about the model's confidence
@@ -213,8 +220,9 @@ def model_section(
         levels=levels,
         max_boxes=max_boxes,
         seed=seed,
+        goal_terminal=goal_terminal,
     )
-    return {**_common(cert), "mode": mode, "beta": beta, "witness": source}
+    return {**_common(cert), "goal_terminal": goal_terminal, "mode": mode, "beta": beta, "witness": source}
 
 
 def _common(cert: ExactCertificate) -> dict:

@@ -183,6 +183,9 @@ class CertifyArgs:
     """Most levels the exact search tries."""
     exact_max_boxes: int = 2_000_000
     """Box budget of one exact level check (past it the level is not proven)."""
+    goal_terminal: bool = False
+    """The exact certificate counts V(x+) = 0 for a successor in the goal (a step into G needs V(x) >= 1 only);
+    the proof states the same (G within the level's steps)."""
     exact_model: bool = False
     """Also prove it on the learned model (every member, or the mean within beta of the spread): a statement
     about the model, reported beside the exact one (Pointbot)."""
@@ -339,6 +342,7 @@ def certify_run(
     disturbance: float | None = CertifyArgs.disturbance,
     exact_levels: int = CertifyArgs.exact_levels,
     exact_max_boxes: int = CertifyArgs.exact_max_boxes,
+    goal_terminal: bool = CertifyArgs.goal_terminal,
     exact_model: bool = CertifyArgs.exact_model,
     model_mode: str = CertifyArgs.model_mode,
     model_beta: float = CertifyArgs.model_beta,
@@ -383,6 +387,8 @@ def certify_run(
             into the report's ``exact`` section (Pointbot and Pendulum). Default False.
         disturbance (float, optional): its ``w_bar``. Default 3 noise std.
         exact_levels, exact_max_boxes (int): its level search and box budget.
+        goal_terminal (bool): its clause counts ``V(x+) = 0`` for a successor in ``G``
+            (:func:`~torchrl_salved.certify.verify_level`). Default False.
         exact_model (bool): also the certificate on the learned model
             (:func:`~torchrl_salved.certify.exact_run.model_section`), the ``exact_model`` section.
         model_mode (str), model_beta (float): its confidence set.
@@ -445,7 +451,9 @@ def certify_run(
     try:
         level = _certified_level(models, level)
         exact_options = {"disturbance": disturbance, "lam": lam, "margin_weight": margin_weight, "pad": pad}
-        exact_options.update(levels=exact_levels, max_boxes=exact_max_boxes, seed=seed, write=write)
+        exact_options.update(
+            levels=exact_levels, max_boxes=exact_max_boxes, seed=seed, write=write, goal_terminal=goal_terminal
+        )
         states = demo_states(models)
         region = task_region(task, states, pad=pad)  # [2, D_z]
         coords = task.state_coordinates

@@ -51,6 +51,7 @@ HASH_OMITTED_AT_DEFAULT = (
     ("certified", "verify_counterexamples"),
     ("certified", "level_growth"),
     ("certified", "keep_found"),
+    ("certified", "goal_terminal"),
     ("certified",),
     ("planner", "proven_set"),
 )

@@ -125,6 +125,7 @@ class CertifiedTraining:
             slack=c.slack,
             exit_weight=c.exit_weight,
             keep_found=c.keep_found,
+            goal_terminal=c.goal_terminal,
             ce_weight=c.ce_weight,
             start_weight=c.start_weight,
             data_weight=c.data_weight,
@@ -151,7 +152,9 @@ class CertifiedTraining:
         c = self.cfg.certified
         system, value, witness = self.region.system, float64_copy(self.value), float64_copy(self.witness)
         level = self.level
-        check = self.last_check = verify_level(system, value, witness, level, max_boxes=c.verify_max_boxes)
+        check = self.last_check = verify_level(
+            system, value, witness, level, max_boxes=c.verify_max_boxes, goal_terminal=c.goal_terminal
+        )
         if check.counterexamples is not None:
             keep = slice(0, c.verify_counterexamples)
             self.buffer.add(check.counterexamples[keep], check.counterexample_disturbances[keep])
