@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import time
+from pathlib import Path
 
 import torch
 
@@ -37,6 +38,10 @@ def main(argv=None) -> None:
     parser.add_argument("--rounds", type=int, default=10)
     parser.add_argument("--set", nargs="*", default=[], metavar="certified.FIELD=VALUE")
     parser.add_argument("--seed", type=int, default=0, help="the fits' generator stream")
+    parser.add_argument("--start", default=None, metavar="FILE", help="start from a round saved by --save")
+    parser.add_argument(
+        "--save", default=None, metavar="DIR", help="save V and the witness after each round (DIR/round{N}.pt)"
+    )
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     models = load_run_models(args.run_dir)
@@ -48,6 +53,10 @@ def main(argv=None) -> None:
         if section != "certified":
             raise SystemExit(f"certified_pilot: --set takes certified.* fields, got {text!r}")
         changes[name] = value
+    if args.start:
+        saved = torch.load(args.start, weights_only=False)
+        models.value.load_state_dict(saved["value"])
+        models.witness.load_state_dict(saved["witness"])
     cfg = models.config
     cfg = dataclasses.replace(cfg, certified=dataclasses.replace(cfg.certified, **changes))
     trainer = CertifiedTraining(
@@ -65,6 +74,15 @@ def main(argv=None) -> None:
             f"{trainer.level:.3g}, proven {trainer.proven_level:.3g}",
             flush=True,
         )
+        if args.save:
+            Path(args.save).mkdir(parents=True, exist_ok=True)
+            state = {
+                "value": models.value.state_dict(),
+                "witness": models.witness.state_dict(),
+                "level": check["certified_level"],
+                "changes": changes,
+            }
+            torch.save(state, Path(args.save) / f"round{r + 1}.pt")
         x = trainer.last_check.counterexample
         if x is not None:
             print(

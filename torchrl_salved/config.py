@@ -445,6 +445,10 @@ class CertifiedConfig:
     """The clause trained and verified counts ``V(x+) = 0`` for a successor in the goal (the goal is
     the target: its cost-to-go is 0), so a step into ``G`` needs only ``V(x) >= 1``; the proof states
     the same (``G`` within ``rho`` steps). Off: ``V(x+)`` everywhere (SPEC §11 as written)."""
+    condition_weight: float = 1.0
+    """``w_m`` of the condition trained and verified: ``V`` must fall by this many cost units per step
+    outside the goal (SPEC §11: 1). Below 1 a proof bounds the steps to ``G`` by ``rho / w_m`` (verify
+    with ``salved-certify --exact --margin-weight`` the same)."""
     ce_weight: float = 1.0
     """Weight of the counterexamples' violation."""
     start_weight: float = 1.0
@@ -463,6 +467,9 @@ class CertifiedConfig:
     verify_counterexamples: int = 1
     """How many breaking states of a refuting verification join the buffer (the refuting batch's
     first ones)."""
+    verify_open: int = 0
+    """How many centres of the boxes an in-loop verification left unsettled (its budget spent, no
+    counterexample found) join the buffer, closest to breaking the decrease first; 0: none."""
     level_growth: float = 1.0
     """1 (default): the trained level stays ``rho``. Above 1: it grows from ``rho`` (set ``level``
     small, around the goal): multiplied by this after each proof, and raised to this times ``V(x+)``
@@ -474,7 +481,7 @@ class CertifiedConfig:
             _positive_float("CertifiedConfig", "disturbance", self.disturbance, allow_zero=True)
         if self.level is not None:
             _positive_float("CertifiedConfig", "level", self.level)
-        for name in ("steps", "pgd_steps", "verify_every"):
+        for name in ("steps", "pgd_steps", "verify_every", "verify_open"):
             _positive_int("CertifiedConfig", name, getattr(self, name), minimum=0)
         if self.pgd_disturbance_step is not None:
             _positive_float("CertifiedConfig", "pgd_disturbance_step", self.pgd_disturbance_step, allow_zero=True)
@@ -484,7 +491,7 @@ class CertifiedConfig:
                 raise ValueError(f"CertifiedConfig.{name} must be true or false, got {getattr(self, name)!r}")
         for name in ("batch_size", "pgd_samples", "buffer_size", "verify_max_boxes", "verify_counterexamples"):
             _positive_int("CertifiedConfig", name, getattr(self, name))
-        for name in ("level_factor", "lr", "pgd_step_size"):
+        for name in ("level_factor", "lr", "pgd_step_size", "condition_weight"):
             _positive_float("CertifiedConfig", name, getattr(self, name))
         for name in ("slack", "ce_weight", "start_weight", "data_weight", "distill_weight", "exit_weight"):
             _positive_float("CertifiedConfig", name, getattr(self, name), allow_zero=True)

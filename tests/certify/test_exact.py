@@ -85,6 +85,21 @@ def test_saturation_level_is_proven_and_sound(known):
     assert bool((inside & (gap > 0)).all()), gap
 
 
+def test_an_unsettled_check_returns_where_it_stopped_closest_to_breaking_first(known):
+    k, p, value, policy = known
+    system = pointbot_system(1, -torch.tensor([12.0, 12, 6, 6]), torch.tensor([12.0, 12, 6, 6]), disturbance=0.0)
+    level = 0.95 * saturation_level(p, k)  # provable (above), but not within 100 boxes
+    check = verify_level(system, value, policy, level, max_boxes=100)
+    assert check.status == "unknown" and check.counterexample is None
+    xs = check.open_states
+    assert xs.ndim == 2 and xs.shape[1] == 4 and xs.shape[0] >= 1
+    assert torch.equal(check.open_disturbances, torch.zeros_like(xs))  # nominal: no disturbance
+    x_next = pointbot_dynamics(xs, torch.clamp(xs @ k.T, -1.0, 1.0))
+    gap = value(x_next)[:, 0] - value(xs)[:, 0] + 1  # the decrease at each centre, by direct evaluation
+    assert bool((gap[:-1] >= gap[1:] - 1e-9).all())  # closest to breaking first
+    assert bool((gap[xs.norm(dim=-1) > 1] <= 0).all())  # none breaks it: the level is provable
+
+
 @pytest.mark.slow
 def test_level_search_finds_the_obstacle_level(known):
     _, p, value, policy = known

@@ -126,6 +126,7 @@ def test_a_certified_run_resumes_to_the_uninterrupted_metrics(tmp_path, monkeypa
         (lambda c: dataclasses.replace(c.certified, slack=-1.0), "slack"),
         (lambda c: dataclasses.replace(c.certified, dynamics="learned"), "dynamics must be one of"),
         (lambda c: dataclasses.replace(c.certified, goal_terminal="yes"), "goal_terminal must be true or false"),
+        (lambda c: dataclasses.replace(c.certified, condition_weight=0.0), "condition_weight"),
     ],
 )
 def test_impossible_certified_configs_are_refused_by_name(change, match):
@@ -206,22 +207,47 @@ def test_the_successor_value_of_a_counterexample_is_v_after_one_closed_loop_step
     assert got == pytest.approx(expected, rel=1e-12)
 
 
-def test_the_goal_terminal_clause_is_what_the_loop_trains_and_verifies(tmp_path, monkeypatch):
+def test_the_goal_terminal_clause_and_its_weight_are_what_the_loop_trains_and_verifies(tmp_path, monkeypatch):
     seen = {"fit": [], "verify": []}
     fake = _fake_verifier(["refuted"], [])
 
     def verify(*args, **kwargs):
-        seen["verify"].append(kwargs.get("goal_terminal"))
+        seen["verify"].append((kwargs.get("goal_terminal"), kwargs.get("margin_weight")))
         return fake(*args, **kwargs)
 
     real_fit = certified_module.fit_certified
 
     def fit(*args, **kwargs):
-        seen["fit"].append(kwargs.get("goal_terminal"))
+        seen["fit"].append((kwargs.get("goal_terminal"), kwargs.get("condition_weight")))
         return real_fit(*args, **kwargs)
 
     monkeypatch.setattr(certified_module, "verify_level", verify)
     monkeypatch.setattr(certified_module, "fit_certified", fit)
-    train(_quick(iterations=1, verify_every=1, goal_terminal=True), logdir=tmp_path)
-    assert seen["fit"] and set(seen["fit"]) == {True}  # every certified fit
-    assert seen["verify"] == [True]
+    train(_quick(iterations=1, verify_every=1, goal_terminal=True, condition_weight=0.25), logdir=tmp_path)
+    assert seen["fit"] and set(seen["fit"]) == {(True, 0.25)}  # every certified fit
+    assert seen["verify"] == [(True, 0.25)]
+
+
+def test_an_unsettled_verification_adds_its_open_states_to_the_buffer(tmp_path, monkeypatch):
+    from torchrl_salved.certify.exact import LevelCheck
+
+    open_states = torch.full((5, 4), 0.5, dtype=torch.float64)
+
+    def verify(system, value, policy, rho, **kwargs):
+        return LevelCheck(rho, "unknown", 64, 0.0, open_states=open_states, open_disturbances=torch.zeros(5, 4))
+
+    monkeypatch.setattr(certified_module, "verify_level", verify)
+    added = []
+    real_add = certified_module.CounterexampleBuffer.add
+
+    def add(self, x, w):
+        added.append(x.shape[0])
+        return real_add(self, x, w)
+
+    monkeypatch.setattr(certified_module.CounterexampleBuffer, "add", add)
+    for verify_open, expected in ((0, []), (3, [3])):
+        added.clear()
+        trainer_cfg = _quick(iterations=1, verify_every=1, verify_open=verify_open)
+        result = train(trainer_cfg, logdir=tmp_path / str(verify_open))
+        assert result.metrics[0]["certified_verified"] == -1.0
+        assert [n for n in added if n in (3, 5)] == expected  # the fits add their own (larger) batches

@@ -193,6 +193,7 @@ def fit_certified(
     exit_weight: float = 10.0,
     keep_found: bool = False,
     goal_terminal: bool = False,
+    condition_weight: float = 1.0,
     ce_weight: float = 1.0,
     start_weight: float = 1.0,
     data_weight: float = 1.0,
@@ -226,6 +227,7 @@ def fit_certified(
             search moved them (a verifier's counterexample is never lost to the ascent). Default False.
         goal_terminal (bool): the score counts ``V(x+) = 0`` for a successor in ``G``, as the
             verifier's option of that name (train for the clause that will be proven). Default False.
+        condition_weight (float): ``w_m`` of the condition (the verifier's ``margin_weight``). Default 1.
         ce_weight, start_weight, data_weight, distill_weight (float): the terms' weights.
         formulation, margin_weight, anchor_weight: the data term (:func:`~torchrl_salved.models.lyapunov_loss`).
         generator (torch.Generator, optional): every draw (CPU). Default a fresh one seeded 0.
@@ -247,6 +249,7 @@ def fit_certified(
         ("start_weight", start_weight),
         ("data_weight", data_weight),
         ("distill_weight", distill_weight),
+        ("condition_weight", condition_weight),
     ):
         check_finite(owner, name, val, minimum=0)
     system = region.system
@@ -254,8 +257,8 @@ def fit_certified(
     check_finite(owner, "rho", rho, minimum=0, strict=True)
     gen = generator if generator is not None else torch.Generator().manual_seed(0)
     device = next(value.parameters()).device
-    opts = dict(slack=slack, exit_weight=exit_weight, goal_terminal=goal_terminal)
-    exact = dict(exit_weight=exit_weight, goal_terminal=goal_terminal)  # the condition at slack 0
+    exact = dict(exit_weight=exit_weight, goal_terminal=goal_terminal, margin_weight=condition_weight)
+    opts = dict(slack=slack, **exact)  # the condition at the slack; ``exact``: at slack 0
 
     # --- search: fresh states and the buffer's, pushed up the violation score ---
     x0 = torch.cat([sample_region(region, pgd_samples, gen), buffer.states])

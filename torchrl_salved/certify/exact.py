@@ -66,6 +66,10 @@ class LevelCheck:
         counterexamples (Tensor or None): ``[K, D]`` every state of the refuting batch that breaks
             a clause (the first is ``counterexample``), with ``counterexample_disturbances``
             ``[K, D]``: what certified training adds to its buffer.
+        open_states (Tensor or None): for ``"unknown"``: ``[K, D]`` the centres of the last batch's
+            unsettled boxes, closest to breaking the decrease first (their centre's margin), with
+            ``open_disturbances`` ``[K, D]`` (the worst sign of ``w``): no counterexamples, where
+            the proof stopped.
     """
 
     level: float
@@ -78,6 +82,8 @@ class LevelCheck:
     counterexample_value: float = math.nan
     counterexamples: torch.Tensor | None = None
     counterexample_disturbances: torch.Tensor | None = None
+    open_states: torch.Tensor | None = None
+    open_disturbances: torch.Tensor | None = None
 
 
 @dataclass
@@ -285,7 +291,7 @@ def verify_level(
     floor = (system.high - system.low) * min_width / 2
     boxes = 0
     stack_lo, stack_hi = [lo_all], [hi_all]
-    unknown = False
+    unknown = None  # the last batch's open boxes when the search stops unsettled
     while stack_lo:
         lo, hi = stack_lo.pop(), stack_hi.pop()
         if lo.shape[0] > batch_size:
@@ -306,13 +312,19 @@ def verify_level(
             return LevelCheck(rho, "refuted", boxes, time.perf_counter() - start, x, w, reason, v, xs, ws)
         splittable = ((hi - lo)[:, :d] / 2 > floor).any(-1)
         if not bool(splittable.all()) or boxes >= max_boxes:
-            unknown = True
+            order = verdict.g_mid[open_].argsort(descending=True)
+            centre = ((lo + hi) / 2)[order, :d]
+            wbar = system.disturbance.to(centre).expand_as(centre)
+            worst = wbar * sign[order, d:] if sign.shape[-1] > d else torch.zeros_like(centre)
+            unknown = (centre, worst)
             break
         new_lo, new_hi = _split(lo, hi, score, d)
         stack_lo.append(new_lo)
         stack_hi.append(new_hi)
-    status = "unknown" if unknown else "proven"
-    return LevelCheck(rho, status, boxes, time.perf_counter() - start)
+    seconds = time.perf_counter() - start
+    if unknown is not None:
+        return LevelCheck(rho, "unknown", boxes, seconds, open_states=unknown[0], open_disturbances=unknown[1])
+    return LevelCheck(rho, "proven", boxes, seconds)
 
 
 def _find_counterexample(system, value, policy, lo, hi, sign, rho, lam, margin_weight, tol, goal_terminal):

@@ -52,6 +52,8 @@ HASH_OMITTED_AT_DEFAULT = (
     ("certified", "level_growth"),
     ("certified", "keep_found"),
     ("certified", "goal_terminal"),
+    ("certified", "condition_weight"),
+    ("certified", "verify_open"),
     ("certified",),
     ("planner", "proven_set"),
 )

@@ -126,6 +126,7 @@ class CertifiedTraining:
             exit_weight=c.exit_weight,
             keep_found=c.keep_found,
             goal_terminal=c.goal_terminal,
+            condition_weight=c.condition_weight,
             ce_weight=c.ce_weight,
             start_weight=c.start_weight,
             data_weight=c.data_weight,
@@ -146,18 +147,27 @@ class CertifiedTraining:
 
     def verify(self) -> dict:
         """The exact verifier at the trained level (budget ``verify_max_boxes``): the first
-        ``verify_counterexamples`` breaking states of a refuting batch join the buffer; a proof sets
+        ``verify_counterexamples`` breaking states of a refuting batch join the buffer (and
+        ``verify_open`` centres of the boxes an unsettled one left open); a proof sets
         :attr:`proven_level` (and, with ``level_growth > 1``, grows the level; a goal state whose
         successor refutes it raises the level to ``level_growth * V(x+)``). Loggable diagnostics."""
         c = self.cfg.certified
         system, value, witness = self.region.system, float64_copy(self.value), float64_copy(self.witness)
         level = self.level
         check = self.last_check = verify_level(
-            system, value, witness, level, max_boxes=c.verify_max_boxes, goal_terminal=c.goal_terminal
+            system,
+            value,
+            witness,
+            level,
+            margin_weight=c.condition_weight,
+            max_boxes=c.verify_max_boxes,
+            goal_terminal=c.goal_terminal,
         )
         if check.counterexamples is not None:
             keep = slice(0, c.verify_counterexamples)
             self.buffer.add(check.counterexamples[keep], check.counterexample_disturbances[keep])
+        if check.open_states is not None and c.verify_open > 0:
+            self.buffer.add(check.open_states[: c.verify_open], check.open_disturbances[: c.verify_open])
         if check.status == "proven":
             self.proven_level, self.proof_current = level, True
             self.level = level * c.level_growth
