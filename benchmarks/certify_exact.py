@@ -73,6 +73,7 @@ def main() -> None:
     p.add_argument("--max-boxes", type=int, default=2_000_000)
     p.add_argument("--out", default="benchmarks/results/certified")
     p.add_argument("--reverse", action="store_true", help="take the runs in reverse order (a second process)")
+    p.add_argument("--split", default="decrease", choices=["decrease", "adaptive"], help="verify_level's split")
     p.add_argument(
         "--goal-terminal", action="store_true", help="count V(x+) = 0 for a successor in the goal (exact_level's)"
     )
@@ -100,6 +101,7 @@ def main() -> None:
             max_boxes=args.max_boxes,
             write=False,
             goal_terminal=args.goal_terminal,
+            split=args.split,
         )[0]
         record = {
             **{k: cell[k] for k in ("task", "method", "seed", "preset", "iterations")},
@@ -109,6 +111,7 @@ def main() -> None:
             "seconds": time.perf_counter() - t0,
             "levels": args.levels,
             "max_boxes": args.max_boxes,
+            "split": args.split,
             "commit": commit,
             "machine": _machine(),
         }

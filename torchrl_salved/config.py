@@ -398,6 +398,10 @@ class WitnessConfig:
 CERTIFIED_DYNAMICS = ("true", "model")
 """``CertifiedConfig.dynamics``: the closed loop certified training searches and trains on."""
 
+VERIFY_SPLITS = ("decrease", "adaptive")
+"""``CertifiedConfig.verify_split``: :data:`torchrl_salved.certify.exact.SPLITS` (not imported: the
+certify package imports this module)."""
+
 
 @dataclass(frozen=True)
 class CertifiedConfig:
@@ -449,6 +453,9 @@ class CertifiedConfig:
     """``w_m`` of the condition trained and verified: ``V`` must fall by this many cost units per step
     outside the goal (SPEC §11: 1). Below 1 a proof bounds the steps to ``G`` by ``rho / w_m`` (verify
     with ``salved-certify --exact --margin-weight`` the same)."""
+    rim_fraction: float = 0.0
+    """Fraction of the search's and each joint step's fresh states drawn just outside the goal
+    (where a step into it asks ``V >= w_m``; a pocket of ``V < 1`` there refuted levels)."""
     ce_weight: float = 1.0
     """Weight of the counterexamples' violation."""
     start_weight: float = 1.0
@@ -467,6 +474,10 @@ class CertifiedConfig:
     verify_counterexamples: int = 1
     """How many breaking states of a refuting verification join the buffer (the refuting batch's
     first ones)."""
+    verify_split: Literal[VERIFY_SPLITS] = "decrease"
+    """How the in-loop verifier bisects its boxes (:func:`~torchrl_salved.certify.verify_level`'s
+    ``split``): ``decrease``, or ``adaptive`` (a box whose centre lies above the level is split to
+    tighten ``V``'s bound, which settles it)."""
     verify_open: int = 0
     """How many centres of the boxes an in-loop verification left unsettled (its budget spent, no
     counterexample found) join the buffer, closest to breaking the decrease first; 0: none."""
@@ -477,6 +488,7 @@ class CertifiedConfig:
 
     def __post_init__(self):
         check_choice("CertifiedConfig", "dynamics", self.dynamics, CERTIFIED_DYNAMICS)
+        check_choice("CertifiedConfig", "verify_split", self.verify_split, VERIFY_SPLITS)
         if self.disturbance is not None:
             _positive_float("CertifiedConfig", "disturbance", self.disturbance, allow_zero=True)
         if self.level is not None:
@@ -493,6 +505,8 @@ class CertifiedConfig:
             _positive_int("CertifiedConfig", name, getattr(self, name))
         for name in ("level_factor", "lr", "pgd_step_size", "condition_weight"):
             _positive_float("CertifiedConfig", name, getattr(self, name))
+        if not 0 <= check_finite("CertifiedConfig", "rim_fraction", self.rim_fraction, minimum=0) <= 1:
+            raise ValueError(f"CertifiedConfig.rim_fraction must be in [0, 1], got {self.rim_fraction}")
         for name in ("slack", "ce_weight", "start_weight", "data_weight", "distill_weight", "exit_weight"):
             _positive_float("CertifiedConfig", name, getattr(self, name), allow_zero=True)
 

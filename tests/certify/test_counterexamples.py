@@ -108,6 +108,21 @@ def test_the_buffer_keeps_the_worst_rows_and_round_trips():
         buf.keep_worst(torch.zeros(2))
 
 
+def test_rim_samples_lie_just_outside_the_goal_ball():
+    from torchrl_salved.certify.certified_training import CertifiedRegion, sample_rim
+
+    system = _system()
+    region = CertifiedRegion(
+        system, 5.0, torch.zeros(1, 4), torch.zeros(1, 4), torch.zeros(4, dtype=torch.float64),
+        torch.tensor([1.0, 0.5, 0.3, 0.3], dtype=torch.float64),
+    )  # fmt: skip
+    x = sample_rim(region, 2000, torch.Generator().manual_seed(0))
+    r = x.norm(dim=-1)
+    assert x.shape == (2000, 4) and bool((r > 1).all()) and bool((r <= 1.1 + 1e-6).all())
+    # every direction: the samples are not bunched on one side of the sphere
+    assert bool((x.mean(0).abs() < 0.1).all())
+
+
 def test_a_system_without_point_functions_is_refused_by_name():
     import dataclasses
 

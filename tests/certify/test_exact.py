@@ -85,6 +85,18 @@ def test_saturation_level_is_proven_and_sound(known):
     assert bool((inside & (gap > 0)).all()), gap
 
 
+def test_the_adaptive_split_proves_the_saturation_level_and_refutes_past_it_with_real_states(known):
+    k, p, value, policy = known
+    system = pointbot_system(1, -torch.tensor([12.0, 12, 6, 6]), torch.tensor([12.0, 12, 6, 6]), disturbance=0.0)
+    analytic = saturation_level(p, k)
+    assert verify_level(system, value, policy, 0.95 * analytic, split="adaptive").status == "proven"
+    past = verify_level(system, value, policy, 3.0 * analytic, split="adaptive")
+    assert past.status == "refuted" and past.reason.startswith("decrease fails")
+    xs = past.counterexamples
+    gap = value(pointbot_dynamics(xs, torch.clamp(xs @ k.T, -1.0, 1.0)))[:, 0] - value(xs)[:, 0] + 1
+    assert bool((gap > 0).all()) and bool((value(xs)[:, 0] <= 3.0 * analytic).all())
+
+
 def test_an_unsettled_check_returns_where_it_stopped_closest_to_breaking_first(known):
     k, p, value, policy = known
     system = pointbot_system(1, -torch.tensor([12.0, 12, 6, 6]), torch.tensor([12.0, 12, 6, 6]), disturbance=0.0)

@@ -155,3 +155,18 @@ def test_point_checks_match_brute_force_on_pointbot(goal_terminal):
     strict = _pointbot_violations(value, policy, system, x, w, 10.0, False)
     relaxed = _pointbot_violations(value, policy, system, x, w, 10.0, True)
     assert relaxed <= strict  # the goal-terminal clause is weaker
+
+
+def test_both_splits_prove_the_line_and_refute_it_at_the_same_clause():
+    from torchrl_salved.certify.exact import SPLITS
+    from torchrl_salved.config import VERIFY_SPLITS
+
+    assert VERIFY_SPLITS == SPLITS
+    value, policy = _loop(1.2, -0.5)
+    system = _line(0.1)
+    for split in SPLITS:
+        assert verify_level(system, value, policy, 19.2, goal_terminal=True, split=split).status == "proven"
+        strict = verify_level(system, value, policy, 19.2, split=split)
+        assert strict.status == "refuted" and strict.reason.startswith("decrease fails")
+    with pytest.raises(ValueError, match="split"):
+        verify_level(system, value, policy, 19.2, split="widest")

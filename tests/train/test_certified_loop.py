@@ -207,12 +207,12 @@ def test_the_successor_value_of_a_counterexample_is_v_after_one_closed_loop_step
     assert got == pytest.approx(expected, rel=1e-12)
 
 
-def test_the_goal_terminal_clause_and_its_weight_are_what_the_loop_trains_and_verifies(tmp_path, monkeypatch):
+def test_the_clause_its_weight_and_the_split_are_what_the_loop_trains_and_verifies(tmp_path, monkeypatch):
     seen = {"fit": [], "verify": []}
     fake = _fake_verifier(["refuted"], [])
 
     def verify(*args, **kwargs):
-        seen["verify"].append((kwargs.get("goal_terminal"), kwargs.get("margin_weight")))
+        seen["verify"].append((kwargs.get("goal_terminal"), kwargs.get("margin_weight"), kwargs.get("split")))
         return fake(*args, **kwargs)
 
     real_fit = certified_module.fit_certified
@@ -223,9 +223,10 @@ def test_the_goal_terminal_clause_and_its_weight_are_what_the_loop_trains_and_ve
 
     monkeypatch.setattr(certified_module, "verify_level", verify)
     monkeypatch.setattr(certified_module, "fit_certified", fit)
-    train(_quick(iterations=1, verify_every=1, goal_terminal=True, condition_weight=0.25), logdir=tmp_path)
+    cfg = _quick(iterations=1, verify_every=1, goal_terminal=True, condition_weight=0.25, verify_split="adaptive")
+    train(cfg, logdir=tmp_path)
     assert seen["fit"] and set(seen["fit"]) == {(True, 0.25)}  # every certified fit
-    assert seen["verify"] == [(True, 0.25)]
+    assert seen["verify"] == [(True, 0.25, "adaptive")]
 
 
 def test_an_unsettled_verification_adds_its_open_states_to_the_buffer(tmp_path, monkeypatch):

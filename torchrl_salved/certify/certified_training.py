@@ -48,6 +48,7 @@ __all__ = [
     "certified_region",
     "fit_certified",
     "sample_region",
+    "sample_rim",
     "search_scale",
 ]
 
@@ -142,6 +143,45 @@ def sample_region(region: CertifiedRegion, num: int, generator: torch.Generator)
     return torch.cat([uniform, close])
 
 
+def sample_rim(region: CertifiedRegion, num: int, generator: torch.Generator, width: float = 0.1) -> torch.Tensor:
+    """``[num, D]`` states just outside the goal ``G`` (float64, CPU): along uniform directions
+    from the near-goal centre (scaled by ``near_scale``), the ray's exit from ``G`` found by
+    bisection, then a point up to ``width`` of that distance beyond it, clipped into ``B``. Assumes
+    ``G`` star-shaped around the centre (a ball, a box); a ray that never meets ``G``'s outside
+    within the near-goal box's 4x is dropped for a uniform near-goal state."""
+    system = region.system
+    d = torch.randn(num, system.dim, generator=generator, dtype=torch.float64)
+    d = d / d.norm(dim=-1, keepdim=True) * region.near_scale
+    inside = lambda t: _point_in(system.goal, region.near + t[:, None] * d)  # noqa: E731
+    lo, hi = torch.zeros(num, dtype=torch.float64), torch.full((num,), 4.0, dtype=torch.float64)
+    exits = ~inside(hi)
+    for _ in range(30):  # the exit within 4 / 2^30 of the ray's length
+        mid = (lo + hi) / 2
+        ins = inside(mid)
+        lo, hi = torch.where(ins, mid, lo), torch.where(ins, hi, mid)
+    t = hi * (1 + width * torch.rand(num, generator=generator, dtype=torch.float64))
+    x = region.near + t[:, None] * d
+    fallback = (
+        region.near
+        + (2 * torch.rand(num, system.dim, generator=generator, dtype=torch.float64) - 1) * region.near_scale
+    )
+    x = torch.where(exits[:, None], x, fallback)
+    return torch.maximum(torch.minimum(x, system.high), system.low)
+
+
+def _fresh(region: CertifiedRegion, num: int, generator: torch.Generator, rim_fraction: float) -> torch.Tensor:
+    """:func:`sample_region`'s states, ``rim_fraction`` of them (rounded down) from :func:`sample_rim` instead."""
+    rim = int(num * rim_fraction)
+    if rim == 0:
+        return sample_region(region, num, generator)
+    return torch.cat([sample_region(region, num - rim, generator), sample_rim(region, rim, generator)])
+
+
+def _point_in(test, x: torch.Tensor) -> torch.Tensor:
+    inside, _ = test(x, x)
+    return inside
+
+
 def search_scale(region: CertifiedRegion, x: torch.Tensor) -> torch.Tensor:
     """``[M, D]`` the search's step length per state: twice its distance from the near-goal centre
     per coordinate, at least ``near_scale`` and at most ``B``'s width (fine steps near the goal,
@@ -194,6 +234,7 @@ def fit_certified(
     keep_found: bool = False,
     goal_terminal: bool = False,
     condition_weight: float = 1.0,
+    rim_fraction: float = 0.0,
     ce_weight: float = 1.0,
     start_weight: float = 1.0,
     data_weight: float = 1.0,
@@ -228,6 +269,8 @@ def fit_certified(
         goal_terminal (bool): the score counts ``V(x+) = 0`` for a successor in ``G``, as the
             verifier's option of that name (train for the clause that will be proven). Default False.
         condition_weight (float): ``w_m`` of the condition (the verifier's ``margin_weight``). Default 1.
+        rim_fraction (float): this fraction of the search's and each step's fresh states lies just
+            outside the goal (:func:`sample_rim`), where a step into ``G`` asks ``V >= w_m``. Default 0.
         ce_weight, start_weight, data_weight, distill_weight (float): the terms' weights.
         formulation, margin_weight, anchor_weight: the data term (:func:`~torchrl_salved.models.lyapunov_loss`).
         generator (torch.Generator, optional): every draw (CPU). Default a fresh one seeded 0.
@@ -255,13 +298,15 @@ def fit_certified(
     system = region.system
     rho = region.rho if rho is None else float(rho)
     check_finite(owner, "rho", rho, minimum=0, strict=True)
+    if not 0 <= check_finite(owner, "rim_fraction", rim_fraction, minimum=0) <= 1:
+        raise ValueError(f"{owner}: rim_fraction must be in [0, 1], got {rim_fraction}")
     gen = generator if generator is not None else torch.Generator().manual_seed(0)
     device = next(value.parameters()).device
     exact = dict(exit_weight=exit_weight, goal_terminal=goal_terminal, margin_weight=condition_weight)
     opts = dict(slack=slack, **exact)  # the condition at the slack; ``exact``: at slack 0
 
     # --- search: fresh states and the buffer's, pushed up the violation score ---
-    x0 = torch.cat([sample_region(region, pgd_samples, gen), buffer.states])
+    x0 = torch.cat([_fresh(region, pgd_samples, gen, rim_fraction), buffer.states])
     w0 = torch.cat([uniform_disturbances(system, pgd_samples, gen), buffer.disturbances])
     x, w, score = pgd_counterexamples(
         system,
@@ -296,7 +341,7 @@ def fit_certified(
     tail = max(1, steps // 10)
     for step in range(steps):
         terms: dict[str, torch.Tensor] = {}
-        fresh = sample_region(region, batch_size, gen).to(device)
+        fresh = _fresh(region, batch_size, gen, rim_fraction).to(device)
         xs, ws = fresh, uniform_disturbances(system, batch_size, gen).to(device)
         if len(buffer) > 0:
             pick = torch.randint(len(buffer), (batch_size,), generator=gen).to(device)

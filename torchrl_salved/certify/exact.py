@@ -43,9 +43,12 @@ from torch import nn
 
 from torchrl_salved.certify.bounds import Bound, bound_policy, bound_value
 from torchrl_salved.certify.systems import System
-from torchrl_salved.validation import check_finite, check_int
+from torchrl_salved.validation import check_choice, check_finite, check_int
 
 __all__ = ["ExactCertificate", "LevelCheck", "closed_loop_bounds", "exact_level", "recheck", "verify_level"]
+
+SPLITS = ("decrease", "adaptive")
+"""How :func:`verify_level` picks the coordinate a box is bisected along."""
 
 TOLERANCE = 1e-6
 """The decrease must hold with this much to spare (covers float64 rounding, ~1e-13 here)."""
@@ -148,7 +151,9 @@ class _Verdict(NamedTuple):
     v_mid: torch.Tensor  # [N] V at the centre
 
 
-def _classify(system, value, policy, lo, hi, rho, lam, margin_weight, tol, goal_terminal=False) -> _Verdict:
+def _classify(
+    system, value, policy, lo, hi, rho, lam, margin_weight, tol, goal_terminal=False, split="decrease"
+) -> _Verdict:
     """Settle or refute each clause on each box ``[N, 2D]`` (for zero-width boxes: points)."""
     d = system.dim
     n = lo.shape[0]
@@ -189,6 +194,9 @@ def _classify(system, value, policy, lo, hi, rho, lam, margin_weight, tol, goal_
     spread = torch.nan_to_num(g.jc.abs() + g.jr, nan=math.inf, posinf=1e300)  # [N, n, K]
     worst = g.hi.argmax(-1)  # [N]
     score = rad * spread[torch.arange(n, device=lo.device), :, worst]
+    if split == "adaptive":  # a box whose centre lies above rho: what settles it is V's lower bound
+        above = (v_x.mid > rho).unsqueeze(-1)
+        score = torch.where(above, rad * torch.nan_to_num(v_x.jc.abs() + v_x.jr, nan=math.inf, posinf=1e300), score)
     return _Verdict(
         set_ok & goal_ok,
         bad_decrease | bad_box | bad_unsafe | bad_goal,
@@ -260,6 +268,7 @@ def verify_level(
     min_width: float = 1e-6,
     tolerance: float = TOLERANCE,
     goal_terminal: bool = False,
+    split: str = "decrease",
 ) -> LevelCheck:
     """Prove or refute the condition (module docstring) at the level ``rho``.
 
@@ -276,6 +285,10 @@ def verify_level(
         tolerance (float): the slack the decrease must hold with. Default :data:`TOLERANCE`.
         goal_terminal (bool): a successor in ``G`` counts as ``V(x+) = 0`` (the module docstring:
             the same statement, a weaker clause). Default False: ``V(x+)`` everywhere (SPEC §11).
+        split (str): the coordinate a box is bisected along: ``"decrease"`` (the largest
+            contribution to the decrease bound's width) or ``"adaptive"`` (the same, but for a box
+            whose centre lies above ``rho``, the largest contribution to ``V``'s, whose lower bound
+            above ``rho`` would settle it). Either is sound; they differ in the boxes spent.
 
     Returns:
         LevelCheck.
@@ -285,6 +298,7 @@ def verify_level(
     check_finite("verify_level", "margin_weight", margin_weight, minimum=0)
     check_int("verify_level", "max_boxes", max_boxes)
     check_int("verify_level", "batch_size", batch_size)
+    check_choice("verify_level", "split", split, SPLITS)
     start = time.perf_counter()
     d = system.dim
     lo_all, hi_all = initial_boxes(system)
@@ -299,7 +313,7 @@ def verify_level(
             stack_hi.extend([hi[batch_size:], hi[:batch_size]])
             continue
         boxes += lo.shape[0]
-        verdict = _classify(system, value, policy, lo, hi, rho, lam, margin_weight, tolerance, goal_terminal)
+        verdict = _classify(system, value, policy, lo, hi, rho, lam, margin_weight, tolerance, goal_terminal, split)
         open_ = ~verdict.proven
         if not bool(open_.any()):
             continue

@@ -111,6 +111,7 @@ def exact_section(
     seed: int = 0,
     write: bool = True,
     goal_terminal: bool = False,
+    split: str = "decrease",
 ) -> tuple[dict, ExactCertificate, System, WitnessPolicy]:
     """The exact certificate of a run: the ``exact`` section of ``certificate.json`` and its parts.
 
@@ -124,6 +125,7 @@ def exact_section(
         write (bool): save a witness distilled here as ``certificate_witness.pt``. Default True.
         goal_terminal (bool): a successor in ``G`` counts ``V(x+) = 0``
             (:func:`~torchrl_salved.certify.verify_level`). Default False.
+        split (str): how boxes are bisected (``verify_level``'s ``split``). Default ``"decrease"``.
 
     Raises:
         RunRefused: for a run without a value or a task without built-in true dynamics.
@@ -157,6 +159,7 @@ def exact_section(
         max_boxes=max_boxes,
         seed=seed,
         goal_terminal=goal_terminal,
+        split=split,
     )
     section = {
         **_common(cert),
@@ -191,6 +194,7 @@ def model_section(
     max_boxes: int = 2_000_000,
     seed: int = 0,
     goal_terminal: bool = False,
+    split: str = "decrease",
 ) -> dict:
     """The same certificate on the run's learned model (:func:`~torchrl_salved.certify.model_system`):
     the ``exact_model`` section of ``certificate.json``. A statement about the model's confidence
@@ -221,6 +225,7 @@ def model_section(
         max_boxes=max_boxes,
         seed=seed,
         goal_terminal=goal_terminal,
+        split=split,
     )
     return {**_common(cert), "goal_terminal": goal_terminal, "mode": mode, "beta": beta, "witness": source}
 

@@ -51,6 +51,7 @@ from torchrl_salved.build import load_weights, make_model_env, make_models, make
 from torchrl_salved.certify.certificate import certify
 from torchrl_salved.certify.closed_loop import closed_loop_check
 from torchrl_salved.certify.condition import DRAWS
+from torchrl_salved.certify.exact import SPLITS
 from torchrl_salved.certify.exact_run import demo_states, exact_section, model_section
 from torchrl_salved.certify.figure import plot_certificate
 from torchrl_salved.certify.model_system import MODEL_MODES
@@ -186,6 +187,9 @@ class CertifyArgs:
     goal_terminal: bool = False
     """The exact certificate counts V(x+) = 0 for a successor in the goal (a step into G needs V(x) >= 1 only);
     the proof states the same (G within the level's steps)."""
+    exact_split: Literal[SPLITS] = "decrease"
+    """How the exact search bisects boxes: along the largest contribution to the decrease bound, or adaptive
+    (for a box whose centre lies above the level, to V's bound); both are sound."""
     exact_model: bool = False
     """Also prove it on the learned model (every member, or the mean within beta of the spread): a statement
     about the model, reported beside the exact one (Pointbot)."""
@@ -343,6 +347,7 @@ def certify_run(
     exact_levels: int = CertifyArgs.exact_levels,
     exact_max_boxes: int = CertifyArgs.exact_max_boxes,
     goal_terminal: bool = CertifyArgs.goal_terminal,
+    exact_split: str = CertifyArgs.exact_split,
     exact_model: bool = CertifyArgs.exact_model,
     model_mode: str = CertifyArgs.model_mode,
     model_beta: float = CertifyArgs.model_beta,
@@ -389,6 +394,7 @@ def certify_run(
         exact_levels, exact_max_boxes (int): its level search and box budget.
         goal_terminal (bool): its clause counts ``V(x+) = 0`` for a successor in ``G``
             (:func:`~torchrl_salved.certify.verify_level`). Default False.
+        exact_split (str): how its boxes are bisected (``verify_level``'s ``split``).
         exact_model (bool): also the certificate on the learned model
             (:func:`~torchrl_salved.certify.exact_run.model_section`), the ``exact_model`` section.
         model_mode (str), model_beta (float): its confidence set.
@@ -452,7 +458,12 @@ def certify_run(
         level = _certified_level(models, level)
         exact_options = {"disturbance": disturbance, "lam": lam, "margin_weight": margin_weight, "pad": pad}
         exact_options.update(
-            levels=exact_levels, max_boxes=exact_max_boxes, seed=seed, write=write, goal_terminal=goal_terminal
+            levels=exact_levels,
+            max_boxes=exact_max_boxes,
+            seed=seed,
+            write=write,
+            goal_terminal=goal_terminal,
+            split=exact_split,
         )
         states = demo_states(models)
         region = task_region(task, states, pad=pad)  # [2, D_z]

@@ -54,6 +54,8 @@ HASH_OMITTED_AT_DEFAULT = (
     ("certified", "goal_terminal"),
     ("certified", "condition_weight"),
     ("certified", "verify_open"),
+    ("certified", "verify_split"),
+    ("certified", "rim_fraction"),
     ("certified",),
     ("planner", "proven_set"),
 )

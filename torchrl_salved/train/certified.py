@@ -127,6 +127,7 @@ class CertifiedTraining:
             keep_found=c.keep_found,
             goal_terminal=c.goal_terminal,
             condition_weight=c.condition_weight,
+            rim_fraction=c.rim_fraction,
             ce_weight=c.ce_weight,
             start_weight=c.start_weight,
             data_weight=c.data_weight,
@@ -162,6 +163,7 @@ class CertifiedTraining:
             margin_weight=c.condition_weight,
             max_boxes=c.verify_max_boxes,
             goal_terminal=c.goal_terminal,
+            split=c.verify_split,
         )
         if check.counterexamples is not None:
             keep = slice(0, c.verify_counterexamples)
