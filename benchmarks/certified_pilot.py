@@ -13,6 +13,10 @@ counterexample.
         certified.ce_weight=10 certified.distill_weight=0.1 certified.pgd_disturbance_step=1 \
         certified.verify_counterexamples=64 certified.verify_max_boxes=50000
 
+``--save DIR`` keeps each round's ``V`` and witness (``DIR/round{N}.pt``), ``--start FILE`` resumes
+from one, and ``--verify-boxes N`` verifies the result once more with ``N`` boxes (``--rounds 0``:
+the ``--start`` state itself), with the clause and split the ``--set`` options give.
+
 ``RUN_DIR`` is a run folder (``salved-train``'s, or a cell of ``salved-bench --cache``) of a
 ``salved`` run with a witness. ``--set`` overrides ``certified.*`` fields of the run's config
 (``certified.enabled`` is set). Results are printed, one line per round.
@@ -27,6 +31,8 @@ from pathlib import Path
 
 import torch
 
+from torchrl_salved.certify.exact import verify_level
+from torchrl_salved.certify.exact_run import float64_copy
 from torchrl_salved.certify.run import load_run_models
 from torchrl_salved.harness.grid import parse_override
 from torchrl_salved.train.certified import CertifiedTraining
@@ -41,6 +47,16 @@ def main(argv=None) -> None:
     parser.add_argument("--start", default=None, metavar="FILE", help="start from a round saved by --save")
     parser.add_argument(
         "--save", default=None, metavar="DIR", help="save V and the witness after each round (DIR/round{N}.pt)"
+    )
+    parser.add_argument(
+        "--verify-boxes",
+        type=int,
+        default=0,
+        metavar="N",
+        help="after the rounds (0 rounds: the --start state), verify the trained level with N boxes",
+    )
+    parser.add_argument(
+        "--level", type=float, default=None, help="the level of --verify-boxes (default: the trained one)"
     )
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
@@ -88,6 +104,32 @@ def main(argv=None) -> None:
             print(
                 f"  counterexample {[round(float(v), 3) for v in x]}, V {trainer.last_check.counterexample_value:.3g}"
             )
+
+    if args.verify_boxes > 0:
+        final_check(trainer, models, args.level if args.level is not None else trainer.level, args.verify_boxes)
+
+
+def final_check(trainer: CertifiedTraining, models, level: float, max_boxes: int) -> None:
+    """One verification of ``V`` and the witness as they are, at ``level``, with the loop's clause
+    and split and ``max_boxes`` boxes; prints the verdict (and the clause a counterexample breaks)."""
+    c = trainer.cfg.certified
+    start = time.perf_counter()
+    check = verify_level(
+        trainer.region.system,
+        float64_copy(models.value),
+        float64_copy(models.witness),
+        level,
+        margin_weight=c.condition_weight,
+        max_boxes=max_boxes,
+        goal_terminal=c.goal_terminal,
+        split=c.verify_split,
+    )
+    where = "" if check.counterexample is None else f" at {[round(float(v), 4) for v in check.counterexample]}"
+    print(
+        f"final check at level {level:g}, w_bar {trainer.region.system.disturbance.tolist()}: {check.status} "
+        f"after {check.boxes} boxes ({time.perf_counter() - start:.0f} s){'; ' + check.reason if check.reason else ''}{where}",
+        flush=True,
+    )
 
 
 if __name__ == "__main__":
