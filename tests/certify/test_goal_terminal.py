@@ -170,3 +170,18 @@ def test_both_splits_prove_the_line_and_refute_it_at_the_same_clause():
         assert strict.status == "refuted" and strict.reason.startswith("decrease fails")
     with pytest.raises(ValueError, match="split"):
         verify_level(system, value, policy, 19.2, split="widest")
+
+
+def test_the_report_of_an_unsettled_check_leaves_its_open_boxes_out():
+    from torchrl_salved.certify.exact import ExactCertificate, LevelCheck
+    from torchrl_salved.certify.exact_run import _common
+
+    open_states = torch.zeros(3, 1, dtype=torch.float64)
+    checks = [
+        LevelCheck(2.0, "unknown", 8, 0.0, open_states=open_states, open_disturbances=open_states.clone()),
+        LevelCheck(1.0, "proven", 8, 0.0),
+    ]
+    cert = ExactCertificate(1.0, True, 0.5, 10, [], [0.1], 1.0, 1.0, checks=checks)
+    reported = _common(cert)["checks"]
+    assert all("open_states" not in c and "open_disturbances" not in c for c in reported)
+    assert [c["status"] for c in reported] == ["unknown", "proven"]

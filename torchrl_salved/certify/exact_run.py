@@ -230,6 +230,11 @@ def model_section(
     return {**_common(cert), "goal_terminal": goal_terminal, "mode": mode, "beta": beta, "witness": source}
 
 
+UNREPORTED = ("open_states", "open_disturbances")
+"""Fields of a :class:`~torchrl_salved.certify.exact.LevelCheck` left out of the report: where an
+unsettled search stopped (up to a batch of states, for certified training), not an outcome."""
+
+
 def _common(cert: ExactCertificate) -> dict:
     """The fields every exact section has: the outcome, the starts, every level tried, the cost."""
     return {
@@ -239,7 +244,8 @@ def _common(cert: ExactCertificate) -> dict:
         "starts_inside": int(sum(cert.starts_inside)),
         "num_starts": len(cert.starts_inside),
         "checks": [
-            {k: (v.tolist() if isinstance(v, torch.Tensor) else v) for k, v in asdict(c).items()} for c in cert.checks
+            {k: (v.tolist() if isinstance(v, torch.Tensor) else v) for k, v in asdict(c).items() if k not in UNREPORTED}
+            for c in cert.checks
         ],
         "boxes": cert.boxes,
         "assumptions": cert.assumptions,
