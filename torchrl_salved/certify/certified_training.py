@@ -34,6 +34,7 @@ from torch import nn
 
 from torchrl_salved.certify.counterexamples import (
     CounterexampleBuffer,
+    _point_test,
     closed_loop_score,
     pgd_counterexamples,
     uniform_disturbances,
@@ -152,7 +153,7 @@ def sample_rim(region: CertifiedRegion, num: int, generator: torch.Generator, wi
     system = region.system
     d = torch.randn(num, system.dim, generator=generator, dtype=torch.float64)
     d = d / d.norm(dim=-1, keepdim=True) * region.near_scale
-    inside = lambda t: _point_in(system.goal, region.near + t[:, None] * d)  # noqa: E731
+    inside = lambda t: _point_test(system.goal, region.near + t[:, None] * d)  # noqa: E731
     lo, hi = torch.zeros(num, dtype=torch.float64), torch.full((num,), 4.0, dtype=torch.float64)
     exits = ~inside(hi)
     for _ in range(30):  # the exit within 4 / 2^30 of the ray's length
@@ -175,11 +176,6 @@ def _fresh(region: CertifiedRegion, num: int, generator: torch.Generator, rim_fr
     if rim == 0:
         return sample_region(region, num, generator)
     return torch.cat([sample_region(region, num - rim, generator), sample_rim(region, rim, generator)])
-
-
-def _point_in(test, x: torch.Tensor) -> torch.Tensor:
-    inside, _ = test(x, x)
-    return inside
 
 
 def search_scale(region: CertifiedRegion, x: torch.Tensor) -> torch.Tensor:

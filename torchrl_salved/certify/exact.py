@@ -326,11 +326,9 @@ def verify_level(
             return LevelCheck(rho, "refuted", boxes, time.perf_counter() - start, x, w, reason, v, xs, ws)
         splittable = ((hi - lo)[:, :d] / 2 > floor).any(-1)
         if not bool(splittable.all()) or boxes >= max_boxes:
+            centre, worst = _centres(system, lo, hi, sign)
             order = verdict.g_mid[open_].argsort(descending=True)
-            centre = ((lo + hi) / 2)[order, :d]
-            wbar = system.disturbance.to(centre).expand_as(centre)
-            worst = wbar * sign[order, d:] if sign.shape[-1] > d else torch.zeros_like(centre)
-            unknown = (centre, worst)
+            unknown = (centre[order], worst[order])
             break
         new_lo, new_hi = _split(lo, hi, score, d)
         stack_lo.append(new_lo)
@@ -341,14 +339,20 @@ def verify_level(
     return LevelCheck(rho, "proven", boxes, seconds)
 
 
+def _centres(system, lo, hi, sign):
+    """The boxes' state centres ``[N, D]`` and the disturbance at the corner of the decrease's
+    worst sign ``[N, D]`` (zeros without disturbance coordinates)."""
+    d = system.dim
+    x = (lo[:, :d] + hi[:, :d]) / 2
+    wbar = system.disturbance.to(x).expand_as(x)
+    return x, (wbar * sign[:, d:] if sign.shape[-1] > d else torch.zeros_like(x))
+
+
 def _find_counterexample(system, value, policy, lo, hi, sign, rho, lam, margin_weight, tol, goal_terminal):
     """Each open box's centre, with ``w = 0`` and with the worst-case sign of ``w``: the first
     state breaking a clause, its ``w``, the clause, ``V`` there, and every breaking state of that
     pass ``[K, D]`` with its ``w`` ``[K, D]``; or None."""
-    d = system.dim
-    x = (lo[:, :d] + hi[:, :d]) / 2
-    wbar = system.disturbance.to(x).expand_as(x)
-    worst = wbar * sign[:, d:] if sign.shape[-1] > d else torch.zeros_like(x)
+    x, worst = _centres(system, lo, hi, sign)
     for w in (torch.zeros_like(x), worst):
         verdict = _point_check(system, value, policy, x, w, rho, lam, margin_weight, tol, goal_terminal)
         if bool(verdict.violated.any()):
@@ -396,7 +400,7 @@ def exact_level(
         volume_samples (int): uniform states for the volume estimate. Default 100,000.
         seed (int): the samples' seed. Default 0.
         goal_terminal (bool): the clause of :func:`verify_level`. Default False.
-        **verify_options: ``max_boxes``, ``batch_size``, ``min_width``, ``tolerance``.
+        **verify_options: ``max_boxes``, ``batch_size``, ``min_width``, ``tolerance``, ``split``.
 
     Returns:
         ExactCertificate.
