@@ -28,7 +28,7 @@ def _line(w_bar: float, half_width: float = 4.0) -> System:
         high=torch.tensor([half_width], dtype=torch.float64),
         disturbance=torch.tensor([w_bar], dtype=torch.float64),
         observe=lambda x: x,
-        step=lambda x, u, w: x + u.clamp(-1.0, 1.0) + w,
+        step=lambda x, u, w: x + u.clamp(-1.0, 1.0) + (0.0 if w is None else w),  # w None: w_bar = 0
         goal=_ball_test(1.0),
         unsafe=unsafe,
         to_coordinates=lambda obs: obs.double(),

@@ -24,6 +24,7 @@ from torchrl_salved.certify.run import (
     load_run_models,
 )
 from torchrl_salved.certify.systems import System, pendulum_system, pointbot_system, system_for_task
+from torchrl_salved.certify.tube import TubeCertificate, TubeCheck, reach_tube
 
 __all__ = [
     "MODEL_MODES",
@@ -36,6 +37,8 @@ __all__ = [
     "LevelCheck",
     "QuadraticValue",
     "System",
+    "TubeCertificate",
+    "TubeCheck",
     "ClosedLoopCheck",
     "LinearFeedback",
     "RunCertificate",
@@ -65,6 +68,7 @@ __all__ = [
     "pgd_counterexamples",
     "plot_certificate",
     "pointbot_system",
+    "reach_tube",
     "recheck",
     "region_from_states",
     "run_witness",

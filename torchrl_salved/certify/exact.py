@@ -223,7 +223,8 @@ def _point_check(system, value, policy, x, w, rho, lam, margin_weight, tol, goal
 
 
 def _split(lo, hi, score: torch.Tensor, d: int):
-    """Bisect each box along the state coordinate with the largest ``score`` (``r_j |J_j|`` of the decrease)."""
+    """Bisect each box along the coordinate among its first ``d`` (the state's) with the largest ``score``
+    (``r_j |J_j|`` of the decrease)."""
     rad = (hi - lo)[:, :d] / 2
     score = score[:, :d] + rad * 1e-12 / (rad.amax(-1, keepdim=True) + 1e-300)  # ties: the widest
     score = torch.where(rad > 0, score, torch.full_like(score, -1.0))

@@ -1,0 +1,142 @@
+"""The tube certificate of trained runs: from each run's starts, is the goal reached with ``V`` falling?
+
+For each finished run of a ``salved-bench`` cells cache, :func:`torchrl_salved.certify.tube.reach_tube`
+tries to prove, on the true dynamics under the run's witness, that from every start (the task's
+nominal start and the demos' first states, each its own tube of points) the closed loop enters
+``G`` with ``V(x+) - V(x) + w_m <= 0`` at every step before (the goal-terminal clause if asked),
+inside ``B`` and safe, for every disturbance within ``w_bar``; where the start tube is proven, a
+recurrence tube from ``G`` (the box ``[-1, 1]^4`` holds Pointbot's goal ball) is tried as well.
+One JSON record per (run, ``w_bar``, ``w_m``) in ``--out/records`` (resumable), then ``--out/tube.md``.
+
+    python benchmarks/certify_tube.py --cache benchmarks/cache/cells --tasks pointbot1 pointbot2 \\
+        --methods salved --seeds 0 1 2 3 4 --disturbances 0 0.15 --margins 1 0.25 --goal-terminal \\
+        --out benchmarks/results/certified/tube
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import time
+from pathlib import Path
+
+import torch
+from certify_exact import _machine, finished_cells, record_name  # beside this script
+from tqdm import tqdm
+
+from torchrl_salved.certify import load_run_models, system_for_task
+from torchrl_salved.certify.exact_run import _starts, demo_states, float64_copy, run_witness
+from torchrl_salved.certify.tube import reach_tube
+
+
+def _check(check) -> dict | None:
+    if check is None:
+        return None
+    return {
+        "status": check.status,
+        "steps": check.steps,
+        "boxes": check.boxes,
+        "most_leaves": max(check.leaves, default=0),
+        "reason": check.reason,
+        "state": None if check.state is None else check.state.tolist(),
+        "disturbance": None if check.disturbance is None else check.disturbance.tolist(),
+    }
+
+
+def tube_record(path: Path, w: float, margin: float, goal_terminal: bool, steps: int, max_boxes: int) -> dict:
+    """The tube certificate of the run in ``path`` at ``w_bar = w`` and ``w_m = margin``."""
+    models = load_run_models(path)
+    system = system_for_task(models.config.env.task, demo_states(models).cpu(), pad=0.1, disturbance=w)
+    policy, source = run_witness(models)
+    value64, policy64 = float64_copy(models.value), float64_copy(policy)
+    starts, _ = _starts(models, system)
+    goal_box = (-torch.ones(system.dim, dtype=torch.float64), torch.ones(system.dim, dtype=torch.float64))
+    options = dict(steps=steps, margin_weight=margin, goal_terminal=goal_terminal, max_boxes=max_boxes)
+    t0 = time.perf_counter()
+    cert = reach_tube(system, value64, policy64, starts, starts, recurrence=goal_box, **options)
+    return {
+        "proven": cert.proven,
+        "start": _check(cert.start),
+        "recurrence": _check(cert.recurrence),
+        "starts": starts.shape[0],
+        "disturbance": w,
+        "margin_weight": margin,
+        "goal_terminal": goal_terminal,
+        "steps": steps,
+        "max_boxes": max_boxes,
+        "witness": source,
+        "assumptions": cert.assumptions,
+        "seconds": time.perf_counter() - t0,
+    }
+
+
+def write_report(records_dir: Path, path: Path) -> None:
+    rows = [json.loads(p.read_text()) for p in sorted(records_dir.glob("*.json"))]
+    lines = [
+        "# Tube certificates of trained runs",
+        "",
+        "Written by `benchmarks/certify_tube.py` (its docstring states what is proven). `start`: the tube",
+        "from the starts (points: the nominal start and the demos' first states); `recurrence`: the tube",
+        "from `G`, tried where the start tube is proven. `steps`: the step reached; `leaves`: the most",
+        "settled boxes of one step.",
+        "",
+        "| task | method | seed | w_bar | w_m | start | steps | leaves | boxes | recurrence | s | why not |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        s, rec = r["start"], r["recurrence"]
+        why = (s["reason"] or "") if s["status"] != "proven" else (rec["reason"] or "" if rec else "")
+        lines.append(
+            f"| {r['task']} | `{r['method'][:60]}` | {r['seed']} | {r['disturbance']:g} | {r['margin_weight']:g} | "
+            f"{s['status']} | {s['steps']} | {s['most_leaves']} | {s['boxes']} | {rec['status'] if rec else '-'} | "
+            f"{r['seconds']:.0f} | {why[:140]} |"
+        )
+    machines = sorted({r["machine"] for r in rows})
+    commits = sorted({r["commit"] for r in rows})
+    lines += ["", f"Commits: {', '.join(commits)}. Machines: {'; '.join(machines)}.", ""]
+    path.write_text("\n".join(lines))
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--cache", default="benchmarks/cache/cells")
+    p.add_argument("--tasks", nargs="+", default=["pointbot1", "pointbot2"])
+    p.add_argument("--methods", nargs="+", default=["salved"])
+    p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3, 4])
+    p.add_argument("--disturbances", nargs="+", type=float, default=[0.0, 0.15])
+    p.add_argument("--margins", nargs="+", type=float, default=[1.0, 0.25])
+    p.add_argument("--goal-terminal", action="store_true")
+    p.add_argument("--steps", type=int, default=100)
+    p.add_argument("--max-boxes", type=int, default=100_000)
+    p.add_argument("--out", default="benchmarks/results/certified/tube")
+    p.add_argument("--reverse", action="store_true", help="take the runs in reverse order (a second process)")
+    args = p.parse_args()
+    torch.set_num_threads(1)
+    out = Path(args.out)
+    records_dir = out / "records"
+    records_dir.mkdir(parents=True, exist_ok=True)
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
+    jobs = [
+        (cell, path, w, m)
+        for cell, path in finished_cells(Path(args.cache), args.tasks, args.methods, args.seeds)
+        for w in args.disturbances
+        for m in args.margins
+    ]
+    for cell, path, w, m in tqdm(jobs[::-1] if args.reverse else jobs, desc="tube certificates"):
+        name = record_name(cell, w, args.goal_terminal).replace(".json", f"-m{m:g}.json")
+        if (records_dir / name).is_file():
+            continue
+        record = tube_record(path, w, m, args.goal_terminal, args.steps, args.max_boxes)
+        record.update(
+            {k: cell[k] for k in ("task", "method", "seed", "preset", "iterations")},
+            cell=path.name,
+            commit=commit,
+            machine=_machine(),
+        )
+        (records_dir / name).write_text(json.dumps(record, indent=2))
+    write_report(records_dir, out / "tube.md")
+
+
+if __name__ == "__main__":
+    main()

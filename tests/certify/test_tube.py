@@ -1,0 +1,178 @@
+"""The tube certificate against known answers (a 1-D loop whose reachable sets are intervals) and
+against brute force (many starts and disturbance sequences simulated on Pointbot with a neural
+witness): whatever it proves, no simulated trajectory breaks.
+
+The 1-D loop: ``x+ = x + clip(k x, -1, 1) + w``, goal ``|x| <= 1``, ``V = c x^2``. With ``k = -0.5``
+a state above 2 moves down by 1, a state in ``[1, 2]`` halves: from ``[5.5, 6.5]`` the goal is
+reached at step 6 (``6.5 -> 5.5 -> ... -> 1.5 -> 0.75``).
+"""
+
+import pytest
+import torch
+from test_goal_terminal import _line  # the same 1-D loop, beside this file
+
+from torchrl_salved.certify import LinearFeedback, QuadraticValue, pointbot_system
+from torchrl_salved.certify.quadratic import discrete_lyapunov
+from torchrl_salved.certify.tube import reach_tube
+from torchrl_salved.models.witness import WitnessPolicy, fit_witness
+
+GAIN = torch.tensor([[-0.2, 0.0, -0.6, 0.0], [0.0, -0.2, 0.0, -0.6]], dtype=torch.float64)
+
+
+def _line_loop(c: float, k: float = -0.5):
+    policy = LinearFeedback(torch.tensor([[k]]))
+    policy.gain = policy.gain.double()
+    return QuadraticValue(torch.tensor([[c]])), policy
+
+
+START = (torch.tensor([5.5]), torch.tensor([6.5]))
+GOAL_BOX = (torch.tensor([-1.0]), torch.tensor([1.0]))
+
+
+def test_the_line_reaches_the_goal_at_step_six_and_not_before():
+    value, policy = _line_loop(1.2)
+    cert = reach_tube(_line(0.0, 10.0), value, policy, *START, steps=6, goal_terminal=True, recurrence=GOAL_BOX)
+    assert cert.proven and cert.start.status == "proven" and cert.start.steps == 6
+    assert cert.recurrence.status == "proven" and cert.recurrence.steps == 1  # x+ = x / 2 stays in G
+    short = reach_tube(_line(0.0, 10.0), value, policy, *START, steps=5, goal_terminal=True)
+    assert not short.proven and short.start.status == "unknown" and "within 5 steps" in short.start.reason
+    hull = reach_tube(_line(0.0, 10.0), value, policy, *START, steps=6, goal_terminal=True, merge="parent")
+    assert hull.proven and hull.start.steps == 6 and max(hull.start.frontier) == 1  # one interval per step
+
+
+def test_the_line_clauses_known_answers():
+    # c = 1.2: above 2, 1.2 ((x - 1)^2 - x^2) + 1 = 2.2 - 2.4 x < 0; a step into G from (1, 2]
+    # asks V(x) = 1.2 x^2 >= 1 (goal-terminal: holds) or 1.2 (x^2 / 4 - x^2) + 1 <= 0, i.e.
+    # x >= 1.054 (the literal clause: fails on (1, 1.054), which the tube reaches at step 5)
+    value, policy = _line_loop(1.2)
+    literal = reach_tube(_line(0.0, 10.0), value, policy, *START, steps=10)
+    assert literal.start.status == "unknown" and literal.start.steps == 5  # a box of states: maybe not reached
+    assert literal.start.reason.startswith("step 5: decrease")
+    assert 1.0 < float(literal.start.state[0]) < 1.06
+    # c = 0.2: above 2 the decrease 0.2 (1 - 2x) + 1 <= 0 needs x >= 3, broken at step 3 ([2.5, 3.5])
+    weak = reach_tube(_line(0.0, 10.0), *_line_loop(0.2), *START, steps=10, goal_terminal=True)
+    assert not weak.proven and weak.start.steps == 3 and 2.5 <= float(weak.start.state[0]) < 3.0
+    # a start that breaks a clause at step 0 is a counterexample: refuted, with that start
+    near = reach_tube(_line(0.0, 10.0), *_line_loop(0.2), torch.tensor([2.0]), torch.tensor([2.5]), goal_terminal=True)
+    assert near.start.status == "refuted" and 2.0 <= float(near.start.state[0]) <= 2.5
+    x = float(near.start.state[0])
+    assert 0.2 * ((x - 1) ** 2 - x**2) + 1 > 0  # real
+    # without the decrease: reach only, proven at the same step
+    reach = reach_tube(_line(0.0, 10.0), *_line_loop(0.2), *START, steps=6, decrease=False)
+    assert reach.proven and reach.start.steps == 6
+
+
+def _simulate_line(cert, c, w_bar, steps, num=3000, seed=0):
+    """Starts in X0 and disturbance sequences (uniform, and constant at +-w_bar): whether any
+    trajectory breaks the tube's statement (goal within ``steps``, the goal-terminal decrease, in B)."""
+    gen = torch.Generator().manual_seed(seed)
+    lo, hi = torch.tensor(cert.start_low)[:, 0], torch.tensor(cert.start_high)[:, 0]
+    x = lo + torch.rand(num, generator=gen, dtype=torch.float64) * (hi - lo)
+    kinds = torch.randint(0, 3, (num,), generator=gen)
+    arrived = x.abs() <= 1
+    broken = torch.zeros(num, dtype=torch.bool)
+    for _ in range(steps):
+        u = torch.clamp(-0.5 * x, -1, 1)
+        uniform = (2 * torch.rand(num, generator=gen, dtype=torch.float64) - 1) * w_bar
+        w = torch.where(kinds == 0, uniform, torch.where(kinds == 1, w_bar, -w_bar) * torch.ones_like(x))
+        nxt = x + u + w
+        step_v = torch.where(nxt.abs() <= 1, torch.zeros_like(nxt), c * nxt**2)
+        broken |= ~arrived & ((step_v - c * x**2 + 1 > 0) | (nxt.abs() > 10))
+        x = torch.where(arrived, x, nxt)
+        arrived |= x.abs() <= 1
+    return bool((broken | ~arrived).any())
+
+
+@pytest.mark.parametrize("w_bar", [0.05, 0.2])
+def test_the_line_under_disturbance_against_brute_force(w_bar):
+    value, policy = _line_loop(1.2)
+    cert = reach_tube(_line(w_bar, 10.0), value, policy, *START, steps=12, goal_terminal=True, recurrence=GOAL_BOX)
+    assert cert.proven, cert.start
+    assert 6 <= cert.start.steps <= 8  # the disturbance delays by at most 0.2 per step
+    assert not _simulate_line(cert, 1.2, w_bar, cert.start.steps)
+    assert cert.disturbance == [w_bar] and any("union of boxes" in a for a in cert.assumptions)
+
+
+def _pointbot_loop():
+    """A neural witness fitted to the gain ``GAIN`` and ``V = x^T P x`` of the linear closed loop."""
+    a = torch.tensor([[1.0, 0, 1, 0], [0, 1, 0, 1], [0, 0, 0.8, 0], [0, 0, 0, 0.8]], dtype=torch.float64)
+    b = torch.tensor([[0.0, 0], [0, 0], [1, 0], [0, 1]], dtype=torch.float64)
+    p = discrete_lyapunov(a + b @ GAIN, 3 * torch.eye(4, dtype=torch.float64))
+    gen = torch.Generator().manual_seed(0)
+    torch.manual_seed(0)
+    policy = WitnessPolicy(4, -torch.ones(2), torch.ones(2), hidden=16)
+    low, high = torch.tensor([-4.0, -3, -2, -2]), torch.tensor([4.0, 3, 2, 2])
+    xs = low + torch.rand(4096, 4, generator=gen) * (high - low)
+    fit_witness(
+        policy, xs, (xs.double() @ GAIN.T).clamp(-1, 1).float(), epochs=30, batch_size=256, lr=3e-3, generator=gen
+    )
+    return QuadraticValue(p), policy.double()
+
+
+def test_pointbot_tube_against_brute_force():
+    value, policy = _pointbot_loop()
+    w_bar = 0.02
+    system = pointbot_system(1, torch.tensor([-6.0, -4, -3, -3]), torch.tensor([6.0, 4, 3, 3]), disturbance=w_bar)
+    lo, hi = torch.tensor([2.15, -0.05, -0.05, -0.05]).double(), torch.tensor([2.25, 0.05, 0.05, 0.05]).double()
+    cert = reach_tube(system, value, policy, lo, hi, steps=40, margin_weight=0.1, goal_terminal=True, max_boxes=50_000)
+    assert cert.proven, cert.start
+    assert cert.start.steps >= 3 and max(cert.start.leaves) > 1  # a real tube: several steps, split boxes
+    # the hull of each frontier box's image wraps: the same tube with merge "parent" fails (measured)
+    hull = reach_tube(
+        system, value, policy, lo, hi, steps=40, margin_weight=0.1, goal_terminal=True, max_boxes=20_000, merge="parent"
+    )
+    assert not hull.proven
+    # brute force: starts in X0 (corners and uniform), disturbances uniform or at the corners of [-w_bar, w_bar]
+    gen = torch.Generator().manual_seed(1)
+    num = 4000
+    x = lo + torch.rand(num, 4, generator=gen, dtype=torch.float64) * (hi - lo)
+    x[:16] = torch.where(torch.tensor([[(i >> j) & 1 for j in range(4)] for i in range(16)]).bool(), hi, lo)
+    corner = torch.randint(0, 2, (num, 4), generator=gen).double() * 2 - 1
+    arrived = x.norm(dim=-1) <= 1
+    broken = torch.zeros(num, dtype=torch.bool)
+    with torch.no_grad():
+        for _ in range(cert.start.steps):
+            w = torch.where(
+                torch.rand(num, 1, generator=gen) < 0.5,
+                corner * w_bar,
+                (2 * torch.rand(num, 4, generator=gen, dtype=torch.float64) - 1) * w_bar,
+            )
+            nxt = system.step_points(x, policy(x), w)
+            v, v_next = value(x)[..., 0], value(nxt)[..., 0]
+            step_v = torch.where(nxt.norm(dim=-1) <= 1, torch.zeros_like(v_next), v_next)
+            outside = ((nxt < system.low) | (nxt > system.high)).any(-1)
+            broken |= ~arrived & ((step_v - v + 0.1 > 0) | outside)
+            x = torch.where(arrived[:, None], x, nxt)
+            arrived |= x.norm(dim=-1) <= 1
+    assert not bool(broken.any()) and bool(arrived.all())
+
+
+def test_no_control_is_refuted_at_a_start():
+    # without control the state drifts: V = x^T P x grows somewhere in X0 at the first step
+    value, _ = _pointbot_loop()
+    system = pointbot_system(1, -torch.full((4,), 6.0), torch.full((4,), 6.0), disturbance=0.0)
+    lo, hi = torch.tensor([2.0, -0.3, 0.5, -0.2]), torch.tensor([2.4, 0.3, 0.8, 0.2])
+    cert = reach_tube(system, value, LinearFeedback(torch.zeros(2, 4, dtype=torch.float64)), lo, hi, steps=5)
+    assert cert.start.status == "refuted" and not cert.proven
+    x = cert.start.state
+    assert bool(((x >= lo.double()) & (x <= hi.double())).all())
+    nxt = torch.cat([x[:2] + x[2:], 0.8 * x[2:]])
+    assert float(value(nxt[None])[0, 0] - value(x[None])[0, 0]) + 1 > 0  # it breaks the decrease
+
+
+def test_points_are_their_own_tubes_and_bad_input_is_named():
+    value, policy = _line_loop(1.2)
+    pts = torch.tensor([[3.0], [6.0]])
+    cert = reach_tube(_line(0.0, 10.0), value, policy, pts, pts, steps=10, goal_terminal=True)
+    assert cert.proven and cert.start.frontier[0] == 2 and cert.start.steps == 5  # 6, 5, 4, 3, 2, 1: in G at step 5
+    system = _line(0.0, 10.0)
+    with pytest.raises(ValueError, match="start_low"):
+        reach_tube(system, value, policy, torch.zeros(2), torch.zeros(2))
+    with pytest.raises(ValueError, match="same shape|one shape"):
+        reach_tube(system, value, policy, torch.zeros(2, 1), torch.zeros(3, 1))
+    with pytest.raises(ValueError, match="lam"):
+        reach_tube(system, value, policy, *START, lam=1.5)
+    with pytest.raises(ValueError, match="merge"):
+        reach_tube(system, value, policy, *START, merge="hull")
+    with pytest.raises(ValueError, match="recurrence_low"):
+        reach_tube(system, value, policy, *START, recurrence=(torch.zeros(2), torch.zeros(2)))

@@ -1,0 +1,428 @@
+"""The tube certificate: the decrease proven on the states the closed loop reaches from the starts.
+
+The level certificate (:mod:`~torchrl_salved.certify.exact`) proves the condition on a whole
+sublevel set ``{V <= rho}``; its cost grows with that set's volume, most of which the closed loop
+never visits, and the set must hold the starts. :func:`reach_tube` proves the same clauses on a
+sound over-approximation of the states the closed loop ``x+ = f(x, pi_w(x)) + w``, every
+``|w_i| <= w_bar_i``, reaches from a box of starts ``X0``:
+
+- step 0: the frontier is ``X0`` (split into ``start_cells`` per coordinate);
+- step ``t``: each frontier box is split (branch and bound, as the level certificate) until every
+  piece either lies in ``G`` (it has arrived: dropped) or is settled: inside ``B``, free of unsafe
+  states, and ``V(x+) - lambda V(x) + w_m <= 0`` for all its states and disturbances (the
+  goal-terminal form where ``x+`` lies in ``G``, if asked). A settled piece is a *leaf*; the
+  bounds of its successors ``x+`` are a box;
+- the successor boxes of one frontier box's leaves are joined into their hull, the next frontier
+  box (``merge="parent"``; ``"none"`` keeps them apart).
+
+``"proven"`` when no frontier box is left after at most ``steps`` steps. Boxes wrap: the hull of
+a feedback loop's image can grow where the loop contracts, so long feedback phases under a large
+disturbance need many boxes (the results in ``benchmarks/results/certified/`` measure where). With ``recurrence`` a
+second tube starts from ``G`` (its step 0 asks only that successors stay in ``B`` and are safe)
+and must return to ``G`` the same way.
+
+**Statement** (proven, ``lambda = 1``): let ``S`` be the union of the leaves and ``G``. For every
+``x0 in X0`` and every disturbance sequence within ``w_bar``, the closed loop enters ``G`` within
+``steps`` steps; every state before lies in ``S`` (in ``B``, safe) and has ``V(x+) <= V(x) - w_m``
+(or, with the goal-terminal clause, ``V(x) >= w_m`` when ``x+`` lies in ``G``). With
+``recurrence``: from every state of ``G`` the closed loop stays in ``S ∪ G`` forever and returns
+to ``G`` within ``steps`` steps each time it leaves, with the same decrease outside ``G``; so
+``S`` satisfies every clause of SPEC §11 (the decrease on ``S \\ G``, ``x+ in S ∪ G``, no unsafe
+state) and never violates a constraint. Proof: a leaf's states have their successors in its
+frontier box's successor, which is covered by the next step's leaves and ``G``; the last step has
+no leaf. ``S`` is a union of boxes, not a sublevel set of ``V``: the statement is about the states
+reachable from ``X0`` (and ``G``), not about ``{V <= rho}``.
+
+A clause broken at a point of ``X0`` (or of ``G``, for the recurrence), or at a later step of a
+tube of points without disturbance (then the boxes are the exact states), is a counterexample
+(``"refuted"``); a point of a later frontier box may not be reachable otherwise (the boxes
+over-approximate), so a clause broken there ends the search ``"unknown"``, with that state reported.
+
+Assumptions: those of :mod:`~torchrl_salved.certify.bounds` (real arithmetic, float64) and of the
+:class:`~torchrl_salved.certify.systems.System` (its dynamics and disturbance model).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import torch
+from torch import nn
+
+from torchrl_salved.certify.exact import TOLERANCE, _split, closed_loop_bounds
+from torchrl_salved.certify.systems import System
+from torchrl_salved.validation import check_choice, check_finite, check_int
+
+__all__ = ["TubeCertificate", "TubeCheck", "reach_tube"]
+
+MERGES = ("parent", "none")
+"""How the successors of one step's leaves become the next frontier: their hull per frontier box, or each its own box."""
+
+
+@dataclass
+class TubeCheck:
+    """One tube (from the starts, or from ``G`` for the recurrence).
+
+    Attributes:
+        status (str): ``"proven"``, ``"refuted"`` (a start breaks a clause) or ``"unknown"``.
+        steps (int): the step reached (for ``"proven"``: every state of the tube lies in ``G`` at
+            this step or before; for the recurrence, the return takes at most this many steps).
+        boxes (int): boxes bounded. frontier (list of int): frontier boxes at each step. leaves
+            (list of int): settled pieces at each step.
+        reason (str or None): why it is not proven. state, disturbance (Tensor or None): ``[D]``
+            the state breaking a clause, with its ``w`` (a start for ``"refuted"``).
+    """
+
+    status: str
+    steps: int
+    boxes: int
+    frontier: list[int] = field(default_factory=list)
+    leaves: list[int] = field(default_factory=list)
+    reason: str | None = None
+    state: torch.Tensor | None = None
+    disturbance: torch.Tensor | None = None
+
+
+@dataclass
+class TubeCertificate:
+    """What :func:`reach_tube` proved (the module docstring states it).
+
+    Attributes:
+        proven (bool): the start tube (and the recurrence tube, if asked) is proven.
+        start_low, start_high (list of list of float): ``X0``, ``[M][D]`` boxes. disturbance (list of float): ``w_bar``.
+        lam, margin_weight (float): the condition. goal_terminal (bool): its clause.
+        start (TubeCheck): the tube from ``X0``. recurrence (TubeCheck or None): the tube from ``G``.
+        seconds (float): wall time. boxes (int): boxes bounded, both tubes.
+        assumptions (list of str): what the proof assumes.
+    """
+
+    proven: bool
+    start_low: list[float]
+    start_high: list[float]
+    disturbance: list[float]
+    lam: float
+    margin_weight: float
+    goal_terminal: bool
+    start: TubeCheck
+    recurrence: TubeCheck | None
+    seconds: float
+    boxes: int
+    assumptions: list[str] = field(default_factory=list)
+
+
+_REASONS = (
+    "decrease fails: V(x+) - lambda V(x) + w_m = {g:.4g} > 0",
+    "x+ leaves the box B",
+    "an unsafe state",
+    "the state lies outside the box B",
+)
+
+
+def _verdict(system, value, policy, lo, hi, lam, margin_weight, tol, goal_terminal, decrease, from_goal):
+    """The tube's clauses on boxes ``[N, 2D]`` (``[N, D]`` without disturbance): ``(arrived,
+    settled, broken [N, 4] for points, g_hi [N], score [N, n], successor lo, hi [N, D])``.
+
+    ``from_goal``: step 0 of the recurrence, where a box holds start states only inside ``G``:
+    nothing arrives, boxes outside ``G`` hold no start (``arrived``: dropped), the decrease is not asked."""
+    d = system.dim
+    x_lo, x_hi = lo[:, :d], hi[:, :d]
+    low, high = system.low.to(lo), system.high.to(lo)
+    v_x, x_next, v_next = closed_loop_bounds(system, value, policy, lo, hi)
+    n, k = x_next.shape[0], x_next.shape[1]
+    g = v_next - v_x.unsqueeze(1) * lam + margin_weight  # [N, K]
+    g_hi, g_lo, g_mid = g.hi, g.lo, g.mid
+    nlo, nhi = x_next.lo, x_next.hi  # [N, K, D]
+    if goal_terminal:
+        n_in, n_out = (t.reshape(n, k) for t in system.goal(nlo.reshape(n * k, d), nhi.reshape(n * k, d)))
+        reach_hi = (margin_weight - lam * v_x.lo).unsqueeze(1).expand_as(g_hi)
+        reach_lo = (margin_weight - lam * v_x.hi).unsqueeze(1).expand_as(g_hi)
+        g_hi = torch.where(n_in, reach_hi, torch.where(n_out, g_hi, torch.maximum(g_hi, reach_hi)))
+        g_lo = torch.where(n_in, reach_lo, torch.where(n_out, g_lo, torch.minimum(g_lo, reach_lo)))
+        g_mid = torch.where(n_in, (margin_weight - lam * v_x.mid).unsqueeze(1).expand_as(g_mid), g_mid)
+    in_goal, out_goal = system.goal(x_lo, x_hi)
+    unsafe_in, safe = system.unsafe(x_lo, x_hi)
+    in_box = ((x_lo >= low) & (x_hi <= high)).all(-1)
+    out_box = ((x_hi < low) | (x_lo > high)).any(-1)
+    next_in = ((nlo >= low) & (nhi <= high)).all(-1).all(-1)
+    next_out = ((nhi < low) | (nlo > high)).any(-1).any(-1)
+    falls = (g_hi.amax(-1) <= -tol) if decrease else torch.ones_like(in_box)
+    if from_goal:
+        arrived = out_goal
+        settled = ~out_goal & in_box & safe & next_in
+        needs_decrease = torch.zeros_like(in_box)
+    else:
+        arrived = in_goal
+        settled = ~in_goal & in_box & safe & next_in & falls
+        needs_decrease = out_goal if decrease else torch.zeros_like(in_box)
+    # for points (lo == hi) the bounds are exact: which clause breaks
+    point_in = in_goal if from_goal else out_goal
+    broken = torch.stack(
+        [
+            point_in & needs_decrease & (g_lo.amax(-1) > tol),
+            point_in & next_out,
+            point_in & unsafe_in,
+            point_in & out_box,
+        ],
+        -1,
+    )
+    rad = (hi - lo) / 2
+    spread = torch.nan_to_num(g.jc.abs() + g.jr, nan=math.inf, posinf=1e300)  # [N, n, K]
+    score = rad * spread[torch.arange(n, device=lo.device), :, g.hi.argmax(-1)]
+    if from_goal or not decrease:  # what settles such a box is the successor's width
+        score = rad * (x_next.jc.abs() + x_next.jr).sum(-1).amax(-1)
+    # the successor's width beyond its linear part (what the box's size adds), per unit of B
+    linear = 2 * (rad[:, :, None, None] * x_next.jc.abs()).sum(1)  # [N, K, D]
+    excess = ((nhi - nlo - linear) / (high - low)).amax(-1).amax(-1)  # [N]
+    image_score = rad * x_next.jr.sum(-1).amax(-1)  # [N, n]
+    return arrived, settled, broken, g_mid.amax(-1), score, nlo.amin(1), nhi.amax(1), excess, image_score
+
+
+def _point_broken(system, value, policy, x, w, lam, margin_weight, tol, goal_terminal, decrease, from_goal):
+    """Clauses at points ``x`` ``[M, D]`` with ``w`` ``[M, D]``: ``(broken [M, 4], g [M])``."""
+    z = torch.cat([x, w], -1) if bool((system.disturbance > 0).any()) else x
+    _, _, broken, g, *_ = _verdict(
+        system, value, policy, z, z, lam, margin_weight, tol, goal_terminal, decrease, from_goal
+    )
+    return broken, g
+
+
+def _with_disturbance(system, lo, hi):
+    """State boxes ``[N, D]`` -> ``[N, 2D]`` boxes of ``(x, w)`` (unchanged when ``w_bar = 0``)."""
+    if not bool((system.disturbance > 0).any()):
+        return lo, hi
+    wbar = system.disturbance.to(lo).expand(lo.shape[0], lo.shape[1])
+    return torch.cat([lo, -wbar], -1), torch.cat([hi, wbar], -1)
+
+
+def _tube(system, value, policy, lo, hi, *, steps, from_goal, opts) -> TubeCheck:
+    """One tube from the state boxes ``[M, D]`` (see the module docstring)."""
+    d = system.dim
+    scale = (system.high - system.low).to(lo)
+    if bool((system.disturbance > 0).any()):
+        scale = torch.cat([scale, 2 * system.disturbance.to(lo)])
+    floor = scale * opts["min_width"] / 2  # [n]: the smallest half width split, per coordinate
+    frontier = _with_disturbance(system, lo, hi)
+    boxes = 0
+    sizes, leaf_counts = [], []
+    check = dict(
+        lam=opts["lam"],
+        margin_weight=opts["margin_weight"],
+        tol=opts["tolerance"],
+        goal_terminal=opts["goal_terminal"],
+        decrease=opts["decrease"],
+    )
+    for t in range(steps + 1):
+        first = t == 0
+        goal_step = from_goal and first
+        sizes.append(frontier[0].shape[0])
+        # a frontier of points without disturbance is the exact state of each start: a clause broken there is real
+        exact = first or bool((frontier[0] == frontier[1]).all())
+        parent = torch.arange(frontier[0].shape[0], device=lo.device)
+        stack = [(frontier[0], frontier[1], parent)]
+        next_lo, next_hi, next_parent = [], [], []
+        while stack:
+            b_lo, b_hi, b_par = stack.pop()
+            if b_lo.shape[0] > opts["batch_size"]:
+                s = opts["batch_size"]
+                stack.extend([(b_lo[s:], b_hi[s:], b_par[s:]), (b_lo[:s], b_hi[:s], b_par[:s])])
+                continue
+            boxes += b_lo.shape[0]
+            arrived, settled, _, _, score, s_lo, s_hi, excess, image_score = _verdict(
+                system, value, policy, b_lo, b_hi, **check, from_goal=goal_step
+            )
+            wide = ((b_hi - b_lo) / 2 > floor).any(-1)
+            slack = opts["image_slack"]
+            loose = settled & ~arrived & wide & (excess > (math.inf if slack is None else slack))  # a loose image
+            leaf = settled & ~arrived & ~loose
+            score = torch.where(loose.unsqueeze(-1), image_score, score)
+            next_lo.append(s_lo[leaf])
+            next_hi.append(s_hi[leaf])
+            next_parent.append(b_par[leaf])
+            unsettled = ~settled & ~arrived
+            open_ = unsettled | loose
+            if not bool(open_.any()):
+                continue
+            o_lo, o_hi, o_par, o_score = b_lo[open_], b_hi[open_], b_par[open_], score[open_]
+            x = (o_lo[:, :d] + o_hi[:, :d]) / 2
+            for sign in (0.0, 1.0, -1.0):
+                w = sign * system.disturbance.to(x).expand_as(x)
+                broken, g = _point_broken(system, value, policy, x, w, **check, from_goal=goal_step)
+                bad = broken.any(-1) & unsettled[open_]
+                if bool(bad.any()):
+                    i = int(bad.nonzero()[0, 0])
+                    j = int(broken[i].nonzero()[0, 0])
+                    reason = _REASONS[j].format(g=float(g[i]))
+                    if exact:
+                        return TubeCheck("refuted", t, boxes, sizes, leaf_counts, f"step {t}: {reason}", x[i], w[i])
+                    reason = (
+                        f"step {t}: {reason}, at a state of the tube's over-approximation (it may not be reachable)"
+                    )
+                    return TubeCheck("unknown", t, boxes, sizes, leaf_counts, reason, x[i], w[i])
+            splittable = ((o_hi - o_lo) / 2 > floor).any(-1)
+            if not bool(splittable[unsettled[open_]].all()) or boxes >= opts["max_boxes"]:
+                why = "the box budget" if boxes >= opts["max_boxes"] else "the smallest box"
+                reason = f"step {t}: {why} was reached with {int(unsettled.sum())} boxes unsettled"
+                return TubeCheck("unknown", t, boxes, sizes, leaf_counts, reason, x[0])
+            o_score = torch.where((o_hi - o_lo) / 2 > floor, o_score, torch.zeros_like(o_score))
+            s_lo2, s_hi2 = _split(o_lo, o_hi, o_score, o_lo.shape[1])  # state and disturbance coordinates
+            stack.append((s_lo2, s_hi2, torch.cat([o_par, o_par])))
+        n_lo, n_hi, n_par = torch.cat(next_lo), torch.cat(next_hi), torch.cat(next_parent)
+        leaf_counts.append(n_lo.shape[0])
+        if n_lo.shape[0] == 0:  # every state of step t lies in G (for the recurrence: t > 0)
+            return TubeCheck("proven", t, boxes, sizes, leaf_counts)
+        if t == steps:
+            reason = f"{n_lo.shape[0]} boxes have not reached G within {steps} steps"
+            return TubeCheck("unknown", t, boxes, sizes, leaf_counts, reason, (n_lo[0] + n_hi[0]) / 2)
+        if opts["merge"] == "parent" and n_lo.shape[0] > 0:
+            m = frontier[0].shape[0]
+            idx = n_par.unsqueeze(-1).expand_as(n_lo)
+            h_lo = torch.full((m, d), math.inf, dtype=n_lo.dtype, device=n_lo.device).scatter_reduce(
+                0, idx, n_lo, "amin"
+            )
+            h_hi = torch.full((m, d), -math.inf, dtype=n_hi.dtype, device=n_hi.device).scatter_reduce(
+                0, idx, n_hi, "amax"
+            )
+            keep = torch.isfinite(h_lo).all(-1)
+            n_lo, n_hi = h_lo[keep], h_hi[keep]
+        frontier = _with_disturbance(system, n_lo, n_hi)
+    raise AssertionError("unreachable")  # the loop returns at t == steps
+
+
+def _start_cells(lo: torch.Tensor, hi: torch.Tensor, cells: int):
+    """``[lo, hi]`` ``[D]`` cut into ``cells`` per coordinate: ``(lo, hi)`` ``[cells^D, D]``."""
+    d = lo.numel()
+    edges = [torch.linspace(float(lo[i]), float(hi[i]), cells + 1, dtype=torch.float64) for i in range(d)]
+    grids = torch.meshgrid(*[torch.arange(cells)] * d, indexing="ij")
+    idx = torch.stack([g.reshape(-1) for g in grids], -1)
+    return (
+        torch.stack([edges[i][idx[:, i]] for i in range(d)], -1),
+        torch.stack([edges[i][idx[:, i] + 1] for i in range(d)], -1),
+    )
+
+
+@torch.no_grad()
+def reach_tube(
+    system: System,
+    value: nn.Module,
+    policy: nn.Module,
+    start_low: torch.Tensor,
+    start_high: torch.Tensor,
+    *,
+    steps: int = 100,
+    lam: float = 1.0,
+    margin_weight: float = 1.0,
+    goal_terminal: bool = False,
+    decrease: bool = True,
+    recurrence: tuple[torch.Tensor, torch.Tensor] | None = None,
+    start_cells: int = 1,
+    merge: str = "none",
+    image_slack: float | None = None,
+    max_boxes: int = 2_000_000,
+    batch_size: int = 2048,
+    min_width: float = 1e-6,
+    tolerance: float = TOLERANCE,
+) -> TubeCertificate:
+    """Prove the clauses on the states reachable from ``X0 = [start_low, start_high]`` (module docstring).
+
+    Args:
+        system (System): the closed loop's dynamics, box ``B``, goal and unsafe set.
+        value (nn.Module): ``V`` (see :func:`~torchrl_salved.certify.bounds.bound_value`).
+        policy (nn.Module): ``pi_w`` (see :func:`~torchrl_salved.certify.bounds.bound_policy`).
+        start_low, start_high (Tensor): ``[D]`` the box of starts ``X0`` (certificate
+            coordinates), or ``[M, D]``: ``M`` boxes (equal rows: points), each its own tube.
+        steps (int): the most steps a tube may take to reach ``G``. Default 100.
+        lam, margin_weight (float): ``lambda`` (``<= 1``), ``w_m``. Default 1, 1.
+        goal_terminal (bool): the goal-terminal clause (``V(x+)`` counts 0 in ``G``). Default False.
+        decrease (bool): ask the decrease. Default True (False proves reach and safety only).
+        recurrence (tuple of Tensor, optional): ``(low, high)`` ``[D]``, a box that holds ``G``: the
+            recurrence tube starts from its states in ``G``. Default None (no statement after ``G``).
+        start_cells (int): ``X0`` is cut into this many cells per coordinate. Default 1.
+        merge (str): ``"none"`` or ``"parent"`` (:data:`MERGES`). Default ``"none"``: the hull
+            of a feedback loop's image grows by the wrapping effect (``|A + BK|``'s spectral
+            radius, 1.2 for Pointbot under the gain ``(-0.2, -0.6)``, where the loop contracts by 0.63).
+        image_slack (float, optional): a settled box is split further while its successor's
+            bound exceeds its linear part by more than this fraction of ``B``'s width (in some
+            coordinate): tighter next boxes, more of them. Default None (only the clauses split).
+        max_boxes (int): budget of bounded boxes per tube. batch_size (int): boxes bounded together.
+        min_width (float): a box narrower than this fraction of ``B`` in every coordinate is not split.
+        tolerance (float): the slack the decrease must hold with.
+
+    Returns:
+        TubeCertificate.
+    """
+    check_int("reach_tube", "steps", steps)
+    check_int("reach_tube", "start_cells", start_cells)
+    check_int("reach_tube", "max_boxes", max_boxes)
+    check_int("reach_tube", "batch_size", batch_size)
+    check_finite("reach_tube", "lam", lam, minimum=0)
+    if lam > 1:
+        raise ValueError(f"reach_tube: lam must be <= 1 (a decrease), got {lam}")
+    check_finite("reach_tube", "margin_weight", margin_weight, minimum=0)
+    check_choice("reach_tube", "merge", merge, MERGES)
+    d = system.dim
+    boxes_in = {"start": (start_low, start_high)}
+    if recurrence is not None:
+        boxes_in["recurrence"] = recurrence
+    for name, (blo, bhi) in boxes_in.items():
+        for side, t in (("low", blo), ("high", bhi)):
+            t = torch.as_tensor(t)
+            ok_shape = t.shape == (d,) or (name == "start" and t.ndim == 2 and t.shape[1] == d)
+            if not ok_shape or not bool(torch.isfinite(t).all()):
+                raise ValueError(
+                    f"reach_tube: {name}_{side} must be a finite [{d}] tensor"
+                    f"{' or [M, ' + str(d) + ']' if name == 'start' else ''}, got {tuple(t.shape)}"
+                )
+        if torch.as_tensor(blo).shape != torch.as_tensor(bhi).shape:
+            raise ValueError(f"reach_tube: {name}_low and {name}_high must have one shape")
+        if not bool((torch.as_tensor(bhi) >= torch.as_tensor(blo)).all()):
+            raise ValueError(f"reach_tube: {name} box must have low <= high")
+    opts = dict(
+        lam=lam,
+        margin_weight=margin_weight,
+        tolerance=tolerance,
+        goal_terminal=goal_terminal,
+        decrease=decrease,
+        merge=merge,
+        image_slack=image_slack,
+        max_boxes=max_boxes,
+        batch_size=batch_size,
+        min_width=min_width,
+    )
+    begin = time.perf_counter()
+    s_lo = torch.as_tensor(start_low, dtype=torch.float64).reshape(-1, d)
+    s_hi = torch.as_tensor(start_high, dtype=torch.float64).reshape(-1, d)
+    cells = [_start_cells(a, b, start_cells) for a, b in zip(s_lo, s_hi)]
+    lo, hi = torch.cat([c[0] for c in cells]), torch.cat([c[1] for c in cells])
+    start = _tube(system, value, policy, lo, hi, steps=steps, from_goal=False, opts=opts)
+    rec = None
+    if recurrence is not None and start.status == "proven":
+        g_lo = torch.maximum(torch.as_tensor(recurrence[0], dtype=torch.float64), system.low)
+        g_hi = torch.minimum(torch.as_tensor(recurrence[1], dtype=torch.float64), system.high)
+        rec = _tube(system, value, policy, g_lo[None], g_hi[None], steps=steps, from_goal=True, opts=opts)
+    proven = start.status == "proven" and (recurrence is None or (rec is not None and rec.status == "proven"))
+    assumptions = [
+        *system.assumptions,
+        "V, pi_w and f evaluated in real (float64) arithmetic; the deployed float32/bf16 networks differ by rounding",
+        f"the decrease holds with a slack of {tolerance:g}" if decrease else "no decrease asked: reach and safety only",
+        "the proven set is a union of boxes around the states reachable from the starts, not a sublevel set of V",
+    ]
+    if goal_terminal:
+        assumptions.append("G is the target: V(x+) counts 0 for a successor in G (the goal-terminal clause)")
+    if recurrence is None:
+        assumptions.append("nothing is stated after G is entered (no recurrence tube)")
+    return TubeCertificate(
+        proven=proven,
+        start_low=s_lo.tolist(),
+        start_high=s_hi.tolist(),
+        disturbance=[float(w) for w in system.disturbance],
+        lam=float(lam),
+        margin_weight=float(margin_weight),
+        goal_terminal=goal_terminal,
+        start=start,
+        recurrence=rec,
+        seconds=time.perf_counter() - begin,
+        boxes=start.boxes + (rec.boxes if rec is not None else 0),
+        assumptions=assumptions,
+    )
