@@ -151,6 +151,18 @@ class _Verdict(NamedTuple):
     v_mid: torch.Tensor  # [N] V at the centre
 
 
+def goal_terminal_bounds(g, v_x, next_in, next_out, lam, margin_weight):
+    """The decrease's bounds ``(hi, lo, mid)`` ``[N, K]`` under the goal-terminal clause: where the
+    successor lies in ``G`` (``next_in`` ``[N, K]``) it counts ``V(x+) = 0``, so the clause is
+    ``w_m - lam V(x)``; outside for sure (``next_out``): ``g``; straddling: the wider of the two."""
+    reach_hi = (margin_weight - lam * v_x.lo).unsqueeze(1).expand_as(g.hi)
+    reach_lo = (margin_weight - lam * v_x.hi).unsqueeze(1).expand_as(g.hi)
+    g_hi = torch.where(next_in, reach_hi, torch.where(next_out, g.hi, torch.maximum(g.hi, reach_hi)))
+    g_lo = torch.where(next_in, reach_lo, torch.where(next_out, g.lo, torch.minimum(g.lo, reach_lo)))
+    g_mid = torch.where(next_in, (margin_weight - lam * v_x.mid).unsqueeze(1).expand_as(g.mid), g.mid)
+    return g_hi, g_lo, g_mid
+
+
 def _classify(
     system, value, policy, lo, hi, rho, lam, margin_weight, tol, goal_terminal=False, split="decrease"
 ) -> _Verdict:
@@ -168,13 +180,8 @@ def _classify(
     next_out_box = ((nhi < low) | (nlo > high)).any(-1)
     n_in_goal, n_out_goal = (t.reshape(n, k) for t in system.goal(nlo.reshape(n * k, d), nhi.reshape(n * k, d)))
     g_hi, g_lo, g_mid = g.hi, g.lo, g.mid  # [N, K]
-    if goal_terminal:  # a successor in G counts V(x+) = 0: the clause is -lam V(x) + w_m <= 0 there
-        reach_hi = (margin_weight - lam * v_x.lo).unsqueeze(1).expand_as(g_hi)
-        reach_lo = (margin_weight - lam * v_x.hi).unsqueeze(1).expand_as(g_hi)
-        # inside G for sure: the reach bound; outside for sure: g; straddling: the larger upper end
-        g_hi = torch.where(n_in_goal, reach_hi, torch.where(n_out_goal, g_hi, torch.maximum(g_hi, reach_hi)))
-        g_lo = torch.where(n_in_goal, reach_lo, torch.where(n_out_goal, g_lo, torch.minimum(g_lo, reach_lo)))
-        g_mid = torch.where(n_in_goal, (margin_weight - lam * v_x.mid).unsqueeze(1).expand_as(g_mid), g_mid)
+    if goal_terminal:
+        g_hi, g_lo, g_mid = goal_terminal_bounds(g, v_x, n_in_goal, n_out_goal, lam, margin_weight)
     next_below = (v_next.hi <= rho) | (n_in_goal if goal_terminal else False)  # [N, K]
     implied = lam <= 1 and rho >= 0  # then V(x+) <= lam V(x) - w_m <= rho follows from the decrease
     decrease = (g_hi.amax(-1) <= -tol) & next_in_box.all(-1) & (implied | next_below.all(-1))
@@ -237,18 +244,23 @@ def _split(lo, hi, score: torch.Tensor, d: int):
     return torch.cat([lo, lo_b]), torch.cat([hi_a, hi])
 
 
+def grid_cells(low: torch.Tensor, high: torch.Tensor, cells: int):
+    """The box ``[low, high]`` ``[D]`` cut into ``cells`` per coordinate: ``(lo, hi)`` ``[cells^D, D]`` (float64)."""
+    d = low.numel()
+    edges = [torch.linspace(float(low[i]), float(high[i]), cells + 1, dtype=torch.float64) for i in range(d)]
+    grids = torch.meshgrid(*[torch.arange(cells)] * d, indexing="ij")
+    idx = torch.stack([g.reshape(-1) for g in grids], -1)
+    lo = torch.stack([edges[i][idx[:, i]] for i in range(d)], -1)
+    hi = torch.stack([edges[i][idx[:, i] + 1] for i in range(d)], -1)
+    return lo, hi
+
+
 def initial_boxes(system: System, cells: int | None = None):
     """A grid of ``cells`` per state coordinate over ``B``, times ``[-w_bar, w_bar]``: ``(lo, hi)``
     ``[C^D, 2D]`` (``[C^D, D]`` when ``w_bar = 0``: no disturbance coordinates)."""
     d = system.dim
     cells = cells if cells is not None else max(2, round(4096 ** (1 / d)))
-    edges = [
-        torch.linspace(float(system.low[i]), float(system.high[i]), cells + 1, dtype=torch.float64) for i in range(d)
-    ]
-    grids = torch.meshgrid(*[torch.arange(cells)] * d, indexing="ij")
-    idx = torch.stack([g.reshape(-1) for g in grids], -1)
-    lo = torch.stack([edges[i][idx[:, i]] for i in range(d)], -1)
-    hi = torch.stack([edges[i][idx[:, i] + 1] for i in range(d)], -1)
+    lo, hi = grid_cells(system.low, system.high, cells)
     if not bool((system.disturbance > 0).any()):
         return lo, hi
     wbar = system.disturbance.expand(lo.shape[0], d)

@@ -51,7 +51,7 @@ from dataclasses import dataclass, field
 import torch
 from torch import nn
 
-from torchrl_salved.certify.exact import TOLERANCE, _split, closed_loop_bounds
+from torchrl_salved.certify.exact import TOLERANCE, _split, closed_loop_bounds, goal_terminal_bounds, grid_cells
 from torchrl_salved.certify.systems import System
 from torchrl_salved.validation import check_choice, check_finite, check_int
 
@@ -121,8 +121,10 @@ _REASONS = (
 
 
 def _verdict(system, value, policy, lo, hi, lam, margin_weight, tol, goal_terminal, decrease, from_goal):
-    """The tube's clauses on boxes ``[N, 2D]`` (``[N, D]`` without disturbance): ``(arrived,
-    settled, broken [N, 4] for points, g_hi [N], score [N, n], successor lo, hi [N, D])``.
+    """The tube's clauses on boxes ``[N, 2D]`` (``[N, D]`` without disturbance): ``(arrived [N],
+    settled [N], broken [N, 4] (for points: which of ``_REASONS`` fails), g_mid [N] (the decrease at
+    the centre, the worst successor), score [N, n] (what to split along), successor lo, hi [N, D],
+    excess [N] (the successor's width beyond its linear part, per unit of ``B``), image_score [N, n])``.
 
     ``from_goal``: step 0 of the recurrence, where a box holds start states only inside ``G``:
     nothing arrives, boxes outside ``G`` hold no start (``arrived``: dropped), the decrease is not asked."""
@@ -136,11 +138,7 @@ def _verdict(system, value, policy, lo, hi, lam, margin_weight, tol, goal_termin
     nlo, nhi = x_next.lo, x_next.hi  # [N, K, D]
     if goal_terminal:
         n_in, n_out = (t.reshape(n, k) for t in system.goal(nlo.reshape(n * k, d), nhi.reshape(n * k, d)))
-        reach_hi = (margin_weight - lam * v_x.lo).unsqueeze(1).expand_as(g_hi)
-        reach_lo = (margin_weight - lam * v_x.hi).unsqueeze(1).expand_as(g_hi)
-        g_hi = torch.where(n_in, reach_hi, torch.where(n_out, g_hi, torch.maximum(g_hi, reach_hi)))
-        g_lo = torch.where(n_in, reach_lo, torch.where(n_out, g_lo, torch.minimum(g_lo, reach_lo)))
-        g_mid = torch.where(n_in, (margin_weight - lam * v_x.mid).unsqueeze(1).expand_as(g_mid), g_mid)
+        g_hi, g_lo, g_mid = goal_terminal_bounds(g, v_x, n_in, n_out, lam, margin_weight)
     in_goal, out_goal = system.goal(x_lo, x_hi)
     unsafe_in, safe = system.unsafe(x_lo, x_hi)
     in_box = ((x_lo >= low) & (x_hi <= high)).all(-1)
@@ -275,7 +273,7 @@ def _tube(system, value, policy, lo, hi, *, steps, from_goal, opts) -> TubeCheck
         if t == steps:
             reason = f"{n_lo.shape[0]} boxes have not reached G within {steps} steps"
             return TubeCheck("unknown", t, boxes, sizes, leaf_counts, reason, (n_lo[0] + n_hi[0]) / 2)
-        if opts["merge"] == "parent" and n_lo.shape[0] > 0:
+        if opts["merge"] == "parent":
             m = frontier[0].shape[0]
             idx = n_par.unsqueeze(-1).expand_as(n_lo)
             h_lo = torch.full((m, d), math.inf, dtype=n_lo.dtype, device=n_lo.device).scatter_reduce(
@@ -288,18 +286,6 @@ def _tube(system, value, policy, lo, hi, *, steps, from_goal, opts) -> TubeCheck
             n_lo, n_hi = h_lo[keep], h_hi[keep]
         frontier = _with_disturbance(system, n_lo, n_hi)
     raise AssertionError("unreachable")  # the loop returns at t == steps
-
-
-def _start_cells(lo: torch.Tensor, hi: torch.Tensor, cells: int):
-    """``[lo, hi]`` ``[D]`` cut into ``cells`` per coordinate: ``(lo, hi)`` ``[cells^D, D]``."""
-    d = lo.numel()
-    edges = [torch.linspace(float(lo[i]), float(hi[i]), cells + 1, dtype=torch.float64) for i in range(d)]
-    grids = torch.meshgrid(*[torch.arange(cells)] * d, indexing="ij")
-    idx = torch.stack([g.reshape(-1) for g in grids], -1)
-    return (
-        torch.stack([edges[i][idx[:, i]] for i in range(d)], -1),
-        torch.stack([edges[i][idx[:, i] + 1] for i in range(d)], -1),
-    )
 
 
 @torch.no_grad()
@@ -393,7 +379,7 @@ def reach_tube(
     begin = time.perf_counter()
     s_lo = torch.as_tensor(start_low, dtype=torch.float64).reshape(-1, d)
     s_hi = torch.as_tensor(start_high, dtype=torch.float64).reshape(-1, d)
-    cells = [_start_cells(a, b, start_cells) for a, b in zip(s_lo, s_hi)]
+    cells = [grid_cells(a, b, start_cells) for a, b in zip(s_lo, s_hi)]
     lo, hi = torch.cat([c[0] for c in cells]), torch.cat([c[1] for c in cells])
     start = _tube(system, value, policy, lo, hi, steps=steps, from_goal=False, opts=opts)
     rec = None
