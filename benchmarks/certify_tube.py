@@ -5,12 +5,17 @@ tries to prove, on the true dynamics under the run's witness, that from every st
 nominal start and the demos' first states, each its own tube of points) the closed loop enters
 ``G`` with ``V(x+) - V(x) + w_m <= 0`` at every step before (the goal-terminal clause if asked),
 inside ``B`` and safe, for every disturbance within ``w_bar``; where the start tube is proven, a
-recurrence tube from ``G`` (the box ``[-1, 1]^4`` holds Pointbot's goal ball) is tried as well.
-One JSON record per (run, ``w_bar``, ``w_m``) in ``--out/records`` (resumable), then ``--out/tube.md``.
+recurrence tube from ``G`` (the box ``[-1, 1]^4`` holds Pointbot's goal ball) is tried as well,
+with ``w_m`` or each of ``--recurrence-margins``. ``--sets affine`` bounds each step as a function of
+the start and the disturbance sequence (:data:`torchrl_salved.certify.tube.SETS`): its counterexamples
+are real states. One JSON record per (run, ``w_bar``, ``w_m``, sets, recurrence ``w_m``) in
+``--out/records`` (resumable), then ``--out/tube.md``.
 
     python benchmarks/certify_tube.py --cache benchmarks/cache/cells --tasks pointbot1 pointbot2 \\
         --methods salved --seeds 0 1 2 3 4 --disturbances 0 0.15 --margins 1 0.25 --goal-terminal \\
         --out benchmarks/results/certified/tube
+    python benchmarks/certify_tube.py --tasks pointbot1 --disturbances 0 --margins 0.25 --goal-terminal \
+        --sets affine --recurrence-margins 0.25 0.05 --methods salved salved:certified.enabled=true,...
 """
 
 from __future__ import annotations
@@ -40,11 +45,21 @@ def _check(check) -> dict | None:
         "most_leaves": max(check.leaves, default=0),
         "reason": check.reason,
         "state": None if check.state is None else check.state.tolist(),
+        "start": None if check.start is None else check.start.tolist(),
         "disturbance": None if check.disturbance is None else check.disturbance.tolist(),
     }
 
 
-def tube_record(path: Path, w: float, margin: float, goal_terminal: bool, steps: int, max_boxes: int) -> dict:
+def tube_record(
+    path: Path,
+    w: float,
+    margin: float,
+    goal_terminal: bool,
+    steps: int,
+    max_boxes: int,
+    sets: str = "boxes",
+    recurrence_margin: float | None = None,
+) -> dict:
     """The tube certificate of the run in ``path`` at ``w_bar = w`` and ``w_m = margin``."""
     models = load_run_models(path)
     system = system_for_task(models.config.env.task, demo_states(models).cpu(), pad=0.1, disturbance=w)
@@ -52,7 +67,14 @@ def tube_record(path: Path, w: float, margin: float, goal_terminal: bool, steps:
     value64, policy64 = float64_copy(models.value), float64_copy(policy)
     starts, _ = _starts(models, system)
     goal_box = (-torch.ones(system.dim, dtype=torch.float64), torch.ones(system.dim, dtype=torch.float64))
-    options = dict(steps=steps, margin_weight=margin, goal_terminal=goal_terminal, max_boxes=max_boxes)
+    options = dict(
+        steps=steps,
+        margin_weight=margin,
+        goal_terminal=goal_terminal,
+        max_boxes=max_boxes,
+        sets=sets,
+        recurrence_margin_weight=recurrence_margin,
+    )
     t0 = time.perf_counter()
     cert = reach_tube(system, value64, policy64, starts, starts, recurrence=goal_box, **options)
     return {
@@ -62,6 +84,8 @@ def tube_record(path: Path, w: float, margin: float, goal_terminal: bool, steps:
         "starts": starts.shape[0],
         "disturbance": w,
         "margin_weight": margin,
+        "recurrence_margin_weight": recurrence_margin,
+        "sets": sets,
         "goal_terminal": goal_terminal,
         "steps": steps,
         "max_boxes": max_boxes,
@@ -81,16 +105,18 @@ def write_report(records_dir: Path, path: Path) -> None:
         "from `G`, tried where the start tube is proven. `steps`: the step reached; `leaves`: the most",
         "settled boxes of one step.",
         "",
-        "| task | method | seed | w_bar | w_m | start | steps | leaves | boxes | recurrence | s | why not |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| task | method | seed | w_bar | w_m | sets | start | steps | leaves | boxes | recurrence (w_m) | s | why not |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         s, rec = r["start"], r["recurrence"]
         why = (s["reason"] or "") if s["status"] != "proven" else (rec["reason"] or "" if rec else "")
+        rec_m = r.get("recurrence_margin_weight")
+        rec_m = r["margin_weight"] if rec_m is None else rec_m
         lines.append(
             f"| {r['task']} | `{r['method'][:60]}` | {r['seed']} | {r['disturbance']:g} | {r['margin_weight']:g} | "
-            f"{s['status']} | {s['steps']} | {s['most_leaves']} | {s['boxes']} | {rec['status'] if rec else '-'} | "
-            f"{r['seconds']:.0f} | {why[:140]} |"
+            f"{r.get('sets', 'boxes')} | {s['status']} | {s['steps']} | {s['most_leaves']} | {s['boxes']} | "
+            f"{(rec['status'] + f' ({rec_m:g})') if rec else '-'} | {r['seconds']:.0f} | {why[:140]} |"
         )
     machines = sorted({r["machine"] for r in rows})
     commits = sorted({r["commit"] for r in rows})
@@ -107,6 +133,10 @@ def main() -> None:
     p.add_argument("--disturbances", nargs="+", type=float, default=[0.0, 0.15])
     p.add_argument("--margins", nargs="+", type=float, default=[1.0, 0.25])
     p.add_argument("--goal-terminal", action="store_true")
+    p.add_argument("--sets", default="boxes", choices=["boxes", "affine"])
+    p.add_argument(
+        "--recurrence-margins", nargs="+", type=float, default=None, help="w_m of the recurrence (default: --margins')"
+    )
     p.add_argument("--steps", type=int, default=100)
     p.add_argument("--max-boxes", type=int, default=100_000)
     p.add_argument("--out", default="benchmarks/results/certified/tube")
@@ -118,16 +148,18 @@ def main() -> None:
     records_dir.mkdir(parents=True, exist_ok=True)
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
     jobs = [
-        (cell, path, w, m)
+        (cell, path, w, m, rm)
         for cell, path in finished_cells(Path(args.cache), args.tasks, args.methods, args.seeds)
         for w in args.disturbances
         for m in args.margins
+        for rm in (args.recurrence_margins or [None])
     ]
-    for cell, path, w, m in tqdm(jobs[::-1] if args.reverse else jobs, desc="tube certificates"):
-        name = record_name(cell, w, args.goal_terminal).replace(".json", f"-m{m:g}.json")
+    for cell, path, w, m, rm in tqdm(jobs[::-1] if args.reverse else jobs, desc="tube certificates"):
+        suffix = f"-m{m:g}" + ("" if args.sets == "boxes" else f"-{args.sets}") + ("" if rm is None else f"-r{rm:g}")
+        name = record_name(cell, w, args.goal_terminal).replace(".json", f"{suffix}.json")
         if (records_dir / name).is_file():
             continue
-        record = tube_record(path, w, m, args.goal_terminal, args.steps, args.max_boxes)
+        record = tube_record(path, w, m, args.goal_terminal, args.steps, args.max_boxes, args.sets, rm)
         record.update(
             {k: cell[k] for k in ("task", "method", "seed", "preset", "iterations")},
             cell=path.name,

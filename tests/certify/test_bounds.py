@@ -103,6 +103,36 @@ def test_first_order_form_keeps_correlation():
     assert float(d.hi - d.lo) < 0.66
 
 
+def _composed(outer: nn.Module, inner: nn.Module):
+    """``outer(inner(z))`` bounded by :meth:`Bound.compose`: ``outer`` over the box of ``inner``'s range."""
+
+    def bound_fn(z: Bound) -> Bound:
+        x = bound_module(inner, z)
+        n = x.mid.shape[0]
+        lo, hi = torch.minimum(x.lo, x.mid), torch.maximum(x.hi, x.mid)
+        y = bound_module(outer, Bound.input(torch.cat([lo, x.mid]), torch.cat([hi, x.mid])))
+        return y[:n].compose(x, y.mid[n:])
+
+    return bound_fn
+
+
+def test_composed_bounds_hold_on_random_points():
+    # 10^6 points: the chain rule in interval form (values and gradients) through two networks
+    torch.manual_seed(4)
+    inner = nn.Sequential(nn.Linear(3, 8), nn.Tanh(), nn.Linear(8, 2)).double()
+    outer = nn.Sequential(nn.Linear(2, 16), nn.SiLU(), nn.Linear(16, 1)).double()
+    _assert_encloses(lambda b: _composed(outer, inner)(b)[:, 0], lambda z: outer(inner(z))[..., 0], 3, width=0.5)
+    # vector outputs, and compose's own width: never wider than the interval bound it starts from
+    two = nn.Sequential(nn.Linear(2, 8), nn.Tanh(), nn.Linear(8, 2)).double()
+    _assert_encloses(_composed(two, inner), lambda z: two(inner(z)), 3, width=0.5)
+    z = Bound.input(-torch.ones(5, 3, dtype=torch.float64), torch.ones(5, 3, dtype=torch.float64))
+    y = _composed(two, inner)(z)
+    x = bound_module(inner, z)
+    assert bool((y.hi - y.lo <= bound_module(two, Bound.input(x.lo, x.hi)).width() + 1e-12).all())
+    with pytest.raises(ValueError, match="Bound.compose"):
+        y.compose(x, y.mid)  # y is a function of 3 coordinates, x has 2
+
+
 def test_unknown_modules_are_refused_by_name():
     with pytest.raises(TypeError, match="GELU"):
         bound_module(nn.GELU(), Bound.input(torch.zeros(1, 2), torch.ones(1, 2)))

@@ -62,6 +62,35 @@ def test_the_line_clauses_known_answers():
     assert reach.proven and reach.start.steps == 6
 
 
+def test_the_line_in_affine_sets_known_answers():
+    value, policy = _line_loop(1.2)
+    cert = reach_tube(
+        _line(0.0, 10.0), value, policy, *START, steps=6, goal_terminal=True, recurrence=GOAL_BOX, sets="affine"
+    )
+    assert cert.proven and cert.start.steps == 6 and cert.recurrence.steps == 1
+    # the literal clause fails on (1, 1.054) at step 5: an affine box is a set of real trajectories,
+    # so the failure is refuted with the start it comes from (x - 1 per step above 2: x_5 = x_0 - 5)
+    literal = reach_tube(_line(0.0, 10.0), value, policy, *START, steps=10, sets="affine")
+    assert literal.start.status == "refuted" and literal.start.steps == 5
+    x0, x5 = float(literal.start.start[0]), float(literal.start.state[0])
+    assert 5.5 <= x0 <= 6.5 and abs(x5 - (x0 - 5)) < 1e-12 and 1.0 < x5 < 1.054
+    assert 1.2 * (x5**2 / 4 - x5**2) + 1 > 0  # V(x+) - V(x) + 1 at the real x_5
+    # an unstable loop (k = +0.5: x+ = 1.5 x in G): the recurrence is refuted from a start in G
+    unstable = _line_loop(1.2, k=0.5)
+    zero = torch.zeros(1)
+    rec = reach_tube(_line(0.0, 10.0), *unstable, zero, zero, recurrence=GOAL_BOX, sets="affine", goal_terminal=True)
+    assert rec.start.status == "proven" and rec.recurrence.status == "refuted"
+    x0 = float(rec.recurrence.start[0])
+    assert abs(x0) <= 1 and abs(float(rec.recurrence.state[0])) > 1  # from G, out of it
+    # with disturbance the refutation names the whole disturbance sequence (within w_bar)
+    weak = reach_tube(_line(0.1, 10.0), *_line_loop(0.2), *START, steps=10, goal_terminal=True, sets="affine")
+    assert weak.start.status == "refuted" and weak.start.disturbances.shape == (weak.start.steps + 1, 1)
+    x = weak.start.start.clone()
+    for w in weak.start.disturbances[:-1]:
+        x = x + torch.clamp(-0.5 * x, -1, 1) + w
+    assert bool(weak.start.disturbances.abs().max() <= 0.1) and torch.allclose(x, weak.start.state)
+
+
 def _simulate_line(cert, c, w_bar, steps, num=3000, seed=0):
     """Starts in X0 and disturbance sequences (uniform, and constant at +-w_bar): whether any
     trajectory breaks the tube's statement (goal within ``steps``, the goal-terminal decrease, in B)."""
@@ -109,6 +138,33 @@ def _pointbot_loop():
     return QuadraticValue(p), policy.double()
 
 
+def _pointbot_breaks(system, value, policy, lo, hi, w_bar, steps, margin=0.1, num=4000, seed=1) -> bool:
+    """Brute force: starts in ``[lo, hi]`` (its 16 corners and uniform), disturbances uniform or at
+    the corners of ``[-w_bar, w_bar]``; whether any trajectory breaks the tube's statement within
+    ``steps`` (the goal-terminal decrease by ``margin``, ``B``, ``G`` reached)."""
+    gen = torch.Generator().manual_seed(seed)
+    x = lo + torch.rand(num, 4, generator=gen, dtype=torch.float64) * (hi - lo)
+    x[:16] = torch.where(torch.tensor([[(i >> j) & 1 for j in range(4)] for i in range(16)]).bool(), hi, lo)
+    corner = torch.randint(0, 2, (num, 4), generator=gen).double() * 2 - 1
+    arrived = x.norm(dim=-1) <= 1
+    broken = torch.zeros(num, dtype=torch.bool)
+    with torch.no_grad():
+        for _ in range(steps):
+            w = torch.where(
+                torch.rand(num, 1, generator=gen) < 0.5,
+                corner * w_bar,
+                (2 * torch.rand(num, 4, generator=gen, dtype=torch.float64) - 1) * w_bar,
+            )
+            nxt = system.step_points(x, policy(x), w)
+            v, v_next = value(x)[..., 0], value(nxt)[..., 0]
+            step_v = torch.where(nxt.norm(dim=-1) <= 1, torch.zeros_like(v_next), v_next)
+            outside = ((nxt < system.low) | (nxt > system.high)).any(-1)
+            broken |= ~arrived & ((step_v - v + margin > 0) | outside)
+            x = torch.where(arrived[:, None], x, nxt)
+            arrived |= x.norm(dim=-1) <= 1
+    return bool(broken.any()) or not bool(arrived.all())
+
+
 def test_pointbot_tube_against_brute_force():
     value, policy = _pointbot_loop()
     w_bar = 0.02
@@ -122,29 +178,75 @@ def test_pointbot_tube_against_brute_force():
         system, value, policy, lo, hi, steps=40, margin_weight=0.1, goal_terminal=True, max_boxes=20_000, merge="parent"
     )
     assert not hull.proven
-    # brute force: starts in X0 (corners and uniform), disturbances uniform or at the corners of [-w_bar, w_bar]
-    gen = torch.Generator().manual_seed(1)
-    num = 4000
-    x = lo + torch.rand(num, 4, generator=gen, dtype=torch.float64) * (hi - lo)
-    x[:16] = torch.where(torch.tensor([[(i >> j) & 1 for j in range(4)] for i in range(16)]).bool(), hi, lo)
-    corner = torch.randint(0, 2, (num, 4), generator=gen).double() * 2 - 1
-    arrived = x.norm(dim=-1) <= 1
-    broken = torch.zeros(num, dtype=torch.bool)
+    assert not _pointbot_breaks(system, value, policy, lo, hi, w_bar, cert.start.steps)
+    # affine sets keep the correlation: the same tube in 5 boxes of (x_0, w_0, ...) (59 boxes above; measured)
+    affine = reach_tube(system, value, policy, lo, hi, steps=40, margin_weight=0.1, goal_terminal=True, sets="affine")
+    assert affine.proven and affine.start.boxes < cert.start.boxes
+    assert not _pointbot_breaks(system, value, policy, lo, hi, w_bar, affine.start.steps, seed=2)
+
+
+def test_pointbot_affine_tube_and_recurrence_against_brute_force():
+    # nominal, from a wider box of starts: boxes re-boxed every step need 26,011 boxes (and "parent"
+    # hulls fail within 50,000); affine sets 4,186 (measured); the recurrence from G is proven too
+    value, policy = _pointbot_loop()
+    system = pointbot_system(1, torch.tensor([-6.0, -4, -3, -3]), torch.tensor([6.0, 4, 3, 3]), disturbance=0.0)
+    lo, hi = torch.tensor([1.5, -0.5, -0.3, -0.3]).double(), torch.tensor([3.0, 0.5, 0.3, 0.3]).double()
+    goal_box = (-torch.ones(4), torch.ones(4))
+    opts = dict(steps=40, margin_weight=0.1, goal_terminal=True, max_boxes=200_000)
+    cert = reach_tube(system, value, policy, lo, hi, sets="affine", recurrence=goal_box, **opts)
+    assert cert.proven, (cert.start, cert.recurrence)
+    boxes = reach_tube(system, value, policy, lo, hi, **opts)
+    assert boxes.proven and cert.start.boxes < boxes.start.boxes / 3
+    assert cert.start.steps <= boxes.start.steps  # the boxes' over-approximation arrives later, if anything
+    assert not _pointbot_breaks(system, value, policy, lo, hi, 0.0, cert.start.steps)
+    # the recurrence: from states of G (the ball; the sphere's points included), every excursion
+    # outside G returns within the proven steps, V falling by 0.1 (goal-terminal), inside B
+    gen = torch.Generator().manual_seed(3)
+    x = torch.randn(4000, 4, generator=gen, dtype=torch.float64)
+    x = x / x.norm(dim=-1, keepdim=True) * torch.rand(4000, 1, generator=gen, dtype=torch.float64).pow(0.25)
+    x[:1000] = x[:1000] / x[:1000].norm(dim=-1, keepdim=True)
+    away = torch.zeros(4000, dtype=torch.long)  # steps since G was left
     with torch.no_grad():
-        for _ in range(cert.start.steps):
-            w = torch.where(
-                torch.rand(num, 1, generator=gen) < 0.5,
-                corner * w_bar,
-                (2 * torch.rand(num, 4, generator=gen, dtype=torch.float64) - 1) * w_bar,
-            )
-            nxt = system.step_points(x, policy(x), w)
-            v, v_next = value(x)[..., 0], value(nxt)[..., 0]
-            step_v = torch.where(nxt.norm(dim=-1) <= 1, torch.zeros_like(v_next), v_next)
-            outside = ((nxt < system.low) | (nxt > system.high)).any(-1)
-            broken |= ~arrived & ((step_v - v + 0.1 > 0) | outside)
-            x = torch.where(arrived[:, None], x, nxt)
-            arrived |= x.norm(dim=-1) <= 1
-    assert not bool(broken.any()) and bool(arrived.all())
+        for _ in range(3 * cert.recurrence.steps):
+            nxt = system.step_points(x, policy(x), torch.zeros_like(x))
+            inside = nxt.norm(dim=-1) <= 1
+            outside_now = x.norm(dim=-1) > 1
+            step_v = torch.where(inside, torch.zeros(4000, dtype=torch.float64), value(nxt)[..., 0])
+            assert not bool((outside_now & (step_v - value(x)[..., 0] + 0.1 > 0)).any())
+            assert not bool(((nxt < system.low) | (nxt > system.high)).any())
+            away = torch.where(inside, torch.zeros_like(away), away + 1)
+            assert int(away.max()) < cert.recurrence.steps
+            x = nxt
+
+
+def test_affine_bounds_hold_on_simulated_trajectories():
+    # 64 boxes of (x_0, w_0, w_1, w_2, w_3), 2,000 points each (their corners among them): x_3, V(x_3),
+    # x_4 and V(x_4) of every simulated trajectory lie in the bounds, composed through four steps
+    from torchrl_salved.certify.tube import _trajectory_bounds
+
+    value, policy = _pointbot_loop()
+    system = pointbot_system(1, -torch.full((4,), 6.0), torch.full((4,), 6.0), disturbance=0.05)
+    gen = torch.Generator().manual_seed(5)
+    t, n = 3, 4 + 4 * 4
+    centre = torch.cat([torch.randn(64, 4, generator=gen, dtype=torch.float64) * 1.5, torch.zeros(64, 16).double()], 1)
+    rad = torch.cat([torch.rand(64, 4, generator=gen).double() * 0.2, torch.full((64, 16), 0.05).double()], 1)
+    x_t, v_x, x_next, v_next = _trajectory_bounds(system, value, policy, centre - rad, centre + rad, t)
+    u = torch.rand(64, 2000, n, generator=gen, dtype=torch.float64) * 2 - 1
+    u[:, :16] = u[:, :16].sign()
+    z = centre[:, None] + rad[:, None] * u
+    with torch.no_grad():
+        x = z[..., :4]
+        for k in range(t + 1):
+            if k == t:
+                xs, vs = x, value(x)[..., 0]
+            x = system.step_points(x, policy(x), z[..., 4 + 4 * k : 8 + 4 * k])
+        vn = value(x)[..., 0]
+    tol = 1e-9
+    for got, b in ((xs, x_t), (vs, v_x), (x, x_next), (vn, v_next)):
+        assert bool((got >= b.lo[:, None] - tol).all() and (got <= b.hi[:, None] + tol).all())
+    # and not vacuous: the bounds of x_4 within a small factor of the sampled spread (3.2 measured;
+    # 2,000 points of a 20-dimensional box see less than its whole range)
+    assert float((x_next.hi - x_next.lo).mean()) < 5 * float((x.amax(1) - x.amin(1)).mean())
 
 
 def test_no_control_is_refuted_at_a_start():
@@ -174,5 +276,9 @@ def test_points_are_their_own_tubes_and_bad_input_is_named():
         reach_tube(system, value, policy, *START, lam=1.5)
     with pytest.raises(ValueError, match="merge"):
         reach_tube(system, value, policy, *START, merge="hull")
+    with pytest.raises(ValueError, match="sets"):
+        reach_tube(system, value, policy, *START, sets="zonotopes")
+    with pytest.raises(ValueError, match="affine"):
+        reach_tube(system, value, policy, *START, sets="affine", merge="parent")
     with pytest.raises(ValueError, match="recurrence_low"):
         reach_tube(system, value, policy, *START, recurrence=(torch.zeros(2), torch.zeros(2)))

@@ -131,6 +131,32 @@ class Bound:
             self.lo, self.hi, self.mid, torch.cat([self.jc, pad], 1), torch.cat([self.jr, pad], 1), rad, self.finite
         )
 
+    def compose(self, inner: Bound, mid: torch.Tensor) -> Bound:
+        """``y(z) = f(x(z))`` over ``inner``'s boxes of ``z``: ``self`` bounds ``f`` over boxes of ``x``
+        that hold ``inner``'s range (``Bound.input(inner.lo, inner.hi)``), ``mid`` ``[N, *S]`` is
+        ``f(inner.mid)`` exactly.
+
+        The chain rule in interval form: every Jacobian ``df/dx dx/dz`` lies in the product of the
+        two interval matrices (midpoint-radius: centre ``Jx_c Jf_c``, radius ``|Jx_c| Jf_r + Jx_r
+        (|Jf_c| + Jf_r)``), with ``f``'s Jacobian taken over ``x``'s box rather than through every
+        layer of ``f`` in ``z``'s coordinates: a network's absolute weights never multiply ``x``'s
+        Jacobian radius, which keeps a composition over many steps from wrapping inside the network.
+        """
+        n_x = inner.mid.shape[-1]
+        if inner.mid.ndim != 2 or self.jc.shape[:2] != (inner.mid.shape[0], n_x) or mid.shape != self.mid.shape:
+            raise ValueError(
+                f"Bound.compose: self must bound f over [N, {n_x}] boxes of x, inner x(z) [N, {n_x}], "
+                f"mid f(inner.mid) {tuple(self.mid.shape)}; got {tuple(self.jc.shape)}, {tuple(inner.mid.shape)}, "
+                f"{tuple(mid.shape)}"
+            )
+        fc, fr = (j.reshape(j.shape[0], n_x, -1) for j in (self.jc, self.jr))  # [N, n_x, S]
+        jc = torch.bmm(inner.jc, fc)
+        jr = torch.bmm(inner.jc.abs(), fr) + torch.bmm(inner.jr, fc.abs() + fr)
+        shape = (inner.jc.shape[0], inner.jc.shape[1], *self.mid.shape[1:])
+        return Bound(
+            self.lo, self.hi, mid, jc.reshape(shape), jr.reshape(shape), inner.rad, self.finite and inner.finite
+        )
+
     def rows(self) -> Bound:
         """``[N, K, *S] -> [N K, *S]``: the ``K`` entries of each box as boxes of their own (the
         same box repeated), so that a function of ``[M, D]`` rows can bound them."""

@@ -26,9 +26,10 @@ and must return to ``G`` the same way.
 ``steps`` steps; every state before lies in ``S`` (in ``B``, safe) and has ``V(x+) <= V(x) - w_m``
 (or, with the goal-terminal clause, ``V(x) >= w_m`` when ``x+`` lies in ``G``). With
 ``recurrence``: from every state of ``G`` the closed loop stays in ``S ∪ G`` forever and returns
-to ``G`` within ``steps`` steps each time it leaves, with the same decrease outside ``G``; so
-``S`` satisfies every clause of SPEC §11 (the decrease on ``S \\ G``, ``x+ in S ∪ G``, no unsafe
-state) and never violates a constraint. Proof: a leaf's states have their successors in its
+to ``G`` within ``steps`` steps each time it leaves, with the same decrease outside ``G`` (by
+``recurrence_margin_weight`` there, if given); so ``S`` satisfies every clause of SPEC §11 (the
+decrease on ``S \\ G``, by the smaller margin, ``x+ in S ∪ G``, no unsafe state) and never violates
+a constraint. Proof: a leaf's states have their successors in its
 frontier box's successor, which is covered by the next step's leaves and ``G``; the last step has
 no leaf. ``S`` is a union of boxes, not a sublevel set of ``V``: the statement is about the states
 reachable from ``X0`` (and ``G``), not about ``{V <= rho}``.
@@ -37,6 +38,22 @@ A clause broken at a point of ``X0`` (or of ``G``, for the recurrence), or at a 
 tube of points without disturbance (then the boxes are the exact states), is a counterexample
 (``"refuted"``); a point of a later frontier box may not be reachable otherwise (the boxes
 over-approximate), so a clause broken there ends the search ``"unknown"``, with that state reported.
+
+**Affine sets** (``sets="affine"``). Re-boxing every step loses the correlation between a box's
+coordinates, which feedback needs (the wrapping above). Instead, a box of the step-``t`` frontier is a
+box of ``z = (x_0, w_0, ..., w_t)`` (the starts and a disturbance sequence, ``w_bar > 0``; ``x_0``
+alone without disturbance), and ``x_t``, ``V(x_t)``, ``x_{t+1}``, ``V(x_{t+1})`` are bounded as
+functions of ``z`` through all ``t + 1`` steps (the first-order form of
+:mod:`~torchrl_salved.certify.bounds`: the Jacobian with respect to the start is a product of the
+steps' Jacobians, so a contracting loop's image shrinks). A box is split along the coordinate of ``z``
+that widens the failing bound most; a settled box goes on to step ``t + 1`` with ``w_{t+1}`` added.
+The statement is the same, with "a leaf" read as the set of ``x_t`` over the box's ``z``. Its proof:
+every ``(x_0, w_0, w_1, ...)`` lies in a frontier box at each step until its box lies in ``G``
+(boxes are only split, settled or dropped in ``G``), and a settled box's states satisfy the clauses.
+Every point of such a box is a real trajectory, so a broken clause is a counterexample at any
+step (``"refuted"``, with the start and the disturbance sequence). The cost: ``D`` coordinates per
+step with disturbance (the bound of step ``t`` costs ``t`` network bounds in ``D + (t + 1) D``
+inputs), so it suits the nominal loop (``D`` inputs only) and short or small disturbances.
 
 Assumptions: those of :mod:`~torchrl_salved.certify.bounds` (real arithmetic, float64) and of the
 :class:`~torchrl_salved.certify.systems.System` (its dynamics and disturbance model).
@@ -47,10 +64,12 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import torch
 from torch import nn
 
+from torchrl_salved.certify.bounds import Bound, bound_policy, bound_value
 from torchrl_salved.certify.exact import TOLERANCE, _split, closed_loop_bounds, goal_terminal_bounds, grid_cells
 from torchrl_salved.certify.systems import System
 from torchrl_salved.validation import check_choice, check_finite, check_int
@@ -59,6 +78,9 @@ __all__ = ["TubeCertificate", "TubeCheck", "reach_tube"]
 
 MERGES = ("parent", "none")
 """How the successors of one step's leaves become the next frontier: their hull per frontier box, or each its own box."""
+
+SETS = ("boxes", "affine")
+"""What a tube's step is: boxes of states (re-boxed every step), or the image of boxes of starts and disturbance sequences."""
 
 
 @dataclass
@@ -72,7 +94,11 @@ class TubeCheck:
         boxes (int): boxes bounded. frontier (list of int): frontier boxes at each step. leaves
             (list of int): settled pieces at each step.
         reason (str or None): why it is not proven. state, disturbance (Tensor or None): ``[D]``
-            the state breaking a clause, with its ``w`` (a start for ``"refuted"``).
+            the state breaking a clause, with its ``w`` (for ``"refuted"``: a real state).
+        start (Tensor or None): ``[D]`` for ``"refuted"`` where it is known: the start of the
+            trajectory that reaches ``state`` (``sets="affine"``, or ``state`` itself at step 0).
+        disturbances (Tensor or None): ``[t + 1, D]`` for ``"refuted"`` with ``sets="affine"`` and
+            ``w_bar > 0``: the disturbance sequence ``w_0 .. w_t`` from ``start`` (the last is ``disturbance``).
     """
 
     status: str
@@ -83,6 +109,8 @@ class TubeCheck:
     reason: str | None = None
     state: torch.Tensor | None = None
     disturbance: torch.Tensor | None = None
+    start: torch.Tensor | None = None
+    disturbances: torch.Tensor | None = None
 
 
 @dataclass
@@ -93,6 +121,7 @@ class TubeCertificate:
         proven (bool): the start tube (and the recurrence tube, if asked) is proven.
         start_low, start_high (list of list of float): ``X0``, ``[M][D]`` boxes. disturbance (list of float): ``w_bar``.
         lam, margin_weight (float): the condition. goal_terminal (bool): its clause.
+        recurrence_margin_weight (float or None): ``w_m`` of the recurrence tube (None: ``margin_weight``).
         start (TubeCheck): the tube from ``X0``. recurrence (TubeCheck or None): the tube from ``G``.
         seconds (float): wall time. boxes (int): boxes bounded, both tubes.
         assumptions (list of str): what the proof assumes.
@@ -110,6 +139,7 @@ class TubeCertificate:
     seconds: float
     boxes: int
     assumptions: list[str] = field(default_factory=list)
+    recurrence_margin_weight: float | None = None
 
 
 _REASONS = (
@@ -120,24 +150,85 @@ _REASONS = (
 )
 
 
-def _verdict(system, value, policy, lo, hi, lam, margin_weight, tol, goal_terminal, decrease, from_goal):
-    """The tube's clauses on boxes ``[N, 2D]`` (``[N, D]`` without disturbance): ``(arrived [N],
-    settled [N], broken [N, 4] (for points: which of ``_REASONS`` fails), g_mid [N] (the decrease at
-    the centre, the worst successor), score [N, n] (what to split along), successor lo, hi [N, D],
-    excess [N] (the successor's width beyond its linear part, per unit of ``B``), image_score [N, n])``.
+def _one_step(system: System, value: nn.Module, policy: nn.Module | None, x: Bound):
+    """``V(x)`` and the undisturbed step ``F(x) = f(x, pi_w(x))`` (``None`` for ``policy`` None, or
+    ``value`` None) of ``x(z)`` ``[N, D]``, as functions of ``z`` (:meth:`Bound.compose`: bounded over
+    ``x``'s box, evaluated at its centre)."""
+    n = x.mid.shape[0]
+    lo, hi = torch.minimum(x.lo, x.mid), torch.maximum(x.hi, x.mid)  # x's box (holding x(centre) despite rounding)
+    h = Bound.input(torch.cat([lo, x.mid]), torch.cat([hi, x.mid]))  # the box, and the point x(centre)
+    obs = system.observe(h)
+    v_x = f_x = None
+    if value is not None:
+        v = bound_value(value, obs)
+        v_x = v[:n].compose(x, v.mid[n:])
+    if policy is not None:
+        f = system.step(h, bound_policy(policy, obs), None)
+        if f.mid.ndim != 2:
+            raise ValueError(
+                f"reach_tube: sets='affine' needs a system with one successor (true dynamics), got {f.mid.shape[1]}"
+            )
+        f_x = f[:n].compose(x, f.mid[n:])
+    return v_x, f_x
+
+
+def _trajectory_bounds(system: System, value: nn.Module, policy: nn.Module, lo, hi, t: int, x_t: Bound | None = None):
+    """Bounds over boxes ``[N, D + (t + 1) D_w]`` of ``z = (x_0, w_0, ..., w_t)`` (``D_w = D``, or 0
+    without disturbance): ``x_t`` ``[N, D]``, ``V(x_t)`` ``[N]``, ``x_{t+1}`` ``[N, D]`` and
+    ``V(x_{t+1})`` ``[N]``, each a :class:`Bound` in the whole ``z`` (the correlations kept). ``x_t``,
+    if given, is ``x_t``'s bound over these boxes (carried from the step before)."""
+    d = system.dim
+    dw = (lo.shape[1] - d) // (t + 1)
+    z = Bound.input(lo, hi)
+    if x_t is None:
+        x_t = z[:, :d]
+        for k in range(t):
+            _, f_x = _one_step(system, None, policy, x_t)
+            x_t = f_x + z[:, d + k * dw : d + (k + 1) * dw] if dw else f_x
+    v_x, f_x = _one_step(system, value, policy, x_t)
+    x_next = f_x + z[:, d + t * dw :] if dw else f_x
+    v_next, _ = _one_step(system, value, None, x_next)
+    return x_t, v_x, x_next, v_next
+
+
+class _TubeVerdict(NamedTuple):
+    arrived: torch.Tensor  # [N] every state of the box lies in G (the recurrence's step 0: none is a start)
+    settled: torch.Tensor  # [N] every clause holds on the box
+    broken: torch.Tensor  # [N, 4] for points: which of _REASONS fails
+    g_mid: torch.Tensor  # [N] the decrease at the centre, the worst successor
+    score: torch.Tensor  # [N, n] what to split along
+    next_lo: torch.Tensor  # [N, D] the successors' box
+    next_hi: torch.Tensor
+    excess: torch.Tensor  # [N] the successor's width beyond its linear part, per unit of B
+    image_score: torch.Tensor  # [N, n] what to split along to narrow the successor
+    state_lo: torch.Tensor  # [N, D] the state's box (for points: the state)
+    x_next: Bound | None  # sets="affine": x_{t+1} as a function of z, [N, D]
+
+
+def _verdict(
+    system, value, policy, lo, hi, lam, margin_weight, tol, goal_terminal, decrease, from_goal, t=None, x_t=None
+) -> _TubeVerdict:
+    """The tube's clauses on boxes ``[N, 2D]`` of ``(x, w)`` (``[N, D]`` without disturbance), or,
+    for ``t`` an int, on boxes of ``(x_0, w_0, ..., w_t)`` (the state ``x_t``, :func:`_trajectory_bounds`,
+    ``x_t`` its bound if carried).
 
     ``from_goal``: step 0 of the recurrence, where a box holds start states only inside ``G``:
     nothing arrives, boxes outside ``G`` hold no start (``arrived``: dropped), the decrease is not asked."""
     d = system.dim
-    x_lo, x_hi = lo[:, :d], hi[:, :d]
     low, high = system.low.to(lo), system.high.to(lo)
-    v_x, x_next, v_next = closed_loop_bounds(system, value, policy, lo, hi)
+    carried = None
+    if t is None:
+        x_lo, x_hi = lo[:, :d], hi[:, :d]
+        v_x, x_next, v_next = closed_loop_bounds(system, value, policy, lo, hi)
+    else:
+        x_t, v_x, carried, v_next = _trajectory_bounds(system, value, policy, lo, hi, t, x_t)
+        x_lo, x_hi, x_next, v_next = x_t.lo, x_t.hi, carried.unsqueeze(1), v_next.unsqueeze(1)
     n, k = x_next.shape[0], x_next.shape[1]
     g = v_next - v_x.unsqueeze(1) * lam + margin_weight  # [N, K]
     g_hi, g_lo, g_mid = g.hi, g.lo, g.mid
     nlo, nhi = x_next.lo, x_next.hi  # [N, K, D]
     if goal_terminal:
-        n_in, n_out = (t.reshape(n, k) for t in system.goal(nlo.reshape(n * k, d), nhi.reshape(n * k, d)))
+        n_in, n_out = (m.reshape(n, k) for m in system.goal(nlo.reshape(n * k, d), nhi.reshape(n * k, d)))
         g_hi, g_lo, g_mid = goal_terminal_bounds(g, v_x, n_in, n_out, lam, margin_weight)
     in_goal, out_goal = system.goal(x_lo, x_hi)
     unsafe_in, safe = system.unsafe(x_lo, x_hi)
@@ -174,34 +265,44 @@ def _verdict(system, value, policy, lo, hi, lam, margin_weight, tol, goal_termin
     linear = 2 * (rad[:, :, None, None] * x_next.jc.abs()).sum(1)  # [N, K, D]
     excess = ((nhi - nlo - linear) / (high - low)).amax(-1).amax(-1)  # [N]
     image_score = rad * x_next.jr.sum(-1).amax(-1)  # [N, n]
-    return arrived, settled, broken, g_mid.amax(-1), score, nlo.amin(1), nhi.amax(1), excess, image_score
-
-
-def _point_broken(system, value, policy, x, w, lam, margin_weight, tol, goal_terminal, decrease, from_goal):
-    """Clauses at points ``x`` ``[M, D]`` with ``w`` ``[M, D]``: ``(broken [M, 4], g [M])``."""
-    z = torch.cat([x, w], -1) if bool((system.disturbance > 0).any()) else x
-    _, _, broken, g, *_ = _verdict(
-        system, value, policy, z, z, lam, margin_weight, tol, goal_terminal, decrease, from_goal
+    return _TubeVerdict(
+        arrived, settled, broken, g_mid.amax(-1), score, nlo.amin(1), nhi.amax(1), excess, image_score, x_lo, carried
     )
-    return broken, g
+
+
+def _point_broken(system, value, policy, z, lam, margin_weight, tol, goal_terminal, decrease, from_goal, t=None):
+    """Clauses at points ``z`` ``[M, n]`` (as :func:`_verdict`'s boxes): ``(broken [M, 4], g [M], x [M, D])``."""
+    v = _verdict(system, value, policy, z, z, lam, margin_weight, tol, goal_terminal, decrease, from_goal, t)
+    return v.broken, v.g_mid, v.state_lo
 
 
 def _with_disturbance(system, lo, hi):
-    """State boxes ``[N, D]`` -> ``[N, 2D]`` boxes of ``(x, w)`` (unchanged when ``w_bar = 0``)."""
+    """Boxes ``[N, n]`` -> ``[N, n + D]``: this step's disturbance ``[-w_bar, w_bar]`` appended (box
+    mode: ``(x, w)``; affine: ``(x_0, w_0, ..., w_t)``); unchanged when ``w_bar = 0``."""
     if not bool((system.disturbance > 0).any()):
         return lo, hi
-    wbar = system.disturbance.to(lo).expand(lo.shape[0], lo.shape[1])
+    wbar = system.disturbance.to(lo).expand(lo.shape[0], system.dim)
     return torch.cat([lo, -wbar], -1), torch.cat([hi, wbar], -1)
+
+
+def _rows(b: Bound, rows) -> Bound | None:
+    return None if b is None else b[rows]
+
+
+def _cat_rows(bounds: list[Bound]) -> Bound:
+    """Bounds of one function over different boxes, ``[N_i, ...]`` -> ``[sum N_i, ...]``."""
+    fields = ("lo", "hi", "mid", "jc", "jr", "rad")
+    return Bound(*(torch.cat([getattr(b, f) for b in bounds]) for f in fields), all(b.finite for b in bounds))
 
 
 def _tube(system, value, policy, lo, hi, *, steps, from_goal, opts) -> TubeCheck:
     """One tube from the state boxes ``[M, D]`` (see the module docstring)."""
     d = system.dim
+    affine = opts["sets"] == "affine"
+    disturbed = bool((system.disturbance > 0).any())
     scale = (system.high - system.low).to(lo)
-    if bool((system.disturbance > 0).any()):
-        scale = torch.cat([scale, 2 * system.disturbance.to(lo)])
-    floor = scale * opts["min_width"] / 2  # [n]: the smallest half width split, per coordinate
-    frontier = _with_disturbance(system, lo, hi)
+    w_scale = 2 * system.disturbance.to(lo)
+    frontier = (*_with_disturbance(system, lo, hi), None)  # boxes, and (affine) x_t's bound over them
     boxes = 0
     sizes, leaf_counts = [], []
     check = dict(
@@ -214,65 +315,83 @@ def _tube(system, value, policy, lo, hi, *, steps, from_goal, opts) -> TubeCheck
     for t in range(steps + 1):
         first = t == 0
         goal_step = from_goal and first
+        step = dict(from_goal=goal_step, t=t if affine else None)
         sizes.append(frontier[0].shape[0])
-        # a frontier of points without disturbance is the exact state of each start: a clause broken there is real
-        exact = first or bool((frontier[0] == frontier[1]).all())
+        n = frontier[0].shape[1]
+        floor = torch.cat([scale, w_scale.repeat((n - d) // d)]) * opts["min_width"] / 2  # [n] smallest half widths
+        # a point of the boxes is a real state: at step 0, in the affine mode (a start and a disturbance
+        # sequence), or in a box tube of points without disturbance (the exact state of each start)
+        exact = first or affine or bool((frontier[0] == frontier[1]).all())
         parent = torch.arange(frontier[0].shape[0], device=lo.device)
-        stack = [(frontier[0], frontier[1], parent)]
-        next_lo, next_hi, next_parent = [], [], []
+        stack = [(frontier[0], frontier[1], parent, frontier[2])]
+        next_lo, next_hi, next_parent, next_x = [], [], [], []
         while stack:
-            b_lo, b_hi, b_par = stack.pop()
+            b_lo, b_hi, b_par, b_x = stack.pop()
             if b_lo.shape[0] > opts["batch_size"]:
                 s = opts["batch_size"]
-                stack.extend([(b_lo[s:], b_hi[s:], b_par[s:]), (b_lo[:s], b_hi[:s], b_par[:s])])
+                stack.append((b_lo[s:], b_hi[s:], b_par[s:], _rows(b_x, slice(s, None))))
+                stack.append((b_lo[:s], b_hi[:s], b_par[:s], _rows(b_x, slice(None, s))))
                 continue
             boxes += b_lo.shape[0]
-            arrived, settled, _, _, score, s_lo, s_hi, excess, image_score = _verdict(
-                system, value, policy, b_lo, b_hi, **check, from_goal=goal_step
-            )
+            v = _verdict(system, value, policy, b_lo, b_hi, **check, **step, x_t=b_x)
+            arrived = v.arrived
+            if affine and from_goal and not first:  # a box of z whose x_0 lies outside G holds no start
+                arrived = arrived | system.goal(b_lo[:, :d], b_hi[:, :d])[1]
             wide = ((b_hi - b_lo) / 2 > floor).any(-1)
             slack = opts["image_slack"]
-            loose = settled & ~arrived & wide & (excess > (math.inf if slack is None else slack))  # a loose image
-            leaf = settled & ~arrived & ~loose
-            score = torch.where(loose.unsqueeze(-1), image_score, score)
-            next_lo.append(s_lo[leaf])
-            next_hi.append(s_hi[leaf])
+            loose = v.settled & ~arrived & wide & (v.excess > (math.inf if slack is None else slack))  # a loose image
+            leaf = v.settled & ~arrived & ~loose
+            score = torch.where(loose.unsqueeze(-1), v.image_score, v.score)
+            next_lo.append(b_lo[leaf] if affine else v.next_lo[leaf])
+            next_hi.append(b_hi[leaf] if affine else v.next_hi[leaf])
             next_parent.append(b_par[leaf])
-            unsettled = ~settled & ~arrived
+            if affine:
+                next_x.append(v.x_next[leaf])
+            unsettled = ~v.settled & ~arrived
             open_ = unsettled | loose
             if not bool(open_.any()):
                 continue
             o_lo, o_hi, o_par, o_score = b_lo[open_], b_hi[open_], b_par[open_], score[open_]
-            x = (o_lo[:, :d] + o_hi[:, :d]) / 2
-            for sign in (0.0, 1.0, -1.0):
-                w = sign * system.disturbance.to(x).expand_as(x)
-                broken, g = _point_broken(system, value, policy, x, w, **check, from_goal=goal_step)
+            centre = (o_lo + o_hi) / 2
+            for sign in (0.0, 1.0, -1.0):  # this step's disturbance at its centre and its extremes
+                z = centre.clone()
+                if disturbed:
+                    z[:, n - d :] = sign * system.disturbance.to(z)
+                broken, g, x = _point_broken(system, value, policy, z, **check, **step)
                 bad = broken.any(-1) & unsettled[open_]
+                if affine and from_goal:  # a trajectory of the recurrence starts in G
+                    bad = bad & system.goal(z[:, :d], z[:, :d])[0]
                 if bool(bad.any()):
                     i = int(bad.nonzero()[0, 0])
                     j = int(broken[i].nonzero()[0, 0])
                     reason = _REASONS[j].format(g=float(g[i]))
+                    w = z[i, n - d :] if disturbed else torch.zeros(d, dtype=z.dtype)
                     if exact:
-                        return TubeCheck("refuted", t, boxes, sizes, leaf_counts, f"step {t}: {reason}", x[i], w[i])
+                        history = z[i, d:].reshape(-1, d) if affine and disturbed else None
+                        start = z[i, :d] if affine else x[i] if first else None
+                        return TubeCheck(
+                            "refuted", t, boxes, sizes, leaf_counts, f"step {t}: {reason}", x[i], w, start, history
+                        )
                     reason = (
                         f"step {t}: {reason}, at a state of the tube's over-approximation (it may not be reachable)"
                     )
-                    return TubeCheck("unknown", t, boxes, sizes, leaf_counts, reason, x[i], w[i])
+                    return TubeCheck("unknown", t, boxes, sizes, leaf_counts, reason, x[i], w)
             splittable = ((o_hi - o_lo) / 2 > floor).any(-1)
             if not bool(splittable[unsettled[open_]].all()) or boxes >= opts["max_boxes"]:
                 why = "the box budget" if boxes >= opts["max_boxes"] else "the smallest box"
                 reason = f"step {t}: {why} was reached with {int(unsettled.sum())} boxes unsettled"
                 return TubeCheck("unknown", t, boxes, sizes, leaf_counts, reason, x[0])
             o_score = torch.where((o_hi - o_lo) / 2 > floor, o_score, torch.zeros_like(o_score))
-            s_lo2, s_hi2 = _split(o_lo, o_hi, o_score, o_lo.shape[1])  # state and disturbance coordinates
-            stack.append((s_lo2, s_hi2, torch.cat([o_par, o_par])))
+            s_lo2, s_hi2 = _split(o_lo, o_hi, o_score, o_lo.shape[1])  # every coordinate (states and disturbances)
+            stack.append((s_lo2, s_hi2, torch.cat([o_par, o_par]), None))  # new boxes: bounded afresh
         n_lo, n_hi, n_par = torch.cat(next_lo), torch.cat(next_hi), torch.cat(next_parent)
         leaf_counts.append(n_lo.shape[0])
         if n_lo.shape[0] == 0:  # every state of step t lies in G (for the recurrence: t > 0)
             return TubeCheck("proven", t, boxes, sizes, leaf_counts)
         if t == steps:
             reason = f"{n_lo.shape[0]} boxes have not reached G within {steps} steps"
-            return TubeCheck("unknown", t, boxes, sizes, leaf_counts, reason, (n_lo[0] + n_hi[0]) / 2)
+            state = _cat_rows(next_x).mid[0] if affine else (n_lo[0] + n_hi[0]) / 2
+            return TubeCheck("unknown", t, boxes, sizes, leaf_counts, reason, state)
         if opts["merge"] == "parent":
             m = frontier[0].shape[0]
             idx = n_par.unsqueeze(-1).expand_as(n_lo)
@@ -284,7 +403,15 @@ def _tube(system, value, policy, lo, hi, *, steps, from_goal, opts) -> TubeCheck
             )
             keep = torch.isfinite(h_lo).all(-1)
             n_lo, n_hi = h_lo[keep], h_hi[keep]
-        frontier = _with_disturbance(system, n_lo, n_hi)
+        x_next = None
+        if affine:  # x_{t+1}'s bound, carried: a function of the same z, constant in w_{t+1}
+            x_next = _cat_rows(next_x)
+            n_lo, n_hi = _with_disturbance(system, n_lo, n_hi)
+            if disturbed:
+                x_next = x_next.extend((n_hi - n_lo) / 2)
+            frontier = (n_lo, n_hi, x_next)
+        else:
+            frontier = (*_with_disturbance(system, n_lo, n_hi), None)
     raise AssertionError("unreachable")  # the loop returns at t == steps
 
 
@@ -302,7 +429,9 @@ def reach_tube(
     goal_terminal: bool = False,
     decrease: bool = True,
     recurrence: tuple[torch.Tensor, torch.Tensor] | None = None,
+    recurrence_margin_weight: float | None = None,
     start_cells: int = 1,
+    sets: str = "boxes",
     merge: str = "none",
     image_slack: float | None = None,
     max_boxes: int = 2_000_000,
@@ -324,7 +453,12 @@ def reach_tube(
         decrease (bool): ask the decrease. Default True (False proves reach and safety only).
         recurrence (tuple of Tensor, optional): ``(low, high)`` ``[D]``, a box that holds ``G``: the
             recurrence tube starts from its states in ``G``. Default None (no statement after ``G``).
+        recurrence_margin_weight (float, optional): ``w_m`` on the recurrence's excursions from
+            ``G`` (near ``G`` a cost-to-go falls by less per step than far away). Default None: ``margin_weight``.
         start_cells (int): ``X0`` is cut into this many cells per coordinate. Default 1.
+        sets (str): ``"boxes"`` or ``"affine"`` (:data:`SETS`, the module docstring). Default
+            ``"boxes"``. ``"affine"`` needs a system with one successor (a true dynamics) and
+            takes neither ``merge="parent"`` nor ``image_slack``.
         merge (str): ``"none"`` or ``"parent"`` (:data:`MERGES`). Default ``"none"``: the hull
             of a feedback loop's image grows by the wrapping effect (``|A + BK|``'s spectral
             radius, 1.2 for Pointbot under the gain ``(-0.2, -0.6)``, where the loop contracts by 0.63).
@@ -346,7 +480,14 @@ def reach_tube(
     if lam > 1:
         raise ValueError(f"reach_tube: lam must be <= 1 (a decrease), got {lam}")
     check_finite("reach_tube", "margin_weight", margin_weight, minimum=0)
+    if recurrence_margin_weight is not None:
+        check_finite("reach_tube", "recurrence_margin_weight", recurrence_margin_weight, minimum=0)
     check_choice("reach_tube", "merge", merge, MERGES)
+    check_choice("reach_tube", "sets", sets, SETS)
+    if sets == "affine" and (merge != "none" or image_slack is not None):
+        raise ValueError(
+            "reach_tube: sets='affine' keeps each box of starts apart: merge must be 'none', image_slack None"
+        )
     d = system.dim
     boxes_in = {"start": (start_low, start_high)}
     if recurrence is not None:
@@ -370,6 +511,7 @@ def reach_tube(
         tolerance=tolerance,
         goal_terminal=goal_terminal,
         decrease=decrease,
+        sets=sets,
         merge=merge,
         image_slack=image_slack,
         max_boxes=max_boxes,
@@ -386,7 +528,8 @@ def reach_tube(
     if recurrence is not None and start.status == "proven":
         g_lo = torch.maximum(torch.as_tensor(recurrence[0], dtype=torch.float64), system.low)
         g_hi = torch.minimum(torch.as_tensor(recurrence[1], dtype=torch.float64), system.high)
-        rec = _tube(system, value, policy, g_lo[None], g_hi[None], steps=steps, from_goal=True, opts=opts)
+        rec_opts = opts if recurrence_margin_weight is None else {**opts, "margin_weight": recurrence_margin_weight}
+        rec = _tube(system, value, policy, g_lo[None], g_hi[None], steps=steps, from_goal=True, opts=rec_opts)
     proven = start.status == "proven" and (recurrence is None or (rec is not None and rec.status == "proven"))
     assumptions = [
         *system.assumptions,
@@ -411,4 +554,5 @@ def reach_tube(
         seconds=time.perf_counter() - begin,
         boxes=start.boxes + (rec.boxes if rec is not None else 0),
         assumptions=assumptions,
+        recurrence_margin_weight=None if recurrence_margin_weight is None else float(recurrence_margin_weight),
     )
