@@ -89,6 +89,42 @@ def test_the_model_certificate_is_reported_beside_the_exact_one(runs, capsys):
     assert "--exact-model supports the Pointbot tasks only" in capsys.readouterr().err
 
 
+def test_the_tube_certificate_of_a_run_and_its_counterexample_are_real(runs, capsys):
+    from torchrl_salved.certify import load_run_models
+    from torchrl_salved.certify.exact_run import run_witness
+
+    run = runs[("salved", "pointbot2")]
+    tube = ["--tube", "--tube-max-boxes", "5000", "--tube-steps", "60", "--disturbance", "0", "--goal-terminal"]
+    assert main([str(run), *SMALL, *tube, "--margin-weight", "0.25"]) == 0
+    assert "tube (w_bar 0, affine, witness checkpoint)" in capsys.readouterr().out
+    section = json.loads((run / "certificate.json").read_text())["tube"]
+    assert section["num_starts"] == 11 and section["sets"] == "affine" and section["margin_weight"] == 0.25
+    assert section["start"]["status"] in ("proven", "refuted", "unknown"), section["start"]["status"]
+    assert any("union of boxes" in a for a in section["assumptions"])
+    assert section["starts_inside"] == (11 if section["start"]["status"] == "proven" else 0)
+    if section["start"]["status"] == "refuted":  # a real trajectory: replay it from its start
+        models = load_run_models(run)
+        policy, value = run_witness(models)[0].double(), models.value.double()
+
+        def step(x):
+            return torch.cat([x[:2] + x[2:], 0.8 * x[2:] + policy(x[None])[0].clamp(-1, 1)])
+
+        x = torch.tensor(section["start"]["start"], dtype=torch.float64)
+        with torch.no_grad():
+            for _ in range(section["start"]["steps"]):
+                x = step(x)
+            assert torch.allclose(x, torch.tensor(section["start"]["state"], dtype=torch.float64), atol=1e-9)
+            if "decrease fails" in section["start"]["reason"]:  # (measured: the nominal start, at step 0)
+                nxt = step(x)
+                v_next = 0.0 if float(nxt.norm()) <= 1 else float(value(nxt[None]).reshape(()))
+                assert v_next - float(value(x[None]).reshape(())) + 0.25 > 0
+    assert main([str(runs[("salved", "pendulum")]), "--tube"]) == 2
+    assert "--tube supports the Pointbot tasks only" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as stop:
+        main([str(run), "--tube", "--tube-sets", "zonotope"])
+    assert stop.value.code == 2 and "--tube-sets" in capsys.readouterr().err
+
+
 def test_a_run_without_a_witness_gets_one_distilled_and_saved(runs, capsys):
     run = runs[("saved", "pointbot2")]  # SAVED fits no witness in the loop
     assert main([str(run), *SMALL, *EXACT, "--disturbance", "0"]) == 0

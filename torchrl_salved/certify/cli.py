@@ -91,6 +91,7 @@ def _check_before_computing(parser, run_dirs, options: dict, level: str | None, 
                 exact=options["exact"],
                 exact_model=options["exact_model"],
                 dynamics=options["dynamics"],
+                tube=options["tube"],
             )
             RunFolder.lock_existing(run_dir, owner="certify_run").release()  # in use now: refused now
         except RunRefused as err:
@@ -150,6 +151,8 @@ def main(argv=None) -> int:
             print(_exact_line(report["exact"]))
         if "exact_model" in report:
             print(_exact_line(report["exact_model"], "on the model"))
+        if "tube" in report:
+            print(_tube_line(report["tube"]))
         print(
             f"  wrote {REPORT}, {TABLE}"
             + (f", {report['figure']}" if report["figure"] else "")
@@ -179,6 +182,23 @@ def _exact_line(section: dict, what: str = "exact") -> str:
         f"{section['volume_fraction']:.4f} of the box, {section['starts_inside']} of {section['num_starts']} starts inside "
         f"({section['boxes']} boxes, {section['seconds']:.0f} s)"
     )
+
+
+def _tube_line(section: dict) -> str:
+    """One line of the tube certificate, for the terminal."""
+    what = f"  tube (w_bar {max(section['disturbance']):g}, {section['sets']}, witness {section['witness']})"
+    start, rec = section["start"], section["recurrence"]
+    if start["status"] != "proven":
+        return f"  {what}: from the {section['num_starts']} starts {start['status']}: {start['reason']}"
+    line = (
+        f"{what}: all {section['num_starts']} starts reach the goal within {start['steps']} steps, V falling by "
+        f"{section['margin_weight']:g} per step"
+    )
+    if rec is None:
+        return line + " (no recurrence tried)"
+    if rec["status"] == "proven":
+        return line + f"; every excursion from the goal returns within {rec['steps']} steps"
+    return line + f"; from the goal {rec['status']}: {rec['reason']}"
 
 
 if __name__ == "__main__":  # pragma: no cover

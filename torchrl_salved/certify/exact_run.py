@@ -1,4 +1,4 @@
-"""The exact certificate of a run folder (``salved-certify RUN --exact``).
+"""The exact certificates of a run folder (``salved-certify RUN --exact``, ``--tube``).
 
 The proof is about the run's value ``V`` and its witness policy ``pi_w`` on the task's true
 dynamics (:func:`~torchrl_salved.certify.systems.system_for_task`: Pointbot and Pendulum), over
@@ -24,14 +24,23 @@ from torchrl_salved.build import make_task, make_witness, witness_pairs
 from torchrl_salved.certify.exact import ExactCertificate, exact_level
 from torchrl_salved.certify.model_system import model_system
 from torchrl_salved.certify.systems import System, system_for_task
+from torchrl_salved.certify.tube import reach_tube
 from torchrl_salved.config import RunRefused
 from torchrl_salved.data.buffer import DEMO_KEY
-from torchrl_salved.envs.pointbot import START_STATES, resolve_layout
+from torchrl_salved.envs.pointbot import GOAL_RADIUS, START_STATES, resolve_layout
 from torchrl_salved.models.witness import WitnessPolicy, fit_witness
 from torchrl_salved.run_dir import atomic_write
 from torchrl_salved.seeds import stream_seed
 
-__all__ = ["WITNESS_FILE", "demo_states", "exact_section", "float64_copy", "model_section", "run_witness"]
+__all__ = [
+    "WITNESS_FILE",
+    "demo_states",
+    "exact_section",
+    "float64_copy",
+    "model_section",
+    "run_witness",
+    "tube_section",
+]
 
 WITNESS_FILE = "certificate_witness.pt"
 """The witness distilled at certification time, for runs whose checkpoint has none."""
@@ -133,18 +142,7 @@ def exact_section(
     if models.value is None:
         raise RunRefused(f"certify_run: method {models.method!r} learns no value function; nothing to prove")
     task = models.config.env.task
-    try:
-        system = system_for_task(task, demo_states(models).cpu(), pad=pad, disturbance=disturbance)
-    except ValueError as err:
-        raise RunRefused(f"certify_run: --exact: {err}") from None
-    policy, source = run_witness(models)
-    if write and source != "checkpoint":
-        payload = {
-            "state_dict": policy.state_dict(),
-            "hidden": models.config.witness.hidden,
-            "depth": models.config.witness.depth,
-        }
-        atomic_write(Path(models.run_dir) / WITNESS_FILE, lambda path: torch.save(payload, path))
+    system, policy, source = _witness_and_system(models, disturbance, pad, write, "--exact")
     value64 = float64_copy(models.value)
     policy64 = float64_copy(policy)
     starts, names = _starts(models, system)
@@ -180,6 +178,107 @@ def exact_section(
         "witness": source,
     }
     return section, cert, system, policy
+
+
+def _tube_check(check) -> dict | None:
+    """A :class:`~torchrl_salved.certify.tube.TubeCheck` as JSON (tensors as lists)."""
+    if check is None:
+        return None
+    out = {k: getattr(check, k) for k in ("status", "steps", "boxes", "frontier", "leaves", "reason")}
+    for k in ("state", "disturbance", "start", "disturbances"):
+        value = getattr(check, k)
+        out[k] = None if value is None else value.tolist()
+    return out
+
+
+def _witness_and_system(models, disturbance, pad, write: bool, flag: str):
+    """The run's true-dynamics system and witness (a distilled one saved with ``write``)."""
+    task = models.config.env.task
+    try:
+        system = system_for_task(task, demo_states(models).cpu(), pad=pad, disturbance=disturbance)
+    except ValueError as err:
+        raise RunRefused(f"certify_run: {flag}: {err}") from None
+    policy, source = run_witness(models)
+    if write and source != "checkpoint":
+        payload = {
+            "state_dict": policy.state_dict(),
+            "hidden": models.config.witness.hidden,
+            "depth": models.config.witness.depth,
+        }
+        atomic_write(Path(models.run_dir) / WITNESS_FILE, lambda path: torch.save(payload, path))
+    return system, policy, source
+
+
+def tube_section(
+    models,
+    *,
+    disturbance: float | None = None,
+    lam: float = 1.0,
+    margin_weight: float = 1.0,
+    pad: float = 0.1,
+    goal_terminal: bool = False,
+    sets: str = "affine",
+    steps: int = 100,
+    max_boxes: int = 200_000,
+    recurrence_margin: float | None = None,
+    write: bool = True,
+) -> dict:
+    """The tube certificate of a run (:func:`~torchrl_salved.certify.tube.reach_tube`): the ``tube``
+    section of ``certificate.json``.
+
+    From each start (the task's nominal start and the demos' first states, each a tube of its own),
+    the run's witness on the true dynamics must reach ``G`` with ``V`` falling by ``margin_weight``
+    per step, inside the demos' padded box, safe, for every ``|w_i| <= w_bar``; where that is
+    proven, a recurrence tube from the box around ``G`` (``[-r, r]^4``, ``r`` the goal radius) asks
+    the same of every excursion from ``G`` (by ``recurrence_margin``, default ``margin_weight``).
+    Pointbot only (the goal's box is known there).
+
+    Raises:
+        RunRefused: for a run without a value or a task off Pointbot.
+    """
+    if models.value is None:
+        raise RunRefused(f"certify_run: method {models.method!r} learns no value function; nothing to prove")
+    if models.layout is None:
+        raise RunRefused(f"certify_run: --tube supports the Pointbot tasks only, not {models.config.env.task!r}")
+    system, policy, source = _witness_and_system(models, disturbance, pad, write, "--tube")
+    starts, names = _starts(models, system)
+    goal = torch.full((system.dim,), GOAL_RADIUS, dtype=torch.float64)
+    cert = reach_tube(
+        system,
+        float64_copy(models.value),
+        float64_copy(policy),
+        starts,
+        starts,
+        steps=steps,
+        lam=lam,
+        margin_weight=margin_weight,
+        goal_terminal=goal_terminal,
+        recurrence=(-goal, goal),
+        recurrence_margin_weight=recurrence_margin,
+        sets=sets,
+        max_boxes=max_boxes,
+    )
+    return {
+        "proven": cert.proven,
+        "statement": "from every start and every |w_i| <= w_bar_i, the witness on the true dynamics reaches G "
+        f"within the start tube's steps, inside B, safe, with {'(0 if x+ in G else V(x+))' if goal_terminal else 'V(x+)'}"
+        " - lam V(x) + margin_weight <= 0 at every step before; with the recurrence, every excursion from G "
+        "returns the same way (recurrence_margin_weight); see torchrl_salved.certify.tube",
+        "num_starts": len(names),
+        "starts_inside": len(names) if cert.start.status == "proven" else 0,
+        "disturbance": cert.disturbance,
+        "lam": cert.lam,
+        "margin_weight": cert.margin_weight,
+        "recurrence_margin_weight": cert.recurrence_margin_weight,
+        "goal_terminal": goal_terminal,
+        "sets": sets,
+        "start": _tube_check(cert.start),
+        "recurrence": _tube_check(cert.recurrence),
+        "boxes": cert.boxes,
+        "seconds": cert.seconds,
+        "assumptions": cert.assumptions,
+        "witness": source,
+    }
 
 
 def model_section(

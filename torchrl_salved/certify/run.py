@@ -52,12 +52,13 @@ from torchrl_salved.certify.certificate import certify
 from torchrl_salved.certify.closed_loop import closed_loop_check
 from torchrl_salved.certify.condition import DRAWS
 from torchrl_salved.certify.exact import SPLITS
-from torchrl_salved.certify.exact_run import demo_states, exact_section, model_section
+from torchrl_salved.certify.exact_run import demo_states, exact_section, model_section, tube_section
 from torchrl_salved.certify.figure import plot_certificate
 from torchrl_salved.certify.model_system import MODEL_MODES
 from torchrl_salved.certify.region import region_from_states, task_region
 from torchrl_salved.certify.report import Certificate, ClosedLoopCheck
 from torchrl_salved.certify.systems import has_true_system
+from torchrl_salved.certify.tube import SETS
 from torchrl_salved.config import ExperimentConfig, RunRefused
 from torchrl_salved.data.buffer import transitions
 from torchrl_salved.envs.pointbot import resolve_layout
@@ -197,6 +198,19 @@ class CertifyArgs:
     """The model's confidence set: every member's prediction, or the members' mean."""
     model_beta: float = 0.0
     """Width of the model's confidence set in standard deviations (0: the means)."""
+    tube: bool = False
+    """Also prove the tube certificate: from each start (the nominal one and the demos' first states) the witness
+    on the true dynamics reaches the goal with V falling by --margin-weight per step, for every |w| <= --disturbance,
+    and every excursion from the goal returns the same way; writes the tube section (Pointbot)."""
+    tube_sets: Literal[SETS] = "affine"
+    """The tube's sets: affine (each step a function of the start and the disturbances; its counterexamples are
+    real) or boxes (re-boxed every step)."""
+    tube_steps: int = 100
+    """Most steps a tube may take to reach the goal."""
+    tube_max_boxes: int = 200_000
+    """Box budget of each tube (the starts', the recurrence's)."""
+    recurrence_margin: float | None = None
+    """w_m on the tube's excursions from the goal (none: --margin-weight)."""
 
 
 @dataclass
@@ -351,6 +365,11 @@ def certify_run(
     exact_model: bool = CertifyArgs.exact_model,
     model_mode: str = CertifyArgs.model_mode,
     model_beta: float = CertifyArgs.model_beta,
+    tube: bool = CertifyArgs.tube,
+    tube_sets: str = CertifyArgs.tube_sets,
+    tube_steps: int = CertifyArgs.tube_steps,
+    tube_max_boxes: int = CertifyArgs.tube_max_boxes,
+    recurrence_margin: float | None = CertifyArgs.recurrence_margin,
     write: bool = True,
     lock: bool = True,
     device=None,
@@ -398,6 +417,10 @@ def certify_run(
         exact_model (bool): also the certificate on the learned model
             (:func:`~torchrl_salved.certify.exact_run.model_section`), the ``exact_model`` section.
         model_mode (str), model_beta (float): its confidence set.
+        tube (bool): also the tube certificate (:func:`~torchrl_salved.certify.exact_run.tube_section`),
+            the ``tube`` section (Pointbot); with ``disturbance``, ``lam``, ``margin_weight``,
+            ``goal_terminal`` and ``pad`` as above. Default False.
+        tube_sets (str), tube_steps, tube_max_boxes (int), recurrence_margin (float, optional): its options.
         write (bool): write ``certificate.json``, the CSV row and the failing states. Default True.
         lock (bool): hold the run folder's lock while writing (refusing a folder in use). False
             only for a caller that holds it already (the training loop's ``certify_every``).
@@ -438,13 +461,17 @@ def certify_run(
             disturbance=disturbance,
             model_mode=model_mode,
             model_beta=model_beta,
+            tube_sets=tube_sets,
+            tube_steps=tube_steps,
+            tube_max_boxes=tube_max_boxes,
+            recurrence_margin=recurrence_margin,
         )
     )
     t0 = time.perf_counter()
     device = torch.device("cpu" if device is None else device)
     models = load_run_models(run_dir, device=device)
     task = models.task
-    _check_task(models, dynamics, exact, exact_model)
+    _check_task(models, dynamics, exact, exact_model, tube)
     if dynamics is None:
         dynamics = "task" if task.oracle_env is not None else "model"
     if draws is None:
@@ -520,6 +547,13 @@ def certify_run(
         exact_report = exact_section(models, **exact_options)[0] if exact else None
         model_options = {k: v for k, v in exact_options.items() if k not in ("disturbance", "write")}
         model_report = model_section(models, mode=model_mode, beta=model_beta, **model_options) if exact_model else None
+        tube_options = {
+            k: exact_options[k] for k in ("disturbance", "lam", "margin_weight", "pad", "goal_terminal", "write")
+        }
+        tube_options.update(
+            sets=tube_sets, steps=tube_steps, max_boxes=tube_max_boxes, recurrence_margin=recurrence_margin
+        )
+        tube_report = tube_section(models, **tube_options) if tube else None
         if figure and write and task.plot_states is None:
             notes.append(f"figure skipped: task {task.name!r} has no plot_states (the states of its plot plane)")
         elif figure and write:
@@ -586,6 +620,8 @@ def certify_run(
             report["exact"] = exact_report
         if model_report is not None:
             report["exact_model"] = model_report
+        if tube_report is not None:
+            report["tube"] = tube_report
         if write:
             atomic_write_text(run_dir / REPORT, json.dumps(report, indent=2))
             failures = {
@@ -608,9 +644,9 @@ def _exact_level(section: dict | None) -> float | None:
     return math.nan if section["level"] is None else section["level"]
 
 
-def _check_task(models: RunModels, dynamics: str | None, exact: bool, exact_model: bool) -> None:
+def _check_task(models: RunModels, dynamics: str | None, exact: bool, exact_model: bool, tube: bool = False) -> None:
     """Refuse what the run's task cannot give: the true dynamics without an ``oracle_env``, the
-    exact certificate without built-in bound dynamics, the model's exact certificate off Pointbot."""
+    exact certificate without built-in bound dynamics, the model's exact certificate or the tube off Pointbot."""
     task = models.task
     if dynamics == "task" and task.oracle_env is None:
         raise RunRefused(
@@ -626,6 +662,11 @@ def _check_task(models: RunModels, dynamics: str | None, exact: bool, exact_mode
         raise RunRefused(
             f"certify_run: --exact-model supports the Pointbot tasks only (its coordinates are the observations), "
             f"the run's task is {task.name!r}"
+        )
+    if tube and models.layout is None:
+        raise RunRefused(
+            f"certify_run: --tube supports the Pointbot tasks only (the box around the goal), the run's task is "
+            f"{task.name!r}"
         )
 
 
@@ -690,6 +731,11 @@ def check_certify_options(options: dict) -> None:
             check_finite(owner, "disturbance", o["disturbance"], minimum=0)
         check_choice(owner, "model_mode", o.get("model_mode", CertifyArgs.model_mode), MODEL_MODES)
         check_finite(owner, "model_beta", o.get("model_beta", CertifyArgs.model_beta), minimum=0)
+        check_choice(owner, "tube_sets", o.get("tube_sets", CertifyArgs.tube_sets), SETS)
+        check_int(owner, "tube_steps", o.get("tube_steps", CertifyArgs.tube_steps))
+        check_int(owner, "tube_max_boxes", o.get("tube_max_boxes", CertifyArgs.tube_max_boxes))
+        if o.get("recurrence_margin") is not None:
+            check_finite(owner, "recurrence_margin", o["recurrence_margin"], minimum=0)
     except ValueError as err:
         raise RunRefused(str(err)) from None
 
@@ -714,13 +760,14 @@ def check_run_folder(
     exact: bool = False,
     exact_model: bool = False,
     dynamics: str | None = None,
+    tube: bool = False,
 ) -> None:
     """Refuse a run folder :func:`certify_run` would refuse for what it holds, without computing anything.
 
     Its config and checkpoint are read and its models rebuilt (:func:`load_run_models`); it must
     have a value to certify (one with ``l_s`` for ``level="l_s"``), a task that gives what is
     asked (``dynamics="task"``: an ``oracle_env``; ``exact``: built-in bound dynamics;
-    ``exact_model``: Pointbot) and, with ``write``, be writable. (Whether another process holds
+    ``exact_model``, ``tube``: Pointbot) and, with ``write``, be writable. (Whether another process holds
     it is for its lock to say: :meth:`~torchrl_salved.run_dir.RunFolder.lock_existing`.)
 
     Args:
@@ -728,7 +775,7 @@ def check_run_folder(
         level (float or "l_s", optional): the level :func:`certify_run` will be given.
         write (bool): the report will be written into the folder. Default True.
         device (torch.device, optional): where the models are rebuilt. Default CPU.
-        exact, exact_model (bool): the exact certificates asked.
+        exact, exact_model, tube (bool): the exact certificates asked.
         dynamics (str, optional): the one-step dynamics asked (None: the task's default).
 
     Raises:
@@ -742,7 +789,7 @@ def check_run_folder(
     """
     models = load_run_models(run_dir, device=device)
     _certified_level(models, level)
-    _check_task(models, dynamics, exact, exact_model)
+    _check_task(models, dynamics, exact, exact_model, tube)
     if write:
         _check_writable(Path(run_dir))
 
