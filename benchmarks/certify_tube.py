@@ -59,6 +59,8 @@ def tube_record(
     max_boxes: int,
     sets: str = "boxes",
     recurrence_margin: float | None = None,
+    reach_only_recurrence: bool = False,
+    image_slack: float | None = None,
 ) -> dict:
     """The tube certificate of the run in ``path`` at ``w_bar = w`` and ``w_m = margin``."""
     models = load_run_models(path)
@@ -74,6 +76,8 @@ def tube_record(
         max_boxes=max_boxes,
         sets=sets,
         recurrence_margin_weight=recurrence_margin,
+        recurrence_decrease=not reach_only_recurrence,
+        image_slack=image_slack,
     )
     t0 = time.perf_counter()
     cert = reach_tube(system, value64, policy64, starts, starts, recurrence=goal_box, **options)
@@ -85,6 +89,8 @@ def tube_record(
         "disturbance": w,
         "margin_weight": margin,
         "recurrence_margin_weight": recurrence_margin,
+        "recurrence_decrease": not reach_only_recurrence,
+        "image_slack": image_slack,
         "sets": sets,
         "goal_terminal": goal_terminal,
         "steps": steps,
@@ -116,7 +122,8 @@ def write_report(records_dir: Path, path: Path) -> None:
         lines.append(
             f"| {r['task']} | `{r['method'][:60]}` | {r['seed']} | {r['disturbance']:g} | {r['margin_weight']:g} | "
             f"{r.get('sets', 'boxes')} | {s['status']} | {s['steps']} | {s['most_leaves']} | {s['boxes']} | "
-            f"{(rec['status'] + f' ({rec_m:g})') if rec else '-'} | {r['seconds']:.0f} | {why[:140]} |"
+            f"{(rec['status'] + (f' ({rec_m:g})' if r.get('recurrence_decrease', True) else ' (reach)')) if rec else '-'} | "
+            f"{r['seconds']:.0f} | {why[:140]} |"
         )
     machines = sorted({r["machine"] for r in rows})
     commits = sorted({r["commit"] for r in rows})
@@ -137,6 +144,8 @@ def main() -> None:
     p.add_argument(
         "--recurrence-margins", nargs="+", type=float, default=None, help="w_m of the recurrence (default: --margins')"
     )
+    p.add_argument("--reach-only-recurrence", action="store_true", help="the recurrence asks no decrease")
+    p.add_argument("--image-slack", type=float, default=None, help="reach_tube's image_slack")
     p.add_argument("--steps", type=int, default=100)
     p.add_argument("--max-boxes", type=int, default=100_000)
     p.add_argument("--out", default="benchmarks/results/certified/tube")
@@ -156,10 +165,24 @@ def main() -> None:
     ]
     for cell, path, w, m, rm in tqdm(jobs[::-1] if args.reverse else jobs, desc="tube certificates"):
         suffix = f"-m{m:g}" + ("" if args.sets == "boxes" else f"-{args.sets}") + ("" if rm is None else f"-r{rm:g}")
+        suffix += ("-reach" if args.reach_only_recurrence else "") + (
+            "" if args.image_slack is None else f"-slack{args.image_slack:g}"
+        )
         name = record_name(cell, w, args.goal_terminal).replace(".json", f"{suffix}.json")
         if (records_dir / name).is_file():
             continue
-        record = tube_record(path, w, m, args.goal_terminal, args.steps, args.max_boxes, args.sets, rm)
+        record = tube_record(
+            path,
+            w,
+            m,
+            args.goal_terminal,
+            args.steps,
+            args.max_boxes,
+            args.sets,
+            rm,
+            args.reach_only_recurrence,
+            args.image_slack,
+        )
         record.update(
             {k: cell[k] for k in ("task", "method", "seed", "preset", "iterations")},
             cell=path.name,

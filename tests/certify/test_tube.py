@@ -199,24 +199,40 @@ def test_pointbot_affine_tube_and_recurrence_against_brute_force():
     assert boxes.proven and cert.start.boxes < boxes.start.boxes / 3
     assert cert.start.steps <= boxes.start.steps  # the boxes' over-approximation arrives later, if anything
     assert not _pointbot_breaks(system, value, policy, lo, hi, 0.0, cert.start.steps)
-    # the recurrence: from states of G (the ball; the sphere's points included), every excursion
-    # outside G returns within the proven steps, V falling by 0.1 (goal-terminal), inside B
+    assert not _recurrence_breaks(system, value, policy, cert.recurrence.steps, margin=0.1)
+    # the recurrence without the decrease: the return to G only, settled on narrow boxes (image_slack)
+    zero = torch.zeros(4, dtype=torch.float64)
+    reach = reach_tube(
+        system, value, policy, zero, zero, steps=60, goal_terminal=True, max_boxes=100_000, sets="affine",
+        recurrence=goal_box, recurrence_decrease=False, image_slack=0.02,
+    )  # fmt: skip
+    assert reach.proven and reach.recurrence_decrease is False
+    assert any("nothing about V" in a for a in reach.assumptions)
+    assert not _recurrence_breaks(system, value, policy, reach.recurrence.steps, margin=None)
+
+
+def _recurrence_breaks(system, value, policy, steps, margin) -> bool:
+    """Brute force from states of G (the ball; points of its sphere included): whether an excursion
+    outside G lasts ``steps`` steps or more, leaves ``B``, or (``margin`` not None) has a step where
+    ``V`` falls by less than ``margin`` (goal-terminal)."""
     gen = torch.Generator().manual_seed(3)
     x = torch.randn(4000, 4, generator=gen, dtype=torch.float64)
     x = x / x.norm(dim=-1, keepdim=True) * torch.rand(4000, 1, generator=gen, dtype=torch.float64).pow(0.25)
     x[:1000] = x[:1000] / x[:1000].norm(dim=-1, keepdim=True)
     away = torch.zeros(4000, dtype=torch.long)  # steps since G was left
+    broken = False
     with torch.no_grad():
-        for _ in range(3 * cert.recurrence.steps):
+        for _ in range(3 * steps):
             nxt = system.step_points(x, policy(x), torch.zeros_like(x))
             inside = nxt.norm(dim=-1) <= 1
-            outside_now = x.norm(dim=-1) > 1
-            step_v = torch.where(inside, torch.zeros(4000, dtype=torch.float64), value(nxt)[..., 0])
-            assert not bool((outside_now & (step_v - value(x)[..., 0] + 0.1 > 0)).any())
-            assert not bool(((nxt < system.low) | (nxt > system.high)).any())
+            if margin is not None:
+                step_v = torch.where(inside, torch.zeros(4000, dtype=torch.float64), value(nxt)[..., 0])
+                broken |= bool(((x.norm(dim=-1) > 1) & (step_v - value(x)[..., 0] + margin > 0)).any())
+            broken |= bool(((nxt < system.low) | (nxt > system.high)).any())
             away = torch.where(inside, torch.zeros_like(away), away + 1)
-            assert int(away.max()) < cert.recurrence.steps
+            broken |= int(away.max()) >= steps
             x = nxt
+    return broken
 
 
 def test_affine_bounds_hold_on_simulated_trajectories():
@@ -280,5 +296,7 @@ def test_points_are_their_own_tubes_and_bad_input_is_named():
         reach_tube(system, value, policy, *START, sets="zonotopes")
     with pytest.raises(ValueError, match="affine"):
         reach_tube(system, value, policy, *START, sets="affine", merge="parent")
+    with pytest.raises(ValueError, match="recurrence_margin_weight"):
+        reach_tube(system, value, policy, *START, recurrence=GOAL_BOX, recurrence_margin_weight=-1.0)
     with pytest.raises(ValueError, match="recurrence_low"):
         reach_tube(system, value, policy, *START, recurrence=(torch.zeros(2), torch.zeros(2)))

@@ -32,7 +32,10 @@ decrease on ``S \\ G``, by the smaller margin, ``x+ in S ∪ G``, no unsafe stat
 a constraint. Proof: a leaf's states have their successors in its
 frontier box's successor, which is covered by the next step's leaves and ``G``; the last step has
 no leaf. ``S`` is a union of boxes, not a sublevel set of ``V``: the statement is about the states
-reachable from ``X0`` (and ``G``), not about ``{V <= rho}``.
+reachable from ``X0`` (and ``G``), not about ``{V <= rho}``. With ``recurrence_decrease=False`` the
+recurrence proves the return to ``G`` (inside ``B``, safe) and nothing about ``V`` after ``G``: the
+closed loop from ``X0`` reaches ``G`` with ``V`` falling, then stays in ``S ∪ G`` forever (practical
+stability, the level of ``G``), but ``S`` then satisfies the decrease only on the start tube's part.
 
 A clause broken at a point of ``X0`` (or of ``G``, for the recurrence), or at a later step of a
 tube of points without disturbance (then the boxes are the exact states), is a counterexample
@@ -122,6 +125,7 @@ class TubeCertificate:
         start_low, start_high (list of list of float): ``X0``, ``[M][D]`` boxes. disturbance (list of float): ``w_bar``.
         lam, margin_weight (float): the condition. goal_terminal (bool): its clause.
         recurrence_margin_weight (float or None): ``w_m`` of the recurrence tube (None: ``margin_weight``).
+        recurrence_decrease (bool): the recurrence tube asks the decrease.
         start (TubeCheck): the tube from ``X0``. recurrence (TubeCheck or None): the tube from ``G``.
         seconds (float): wall time. boxes (int): boxes bounded, both tubes.
         assumptions (list of str): what the proof assumes.
@@ -140,6 +144,7 @@ class TubeCertificate:
     boxes: int
     assumptions: list[str] = field(default_factory=list)
     recurrence_margin_weight: float | None = None
+    recurrence_decrease: bool = True
 
 
 _REASONS = (
@@ -430,6 +435,7 @@ def reach_tube(
     decrease: bool = True,
     recurrence: tuple[torch.Tensor, torch.Tensor] | None = None,
     recurrence_margin_weight: float | None = None,
+    recurrence_decrease: bool | None = None,
     start_cells: int = 1,
     sets: str = "boxes",
     merge: str = "none",
@@ -455,6 +461,9 @@ def reach_tube(
             recurrence tube starts from its states in ``G``. Default None (no statement after ``G``).
         recurrence_margin_weight (float, optional): ``w_m`` on the recurrence's excursions from
             ``G`` (near ``G`` a cost-to-go falls by less per step than far away). Default None: ``margin_weight``.
+        recurrence_decrease (bool, optional): ask the decrease on those excursions (False: they
+            must return to ``G`` inside ``B``, safe, and nothing is said of ``V`` after ``G``;
+            pair it with ``image_slack``, which keeps the returning boxes narrow). Default None: ``decrease``.
         start_cells (int): ``X0`` is cut into this many cells per coordinate. Default 1.
         sets (str): ``"boxes"`` or ``"affine"`` (:data:`SETS`, the module docstring). Default
             ``"boxes"``. ``"affine"`` needs a system with one successor (a true dynamics) and
@@ -484,10 +493,8 @@ def reach_tube(
         check_finite("reach_tube", "recurrence_margin_weight", recurrence_margin_weight, minimum=0)
     check_choice("reach_tube", "merge", merge, MERGES)
     check_choice("reach_tube", "sets", sets, SETS)
-    if sets == "affine" and (merge != "none" or image_slack is not None):
-        raise ValueError(
-            "reach_tube: sets='affine' keeps each box of starts apart: merge must be 'none', image_slack None"
-        )
+    if sets == "affine" and merge != "none":
+        raise ValueError("reach_tube: sets='affine' keeps each box of starts apart: merge must be 'none'")
     d = system.dim
     boxes_in = {"start": (start_low, start_high)}
     if recurrence is not None:
@@ -528,7 +535,11 @@ def reach_tube(
     if recurrence is not None and start.status == "proven":
         g_lo = torch.maximum(torch.as_tensor(recurrence[0], dtype=torch.float64), system.low)
         g_hi = torch.minimum(torch.as_tensor(recurrence[1], dtype=torch.float64), system.high)
-        rec_opts = opts if recurrence_margin_weight is None else {**opts, "margin_weight": recurrence_margin_weight}
+        rec_opts = dict(opts)
+        if recurrence_margin_weight is not None:
+            rec_opts["margin_weight"] = recurrence_margin_weight
+        if recurrence_decrease is not None:
+            rec_opts["decrease"] = recurrence_decrease
         rec = _tube(system, value, policy, g_lo[None], g_hi[None], steps=steps, from_goal=True, opts=rec_opts)
     proven = start.status == "proven" and (recurrence is None or (rec is not None and rec.status == "proven"))
     assumptions = [
@@ -541,6 +552,8 @@ def reach_tube(
         assumptions.append("G is the target: V(x+) counts 0 for a successor in G (the goal-terminal clause)")
     if recurrence is None:
         assumptions.append("nothing is stated after G is entered (no recurrence tube)")
+    elif recurrence_decrease is False:
+        assumptions.append("after G, only the return to G (inside B, safe) is proven, nothing about V")
     return TubeCertificate(
         proven=proven,
         start_low=s_lo.tolist(),
@@ -555,4 +568,5 @@ def reach_tube(
         boxes=start.boxes + (rec.boxes if rec is not None else 0),
         assumptions=assumptions,
         recurrence_margin_weight=None if recurrence_margin_weight is None else float(recurrence_margin_weight),
+        recurrence_decrease=decrease if recurrence_decrease is None else bool(recurrence_decrease),
     )
