@@ -99,6 +99,7 @@ def test_the_tube_certificate_of_a_run_and_its_counterexample_are_real(runs, cap
     assert "tube (w_bar 0, affine, witness checkpoint)" in capsys.readouterr().out
     section = json.loads((run / "certificate.json").read_text())["tube"]
     assert section["num_starts"] == 11 and section["sets"] == "affine" and section["margin_weight"] == 0.25
+    assert section["recurrence_decrease"] is True and section["image_slack"] is None
     assert section["start"]["status"] in ("proven", "refuted", "unknown"), section["start"]["status"]
     assert any("union of boxes" in a for a in section["assumptions"])
     assert section["starts_inside"] == (11 if section["start"]["status"] == "proven" else 0)
@@ -118,6 +119,10 @@ def test_the_tube_certificate_of_a_run_and_its_counterexample_are_real(runs, cap
                 nxt = step(x)
                 v_next = 0.0 if float(nxt.norm()) <= 1 else float(value(nxt[None]).reshape(()))
                 assert v_next - float(value(x[None]).reshape(())) + 0.25 > 0
+    reach = ["--no-recurrence-decrease", "--tube-image-slack", "0.02", "--no-figure"]
+    assert main([str(run), *SMALL, *tube, *reach]) == 0
+    section = json.loads((run / "certificate.json").read_text())["tube"]
+    assert section["recurrence_decrease"] is False and section["image_slack"] == 0.02
     assert main([str(runs[("salved", "pendulum")]), "--tube"]) == 2
     assert "--tube supports the Pointbot tasks only" in capsys.readouterr().err
     with pytest.raises(SystemExit) as stop:

@@ -91,6 +91,27 @@ def test_the_line_in_affine_sets_known_answers():
     assert bool(weak.start.disturbances.abs().max() <= 0.1) and torch.allclose(x, weak.start.state)
 
 
+def test_a_trajectory_back_in_the_goal_is_no_counterexample():
+    # x+ = x + clip(-x / 2): 1.5 -> 0.75 (in G at step 1); 6 -> 5 -> 4 -> 3 never; a point of a box
+    # that straddles G may have arrived before the step that breaks a clause: not a counterexample
+    from torchrl_salved.certify.tube import _arrived_before
+
+    _, policy = _line_loop(1.2)
+    z = torch.tensor([[1.5], [6.0]], dtype=torch.float64)
+    assert _arrived_before(_line(0.0, 10.0), policy, z, 3, 0).tolist() == [True, False]
+    assert _arrived_before(_line(0.0, 10.0), policy, z, 1, 0).tolist() == [False, False]  # step 0 only
+    # the recurrence's start lies in G: from step 1 on (0.5 -> 0.25, in G again at step 1)
+    one, two = (
+        torch.tensor([[0.5, 0.0, 0.0]]).double(),
+        torch.tensor([[0.5, 0.0, 0.0, 0.0]]).double(),
+    )  # (x_0, w_0, ...)
+    assert _arrived_before(_line(0.1, 10.0), policy, one, 1, 1).tolist() == [False]
+    assert _arrived_before(_line(0.1, 10.0), policy, two, 2, 1).tolist() == [True]
+    # a disturbance that pushes it out: 0.9 -> 0.45 + 0.6 (outside G at step 1, w_bar 0.6)
+    out = torch.tensor([[0.9, 0.6, 0.0, 0.0]]).double()
+    assert _arrived_before(_line(0.6, 10.0), policy, out, 2, 1).tolist() == [False]
+
+
 def _simulate_line(cert, c, w_bar, steps, num=3000, seed=0):
     """Starts in X0 and disturbance sequences (uniform, and constant at +-w_bar): whether any
     trajectory breaks the tube's statement (goal within ``steps``, the goal-terminal decrease, in B)."""

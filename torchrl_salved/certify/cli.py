@@ -197,7 +197,8 @@ def _tube_line(section: dict) -> str:
     if rec is None:
         return line + " (no recurrence tried)"
     if rec["status"] == "proven":
-        return line + f"; every excursion from the goal returns within {rec['steps']} steps"
+        how = "" if section["recurrence_decrease"] else " (V not asked)"
+        return line + f"; every excursion from the goal returns within {rec['steps']} steps{how}"
     return line + f"; from the goal {rec['status']}: {rec['reason']}"
 
 

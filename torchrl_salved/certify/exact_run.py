@@ -221,6 +221,8 @@ def tube_section(
     steps: int = 100,
     max_boxes: int = 200_000,
     recurrence_margin: float | None = None,
+    recurrence_decrease: bool = True,
+    image_slack: float | None = None,
     write: bool = True,
 ) -> dict:
     """The tube certificate of a run (:func:`~torchrl_salved.certify.tube.reach_tube`): the ``tube``
@@ -230,8 +232,8 @@ def tube_section(
     the run's witness on the true dynamics must reach ``G`` with ``V`` falling by ``margin_weight``
     per step, inside the demos' padded box, safe, for every ``|w_i| <= w_bar``; where that is
     proven, a recurrence tube from the box around ``G`` (``[-r, r]^4``, ``r`` the goal radius) asks
-    the same of every excursion from ``G`` (by ``recurrence_margin``, default ``margin_weight``).
-    Pointbot only (the goal's box is known there).
+    the same of every excursion from ``G`` (by ``recurrence_margin``, default ``margin_weight``; with
+    ``recurrence_decrease`` False only their return). Pointbot only (the goal's box is known there).
 
     Raises:
         RunRefused: for a run without a value or a task off Pointbot.
@@ -255,6 +257,8 @@ def tube_section(
         goal_terminal=goal_terminal,
         recurrence=(-goal, goal),
         recurrence_margin_weight=recurrence_margin,
+        recurrence_decrease=recurrence_decrease,
+        image_slack=image_slack,
         sets=sets,
         max_boxes=max_boxes,
     )
@@ -263,13 +267,16 @@ def tube_section(
         "statement": "from every start and every |w_i| <= w_bar_i, the witness on the true dynamics reaches G "
         f"within the start tube's steps, inside B, safe, with {'(0 if x+ in G else V(x+))' if goal_terminal else 'V(x+)'}"
         " - lam V(x) + margin_weight <= 0 at every step before; with the recurrence, every excursion from G "
-        "returns the same way (recurrence_margin_weight); see torchrl_salved.certify.tube",
+        "returns the same way (recurrence_margin_weight; with recurrence_decrease false: returns inside B, safe, "
+        "nothing said of V); see torchrl_salved.certify.tube",
         "num_starts": len(names),
         "starts_inside": len(names) if cert.start.status == "proven" else 0,
         "disturbance": cert.disturbance,
         "lam": cert.lam,
         "margin_weight": cert.margin_weight,
         "recurrence_margin_weight": cert.recurrence_margin_weight,
+        "recurrence_decrease": cert.recurrence_decrease,
+        "image_slack": image_slack,
         "goal_terminal": goal_terminal,
         "sets": sets,
         "start": _tube_check(cert.start),

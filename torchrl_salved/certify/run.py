@@ -211,6 +211,12 @@ class CertifyArgs:
     """Box budget of each tube (the starts', the recurrence's)."""
     recurrence_margin: float | None = None
     """w_m on the tube's excursions from the goal (none: --margin-weight)."""
+    recurrence_decrease: bool = True
+    """The tube's excursions from the goal must have V fall too (--no-recurrence-decrease: only their return to the
+    goal, inside the box and safe, is proven; nothing about V after the goal)."""
+    tube_image_slack: float | None = None
+    """Split a settled tube box while its successor's bound exceeds its linear part by this fraction of the box B
+    (none: only the clauses split; 0.02 keeps the boxes of a return without decrease narrow)."""
 
 
 @dataclass
@@ -370,6 +376,8 @@ def certify_run(
     tube_steps: int = CertifyArgs.tube_steps,
     tube_max_boxes: int = CertifyArgs.tube_max_boxes,
     recurrence_margin: float | None = CertifyArgs.recurrence_margin,
+    recurrence_decrease: bool = CertifyArgs.recurrence_decrease,
+    tube_image_slack: float | None = CertifyArgs.tube_image_slack,
     write: bool = True,
     lock: bool = True,
     device=None,
@@ -420,7 +428,10 @@ def certify_run(
         tube (bool): also the tube certificate (:func:`~torchrl_salved.certify.exact_run.tube_section`),
             the ``tube`` section (Pointbot); with ``disturbance``, ``lam``, ``margin_weight``,
             ``goal_terminal`` and ``pad`` as above. Default False.
-        tube_sets (str), tube_steps, tube_max_boxes (int), recurrence_margin (float, optional): its options.
+        tube_sets (str), tube_steps, tube_max_boxes (int), recurrence_margin (float, optional),
+            recurrence_decrease (bool), tube_image_slack (float, optional): its options
+            (:func:`~torchrl_salved.certify.tube.reach_tube`'s ``sets``, ``steps``, ``max_boxes``,
+            ``recurrence_margin_weight``, ``recurrence_decrease``, ``image_slack``).
         write (bool): write ``certificate.json``, the CSV row and the failing states. Default True.
         lock (bool): hold the run folder's lock while writing (refusing a folder in use). False
             only for a caller that holds it already (the training loop's ``certify_every``).
@@ -465,6 +476,7 @@ def certify_run(
             tube_steps=tube_steps,
             tube_max_boxes=tube_max_boxes,
             recurrence_margin=recurrence_margin,
+            tube_image_slack=tube_image_slack,
         )
     )
     t0 = time.perf_counter()
@@ -551,7 +563,12 @@ def certify_run(
             k: exact_options[k] for k in ("disturbance", "lam", "margin_weight", "pad", "goal_terminal", "write")
         }
         tube_options.update(
-            sets=tube_sets, steps=tube_steps, max_boxes=tube_max_boxes, recurrence_margin=recurrence_margin
+            sets=tube_sets,
+            steps=tube_steps,
+            max_boxes=tube_max_boxes,
+            recurrence_margin=recurrence_margin,
+            recurrence_decrease=recurrence_decrease,
+            image_slack=tube_image_slack,
         )
         tube_report = tube_section(models, **tube_options) if tube else None
         if figure and write and task.plot_states is None:
@@ -734,8 +751,9 @@ def check_certify_options(options: dict) -> None:
         check_choice(owner, "tube_sets", o.get("tube_sets", CertifyArgs.tube_sets), SETS)
         check_int(owner, "tube_steps", o.get("tube_steps", CertifyArgs.tube_steps))
         check_int(owner, "tube_max_boxes", o.get("tube_max_boxes", CertifyArgs.tube_max_boxes))
-        if o.get("recurrence_margin") is not None:
-            check_finite(owner, "recurrence_margin", o["recurrence_margin"], minimum=0)
+        for name in ("recurrence_margin", "tube_image_slack"):
+            if o.get(name) is not None:
+                check_finite(owner, name, o[name], minimum=0)
     except ValueError as err:
         raise RunRefused(str(err)) from None
 

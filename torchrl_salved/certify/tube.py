@@ -53,8 +53,10 @@ that widens the failing bound most; a settled box goes on to step ``t + 1`` with
 The statement is the same, with "a leaf" read as the set of ``x_t`` over the box's ``z``. Its proof:
 every ``(x_0, w_0, w_1, ...)`` lies in a frontier box at each step until its box lies in ``G``
 (boxes are only split, settled or dropped in ``G``), and a settled box's states satisfy the clauses.
-Every point of such a box is a real trajectory, so a broken clause is a counterexample at any
-step (``"refuted"``, with the start and the disturbance sequence). The cost: ``D`` coordinates per
+Every point of such a box is a real trajectory, so a clause broken there is a counterexample at
+any step (``"refuted"``, with the start and the disturbance sequence) unless that trajectory has been
+in ``G`` since it started (a box that straddles ``G`` holds trajectories that have arrived; such a
+point is split further, not reported). The cost: ``D`` coordinates per
 step with disturbance (the bound of step ``t`` costs ``t`` network bounds in ``D + (t + 1) D``
 inputs), so it suits the nominal loop (``D`` inputs only) and short or small disturbances.
 
@@ -281,6 +283,22 @@ def _point_broken(system, value, policy, z, lam, margin_weight, tol, goal_termin
     return v.broken, v.g_mid, v.state_lo
 
 
+def _arrived_before(system, policy, z, t: int, first: int) -> torch.Tensor:
+    """For points ``z`` ``[M, n]`` of ``(x_0, w_0, ..., w_t)``: whether the trajectory lies in ``G``
+    at some step ``first <= k < t`` (``[M]``): it arrived there, so what it does at step ``t`` is
+    past the statement (the start tube: ``first = 0``; the recurrence, whose ``x_0`` is in ``G``: 1)."""
+    d = system.dim
+    dw = (z.shape[1] - d) // (t + 1)
+    x = z[:, :d]
+    arrived = torch.zeros(z.shape[0], dtype=torch.bool, device=z.device)
+    for k in range(t):
+        if k >= first:
+            arrived |= system.goal(x, x)[0]
+        _, f_x = _one_step(system, None, policy, Bound.input(x, x))
+        x = f_x.mid + z[:, d + k * dw : d + (k + 1) * dw] if dw else f_x.mid  # the exact state
+    return arrived
+
+
 def _with_disturbance(system, lo, hi):
     """Boxes ``[N, n]`` -> ``[N, n + D]``: this step's disturbance ``[-w_bar, w_bar]`` appended (box
     mode: ``(x, w)``; affine: ``(x_0, w_0, ..., w_t)``); unchanged when ``w_bar = 0``."""
@@ -366,6 +384,8 @@ def _tube(system, value, policy, lo, hi, *, steps, from_goal, opts) -> TubeCheck
                 bad = broken.any(-1) & unsettled[open_]
                 if affine and from_goal:  # a trajectory of the recurrence starts in G
                     bad = bad & system.goal(z[:, :d], z[:, :d])[0]
+                if affine and t > 0 and bool(bad.any()):  # and has not been back in G since
+                    bad = bad & ~_arrived_before(system, policy, z, t, 1 if from_goal else 0)
                 if bool(bad.any()):
                     i = int(bad.nonzero()[0, 0])
                     j = int(broken[i].nonzero()[0, 0])
