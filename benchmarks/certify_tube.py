@@ -61,6 +61,7 @@ def tube_record(
     recurrence_margin: float | None = None,
     reach_only_recurrence: bool = False,
     image_slack: float | None = None,
+    recurrence: bool = True,
 ) -> dict:
     """The tube certificate of the run in ``path`` at ``w_bar = w`` and ``w_m = margin``."""
     models = load_run_models(path)
@@ -80,7 +81,7 @@ def tube_record(
         image_slack=image_slack,
     )
     t0 = time.perf_counter()
-    cert = reach_tube(system, value64, policy64, starts, starts, recurrence=goal_box, **options)
+    cert = reach_tube(system, value64, policy64, starts, starts, recurrence=goal_box if recurrence else None, **options)
     return {
         "proven": cert.proven,
         "start": _check(cert.start),
@@ -146,6 +147,7 @@ def main() -> None:
     )
     p.add_argument("--reach-only-recurrence", action="store_true", help="the recurrence asks no decrease")
     p.add_argument("--image-slack", type=float, default=None, help="reach_tube's image_slack")
+    p.add_argument("--no-recurrence", action="store_true", help="the start tubes only")
     p.add_argument("--steps", type=int, default=100)
     p.add_argument("--max-boxes", type=int, default=100_000)
     p.add_argument("--out", default="benchmarks/results/certified/tube")
@@ -168,6 +170,7 @@ def main() -> None:
         suffix += ("-reach" if args.reach_only_recurrence else "") + (
             "" if args.image_slack is None else f"-slack{args.image_slack:g}"
         )
+        suffix += "-norec" if args.no_recurrence else ""
         name = record_name(cell, w, args.goal_terminal).replace(".json", f"{suffix}.json")
         if (records_dir / name).is_file():
             continue
@@ -182,6 +185,7 @@ def main() -> None:
             rm,
             args.reach_only_recurrence,
             args.image_slack,
+            not args.no_recurrence,
         )
         record.update(
             {k: cell[k] for k in ("task", "method", "seed", "preset", "iterations")},
