@@ -53,6 +53,14 @@ def record_name(cell: dict, w: float, goal_terminal: bool = False) -> str:
     return f"{cell['task']}-{method}-s{cell['seed']}-w{w:g}{'-gt' if goal_terminal else ''}.json"
 
 
+def records_folder(out: Path) -> tuple[Path, str]:
+    """``out/records`` (created) and the short commit the records are written at."""
+    records_dir = out / "records"
+    records_dir.mkdir(parents=True, exist_ok=True)
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
+    return records_dir, commit
+
+
 def _machine() -> str:
     try:
         out = subprocess.run(["lscpu"], capture_output=True, text=True, check=False).stdout
@@ -80,9 +88,7 @@ def main() -> None:
     args = p.parse_args()
     torch.set_num_threads(1)
     out = Path(args.out)
-    records_dir = out / "records"
-    records_dir.mkdir(parents=True, exist_ok=True)
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
+    records_dir, commit = records_folder(out)
     jobs = [
         (cell, path, w)
         for cell, path in finished_cells(Path(args.cache), args.tasks, args.methods, args.seeds)

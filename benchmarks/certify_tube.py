@@ -22,12 +22,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
 import time
 from pathlib import Path
 
 import torch
-from certify_exact import _machine, finished_cells, record_name  # beside this script
+from certify_exact import _machine, finished_cells, record_name, records_folder  # beside this script
 from tqdm import tqdm
 
 from torchrl_salved.certify import load_run_models, system_for_task
@@ -155,9 +154,7 @@ def main() -> None:
     args = p.parse_args()
     torch.set_num_threads(1)
     out = Path(args.out)
-    records_dir = out / "records"
-    records_dir.mkdir(parents=True, exist_ok=True)
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
+    records_dir, commit = records_folder(out)
     jobs = [
         (cell, path, w, m, rm)
         for cell, path in finished_cells(Path(args.cache), args.tasks, args.methods, args.seeds)

@@ -267,7 +267,7 @@ def test_affine_bounds_hold_on_simulated_trajectories():
     t, n = 3, 4 + 4 * 4
     centre = torch.cat([torch.randn(64, 4, generator=gen, dtype=torch.float64) * 1.5, torch.zeros(64, 16).double()], 1)
     rad = torch.cat([torch.rand(64, 4, generator=gen).double() * 0.2, torch.full((64, 16), 0.05).double()], 1)
-    x_t, v_x, x_next, v_next = _trajectory_bounds(system, value, policy, centre - rad, centre + rad, t)
+    x_t, v_x, x_next, v_next, _ = _trajectory_bounds(system, value, policy, centre - rad, centre + rad, t)
     u = torch.rand(64, 2000, n, generator=gen, dtype=torch.float64) * 2 - 1
     u[:, :16] = u[:, :16].sign()
     z = centre[:, None] + rad[:, None] * u

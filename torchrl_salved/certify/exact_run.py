@@ -139,8 +139,6 @@ def exact_section(
     Raises:
         RunRefused: for a run without a value or a task without built-in true dynamics.
     """
-    if models.value is None:
-        raise RunRefused(f"certify_run: method {models.method!r} learns no value function; nothing to prove")
     task = models.config.env.task
     system, policy, source = _witness_and_system(models, disturbance, pad, write, "--exact")
     value64 = float64_copy(models.value)
@@ -192,7 +190,10 @@ def _tube_check(check) -> dict | None:
 
 
 def _witness_and_system(models, disturbance, pad, write: bool, flag: str):
-    """The run's true-dynamics system and witness (a distilled one saved with ``write``)."""
+    """The run's true-dynamics system and witness (a distilled one saved with ``write``); refused for
+    a run without a value (nothing to prove) or a task without built-in true dynamics."""
+    if models.value is None:
+        raise RunRefused(f"certify_run: method {models.method!r} learns no value function; nothing to prove")
     task = models.config.env.task
     try:
         system = system_for_task(task, demo_states(models).cpu(), pad=pad, disturbance=disturbance)
@@ -238,8 +239,6 @@ def tube_section(
     Raises:
         RunRefused: for a run without a value or a task off Pointbot.
     """
-    if models.value is None:
-        raise RunRefused(f"certify_run: method {models.method!r} learns no value function; nothing to prove")
     if models.layout is None:
         raise RunRefused(f"certify_run: --tube supports the Pointbot tasks only, not {models.config.env.task!r}")
     system, policy, source = _witness_and_system(models, disturbance, pad, write, "--tube")

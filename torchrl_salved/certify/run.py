@@ -559,18 +559,23 @@ def certify_run(
         exact_report = exact_section(models, **exact_options)[0] if exact else None
         model_options = {k: v for k, v in exact_options.items() if k not in ("disturbance", "write")}
         model_report = model_section(models, mode=model_mode, beta=model_beta, **model_options) if exact_model else None
-        tube_options = {
-            k: exact_options[k] for k in ("disturbance", "lam", "margin_weight", "pad", "goal_terminal", "write")
-        }
-        tube_options.update(
-            sets=tube_sets,
-            steps=tube_steps,
-            max_boxes=tube_max_boxes,
-            recurrence_margin=recurrence_margin,
-            recurrence_decrease=recurrence_decrease,
-            image_slack=tube_image_slack,
-        )
-        tube_report = tube_section(models, **tube_options) if tube else None
+        tube_report = None
+        if tube:
+            tube_report = tube_section(
+                models,
+                disturbance=disturbance,
+                lam=lam,
+                margin_weight=margin_weight,
+                pad=pad,
+                goal_terminal=goal_terminal,
+                write=write,
+                sets=tube_sets,
+                steps=tube_steps,
+                max_boxes=tube_max_boxes,
+                recurrence_margin=recurrence_margin,
+                recurrence_decrease=recurrence_decrease,
+                image_slack=tube_image_slack,
+            )
         if figure and write and task.plot_states is None:
             notes.append(f"figure skipped: task {task.name!r} has no plot_states (the states of its plot plane)")
         elif figure and write:

@@ -179,23 +179,29 @@ def _one_step(system: System, value: nn.Module, policy: nn.Module | None, x: Bou
     return v_x, f_x
 
 
-def _trajectory_bounds(system: System, value: nn.Module, policy: nn.Module, lo, hi, t: int, x_t: Bound | None = None):
+def _trajectory_bounds(
+    system: System, value: nn.Module, policy: nn.Module, lo, hi, t: int, carried: Bound | None = None
+):
     """Bounds over boxes ``[N, D + (t + 1) D_w]`` of ``z = (x_0, w_0, ..., w_t)`` (``D_w = D``, or 0
     without disturbance): ``x_t`` ``[N, D]``, ``V(x_t)`` ``[N]``, ``x_{t+1}`` ``[N, D]`` and
-    ``V(x_{t+1})`` ``[N]``, each a :class:`Bound` in the whole ``z`` (the correlations kept). ``x_t``,
-    if given, is ``x_t``'s bound over these boxes (carried from the step before)."""
+    ``V(x_{t+1})`` ``[N]``, each a :class:`Bound` in the whole ``z`` (the correlations kept), and
+    ``(x_{t+1}, V(x_{t+1}))`` ``[N, D + 1]``, what the next step carries. ``carried``, if given, is
+    ``(x_t, V(x_t))`` over these boxes, carried from the step before (not bounded again)."""
     d = system.dim
     dw = (lo.shape[1] - d) // (t + 1)
     z = Bound.input(lo, hi)
-    if x_t is None:
+    if carried is None:
         x_t = z[:, :d]
         for k in range(t):
             _, f_x = _one_step(system, None, policy, x_t)
             x_t = f_x + z[:, d + k * dw : d + (k + 1) * dw] if dw else f_x
-    v_x, f_x = _one_step(system, value, policy, x_t)
+        v_x, f_x = _one_step(system, value, policy, x_t)
+    else:
+        x_t, v_x = carried[:, :d], carried[:, d]
+        _, f_x = _one_step(system, None, policy, x_t)
     x_next = f_x + z[:, d + t * dw :] if dw else f_x
     v_next, _ = _one_step(system, value, None, x_next)
-    return x_t, v_x, x_next, v_next
+    return x_t, v_x, x_next, v_next, Bound.cat([x_next, v_next.unsqueeze(1)])
 
 
 class _TubeVerdict(NamedTuple):
@@ -209,27 +215,27 @@ class _TubeVerdict(NamedTuple):
     excess: torch.Tensor  # [N] the successor's width beyond its linear part, per unit of B
     image_score: torch.Tensor  # [N, n] what to split along to narrow the successor
     state_lo: torch.Tensor  # [N, D] the state's box (for points: the state)
-    x_next: Bound | None  # sets="affine": x_{t+1} as a function of z, [N, D]
+    carry: Bound | None  # sets="affine": (x_{t+1}, V(x_{t+1})) as functions of z, [N, D + 1]
 
 
 def _verdict(
-    system, value, policy, lo, hi, lam, margin_weight, tol, goal_terminal, decrease, from_goal, t=None, x_t=None
+    system, value, policy, lo, hi, lam, margin_weight, tol, goal_terminal, decrease, from_goal, t=None, carried=None
 ) -> _TubeVerdict:
     """The tube's clauses on boxes ``[N, 2D]`` of ``(x, w)`` (``[N, D]`` without disturbance), or,
     for ``t`` an int, on boxes of ``(x_0, w_0, ..., w_t)`` (the state ``x_t``, :func:`_trajectory_bounds`,
-    ``x_t`` its bound if carried).
+    ``carried`` the bounds of ``(x_t, V(x_t))`` if the step before computed them).
 
     ``from_goal``: step 0 of the recurrence, where a box holds start states only inside ``G``:
     nothing arrives, boxes outside ``G`` hold no start (``arrived``: dropped), the decrease is not asked."""
     d = system.dim
     low, high = system.low.to(lo), system.high.to(lo)
-    carried = None
+    carry = None
     if t is None:
         x_lo, x_hi = lo[:, :d], hi[:, :d]
         v_x, x_next, v_next = closed_loop_bounds(system, value, policy, lo, hi)
     else:
-        x_t, v_x, carried, v_next = _trajectory_bounds(system, value, policy, lo, hi, t, x_t)
-        x_lo, x_hi, x_next, v_next = x_t.lo, x_t.hi, carried.unsqueeze(1), v_next.unsqueeze(1)
+        x_t, v_x, x_next, v_next, carry = _trajectory_bounds(system, value, policy, lo, hi, t, carried)
+        x_lo, x_hi, x_next, v_next = x_t.lo, x_t.hi, x_next.unsqueeze(1), v_next.unsqueeze(1)
     n, k = x_next.shape[0], x_next.shape[1]
     g = v_next - v_x.unsqueeze(1) * lam + margin_weight  # [N, K]
     g_hi, g_lo, g_mid = g.hi, g.lo, g.mid
@@ -273,7 +279,7 @@ def _verdict(
     excess = ((nhi - nlo - linear) / (high - low)).amax(-1).amax(-1)  # [N]
     image_score = rad * x_next.jr.sum(-1).amax(-1)  # [N, n]
     return _TubeVerdict(
-        arrived, settled, broken, g_mid.amax(-1), score, nlo.amin(1), nhi.amax(1), excess, image_score, x_lo, carried
+        arrived, settled, broken, g_mid.amax(-1), score, nlo.amin(1), nhi.amax(1), excess, image_score, x_lo, carry
     )
 
 
@@ -325,7 +331,7 @@ def _tube(system, value, policy, lo, hi, *, steps, from_goal, opts) -> TubeCheck
     disturbed = bool((system.disturbance > 0).any())
     scale = (system.high - system.low).to(lo)
     w_scale = 2 * system.disturbance.to(lo)
-    frontier = (*_with_disturbance(system, lo, hi), None)  # boxes, and (affine) x_t's bound over them
+    frontier = (*_with_disturbance(system, lo, hi), None)  # boxes, and (affine) (x_t, V(x_t))'s bounds over them
     boxes = 0
     sizes, leaf_counts = [], []
     check = dict(
@@ -356,7 +362,7 @@ def _tube(system, value, policy, lo, hi, *, steps, from_goal, opts) -> TubeCheck
                 stack.append((b_lo[:s], b_hi[:s], b_par[:s], _rows(b_x, slice(None, s))))
                 continue
             boxes += b_lo.shape[0]
-            v = _verdict(system, value, policy, b_lo, b_hi, **check, **step, x_t=b_x)
+            v = _verdict(system, value, policy, b_lo, b_hi, **check, **step, carried=b_x)
             arrived = v.arrived
             if affine and from_goal and not first:  # a box of z whose x_0 lies outside G holds no start
                 arrived = arrived | system.goal(b_lo[:, :d], b_hi[:, :d])[1]
@@ -369,7 +375,7 @@ def _tube(system, value, policy, lo, hi, *, steps, from_goal, opts) -> TubeCheck
             next_hi.append(b_hi[leaf] if affine else v.next_hi[leaf])
             next_parent.append(b_par[leaf])
             if affine:
-                next_x.append(v.x_next[leaf])
+                next_x.append(v.carry[leaf])
             unsettled = ~v.settled & ~arrived
             open_ = unsettled | loose
             if not bool(open_.any()):
@@ -415,7 +421,7 @@ def _tube(system, value, policy, lo, hi, *, steps, from_goal, opts) -> TubeCheck
             return TubeCheck("proven", t, boxes, sizes, leaf_counts)
         if t == steps:
             reason = f"{n_lo.shape[0]} boxes have not reached G within {steps} steps"
-            state = _cat_rows(next_x).mid[0] if affine else (n_lo[0] + n_hi[0]) / 2
+            state = _cat_rows(next_x).mid[0, :d] if affine else (n_lo[0] + n_hi[0]) / 2
             return TubeCheck("unknown", t, boxes, sizes, leaf_counts, reason, state)
         if opts["merge"] == "parent":
             m = frontier[0].shape[0]
@@ -429,7 +435,7 @@ def _tube(system, value, policy, lo, hi, *, steps, from_goal, opts) -> TubeCheck
             keep = torch.isfinite(h_lo).all(-1)
             n_lo, n_hi = h_lo[keep], h_hi[keep]
         x_next = None
-        if affine:  # x_{t+1}'s bound, carried: a function of the same z, constant in w_{t+1}
+        if affine:  # (x_{t+1}, V(x_{t+1}))'s bounds, carried: functions of the same z, constant in w_{t+1}
             x_next = _cat_rows(next_x)
             n_lo, n_hi = _with_disturbance(system, n_lo, n_hi)
             if disturbed:
