@@ -299,6 +299,20 @@ def test_no_control_is_refuted_at_a_start():
     assert float(value(nxt[None])[0, 0] - value(x[None])[0, 0]) + 1 > 0  # it breaks the decrease
 
 
+@pytest.mark.parametrize("sets, total", [("boxes", 15), ("affine", 17)])
+def test_the_box_budget_counts_settled_boxes(sets, total):
+    # [5.5, 6.5] settles without a split at steps 0-3 (one box each) and is split at step 4 (15
+    # boxes to prove in all; 17 in affine sets): every bounded box counts, so a budget of 2 stops at step 2
+    value, policy = _line_loop(1.2)
+    opts = dict(steps=6, goal_terminal=True, sets=sets)
+    full = reach_tube(_line(0.0, 10.0), value, policy, *START, max_boxes=10**6, **opts)
+    assert full.proven and full.start.boxes == total
+    for budget, step in ((1, 1), (2, 2), (4, 4)):
+        cut = reach_tube(_line(0.0, 10.0), value, policy, *START, max_boxes=budget, **opts)
+        assert cut.start.status == "unknown" and cut.start.steps == step and cut.start.boxes == budget
+        assert "budget" in cut.start.reason
+
+
 def test_points_are_their_own_tubes_and_bad_input_is_named():
     value, policy = _line_loop(1.2)
     pts = torch.tensor([[3.0], [6.0]])

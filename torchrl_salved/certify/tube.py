@@ -361,6 +361,10 @@ def _tube(system, value, policy, lo, hi, *, steps, from_goal, opts) -> TubeCheck
                 stack.append((b_lo[s:], b_hi[s:], b_par[s:], _rows(b_x, slice(s, None))))
                 stack.append((b_lo[:s], b_hi[:s], b_par[:s], _rows(b_x, slice(None, s))))
                 continue
+            if boxes >= opts["max_boxes"]:  # the budget counts every bounded box, settled or split
+                left = b_lo.shape[0] + sum(int(item[0].shape[0]) for item in stack)
+                reason = f"step {t}: the box budget was spent with {left} boxes of this step left to bound"
+                return TubeCheck("unknown", t, boxes, sizes, leaf_counts, reason)
             boxes += b_lo.shape[0]
             v = _verdict(system, value, policy, b_lo, b_hi, **check, **step, carried=b_x)
             arrived = v.arrived
@@ -500,7 +504,10 @@ def reach_tube(
         image_slack (float, optional): a settled box is split further while its successor's
             bound exceeds its linear part by more than this fraction of ``B``'s width (in some
             coordinate): tighter next boxes, more of them. Default None (only the clauses split).
-        max_boxes (int): budget of bounded boxes per tube. batch_size (int): boxes bounded together.
+        max_boxes (int): budget of bounded boxes per tube, over all its steps (settled boxes count:
+            each step bounds its frontier again); once spent, the tube is ``"unknown"`` (a batch
+            under way is finished, so at most ``batch_size - 1`` more). batch_size (int): boxes
+            bounded together.
         min_width (float): a box narrower than this fraction of ``B`` in every coordinate is not split.
         tolerance (float): the slack the decrease must hold with.
 
