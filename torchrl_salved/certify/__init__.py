@@ -17,12 +17,8 @@ from torchrl_salved.certify.model_system import MODEL_MODES, model_system
 from torchrl_salved.certify.quadratic import QuadraticValue, discrete_lyapunov, saturation_level
 from torchrl_salved.certify.region import region_from_states, sample_states, task_region
 from torchrl_salved.certify.report import Certificate, ClosedLoopCheck, format_table
-from torchrl_salved.certify.run import (
-    RunCertificate,
-    RunModels,
-    certify_run,
-    load_run_models,
-)
+from torchrl_salved.certify.run import RunCertificate, certify_run
+from torchrl_salved.certify.run_models import RunModels, load_run_models
 from torchrl_salved.certify.systems import System, pendulum_system, pointbot_system, system_for_task
 from torchrl_salved.certify.tube import TubeCertificate, TubeCheck, reach_tube
 

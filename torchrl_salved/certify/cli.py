@@ -14,14 +14,8 @@ from pathlib import Path
 import torch
 
 from torchrl_salved.certify.report import format_table
-from torchrl_salved.certify.run import (
-    REPORT,
-    TABLE,
-    CertifyArgs,
-    certify_run,
-    check_certify_options,
-    check_run_folder,
-)
+from torchrl_salved.certify.run import REPORT, TABLE, certify_run, check_run_folder
+from torchrl_salved.certify.run_options import CertifyArgs, check_certify_options
 from torchrl_salved.cli_args import ArgumentParser, add_fields, read_fields
 from torchrl_salved.config import RunRefused
 from torchrl_salved.run_dir import RunFolder
