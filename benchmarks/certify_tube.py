@@ -30,7 +30,7 @@ from certify_exact import _machine, finished_cells, record_name, records_folder 
 from tqdm import tqdm
 
 from torchrl_salved.certify import load_run_models, system_for_task
-from torchrl_salved.certify.exact_run import _starts, demo_states, float64_copy, run_witness
+from torchrl_salved.certify.exact_run import _starts, demo_states, float64_copy, refit_run_witness, run_witness
 from torchrl_salved.certify.tube import reach_tube
 
 
@@ -61,6 +61,9 @@ def tube_record(
     reach_only_recurrence: bool = False,
     image_slack: float | None = None,
     recurrence: bool = True,
+    recurrence_only: bool = False,
+    refit_steps: int = 0,
+    refit_clearance: float = 2.0,
 ) -> dict:
     """The tube certificate of the run in ``path`` at ``w_bar = w`` and ``w_m = margin``."""
     models = load_run_models(path)
@@ -68,6 +71,8 @@ def tube_record(
     policy, source = run_witness(models)
     value64, policy64 = float64_copy(models.value), float64_copy(policy)
     starts, _ = _starts(models, system)
+    if recurrence_only:  # the goal's centre: a start tube proven at step 0, so the recurrence is tried
+        starts = torch.zeros(1, system.dim, dtype=torch.float64)
     goal_box = (-torch.ones(system.dim, dtype=torch.float64), torch.ones(system.dim, dtype=torch.float64))
     options = dict(
         steps=steps,
@@ -81,6 +86,18 @@ def tube_record(
     )
     t0 = time.perf_counter()
     cert = reach_tube(system, value64, policy64, starts, starts, recurrence=goal_box if recurrence else None, **options)
+    refit = None
+    if refit_steps and cert.start.status == "refuted":  # as salved-certify --tube-refit-steps
+        clause = {k: options[k] for k in ("margin_weight", "goal_terminal")}
+        tube = {k: options[k] for k in ("steps", "max_boxes", "sets", "image_slack")}
+        result = refit_run_witness(models, system, policy, starts, refit_steps, refit_clearance, tube, clause)
+        refit = {"proven": result.proven, "steps": result.steps, "seconds": result.seconds, "checks": result.checks}
+        if result.proven:
+            source = f"{source}, refit on its closed loop"
+            policy64 = float64_copy(result.policy)
+            cert = reach_tube(
+                system, value64, policy64, starts, starts, recurrence=goal_box if recurrence else None, **options
+            )
     return {
         "proven": cert.proven,
         "start": _check(cert.start),
@@ -90,12 +107,15 @@ def tube_record(
         "margin_weight": margin,
         "recurrence_margin_weight": recurrence_margin,
         "recurrence_decrease": not reach_only_recurrence,
+        "recurrence_only": recurrence_only,
         "image_slack": image_slack,
         "sets": sets,
         "goal_terminal": goal_terminal,
         "steps": steps,
         "max_boxes": max_boxes,
         "witness": source,
+        "refit": refit,
+        "refit_clearance": refit_clearance if refit_steps else None,
         "assumptions": cert.assumptions,
         "seconds": time.perf_counter() - t0,
     }
@@ -109,19 +129,22 @@ def write_report(records_dir: Path, path: Path) -> None:
         "Written by `benchmarks/certify_tube.py` (its docstring states what is proven). `start`: the tube",
         "from the starts (points: the nominal start and the demos' first states); `recurrence`: the tube",
         "from `G`, tried where the start tube is proven. `steps`: the step reached; `leaves`: the most",
-        "settled boxes of one step.",
+        "settled boxes of one step; `refit`: the witness refit through its closed loop (where the start tube was",
+        "refuted and `--refit-steps` was given): whether a refit witness's start tube was proven, at which step.",
         "",
-        "| task | method | seed | w_bar | w_m | sets | start | steps | leaves | boxes | recurrence (w_m) | s | why not |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| task | method | seed | w_bar | w_m | sets | refit | start | steps | leaves | boxes | recurrence (w_m) | s | why not |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         s, rec = r["start"], r["recurrence"]
         why = (s["reason"] or "") if s["status"] != "proven" else (rec["reason"] or "" if rec else "")
         rec_m = r.get("recurrence_margin_weight")
         rec_m = r["margin_weight"] if rec_m is None else rec_m
+        refit = r.get("refit")
+        refit = "-" if refit is None else f"{'proven' if refit['proven'] else 'no'} at {refit['steps']}"
         lines.append(
             f"| {r['task']} | `{r['method'][:60]}` | {r['seed']} | {r['disturbance']:g} | {r['margin_weight']:g} | "
-            f"{r.get('sets', 'boxes')} | {s['status']} | {s['steps']} | {s['most_leaves']} | {s['boxes']} | "
+            f"{r.get('sets', 'boxes')} | {refit} | {s['status']} | {s['steps']} | {s['most_leaves']} | {s['boxes']} | "
             f"{(rec['status'] + (f' ({rec_m:g})' if r.get('recurrence_decrease', True) else ' (reach)')) if rec else '-'} | "
             f"{r['seconds']:.0f} | {why[:140]} |"
         )
@@ -147,6 +170,13 @@ def main() -> None:
     p.add_argument("--reach-only-recurrence", action="store_true", help="the recurrence asks no decrease")
     p.add_argument("--image-slack", type=float, default=None, help="reach_tube's image_slack")
     p.add_argument("--no-recurrence", action="store_true", help="the start tubes only")
+    p.add_argument(
+        "--recurrence-only",
+        action="store_true",
+        help="the recurrence alone, whatever the start tube would say (the start is G's centre)",
+    )
+    p.add_argument("--refit-steps", type=int, default=0, help="refit a refuted witness (salved-certify's flag)")
+    p.add_argument("--refit-clearance", type=float, default=2.0)
     p.add_argument("--steps", type=int, default=100)
     p.add_argument("--max-boxes", type=int, default=100_000)
     p.add_argument("--out", default="benchmarks/results/certified/tube")
@@ -168,6 +198,8 @@ def main() -> None:
             "" if args.image_slack is None else f"-slack{args.image_slack:g}"
         )
         suffix += "-norec" if args.no_recurrence else ""
+        suffix += "-reconly" if args.recurrence_only else ""
+        suffix += f"-refit{args.refit_steps}-c{args.refit_clearance:g}" if args.refit_steps else ""
         name = record_name(cell, w, args.goal_terminal).replace(".json", f"{suffix}.json")
         if (records_dir / name).is_file():
             continue
@@ -183,6 +215,9 @@ def main() -> None:
             args.reach_only_recurrence,
             args.image_slack,
             not args.no_recurrence,
+            args.recurrence_only,
+            args.refit_steps,
+            args.refit_clearance,
         )
         record.update(
             {k: cell[k] for k in ("task", "method", "seed", "preset", "iterations")},

@@ -9,7 +9,7 @@ import torch
 
 from torchrl_salved.certify import load_certified
 from torchrl_salved.certify.cli import main
-from torchrl_salved.certify.exact_run import WITNESS_FILE
+from torchrl_salved.certify.exact_run import TUBE_WITNESS_FILE, WITNESS_FILE
 from torchrl_salved.config import RunRefused, get_preset
 
 EXACT = ["--exact", "--exact-levels", "2", "--exact-max-boxes", "20000"]
@@ -123,6 +123,19 @@ def test_the_tube_certificate_of_a_run_and_its_counterexample_are_real(runs, cap
     assert main([str(run), *SMALL, *tube, *reach]) == 0
     section = json.loads((run / "certificate.json").read_text())["tube"]
     assert section["recurrence_decrease"] is False and section["image_slack"] == 0.02
+    assert section["refit"] is None  # not asked
+    refuted = section["start"]["status"] == "refuted"
+    assert main([str(run), *SMALL, *tube, *reach, "--tube-refit-steps", "40"]) == 0
+    section = json.loads((run / "certificate.json").read_text())["tube"]
+    refit = section["refit"]
+    assert (refit is not None) == refuted  # a refit only where the start tube is refuted
+    if refit is not None:
+        assert len(refit["checks"]) == refit["steps"] // 25 + (refit["steps"] % 25 > 0)
+        assert refit["proven"] == (section["witness"] == "checkpoint, refit on its closed loop")
+        assert refit["proven"] == (run / TUBE_WITNESS_FILE).is_file()
+        assert refit["proven"] == (section["start"]["status"] == "proven")
+    assert main([str(run), "--tube", "--tube-refit-steps", "-1"]) == 2
+    assert "tube_refit_steps" in capsys.readouterr().err
     assert main([str(runs[("salved", "pendulum")]), "--tube"]) == 2
     assert "--tube supports the Pointbot tasks only" in capsys.readouterr().err
     with pytest.raises(SystemExit) as stop:

@@ -181,9 +181,11 @@ def _exact_line(section: dict, what: str = "exact") -> str:
 def _tube_line(section: dict) -> str:
     """One line of the tube certificate, for the terminal."""
     what = f"  tube (w_bar {max(section['disturbance']):g}, {section['sets']}, witness {section['witness']})"
-    start, rec = section["start"], section["recurrence"]
+    start, rec, refit = section["start"], section["recurrence"], section.get("refit")
+    if refit is not None and not refit["proven"]:
+        what += f" (refit for {refit['steps']} steps: no start tube proven)"
     if start["status"] != "proven":
-        return f"  {what}: from the {section['num_starts']} starts {start['status']}: {start['reason']}"
+        return f"{what}: from the {section['num_starts']} starts {start['status']}: {start['reason']}"
     line = (
         f"{what}: all {section['num_starts']} starts reach the goal within {start['steps']} steps, V falling by "
         f"{section['margin_weight']:g} per step"

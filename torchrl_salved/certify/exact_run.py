@@ -25,6 +25,7 @@ from torchrl_salved.certify.exact import ExactCertificate, exact_level
 from torchrl_salved.certify.model_system import model_system
 from torchrl_salved.certify.systems import System, system_for_task
 from torchrl_salved.certify.tube import reach_tube
+from torchrl_salved.certify.witness_refit import refit_witness
 from torchrl_salved.config import RunRefused
 from torchrl_salved.data.buffer import DEMO_KEY
 from torchrl_salved.envs.pointbot import GOAL_RADIUS, START_STATES, resolve_layout
@@ -33,11 +34,13 @@ from torchrl_salved.run_dir import atomic_write
 from torchrl_salved.seeds import stream_seed
 
 __all__ = [
+    "TUBE_WITNESS_FILE",
     "WITNESS_FILE",
     "demo_states",
     "exact_section",
     "float64_copy",
     "model_section",
+    "refit_run_witness",
     "run_witness",
     "tube_section",
 ]
@@ -46,6 +49,10 @@ WITNESS_FILE = "certificate_witness.pt"
 """The witness distilled at certification time, for runs whose checkpoint has none."""
 WITNESS_SEED_OFFSET = 7_919
 """Seed of that distillation: the run's seed plus this."""
+TUBE_WITNESS_FILE = "certificate_tube_witness.pt"
+"""The witness the tube certificate is about when it was refit (``salved-certify --tube-refit-steps``)."""
+REFIT_SEED_OFFSET = 7_927
+"""Seed of the refit's anchor batches and disturbance draws: the run's seed plus this."""
 
 
 def run_witness(models, *, device=None) -> tuple[WitnessPolicy, str]:
@@ -201,13 +208,18 @@ def _witness_and_system(models, disturbance, pad, write: bool, flag: str):
         raise RunRefused(f"certify_run: {flag}: {err}") from None
     policy, source = run_witness(models)
     if write and source != "checkpoint":
-        payload = {
-            "state_dict": policy.state_dict(),
-            "hidden": models.config.witness.hidden,
-            "depth": models.config.witness.depth,
-        }
-        atomic_write(Path(models.run_dir) / WITNESS_FILE, lambda path: torch.save(payload, path))
+        _save_witness(models, policy, WITNESS_FILE)
     return system, policy, source
+
+
+def _save_witness(models, policy: WitnessPolicy, name: str) -> None:
+    """``policy``'s weights and shape into the run folder's ``name`` (atomically)."""
+    payload = {
+        "state_dict": policy.state_dict(),
+        "hidden": models.config.witness.hidden,
+        "depth": models.config.witness.depth,
+    }
+    atomic_write(Path(models.run_dir) / name, lambda path: torch.save(payload, path))
 
 
 def tube_section(
@@ -224,6 +236,8 @@ def tube_section(
     recurrence_margin: float | None = None,
     recurrence_decrease: bool = True,
     image_slack: float | None = None,
+    refit_steps: int = 0,
+    refit_clearance: float = 2.0,
     write: bool = True,
 ) -> dict:
     """The tube certificate of a run (:func:`~torchrl_salved.certify.tube.reach_tube`): the ``tube``
@@ -236,6 +250,12 @@ def tube_section(
     the same of every excursion from ``G`` (by ``recurrence_margin``, default ``margin_weight``; with
     ``recurrence_decrease`` False only their return). Pointbot only (the goal's box is known there).
 
+    With ``refit_steps > 0``, a start tube refuted is retried on a witness refit through its closed
+    loop from the starts (:func:`~torchrl_salved.certify.witness_refit.refit_witness`, at most
+    ``refit_steps`` optimiser steps, clearance ``refit_clearance`` from the unsafe set); where its
+    start tube is proven, the section is about that witness (saved as ``certificate_tube_witness.pt``
+    with ``write``), and ``refit`` says what the refit did.
+
     Raises:
         RunRefused: for a run without a value or a task off Pointbot.
     """
@@ -244,23 +264,22 @@ def tube_section(
     system, policy, source = _witness_and_system(models, disturbance, pad, write, "--tube")
     starts, names = _starts(models, system)
     goal = torch.full((system.dim,), GOAL_RADIUS, dtype=torch.float64)
-    cert = reach_tube(
-        system,
-        float64_copy(models.value),
-        float64_copy(policy),
-        starts,
-        starts,
-        steps=steps,
-        lam=lam,
-        margin_weight=margin_weight,
-        goal_terminal=goal_terminal,
-        recurrence=(-goal, goal),
-        recurrence_margin_weight=recurrence_margin,
-        recurrence_decrease=recurrence_decrease,
-        image_slack=image_slack,
-        sets=sets,
-        max_boxes=max_boxes,
+    clause = dict(lam=lam, margin_weight=margin_weight, goal_terminal=goal_terminal)
+    tube = dict(steps=steps, image_slack=image_slack, sets=sets, max_boxes=max_boxes)
+    recurrence = dict(
+        recurrence=(-goal, goal), recurrence_margin_weight=recurrence_margin, recurrence_decrease=recurrence_decrease
     )
+    value64 = float64_copy(models.value)
+    cert = reach_tube(system, value64, float64_copy(policy), starts, starts, **clause, **tube, **recurrence)
+    refit = None
+    if refit_steps > 0 and cert.start.status == "refuted":
+        result = refit_run_witness(models, system, policy, starts, refit_steps, refit_clearance, tube, clause)
+        refit = {"proven": result.proven, "steps": result.steps, "seconds": result.seconds, "checks": result.checks}
+        if result.proven:
+            policy, source = result.policy, f"{source}, refit on its closed loop"
+            cert = reach_tube(system, value64, float64_copy(policy), starts, starts, **clause, **tube, **recurrence)
+            if write:
+                _save_witness(models, policy, TUBE_WITNESS_FILE)
     return {
         "proven": cert.proven,
         "statement": "from every start and every |w_i| <= w_bar_i, the witness on the true dynamics reaches G "
@@ -284,7 +303,30 @@ def tube_section(
         "seconds": cert.seconds,
         "assumptions": cert.assumptions,
         "witness": source,
+        "refit": refit,
     }
+
+
+def refit_run_witness(models, system, policy, starts, steps: int, clearance: float, tube: dict, clause: dict):
+    """:func:`~torchrl_salved.certify.witness_refit.refit_witness` of a run's witness, anchored to the pairs it
+    was distilled from (``witness.data``), seeded by the run's seed; ``tube`` and ``clause`` are
+    ``reach_tube``'s options (``steps``, ``sets``, ... and ``lam``, ``margin_weight``, ``goal_terminal``)."""
+    obs, act = witness_pairs(models.config, models.transitions)
+    seed = stream_seed(models.config.train.seed + REFIT_SEED_OFFSET)
+    return refit_witness(
+        system,
+        models.value,
+        policy,
+        starts,
+        obs.cpu(),
+        act.cpu(),
+        steps=steps,
+        horizon=tube["steps"],
+        clearance=clearance,
+        tube_options=tube,
+        generator=torch.Generator().manual_seed(seed),
+        **clause,
+    )
 
 
 def model_section(

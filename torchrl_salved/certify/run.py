@@ -161,6 +161,8 @@ def certify_run(
     recurrence_margin: float | None = CertifyArgs.recurrence_margin,
     recurrence_decrease: bool = CertifyArgs.recurrence_decrease,
     tube_image_slack: float | None = CertifyArgs.tube_image_slack,
+    tube_refit_steps: int = CertifyArgs.tube_refit_steps,
+    tube_refit_clearance: float = CertifyArgs.tube_refit_clearance,
     write: bool = True,
     lock: bool = True,
     device=None,
@@ -215,6 +217,8 @@ def certify_run(
             recurrence_decrease (bool), tube_image_slack (float, optional): its options
             (:func:`~torchrl_salved.certify.tube.reach_tube`'s ``sets``, ``steps``, ``max_boxes``,
             ``recurrence_margin_weight``, ``recurrence_decrease``, ``image_slack``).
+        tube_refit_steps (int), tube_refit_clearance (float): the witness refit where the start
+            tube is refuted (``tube_section``'s ``refit_steps``, ``refit_clearance``). Default 0: none.
         write (bool): write ``certificate.json``, the CSV row and the failing states. Default True.
         lock (bool): hold the run folder's lock while writing (refusing a folder in use). False
             only for a caller that holds it already (the training loop's ``certify_every``).
@@ -260,6 +264,8 @@ def certify_run(
             tube_max_boxes=tube_max_boxes,
             recurrence_margin=recurrence_margin,
             tube_image_slack=tube_image_slack,
+            tube_refit_steps=tube_refit_steps,
+            tube_refit_clearance=tube_refit_clearance,
         )
     )
     t0 = time.perf_counter()
@@ -358,6 +364,8 @@ def certify_run(
                 recurrence_margin=recurrence_margin,
                 recurrence_decrease=recurrence_decrease,
                 image_slack=tube_image_slack,
+                refit_steps=tube_refit_steps,
+                refit_clearance=tube_refit_clearance,
             )
         if figure and write and task.plot_states is None:
             notes.append(f"figure skipped: task {task.name!r} has no plot_states (the states of its plot plane)")

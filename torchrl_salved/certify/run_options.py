@@ -116,6 +116,12 @@ class CertifyArgs:
     tube_image_slack: float | None = None
     """Split a settled tube box while its successor's bound exceeds its linear part by this fraction of the box B
     (none: only the clauses split; 0.02 keeps the boxes of a return without decrease narrow)."""
+    tube_refit_steps: int = 0
+    """Where the starts' tube is refuted, refit the witness through its closed loop from the starts for at most
+    this many optimiser steps (decrease, clearance from the unsafe set, the planner's actions as anchor) and prove
+    the tube of the first refit witness whose start tube holds (0: no refit); saved as certificate_tube_witness.pt."""
+    tube_refit_clearance: float = 2.0
+    """Distance from the unsafe set (coordinate units) under which the refit pushes the witness's states away."""
 
 
 def check_certify_options(options: dict) -> None:
@@ -167,6 +173,10 @@ def check_certify_options(options: dict) -> None:
         check_choice(owner, "tube_sets", o.get("tube_sets", CertifyArgs.tube_sets), SETS)
         check_int(owner, "tube_steps", o.get("tube_steps", CertifyArgs.tube_steps))
         check_int(owner, "tube_max_boxes", o.get("tube_max_boxes", CertifyArgs.tube_max_boxes))
+        check_int(owner, "tube_refit_steps", o.get("tube_refit_steps", CertifyArgs.tube_refit_steps), minimum=0)
+        check_finite(
+            owner, "tube_refit_clearance", o.get("tube_refit_clearance", CertifyArgs.tube_refit_clearance), minimum=0
+        )
         for name in ("recurrence_margin", "tube_image_slack"):
             if o.get(name) is not None:
                 check_finite(owner, name, o[name], minimum=0)

@@ -45,6 +45,9 @@ class System:
             differentiable (the counterexample search and certified training use it).
         step_points (callable, optional): ``step`` on plain tensors, ``(x [*M, D], u [*M, D_act],
             w [*M, D]) -> x+ [*M, D]``, differentiable in ``x``, ``u`` and ``w``.
+        unsafe_distance (callable, optional): ``x [*M, D] -> [*M]`` the signed distance from ``x``
+            to the unsafe set in coordinate units (negative inside), differentiable almost
+            everywhere (the witness refit's clearance term uses it; no proof does).
     """
 
     name: str
@@ -59,6 +62,7 @@ class System:
     assumptions: tuple[str, ...] = ()
     observe_points: Callable[[torch.Tensor], torch.Tensor] | None = None
     step_points: Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor] | None = None
+    unsafe_distance: Callable[[torch.Tensor], torch.Tensor] | None = None
 
     @property
     def dim(self) -> int:
@@ -90,6 +94,22 @@ def _obstacle_test(boxes: torch.Tensor) -> BoxTest:
         return holds.any(-1), ~meets.any(-1)
 
     return test
+
+
+def _obstacle_distance(boxes: torch.Tensor) -> Callable[[torch.Tensor], torch.Tensor]:
+    """The signed distance of ``x [*M, D]``'s ``(x, y)`` to the nearest of the ``[K, 2, 2]`` obstacles
+    (Euclidean outside, minus the depth inside); ``+inf`` without obstacles."""
+
+    def distance(x: torch.Tensor) -> torch.Tensor:
+        if boxes.numel() == 0:
+            return torch.full(x.shape[:-1], math.inf, dtype=x.dtype, device=x.device)
+        omin, omax = boxes[:, :, 0].to(x), boxes[:, :, 1].to(x)  # [K, 2]
+        p = x[..., None, :2]  # [*M, 1, 2]
+        outside = torch.clamp(torch.maximum(omin - p, p - omax), min=0).norm(dim=-1)  # [*M, K]
+        depth = torch.minimum(p - omin, omax - p).min(-1).values.clamp(min=0)
+        return torch.where(outside > 0, outside, -depth).min(-1).values
+
+    return distance
 
 
 def pointbot_system(layout, low, high, *, disturbance: float = 0.15) -> System:
@@ -133,6 +153,7 @@ def pointbot_system(layout, low, high, *, disturbance: float = 0.15) -> System:
         assumptions=("true Pointbot dynamics (SPEC §1), additive disturbance |w_i| <= w_bar_i",),
         observe_points=lambda x: x,
         step_points=step_points,
+        unsafe_distance=_obstacle_distance(obstacle_boxes(layout).double()),
     )
 
 
@@ -205,6 +226,7 @@ def pendulum_system(low, high, *, disturbance: float = 0.0) -> System:
         assumptions=("gymnasium Pendulum-v1 dynamics (g = 10, dt = 0.05), theta not wrapped inside the box",),
         observe_points=observe_points,
         step_points=step_points,
+        unsafe_distance=lambda x: pend.SPEED_LIMIT - x[..., 1].abs(),
     )
 
 
