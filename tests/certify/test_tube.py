@@ -299,6 +299,23 @@ def test_no_control_is_refuted_at_a_start():
     assert float(value(nxt[None])[0, 0] - value(x[None])[0, 0]) + 1 > 0  # it breaks the decrease
 
 
+class _Unusable(torch.nn.Module):
+    def forward(self, x):
+        raise RuntimeError("V was evaluated")
+
+
+def test_a_tube_without_the_decrease_never_evaluates_v():
+    value, policy = _line_loop(1.2)
+    opts = dict(steps=6, sets="affine", decrease=False, recurrence=GOAL_BOX, recurrence_decrease=False)
+    with_v = reach_tube(_line(0.0, 10.0), value, policy, *START, **opts)
+    without = reach_tube(_line(0.0, 10.0), _Unusable(), policy, *START, **opts)
+    assert with_v.proven and without.proven
+    for a, b in ((with_v.start, without.start), (with_v.recurrence, without.recurrence)):
+        assert (a.steps, a.boxes, a.frontier, a.leaves) == (b.steps, b.boxes, b.frontier, b.leaves)
+    with pytest.raises(Exception, match="V was evaluated|_Unusable|not supported|unsupported"):
+        reach_tube(_line(0.0, 10.0), _Unusable(), policy, *START, steps=6, sets="affine")  # the decrease asks V
+
+
 @pytest.mark.parametrize("sets, total", [("boxes", 15), ("affine", 17)])
 def test_the_box_budget_counts_settled_boxes(sets, total):
     # [5.5, 6.5] settles without a split at steps 0-3 (one box each) and is split at step 4 (15

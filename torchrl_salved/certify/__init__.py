@@ -21,6 +21,7 @@ from torchrl_salved.certify.run import RunCertificate, certify_run
 from torchrl_salved.certify.run_models import RunModels, load_run_models
 from torchrl_salved.certify.systems import System, pendulum_system, pointbot_system, system_for_task
 from torchrl_salved.certify.tube import TubeCertificate, TubeCheck, reach_tube
+from torchrl_salved.certify.witness_refit import WitnessRefit, refit_witness
 
 __all__ = [
     "MODEL_MODES",
@@ -35,6 +36,7 @@ __all__ = [
     "System",
     "TubeCertificate",
     "TubeCheck",
+    "WitnessRefit",
     "ClosedLoopCheck",
     "LinearFeedback",
     "RunCertificate",
@@ -66,6 +68,7 @@ __all__ = [
     "pointbot_system",
     "reach_tube",
     "recheck",
+    "refit_witness",
     "region_from_states",
     "run_witness",
     "sample_states",

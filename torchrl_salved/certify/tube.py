@@ -186,7 +186,8 @@ def _trajectory_bounds(
     without disturbance): ``x_t`` ``[N, D]``, ``V(x_t)`` ``[N]``, ``x_{t+1}`` ``[N, D]`` and
     ``V(x_{t+1})`` ``[N]``, each a :class:`Bound` in the whole ``z`` (the correlations kept), and
     ``(x_{t+1}, V(x_{t+1}))`` ``[N, D + 1]``, what the next step carries. ``carried``, if given, is
-    ``(x_t, V(x_t))`` over these boxes, carried from the step before (not bounded again)."""
+    ``(x_t, V(x_t))`` over these boxes, carried from the step before (not bounded again). ``value``
+    None: ``V`` counts 0 (nothing asks it)."""
     d = system.dim
     dw = (lo.shape[1] - d) // (t + 1)
     z = Bound.input(lo, hi)
@@ -200,7 +201,11 @@ def _trajectory_bounds(
         x_t, v_x = carried[:, :d], carried[:, d]
         _, f_x = _one_step(system, None, policy, x_t)
     x_next = f_x + z[:, d + t * dw :] if dw else f_x
-    v_next, _ = _one_step(system, value, None, x_next)
+    if value is None:  # V is not asked (a tube without the decrease): the constant 0, at no cost
+        zero = torch.zeros(lo.shape[0], dtype=z.mid.dtype, device=lo.device)
+        v_x = v_next = Bound(zero, zero, zero, torch.zeros_like(z.rad), torch.zeros_like(z.rad), z.rad)
+    else:
+        v_next, _ = _one_step(system, value, None, x_next)
     return x_t, v_x, x_next, v_next, Bound.cat([x_next, v_next.unsqueeze(1)])
 
 
@@ -341,6 +346,8 @@ def _tube(system, value, policy, lo, hi, *, steps, from_goal, opts) -> TubeCheck
         goal_terminal=opts["goal_terminal"],
         decrease=opts["decrease"],
     )
+    if affine and not opts["decrease"]:
+        value = None  # nothing asks V: _trajectory_bounds skips it
     for t in range(steps + 1):
         first = t == 0
         goal_step = from_goal and first
