@@ -134,8 +134,9 @@ def test_the_tube_certificate_of_a_run_and_its_counterexample_are_real(runs, cap
         assert refit["proven"] == (section["witness"] == "checkpoint, refit on its closed loop")
         assert refit["proven"] == (run / TUBE_WITNESS_FILE).is_file()
         assert refit["proven"] == (section["start"]["status"] == "proven")
-    assert main([str(run), "--tube", "--tube-refit-steps", "-1"]) == 2
-    assert "tube_refit_steps" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as stop:
+        main([str(run), "--tube", "--tube-refit-steps", "-1"])
+    assert stop.value.code == 2 and "--tube-refit-steps must be >= 0" in capsys.readouterr().err
     assert main([str(runs[("salved", "pendulum")]), "--tube"]) == 2
     assert "--tube supports the Pointbot tasks only" in capsys.readouterr().err
     with pytest.raises(SystemExit) as stop:
