@@ -137,8 +137,12 @@ def test_the_tube_certificate_of_a_run_and_its_counterexample_are_real(runs, cap
     with pytest.raises(SystemExit) as stop:
         main([str(run), "--tube", "--tube-refit-steps", "-1"])
     assert stop.value.code == 2 and "--tube-refit-steps must be >= 0" in capsys.readouterr().err
-    assert main([str(runs[("salved", "pendulum")]), "--tube"]) == 2
-    assert "--tube supports the Pointbot tasks only" in capsys.readouterr().err
+    pendulum = runs[("salved", "pendulum")]  # the goal box of (theta, theta_dot), the demos' starts
+    assert main([str(pendulum), *SMALL, "--tube", "--tube-max-boxes", "5000", "--no-figure"]) == 0
+    section = json.loads((pendulum / "certificate.json").read_text())["tube"]
+    assert section["num_starts"] == 10 and section["start"]["status"] in ("proven", "refuted", "unknown")
+    if section["start"]["status"] == "refuted":  # a real state of a real trajectory
+        assert len(section["start"]["start"]) == 2 and len(section["start"]["state"]) == 2
     with pytest.raises(SystemExit) as stop:
         main([str(run), "--tube", "--tube-sets", "zonotope"])
     assert stop.value.code == 2 and "--tube-sets" in capsys.readouterr().err

@@ -59,6 +59,7 @@ def test_a_task_without_oracle_env_is_certified_on_the_model_and_says_so(slider_
     [
         (["--dynamics", "task"], "--dynamics task steps the true dynamics"),
         (["--exact"], "--exact needs the true dynamics as bound functions"),
+        (["--tube"], "--tube needs the true dynamics as bound functions"),
         (["--exact-model"], "--exact-model supports the Pointbot tasks only"),
     ],
 )

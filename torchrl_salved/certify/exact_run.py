@@ -28,7 +28,7 @@ from torchrl_salved.certify.tube import reach_tube
 from torchrl_salved.certify.witness_refit import refit_witness
 from torchrl_salved.config import RunRefused
 from torchrl_salved.data.buffer import DEMO_KEY
-from torchrl_salved.envs.pointbot import GOAL_RADIUS, START_STATES, resolve_layout
+from torchrl_salved.envs.pointbot import START_STATES, resolve_layout
 from torchrl_salved.models.witness import WitnessPolicy, fit_witness
 from torchrl_salved.run_dir import atomic_write
 from torchrl_salved.seeds import stream_seed
@@ -246,9 +246,10 @@ def tube_section(
     From each start (the task's nominal start and the demos' first states, each a tube of its own),
     the run's witness on the true dynamics must reach ``G`` with ``V`` falling by ``margin_weight``
     per step, inside the demos' padded box, safe, for every ``|w_i| <= w_bar``; where that is
-    proven, a recurrence tube from the box around ``G`` (``[-r, r]^4``, ``r`` the goal radius) asks
-    the same of every excursion from ``G`` (by ``recurrence_margin``, default ``margin_weight``; with
-    ``recurrence_decrease`` False only their return). Pointbot only (the goal's box is known there).
+    proven, a recurrence tube from the box around ``G`` (``System.goal_box``: Pointbot ``[-r, r]^4``,
+    ``r`` the goal radius; Pendulum the goal box) asks the same of every excursion from ``G`` (by
+    ``recurrence_margin``, default ``margin_weight``; with ``recurrence_decrease`` False only their
+    return). The tasks with built-in true dynamics (Pointbot, Pendulum).
 
     With ``refit_steps > 0``, a start tube refuted is retried on a witness refit through its closed
     loop from the starts (:func:`~torchrl_salved.certify.witness_refit.refit_witness`, at most
@@ -257,17 +258,14 @@ def tube_section(
     with ``write``), and ``refit`` says what the refit did.
 
     Raises:
-        RunRefused: for a run without a value or a task off Pointbot.
+        RunRefused: for a run without a value or a task without built-in true dynamics.
     """
-    if models.layout is None:
-        raise RunRefused(f"certify_run: --tube supports the Pointbot tasks only, not {models.config.env.task!r}")
     system, policy, source = _witness_and_system(models, disturbance, pad, write, "--tube")
     starts, names = _starts(models, system)
-    goal = torch.full((system.dim,), GOAL_RADIUS, dtype=torch.float64)
     clause = dict(lam=lam, margin_weight=margin_weight, goal_terminal=goal_terminal)
     tube = dict(steps=steps, image_slack=image_slack, sets=sets, max_boxes=max_boxes)
     recurrence = dict(
-        recurrence=(-goal, goal), recurrence_margin_weight=recurrence_margin, recurrence_decrease=recurrence_decrease
+        recurrence=system.goal_box, recurrence_margin_weight=recurrence_margin, recurrence_decrease=recurrence_decrease
     )
     value64 = float64_copy(models.value)
     cert = reach_tube(system, value64, float64_copy(policy), starts, starts, **clause, **tube, **recurrence)

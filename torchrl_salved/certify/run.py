@@ -211,7 +211,7 @@ def certify_run(
             (:func:`~torchrl_salved.certify.exact_run.model_section`), the ``exact_model`` section.
         model_mode (str), model_beta (float): its confidence set.
         tube (bool): also the tube certificate (:func:`~torchrl_salved.certify.exact_run.tube_section`),
-            the ``tube`` section (Pointbot); with ``disturbance``, ``lam``, ``margin_weight``,
+            the ``tube`` section (Pointbot, Pendulum); with ``disturbance``, ``lam``, ``margin_weight``,
             ``goal_terminal`` and ``pad`` as above. Default False.
         tube_sets (str), tube_steps, tube_max_boxes (int), recurrence_margin (float, optional),
             recurrence_decrease (bool), tube_image_slack (float, optional): its options
@@ -459,27 +459,23 @@ def _exact_level(section: dict | None) -> float | None:
 
 def _check_task(models: RunModels, dynamics: str | None, exact: bool, exact_model: bool, tube: bool = False) -> None:
     """Refuse what the run's task cannot give: the true dynamics without an ``oracle_env``, the
-    exact certificate without built-in bound dynamics, the model's exact certificate or the tube off Pointbot."""
+    exact certificate or the tube without built-in bound dynamics, the model's exact certificate off Pointbot."""
     task = models.task
     if dynamics == "task" and task.oracle_env is None:
         raise RunRefused(
             f"certify_run: --dynamics task steps the true dynamics, a stateless copy of them (Task.oracle_env); "
             f"task {task.name!r} has none: leave --dynamics out (or give model) for the certificate on the learned model"
         )
-    if exact and not has_true_system(models.config.env.task):
+    if (exact or tube) and not has_true_system(models.config.env.task):
+        flag = "--exact" if exact else "--tube"
         raise RunRefused(
-            f"certify_run: --exact needs the true dynamics as bound functions, built in for pointbot1..4 and "
-            f"pendulum, not task {task.name!r}; the sampled certificate runs without --exact"
+            f"certify_run: {flag} needs the true dynamics as bound functions, built in for pointbot1..4 and "
+            f"pendulum, not task {task.name!r}; the sampled certificate runs without {flag}"
         )
     if exact_model and models.layout is None:
         raise RunRefused(
             f"certify_run: --exact-model supports the Pointbot tasks only (its coordinates are the observations), "
             f"the run's task is {task.name!r}"
-        )
-    if tube and models.layout is None:
-        raise RunRefused(
-            f"certify_run: --tube supports the Pointbot tasks only (the box around the goal), the run's task is "
-            f"{task.name!r}"
         )
 
 
@@ -509,8 +505,8 @@ def check_run_folder(
 
     Its config and checkpoint are read and its models rebuilt (:func:`load_run_models`); it must
     have a value to certify (one with ``l_s`` for ``level="l_s"``), a task that gives what is
-    asked (``dynamics="task"``: an ``oracle_env``; ``exact``: built-in bound dynamics;
-    ``exact_model``, ``tube``: Pointbot) and, with ``write``, be writable. (Whether another process holds
+    asked (``dynamics="task"``: an ``oracle_env``; ``exact``, ``tube``: built-in bound dynamics;
+    ``exact_model``: Pointbot) and, with ``write``, be writable. (Whether another process holds
     it is for its lock to say: :meth:`~torchrl_salved.run_dir.RunFolder.lock_existing`.)
 
     Args:

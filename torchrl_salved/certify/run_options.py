@@ -100,7 +100,7 @@ class CertifyArgs:
     tube: bool = False
     """Also prove the tube certificate: from each start (the nominal one and the demos' first states) the witness
     on the true dynamics reaches the goal with V falling by --margin-weight per step, for every |w| <= --disturbance,
-    and every excursion from the goal returns the same way; writes the tube section (Pointbot)."""
+    and every excursion from the goal returns the same way; writes the tube section (Pointbot, Pendulum)."""
     tube_sets: Literal[SETS] = "affine"
     """The tube's sets: affine (each step a function of the start and the disturbances; its counterexamples are
     real) or boxes (re-boxed every step)."""

@@ -45,6 +45,8 @@ class System:
             differentiable (the counterexample search and certified training use it).
         step_points (callable, optional): ``step`` on plain tensors, ``(x [*M, D], u [*M, D_act],
             w [*M, D]) -> x+ [*M, D]``, differentiable in ``x``, ``u`` and ``w``.
+        goal_box (tuple of Tensor, optional): ``(low, high)`` ``[D]``, a box that holds ``G`` (the
+            recurrence tube starts from its states in ``G``).
         unsafe_distance (callable, optional): ``x [*M, D] -> [*M]`` the signed distance from ``x``
             to the unsafe set in coordinate units (negative inside), differentiable almost
             everywhere (the witness refit's clearance term uses it; no proof does).
@@ -63,6 +65,7 @@ class System:
     observe_points: Callable[[torch.Tensor], torch.Tensor] | None = None
     step_points: Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor] | None = None
     unsafe_distance: Callable[[torch.Tensor], torch.Tensor] | None = None
+    goal_box: tuple[torch.Tensor, torch.Tensor] | None = None
 
     @property
     def dim(self) -> int:
@@ -154,6 +157,10 @@ def pointbot_system(layout, low, high, *, disturbance: float = 0.15) -> System:
         observe_points=lambda x: x,
         step_points=step_points,
         unsafe_distance=_obstacle_distance(obstacle_boxes(layout).double()),
+        goal_box=(
+            torch.full((4,), -GOAL_RADIUS, dtype=torch.float64),
+            torch.full((4,), GOAL_RADIUS, dtype=torch.float64),
+        ),
     )
 
 
@@ -227,6 +234,10 @@ def pendulum_system(low, high, *, disturbance: float = 0.0) -> System:
         observe_points=observe_points,
         step_points=step_points,
         unsafe_distance=lambda x: pend.SPEED_LIMIT - x[..., 1].abs(),
+        goal_box=(
+            torch.tensor([-pend.GOAL_ANGLE, -pend.GOAL_SPEED], dtype=torch.float64),
+            torch.tensor([pend.GOAL_ANGLE, pend.GOAL_SPEED], dtype=torch.float64),
+        ),
     )
 
 
