@@ -5,7 +5,7 @@ tries to prove, on the true dynamics under the run's witness, that from every st
 nominal start and the demos' first states, each its own tube of points) the closed loop enters
 ``G`` with ``V(x+) - V(x) + w_m <= 0`` at every step before (the goal-terminal clause if asked),
 inside ``B`` and safe, for every disturbance within ``w_bar``; where the start tube is proven, a
-recurrence tube from ``G`` (the box ``[-1, 1]^4`` holds Pointbot's goal ball) is tried as well,
+recurrence tube from ``G`` (``System.goal_box``: ``[-1, 1]^4`` holds Pointbot's goal ball) is tried as well,
 with ``w_m`` or each of ``--recurrence-margins``. ``--sets affine`` bounds each step as a function of
 the start and the disturbance sequence (:data:`torchrl_salved.certify.tube.SETS`): its counterexamples
 are real states. One JSON record per (run, ``w_bar``, ``w_m``, sets, recurrence ``w_m``) in
@@ -73,7 +73,7 @@ def tube_record(
     starts, _ = _starts(models, system)
     if recurrence_only:  # the goal's centre: a start tube proven at step 0, so the recurrence is tried
         starts = torch.zeros(1, system.dim, dtype=torch.float64)
-    goal_box = (-torch.ones(system.dim, dtype=torch.float64), torch.ones(system.dim, dtype=torch.float64))
+    goal_box = system.goal_box  # a box that holds G (Pointbot [-1, 1]^4; Pendulum the goal box)
     options = dict(
         steps=steps,
         margin_weight=margin,

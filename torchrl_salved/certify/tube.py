@@ -421,7 +421,7 @@ def _tube(system, value, policy, lo, hi, *, steps, from_goal, opts) -> TubeCheck
             splittable = ((o_hi - o_lo) / 2 > floor).any(-1)
             if not bool(splittable[unsettled[open_]].all()) or boxes >= opts["max_boxes"]:
                 why = "the box budget" if boxes >= opts["max_boxes"] else "the smallest box"
-                reason = f"step {t}: {why} was reached with {int(unsettled.sum())} boxes unsettled"
+                reason = f"step {t}: {why} was reached with {int(open_.sum())} boxes to split"
                 return TubeCheck("unknown", t, boxes, sizes, leaf_counts, reason, x[0])
             o_score = torch.where((o_hi - o_lo) / 2 > floor, o_score, torch.zeros_like(o_score))
             s_lo2, s_hi2 = _split(o_lo, o_hi, o_score, o_lo.shape[1])  # every coordinate (states and disturbances)
