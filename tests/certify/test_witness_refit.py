@@ -85,6 +85,50 @@ def test_the_refit_steers_around_an_obstacle_on_the_path():
     assert all(torch.equal(original[k], v) for k, v in plain.policy.state_dict().items())
 
 
+def test_the_refit_under_disturbance_holds_against_brute_force():
+    system, value, policy, xs, us = _blocked_loop()
+    system = replace(system, disturbance=torch.full((4,), 0.005, dtype=torch.float64))
+    tube = dict(steps=12, sets="affine", max_boxes=20_000)
+    before = reach_tube(system, value, copy.deepcopy(policy).double(), START, START, **tube, **CLAUSE)
+    assert before.start.status == "refuted" and "unsafe" in before.start.reason
+    refit = refit_witness(
+        system,
+        value,
+        policy,
+        START,
+        xs,
+        us,
+        steps=60,
+        horizon=12,
+        clearance=0.3,
+        tube_options=tube,
+        check_every=10,
+        generator=torch.Generator().manual_seed(1),
+        **CLAUSE,
+    )
+    assert refit.proven
+    # 4,000 disturbance sequences (half at the corners of [-w_bar, w_bar]^4): none breaks the statement
+    gen = torch.Generator().manual_seed(2)
+    x = START.expand(4000, 4).clone()
+    done = torch.zeros(4000, dtype=torch.bool)
+    with torch.no_grad():
+        for _ in range(12):
+            corner = torch.randint(0, 2, (4000, 4), generator=gen).double() * 2 - 1
+            w = torch.where(
+                torch.rand(4000, 1, generator=gen) < 0.5,
+                corner,
+                2 * torch.rand(4000, 4, generator=gen, dtype=torch.float64) - 1,
+            )
+            nxt = system.step_points(x, refit.policy(x.float()).double(), 0.005 * w)
+            in_goal = nxt.norm(dim=-1) <= 1
+            v_next = torch.where(in_goal, torch.zeros(4000, dtype=torch.float64), value(nxt)[..., 0])
+            unsafe = system.unsafe(nxt, nxt)[0] | ((nxt < system.low) | (nxt > system.high)).any(-1)
+            assert not bool((~done & (unsafe | (v_next - value(x)[..., 0] + 0.01 > 0))).any())
+            x = torch.where(done[:, None], x, nxt)
+            done |= in_goal
+    assert bool(done.all())
+
+
 def test_unsafe_distance_known_answers():
     wall = pointbot_system(2, -torch.ones(4) * 60, torch.ones(4) * 60)  # the wall x in [-30, -20], y in [-20, 20]
     pts = torch.tensor([[-25.0, 0, 0, 0], [-35.0, 0, 0, 0], [-35.0, 25, 0, 0], [-21.0, 19, 0, 0], [-15.0, 0, 5, 5]])
