@@ -64,8 +64,10 @@ def tube_record(
     recurrence_only: bool = False,
     refit_steps: int = 0,
     refit_clearance: float = 2.0,
+    witness_path: Path | None = None,
 ) -> dict:
-    """The tube certificate of the run in ``path`` at ``w_bar = w`` and ``w_m = margin``."""
+    """The tube certificate of the run in ``path`` at ``w_bar = w`` and ``w_m = margin`` (a proven refit
+    witness's weights saved to ``witness_path``, if given)."""
     models = load_run_models(path)
     system = system_for_task(models.config.env.task, demo_states(models).cpu(), pad=0.1, disturbance=w)
     policy, source = run_witness(models)
@@ -94,6 +96,9 @@ def tube_record(
         refit = {"proven": result.proven, "steps": result.steps, "seconds": result.seconds, "checks": result.checks}
         if result.proven:
             source = f"{source}, refit on its closed loop"
+            if witness_path is not None:
+                torch.save(result.policy.state_dict(), witness_path)
+                refit["witness_file"] = witness_path.name
             policy64 = float64_copy(result.policy)
             cert = reach_tube(
                 system, value64, policy64, starts, starts, recurrence=goal_box if recurrence else None, **options
@@ -218,6 +223,7 @@ def main() -> None:
             args.recurrence_only,
             args.refit_steps,
             args.refit_clearance,
+            records_dir / name.replace(".json", ".witness.pt"),
         )
         record.update(
             {k: cell[k] for k in ("task", "method", "seed", "preset", "iterations")},
