@@ -93,7 +93,7 @@ def tube_record(
         clause = {k: options[k] for k in ("margin_weight", "goal_terminal")}
         tube = {k: options[k] for k in ("steps", "max_boxes", "sets", "image_slack")}
         result = refit_run_witness(models, system, policy, starts, refit_steps, refit_clearance, tube, clause)
-        refit = {"proven": result.proven, "steps": result.steps, "seconds": result.seconds, "checks": result.checks}
+        refit = result.report()
         if result.proven:
             source = f"{source}, refit on its closed loop"
             if witness_path is not None:

@@ -28,6 +28,7 @@ Supported: ``nn.Linear``, ``nn.Sequential``, ``nn.Identity``, ``nn.Tanh``, ``nn.
 
 from __future__ import annotations
 
+import copy
 import math
 
 import torch
@@ -38,7 +39,7 @@ from torchrl_salved.models.layers import EnsembleMLP, Standardizer
 from torchrl_salved.models.lyapunov import LyapunovValue
 from torchrl_salved.models.witness import WitnessPolicy
 
-__all__ = ["Bound", "bound_module", "bound_policy", "bound_value", "interval_product"]
+__all__ = ["Bound", "bound_module", "bound_policy", "bound_value", "float64_copy", "interval_product"]
 
 _SILU_MIN_X = -1.2784645427610738
 """Argmin of SiLU (``1 + x (1 - sigmoid(x)) = -x sigmoid(x) ...`` root), to 1e-12."""
@@ -46,6 +47,11 @@ _SILU_D_X = 2.3993572805154676
 """``+-`` this: the extremes of SiLU's derivative (roots of its second derivative)."""
 _SLACK = 1e-9
 """Outward slack at extremes evaluated at approximate critical points."""
+
+
+def float64_copy(module: nn.Module) -> nn.Module:
+    """A float64 copy, in eval mode (the proof is about the real-valued function of the weights)."""
+    return copy.deepcopy(module).double().eval()
 
 
 def interval_product(alo, ahi, blo, bhi):

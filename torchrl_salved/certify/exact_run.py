@@ -12,15 +12,14 @@ seed of its own, saved as ``certificate_witness.pt`` so that the claim can be re
 
 from __future__ import annotations
 
-import copy
 import math
 from dataclasses import asdict
 from pathlib import Path
 
 import torch
-from torch import nn
 
 from torchrl_salved.build import make_task, make_witness, witness_pairs
+from torchrl_salved.certify.bounds import float64_copy
 from torchrl_salved.certify.exact import ExactCertificate, exact_level
 from torchrl_salved.certify.model_system import model_system
 from torchrl_salved.certify.systems import System, system_for_task
@@ -272,7 +271,7 @@ def tube_section(
     refit = None
     if refit_steps > 0 and cert.start.status == "refuted":
         result = refit_run_witness(models, system, policy, starts, refit_steps, refit_clearance, tube, clause)
-        refit = {"proven": result.proven, "steps": result.steps, "seconds": result.seconds, "checks": result.checks}
+        refit = result.report()
         if result.proven:
             policy, source = result.policy, f"{source}, refit on its closed loop"
             cert = reach_tube(system, value64, float64_copy(policy), starts, starts, **clause, **tube, **recurrence)
@@ -401,8 +400,3 @@ def _common(cert: ExactCertificate) -> dict:
 def _action_box(models) -> tuple[torch.Tensor, torch.Tensor]:
     spec = make_task(models.config).action_spec.space
     return spec.low.reshape(-1).double().cpu(), spec.high.reshape(-1).double().cpu()
-
-
-def float64_copy(module: nn.Module) -> nn.Module:
-    """A float64 copy, in eval mode (the proof is about the real-valued function of the weights)."""
-    return copy.deepcopy(module).double().eval()

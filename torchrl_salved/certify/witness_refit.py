@@ -33,8 +33,10 @@ from dataclasses import dataclass, field
 import torch
 from torch import nn
 
+from torchrl_salved.certify.bounds import float64_copy
 from torchrl_salved.certify.systems import System
 from torchrl_salved.certify.tube import reach_tube
+from torchrl_salved.models.witness import WitnessPolicy
 from torchrl_salved.validation import check_finite, check_int
 
 __all__ = ["WitnessRefit", "refit_witness"]
@@ -59,9 +61,9 @@ class WitnessRefit:
     checks: list[dict] = field(default_factory=list)
     seconds: float = 0.0
 
-
-def _float64(module: nn.Module) -> nn.Module:
-    return copy.deepcopy(module).double().eval()
+    def report(self) -> dict:
+        """What it did as JSON (``proven``, ``steps``, ``seconds``, ``checks``; not the policy)."""
+        return {"proven": self.proven, "steps": self.steps, "seconds": self.seconds, "checks": self.checks}
 
 
 def _rollout(system: System, policy: nn.Module, x0: torch.Tensor, w: torch.Tensor):
@@ -80,10 +82,10 @@ def _rollout(system: System, policy: nn.Module, x0: torch.Tensor, w: torch.Tenso
 def _closed_loop_loss(system, value, xs, before, *, lam, margin_weight, extra, goal_terminal, clearance, weight, edge):
     """The decrease, clearance and edge hinges of the rollout, averaged over the steps before ``G``."""
     x, x_next = xs[:-1], xs[1:]
-    flat = x_next.reshape(-1, system.dim)
     v = value(system.observe_points(x))[..., 0]
     v_next = value(system.observe_points(x_next))[..., 0]
     if goal_terminal:
+        flat = x_next.reshape(-1, system.dim)
         in_goal = system.goal(flat.detach(), flat.detach())[0].reshape(v_next.shape)
         v_next = torch.where(in_goal, torch.zeros_like(v_next), v_next)
     decrease = torch.relu(v_next - lam * v + margin_weight + extra)
@@ -190,11 +192,8 @@ def refit_witness(
     trained = copy.deepcopy(policy).train()
     frozen = copy.deepcopy(value).eval().requires_grad_(False)
     obs, act = observations.to(dtype), actions.to(dtype)
-    low = getattr(policy, "action_mid", None)
-    if low is not None:  # a WitnessPolicy: targets inside its action box
-        act = torch.maximum(
-            torch.minimum(act, policy.action_mid + policy.action_half), policy.action_mid - policy.action_half
-        )
+    if isinstance(policy, WitnessPolicy):  # targets inside its action box
+        act = policy.clip(act)
     disturbed = bool((system.disturbance > 0).any())
     x0 = starts.to(dtype)
     if disturbed and disturbed_copies:
@@ -202,7 +201,7 @@ def refit_witness(
     wbar = system.disturbance.to(dtype)
     clause = dict(lam=lam, margin_weight=margin_weight, goal_terminal=goal_terminal)
     tube = {**(tube_options or {}), **clause, "recurrence": None}
-    value64 = _float64(value)
+    value64 = float64_copy(value)
     optimizer = torch.optim.Adam(trained.parameters(), lr=lr)
     checks: list[dict] = []
     for step in range(1, steps + 1):
@@ -225,7 +224,7 @@ def refit_witness(
         if step % check_every and step != steps:
             continue
         candidate = copy.deepcopy(trained).eval()
-        cert = reach_tube(system, value64, _float64(candidate), starts, starts, **tube)
+        cert = reach_tube(system, value64, float64_copy(candidate), starts, starts, **tube)
         checks.append(
             {"step": step, "status": cert.start.status, "tube_steps": cert.start.steps, "reason": cert.start.reason}
         )

@@ -104,6 +104,12 @@ class WitnessPolicy(TensorDictModuleBase):
             raise ValueError(f"WitnessPolicy: observations must be [*B, {self.observation_dim}], got {shape}")
         return self.action_mid + self.action_half * torch.tanh(self.net(self.norm(obs)))
 
+    def clip(self, actions: torch.Tensor) -> torch.Tensor:
+        """``actions`` ``[*B, D_act]`` clipped into ``[action_low, action_high]``."""
+        return torch.maximum(
+            torch.minimum(actions, self.action_mid + self.action_half), self.action_mid - self.action_half
+        )
+
     def forward(self, tensordict: TensorDictBase | torch.Tensor):
         if isinstance(tensordict, TensorDictBase):
             return tensordict.set(self.out_keys[0], self.action(tensordict.get(self.in_keys[0])))
@@ -203,10 +209,7 @@ def fit_witness(
         raise ValueError(f"{owner}: decrease_weight > 0 needs value and step")
     device = policy.action_mid.device
     obs = observations.to(device, torch.float32)
-    target = torch.maximum(
-        torch.minimum(actions.to(device, torch.float32), policy.action_mid + policy.action_half),
-        policy.action_mid - policy.action_half,
-    )
+    target = policy.clip(actions.to(device, torch.float32))
     policy.norm.fit(obs)
     optimizer = torch.optim.Adam(policy.net.parameters(), lr=lr, weight_decay=weight_decay)
     num, steps, last = obs.shape[0], 0, float("nan")
