@@ -30,7 +30,14 @@ from certify_exact import _machine, finished_cells, record_name, records_folder 
 from tqdm import tqdm
 
 from torchrl_salved.certify import load_run_models, system_for_task
-from torchrl_salved.certify.exact_run import _starts, demo_states, float64_copy, refit_run_witness, run_witness
+from torchrl_salved.certify.exact_run import (
+    _falsifier,
+    _starts,
+    demo_states,
+    float64_copy,
+    refit_run_witness,
+    run_witness,
+)
 from torchrl_salved.certify.tube import reach_tube
 
 
@@ -46,6 +53,8 @@ def _check(check) -> dict | None:
         "state": None if check.state is None else check.state.tolist(),
         "start": None if check.start is None else check.start.tolist(),
         "disturbance": None if check.disturbance is None else check.disturbance.tolist(),
+        "disturbances": None if check.disturbances is None else check.disturbances.tolist(),
+        "by": check.by,
     }
 
 
@@ -65,9 +74,11 @@ def tube_record(
     refit_steps: int = 0,
     refit_clearance: float = 2.0,
     witness_path: Path | None = None,
+    falsify: int = 0,
 ) -> dict:
     """The tube certificate of the run in ``path`` at ``w_bar = w`` and ``w_m = margin`` (a proven refit
-    witness's weights saved to ``witness_path``, if given)."""
+    witness's weights saved to ``witness_path``, if given; ``falsify`` sequences per start searched
+    for a counterexample first, as ``salved-certify --tube-falsify``)."""
     models = load_run_models(path)
     system = system_for_task(models.config.env.task, demo_states(models).cpu(), pad=0.1, disturbance=w)
     policy, source = run_witness(models)
@@ -85,13 +96,14 @@ def tube_record(
         recurrence_margin_weight=recurrence_margin,
         recurrence_decrease=not reach_only_recurrence,
         image_slack=image_slack,
+        falsify=_falsifier(models, falsify),
     )
     t0 = time.perf_counter()
     cert = reach_tube(system, value64, policy64, starts, starts, recurrence=goal_box if recurrence else None, **options)
     refit = None
     if refit_steps and cert.start.status == "refuted":  # as salved-certify --tube-refit-steps
         clause = {k: options[k] for k in ("margin_weight", "goal_terminal")}
-        tube = {k: options[k] for k in ("steps", "max_boxes", "sets", "image_slack")}
+        tube = {k: options[k] for k in ("steps", "max_boxes", "sets", "image_slack", "falsify")}
         result = refit_run_witness(models, system, policy, starts, refit_steps, refit_clearance, tube, clause)
         refit = result.report()
         if result.proven:
@@ -121,6 +133,7 @@ def tube_record(
         "witness": source,
         "refit": refit,
         "refit_clearance": refit_clearance if refit_steps else None,
+        "falsify": falsify,
         "assumptions": cert.assumptions,
         "seconds": time.perf_counter() - t0,
     }
@@ -182,6 +195,9 @@ def main() -> None:
     )
     p.add_argument("--refit-steps", type=int, default=0, help="refit a refuted witness (salved-certify's flag)")
     p.add_argument("--refit-clearance", type=float, default=2.0)
+    p.add_argument(
+        "--falsify", type=int, default=0, help="disturbance sequences per start searched for a counterexample first"
+    )
     p.add_argument("--steps", type=int, default=100)
     p.add_argument("--max-boxes", type=int, default=100_000)
     p.add_argument("--out", default="benchmarks/results/certified/tube")
@@ -205,6 +221,7 @@ def main() -> None:
         suffix += "-norec" if args.no_recurrence else ""
         suffix += "-reconly" if args.recurrence_only else ""
         suffix += f"-refit{args.refit_steps}-c{args.refit_clearance:g}" if args.refit_steps else ""
+        suffix += f"-fals{args.falsify}" if args.falsify else ""
         name = record_name(cell, w, args.goal_terminal).replace(".json", f"{suffix}.json")
         if (records_dir / name).is_file():
             continue
@@ -224,6 +241,7 @@ def main() -> None:
             args.refit_steps,
             args.refit_clearance,
             records_dir / name.replace(".json", ".witness.pt"),
+            args.falsify,
         )
         record.update(
             {k: cell[k] for k in ("task", "method", "seed", "preset", "iterations")},

@@ -12,6 +12,7 @@ from torchrl_salved.certify.condition import decrease_margin
 from torchrl_salved.certify.counterexamples import CounterexampleBuffer, closed_loop_score, pgd_counterexamples
 from torchrl_salved.certify.exact import ExactCertificate, LevelCheck, exact_level, recheck, verify_level
 from torchrl_salved.certify.exact_run import exact_section, model_section, run_witness
+from torchrl_salved.certify.falsify import falsify_tube
 from torchrl_salved.certify.figure import plot_certificate
 from torchrl_salved.certify.model_system import MODEL_MODES, model_system
 from torchrl_salved.certify.quadratic import QuadraticValue, discrete_lyapunov, saturation_level
@@ -67,6 +68,7 @@ __all__ = [
     "plot_certificate",
     "pointbot_system",
     "reach_tube",
+    "falsify_tube",
     "recheck",
     "refit_witness",
     "region_from_states",

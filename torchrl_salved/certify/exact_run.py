@@ -12,6 +12,7 @@ seed of its own, saved as ``certificate_witness.pt`` so that the claim can be re
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import asdict
 from pathlib import Path
@@ -21,6 +22,7 @@ import torch
 from torchrl_salved.build import make_task, make_witness, witness_pairs
 from torchrl_salved.certify.bounds import float64_copy
 from torchrl_salved.certify.exact import ExactCertificate, exact_level
+from torchrl_salved.certify.falsify import falsify_tube
 from torchrl_salved.certify.model_system import model_system
 from torchrl_salved.certify.systems import System, system_for_task
 from torchrl_salved.certify.tube import reach_tube
@@ -52,6 +54,8 @@ TUBE_WITNESS_FILE = "certificate_tube_witness.pt"
 """The witness the tube certificate is about when it was refit (``salved-certify --tube-refit-steps``)."""
 REFIT_SEED_OFFSET = 7_927
 """Seed of the refit's anchor batches and disturbance draws: the run's seed plus this."""
+FALSIFY_SEED_OFFSET = 7_933
+"""Seed of the tube falsifier's disturbance draws: the run's seed plus this."""
 
 
 def run_witness(models, *, device=None) -> tuple[WitnessPolicy, str]:
@@ -188,7 +192,7 @@ def _tube_check(check) -> dict | None:
     """A :class:`~torchrl_salved.certify.tube.TubeCheck` as JSON (tensors as lists)."""
     if check is None:
         return None
-    out = {k: getattr(check, k) for k in ("status", "steps", "boxes", "frontier", "leaves", "reason")}
+    out = {k: getattr(check, k) for k in ("status", "steps", "boxes", "frontier", "leaves", "reason", "by")}
     for k in ("state", "disturbance", "start", "disturbances"):
         value = getattr(check, k)
         out[k] = None if value is None else value.tolist()
@@ -237,6 +241,7 @@ def tube_section(
     image_slack: float | None = None,
     refit_steps: int = 0,
     refit_clearance: float = 2.0,
+    falsify: int = 64,
     write: bool = True,
 ) -> dict:
     """The tube certificate of a run (:func:`~torchrl_salved.certify.tube.reach_tube`): the ``tube``
@@ -256,13 +261,21 @@ def tube_section(
     start tube is proven, the section is about that witness (saved as ``certificate_tube_witness.pt``
     with ``write``), and ``refit`` says what the refit did.
 
+    With ``falsify > 0``, each start tube (the refit's checks too) is first searched for a real
+    counterexample: ``falsify`` disturbance sequences per start, nominal, corners, uniform, then
+    gradient ascent (:func:`~torchrl_salved.certify.falsify.falsify_tube`, seeded by the run's seed);
+    one found refutes the tube without bounding a box (``by: "simulation"``), none found leaves it
+    to the bounds.
+
     Raises:
         RunRefused: for a run without a value or a task without built-in true dynamics.
     """
     system, policy, source = _witness_and_system(models, disturbance, pad, write, "--tube")
     starts, names = _starts(models, system)
     clause = dict(lam=lam, margin_weight=margin_weight, goal_terminal=goal_terminal)
-    tube = dict(steps=steps, image_slack=image_slack, sets=sets, max_boxes=max_boxes)
+    tube = dict(
+        steps=steps, image_slack=image_slack, sets=sets, max_boxes=max_boxes, falsify=_falsifier(models, falsify)
+    )
     recurrence = dict(
         recurrence=system.goal_box, recurrence_margin_weight=recurrence_margin, recurrence_decrease=recurrence_decrease
     )
@@ -294,6 +307,7 @@ def tube_section(
         "image_slack": image_slack,
         "goal_terminal": goal_terminal,
         "sets": sets,
+        "falsify": falsify,
         "start": _tube_check(cert.start),
         "recurrence": _tube_check(cert.recurrence),
         "boxes": cert.boxes,
@@ -302,6 +316,14 @@ def tube_section(
         "witness": source,
         "refit": refit,
     }
+
+
+def _falsifier(models, samples: int):
+    """The tube's falsifier for a run (``samples`` sequences per start, seeded by the run's seed), or None for 0."""
+    if samples == 0:
+        return None
+    generator = torch.Generator().manual_seed(stream_seed(models.config.train.seed + FALSIFY_SEED_OFFSET))
+    return functools.partial(falsify_tube, samples=samples, generator=generator)
 
 
 def refit_run_witness(models, system, policy, starts, steps: int, clearance: float, tube: dict, clause: dict):

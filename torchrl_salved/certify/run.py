@@ -163,6 +163,7 @@ def certify_run(
     tube_image_slack: float | None = CertifyArgs.tube_image_slack,
     tube_refit_steps: int = CertifyArgs.tube_refit_steps,
     tube_refit_clearance: float = CertifyArgs.tube_refit_clearance,
+    tube_falsify: int = CertifyArgs.tube_falsify,
     write: bool = True,
     lock: bool = True,
     device=None,
@@ -219,6 +220,8 @@ def certify_run(
             ``recurrence_margin_weight``, ``recurrence_decrease``, ``image_slack``).
         tube_refit_steps (int), tube_refit_clearance (float): the witness refit where the start
             tube is refuted (``tube_section``'s ``refit_steps``, ``refit_clearance``). Default 0: none.
+        tube_falsify (int): disturbance sequences per start searched for a counterexample before the
+            bounds (``tube_section``'s ``falsify``). Default 64 (0: none).
         write (bool): write ``certificate.json``, the CSV row and the failing states. Default True.
         lock (bool): hold the run folder's lock while writing (refusing a folder in use). False
             only for a caller that holds it already (the training loop's ``certify_every``).
@@ -266,6 +269,7 @@ def certify_run(
             tube_image_slack=tube_image_slack,
             tube_refit_steps=tube_refit_steps,
             tube_refit_clearance=tube_refit_clearance,
+            tube_falsify=tube_falsify,
         )
     )
     t0 = time.perf_counter()
@@ -366,6 +370,7 @@ def certify_run(
                 image_slack=tube_image_slack,
                 refit_steps=tube_refit_steps,
                 refit_clearance=tube_refit_clearance,
+                falsify=tube_falsify,
             )
         if figure and write and task.plot_states is None:
             notes.append(f"figure skipped: task {task.name!r} has no plot_states (the states of its plot plane)")

@@ -122,6 +122,9 @@ class CertifyArgs:
     the tube of the first refit witness whose start tube holds (0: no refit); saved as certificate_tube_witness.pt."""
     tube_refit_clearance: float = 2.0
     """Distance from the unsafe set (coordinate units) under which the refit pushes the witness's states away."""
+    tube_falsify: int = 64
+    """Before bounding, search each start tube for a real counterexample: this many disturbance sequences per start
+    (nominal, corners, uniform, then gradient ascent); one found refutes the tube at once (0: bounds only)."""
 
 
 def check_certify_options(options: dict) -> None:
@@ -174,6 +177,7 @@ def check_certify_options(options: dict) -> None:
         check_int(owner, "tube_steps", o.get("tube_steps", CertifyArgs.tube_steps))
         check_int(owner, "tube_max_boxes", o.get("tube_max_boxes", CertifyArgs.tube_max_boxes))
         check_int(owner, "tube_refit_steps", o.get("tube_refit_steps", CertifyArgs.tube_refit_steps), minimum=0)
+        check_int(owner, "tube_falsify", o.get("tube_falsify", CertifyArgs.tube_falsify), minimum=0)
         check_finite(
             owner, "tube_refit_clearance", o.get("tube_refit_clearance", CertifyArgs.tube_refit_clearance), minimum=0
         )

@@ -68,6 +68,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
@@ -103,7 +104,10 @@ class TubeCheck:
         start (Tensor or None): ``[D]`` for ``"refuted"`` where it is known: the start of the
             trajectory that reaches ``state`` (``sets="affine"``, or ``state`` itself at step 0).
         disturbances (Tensor or None): ``[t + 1, D]`` for ``"refuted"`` with ``sets="affine"`` and
-            ``w_bar > 0``: the disturbance sequence ``w_0 .. w_t`` from ``start`` (the last is ``disturbance``).
+            ``w_bar > 0``, or found by simulation: the disturbance sequence ``w_0 .. w_t`` from
+            ``start`` (the last is ``disturbance``).
+        by (str): what decided it: ``"bounds"`` (the branch and bound) or ``"simulation"`` (a
+            trajectory found by :func:`~torchrl_salved.certify.falsify.falsify_tube`).
     """
 
     status: str
@@ -116,6 +120,7 @@ class TubeCheck:
     disturbance: torch.Tensor | None = None
     start: torch.Tensor | None = None
     disturbances: torch.Tensor | None = None
+    by: str = "bounds"
 
 
 @dataclass
@@ -481,6 +486,7 @@ def reach_tube(
     batch_size: int = 2048,
     min_width: float = 1e-6,
     tolerance: float = TOLERANCE,
+    falsify: Callable[..., TubeCheck | None] | None = None,
 ) -> TubeCertificate:
     """Prove the clauses on the states reachable from ``X0 = [start_low, start_high]`` (module docstring).
 
@@ -517,6 +523,12 @@ def reach_tube(
             bounded together.
         min_width (float): a box narrower than this fraction of ``B`` in every coordinate is not split.
         tolerance (float): the slack the decrease must hold with.
+        falsify (callable, optional): a search for counterexamples run on the starts (the start
+            boxes' centres, ``[M, D]``) before the bounds, called as ``falsify(system, value,
+            policy, starts, steps=, lam=, margin_weight=, goal_terminal=, decrease=, tolerance=)``;
+            a ``"refuted"`` :class:`TubeCheck` it returns is the start tube's (no box is bounded),
+            None lets the bounds decide. E.g. ``functools.partial(falsify_tube, samples=64)``
+            (:func:`~torchrl_salved.certify.falsify.falsify_tube`). Default None.
 
     Returns:
         TubeCertificate.
@@ -570,7 +582,14 @@ def reach_tube(
     s_hi = torch.as_tensor(start_high, dtype=torch.float64).reshape(-1, d)
     cells = [grid_cells(a, b, start_cells) for a, b in zip(s_lo, s_hi)]
     lo, hi = torch.cat([c[0] for c in cells]), torch.cat([c[1] for c in cells])
-    start = _tube(system, value, policy, lo, hi, steps=steps, from_goal=False, opts=opts)
+    start = None
+    if falsify is not None:
+        clause = dict(lam=lam, margin_weight=margin_weight, goal_terminal=goal_terminal, decrease=decrease)
+        start = falsify(system, value, policy, (s_lo + s_hi) / 2, steps=steps, tolerance=tolerance, **clause)
+        if start is not None and start.status != "refuted":
+            raise ValueError(f"reach_tube: falsify must return a refuted TubeCheck or None, got {start.status!r}")
+    if start is None:
+        start = _tube(system, value, policy, lo, hi, steps=steps, from_goal=False, opts=opts)
     rec = None
     if recurrence is not None and start.status == "proven":
         g_lo = torch.maximum(torch.as_tensor(recurrence[0], dtype=torch.float64), system.low)
