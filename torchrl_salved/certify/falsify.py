@@ -170,6 +170,7 @@ def falsify_tube(
     samples: int = 64,
     pgd_steps: int = 20,
     tolerance: float = TOLERANCE,
+    chunk_size: int = 1024,
     generator: torch.Generator | None = None,
 ) -> TubeCheck | None:
     """Search for a real trajectory from ``starts`` that breaks the start tube's statement (module docstring).
@@ -182,6 +183,7 @@ def falsify_tube(
         samples (int): disturbance sequences per start (1: the nominal one only). Default 64.
             Without disturbance (``w_bar = 0``) only the nominal one is simulated.
         pgd_steps (int): gradient ascent steps on the sequences (0: the initial draws only). Default 20.
+        chunk_size (int): trajectories back-propagated together (memory). Default 1024.
         generator (torch.Generator, optional): the initial draws.
 
     Returns:
@@ -197,6 +199,7 @@ def falsify_tube(
     check_int(owner, "steps", steps)
     check_int(owner, "samples", samples)
     check_int(owner, "pgd_steps", pgd_steps, 0)
+    check_int(owner, "chunk_size", chunk_size)
     check_finite(owner, "margin_weight", margin_weight, minimum=0)
     if not 0 <= check_finite(owner, "lam", lam, minimum=0) <= 1:
         raise ValueError(f"{owner}: lam must lie in [0, 1], got {lam!r}")
@@ -210,15 +213,18 @@ def falsify_tube(
     check = dict(**clause, tol=tolerance)
     for k in range(pgd_steps + 1):
         last = k == pgd_steps
-        with torch.set_grad_enabled(not last):  # (reach_tube calls it under no_grad)
-            w = w.detach().requires_grad_(not last)
-            xs, alive, scores = _clause_scores(system, value, policy, x0, w, **clause)
-            worst = scores.amax(0).sum()  # each trajectory's worst clause before G, summed over [M]
+        parts, grads = [], []
+        for i in range(0, x0.shape[0], chunk_size):  # chunks of trajectories: the graph's memory is bounded
+            with torch.set_grad_enabled(not last):  # (reach_tube calls it under no_grad)
+                w_i = w[:, i : i + chunk_size].detach().requires_grad_(not last)
+                xs, alive, scores = _clause_scores(system, value, policy, x0[i : i + chunk_size], w_i, **clause)
+                if not last:  # each trajectory's worst clause before G, summed: its own gradient
+                    grads.append(torch.autograd.grad(scores.amax(0).sum(), w_i)[0])
+            parts.append((xs.detach(), alive, scores.detach()))
+        xs, alive, scores = (torch.cat(p, 1) for p in zip(*parts))
         with torch.no_grad():
-            found = _first_broken(system, value, policy, xs.detach(), w.detach(), alive, scores.detach(), steps, check)
+            found = _first_broken(system, value, policy, xs, w, alive, scores, steps, check)
         if found is not None or last:
             return found
-        (grad,) = torch.autograd.grad(worst, w)
-        with torch.no_grad():
-            w = torch.maximum(torch.minimum(w + grad.sign() * wbar / 4, wbar), -wbar)
+        w = torch.maximum(torch.minimum(w + torch.cat(grads, 1).sign() * wbar / 4, wbar), -wbar)
     return None
