@@ -9,7 +9,9 @@ statement at that ``w_bar``. At up to ``--states`` of those states, every action
 action box (``--grid`` points per component) is tried against every corner disturbance: where even
 the best action has a corner that breaks the decrease, no witness built from those actions could
 pass that state against the corners (so ``V`` is not a robust control Lyapunov function there, up
-to the grid's resolution); where one exists, the witness chose worse. One JSON record per (run,
+to the grid's resolution); where one exists, the witness chose worse. A state outside ``G`` with
+``V(x) < w_m`` breaks the goal-terminal clause under every action and disturbance where ``V >= 0``
+(SALVED's Lyapunov value; SAVED's can be negative): those are counted apart. One JSON record per (run,
 ``w_bar``, ``w_m``) in ``--out/why`` (resumable), then ``--out/why.md``.
 
     python benchmarks/certify_robust_why.py --tasks pointbot1 pointbot2 --methods salved saved \\
@@ -61,14 +63,16 @@ def _best_action_gap(system, value, states, w_bar, margin, action_low, action_hi
     actions = torch.cartesian_prod(*axes).reshape(-1, len(axes))  # [A, D_act]
     corners = torch.tensor(list(itertools.product([-1.0, 1.0], repeat=system.dim)), dtype=torch.float64) * w_bar
     out = []
-    for x in states:
-        nxt = system.step_points(x.expand(len(actions), -1), actions, torch.zeros(len(actions), system.dim).double())
-        nxt = nxt[:, None, :] + corners[None]  # [A, C, D]
+    for x in states.split(8):  # 8 states at a time: [8, A, C] successors
+        nxt = system.step_points(
+            x[:, None].expand(-1, len(actions), -1), actions.expand(len(x), -1, -1), torch.zeros(1).double()
+        )
+        nxt = nxt[:, :, None, :] + corners  # [S, A, C, D]
         flat = nxt.reshape(-1, system.dim)
         v_next = torch.where(system.goal(flat, flat)[0], 0.0, value(system.observe_points(flat))[..., 0])
-        worst = v_next.reshape(len(actions), len(corners)).amax(-1)
-        out.append(worst.min() - value(system.observe_points(x[None]))[0, 0] + margin)
-    return torch.stack(out) if out else torch.zeros(0, dtype=torch.float64)
+        worst = v_next.reshape(len(x), len(actions), len(corners)).amax(-1)  # [S, A]
+        out.append(worst.amin(-1) - value(system.observe_points(x))[..., 0] + margin)
+    return torch.cat(out) if out else torch.zeros(0, dtype=torch.float64)
 
 
 def why_record(path: Path, w_bar: float, margin: float, sequences: int, max_states: int, grid: int, seed: int) -> dict:
@@ -84,6 +88,7 @@ def why_record(path: Path, w_bar: float, margin: float, sequences: int, max_stat
         pick = torch.randperm(len(states), generator=gen)[:max_states]
         low, high = policy.action_mid - policy.action_half, policy.action_mid + policy.action_half
         gap = _best_action_gap(system, value, states[pick], w_bar, margin, low, high, grid)
+        v_checked = value(system.observe_points(states[pick]))[..., 0]
     norms = states.norm(dim=-1)
     return {
         "disturbance": w_bar,
@@ -95,6 +100,7 @@ def why_record(path: Path, w_bar: float, margin: float, sequences: int, max_stat
         "norm_median": float(norms.median()) if len(norms) else None,
         "checked": len(pick),
         "no_action_works": int((gap > 0).sum()),
+        "v_below_margin": int((v_checked < margin).sum()),
         "gap_max": float(gap.max()) if len(gap) else None,
         "grid": grid,
         "witness": source,
@@ -109,11 +115,12 @@ def write_report(folder: Path, path: Path) -> None:
         "",
         "Written by `benchmarks/certify_robust_why.py` (its docstring says what is sampled). `failing`: trajectories",
         "(corner disturbances) whose goal-terminal decrease by `w_m` breaks before `G` (each a real counterexample);",
-        "`no action`: of `checked` such states, those where no action of the grid passes every corner disturbance.",
+        "`no action`: of `checked` such states, those where no action of the grid passes every corner disturbance;",
+        "`V < w_m`: of those, the states where `V` itself is below `w_m` (for `V >= 0`, SALVED's: nothing passes them).",
         "",
         "| task | method | seed | w_bar | w_m | failing / trajectories | first step (min, median) | median norm "
-        "| no action / checked | s |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| no action / checked | V < w_m | s |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         first = "-" if r["first_step_min"] is None else f"{r['first_step_min']}, {r['first_step_median']:.0f}"
@@ -121,7 +128,7 @@ def write_report(folder: Path, path: Path) -> None:
         lines.append(
             f"| {r['task']} | `{r['method'][:40]}` | {r['seed']} | {r['disturbance']:g} | {r['margin_weight']:g} | "
             f"{r['failing']} / {r['trajectories']} | {first} | {norm} | {r['no_action_works']} / {r['checked']} | "
-            f"{r['seconds']:.0f} |"
+            f"{r['v_below_margin']} | {r['seconds']:.0f} |"
         )
     machines = sorted({r["machine"] for r in rows})
     commits = sorted({r["commit"] for r in rows})
@@ -138,8 +145,8 @@ def main() -> None:
     p.add_argument("--disturbances", nargs="+", type=float, default=[0.15, 0.05])
     p.add_argument("--margins", nargs="+", type=float, default=[0.25])
     p.add_argument("--sequences", type=int, default=20, help="corner sequences per start")
-    p.add_argument("--states", type=int, default=300, help="failing states checked against the action grid")
-    p.add_argument("--grid", type=int, default=41, help="grid points per action component")
+    p.add_argument("--states", type=int, default=100, help="failing states checked against the action grid")
+    p.add_argument("--grid", type=int, default=31, help="grid points per action component")
     p.add_argument("--out", default="benchmarks/results/certified/falsify")
     args = p.parse_args()
     torch.set_num_threads(1)
