@@ -10,6 +10,9 @@ JSON per (record, ``w_bar``) in ``--out/scan`` (resumable), then ``--out/scan.md
 
     python benchmarks/certify_falsify_scan.py --tasks pointbot1 pointbot2 \\
         --disturbances 0.15 0.05 0.02 0.01 0.005 --out benchmarks/results/certified/falsify
+    python benchmarks/certify_falsify_scan.py --tasks pointbot1 --disturbances 0.15 0.05 --margins 0
+
+``--margins`` falsifies another ``w_m`` than the record's (0: ``V`` non-increasing).
 """
 
 from __future__ import annotations
@@ -28,8 +31,12 @@ from torchrl_salved.certify import falsify_tube, load_run_models, system_for_tas
 from torchrl_salved.certify.exact_run import _starts, demo_states, float64_copy, run_witness
 
 
-def scan_record(cache: Path, tube_record: Path, w_bar: float, samples: int, pgd_steps: int) -> dict:
+def scan_record(
+    cache: Path, tube_record: Path, w_bar: float, samples: int, pgd_steps: int, margin: float | None = None
+) -> dict:
+    """Falsify the record's start tube at ``w_bar`` (with ``w_m = margin``, or the record's)."""
     r = json.loads(tube_record.read_text())
+    margin = r["margin_weight"] if margin is None else margin
     models = load_run_models(cache / r["cell"])
     system = system_for_task(r["task"], demo_states(models).cpu(), pad=0.1, disturbance=w_bar)
     policy, source = run_witness(models)
@@ -46,7 +53,7 @@ def scan_record(cache: Path, tube_record: Path, w_bar: float, samples: int, pgd_
         float64_copy(policy),
         starts,
         steps=r["steps"],
-        margin_weight=r["margin_weight"],
+        margin_weight=margin,
         goal_terminal=r["goal_terminal"],
         samples=samples,
         pgd_steps=pgd_steps,
@@ -58,7 +65,8 @@ def scan_record(cache: Path, tube_record: Path, w_bar: float, samples: int, pgd_
         "method": r["method"],
         "seed": r["seed"],
         "disturbance": w_bar,
-        "margin_weight": r["margin_weight"],
+        "margin_weight": margin,
+        "record_margin_weight": r["margin_weight"],
         "witness": source,
         "falsified": found is not None,
         "step": None if found is None else found.steps,
@@ -114,6 +122,7 @@ def main() -> None:
     p.add_argument("--records", default="benchmarks/results/certified/tube/records")
     p.add_argument("--tasks", nargs="+", default=["pointbot1", "pointbot2"])
     p.add_argument("--disturbances", nargs="+", type=float, default=[0.15, 0.05, 0.02, 0.01, 0.005])
+    p.add_argument("--margins", nargs="+", type=float, default=None, help="w_m to falsify (default: each record's own)")
     p.add_argument("--samples", type=int, default=64)
     p.add_argument("--pgd-steps", type=int, default=20)
     p.add_argument("--out", default="benchmarks/results/certified/falsify")
@@ -137,12 +146,12 @@ def main() -> None:
         if key not in seen:
             seen.add(key)
             proven.append(path)
-    jobs = [(path, w) for path in proven for w in args.disturbances]
-    for path, w in tqdm(jobs[::-1] if args.reverse else jobs, desc="falsify scan"):
-        name = path.name.replace(".json", f"-scan-w{w:g}.json")
+    jobs = [(path, w, m) for path in proven for w in args.disturbances for m in (args.margins or [None])]
+    for path, w, m in tqdm(jobs[::-1] if args.reverse else jobs, desc="falsify scan"):
+        name = path.name.replace(".json", f"-scan-w{w:g}" + ("" if m is None else f"-wm{m:g}") + ".json")
         if (folder / name).is_file():
             continue
-        record = scan_record(Path(args.cache), path, w, args.samples, args.pgd_steps)
+        record = scan_record(Path(args.cache), path, w, args.samples, args.pgd_steps, m)
         record.update(commit=commit, machine=_machine())
         (folder / name).write_text(json.dumps(record, indent=2))
     write_report(folder, Path(args.out) / "scan.md")

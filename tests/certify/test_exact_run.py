@@ -148,6 +148,34 @@ def test_the_tube_certificate_of_a_run_and_its_counterexample_are_real(runs, cap
     assert stop.value.code == 2 and "--tube-sets" in capsys.readouterr().err
 
 
+def test_the_tube_falsifier_of_a_run_reports_a_replayable_trajectory(runs, capsys):
+    from torchrl_salved.certify import load_run_models
+    from torchrl_salved.certify.exact_run import run_witness
+
+    run = runs[("salved", "pointbot2")]
+    tube = ["--tube", "--tube-max-boxes", "2000", "--tube-steps", "60", "--goal-terminal", "--no-figure"]
+    assert main([str(run), *SMALL, *tube, "--disturbance", "0.3", "--tube-falsify", "16"]) == 0
+    capsys.readouterr()
+    section = json.loads((run / "certificate.json").read_text())["tube"]
+    assert section["falsify"] == 16 and section["disturbance"] == [0.3] * 4
+    start = section["start"]
+    assert start["by"] == "simulation"  # (measured: w_bar 0.3 breaks the tiny run's tube at once)
+    # a real trajectory under the reported disturbances: replayed
+    assert start["status"] == "refuted" and start["boxes"] == 0
+    models = load_run_models(run)
+    policy = run_witness(models)[0].double()
+    w = torch.tensor(start["disturbances"], dtype=torch.float64)
+    assert w.shape == (start["steps"] + 1, 4) and float(w.abs().max()) <= 0.3
+    x = torch.tensor(start["start"], dtype=torch.float64)
+    with torch.no_grad():
+        for w_t in w[:-1]:
+            x = torch.cat([x[:2] + x[2:], 0.8 * x[2:] + policy(x[None])[0].clamp(-1, 1)]) + w_t
+    assert torch.allclose(x, torch.tensor(start["state"], dtype=torch.float64), atol=1e-9)
+    with pytest.raises(SystemExit) as stop:
+        main([str(run), "--tube", "--tube-falsify", "-1"])
+    assert stop.value.code == 2 and "--tube-falsify must be >= 0" in capsys.readouterr().err
+
+
 def test_a_run_without_a_witness_gets_one_distilled_and_saved(runs, capsys):
     run = runs[("saved", "pointbot2")]  # SAVED fits no witness in the loop
     assert main([str(run), *SMALL, *EXACT, "--disturbance", "0"]) == 0

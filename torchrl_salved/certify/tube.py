@@ -41,6 +41,9 @@ A clause broken at a point of ``X0`` (or of ``G``, for the recurrence), or at a 
 tube of points without disturbance (then the boxes are the exact states), is a counterexample
 (``"refuted"``); a point of a later frontier box may not be reachable otherwise (the boxes
 over-approximate), so a clause broken there ends the search ``"unknown"``, with that state reported.
+With ``falsify`` (e.g. :func:`~torchrl_salved.certify.falsify.falsify_tube`) the start tube is
+first searched by simulation: a real trajectory that breaks a clause refutes it before any box is
+bounded (``TubeCheck.by == "simulation"``); finding none changes nothing in the proof.
 
 **Affine sets** (``sets="affine"``). Re-boxing every step loses the correlation between a box's
 coordinates, which feedback needs (the wrapping above). Instead, a box of the step-``t`` frontier is a
