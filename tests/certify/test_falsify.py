@@ -63,6 +63,20 @@ def test_a_trajectory_that_has_not_arrived_is_a_counterexample():
     assert float(found.state[0]) == 3.0
 
 
+def test_an_unsafe_set_without_a_distance_is_checked_at_every_step():
+    # an unsafe interval [3.3, 3.5] on the line, no unsafe_distance (no score for it): x_2 = 6 - 2 +
+    # w_0 + w_1 reaches it at w_bar 0.3 (w_0 = w_1 = -0.3: 3.4); c = 1.2 keeps the decrease robust
+    def unsafe(lo, hi):
+        return (lo[:, 0] >= 3.3) & (hi[:, 0] <= 3.5), (hi[:, 0] < 3.3) | (lo[:, 0] > 3.5)
+
+    system = dataclasses.replace(_line(0.3, 10.0), unsafe=unsafe)
+    assert system.unsafe_distance is None
+    found = falsify_tube(system, *_line_loop(1.2), SIX, steps=12, goal_terminal=True)
+    assert found is not None and found.steps == 2 and "unsafe" in found.reason
+    x = _replay_line(found)
+    assert 3.3 <= x <= 3.5 and abs(x - float(found.state[0])) < 1e-12
+
+
 def test_reach_tube_takes_the_falsifier():
     value, policy = _line_loop(0.3)
     falsify = functools.partial(falsify_tube, samples=16)

@@ -117,9 +117,12 @@ def _first_broken(system, value, policy, xs, w, alive, scores, steps, check) -> 
     """The earliest step at which a simulated trajectory breaks a clause (the tube's point
     evaluation at its exact state), or has not reached ``G`` after ``steps`` steps. Only the
     candidates are evaluated: every trajectory at step 0, then those whose score at the step
-    before or this one is within ``CANDIDATE_SLACK`` of breaking (the scores are the same clauses)."""
+    before or this one is within ``CANDIDATE_SLACK`` of breaking (the scores are the same clauses;
+    a system without ``unsafe_distance`` has no score for its unsafe set: every step is checked)."""
     disturbed = bool((system.disturbance > 0).any())
     near = scores > -CANDIDATE_SLACK  # [T, M]
+    if system.unsafe_distance is None:
+        near = torch.ones_like(near)
     for t in range(steps + 1):
         if not bool(alive[t].any()):
             return None
