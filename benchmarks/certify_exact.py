@@ -53,12 +53,19 @@ def record_name(cell: dict, w: float, goal_terminal: bool = False) -> str:
     return f"{cell['task']}-{method}-s{cell['seed']}-w{w:g}{'-gt' if goal_terminal else ''}.json"
 
 
-def records_folder(out: Path) -> tuple[Path, str]:
-    """``out/records`` (created) and the short commit the records are written at."""
-    records_dir = out / "records"
+def records_folder(out: Path, name: str = "records") -> tuple[Path, str]:
+    """``out/name`` (created) and the short commit the records are written at."""
+    records_dir = out / name
     records_dir.mkdir(parents=True, exist_ok=True)
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
     return records_dir, commit
+
+
+def provenance(records: list[dict]) -> str:
+    """The line naming the records' commits and machines, under a report's table."""
+    commits = sorted({r["commit"] for r in records})
+    machines = sorted({r["machine"] for r in records})
+    return f"Commits: {', '.join(commits)}. Machines: {'; '.join(machines)}."
 
 
 def _machine() -> str:
@@ -177,9 +184,7 @@ def write_report(records_dir: Path, path: Path, cache: Path | None = None) -> No
         inside = sum(r["exact"]["starts_inside"] for r in rs)
         total = sum(r["exact"]["num_starts"] for r in rs)
         lines.append(f"| {task} | {method} | {w} | {len(rs)} | {proven} | {inside}/{total} |")
-    commits = sorted({r["commit"] for r in records})
-    machines = sorted({r["machine"] for r in records})
-    lines += ["", f"Commits: {', '.join(commits)}. Machines: {'; '.join(machines)}."]
+    lines += ["", provenance(records)]
     path.write_text("\n".join(lines) + "\n")
 
 

@@ -23,7 +23,7 @@ import time
 from pathlib import Path
 
 import torch
-from certify_exact import _machine, records_folder  # beside this script
+from certify_exact import _machine, provenance, records_folder  # beside this script
 from tqdm import tqdm
 
 from torchrl_salved.build import make_witness
@@ -110,9 +110,7 @@ def write_report(folder: Path, path: Path) -> None:
             else:
                 cells.append("none found")
         lines.append(f"| {task} | `{method[:40]}` | {seed} | {m:g} | {witness} | " + " | ".join(cells) + " |")
-    machines = sorted({r["machine"] for r in rows})
-    commits = sorted({r["commit"] for r in rows})
-    lines += ["", f"Commits: {', '.join(commits)}. Machines: {'; '.join(machines)}.", ""]
+    lines += ["", provenance(rows), ""]
     path.write_text("\n".join(lines))
 
 
@@ -129,9 +127,7 @@ def main() -> None:
     p.add_argument("--reverse", action="store_true", help="take the jobs in reverse order (a second process)")
     args = p.parse_args()
     torch.set_num_threads(1)
-    _, commit = records_folder(Path(args.out))
-    folder = Path(args.out) / "scan"
-    folder.mkdir(parents=True, exist_ok=True)
+    folder, commit = records_folder(Path(args.out), "scan")
     proven, seen = [], set()  # one record per (run, w_m, witness): the start tube's statement
     for path in sorted(Path(args.records).glob("*.json")):
         r = json.loads(path.read_text())

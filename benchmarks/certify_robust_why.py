@@ -27,7 +27,7 @@ import time
 from pathlib import Path
 
 import torch
-from certify_exact import _machine, finished_cells, record_name, records_folder  # beside this script
+from certify_exact import _machine, finished_cells, provenance, record_name, records_folder  # beside this script
 from tqdm import tqdm
 
 from torchrl_salved.certify import load_run_models, system_for_task
@@ -130,9 +130,7 @@ def write_report(folder: Path, path: Path) -> None:
             f"{r['failing']} / {r['trajectories']} | {first} | {norm} | {r['no_action_works']} / {r['checked']} | "
             f"{r['v_below_margin']} | {r['seconds']:.0f} |"
         )
-    machines = sorted({r["machine"] for r in rows})
-    commits = sorted({r["commit"] for r in rows})
-    lines += ["", f"Commits: {', '.join(commits)}. Machines: {'; '.join(machines)}.", ""]
+    lines += ["", provenance(rows), ""]
     path.write_text("\n".join(lines))
 
 
@@ -150,9 +148,7 @@ def main() -> None:
     p.add_argument("--out", default="benchmarks/results/certified/falsify")
     args = p.parse_args()
     torch.set_num_threads(1)
-    _, commit = records_folder(Path(args.out))
-    folder = Path(args.out) / "why"
-    folder.mkdir(parents=True, exist_ok=True)
+    folder, commit = records_folder(Path(args.out), "why")
     jobs = [
         (cell, path, w, m)
         for cell, path in finished_cells(Path(args.cache), args.tasks, args.methods, args.seeds)

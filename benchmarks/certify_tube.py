@@ -26,7 +26,7 @@ import time
 from pathlib import Path
 
 import torch
-from certify_exact import _machine, finished_cells, record_name, records_folder  # beside this script
+from certify_exact import _machine, finished_cells, provenance, record_name, records_folder  # beside this script
 from tqdm import tqdm
 
 from torchrl_salved.certify import load_run_models, system_for_task
@@ -166,9 +166,7 @@ def write_report(records_dir: Path, path: Path) -> None:
             f"{(rec['status'] + (f' ({rec_m:g})' if r.get('recurrence_decrease', True) else ' (reach)')) if rec else '-'} | "
             f"{r['seconds']:.0f} | {why[:140]} |"
         )
-    machines = sorted({r["machine"] for r in rows})
-    commits = sorted({r["commit"] for r in rows})
-    lines += ["", f"Commits: {', '.join(commits)}. Machines: {'; '.join(machines)}.", ""]
+    lines += ["", provenance(rows), ""]
     path.write_text("\n".join(lines))
 
 
