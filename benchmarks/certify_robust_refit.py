@@ -7,7 +7,14 @@ per start, 10 ascent steps) and a small box budget after it (``--max-boxes``: a 
 falsifier does not refute ends ``"unknown"`` quickly, which is what this measures). Prints each
 check: its status, the step reached, the reason.
 
+With ``--value-anchor W`` the run's ``V`` is refit with the witness (``refit_witness``'s
+``value_anchor_weight``: the same hinges, anchored to its own values on the run's pairs by a
+relative error of weight ``W``); the last line then gives the refit ``V``'s relative change on
+those pairs (median and 90th percentile of ``|V - V_0| / (1 + |V_0|)``), for the returned ``V``
+(the original where no check was proven; the printed checks are each about that step's pair).
+
     python benchmarks/certify_robust_refit.py CELL 0.05 --margin 0.25 --steps 500 --copies 8
+    python benchmarks/certify_robust_refit.py CELL 0.05 --margin 0.25 --steps 500 --copies 8 --value-anchor 0.01
 """
 
 import argparse
@@ -31,6 +38,8 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=500)
     p.add_argument("--copies", type=int, default=8)
     p.add_argument("--max-boxes", type=int, default=2000)
+    p.add_argument("--value-anchor", type=float, default=None, help="refit V too, with this anchor weight")
+    p.add_argument("--lr", type=float, default=1e-3)
     args = p.parse_args()
     torch.set_num_threads(1)
     models = load_run_models(Path(args.cache) / args.cell)
@@ -53,6 +62,8 @@ def main() -> None:
         goal_terminal=True,
         clearance=2.0,
         disturbed_copies=args.copies,
+        value_anchor_weight=args.value_anchor,
+        lr=args.lr,
         tube_options=dict(steps=100, max_boxes=args.max_boxes, sets="affine", falsify=falsify),
         generator=torch.Generator().manual_seed(0),
     )
@@ -62,11 +73,25 @@ def main() -> None:
         args.margin,
         "refit proven",
         result.proven,
+        "value anchor",
+        args.value_anchor,
+        "lr",
+        args.lr,
         result.steps,
         round(time.time() - t0),
     )
     for c in result.checks:
         print("  ", c["step"], c["status"], c["tube_steps"], (c["reason"] or "")[:100], flush=True)
+    if args.value_anchor is not None:
+        with torch.no_grad():
+            v0, v1 = models.value(obs.cpu()), result.value(obs.cpu())
+        change = ((v1 - v0).abs() / (1 + v0.abs())).flatten()
+        print(
+            "V relative change on the pairs: median",
+            f"{float(change.median()):.3g}",
+            "p90",
+            f"{float(change.quantile(0.9)):.3g}",
+        )
 
 
 if __name__ == "__main__":

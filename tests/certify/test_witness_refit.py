@@ -9,12 +9,14 @@ from dataclasses import replace
 
 import pytest
 import torch
-from test_tube import GAIN, _pointbot_loop  # the linear closed loop and its neural witness, beside this file
+from test_tube import GAIN, _pointbot_breaks, _pointbot_loop  # the linear loop, its witness, brute force
 
 from torchrl_salved.certify import pendulum_system, pointbot_system
+from torchrl_salved.certify.bounds import float64_copy
 from torchrl_salved.certify.systems import _obstacle_distance, _obstacle_test
 from torchrl_salved.certify.tube import reach_tube
 from torchrl_salved.certify.witness_refit import refit_witness
+from torchrl_salved.models.lyapunov import LyapunovValue
 
 START = torch.tensor([[3.5, 2.5, 0.0, 0.0]], dtype=torch.float64)
 TUBE = dict(steps=40, sets="affine", max_boxes=20_000)
@@ -127,6 +129,54 @@ def test_the_refit_under_disturbance_holds_against_brute_force():
             x = torch.where(done[:, None], x, nxt)
             done |= in_goal
     assert bool(done.all())
+
+
+def test_a_value_no_witness_can_pass_is_refit_with_it():
+    """``V = s_v (l_l ||e||^2 + ||Vnet(e) e||^2)`` with ``s_v = 0.1``, ``l_l = 1`` and a small ``Vnet``.
+    From ``x0 = (p, 0)`` at rest, ``x1 = (p, u)`` for every action ``u``, so (dropping the non-negative
+    terms of ``V(x1)``) ``V(x1) - V(x0) + w_m >= w_m - s_v ||Vnet(e0) e0||^2 = w_m - (V(x0) - s_v ||x0||^2)``,
+    which is positive here: no witness passes step 0, and the witness-only refit is refuted there at
+    every check. Trained with the witness (``value_anchor_weight``), ``V`` is refit until the start tube
+    is proven; that pair is proven afresh, brute force breaks nothing, and ``V(goal) = 0`` stays."""
+    _, policy = _pointbot_loop()
+    policy = policy.float()
+    system = pointbot_system(1, torch.tensor([-4.0, -3, -2, -2]), torch.tensor([4.0, 3, 2, 2]), disturbance=0.0)
+    torch.manual_seed(0)
+    value = LyapunovValue(4, n_v=2, l_l=1.0, s_v=0.1, hidden=8, depth=1)
+    clause = dict(margin_weight=0.1, goal_terminal=True)
+    with torch.no_grad():
+        vnet_part = float(value(START.float())) - 0.1 * float(START.pow(2).sum())
+    assert 0 <= vnet_part < 0.1  # the hand bound: every action breaks the decrease at step 0
+    gen = torch.Generator().manual_seed(0)
+    xs = system.low.float() + torch.rand(4096, 4, generator=gen) * (system.high - system.low).float()
+    us = (xs.double() @ GAIN.T).clamp(-1, 1).float()
+    opts = dict(steps=200, horizon=40, clearance_weight=0.0, tube_options=TUBE, check_every=20, lr=1e-2, **clause)
+    alone = refit_witness(system, value, policy, START, xs, us, generator=torch.Generator().manual_seed(1), **opts)
+    assert not alone.proven and all(c["status"] == "refuted" and c["tube_steps"] == 0 for c in alone.checks)
+    original = copy.deepcopy(value.state_dict())
+    joint = refit_witness(
+        system,
+        value,
+        policy,
+        START,
+        xs,
+        us,
+        value_anchor_weight=0.01,
+        generator=torch.Generator().manual_seed(1),
+        **opts,
+    )
+    assert joint.proven and joint.value is not value
+    assert all(torch.equal(original[k], v) for k, v in value.state_dict().items())  # the input is left alone
+    after = reach_tube(system, float64_copy(joint.value), float64_copy(joint.policy), START, START, **TUBE, **clause)
+    assert after.start.status == "proven"
+    v64, pi64 = float64_copy(joint.value), float64_copy(joint.policy)
+    assert not _pointbot_breaks(system, v64, pi64, START[0], START[0], 0.0, 40)
+    assert float(joint.value(torch.zeros(1, 4))) == 0.0
+    assert alone.value is not value and isinstance(alone.value, LyapunovValue)  # V fixed: the original's copy
+    with pytest.raises(ValueError, match="no parameters"):
+        refit_witness(system, _pointbot_loop()[0], policy, START, xs, us, value_anchor_weight=1.0, **clause)
+    with pytest.raises(ValueError, match="value_anchor_weight"):
+        refit_witness(system, value, policy, START, xs, us, value_anchor_weight=-1.0, **clause)
 
 
 def test_unsafe_distance_known_answers():

@@ -18,10 +18,18 @@ loss, over the steps before each trajectory's first arrival in ``G``,
 - the anchor: the squared action error to the planner's actions on the run's pairs (a batch per
   step), which keeps the witness the planner's.
 
+With ``value_anchor_weight`` (a float) ``V`` is trained with the witness, through the same hinges
+(raising ``V(x)`` and lowering ``V(x+)`` both pass the decrease), anchored to its own values on the
+pairs' states: ``value_anchor_weight * ((V(x) - V_0(x)) / (1 + |V_0(x)|))^2``, a relative error,
+so the refit ``V`` stays in the run's cost units. It keeps its class (SALVED's
+``LyapunovValue``: ``V(goal) = 0``, positive definite), so the tube's bounds apply to it unchanged;
+the certificate is then about the returned ``V``, not the run's (the planner's terminal value is
+the run's until it is replaced).
+
 Every ``check_every`` optimiser steps the start tube is checked (``reach_tube`` without recurrence,
-the caller's options); the first witness whose start tube is proven is returned. Nothing in this
-procedure is part of a proof: a certificate is about the witness it returns, checked afresh by
-``reach_tube``, whatever the loss did. Without a proven witness the original comes back unchanged.
+the caller's options); the first witness (and ``V``) whose start tube is proven is returned. Nothing in
+this procedure is part of a proof: a certificate is about the witness and ``V`` it returns, checked
+afresh by ``reach_tube``, whatever the loss did. Without a proven pair the originals come back unchanged.
 """
 
 from __future__ import annotations
@@ -48,6 +56,8 @@ class WitnessRefit:
 
     Attributes:
         policy (nn.Module): the witness whose start tube was proven, else the original (a copy).
+        value (nn.Module): the ``V`` of that start tube: the refit one where ``V`` was trained and
+            a pair was proven, else the original (a copy).
         proven (bool): a refit witness's start tube was proven.
         steps (int): optimiser steps taken.
         checks (list of dict): each tube check: ``step``, ``status``, ``tube_steps`` (the step the
@@ -56,6 +66,7 @@ class WitnessRefit:
     """
 
     policy: nn.Module
+    value: nn.Module
     proven: bool
     steps: int
     checks: list[dict] = field(default_factory=list)
@@ -118,6 +129,7 @@ def refit_witness(
     clearance_weight: float = 10.0,
     edge: float = 0.02,
     anchor_weight: float = 1.0,
+    value_anchor_weight: float | None = None,
     batch_size: int = 512,
     lr: float = 1e-3,
     check_every: int = 25,
@@ -130,7 +142,8 @@ def refit_witness(
     Args:
         system (System): the closed loop (needs ``step_points``, ``observe_points`` and, with
             ``clearance_weight > 0``, ``unsafe_distance``).
-        value (nn.Module): ``V``, observations ``[*B, D_obs] -> [*B, 1]``; not trained.
+        value (nn.Module): ``V``, observations ``[*B, D_obs] -> [*B, 1]``; not trained unless
+            ``value_anchor_weight`` is given (a copy is trained, ``value`` is left as it is).
         policy (nn.Module): the witness, observations ``[*B, D_obs] -> [*B, D_act]``; a copy is
             trained, ``policy`` itself is left as it is.
         starts (Tensor): ``[S, D]`` start states in ``system``'s coordinates.
@@ -145,6 +158,8 @@ def refit_witness(
         edge (float): the band inside ``B``'s faces where the edge hinge acts, a fraction of
             ``B``'s width per coordinate. Default 0.02.
         anchor_weight (float): the action error's weight. Default 1.
+        value_anchor_weight (float, optional): train ``V`` too, with this weight on its relative
+            error to its own values on the pairs' states (module docstring). Default None: ``V`` fixed.
         batch_size (int): pairs per anchor batch. lr (float): Adam's.
         check_every (int): optimiser steps between tube checks. Default 25.
         disturbed_copies (int): with ``w_bar > 0``, copies of each start under disturbances drawn
@@ -183,14 +198,18 @@ def refit_witness(
         ("edge", edge),
         ("anchor_weight", anchor_weight),
         ("margin_weight", margin_weight),
-    ):
+    ) + ((("value_anchor_weight", value_anchor_weight),) if value_anchor_weight is not None else ()):
         check_finite(owner, name, val, minimum=0)
     if not 0 <= check_finite(owner, "lam", lam, minimum=0) <= 1:
         raise ValueError(f"{owner}: lam must lie in [0, 1], got {lam!r}")
+    if value_anchor_weight is not None and not any(True for _ in value.parameters()):
+        raise ValueError(f"{owner}: value_anchor_weight trains V, but {type(value).__name__} has no parameters")
     t0 = time.perf_counter()
     dtype = next(policy.parameters()).dtype
     trained = copy.deepcopy(policy).train()
     frozen = copy.deepcopy(value).eval().requires_grad_(False)
+    train_value = value_anchor_weight is not None
+    learned = copy.deepcopy(value).train().requires_grad_(True) if train_value else frozen
     obs, act = observations.to(dtype), actions.to(dtype)
     if isinstance(policy, WitnessPolicy):  # targets inside its action box
         act = policy.clip(act)
@@ -202,7 +221,8 @@ def refit_witness(
     clause = dict(lam=lam, margin_weight=margin_weight, goal_terminal=goal_terminal)
     tube = {**(tube_options or {}), **clause, "recurrence": None}
     value64 = float64_copy(value)
-    optimizer = torch.optim.Adam(trained.parameters(), lr=lr)
+    params = list(trained.parameters()) + (list(learned.parameters()) if train_value else [])
+    optimizer = torch.optim.Adam(params, lr=lr)
     checks: list[dict] = []
     for step in range(1, steps + 1):
         w = torch.zeros(horizon, *x0.shape, dtype=dtype)
@@ -213,21 +233,27 @@ def refit_witness(
             w[:, starts.shape[0] :] = draw * wbar
         xs, before = _rollout(system, trained, x0, w)
         loss = _closed_loop_loss(
-            system, frozen, xs, before, extra=extra, clearance=clearance, weight=clearance_weight, edge=edge, **clause
+            system, learned, xs, before, extra=extra, clearance=clearance, weight=clearance_weight, edge=edge, **clause
         )
+        idx = torch.randint(0, obs.shape[0], (min(batch_size, obs.shape[0]),), generator=generator)
         if anchor_weight > 0:
-            idx = torch.randint(0, obs.shape[0], (min(batch_size, obs.shape[0]),), generator=generator)
             loss = loss + anchor_weight * (trained(obs[idx]) - act[idx]).pow(2).sum(-1).mean()
+        if train_value and value_anchor_weight > 0:
+            v0 = frozen(obs[idx])
+            loss = loss + value_anchor_weight * ((learned(obs[idx]) - v0) / (1 + v0.abs())).pow(2).mean()
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
         if step % check_every and step != steps:
             continue
         candidate = copy.deepcopy(trained).eval()
+        candidate_value = copy.deepcopy(learned).eval().requires_grad_(False) if train_value else frozen
+        if train_value:
+            value64 = float64_copy(candidate_value)
         cert = reach_tube(system, value64, float64_copy(candidate), starts, starts, **tube)
         checks.append(
             {"step": step, "status": cert.start.status, "tube_steps": cert.start.steps, "reason": cert.start.reason}
         )
         if cert.start.status == "proven":
-            return WitnessRefit(candidate, True, step, checks, time.perf_counter() - t0)
-    return WitnessRefit(copy.deepcopy(policy).eval(), False, steps, checks, time.perf_counter() - t0)
+            return WitnessRefit(candidate, candidate_value, True, step, checks, time.perf_counter() - t0)
+    return WitnessRefit(copy.deepcopy(policy).eval(), frozen, False, steps, checks, time.perf_counter() - t0)
