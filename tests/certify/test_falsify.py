@@ -95,6 +95,56 @@ def test_reach_tube_takes_the_falsifier():
         reach_tube(_line(0.3, 10.0), value, policy, SIX[0], SIX[0], steps=10, falsify=wrong)
 
 
+def test_the_recurrence_is_falsified_from_the_rim_of_g():
+    """From ``x0`` in ``G = [-1, 1]`` the line's loop is ``x+ = x0 / 2 + w``. At ``w_bar = 0.6`` a start
+    above 0.8 leaves ``G`` (``x1 = x0 / 2 + 0.6 > 1``), and with ``c = 0.3`` the decrease breaks at step 1
+    there: ``V(x2) - V(x1) + 1 >= 1 - 0.3 x1^2 > 0`` for ``x1 < 1.826`` (``x2`` in ``G`` counts 0). Without
+    the decrease, a push held at 0.6 gives ``x_t -> 1.2`` from ``x1 > 1``: never back in ``G``. At
+    ``w_bar = 0.45`` every successor of ``G`` lies in ``[-0.95, 0.95]``: nothing to find. The starts
+    ``+-0.5`` must climb to the rim (the ascent on the starts)."""
+    value, policy = _line_loop(0.3)
+    starts = torch.tensor([[-0.5], [0.5]], dtype=torch.float64)
+    opts = dict(steps=10, goal_terminal=True, from_goal=True)
+    found = falsify_tube(_line(0.6, 10.0), value, policy, starts, **opts, generator=torch.Generator().manual_seed(0))
+    assert found is not None and found.steps == 1 and "decrease" in found.reason
+    x0, w0 = float(found.start[0]), float(found.disturbances[0, 0])
+    assert 0.8 < abs(x0) <= 1 and abs(w0) <= 0.6
+    x1 = x0 / 2 + w0
+    assert abs(x1 - float(found.state[0])) < 1e-12 and 1 < abs(x1) <= 1.1
+    held = falsify_tube(
+        _line(0.6, 10.0), value, policy, starts, **opts, decrease=False, generator=torch.Generator().manual_seed(0)
+    )
+    assert held is not None and held.steps == 10 and "not returned to G within 10 steps" in held.reason
+    assert 1 < abs(float(held.state[0])) < 1.2
+    assert falsify_tube(_line(0.45, 10.0), value, policy, starts, **opts) is None
+    with pytest.raises(ValueError, match="inside G"):
+        falsify_tube(_line(0.45, 10.0), value, policy, SIX, **opts)
+
+
+def test_reach_tube_falsifies_the_recurrence_after_a_proven_start_tube():
+    """An unsafe interval ``[-0.7, -0.65]`` inside ``G``: the start tube from 6 at ``w_bar = 0.2``
+    comes down from above and enters ``G`` at ``x = x_prev / 2 + w >= 0.3``, where its statement ends
+    (proven by the bounds); the recurrence starts from every state of ``G``, those included, so it is
+    refuted at step 0 by a simulated trajectory (a Sobol point of ``G`` in the interval)."""
+
+    def unsafe(lo, hi):
+        return (lo[:, 0] >= -0.7) & (hi[:, 0] <= -0.65), (hi[:, 0] < -0.7) | (lo[:, 0] > -0.65)
+
+    system = dataclasses.replace(_line(0.2, 10.0), unsafe=unsafe)
+    value, policy = _line_loop(1.2)
+    falsify = functools.partial(falsify_tube, samples=16, generator=torch.Generator().manual_seed(0))
+    box = (torch.tensor([-1.0], dtype=torch.float64), torch.tensor([1.0], dtype=torch.float64))
+    opts = dict(steps=12, goal_terminal=True, recurrence=box, recurrence_decrease=False)
+    cert = reach_tube(system, value, policy, SIX[0], SIX[0], **opts, falsify=falsify)
+    assert cert.start.status == "proven" and cert.start.by == "bounds" and not cert.proven
+    rec = cert.recurrence
+    assert rec.status == "refuted" and rec.by == "simulation" and rec.steps == 0 and "unsafe" in rec.reason
+    assert -0.7 <= float(rec.start[0]) <= -0.65 and torch.equal(rec.start, rec.state)
+    # without the interval, nothing is found and the bounds prove the recurrence (every successor in G)
+    clean = reach_tube(_line(0.2, 10.0), value, policy, SIX[0], SIX[0], **opts, falsify=falsify)
+    assert clean.proven and clean.recurrence.by == "bounds"
+
+
 def test_pointbot_counterexamples_replay_and_a_proven_tube_is_not_falsified():
     value, policy = _pointbot_loop()
     lo, hi = torch.tensor([2.15, -0.05, -0.05, -0.05]).double(), torch.tensor([2.25, 0.05, 0.05, 0.05]).double()

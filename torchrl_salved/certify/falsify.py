@@ -19,6 +19,12 @@ box may not be reachable), so a false statement ends ``"unknown"`` with its box 
 - after each step, every trajectory is checked with the tube's own clauses at its exact states
   (the tube's point evaluation, float64), step by step until its first arrival in ``G``.
 
+With ``from_goal`` (the recurrence tube's statement) the starts are states of ``G``: step 0 asks
+only that the successor lies in ``B`` and is safe, the trajectory must come back to ``G`` within
+``steps`` steps with the clauses above on the way (an arrival counts from step 1 on), and the starts
+take part in the ascent: each trajectory's start moves by ``1/32`` of the starts' spread per
+coordinate in the sign of its gradient, where the moved start still lies in ``G``.
+
 The first step ``t`` at which a trajectory breaks a clause (or, at ``t = steps``, one that has not
 reached ``G``) gives a ``"refuted"`` :class:`~torchrl_salved.certify.tube.TubeCheck` with the
 start, the whole disturbance sequence ``w_0 .. w_t`` and the state ``x_t``: a real counterexample,
@@ -78,18 +84,25 @@ def _actions(policy: nn.Module, obs: torch.Tensor) -> torch.Tensor:
     return policy(obs)
 
 
-def _clause_scores(system, value, policy, x0, w, lam, margin_weight, goal_terminal, decrease):
-    """The closed loop from ``x0`` ``[M, D]`` under ``w`` ``[T, M, D]`` (differentiable in ``w``):
-    states ``[T + 1, M, D]``, ``[T, M]`` whether step ``t`` precedes the first arrival in ``G``, and
-    ``[T, M]`` the worst clause score at each step (> 0: broken; -1e30 from the arrival in ``G`` on)."""
+def _clause_scores(system, value, policy, x0, w, lam, margin_weight, goal_terminal, decrease, from_goal=False):
+    """The closed loop from ``x0`` ``[M, D]`` under ``w`` ``[T, M, D]`` (differentiable in ``x0`` and
+    ``w``): states ``[T + 1, M, D]``, ``[T, M]`` whether step ``t`` precedes the first arrival in ``G``
+    (``from_goal``: the start in ``G`` is not one), and ``[T, M]`` the worst clause score at each step
+    (> 0: broken; -1e30 from the arrival in ``G`` on). Once every trajectory has arrived the rest is
+    not simulated (the last state is repeated, nothing is alive)."""
     xs, alive = [x0], []
     here = torch.ones(x0.shape[0], dtype=torch.bool)
     for t in range(w.shape[0]):
         x = xs[-1]
-        here = here & ~system.goal(x.detach(), x.detach())[0]
+        if t > 0 or not from_goal:
+            here = here & ~system.goal(x.detach(), x.detach())[0]
+        if not bool(here.any()):
+            break
         alive.append(here)
         xs.append(system.step_points(x, _actions(policy, system.observe_points(x)), w[t]))
-    xs = torch.stack(xs)
+    rest = w.shape[0] - len(alive)
+    alive += [torch.zeros_like(here)] * rest
+    xs = torch.stack(xs + [xs[-1]] * rest)
     x, x_next = xs[:-1], xs[1:]
     low, high = system.low.to(xs), system.high.to(xs)
     scores = (torch.maximum(low - x_next, x_next - high) / (high - low)).amax(-1)  # out of B
@@ -97,6 +110,9 @@ def _clause_scores(system, value, policy, x0, w, lam, margin_weight, goal_termin
         scores = torch.maximum(scores, -system.unsafe_distance(x_next))
     if decrease:  # V at the states a clause before G reads (x_t and x_{t+1} of alive steps), once each
         alive_t = torch.stack(alive)
+        if from_goal:  # step 0 of the recurrence asks no decrease
+            alive_t = alive_t.clone()
+            alive_t[0] = False
         needed = torch.zeros(xs.shape[:2], dtype=torch.bool)
         needed[:-1] |= alive_t
         needed[1:] |= alive_t
@@ -109,16 +125,17 @@ def _clause_scores(system, value, policy, x0, w, lam, margin_weight, goal_termin
             flat = x_next.detach().reshape(-1, system.dim)
             in_goal = system.goal(flat, flat)[0].reshape(g.shape)
             g = torch.where(in_goal, margin_weight - lam * v, g)
-        scores = torch.maximum(scores, g)
+        scores = torch.maximum(scores, torch.where(alive_t, g, torch.full_like(g, -1e30)))
     return xs, torch.stack(alive), torch.where(torch.stack(alive), scores, torch.full_like(scores, -1e30))
 
 
-def _first_broken(system, value, policy, xs, w, alive, scores, steps, check) -> TubeCheck | None:
+def _first_broken(system, value, policy, xs, w, alive, scores, steps, check, from_goal=False) -> TubeCheck | None:
     """The earliest step at which a simulated trajectory breaks a clause (the tube's point
     evaluation at its exact state), or has not reached ``G`` after ``steps`` steps. Only the
     candidates are evaluated: every trajectory at step 0, then those whose score at the step
     before or this one is within ``CANDIDATE_SLACK`` of breaking (the scores are the same clauses;
-    a system without ``unsafe_distance`` has no score for its unsafe set: every step is checked)."""
+    a system without ``unsafe_distance`` has no score for its unsafe set: every step is checked;
+    ``from_goal``: step 0 is checked as the recurrence's, successor in ``B`` and safe)."""
     disturbed = bool((system.disturbance > 0).any())
     near = scores > -CANDIDATE_SLACK  # [T, M]
     if system.unsafe_distance is None:
@@ -131,17 +148,18 @@ def _first_broken(system, value, policy, xs, w, alive, scores, steps, check) -> 
         if idx.numel() == 0:
             continue
         z = torch.cat([xs[t, idx], w[t, idx]], -1) if disturbed else xs[t, idx]
-        broken, g, _ = _point_broken(system, value, policy, z, **check, from_goal=False)
+        broken, g, _ = _point_broken(system, value, policy, z, **check, from_goal=from_goal and t == 0)
         hit = broken.any(-1)
         if bool(hit.any()):
             i = int(hit.nonzero()[0, 0])
             j = int(broken[i].nonzero()[0, 0])
             reason = _REASONS[j].format(g=float(g[i]))
             return _refuted(t, f"step {t}: {reason}", xs, w, int(idx[i]))
-    left = alive[steps]  # x_0 .. x_steps all outside G
+    left = alive[steps]  # x_0 .. x_steps all outside G (from G: x_1 .. x_steps)
     if bool(left.any()):
         i = int(left.nonzero()[0, 0])
-        return _refuted(steps, f"step {steps}: a trajectory has not reached G within {steps} steps", xs, w, i)
+        what = "returned to" if from_goal else "reached"
+        return _refuted(steps, f"step {steps}: a trajectory has not {what} G within {steps} steps", xs, w, i)
     return None
 
 
@@ -170,6 +188,7 @@ def falsify_tube(
     margin_weight: float = 1.0,
     goal_terminal: bool = False,
     decrease: bool = True,
+    from_goal: bool = False,
     samples: int = 64,
     pgd_steps: int = 20,
     tolerance: float = TOLERANCE,
@@ -181,8 +200,10 @@ def falsify_tube(
     Args:
         system (System): the closed loop; needs ``step_points`` and ``observe_points``.
         value, policy (nn.Module): ``V`` and ``pi_w`` in float64, as ``reach_tube`` takes them.
-        starts (Tensor): ``[S, D]`` start states.
+        starts (Tensor): ``[S, D]`` start states (``from_goal``: states of ``G``).
         steps, lam, margin_weight, goal_terminal, decrease, tolerance: the statement, as ``reach_tube``'s.
+        from_goal (bool): the recurrence tube's statement from ``starts`` in ``G`` (module
+            docstring). Default False (the start tube's).
         samples (int): disturbance sequences per start (1: the nominal one only). Default 64.
             Without disturbance (``w_bar = 0``) only the nominal one is simulated.
         pgd_steps (int): gradient ascent steps on the sequences (0: the initial draws only). Default 20.
@@ -206,28 +227,43 @@ def falsify_tube(
     check_finite(owner, "margin_weight", margin_weight, minimum=0)
     if not 0 <= check_finite(owner, "lam", lam, minimum=0) <= 1:
         raise ValueError(f"{owner}: lam must lie in [0, 1], got {lam!r}")
+    starts = starts.to(torch.float64)
+    if from_goal and not bool(system.goal(starts, starts)[0].all()):
+        raise ValueError(f"{owner}: from_goal needs every start inside G")
     disturbed = bool((system.disturbance > 0).any())
     if not disturbed:
         samples, pgd_steps = 1, 0
-    x0 = starts.to(torch.float64).repeat(samples, 1)  # [samples * S, D], sample-major as _disturbances
+    x0 = starts.repeat(samples, 1)  # [samples * S, D], sample-major as _disturbances
+    x0_step = (starts.amax(0) - starts.amin(0)) / 32 if from_goal else None
     w = _disturbances(system, starts.shape[0], samples, steps, generator)
     wbar = system.disturbance.to(torch.float64)
     clause = dict(lam=lam, margin_weight=margin_weight, goal_terminal=goal_terminal, decrease=decrease)
     check = dict(**clause, tol=tolerance)
     for k in range(pgd_steps + 1):
         last = k == pgd_steps
-        parts, grads = [], []
+        parts, grads, x0_grads = [], [], []
         for i in range(0, x0.shape[0], chunk_size):  # chunks of trajectories: the graph's memory is bounded
             with torch.set_grad_enabled(not last):  # (reach_tube calls it under no_grad)
                 w_i = w[:, i : i + chunk_size].detach().requires_grad_(not last)
-                xs, alive, scores = _clause_scores(system, value, policy, x0[i : i + chunk_size], w_i, **clause)
+                x0_i = x0[i : i + chunk_size].detach().requires_grad_(not last and from_goal)
+                xs, alive, scores = _clause_scores(system, value, policy, x0_i, w_i, **clause, from_goal=from_goal)
                 if not last:  # each trajectory's worst clause before G, summed: its own gradient
-                    grads.append(torch.autograd.grad(scores.amax(0).sum(), w_i)[0])
+                    inputs = (w_i, x0_i) if from_goal else (w_i,)
+                    g = [None] * len(inputs)
+                    if scores.requires_grad:  # (not where every trajectory starts in G)
+                        g = torch.autograd.grad(scores.amax(0).sum(), inputs, allow_unused=True)
+                    g = [torch.zeros_like(x) if d is None else d for x, d in zip(inputs, g)]
+                    grads.append(g[0])
+                    if from_goal:
+                        x0_grads.append(g[1])
             parts.append((xs.detach(), alive, scores.detach()))
         xs, alive, scores = (torch.cat(p, 1) for p in zip(*parts))
         with torch.no_grad():
-            found = _first_broken(system, value, policy, xs, w, alive, scores, steps, check)
+            found = _first_broken(system, value, policy, xs, w, alive, scores, steps, check, from_goal)
         if found is not None or last:
             return found
         w = torch.maximum(torch.minimum(w + torch.cat(grads, 1).sign() * wbar / 4, wbar), -wbar)
+        if from_goal:  # the starts climb inside G
+            moved = x0 + torch.cat(x0_grads).sign() * x0_step
+            x0 = torch.where(system.goal(moved, moved)[0][:, None], moved, x0)
     return None

@@ -43,7 +43,10 @@ tube of points without disturbance (then the boxes are the exact states), is a c
 over-approximate), so a clause broken there ends the search ``"unknown"``, with that state reported.
 With ``falsify`` (e.g. :func:`~torchrl_salved.certify.falsify.falsify_tube`) the start tube is
 first searched by simulation: a real trajectory that breaks a clause refutes it before any box is
-bounded (``TubeCheck.by == "simulation"``); finding none changes nothing in the proof.
+bounded (``TubeCheck.by == "simulation"``); finding none changes nothing in the proof. The
+recurrence tube is searched the same way, from :data:`RECURRENCE_FALSIFY_POINTS` states of ``G``
+(the first points of a Sobol sequence over the recurrence box that lie in ``G``) with
+``from_goal=True``.
 
 **Affine sets** (``sets="affine"``). Re-boxing every step loses the correlation between a box's
 coordinates, which feedback needs (the wrapping above). Instead, a box of the step-``t`` frontier is a
@@ -83,7 +86,7 @@ from torchrl_salved.certify.exact import TOLERANCE, _split, closed_loop_bounds, 
 from torchrl_salved.certify.systems import System
 from torchrl_salved.validation import check_choice, check_finite, check_int
 
-__all__ = ["TubeCertificate", "TubeCheck", "reach_tube"]
+__all__ = ["RECURRENCE_FALSIFY_POINTS", "TubeCertificate", "TubeCheck", "goal_points", "reach_tube"]
 
 MERGES = ("parent", "none")
 """How the successors of one step's leaves become the next frontier: their hull per frontier box, or each its own box."""
@@ -465,6 +468,24 @@ def _tube(system, value, policy, lo, hi, *, steps, from_goal, opts) -> TubeCheck
     raise AssertionError("unreachable")  # the loop returns at t == steps
 
 
+RECURRENCE_FALSIFY_POINTS = 256
+"""States of ``G`` the recurrence's falsifier starts from (``reach_tube``'s ``falsify``)."""
+
+
+def goal_points(system: System, low: torch.Tensor, high: torch.Tensor, num: int) -> torch.Tensor:
+    """The first ``num`` points of an unscrambled Sobol sequence over ``[low, high]`` ``[D]`` that lie in
+    ``G`` (``system.goal`` on points), float64 ``[n, D]``, ``n <= num`` (0 where ``G`` holds none
+    of the first ``64 num``): deterministic, spread over ``G`` and its rim."""
+    low, high = torch.as_tensor(low, dtype=torch.float64), torch.as_tensor(high, dtype=torch.float64)
+    engine = torch.quasirandom.SobolEngine(system.dim, scramble=False)
+    kept, drawn = [], 0
+    while sum(k.shape[0] for k in kept) < num and drawn < 64 * num:
+        x = low + engine.draw(4 * num, dtype=torch.float64) * (high - low)
+        drawn += x.shape[0]
+        kept.append(x[system.goal(x, x)[0]])
+    return torch.cat(kept)[:num]
+
+
 @torch.no_grad()
 def reach_tube(
     system: System,
@@ -530,7 +551,9 @@ def reach_tube(
             boxes' centres, ``[M, D]``) before the bounds, called as ``falsify(system, value,
             policy, starts, steps=, lam=, margin_weight=, goal_terminal=, decrease=, tolerance=)``;
             a ``"refuted"`` :class:`TubeCheck` it returns is the start tube's (no box is bounded),
-            None lets the bounds decide. E.g. ``functools.partial(falsify_tube, samples=64)``
+            None lets the bounds decide. With ``recurrence`` it is called again before the
+            recurrence's bounds, on states of ``G`` with ``from_goal=True`` and the recurrence's
+            clause. E.g. ``functools.partial(falsify_tube, samples=64)``
             (:func:`~torchrl_salved.certify.falsify.falsify_tube`). Default None.
 
     Returns:
@@ -602,7 +625,17 @@ def reach_tube(
             rec_opts["margin_weight"] = recurrence_margin_weight
         if recurrence_decrease is not None:
             rec_opts["decrease"] = recurrence_decrease
-        rec = _tube(system, value, policy, g_lo[None], g_hi[None], steps=steps, from_goal=True, opts=rec_opts)
+        if falsify is not None:
+            points = goal_points(system, g_lo, g_hi, RECURRENCE_FALSIFY_POINTS)
+            if points.shape[0]:
+                rec_clause = {k: rec_opts[k] for k in ("lam", "margin_weight", "goal_terminal", "decrease")}
+                rec = falsify(
+                    system, value, policy, points, steps=steps, tolerance=tolerance, from_goal=True, **rec_clause
+                )
+                if rec is not None and rec.status != "refuted":
+                    raise ValueError(f"reach_tube: falsify must return a refuted TubeCheck or None, got {rec.status!r}")
+        if rec is None:
+            rec = _tube(system, value, policy, g_lo[None], g_hi[None], steps=steps, from_goal=True, opts=rec_opts)
     proven = start.status == "proven" and (recurrence is None or (rec is not None and rec.status == "proven"))
     assumptions = [
         *system.assumptions,
