@@ -155,7 +155,7 @@ def test_the_tube_falsifier_of_a_run_reports_a_replayable_trajectory(runs, capsy
     run = runs[("salved", "pointbot2")]
     tube = ["--tube", "--tube-max-boxes", "2000", "--tube-steps", "60", "--goal-terminal", "--no-figure"]
     assert main([str(run), *SMALL, *tube, "--disturbance", "0.3", "--tube-falsify", "16"]) == 0
-    capsys.readouterr()
+    assert "goal hold: from the goal's centre the witness" in capsys.readouterr().out
     section = json.loads((run / "certificate.json").read_text())["tube"]
     assert section["falsify"] == 16 and section["disturbance"] == [0.3] * 4
     start = section["start"]
@@ -171,6 +171,19 @@ def test_the_tube_falsifier_of_a_run_reports_a_replayable_trajectory(runs, capsy
         for w_t in w[:-1]:
             x = torch.cat([x[:2] + x[2:], 0.8 * x[2:] + policy(x[None])[0].clamp(-1, 1)]) + w_t
     assert torch.allclose(x, torch.tensor(start["state"], dtype=torch.float64), atol=1e-9)
+    # the goal hold: where its held push refutes the recurrence, the excursion replays outside G
+    hold = section["goal_hold"]
+    assert hold["w_hold"] >= 0 and len(hold["equilibrium"]) == 4 and len(hold["corner"]) == 4
+    if hold["check"] is not None:
+        w = torch.tensor(hold["check"]["disturbance"], dtype=torch.float64)
+        assert torch.allclose(w.abs(), torch.full((4,), 0.3, dtype=torch.float64))
+        x = torch.tensor(hold["check"]["start"], dtype=torch.float64)
+        assert float(x.norm()) <= 1
+        with torch.no_grad():
+            for _ in range(hold["check"]["steps"]):
+                x = torch.cat([x[:2] + x[2:], 0.8 * x[2:] + policy(x[None])[0].clamp(-1, 1)]) + w
+                assert float(x.norm()) > 1
+        assert torch.allclose(x, torch.tensor(hold["check"]["state"], dtype=torch.float64), atol=1e-9)
     with pytest.raises(SystemExit) as stop:
         main([str(run), "--tube", "--tube-falsify", "-1"])
     assert stop.value.code == 2 and "--tube-falsify must be >= 0" in capsys.readouterr().err

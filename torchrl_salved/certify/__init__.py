@@ -14,6 +14,7 @@ from torchrl_salved.certify.exact import ExactCertificate, LevelCheck, exact_lev
 from torchrl_salved.certify.exact_run import exact_section, model_section, run_witness
 from torchrl_salved.certify.falsify import falsify_tube
 from torchrl_salved.certify.figure import plot_certificate
+from torchrl_salved.certify.goal_hold import GoalHold, goal_hold
 from torchrl_salved.certify.model_system import MODEL_MODES, model_system
 from torchrl_salved.certify.quadratic import QuadraticValue, discrete_lyapunov, saturation_level
 from torchrl_salved.certify.region import region_from_states, sample_states, task_region
@@ -32,6 +33,7 @@ __all__ = [
     "CertifiedRegion",
     "CounterexampleBuffer",
     "ExactCertificate",
+    "GoalHold",
     "LevelCheck",
     "QuadraticValue",
     "System",
@@ -59,6 +61,7 @@ __all__ = [
     "exact_section",
     "fit_certified",
     "format_table",
+    "goal_hold",
     "load_certified",
     "load_run_models",
     "model_section",

@@ -179,6 +179,21 @@ def _exact_line(section: dict, what: str = "exact") -> str:
 
 
 def _tube_line(section: dict) -> str:
+    """The tube certificate's line, and the goal hold's, for the terminal."""
+    hold = section.get("goal_hold")
+    if hold is None:
+        return _tube_result(section)
+    settles = "settles" if hold["moved"] < 1e-9 else "does not settle (still moving)"
+    line = (
+        f"  goal hold: from the goal's centre the witness {settles} at norm {hold['equilibrium_norm']:.3g}; a push "
+        f"held above {hold['w_hold']:.3g} (linearised) keeps it out of the goal"
+    )
+    if hold["check"] is not None:
+        line += f"; at w_bar it does (a real counterexample to the recurrence): {hold['check']['reason']}"
+    return _tube_result(section) + "\n" + line
+
+
+def _tube_result(section: dict) -> str:
     """One line of the tube certificate, for the terminal."""
     what = f"  tube (w_bar {max(section['disturbance']):g}, {section['sets']}, witness {section['witness']})"
     start, rec, refit = section["start"], section["recurrence"], section.get("refit")

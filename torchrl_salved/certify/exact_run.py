@@ -23,6 +23,7 @@ from torchrl_salved.build import make_task, make_witness, witness_pairs
 from torchrl_salved.certify.bounds import float64_copy
 from torchrl_salved.certify.exact import ExactCertificate, exact_level
 from torchrl_salved.certify.falsify import falsify_tube
+from torchrl_salved.certify.goal_hold import goal_hold
 from torchrl_salved.certify.model_system import model_system
 from torchrl_salved.certify.systems import System, system_for_task
 from torchrl_salved.certify.tube import reach_tube
@@ -267,6 +268,11 @@ def tube_section(
     one found refutes the tube without bounding a box (``by: "simulation"``), none found leaves it
     to the bounds.
 
+    ``goal_hold`` (:func:`~torchrl_salved.certify.goal_hold.goal_hold`, the certified witness): where
+    its nominal loop settles in ``G``, the held push (linearised) that moves that equilibrium out of
+    ``G``, and under disturbance the exact loop under the worst corner's push held at ``w_bar``: a
+    real counterexample to the recurrence where an excursion from ``G`` does not return.
+
     Raises:
         RunRefused: for a run without a value or a task without built-in true dynamics.
     """
@@ -315,6 +321,7 @@ def tube_section(
         "assumptions": cert.assumptions,
         "witness": source,
         "refit": refit,
+        "goal_hold": goal_hold(system, float64_copy(policy), steps=steps).report(),
     }
 
 
