@@ -35,7 +35,9 @@ from torchrl_salved.models.witness import fit_witness
 
 
 def firm_witness(policy, obs, act, r: float, radius: float, samples: int, epochs: int, seed: int):
-    """A copy of ``policy`` distilled from the pairs with the ball of ``radius`` relabelled by ``clip(K x)``."""
+    """A copy of ``policy`` distilled from the pairs with the ball of ``radius`` relabelled by ``clip(K x)``:
+    ``(witness, observations, actions, relabelled)``, the pairs it was distilled from and how many
+    of the run's were relabelled."""
     a, b = pointbot_linear_model()
     gain = lqr_gains(a, b, torch.eye(4, dtype=torch.float64), r * torch.eye(2, dtype=torch.float64), 500)[0].float()
     gen = torch.Generator().manual_seed(seed)
@@ -46,7 +48,7 @@ def firm_witness(policy, obs, act, r: float, radius: float, samples: int, epochs
     xs, us = torch.cat([obs, ball]), torch.cat([act, (ball @ gain.T).clamp(-1, 1)])
     firm = copy.deepcopy(policy).float()
     fit_witness(firm, xs, us, epochs=epochs, generator=gen)
-    return firm.eval(), int(near.sum())
+    return firm.eval(), xs, us, int(near.sum())
 
 
 def measure(system, value64, policy64, starts, w_bar: float, margin: float, seed: int) -> dict:
@@ -88,7 +90,9 @@ def main() -> None:
     policy, source = run_witness(models)
     obs, act = witness_pairs(models.config, models.transitions)
     seed = int(models.config.train.seed)
-    firm, relabelled = firm_witness(policy, obs.cpu(), act.cpu(), args.r, args.radius, args.samples, args.epochs, seed)
+    firm, _, _, relabelled = firm_witness(
+        policy, obs.cpu(), act.cpu(), args.r, args.radius, args.samples, args.epochs, seed
+    )
     starts, _ = _starts(models, system)
     value64 = float64_copy(models.value)
     rows = {}

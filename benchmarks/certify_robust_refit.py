@@ -15,6 +15,10 @@ those pairs (median and 90th percentile of ``|V - V_0| / (1 + |V_0|)``), for the
 
     python benchmarks/certify_robust_refit.py CELL 0.05 --margin 0.25 --steps 500 --copies 8
     python benchmarks/certify_robust_refit.py CELL 0.05 --margin 0.25 --steps 500 --copies 8 --value-anchor 0.01
+
+With ``--firm R`` the refit starts from the firm witness of ``certify_firm_witness.py`` (the run's
+pairs within radius 3 of the goal relabelled by the clipped LQR gain with ``R = r I``, 8,192 states
+of that ball added), anchored to those relabelled pairs.
 """
 
 import argparse
@@ -23,6 +27,7 @@ import time
 from pathlib import Path
 
 import torch
+from certify_firm_witness import firm_witness  # beside this script
 
 from torchrl_salved.build import witness_pairs
 from torchrl_salved.certify import falsify_tube, load_run_models, refit_witness, system_for_task
@@ -40,6 +45,7 @@ def main() -> None:
     p.add_argument("--max-boxes", type=int, default=2000)
     p.add_argument("--value-anchor", type=float, default=None, help="refit V too, with this anchor weight")
     p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--firm", type=float, default=None, help="start from the firm witness with this LQR r")
     args = p.parse_args()
     torch.set_num_threads(1)
     models = load_run_models(Path(args.cache) / args.cell)
@@ -47,6 +53,9 @@ def main() -> None:
     policy, _ = run_witness(models)
     starts, _ = _starts(models, system)
     obs, act = witness_pairs(models.config, models.transitions)
+    obs, act = obs.cpu(), act.cpu()
+    if args.firm is not None:
+        policy, obs, act, _ = firm_witness(policy, obs, act, args.firm, 3.0, 8192, 30, int(models.config.train.seed))
     falsify = functools.partial(falsify_tube, samples=32, pgd_steps=10, generator=torch.Generator().manual_seed(1))
     t0 = time.time()
     result = refit_witness(
@@ -54,8 +63,8 @@ def main() -> None:
         models.value,
         policy,
         starts,
-        obs.cpu(),
-        act.cpu(),
+        obs,
+        act,
         steps=args.steps,
         horizon=100,
         margin_weight=args.margin,
@@ -77,6 +86,8 @@ def main() -> None:
         args.value_anchor,
         "lr",
         args.lr,
+        "firm",
+        args.firm,
         result.steps,
         round(time.time() - t0),
     )
