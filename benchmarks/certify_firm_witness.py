@@ -9,7 +9,8 @@ that ball added, by the clipped stationary LQR gain of Pointbot's linear dynamic
 ``--disturbances`` value: the goal hold (``goal_hold``: ``w_hold`` and the held push), the
 recurrence's falsifier (``falsify_tube(..., from_goal=True)`` from 256 states of ``G``, return only)
 and the start tube's (the 101 starts, goal-terminal decrease of the run's ``V`` by ``--margin``),
-both with 32 sequences per start and 10 ascent steps. One JSON in ``--out``.
+both with 32 sequences per start and 10 ascent steps. One JSON per run in ``--out``, then
+``--out/../firm.md`` (every run's JSON in ``--out``; ``--report`` writes it alone).
 
     python benchmarks/certify_firm_witness.py CELL --disturbances 0.15 0.05 --out benchmarks/results/certified/falsify/firm
 """
@@ -24,7 +25,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import torch
-from certify_exact import _machine, records_folder  # beside this script
+from certify_exact import _machine, provenance, records_folder  # beside this script
 
 from torchrl_salved.build import witness_pairs
 from torchrl_salved.certify import falsify_tube, goal_hold, load_run_models, system_for_task
@@ -71,6 +72,42 @@ def measure(system, value64, policy64, starts, w_bar: float, margin: float, seed
     }
 
 
+def write_report(folder: Path, path: Path) -> None:
+    """The table of every run's JSON in ``folder``."""
+    rows = [json.loads(p.read_text()) for p in sorted(folder.glob("*.json"))]
+    ws = sorted({m["w_bar"] for r in rows for m in r["results"]["run"]}, reverse=True)
+
+    def cell(m):
+        rec = "held out" if m["held_push_refutes"] else ("rec. refuted" if m["recurrence"] else "rec. none found")
+        start = "start none found" if m["start"] is None else f"start refuted step {m['start']['step']}"
+        return f"{rec}; {start}"
+
+    lines = [
+        "# A witness that holds G firmly (falsified, not proven)",
+        "",
+        "Written by `benchmarks/certify_firm_witness.py` (its docstring says what is done). Per run and `w_bar`: the",
+        "recurrence (`held out`: the goal hold's held push refutes it; `rec. refuted`: the recurrence's falsifier",
+        "does; `rec. none found`: neither) and the start tube (the falsifier's first refuting step, or none found).",
+        "`w_hold` is the goal hold's (linearised). Nothing here is proven: `none found` is no proof.",
+        "",
+        "| task | method | seed | witness | w_hold | " + " | ".join(f"w_bar {w:g}" for w in ws) + " |",
+        "|---|---|---|---|---|" + "---|" * len(ws),
+    ]
+    for r in sorted(rows, key=lambda r: (r["task"], r["method"], r["seed"])):
+        for name in ("run", "firm"):
+            ms = {m["w_bar"]: m for m in r["results"][name]}
+            label = r["witness"] if name == "run" else f"firm (LQR R={r['r']:g}I within {r['radius']:g})"
+            hold = ms[ws[0]]["w_hold"]
+            cells = [cell(ms[w]) if w in ms else "" for w in ws]
+            lines.append(
+                f"| {r['task']} | `{r['method'][:40]}` | {r['seed']} | {label} | {hold:.3f} | "
+                + " | ".join(cells)
+                + " |"
+            )
+    lines += ["", provenance(rows), ""]
+    path.write_text("\n".join(lines))
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("cell", help="a cell folder's name in --cache")
@@ -82,7 +119,11 @@ def main() -> None:
     p.add_argument("--samples", type=int, default=8192)
     p.add_argument("--epochs", type=int, default=30)
     p.add_argument("--out", default="benchmarks/results/certified/falsify/firm")
+    p.add_argument("--report", action="store_true", help="only write the table of --out's runs")
     args = p.parse_args()
+    if args.report:
+        write_report(Path(args.out), Path(args.out).parent / "firm.md")
+        return
     torch.set_num_threads(1)
     out, commit = records_folder(Path(args.out), ".")
     models = load_run_models(Path(args.cache) / args.cell)
@@ -119,6 +160,7 @@ def main() -> None:
     }
     name = f"{record['task']}-{record['method']}-s{seed}-r{args.r:g}-rad{args.radius:g}.json"
     (out / name).write_text(json.dumps(record, indent=2))
+    write_report(out, out.parent / "firm.md")
 
 
 if __name__ == "__main__":
