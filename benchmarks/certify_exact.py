@@ -43,13 +43,18 @@ def finished_cells(cache: Path, tasks, methods, seeds):
             yield cell, path
 
 
-def record_name(cell: dict, w: float, goal_terminal: bool = False) -> str:
-    """``{task}-{method}-s{seed}-w{w}.json`` (``-gt`` before ``.json`` for the goal-terminal clause);
-    a method spec too long for a file name is cut and followed by the first 12 hex digits of its
-    sha256 (the record itself holds the whole spec)."""
-    method = cell["method"]
+def short_method(method: str) -> str:
+    """A method spec fit for a file name: one over 150 characters is cut and followed by the first 12
+    hex digits of its sha256 (the record itself holds the whole spec)."""
     if len(method) > 150:
         method = f"{method[:120]}~{hashlib.sha256(method.encode()).hexdigest()[:12]}"
+    return method
+
+
+def record_name(cell: dict, w: float, goal_terminal: bool = False) -> str:
+    """``{task}-{method}-s{seed}-w{w}.json`` (``-gt`` before ``.json`` for the goal-terminal clause;
+    the method by :func:`short_method`)."""
+    method = short_method(cell["method"])
     return f"{cell['task']}-{method}-s{cell['seed']}-w{w:g}{'-gt' if goal_terminal else ''}.json"
 
 

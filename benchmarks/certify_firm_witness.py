@@ -25,7 +25,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import torch
-from certify_exact import _machine, provenance, records_folder  # beside this script
+from certify_exact import _machine, provenance, records_folder, short_method  # beside this script
 
 from torchrl_salved.build import witness_pairs
 from torchrl_salved.certify import falsify_tube, goal_hold, load_run_models, system_for_task
@@ -158,7 +158,7 @@ def main() -> None:
         "commit": commit,
         "machine": _machine(),
     }
-    name = f"{record['task']}-{record['method']}-s{seed}-r{args.r:g}-rad{args.radius:g}.json"
+    name = f"{record['task']}-{short_method(record['method'])}-s{seed}-r{args.r:g}-rad{args.radius:g}.json"
     (out / name).write_text(json.dumps(record, indent=2))
     write_report(out, out.parent / "firm.md")
 
