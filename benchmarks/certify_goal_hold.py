@@ -34,8 +34,8 @@ from tqdm import tqdm
 
 from torchrl_salved.build import make_witness
 from torchrl_salved.certify import LinearFeedback, goal_hold, load_run_models, pointbot_system, system_for_task
+from torchrl_salved.certify.closed_loop import witness_actions
 from torchrl_salved.certify.exact_run import demo_states, float64_copy, run_witness
-from torchrl_salved.certify.falsify import _actions
 from torchrl_salved.envs.teacher import lqr_gains, pointbot_linear_model
 
 
@@ -76,7 +76,7 @@ def held_tests(system, policy, disturbances, settle: int, hold: int) -> dict:
         y = at.equilibrium[None].clone()
         with torch.no_grad():
             for _ in range(hold):
-                y = system.step_points(y, _actions(policy, system.observe_points(y)), (w_bar * at.corner)[None])
+                y = system.step_points(y, witness_actions(policy, system.observe_points(y)), (w_bar * at.corner)[None])
         reason = None if at.check is None else at.check.reason
         tests.append({"w_bar": w_bar, "out": float(y.norm()), "refuted": at.check is not None, "reason": reason})
     report = base.report()

@@ -10,6 +10,7 @@ from collections.abc import Callable
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
+from torch import nn
 from torchrl.envs.utils import step_mdp
 
 from torchrl_salved.certify.condition import in_goal_set, state_values
@@ -17,7 +18,7 @@ from torchrl_salved.certify.report import ClosedLoopCheck
 from torchrl_salved.envs.pointbot import GOAL_RADIUS
 from torchrl_salved.validation import check_float, check_int
 
-__all__ = ["LinearFeedback", "closed_loop_check", "closed_loop_step", "task_in_obstacle"]
+__all__ = ["LinearFeedback", "closed_loop_check", "closed_loop_step", "task_in_obstacle", "witness_actions"]
 
 
 class LinearFeedback(TensorDictModuleBase):
@@ -64,6 +65,14 @@ class LinearFeedback(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         obs = tensordict.get(self.in_keys[0])
         return tensordict.set(self.out_keys[0], (obs - self.goal) @ self.gain.T)
+
+
+def witness_actions(policy: nn.Module, obs: torch.Tensor) -> torch.Tensor:
+    """``pi_w`` at observations ``[*M, D_obs]`` as a tensor, differentiable: a :class:`LinearFeedback`
+    (a TensorDict module) as ``K (obs - goal)``, any other policy called on the tensor."""
+    if isinstance(policy, LinearFeedback):
+        return (obs - policy.goal.to(obs)) @ policy.gain.to(obs).T
+    return policy(obs)
 
 
 def task_in_obstacle(env) -> Callable | None:

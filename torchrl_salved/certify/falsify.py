@@ -40,7 +40,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from torchrl_salved.certify.closed_loop import LinearFeedback
+from torchrl_salved.certify.closed_loop import witness_actions
 from torchrl_salved.certify.exact import TOLERANCE
 from torchrl_salved.certify.systems import System
 from torchrl_salved.certify.tube import _REASONS, TubeCheck, _point_broken
@@ -76,14 +76,6 @@ def _disturbances(system: System, num_starts: int, samples: int, steps: int, gen
     return (w * wbar).reshape(steps + 1, m, d)
 
 
-def _actions(policy: nn.Module, obs: torch.Tensor) -> torch.Tensor:
-    """``pi_w`` at observations ``[*M, D_obs]``, differentiable: a ``LinearFeedback`` (a TensorDict
-    module) as ``K (obs - goal)``, any other policy called on the tensor."""
-    if isinstance(policy, LinearFeedback):
-        return (obs - policy.goal.to(obs)) @ policy.gain.to(obs).T
-    return policy(obs)
-
-
 def _clause_scores(system, value, policy, x0, w, lam, margin_weight, goal_terminal, decrease, from_goal=False):
     """The closed loop from ``x0`` ``[M, D]`` under ``w`` ``[T, M, D]`` (differentiable in ``x0`` and
     ``w``): states ``[T + 1, M, D]``, ``[T, M]`` whether step ``t`` precedes the first arrival in ``G``
@@ -99,7 +91,7 @@ def _clause_scores(system, value, policy, x0, w, lam, margin_weight, goal_termin
         if not bool(here.any()):
             break
         alive.append(here)
-        xs.append(system.step_points(x, _actions(policy, system.observe_points(x)), w[t]))
+        xs.append(system.step_points(x, witness_actions(policy, system.observe_points(x)), w[t]))
     rest = w.shape[0] - len(alive)
     alive += [torch.zeros_like(here)] * rest
     xs = torch.stack(xs + [xs[-1]] * rest)

@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from torchrl_salved.certify.falsify import _actions
+from torchrl_salved.certify.closed_loop import witness_actions
 from torchrl_salved.certify.systems import System
 from torchrl_salved.certify.tube import TubeCheck
 from torchrl_salved.validation import check_int
@@ -155,7 +155,7 @@ def goal_hold(system: System, policy: nn.Module, *, settle: int = 500, steps: in
     check_int(owner, "steps", steps)
 
     def step(x, w):
-        return system.step_points(x, _actions(policy, system.observe_points(x)), w)
+        return system.step_points(x, witness_actions(policy, system.observe_points(x)), w)
 
     lo, hi = system.goal_box
     x = ((lo + hi) / 2).to(torch.float64)[None]
