@@ -142,10 +142,12 @@ def main() -> None:
         rows[name] = [measure(system, value64, pi64, starts, w, args.margin, seed) for w in args.disturbances]
         for row in rows[name]:
             print(name, json.dumps(row)[:300], flush=True)
+    meta = Path(args.cache) / args.cell / "cell.json"  # a harness cell's method spec (its options included)
+    method = json.loads(meta.read_text())["method"] if meta.is_file() else models.config.train.method
     record = {
         "cell": args.cell,
         "task": models.config.env.task,
-        "method": models.config.train.method,
+        "method": method,
         "seed": seed,
         "witness": source,
         "r": args.r,
