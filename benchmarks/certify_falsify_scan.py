@@ -38,6 +38,15 @@ from torchrl_salved.certify.exact_run import _starts, demo_states, float64_copy,
 from torchrl_salved.certify.tube import RECURRENCE_FALSIFY_POINTS, goal_points
 
 
+def record_witness(models, tube_record: Path, r: dict):
+    """``(witness, source)`` a tube record is about: its saved refit witness where it has one, else the run's."""
+    if (r.get("refit") or {}).get("witness_file"):
+        policy = make_witness(models.config)
+        policy.load_state_dict(torch.load(tube_record.parent / r["refit"]["witness_file"], weights_only=True))
+        return policy, "refit (the record's)"
+    return run_witness(models)
+
+
 def scan_record(
     cache: Path,
     tube_record: Path,
@@ -56,11 +65,7 @@ def scan_record(
     margin = own if margin is None else margin
     models = load_run_models(cache / r["cell"])
     system = system_for_task(r["task"], demo_states(models).cpu(), pad=0.1, disturbance=w_bar)
-    policy, source = run_witness(models)
-    if (r.get("refit") or {}).get("witness_file"):
-        policy = make_witness(models.config)
-        policy.load_state_dict(torch.load(tube_record.parent / r["refit"]["witness_file"], weights_only=True))
-        source = "refit (the record's)"
+    policy, source = record_witness(models, tube_record, r)
     starts, _ = _starts(models, system)
     if recurrence:
         starts = goal_points(system, *system.goal_box, RECURRENCE_FALSIFY_POINTS)

@@ -30,12 +30,12 @@ from pathlib import Path
 
 import torch
 from certify_exact import _machine, provenance, records_folder  # beside this script
+from certify_falsify_scan import record_witness
 from tqdm import tqdm
 
-from torchrl_salved.build import make_witness
 from torchrl_salved.certify import LinearFeedback, goal_hold, load_run_models, pointbot_system, system_for_task
 from torchrl_salved.certify.closed_loop import witness_actions
-from torchrl_salved.certify.exact_run import demo_states, float64_copy, run_witness
+from torchrl_salved.certify.exact_run import demo_states, float64_copy
 from torchrl_salved.envs.teacher import lqr_gains, pointbot_linear_model
 
 
@@ -44,11 +44,7 @@ def hold_record(cache: Path, tube_record: Path, disturbances, settle: int, hold:
     r = json.loads(tube_record.read_text())
     models = load_run_models(cache / r["cell"])
     system = system_for_task(r["task"], demo_states(models).cpu(), pad=0.1, disturbance=0.0)
-    policy, source = run_witness(models)
-    if (r.get("refit") or {}).get("witness_file"):
-        policy = make_witness(models.config)
-        policy.load_state_dict(torch.load(tube_record.parent / r["refit"]["witness_file"], weights_only=True))
-        source = "refit (the record's)"
+    policy, source = record_witness(models, tube_record, r)
     meta = {"tube_record": tube_record.name, "task": r["task"], "method": r["method"], "seed": r["seed"]}
     return {**meta, "witness": source, **held_tests(system, float64_copy(policy), disturbances, settle, hold)}
 

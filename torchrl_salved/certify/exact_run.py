@@ -189,17 +189,6 @@ def exact_section(
     return section, cert, system, policy
 
 
-def _tube_check(check) -> dict | None:
-    """A :class:`~torchrl_salved.certify.tube.TubeCheck` as JSON (tensors as lists)."""
-    if check is None:
-        return None
-    out = {k: getattr(check, k) for k in ("status", "steps", "boxes", "frontier", "leaves", "reason", "by")}
-    for k in ("state", "disturbance", "start", "disturbances"):
-        value = getattr(check, k)
-        out[k] = None if value is None else value.tolist()
-    return out
-
-
 def _witness_and_system(models, disturbance, pad, write: bool, flag: str):
     """The run's true-dynamics system and witness (a distilled one saved with ``write``); refused for
     a run without a value (nothing to prove) or a task without built-in true dynamics."""
@@ -314,8 +303,8 @@ def tube_section(
         "goal_terminal": goal_terminal,
         "sets": sets,
         "falsify": falsify,
-        "start": _tube_check(cert.start),
-        "recurrence": _tube_check(cert.recurrence),
+        "start": cert.start.report(),
+        "recurrence": None if cert.recurrence is None else cert.recurrence.report(),
         "boxes": cert.boxes,
         "seconds": cert.seconds,
         "assumptions": cert.assumptions,

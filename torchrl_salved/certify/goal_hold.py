@@ -14,8 +14,8 @@ whose level set's decrease would bring it back. :func:`goal_hold` measures it fo
   without disturbance), found by bisection along each corner's ray with ``System.goal`` on points.
   A linear estimate: no proof, a necessary condition for holding ``G`` against pushes above it;
 - ``check``, with a disturbance (``w_bar > 0``): the exact loop from ``x_eq`` (from ``G``'s centre
-  where ``x_eq`` lies outside ``G``) under the worst corner's push held at ``w_bar``. Where it leaves ``G`` and stays outside for ``steps`` steps, that is a real
-  counterexample to the recurrence's return within ``steps`` (``TubeCheck("refuted",
+  where ``x_eq`` lies outside ``G``) under the worst corner's push held at ``w_bar``. Where it
+  leaves ``G`` and stays outside for ``steps`` steps, that is a real counterexample to the recurrence's return within ``steps`` (``TubeCheck("refuted",
   by="simulation")``, starting at its last state in ``G``, whose disturbance sequence is the held
   push); None where it comes back or never leaves.
 
@@ -60,17 +60,7 @@ class GoalHold:
     check: TubeCheck | None
 
     def report(self) -> dict:
-        """As JSON (tensors as lists; ``check`` by its status, step, reason, start and state)."""
-        check = None
-        if self.check is not None:
-            check = {
-                "status": self.check.status,
-                "steps": self.check.steps,
-                "reason": self.check.reason,
-                "start": self.check.start.tolist(),
-                "state": self.check.state.tolist(),
-                "disturbance": self.check.disturbance.tolist(),
-            }
+        """As JSON (tensors as lists; ``check`` as :meth:`TubeCheck.report`)."""
         return {
             "equilibrium": self.equilibrium.tolist(),
             "equilibrium_norm": float(self.equilibrium.norm()),
@@ -78,7 +68,7 @@ class GoalHold:
             "spectral_radius": self.spectral_radius,
             "w_hold": self.w_hold,
             "corner": self.corner.tolist(),
-            "check": check,
+            "check": None if self.check is None else self.check.report(),
         }
 
 
@@ -158,7 +148,8 @@ def goal_hold(system: System, policy: nn.Module, *, settle: int = 500, steps: in
         return system.step_points(x, witness_actions(policy, system.observe_points(x)), w)
 
     lo, hi = system.goal_box
-    x = ((lo + hi) / 2).to(torch.float64)[None]
+    centre = ((lo + hi) / 2).to(torch.float64)
+    x = centre[None]
     zero = torch.zeros_like(x)
     moved = 0.0
     with torch.no_grad():
@@ -176,8 +167,11 @@ def goal_hold(system: System, policy: nn.Module, *, settle: int = 500, steps: in
     worst = corners[int(exits.argmin())]
     check = None
     if bool((wbar > 0).any()):  # from x_eq, or from G's centre where the nominal loop settles outside G
-        settled = bool(_inside(system, x_eq[None])[0])
-        start = x_eq if settled else ((lo + hi) / 2).to(torch.float64)
-        origin = "the witness's nominal equilibrium" if settled and moved < 1e-9 else "its nominal loop's state in G"
-        check = _held_push(system, step, start, worst * wbar, settle, steps, origin if settled else "G's centre")
+        if not bool(_inside(system, x_eq[None])[0]):
+            start, origin = centre, "G's centre"
+        elif moved < 1e-9:
+            start, origin = x_eq, "the witness's nominal equilibrium"
+        else:
+            start, origin = x_eq, "its nominal loop's state in G"
+        check = _held_push(system, step, start, worst * wbar, settle, steps, origin)
     return GoalHold(x_eq, moved, radius, float(exits.min()), worst, check)

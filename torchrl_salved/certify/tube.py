@@ -128,6 +128,14 @@ class TubeCheck:
     disturbances: torch.Tensor | None = None
     by: str = "bounds"
 
+    def report(self) -> dict:
+        """As JSON (tensors as lists)."""
+        out = {k: getattr(self, k) for k in ("status", "steps", "boxes", "frontier", "leaves", "reason", "by")}
+        for k in ("state", "disturbance", "start", "disturbances"):
+            value = getattr(self, k)
+            out[k] = None if value is None else value.tolist()
+        return out
+
 
 @dataclass
 class TubeCertificate:

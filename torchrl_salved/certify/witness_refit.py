@@ -198,11 +198,13 @@ def refit_witness(
         ("edge", edge),
         ("anchor_weight", anchor_weight),
         ("margin_weight", margin_weight),
-    ) + ((("value_anchor_weight", value_anchor_weight),) if value_anchor_weight is not None else ()):
+    ):
         check_finite(owner, name, val, minimum=0)
+    if value_anchor_weight is not None:
+        check_finite(owner, "value_anchor_weight", value_anchor_weight, minimum=0)
     if not 0 <= check_finite(owner, "lam", lam, minimum=0) <= 1:
         raise ValueError(f"{owner}: lam must lie in [0, 1], got {lam!r}")
-    if value_anchor_weight is not None and not any(True for _ in value.parameters()):
+    if value_anchor_weight is not None and next(value.parameters(), None) is None:
         raise ValueError(f"{owner}: value_anchor_weight trains V, but {type(value).__name__} has no parameters")
     t0 = time.perf_counter()
     dtype = next(policy.parameters()).dtype
@@ -235,7 +237,8 @@ def refit_witness(
         loss = _closed_loop_loss(
             system, learned, xs, before, extra=extra, clearance=clearance, weight=clearance_weight, edge=edge, **clause
         )
-        idx = torch.randint(0, obs.shape[0], (min(batch_size, obs.shape[0]),), generator=generator)
+        if anchor_weight > 0 or train_value:  # one anchor batch for both (none drawn without an anchor)
+            idx = torch.randint(0, obs.shape[0], (min(batch_size, obs.shape[0]),), generator=generator)
         if anchor_weight > 0:
             loss = loss + anchor_weight * (trained(obs[idx]) - act[idx]).pow(2).sum(-1).mean()
         if train_value and value_anchor_weight > 0:
