@@ -51,6 +51,20 @@ def short_method(method: str) -> str:
     return method
 
 
+def run_head(cache: Path, cell: str, models, witness: str) -> dict:
+    """The fields that name a run in a record: the cell, its task, the method spec (a harness cell's
+    ``cell.json``, its options included; else the config's method), the seed and the witness."""
+    meta = Path(cache) / cell / "cell.json"
+    method = json.loads(meta.read_text())["method"] if meta.is_file() else models.config.train.method
+    return {
+        "cell": cell,
+        "task": models.config.env.task,
+        "method": method,
+        "seed": int(models.config.train.seed),
+        "witness": witness,
+    }
+
+
 def record_name(cell: dict, w: float, goal_terminal: bool = False) -> str:
     """``{task}-{method}-s{seed}-w{w}.json`` (``-gt`` before ``.json`` for the goal-terminal clause;
     the method by :func:`short_method`)."""

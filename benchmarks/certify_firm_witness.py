@@ -25,7 +25,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import torch
-from certify_exact import _machine, provenance, records_folder, short_method  # beside this script
+from certify_exact import _machine, provenance, records_folder, run_head, short_method  # beside this script
 
 from torchrl_salved.build import witness_pairs
 from torchrl_salved.certify import falsify_tube, goal_hold, load_run_models, system_for_task
@@ -142,14 +142,8 @@ def main() -> None:
         rows[name] = [measure(system, value64, pi64, starts, w, args.margin, seed) for w in args.disturbances]
         for row in rows[name]:
             print(name, json.dumps(row)[:300], flush=True)
-    meta = Path(args.cache) / args.cell / "cell.json"  # a harness cell's method spec (its options included)
-    method = json.loads(meta.read_text())["method"] if meta.is_file() else models.config.train.method
     record = {
-        "cell": args.cell,
-        "task": models.config.env.task,
-        "method": method,
-        "seed": seed,
-        "witness": source,
+        **run_head(Path(args.cache), args.cell, models, source),
         "r": args.r,
         "radius": args.radius,
         "samples": args.samples,

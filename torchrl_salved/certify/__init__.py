@@ -22,6 +22,7 @@ from torchrl_salved.certify.report import Certificate, ClosedLoopCheck, format_t
 from torchrl_salved.certify.run import RunCertificate, certify_run
 from torchrl_salved.certify.run_models import RunModels, load_run_models
 from torchrl_salved.certify.systems import System, pendulum_system, pointbot_system, system_for_task
+from torchrl_salved.certify.terminal import SwitchedPolicy, TerminalSet, design_terminal_set, invariant_ellipsoid
 from torchrl_salved.certify.tube import TubeCertificate, TubeCheck, reach_tube
 from torchrl_salved.certify.witness_refit import WitnessRefit, refit_witness
 
@@ -36,7 +37,9 @@ __all__ = [
     "GoalHold",
     "LevelCheck",
     "QuadraticValue",
+    "SwitchedPolicy",
     "System",
+    "TerminalSet",
     "TubeCertificate",
     "TubeCheck",
     "WitnessRefit",
@@ -56,12 +59,14 @@ __all__ = [
     "closed_loop_check",
     "closed_loop_step",
     "decrease_margin",
+    "design_terminal_set",
     "discrete_lyapunov",
     "exact_level",
     "exact_section",
     "fit_certified",
     "format_table",
     "goal_hold",
+    "invariant_ellipsoid",
     "load_certified",
     "load_run_models",
     "model_section",

@@ -99,6 +99,7 @@ def model_system(
         name=f"{base.name} (model)",
         step=step,
         disturbance=disturbance,
+        linear=None,  # the model is not the true linear dynamics
         assumptions=(f"the learned dynamics ensemble: {what}; a statement about the model, not the task",),
     )
 

@@ -20,6 +20,7 @@ from torchrl_salved.certify.bounds import Bound
 from torchrl_salved.certify.region import region_from_states
 from torchrl_salved.envs import pendulum as pend
 from torchrl_salved.envs.pointbot import DAMPING, GOAL_RADIUS, obstacle_boxes, resolve_layout
+from torchrl_salved.envs.teacher import pointbot_linear_model
 
 __all__ = ["System", "has_true_system", "pendulum_system", "pointbot_system", "system_for_task"]
 
@@ -50,6 +51,9 @@ class System:
         unsafe_distance (callable, optional): ``x [*M, D] -> [*M]`` the signed distance from ``x``
             to the unsafe set in coordinate units (negative inside), differentiable almost
             everywhere (the witness refit's clearance term uses it; no proof does).
+        linear (tuple of Tensor, optional): ``(A [D, D], B [D, D_act], u_low [D_act], u_high [D_act])``
+            where the dynamics are exactly ``x+ = A x + B clip(u, u_low, u_high) + w`` (the terminal
+            set's closed form, :mod:`~torchrl_salved.certify.terminal`, uses it); None otherwise.
     """
 
     name: str
@@ -66,6 +70,7 @@ class System:
     step_points: Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor] | None = None
     unsafe_distance: Callable[[torch.Tensor], torch.Tensor] | None = None
     goal_box: tuple[torch.Tensor, torch.Tensor] | None = None
+    linear: tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor] | None = None
 
     @property
     def dim(self) -> int:
@@ -160,6 +165,11 @@ def pointbot_system(layout, low, high, *, disturbance: float = 0.15) -> System:
         goal_box=(
             torch.full((4,), -GOAL_RADIUS, dtype=torch.float64),
             torch.full((4,), GOAL_RADIUS, dtype=torch.float64),
+        ),
+        linear=(
+            *pointbot_linear_model(torch.float64),
+            -torch.ones(2, dtype=torch.float64),
+            torch.ones(2, dtype=torch.float64),
         ),
     )
 

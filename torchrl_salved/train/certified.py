@@ -94,7 +94,7 @@ class CertifiedTraining:
             u = torch.maximum(torch.minimum(u, high.to(u)), low.to(u))
             return x + ensemble.predict(x, u)[0].mean(0) + w
 
-        return replace(system, name=f"{system.name} (model mean)", step_points=step_points)
+        return replace(system, name=f"{system.name} (model mean)", step_points=step_points, linear=None)
 
     def _generator(self, fit: int) -> torch.Generator:
         return torch.Generator().manual_seed(stream_seed((self.seed * 1000 + 17) * 1_000_003 + fit + 1))

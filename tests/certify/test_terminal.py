@@ -1,0 +1,151 @@
+"""The terminal set (an ellipsoid a linear feedback keeps under every bounded disturbance) against
+known answers on a 1-D loop and against brute force on Pointbot.
+
+The 1-D loop: ``x+ = x + clip(k x, -1, 1) + w``, ``|w| <= w_bar``, ``k = -0.5``, ``P = 1``: on
+``E = [-r, r]`` with ``r <= 2`` nothing clips and ``x+ = x / 2 + w``, so ``max |x+| = r / 2 + w_bar``
+and ``E`` is invariant exactly when ``r >= 2 w_bar`` (the closed form: ``lambda = 1/2``, ``omega =
+w_bar``, ``s* = 2 w_bar``, ``c_sat = 1 / k^2 = 4``). For ``2 < x <= r`` the action clips at -1 and
+``x+ = x - 1 + w``, which stays in ``E`` for ``w_bar < 1``: beyond ``c_sat`` the set is still invariant,
+which only the bounds can prove.
+"""
+
+import itertools
+import math
+from dataclasses import replace
+
+import pytest
+import torch
+from test_goal_terminal import _line  # the 1-D loop, beside this file
+
+from torchrl_salved.certify import LinearFeedback, QuadraticValue, pointbot_system
+from torchrl_salved.certify.terminal import SwitchedPolicy, design_terminal_set, invariant_ellipsoid
+from torchrl_salved.certify.tube import reach_tube
+
+ONE = torch.ones(1, dtype=torch.float64)
+
+
+def _line_system(w_bar: float, half_width: float = 10.0):
+    return replace(_line(w_bar, half_width), linear=(ONE[None], ONE[None], -ONE, ONE))
+
+
+def _feedback(k: float = -0.5) -> LinearFeedback:
+    return LinearFeedback(torch.tensor([[k]]))
+
+
+def test_the_line_closed_form_is_the_exact_threshold():
+    system = _line_system(0.3)
+    p = torch.ones(1, 1, dtype=torch.float64)
+    at = invariant_ellipsoid(system, _feedback(), p)  # the default level: c_sat = 4, r = 2
+    assert at.proven and at.by == "closed form"
+    assert at.contraction == pytest.approx(0.5) and at.push == pytest.approx(0.3)
+    assert at.saturation_level == pytest.approx(4.0) and at.level == pytest.approx(4.0)
+    assert at.ultimate_level == pytest.approx(0.36) and at.radii() == pytest.approx((2.0, 2.0))
+    assert invariant_ellipsoid(system, _feedback(), p, 0.61**2).proven  # r = 0.61 >= 0.6
+    below = invariant_ellipsoid(system, _feedback(), p, 0.59**2)
+    assert below.invariant == "unknown" and "push outweighs" in below.reason
+    past = invariant_ellipsoid(system, _feedback(), p, 9.0)  # r = 3: the gain clips
+    assert past.invariant == "unknown" and "saturates" in past.reason
+
+
+def test_the_line_bounds_agree_and_go_past_saturation():
+    system = _line_system(0.3)
+    p = torch.ones(1, 1, dtype=torch.float64)
+    assert invariant_ellipsoid(system, _feedback(), p, 1.0, method="bounds").proven  # r = 1
+    clipped = invariant_ellipsoid(system, _feedback(), p, 9.0, method="bounds")  # r = 3: x+ = x - 1 + w
+    assert clipped.proven and clipped.by == "bounds" and clipped.boxes > 1
+    below = invariant_ellipsoid(system, _feedback(), p, 0.5**2, method="bounds")  # r = 0.5 < 0.6
+    assert below.invariant == "refuted" and not below.proven
+    x, w = float(below.counterexample[0]), float(below.counterexample_disturbance[0])
+    assert abs(x) <= 0.5 and abs(w) <= 0.3
+    assert abs(x + max(-1.0, min(1.0, -0.5 * x)) + w) > 0.5  # it replays: x+ leaves E
+
+
+def test_the_set_must_lie_in_the_box_and_hold_no_unsafe_state():
+    system = _line_system(0.3, half_width=1.5)
+    p = torch.ones(1, 1, dtype=torch.float64)
+    assert invariant_ellipsoid(system, _feedback(), p).level == pytest.approx(2.25)  # the box binds: r = 1.5
+    out = invariant_ellipsoid(system, _feedback(), p, 3.9)
+    assert out.invariant == "proven" and out.safe == "refuted" and "leaves the box" in out.reason
+    walled = pointbot_system(2, torch.tensor([-60.0, -30, -10, -10]), torch.tensor([20.0, 30, 10, 10]))
+    gain = torch.tensor([[-0.1, 0.0, -0.3, 0.0], [0.0, -0.1, 0.0, -0.3]])
+    wide = invariant_ellipsoid(walled, LinearFeedback(gain, goal=torch.tensor([-15.0, 0, 0, 0])), torch.eye(4), 30.0)
+    assert wide.safe == "refuted" and "unsafe" in wide.reason  # pointbot2's wall starts at x = -20
+    x = wide.unsafe_state
+    assert -30 <= float(x[0]) <= -20 and -20 <= float(x[1]) <= 20 and float(((x - wide.centre) ** 2).sum()) <= 30.0
+
+
+def test_pointbot_terminal_set_holds_against_brute_force():
+    system = pointbot_system(1, torch.tensor([-60.0, -20, -5, -5]), torch.tensor([20.0, 20, 5, 5]), disturbance=0.15)
+    terminal = design_terminal_set(system, costs=(10.0, 50.0), shapes=10)
+    assert terminal is not None and terminal.proven and terminal.contraction < 1
+    assert terminal.level > terminal.ultimate_level and terminal.radii()[0] > 1.0  # it holds G's ball
+    lo, hi = terminal.bounding_box()
+    assert bool((lo >= system.low).all() and (hi <= system.high).all())
+    gen = torch.Generator().manual_seed(0)
+    z = torch.randn(20_000, 4, dtype=torch.float64, generator=gen)
+    z = z / z.norm(dim=-1, keepdim=True) * torch.rand(20_000, 1, dtype=torch.float64, generator=gen) ** 0.25
+    x = torch.linalg.solve(torch.linalg.cholesky(terminal.p).T, z.T).T * math.sqrt(terminal.level)
+    x = torch.cat([x, x / x.norm(dim=-1, keepdim=True) * 1e3])  # and the rim (projected back below)
+    x = x * torch.sqrt(terminal.level / terminal.values(x)).clamp(max=1.0)[:, None] * (1 - 1e-12)
+    assert bool(terminal.contains(x).all())
+    u = x @ terminal.gain.T
+    for s in itertools.product((-0.15, 0.15), repeat=4):  # every corner: the worst case of a convex form
+        nxt = system.step_points(x, u, torch.tensor(s, dtype=torch.float64).expand_as(x))
+        assert float(terminal.values(nxt).max()) <= terminal.level
+    # the closed-form convergence: from E's rim, under random corner pushes, every level above the
+    # ultimate one is entered within steps_to(level) steps
+    level = (terminal.level + terminal.ultimate_level) / 2
+    n = terminal.steps_to(level)
+    assert n >= 1
+    w_gen = torch.Generator().manual_seed(1)
+    rim = x[-1000:]
+    for _ in range(n):
+        push = torch.where(torch.rand(rim.shape, generator=w_gen, dtype=torch.float64) < 0.5, -0.15, 0.15)
+        rim = system.step_points(rim, rim @ terminal.gain.T, push)
+    assert float(terminal.values(rim).max()) <= level
+
+
+def test_pointbot_below_the_ultimate_level_the_bounds_find_an_escape():
+    system = pointbot_system(
+        1, torch.tensor([-60.0, -20, -10, -10]), torch.tensor([20.0, 20, 10, 10]), disturbance=0.15
+    )
+    terminal = design_terminal_set(system, costs=(50.0,), shapes=10)
+    feedback = terminal.feedback()
+    small = invariant_ellipsoid(system, feedback, terminal.p, terminal.ultimate_level / 4, method="bounds")
+    assert small.invariant == "refuted"
+    x, w = small.counterexample.double(), small.counterexample_disturbance.double()
+    assert bool(small.contains(x[None])[0]) and bool((w.abs() <= 0.15 + 1e-12).all())
+    nxt = system.step_points(x, x @ small.gain.T, w)
+    assert float(small.values(nxt)) > small.level  # a real escape
+
+
+def test_a_tube_to_the_terminal_set_and_the_switched_controller():
+    # the line from [5.5, 6.5], w_bar 0.3: above 2 the clipped gain moves down by 1 - w >= 0.7 a step,
+    # so E = [-2, 2] is reached within ceil((6.5 - 2) / 0.7) = 7 steps; V = x^2 falls by >= 0.25 there
+    system = _line_system(0.3)
+    terminal = invariant_ellipsoid(system, _feedback(), torch.ones(1, 1, dtype=torch.float64))
+    target = terminal.as_goal(system)
+    assert bool(target.goal(torch.tensor([[1.9]]), torch.tensor([[1.99]]))[0][0])
+    assert bool(target.goal(torch.tensor([[2.1]]), torch.tensor([[2.2]]))[1][0])
+    value = QuadraticValue(torch.ones(1, 1))
+    tube = reach_tube(target, value, _feedback(), torch.tensor([5.5]), torch.tensor([6.5]), steps=7, margin_weight=0.25)
+    assert tube.proven and tube.start.steps <= 7
+    switched = SwitchedPolicy(torch.nn.Identity(), terminal)  # outside E: u = x, inside: -x / 2
+    acts = switched.actions(torch.tensor([[1.0], [3.0]]))
+    assert acts[:, 0].tolist() == pytest.approx([-0.5, 3.0])
+
+
+def test_bad_inputs_name_the_argument():
+    system = _line_system(0.3)
+    with pytest.raises(ValueError, match="method"):
+        invariant_ellipsoid(system, _feedback(), torch.ones(1, 1), method="guess")
+    with pytest.raises(ValueError, match="positive definite"):
+        invariant_ellipsoid(system, _feedback(), -torch.ones(1, 1))
+    with pytest.raises(ValueError, match="System.linear"):
+        invariant_ellipsoid(_line(0.3), _feedback(), torch.ones(1, 1))
+    with pytest.raises(ValueError, match="level"):
+        invariant_ellipsoid(system, _feedback(), torch.ones(1, 1), -1.0)
+    moving = LinearFeedback(torch.zeros(2, 4), goal=torch.tensor([0.0, 0, 1, 0]))  # A x* = (1, 0, 0.8, 0)
+    box = torch.full((4,), 10.0)
+    with pytest.raises(ValueError, match="equilibrium"):
+        invariant_ellipsoid(pointbot_system(1, -box, box), moving, torch.eye(4))
