@@ -114,7 +114,7 @@ def write_report(folder: Path, path: Path) -> None:
             bounds = row.get("E-bounds")
             bounds = "" if bounds is None else f"{bounds['status']} (step {bounds['steps']}, {bounds['boxes']} boxes)"
             lines.append(
-                f"| {rec['task']} {rec['method']} s{rec['seed']} | {row['w_bar']:g} | {axes} | {'' if t is None else t['design'].get('cost', '')} | {ratio} "
+                f"| {rec['task']} {rec['method']} s{rec['seed']}, pad {rec['pad']:g} | {row['w_bar']:g} | {axes} | {'' if t is None else t['design'].get('cost', '')} | {ratio} "
                 f"| {_cell(row.get('G-decrease'))} | {_cell(row.get('E-decrease'))} | {_cell(row.get('G-reach'))} "
                 f"| {_cell(row.get('E-reach'))} | {bounds} |"
             )
@@ -168,7 +168,7 @@ def main() -> None:
         "commit": commit,
         "machine": _machine(),
     }
-    name = f"{record['task']}-{short_method(record['method'])}-s{seed}.json"
+    name = f"{record['task']}-{short_method(record['method'])}-s{seed}-pad{args.pad:g}.json"
     (out / name).write_text(json.dumps(record, indent=2))
     write_report(out, out.parent / "terminal.md")
 
