@@ -264,3 +264,41 @@ def test_certified_recheck_finds_no_failure_on_a_proven_level_and_some_past_it()
     assert certified(level).recheck(50_000) == 0
     assert certified(4 * level).recheck(50_000) > 0  # past saturation the decrease fails somewhere
     assert certified(level).value(torch.zeros(2, 3, 4)).shape == (2, 3)
+
+
+def test_the_tube_towards_a_terminal_set_of_a_run(runs, capsys):
+    from torchrl_salved.certify.terminal import TerminalSet
+
+    run = runs[("salved", "pointbot2")]
+    tube = ["--tube", "--tube-max-boxes", "2000", "--tube-steps", "60", "--goal-terminal", "--no-figure"]
+    args = [str(run), *SMALL, *tube, "--disturbance", "0.15", "--tube-falsify", "8", "--pad", "1.0"]
+    assert main([*args, "--tube-terminal"]) == 0
+    assert "terminal set E (semi-axes" in capsys.readouterr().out
+    part = json.loads((run / "certificate.json").read_text())["tube"]["terminal"]
+    e = part["terminal_set"]
+    assert e["proven"] and e["invariant"] == "proven" and e["safe"] == "proven" and e["by"] == "closed form"
+    assert part["start"]["status"] in ("proven", "refuted", "unknown") and "ultimate" in part["statement"]
+    # the closed form's terms, recomputed from what the report holds: sqrt(c) (1 - lambda) >= omega
+    p, gain = torch.tensor(e["p"], dtype=torch.float64), torch.tensor(e["gain"], dtype=torch.float64)
+    assert math.sqrt(e["level"]) * (1 - e["contraction"]) >= e["push"]
+    assert (
+        e["level"]
+        <= e["saturation_level"]
+        == pytest.approx(float(1 / (gain @ torch.linalg.inv(p) @ gain.T).diagonal().max()))
+    )
+    terminal = TerminalSet(
+        p, torch.tensor(e["centre"]).double(), e["level"], gain, torch.full((4,), 0.15), 0, 0, 0, "", "", ""
+    )
+    gen = torch.Generator().manual_seed(0)  # brute force: random states of E, random corners of w
+    x = torch.randn(4096, 4, dtype=torch.float64, generator=gen)
+    x = (
+        x
+        * torch.sqrt(e["level"] / terminal.values(x))[:, None]
+        * torch.rand(4096, 1, dtype=torch.float64, generator=gen)
+    )
+    w = torch.where(torch.rand(4096, 4, generator=gen) < 0.5, -0.15, 0.15).double()
+    u = (x @ gain.T).clamp(-1, 1)
+    nxt = torch.cat([x[:, :2] + x[:, 2:], 0.8 * x[:, 2:] + u], -1) + w
+    assert bool(terminal.contains(nxt).all())
+    assert main(args) == 0  # without the flag: no terminal part
+    assert "terminal" not in json.loads((run / "certificate.json").read_text())["tube"]

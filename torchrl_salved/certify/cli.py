@@ -179,10 +179,18 @@ def _exact_line(section: dict, what: str = "exact") -> str:
 
 
 def _tube_line(section: dict) -> str:
-    """The tube certificate's line, and the goal hold's, for the terminal."""
+    """The tube certificate's line, the goal hold's and the terminal set's, for the terminal."""
+    lines = [_tube_result(section)]
     hold = section.get("goal_hold")
-    if hold is None:
-        return _tube_result(section)
+    if hold is not None:
+        lines.append(_hold_line(hold))
+    if section.get("terminal") is not None:
+        lines.append(_terminal_line(section["terminal"], section["num_starts"]))
+    return "\n".join(lines)
+
+
+def _hold_line(hold: dict) -> str:
+    """The goal hold's line."""
     settles = "settles" if hold["moved"] < 1e-9 else "does not settle (still moving)"
     line = (
         f"  goal hold: from the goal's centre the witness {settles} at norm {hold['equilibrium_norm']:.3g}; a push "
@@ -190,7 +198,22 @@ def _tube_line(section: dict) -> str:
     )
     if hold["check"] is not None:
         line += f"; at w_bar it does (a real counterexample to the recurrence): {hold['check']['reason']}"
-    return _tube_result(section) + "\n" + line
+    return line
+
+
+def _terminal_line(part: dict, num_starts: int) -> str:
+    """The terminal set's line: ``E``, then the starts' tube towards it."""
+    e = part["terminal_set"]
+    if e is None:
+        return f"  terminal set: none ({part['reason']})"
+    line = (
+        f"  terminal set E (semi-axes {e['radii'][0]:.3g}-{e['radii'][1]:.3g}, LQR cost {e['design'].get('cost', '?'):g}): "
+        f"invariant {e['invariant']} ({e['by']}), safe {e['safe']}"
+    )
+    start = part["start"]
+    if start["status"] == "proven":
+        return line + f"; all {num_starts} starts reach E within {start['steps']} steps"
+    return line + f"; the starts' tube to E {start['status']}: {start['reason']}"
 
 
 def _tube_result(section: dict) -> str:

@@ -26,6 +26,7 @@ from torchrl_salved.certify.falsify import falsify_tube
 from torchrl_salved.certify.goal_hold import goal_hold
 from torchrl_salved.certify.model_system import model_system
 from torchrl_salved.certify.systems import System, system_for_task
+from torchrl_salved.certify.terminal import design_terminal_set
 from torchrl_salved.certify.tube import reach_tube
 from torchrl_salved.certify.witness_refit import refit_witness
 from torchrl_salved.config import RunRefused
@@ -232,6 +233,7 @@ def tube_section(
     refit_steps: int = 0,
     refit_clearance: float = 2.0,
     falsify: int = 64,
+    terminal: bool = False,
     write: bool = True,
 ) -> dict:
     """The tube certificate of a run (:func:`~torchrl_salved.certify.tube.reach_tube`): the ``tube``
@@ -262,6 +264,10 @@ def tube_section(
     ``G``, and under disturbance the exact loop under the worst corner's push held at ``w_bar``: a
     real counterexample to the recurrence where an excursion from ``G`` does not return.
 
+    With ``terminal``, ``terminal`` (:func:`terminal_part`): a terminal set ``E`` designed for the
+    system at ``w_bar`` (:func:`~torchrl_salved.certify.terminal.design_terminal_set`, linear dynamics
+    only) and the starts' tube towards it, with the same clause, steps, sets, budget and falsifier.
+
     Raises:
         RunRefused: for a run without a value or a task without built-in true dynamics.
     """
@@ -285,7 +291,7 @@ def tube_section(
             cert = reach_tube(system, value64, float64_copy(policy), starts, starts, **clause, **tube, **recurrence)
             if write:
                 _save_witness(models, policy, TUBE_WITNESS_FILE)
-    return {
+    section = {
         "proven": cert.proven,
         "statement": "from every start and every |w_i| <= w_bar_i, the witness on the true dynamics reaches G "
         f"within the start tube's steps, inside B, safe, with {'(0 if x+ in G else V(x+))' if goal_terminal else 'V(x+)'}"
@@ -311,6 +317,33 @@ def tube_section(
         "witness": source,
         "refit": refit,
         "goal_hold": goal_hold(system, float64_copy(policy), steps=steps).report(),
+    }
+    if terminal:
+        section["terminal"] = terminal_part(system, value64, float64_copy(policy), starts, clause, tube)
+    return section
+
+
+def terminal_part(system: System, value64, policy64, starts: torch.Tensor, clause: dict, tube: dict) -> dict:
+    """The tube towards a terminal set (the ``tube`` section's ``terminal``; module
+    :mod:`~torchrl_salved.certify.terminal`): ``E`` designed for ``system`` at its ``w_bar``, then
+    ``reach_tube`` from ``starts`` to ``E`` with ``clause`` and ``tube`` (``reach_tube``'s options)."""
+    if system.linear is None:
+        return {"proven": False, "terminal_set": None, "reason": f"{system.name}: a terminal set needs linear dynamics"}
+    terminal = design_terminal_set(system)
+    if terminal is None:
+        return {"proven": False, "terminal_set": None, "reason": "no candidate terminal set is proven at this w_bar"}
+    cert = reach_tube(terminal.as_goal(system), value64, policy64, starts, starts, **clause, **tube)
+    return {
+        "proven": cert.proven and terminal.proven,
+        "statement": "from every start and every |w_i| <= w_bar_i, the switched controller (the witness outside E, "
+        "E's gain inside) stays in B, safe, enters E within the start tube's steps with the tube's clause at every "
+        "step before, then stays in E for ever and enters every level above E's ultimate level within "
+        "TerminalSet.steps_to steps; E need not lie in G; see torchrl_salved.certify.terminal",
+        "terminal_set": terminal.report(),
+        "start": cert.start.report(),
+        "boxes": cert.boxes,
+        "seconds": cert.seconds,
+        "assumptions": sorted({*cert.assumptions, *terminal.assumptions}),
     }
 
 

@@ -164,6 +164,7 @@ def certify_run(
     tube_refit_steps: int = CertifyArgs.tube_refit_steps,
     tube_refit_clearance: float = CertifyArgs.tube_refit_clearance,
     tube_falsify: int = CertifyArgs.tube_falsify,
+    tube_terminal: bool = CertifyArgs.tube_terminal,
     write: bool = True,
     lock: bool = True,
     device=None,
@@ -222,6 +223,8 @@ def certify_run(
             tube is refuted (``tube_section``'s ``refit_steps``, ``refit_clearance``). Default 0: none.
         tube_falsify (int): disturbance sequences per start searched for a counterexample before the
             bounds (``tube_section``'s ``falsify``). Default 64 (0: none).
+        tube_terminal (bool): also the tube towards a terminal set (``tube_section``'s ``terminal``,
+            :mod:`~torchrl_salved.certify.terminal`). Default False.
         write (bool): write ``certificate.json``, the CSV row and the failing states. Default True.
         lock (bool): hold the run folder's lock while writing (refusing a folder in use). False
             only for a caller that holds it already (the training loop's ``certify_every``).
@@ -371,6 +374,7 @@ def certify_run(
                 refit_steps=tube_refit_steps,
                 refit_clearance=tube_refit_clearance,
                 falsify=tube_falsify,
+                terminal=tube_terminal,
             )
         if figure and write and task.plot_states is None:
             notes.append(f"figure skipped: task {task.name!r} has no plot_states (the states of its plot plane)")

@@ -125,6 +125,10 @@ class CertifyArgs:
     tube_falsify: int = 64
     """Before bounding, search each start tube for a real counterexample: this many disturbance sequences per start
     (nominal, corners, uniform, then gradient ascent); one found refutes the tube at once (0: bounds only)."""
+    tube_terminal: bool = False
+    """Also the tube towards a terminal set: an ellipsoid around the goal proven invariant under a linear feedback
+    for every |w| <= --disturbance (designed over LQR gains; needs linear dynamics: Pointbot), and the starts' tube
+    to it with the witness (falsified, then bounded); the switched controller's statement is ultimate boundedness."""
 
 
 def check_certify_options(options: dict) -> None:
