@@ -149,3 +149,54 @@ def test_bad_inputs_name_the_argument():
     box = torch.full((4,), 10.0)
     with pytest.raises(ValueError, match="equilibrium"):
         invariant_ellipsoid(pointbot_system(1, -box, box), moving, torch.eye(4))
+
+
+def test_the_level_certificate_with_the_goal_kept_by_its_own_controller():
+    # the line, G = E = [-2, 2] (its gain -0.5, w_bar 0.3), a witness u = clip(x) that pushes away:
+    # from G it leaves {V <= 3.9} (V = x^2; x = 1 -> 2 + w), so the clause from G refutes the level;
+    # with goal_kept that clause is E's own (proven by the terminal set) and {V <= 3.9} \ E is empty
+    from torchrl_salved.certify.exact import verify_level
+
+    system = _line_system(0.3)
+    terminal = invariant_ellipsoid(system, _feedback(), torch.ones(1, 1, dtype=torch.float64))
+    target, value, away = terminal.as_goal(system), QuadraticValue(torch.ones(1, 1)), _feedback(1.0)
+    refuted = verify_level(target, value, away, 3.9, margin_weight=0.25, goal_terminal=True)
+    assert refuted.status == "refuted" and refuted.reason.startswith("from the goal")
+    kept = verify_level(target, value, away, 3.9, margin_weight=0.25, goal_terminal=True, goal_kept=True)
+    assert kept.status == "proven"
+
+
+def test_pointbot_level_to_a_terminal_set_holds_against_brute_force():
+    from torchrl_salved.certify import exact_level
+    from torchrl_salved.certify.quadratic import discrete_lyapunov
+    from torchrl_salved.envs.teacher import lqr_gains
+
+    box = torch.tensor([12.0, 12, 4, 4])
+    system = pointbot_system(1, -box, box, disturbance=0.05)
+    terminal = design_terminal_set(system, costs=(10.0,), shapes=10)
+    a, b = system.linear[:2]
+    gain = lqr_gains(a, b, torch.eye(4, dtype=torch.float64), torch.eye(2, dtype=torch.float64), 500)[0]
+    witness = LinearFeedback(gain.float())
+    value = QuadraticValue(discrete_lyapunov(a + b @ witness.gain.double(), torch.eye(4, dtype=torch.float64)))
+    cert = exact_level(
+        terminal.as_goal(system), value, witness, margin_weight=0.25, goal_terminal=True, goal_kept=True, levels=3,
+        max_boxes=50_000,
+    )  # fmt: skip
+    assert cert.proven and cert.level > 5.0  # (measured: 7.12, the third level tried)
+    assert any("kept by a controller of its own" in a for a in cert.assumptions)
+    # brute force: the switched controller from states of {V <= rho*} and E, under random corner pushes
+    switched = SwitchedPolicy(witness, terminal)
+    gen = torch.Generator().manual_seed(0)
+    x = -box + 2 * box * torch.rand(200_000, 4, dtype=torch.float64, generator=gen)
+    x = x[(value(x)[:, 0] <= cert.level) | terminal.contains(x)][:4000]
+    assert x.shape[0] > 1000
+    arrived = terminal.contains(x)
+    for _ in range(int(cert.level / 0.25) + 1):
+        w = torch.where(torch.rand(x.shape, generator=gen) < 0.5, -0.05, 0.05).double()
+        nxt = system.step_points(x, switched.actions(x).clamp(-1, 1), w)
+        assert bool(((nxt >= -box) & (nxt <= box)).all())  # in B
+        outside = ~arrived & ~terminal.contains(nxt)
+        assert bool((value(nxt)[outside, 0] <= value(x)[outside, 0] - 0.25 + 1e-9).all())  # V falls before E
+        assert bool(terminal.contains(nxt[arrived]).all())  # once in E, kept
+        x, arrived = nxt, arrived | terminal.contains(nxt)
+    assert bool(arrived.all())  # E reached within rho* / w_m steps

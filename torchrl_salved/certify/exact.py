@@ -27,6 +27,13 @@ before ``G`` has ``V >= 1``; so ``G`` is entered at a step ``T <= V(x_0) <= rho`
 ``V`` on ``G``, where the literal clause asks ``V(x+) <= V(x) - 1`` of a successor that has arrived.
 A box whose successors straddle ``G``'s rim is settled only if both forms of the clause hold on it.
 
+``goal_kept`` drops the clause from ``G``: ``G`` is a terminal set (``TerminalSet.as_goal``,
+:mod:`~torchrl_salved.certify.terminal`) that its own feedback is proven to keep, safe and inside
+``B``. The statement is then about the switched controller (``pi_w`` on ``S_rho``, the terminal
+feedback in ``G``): from any state of ``S_rho ∪ G`` it never leaves ``S_rho ∪ G`` nor violates a
+constraint, enters ``G`` within ``V(x_0) / w_m`` steps (``lambda = 1``, goal-terminal), and stays in
+``G`` from then on (the proof above for the steps before ``G``; the terminal set's after).
+
 :func:`exact_level` searches the largest proven ``rho``; every level it reports was proven by
 :func:`verify_level`, whatever the search tried in between.
 """
@@ -164,7 +171,7 @@ def goal_terminal_bounds(g, v_x, next_in, next_out, lam, margin_weight):
 
 
 def _classify(
-    system, value, policy, lo, hi, rho, lam, margin_weight, tol, goal_terminal=False, split="decrease"
+    system, value, policy, lo, hi, rho, lam, margin_weight, tol, goal_terminal=False, split="decrease", goal_kept=False
 ) -> _Verdict:
     """Settle or refute each clause on each box ``[N, 2D]`` (for zero-width boxes: points)."""
     d = system.dim
@@ -188,14 +195,15 @@ def _classify(
     # the clauses: the S_rho part (outside G, V <= rho) and the G part
     need_set = ~g_in & (v_x.lo <= rho)
     set_ok = ~need_set | (decrease & u_out)
-    need_goal = ~g_out
+    need_goal = ~g_out & (not goal_kept)  # goal_kept: G's own controller keeps it (proven elsewhere)
     goal_ok = ~need_goal | (next_in_box & (next_below | n_in_goal)).all(-1) | (decrease & (v_x.hi <= rho))
     # for points the bounds are exact: a clause that fails is a counterexample
     in_set = g_out & (v_x.hi <= rho)
     bad_decrease = in_set & (g_lo.amax(-1) > tol)
-    bad_box = (in_set | g_in) & next_out_box.any(-1)
+    from_goal = g_in & (not goal_kept)
+    bad_box = (in_set | from_goal) & next_out_box.any(-1)
     bad_unsafe = in_set & u_in
-    bad_goal = g_in & (next_in_box & (v_next.lo > rho) & n_out_goal).any(-1)
+    bad_goal = from_goal & (next_in_box & (v_next.lo > rho) & n_out_goal).any(-1)
     reasons = (bad_decrease, bad_box, bad_unsafe, bad_goal)
     rad = (hi - lo) / 2
     spread = torch.nan_to_num(g.jc.abs() + g.jr, nan=math.inf, posinf=1e300)  # [N, n, K]
@@ -223,10 +231,12 @@ _REASONS = (
 )
 
 
-def _point_check(system, value, policy, x, w, rho, lam, margin_weight, tol, goal_terminal=False) -> _Verdict:
+def _point_check(
+    system, value, policy, x, w, rho, lam, margin_weight, tol, goal_terminal=False, goal_kept=False
+) -> _Verdict:
     """Exact checks at points ``x`` ``[M, D]`` with disturbances ``w`` ``[M, D]``."""
     z = torch.cat([x, w], -1) if bool((system.disturbance > 0).any()) else x
-    return _classify(system, value, policy, z, z, rho, lam, margin_weight, tol, goal_terminal)
+    return _classify(system, value, policy, z, z, rho, lam, margin_weight, tol, goal_terminal, goal_kept=goal_kept)
 
 
 def _split(lo, hi, score: torch.Tensor, d: int):
@@ -282,6 +292,7 @@ def verify_level(
     tolerance: float = TOLERANCE,
     goal_terminal: bool = False,
     split: str = "decrease",
+    goal_kept: bool = False,
 ) -> LevelCheck:
     """Prove or refute the condition (module docstring) at the level ``rho``.
 
@@ -302,6 +313,10 @@ def verify_level(
             contribution to the decrease bound's width) or ``"adaptive"`` (the same, but for a box
             whose centre lies above ``rho``, the largest contribution to ``V``'s, whose lower bound
             above ``rho`` would settle it). Either is sound; they differ in the boxes spent.
+        goal_kept (bool): ``G`` is kept by a controller of its own, proven elsewhere (a terminal set,
+            :mod:`~torchrl_salved.certify.terminal`, given as ``G`` by ``TerminalSet.as_goal``): the
+            clause from ``G`` is not asked, and the statement is about the switched controller
+            (``pi_w`` on ``S_rho``, ``G``'s own inside ``G``). Default False.
 
     Returns:
         LevelCheck.
@@ -326,13 +341,15 @@ def verify_level(
             stack_hi.extend([hi[batch_size:], hi[:batch_size]])
             continue
         boxes += lo.shape[0]
-        verdict = _classify(system, value, policy, lo, hi, rho, lam, margin_weight, tolerance, goal_terminal, split)
+        verdict = _classify(
+            system, value, policy, lo, hi, rho, lam, margin_weight, tolerance, goal_terminal, split, goal_kept
+        )
         open_ = ~verdict.proven
         if not bool(open_.any()):
             continue
         lo, hi, score, sign = lo[open_], hi[open_], verdict.score[open_], verdict.sign[open_]
         cex = _find_counterexample(
-            system, value, policy, lo, hi, sign, rho, lam, margin_weight, tolerance, goal_terminal
+            system, value, policy, lo, hi, sign, rho, lam, margin_weight, tolerance, goal_terminal, goal_kept
         )
         if cex is not None:
             x, w, reason, v, xs, ws = cex
@@ -361,13 +378,13 @@ def _centres(system, lo, hi, sign):
     return x, (wbar * sign[:, d:] if sign.shape[-1] > d else torch.zeros_like(x))
 
 
-def _find_counterexample(system, value, policy, lo, hi, sign, rho, lam, margin_weight, tol, goal_terminal):
+def _find_counterexample(system, value, policy, lo, hi, sign, rho, lam, margin_weight, tol, goal_terminal, goal_kept):
     """Each open box's centre, with ``w = 0`` and with the worst-case sign of ``w``: the first
     state breaking a clause, its ``w``, the clause, ``V`` there, and every breaking state of that
     pass ``[K, D]`` with its ``w`` ``[K, D]``; or None."""
     x, worst = _centres(system, lo, hi, sign)
     for w in (torch.zeros_like(x), worst):
-        verdict = _point_check(system, value, policy, x, w, rho, lam, margin_weight, tol, goal_terminal)
+        verdict = _point_check(system, value, policy, x, w, rho, lam, margin_weight, tol, goal_terminal, goal_kept)
         if bool(verdict.violated.any()):
             rows = verdict.violated.nonzero()[:, 0]
             i = int(rows[0])
@@ -392,6 +409,7 @@ def exact_level(
     volume_samples: int = 100_000,
     seed: int = 0,
     goal_terminal: bool = False,
+    goal_kept: bool = False,
     **verify_options,
 ) -> ExactCertificate:
     """The largest level ``rho*`` that :func:`verify_level` proves, by a search over levels.
@@ -413,6 +431,7 @@ def exact_level(
         volume_samples (int): uniform states for the volume estimate. Default 100,000.
         seed (int): the samples' seed. Default 0.
         goal_terminal (bool): the clause of :func:`verify_level`. Default False.
+        goal_kept (bool): ``G`` is kept by its own controller (:func:`verify_level`). Default False.
         **verify_options: ``max_boxes``, ``batch_size``, ``min_width``, ``tolerance``, ``split``.
 
     Returns:
@@ -426,7 +445,17 @@ def exact_level(
     tol = verify_options.get("tolerance", TOLERANCE)
     sample = low + torch.rand(search_samples, d, generator=gen, dtype=torch.float64) * (high - low)
     verdict = _point_check(
-        system, value, policy, sample, torch.zeros_like(sample), math.inf, lam, margin_weight, tol, goal_terminal
+        system,
+        value,
+        policy,
+        sample,
+        torch.zeros_like(sample),
+        math.inf,
+        lam,
+        margin_weight,
+        tol,
+        goal_terminal,
+        goal_kept,
     )
     hard = verdict.violated & ~verdict.reasons[3]
     v_s = verdict.v_mid
@@ -445,6 +474,7 @@ def exact_level(
             lam=lam,
             margin_weight=margin_weight,
             goal_terminal=goal_terminal,
+            goal_kept=goal_kept,
             **verify_options,
         )
         checks.append(check)
@@ -484,6 +514,11 @@ def exact_level(
     ]
     if goal_terminal:
         assumptions.append("G is the target: V(x+) counts 0 for a successor in G (the goal-terminal clause)")
+    if goal_kept:
+        assumptions.append(
+            "G is kept by a controller of its own, proven elsewhere (a terminal set): the clause from G is not asked; "
+            "the statement is about the switched controller"
+        )
     return ExactCertificate(
         level=level,
         proven=not math.isnan(best),
