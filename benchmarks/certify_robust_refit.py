@@ -19,6 +19,13 @@ those pairs (median and 90th percentile of ``|V - V_0| / (1 + |V_0|)``), for the
 With ``--firm R`` the refit starts from the firm witness of ``certify_firm_witness.py`` (the run's
 pairs within radius 3 of the goal relabelled by the clipped LQR gain with ``R = r I``, 8,192 states
 of that ball added), anchored to those relabelled pairs.
+
+With ``--terminal`` the tube's target is the terminal set that
+:func:`~torchrl_salved.certify.terminal.design_terminal_set` proves at ``w_bar`` (``TerminalSet.as_goal``)
+instead of ``G``, on the box ``B`` padded by ``--pad`` (default 0.1, as ``salved-certify``); the line
+before the checks gives ``E``'s semi-axes.
+
+    python benchmarks/certify_robust_refit.py CELL 0.15 --margin 0.25 --steps 500 --copies 8 --terminal --pad 1.0
 """
 
 import argparse
@@ -32,6 +39,7 @@ from certify_firm_witness import firm_witness  # beside this script
 from torchrl_salved.build import witness_pairs
 from torchrl_salved.certify import falsify_tube, load_run_models, refit_witness, system_for_task
 from torchrl_salved.certify.exact_run import _starts, demo_states, run_witness
+from torchrl_salved.certify.terminal import design_terminal_set
 
 
 def main() -> None:
@@ -46,10 +54,20 @@ def main() -> None:
     p.add_argument("--value-anchor", type=float, default=None, help="refit V too, with this anchor weight")
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--firm", type=float, default=None, help="start from the firm witness with this LQR r")
+    p.add_argument("--terminal", action="store_true", help="the tube's target: a terminal set proven at w_bar")
+    p.add_argument("--pad", type=float, default=0.1, help="B: the demo states' box padded by this fraction")
     args = p.parse_args()
     torch.set_num_threads(1)
     models = load_run_models(Path(args.cache) / args.cell)
-    system = system_for_task(models.config.env.task, demo_states(models).cpu(), pad=0.1, disturbance=args.disturbance)
+    system = system_for_task(
+        models.config.env.task, demo_states(models).cpu(), pad=args.pad, disturbance=args.disturbance
+    )
+    if args.terminal:
+        terminal = design_terminal_set(system)
+        if terminal is None:
+            raise SystemExit(f"no terminal set is proven at w_bar {args.disturbance} on this box")
+        print("terminal set: semi-axes", [round(r, 3) for r in terminal.radii()], terminal.design, flush=True)
+        system = terminal.as_goal(system)
     policy, _ = run_witness(models)
     starts, _ = _starts(models, system)
     obs, act = witness_pairs(models.config, models.transitions)
@@ -88,6 +106,10 @@ def main() -> None:
         args.lr,
         "firm",
         args.firm,
+        "terminal",
+        args.terminal,
+        "pad",
+        args.pad,
         result.steps,
         round(time.time() - t0),
     )
