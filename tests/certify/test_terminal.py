@@ -145,6 +145,11 @@ def test_bad_inputs_name_the_argument():
         invariant_ellipsoid(_line(0.3), _feedback(), torch.ones(1, 1))
     with pytest.raises(ValueError, match="level"):
         invariant_ellipsoid(system, _feedback(), torch.ones(1, 1), -1.0)
+    from torchrl_salved.certify import pendulum_system
+
+    pendulum = pendulum_system(torch.tensor([-1.0, -2.0]), torch.tensor([1.0, 2.0]))
+    with pytest.raises(ValueError, match="observes other quantities"):
+        invariant_ellipsoid(pendulum, LinearFeedback(torch.zeros(1, 2)), torch.eye(2), 0.1, method="bounds")
     moving = LinearFeedback(torch.zeros(2, 4), goal=torch.tensor([0.0, 0, 1, 0]))  # A x* = (1, 0, 0.8, 0)
     box = torch.full((4,), 10.0)
     with pytest.raises(ValueError, match="equilibrium"):

@@ -272,6 +272,11 @@ def _check_inputs(system: System, gain: torch.Tensor, p: torch.Tensor, centre: t
         raise ValueError(
             f"invariant_ellipsoid: the feedback's goal must be a finite [{d}] vector, got {tuple(centre.shape)}"
         )
+    if system.observe_points is not None and system.observe_points(centre[None]).shape[-1] != d:
+        raise ValueError(
+            f"invariant_ellipsoid: the feedback reads the certificate's coordinates, but {system.name!r} observes "
+            "other quantities (a terminal set needs observations equal to coordinates, as Pointbot's)"
+        )
 
 
 def closed_form_terms(system: System, gain: torch.Tensor, p: torch.Tensor) -> tuple[float, float, float]:
