@@ -98,23 +98,26 @@ def write_report(folder: Path, path: Path) -> None:
         "# The start tube towards a terminal set (falsified; the terminal set proven)",
         "",
         "Written by `benchmarks/certify_terminal.py` (its docstring says what is done). `E`: the proven",
-        "terminal set (its smallest and largest semi-axis, the LQR cost of its gain, `c / s*^2`: how far",
-        "its level lies above the smallest invariant one). Each target: the falsifier's verdict for the",
+        "terminal set (its smallest and largest semi-axis; those of the ultimate set `{.. <= s*^2}` that every",
+        "trajectory from `E` approaches; the LQR cost of its gain; `c / s*^2`: how far its level lies above",
+        "the smallest invariant one). Each target: the falsifier's verdict for the",
         "start tube from the run's 101 starts with `V`'s decrease by `w_m` (goal-terminal) and for reach",
         "alone, the same search towards `G` and towards `E`.",
         "",
-        "| run | `w_bar` | `E` semi-axes | cost `r` | `c / s*^2` | `G`, decrease | `E`, decrease | `G`, reach | `E`, reach | bounds to `E` (nominal start) |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| run | `w_bar` | `E` semi-axes | ultimate semi-axes | cost `r` | `c / s*^2` | `G`, decrease | `E`, decrease | `G`, reach | `E`, reach | bounds to `E` (nominal start) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for rec in records:
         for row in rec["results"]:
             t = row["terminal"]
             axes = "none proven" if t is None else f"{t['radii'][0]:.2f} - {t['radii'][1]:.1f}"
             ratio = "" if t is None else f"{t['level'] / t['ultimate_level']:.2f}"
+            shrink = 0.0 if t is None else (t["ultimate_level"] / t["level"]) ** 0.5
+            ultimate = "" if t is None else f"{t['radii'][0] * shrink:.2f} - {t['radii'][1] * shrink:.1f}"
             bounds = row.get("E-bounds")
             bounds = "" if bounds is None else f"{bounds['status']} (step {bounds['steps']}, {bounds['boxes']} boxes)"
             lines.append(
-                f"| {rec['task']} {rec['method']} s{rec['seed']}, pad {rec['pad']:g} | {row['w_bar']:g} | {axes} | {'' if t is None else t['design'].get('cost', '')} | {ratio} "
+                f"| {rec['task']} {rec['method']} s{rec['seed']}, pad {rec['pad']:g} | {row['w_bar']:g} | {axes} | {ultimate} | {'' if t is None else t['design'].get('cost', '')} | {ratio} "
                 f"| {_cell(row.get('G-decrease'))} | {_cell(row.get('E-decrease'))} | {_cell(row.get('G-reach'))} "
                 f"| {_cell(row.get('E-reach'))} | {bounds} |"
             )

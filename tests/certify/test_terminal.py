@@ -40,6 +40,7 @@ def test_the_line_closed_form_is_the_exact_threshold():
     assert at.contraction == pytest.approx(0.5) and at.push == pytest.approx(0.3)
     assert at.saturation_level == pytest.approx(4.0) and at.level == pytest.approx(4.0)
     assert at.ultimate_level == pytest.approx(0.36) and at.radii() == pytest.approx((2.0, 2.0))
+    assert at.ultimate_radii() == pytest.approx((0.6, 0.6))  # s* = 2 w_bar
     assert invariant_ellipsoid(system, _feedback(), p, 0.61**2).proven  # r = 0.61 >= 0.6
     below = invariant_ellipsoid(system, _feedback(), p, 0.59**2)
     assert below.invariant == "unknown" and "push outweighs" in below.reason

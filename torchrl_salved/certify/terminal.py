@@ -157,6 +157,12 @@ class TerminalSet:
         eig = torch.linalg.eigvalsh(self.p)
         return math.sqrt(self.level / float(eig.max())), math.sqrt(self.level / float(eig.min()))
 
+    def ultimate_radii(self) -> tuple[float, float]:
+        """The semi-axes of ``{.. <= ultimate_level}``: the set every trajectory from ``E`` approaches (nan without the closed form)."""
+        scale = math.sqrt(self.ultimate_level / self.level) if self.ultimate_level >= 0 else math.nan
+        small, large = self.radii()
+        return small * scale, large * scale
+
     def steps_to(self, level: float) -> int:
         """Steps within which every trajectory from ``E`` enters ``{.. <= level}`` (closed form:
         ``s_t - s* <= lambda^t (sqrt(c) - s*)``); needs ``level > ultimate_level``."""
@@ -199,6 +205,7 @@ class TerminalSet:
             proven=self.proven,
             ultimate_level=self.ultimate_level,
             radii=list(self.radii()),
+            ultimate_radii=list(self.ultimate_radii()),
             p=self.p.tolist(),
             centre=self.centre.tolist(),
             gain=self.gain.tolist(),
