@@ -206,3 +206,21 @@ def test_pointbot_level_to_a_terminal_set_holds_against_brute_force():
         assert bool(terminal.contains(nxt[arrived]).all())  # once in E, kept
         x, arrived = nxt, arrived | terminal.contains(nxt)
     assert bool(arrived.all())  # E reached within rho* / w_m steps
+
+
+def test_the_box_tests_against_brute_force_and_on_diverged_bounds():
+    system = pointbot_system(1, torch.tensor([-60.0, -20, -10, -10]), torch.tensor([20.0, 20, 10, 10]))
+    terminal = design_terminal_set(system, costs=(50.0,), shapes=10)
+    gen = torch.Generator().manual_seed(0)
+    spread = torch.tensor([20.0, 20.0, 6.0, 6.0]) * torch.rand(400, 1, dtype=torch.float64, generator=gen)
+    centre = torch.randn(400, 4, dtype=torch.float64, generator=gen) * spread  # near the centre and far
+    half = torch.rand(400, 4, dtype=torch.float64, generator=gen)
+    inside, outside = terminal.box_test(centre - half, centre + half)
+    assert bool(inside.any()) and bool(outside.any()) and not bool((inside & outside).any())
+    points = centre[:, None] + half[:, None] * (2 * torch.rand(400, 256, 4, dtype=torch.float64, generator=gen) - 1)
+    held = terminal.contains(points)  # [400, 256]
+    assert bool(held[inside].all()) and not bool(held[outside].any())
+    bad = torch.full((2, 4), float("nan"), dtype=torch.float64)
+    assert terminal.box_test(bad, bad)[0].tolist() == [False, False] == terminal.box_test(bad, bad)[1].tolist()
+    wide = torch.full((1, 4), float("inf"), dtype=torch.float64)
+    assert terminal.box_test(-wide, wide)[0].tolist() == [False] == terminal.box_test(-wide, wide)[1].tolist()

@@ -60,7 +60,6 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
-from torchrl_salved.certify.bounds import Bound
 from torchrl_salved.certify.closed_loop import LinearFeedback, witness_actions
 from torchrl_salved.certify.exact import _split, closed_loop_bounds
 from torchrl_salved.certify.quadratic import QuadraticValue, discrete_lyapunov
@@ -228,7 +227,10 @@ def _corners(d: int) -> torch.Tensor:
 def _box_inside(p, centre, level, lo, hi):
     d = lo.shape[-1]
     if d > 16:  # too many corners: the interval bound, sound and looser
-        return QuadraticValue(p, centre).bound(Bound.input(lo, hi)).hi <= level
+        factor = torch.linalg.cholesky(p).T.to(lo)
+        mid, rad = (lo + hi) / 2 - centre.to(lo), (hi - lo) / 2
+        reach = (mid @ factor.T).abs() + rad @ factor.abs().T
+        return reach.pow(2).sum(-1) <= level
     mid, rad = (lo + hi) / 2 - centre, (hi - lo) / 2
     worst = torch.zeros(lo.shape[0], dtype=torch.float64, device=lo.device)
     for s in _corners(d).to(lo.device):  # 2^D corners of every box at once
@@ -238,7 +240,13 @@ def _box_inside(p, centre, level, lo, hi):
 
 
 def _box_outside(p, centre, level, lo, hi):
-    return QuadraticValue(p, centre).bound(Bound.input(lo, hi)).lo > level
+    """Sound: ``C e`` over the box is in ``C m -+ |C| r``; its squared norm is at least the sum of each
+    interval's squared distance from 0. NaN or infinite bounds (a diverged successor) are never outside."""
+    factor = torch.linalg.cholesky(p).T.to(lo)  # P = C^T C
+    mid, rad = (lo + hi) / 2 - centre.to(lo), (hi - lo) / 2
+    c_mid, c_rad = mid @ factor.T, rad @ factor.abs().T
+    gap = (c_mid.abs() - c_rad).clamp(min=0)
+    return gap.pow(2).sum(-1) > level
 
 
 def _unsafe_free(system: System, p, centre, level, max_boxes: int):
