@@ -43,7 +43,8 @@ def main() -> None:
     if terminal is None:
         raise SystemExit(f"no terminal set is proven at w_bar {args.disturbance} on this box")
     print("terminal set: semi-axes", [round(r, 3) for r in terminal.radii()], terminal.design, flush=True)
-    v = value64(starts).squeeze(-1)
+    with torch.no_grad():
+        v = value64(starts).squeeze(-1)
     print(f"V at the {starts.shape[0]} starts: {float(v.min()):.4g} to {float(v.max()):.4g}", flush=True)
     t0 = time.time()
     cert = exact_level(
