@@ -89,7 +89,10 @@ def measure(system, value64, policy64, starts, w_bar, args, seed) -> dict:
 def _cell(entry) -> str:
     if entry is None:
         return "none found"
-    return f"refuted, step {entry['step']} ({entry['reason'].split(':')[1].strip()[:40] if ':' in entry['reason'] else entry['reason'][:40]})"
+    what = entry["reason"].split(": ", 1)[-1].split(" (a simulated")[0]  # the clause, without the step
+    what = what.split(": V(x+)")[0].replace("a trajectory has not reached G within", "G not reached within")
+    norm = sum(x * x for x in entry["state"]) ** 0.5
+    return f"refuted, step {entry['step']}, norm {norm:.3g} ({what})"
 
 
 def write_report(folder: Path, path: Path) -> None:
@@ -102,7 +105,8 @@ def write_report(folder: Path, path: Path) -> None:
         "trajectory from `E` approaches; the LQR cost of its gain; `c / s*^2`: how far its level lies above",
         "the smallest invariant one). Each target: the falsifier's verdict for the",
         "start tube from the run's 101 starts with `V`'s decrease by `w_m` (goal-terminal) and for reach",
-        "alone, the same search towards `G` and towards `E`.",
+        "alone, the same search towards `G` and towards `E` (a refutation: its step and the norm of the state",
+        "where the clause breaks).",
         "",
         "| run | `w_bar` | `E` semi-axes | ultimate semi-axes | cost `r` | `c / s*^2` | `G`, decrease | `E`, decrease | `G`, reach | `E`, reach | bounds to `E` (nominal start) |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
