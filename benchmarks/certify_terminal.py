@@ -90,7 +90,7 @@ def _cell(entry) -> str:
     if entry is None:
         return "none found"
     what = entry["reason"].split(": ", 1)[-1].split(" (a simulated")[0]  # the clause, without the step
-    what = what.split(": V(x+)")[0].replace("a trajectory has not reached G within", "G not reached within")
+    what = what.split(": V(x+)")[0].replace("a trajectory has not reached G within", "not reached within")
     norm = sum(x * x for x in entry["state"]) ** 0.5
     return f"refuted, step {entry['step']}, norm {norm:.3g} ({what})"
 
@@ -106,7 +106,7 @@ def write_report(folder: Path, path: Path) -> None:
         "the smallest invariant one). Each target: the falsifier's verdict for the",
         "start tube from the run's 101 starts with `V`'s decrease by `w_m` (goal-terminal) and for reach",
         "alone, the same search towards `G` and towards `E` (a refutation: its step and the norm of the state",
-        "where the clause breaks).",
+        'where the clause breaks; "not reached": the column\'s target, `G` or `E`).',
         "",
         "| run | `w_bar` | `E` semi-axes | ultimate semi-axes | cost `r` | `c / s*^2` | `G`, decrease | `E`, decrease | `G`, reach | `E`, reach | bounds to `E` (nominal start) |",
         "|---|---|---|---|---|---|---|---|---|---|---|",

@@ -180,8 +180,11 @@ class TerminalSet:
         return LinearFeedback(self.gain.float(), goal=self.centre.float())
 
     def as_goal(self, system: System) -> System:
-        """``system`` with ``E`` as its goal (a tube to it reaches the terminal set); its goal box ``E``'s box."""
-        return replace(system, goal=self.box_test, goal_box=self.bounding_box())
+        """``system`` with ``E`` as its goal (a tube to it reaches the terminal set; "G" in its reports is
+        ``E``); its goal box ``E``'s bounding box, its name marked."""
+        return replace(
+            system, name=f"{system.name}, G = terminal set", goal=self.box_test, goal_box=self.bounding_box()
+        )
 
     def report(self) -> dict:
         """As JSON (tensors as lists)."""
