@@ -27,7 +27,9 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
-from torchrl_salved.certify import exact_section, load_run_models
+from torchrl_salved.certify import exact_section, load_run_models, system_for_task
+from torchrl_salved.certify.exact_run import _starts, demo_states, run_witness
+from torchrl_salved.certify.terminal import design_terminal_set
 
 
 def finished_cells(cache: Path, tasks, methods, seeds):
@@ -63,6 +65,26 @@ def run_head(cache: Path, cell: str, models, witness: str) -> dict:
         "seed": int(models.config.train.seed),
         "witness": witness,
     }
+
+
+def run_setup(cache: Path, cell: str, *, pad: float = 0.1, disturbance: float = 0.0):
+    """A cell's run for the certificate benchmarks: ``(models, system, witness, source, starts)``, the
+    system on the demo states' box padded by ``pad`` at ``w_bar = disturbance`` (as ``salved-certify``),
+    the run's witness and where it came from, and the starts ``[S, D]`` (the nominal one, the demos')."""
+    models = load_run_models(Path(cache) / cell)
+    system = system_for_task(models.config.env.task, demo_states(models).cpu(), pad=pad, disturbance=disturbance)
+    policy, source = run_witness(models)
+    starts, _ = _starts(models, system)
+    return models, system, policy, source, starts
+
+
+def proven_terminal_set(system):
+    """:func:`~torchrl_salved.certify.terminal.design_terminal_set` on ``system``, printed; exits where none is proven."""
+    terminal = design_terminal_set(system)
+    if terminal is None:
+        raise SystemExit(f"no terminal set is proven at w_bar {float(system.disturbance.max()):g} on this box")
+    print("terminal set: semi-axes", [round(r, 3) for r in terminal.radii()], terminal.design, flush=True)
+    return terminal
 
 
 def record_name(cell: dict, w: float, goal_terminal: bool = False) -> str:

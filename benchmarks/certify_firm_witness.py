@@ -25,11 +25,11 @@ from dataclasses import replace
 from pathlib import Path
 
 import torch
-from certify_exact import _machine, provenance, records_folder, run_head, short_method  # beside this script
+from certify_exact import _machine, provenance, records_folder, run_head, run_setup, short_method  # beside this script
 
 from torchrl_salved.build import witness_pairs
-from torchrl_salved.certify import falsify_tube, goal_hold, load_run_models, system_for_task
-from torchrl_salved.certify.exact_run import _starts, demo_states, float64_copy, run_witness
+from torchrl_salved.certify import falsify_tube, goal_hold
+from torchrl_salved.certify.exact_run import float64_copy
 from torchrl_salved.certify.tube import RECURRENCE_FALSIFY_POINTS, goal_points
 from torchrl_salved.envs.teacher import lqr_gains, pointbot_linear_model
 from torchrl_salved.models.witness import fit_witness
@@ -126,15 +126,12 @@ def main() -> None:
         return
     torch.set_num_threads(1)
     out, commit = records_folder(Path(args.out), ".")
-    models = load_run_models(Path(args.cache) / args.cell)
-    system = system_for_task(models.config.env.task, demo_states(models).cpu(), pad=0.1, disturbance=0.0)
-    policy, source = run_witness(models)
+    models, system, policy, source, starts = run_setup(Path(args.cache), args.cell)
     obs, act = witness_pairs(models.config, models.transitions)
     seed = int(models.config.train.seed)
     firm, _, _, relabelled = firm_witness(
         policy, obs.cpu(), act.cpu(), args.r, args.radius, args.samples, args.epochs, seed
     )
-    starts, _ = _starts(models, system)
     value64 = float64_copy(models.value)
     rows = {}
     for name, pi in (("run", policy), ("firm", firm)):

@@ -34,12 +34,11 @@ import time
 from pathlib import Path
 
 import torch
+from certify_exact import proven_terminal_set, run_setup  # beside this script
 from certify_firm_witness import firm_witness  # beside this script
 
 from torchrl_salved.build import witness_pairs
-from torchrl_salved.certify import falsify_tube, load_run_models, refit_witness, system_for_task
-from torchrl_salved.certify.exact_run import _starts, demo_states, run_witness
-from torchrl_salved.certify.terminal import design_terminal_set
+from torchrl_salved.certify import falsify_tube, refit_witness
 
 
 def main() -> None:
@@ -58,18 +57,11 @@ def main() -> None:
     p.add_argument("--pad", type=float, default=0.1, help="B: the demo states' box padded by this fraction")
     args = p.parse_args()
     torch.set_num_threads(1)
-    models = load_run_models(Path(args.cache) / args.cell)
-    system = system_for_task(
-        models.config.env.task, demo_states(models).cpu(), pad=args.pad, disturbance=args.disturbance
+    models, system, policy, _, starts = run_setup(
+        Path(args.cache), args.cell, pad=args.pad, disturbance=args.disturbance
     )
     if args.terminal:
-        terminal = design_terminal_set(system)
-        if terminal is None:
-            raise SystemExit(f"no terminal set is proven at w_bar {args.disturbance} on this box")
-        print("terminal set: semi-axes", [round(r, 3) for r in terminal.radii()], terminal.design, flush=True)
-        system = terminal.as_goal(system)
-    policy, _ = run_witness(models)
-    starts, _ = _starts(models, system)
+        system = proven_terminal_set(system).as_goal(system)
     obs, act = witness_pairs(models.config, models.transitions)
     obs, act = obs.cpu(), act.cpu()
     if args.firm is not None:

@@ -23,10 +23,10 @@ from functools import partial
 from pathlib import Path
 
 import torch
-from certify_exact import _machine, records_folder, run_head, short_method  # beside this script
+from certify_exact import _machine, records_folder, run_head, run_setup, short_method  # beside this script
 
-from torchrl_salved.certify import falsify_tube, load_run_models, reach_tube, system_for_task
-from torchrl_salved.certify.exact_run import _starts, demo_states, float64_copy, run_witness
+from torchrl_salved.certify import falsify_tube, reach_tube
+from torchrl_salved.certify.exact_run import float64_copy
 from torchrl_salved.certify.terminal import design_terminal_set
 
 
@@ -154,10 +154,7 @@ def main() -> None:
         return
     torch.set_num_threads(1)
     out, commit = records_folder(Path(args.out), ".")
-    models = load_run_models(Path(args.cache) / args.cell)
-    system = system_for_task(models.config.env.task, demo_states(models).cpu(), pad=args.pad, disturbance=0.0)
-    policy, source = run_witness(models)
-    starts, _ = _starts(models, system)
+    models, system, policy, source, starts = run_setup(Path(args.cache), args.cell, pad=args.pad)
     seed = int(models.config.train.seed)
     value64, policy64 = float64_copy(models.value), float64_copy(policy)
     rows = [measure(system, value64, policy64, starts, w, args, seed) for w in args.disturbances]

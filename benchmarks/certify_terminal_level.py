@@ -15,10 +15,10 @@ import time
 from pathlib import Path
 
 import torch
+from certify_exact import proven_terminal_set, run_setup  # beside this script
 
-from torchrl_salved.certify import exact_level, load_run_models, system_for_task
-from torchrl_salved.certify.exact_run import _starts, demo_states, float64_copy, run_witness
-from torchrl_salved.certify.terminal import design_terminal_set
+from torchrl_salved.certify import exact_level
+from torchrl_salved.certify.exact_run import float64_copy
 
 
 def main() -> None:
@@ -32,17 +32,11 @@ def main() -> None:
     p.add_argument("--max-boxes", type=int, default=200_000)
     args = p.parse_args()
     torch.set_num_threads(1)
-    models = load_run_models(Path(args.cache) / args.cell)
-    system = system_for_task(
-        models.config.env.task, demo_states(models).cpu(), pad=args.pad, disturbance=args.disturbance
+    models, system, policy, source, starts = run_setup(
+        Path(args.cache), args.cell, pad=args.pad, disturbance=args.disturbance
     )
-    policy, source = run_witness(models)
-    starts, _ = _starts(models, system)
     value64, policy64 = float64_copy(models.value), float64_copy(policy)
-    terminal = design_terminal_set(system)
-    if terminal is None:
-        raise SystemExit(f"no terminal set is proven at w_bar {args.disturbance} on this box")
-    print("terminal set: semi-axes", [round(r, 3) for r in terminal.radii()], terminal.design, flush=True)
+    terminal = proven_terminal_set(system)
     with torch.no_grad():
         v = value64(starts).squeeze(-1)
     print(f"V at the {starts.shape[0]} starts: {float(v.min()):.4g} to {float(v.max()):.4g}", flush=True)

@@ -207,7 +207,7 @@ def _terminal_line(part: dict, num_starts: int) -> str:
     if e is None:
         return f"  terminal set: none ({part['reason']})"
     line = (
-        f"  terminal set E (semi-axes {e['radii'][0]:.3g}-{e['radii'][1]:.3g}, LQR cost {e['design'].get('cost', '?'):g}): "
+        f"  terminal set E (semi-axes {e['radii'][0]:.3g}-{e['radii'][1]:.3g}, LQR cost {e['design']['cost']:g}): "
         f"invariant {e['invariant']} ({e['by']}), safe {e['safe']}"
     )
     start = part["start"]

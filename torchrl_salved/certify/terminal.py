@@ -54,6 +54,7 @@ import itertools
 import math
 import time
 from dataclasses import dataclass, field, replace
+from functools import cached_property
 
 import torch
 from tensordict import TensorDictBase
@@ -130,10 +131,14 @@ class TerminalSet:
             return math.nan
         return (self.push / (1 - self.contraction)) ** 2
 
+    @cached_property
+    def quadratic(self) -> QuadraticValue:
+        """``(x - x*)^T P (x - x*)`` as a :class:`QuadraticValue` (built once)."""
+        return QuadraticValue(self.p, self.centre)
+
     def values(self, x: torch.Tensor) -> torch.Tensor:
         """``(x - x*)^T P (x - x*)`` at ``x`` ``[*M, D]``: ``[*M]`` (float64)."""
-        e = x.double() - self.centre.to(x.device)
-        return torch.einsum("...i,ij,...j->...", e, self.p.to(x.device), e)
+        return self.quadratic.to(x.device)(x).squeeze(-1)
 
     def contains(self, x: torch.Tensor) -> torch.Tensor:
         """``x`` ``[*M, D]`` lies in ``E``: bool ``[*M]``."""
@@ -165,7 +170,7 @@ class TerminalSet:
     def steps_to(self, level: float) -> int:
         """Steps within which every trajectory from ``E`` enters ``{.. <= level}`` (closed form:
         ``s_t - s* <= lambda^t (sqrt(c) - s*)``); needs ``level > ultimate_level``."""
-        s_star = math.sqrt(self.ultimate_level) if self.contraction < 1 else math.nan
+        s_star = math.sqrt(self.ultimate_level)  # nan without a contraction: refused below
         if not level > self.ultimate_level:
             raise ValueError(
                 f"TerminalSet.steps_to: level must exceed the ultimate level {self.ultimate_level:.6g}, got {level}"
@@ -212,14 +217,12 @@ class TerminalSet:
             centre=self.centre.tolist(),
             gain=self.gain.tolist(),
             disturbance=self.disturbance.tolist(),
-            counterexample=None if self.counterexample is None else self.counterexample.tolist(),
-            counterexample_disturbance=None
-            if self.counterexample_disturbance is None
-            else self.counterexample_disturbance.tolist(),
-            unsafe_state=None if self.unsafe_state is None else self.unsafe_state.tolist(),
             assumptions=list(self.assumptions),
             design=dict(self.design),
         )
+        for k in ("counterexample", "counterexample_disturbance", "unsafe_state"):
+            value = getattr(self, k)
+            out[k] = None if value is None else value.tolist()
         return out
 
 
@@ -227,13 +230,22 @@ def _corners(d: int) -> torch.Tensor:
     return torch.tensor(list(itertools.product((-1.0, 1.0), repeat=d)), dtype=torch.float64)
 
 
+def _interval_form(p, centre, lo, hi):
+    """Sound bounds ``(low, high)`` ``[N]`` of ``(x - x*)^T P (x - x*)`` over boxes ``[N, D]``: ``C e``
+    lies in ``C m -+ |C| r`` (``P = C^T C``); the squared norm lies between the squared distances of
+    those intervals from 0 and their squared reach. NaN or infinite boxes give NaN or infinite bounds,
+    which decide nothing."""
+    factor = torch.linalg.cholesky(p).T.to(lo)
+    mid, rad = (lo + hi) / 2 - centre.to(lo), (hi - lo) / 2
+    c_mid, c_rad = mid @ factor.T, rad @ factor.abs().T
+    low = (c_mid.abs() - c_rad).clamp(min=0).pow(2).sum(-1)
+    return low, (c_mid.abs() + c_rad).pow(2).sum(-1)
+
+
 def _box_inside(p, centre, level, lo, hi):
     d = lo.shape[-1]
     if d > 16:  # too many corners: the interval bound, sound and looser
-        factor = torch.linalg.cholesky(p).T.to(lo)
-        mid, rad = (lo + hi) / 2 - centre.to(lo), (hi - lo) / 2
-        reach = (mid @ factor.T).abs() + rad @ factor.abs().T
-        return reach.pow(2).sum(-1) <= level
+        return _interval_form(p, centre, lo, hi)[1] <= level
     mid, rad = (lo + hi) / 2 - centre, (hi - lo) / 2
     worst = torch.zeros(lo.shape[0], dtype=torch.float64, device=lo.device)
     for s in _corners(d).to(lo.device):  # 2^D corners of every box at once
@@ -243,13 +255,7 @@ def _box_inside(p, centre, level, lo, hi):
 
 
 def _box_outside(p, centre, level, lo, hi):
-    """Sound: ``C e`` over the box is in ``C m -+ |C| r``; its squared norm is at least the sum of each
-    interval's squared distance from 0. NaN or infinite bounds (a diverged successor) are never outside."""
-    factor = torch.linalg.cholesky(p).T.to(lo)  # P = C^T C
-    mid, rad = (lo + hi) / 2 - centre.to(lo), (hi - lo) / 2
-    c_mid, c_rad = mid @ factor.T, rad @ factor.abs().T
-    gap = (c_mid.abs() - c_rad).clamp(min=0)
-    return gap.pow(2).sum(-1) > level
+    return _interval_form(p, centre, lo, hi)[0] > level
 
 
 def _unsafe_free(system: System, p, centre, level, max_boxes: int):
@@ -267,7 +273,7 @@ def _unsafe_free(system: System, p, centre, level, max_boxes: int):
             continue
         blo, bhi = blo[keep], bhi[keep]
         mid = (blo + bhi) / 2
-        bad = system.unsafe(mid, mid)[0] & (torch.einsum("ni,ij,nj->n", mid - centre, p, mid - centre) <= level)
+        bad = system.unsafe(mid, mid)[0] & (QuadraticValue(p, centre)(mid).squeeze(-1) <= level)
         if bool(bad.any()):
             return "refuted", "an unsafe state in E", mid[bad][0], boxes
         if boxes >= max_boxes:
