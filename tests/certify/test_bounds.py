@@ -9,7 +9,7 @@ import pytest
 import torch
 from torch import nn
 
-from torchrl_salved.certify.bounds import Bound, bound_module, bound_policy, bound_value
+from torchrl_salved.certify.bounds import Bound, affine_forms, bound_module, bound_policy, bound_value
 from torchrl_salved.certify.closed_loop import LinearFeedback
 from torchrl_salved.models import EnsembleValue, LyapunovValue, WitnessPolicy
 
@@ -32,6 +32,8 @@ def _assert_encloses(bound_fn, exact_fn, n_in, *, scale=3.0, width=1.0, seed=0, 
     tol = 1e-9 * (1 + y.abs())
     expand = (slice(None), None)
     assert not bool(((y < b.lo[expand] - tol) | (y > b.hi[expand] + tol)).any()), "a value outside its bounds"
+    a_lo, a_hi = b.affine_interval()  # the affine form alone encloses too (lo, hi intersect three forms)
+    assert not bool(((y < a_lo[expand] - tol) | (y > a_hi[expand] + tol)).any()), "a value outside the affine form"
     assert bool((b.hi - b.lo).isfinite().all())
     if len(b.shape) == 1:
         (grad,) = torch.autograd.grad(y.sum(), z)
@@ -101,6 +103,25 @@ def test_first_order_form_keeps_correlation():
     d = (b * 0.5).square() - b.square()
     assert float(d.lo) <= -0.75 * 2.1**2 + 1e-12 and float(d.hi) >= -0.75 * 1.9**2 - 1e-12
     assert float(d.hi - d.lo) < 0.66
+
+
+def test_affine_form_known_answers():
+    # V(x+) - V(x) = -0.75 x^2 on [1.9, 2.1]: the affine form 0.6125 wide (0.6 exact, 0.65 without it);
+    # x y - x y on [0, 1] x [1, 3]: [-1, 1] (the first-order form [-2, 2]); a linear map is exact
+    b = Bound.input(torch.tensor([[1.9]]), torch.tensor([[2.1]]))[:, 0]
+    d = (b * 0.5).square() - b.square()
+    assert abs(float(d.hi - d.lo) - 0.6125) < 1e-6  # the box ends are float32
+    with affine_forms(False):
+        old = (b * 0.5).square() - b.square()
+    assert abs(float(old.hi - old.lo) - 0.65) < 1e-6
+    z = Bound.input(torch.tensor([[0.0, 1.0]]), torch.tensor([[1.0, 3.0]]))
+    xy = z[:, 0] * z[:, 1] - z[:, 0] * z[:, 1]
+    assert (float(xy.lo), float(xy.hi)) == (-1.0, 1.0)
+    lin = z.linear(torch.tensor([[2.0, -1.0]], dtype=torch.float64))
+    assert torch.allclose(torch.stack(lin.affine_interval()).flatten(), torch.tensor([-3.0, 1.0], dtype=torch.float64))
+    # an activation whose derivative is unbounded on the box (sqrt at 0) falls back to its interval
+    s = (z[:, 0] * 0.0 + z[:, 0]).sqrt()
+    assert bool(torch.isfinite(torch.stack(s.affine_interval())).all()) and float(s.hi) <= 1.0 + 1e-12
 
 
 def _composed(outer: nn.Module, inner: nn.Module):

@@ -144,7 +144,7 @@ def test_the_tube_certificate_of_a_run_and_its_counterexample_are_real(runs, cap
     if section["start"]["status"] == "refuted":  # a real state of a real trajectory
         assert len(section["start"]["start"]) == 2 and len(section["start"]["state"]) == 2
     with pytest.raises(SystemExit) as stop:
-        main([str(run), "--tube", "--tube-sets", "zonotope"])
+        main([str(run), "--tube", "--tube-sets", "polytope"])
     assert stop.value.code == 2 and "--tube-sets" in capsys.readouterr().err
 
 

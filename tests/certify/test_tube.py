@@ -7,11 +7,14 @@ a state above 2 moves down by 1, a state in ``[1, 2]`` halves: from ``[5.5, 6.5]
 reached at step 6 (``6.5 -> 5.5 -> ... -> 1.5 -> 0.75``).
 """
 
+import math
+
 import pytest
 import torch
 from test_goal_terminal import _line  # the same 1-D loop, beside this file
 
 from torchrl_salved.certify import LinearFeedback, QuadraticValue, pointbot_system
+from torchrl_salved.certify.bounds import affine_forms
 from torchrl_salved.certify.quadratic import discrete_lyapunov
 from torchrl_salved.certify.tube import reach_tube
 from torchrl_salved.models.witness import WitnessPolicy, fit_witness
@@ -143,6 +146,74 @@ def test_the_line_under_disturbance_against_brute_force(w_bar):
     assert cert.disturbance == [w_bar] and any("union of boxes" in a for a in cert.assumptions)
 
 
+@pytest.mark.parametrize("w_bar", [0.0, 0.05, 0.2])
+def test_the_line_in_zonotope_sets_against_known_answers_and_brute_force(w_bar):
+    # in 1-D a parallelotope is an interval: the hull of each step's leaves, linearised at its centre;
+    # it arrives at the boxes' step (measured: 6, 6, 8), one interval per step without regrouping
+    # and split at the kinks of clip (x = +-2) with it (at most 5 at w_bar 0.2)
+    value, policy = _line_loop(1.2)
+    opts = dict(steps=12, goal_terminal=True, recurrence=GOAL_BOX)
+    boxes = reach_tube(_line(w_bar, 10.0), value, policy, *START, **opts)
+    one = reach_tube(_line(w_bar, 10.0), value, policy, *START, sets="zonotope", regroup_slack=math.inf, **opts)
+    cert = reach_tube(_line(w_bar, 10.0), value, policy, *START, sets="zonotope", **opts)
+    assert boxes.proven and one.proven and cert.proven, cert.start
+    assert one.start.steps == cert.start.steps == boxes.start.steps and (w_bar > 0 or cert.start.steps == 6)
+    assert max(one.start.frontier) == 1 and max(cert.start.frontier) <= 5 and cert.recurrence.steps == 1
+    assert one.start.boxes <= boxes.start.boxes
+    assert not _simulate_line(cert, 1.2, w_bar, cert.start.steps)
+    # the literal clause fails on (1, 1.054), reached at step 5: a point of a later parallelotope
+    # may not be reachable, so "unknown" with that state (as the boxes), never "refuted"
+    literal = reach_tube(_line(w_bar, 10.0), value, policy, *START, steps=10, sets="zonotope")
+    assert literal.start.status == "unknown" and literal.start.steps == (5 if w_bar < 0.1 else 4)  # pushed: earlier
+    assert 1.0 - w_bar * 5 < float(literal.start.state[0]) < 1.06 + w_bar * 5
+    # a start that breaks a clause at step 0 is real: refuted with that start
+    near = reach_tube(
+        _line(w_bar, 10.0),
+        *_line_loop(0.2),
+        torch.tensor([2.0]),
+        torch.tensor([2.5]),
+        goal_terminal=True,
+        sets="zonotope",
+    )
+    assert near.start.status == "refuted" and 2.0 <= float(near.start.start[0]) <= 2.5
+
+
+def test_parallelotopes_hold_every_simulated_successor():
+    # the enclosure behind the zonotope mode: a parent parallelotope split into 16 pieces; the
+    # successors of 40,000 simulated states and disturbances (the 256 corners among them) all lie in
+    # the next frontier's parallelotopes, whose volume is at most the box hull's (the smallest of
+    # three frames is kept) and whose hull is within 2.5 times the corners' (2.3 measured in the
+    # velocities: a thin oblique parallelotope, the price of keeping the positions' correlation)
+    from torchrl_salved.certify.tube import _next_frontier, _parallelotope_bounds
+
+    _, policy = _pointbot_loop()
+    system = pointbot_system(1, -torch.full((4,), 6.0), torch.full((4,), 6.0), disturbance=0.05)
+    gen = torch.Generator().manual_seed(7)
+    centre = torch.tensor([[2.0, -1.0, 0.3, 0.2]], dtype=torch.float64)
+    basis = torch.tensor([[0.3, 0.1, 0, 0], [0, 0.2, 0, 0.05], [0.05, 0, 0.1, 0], [0, 0, 0.02, 0.1]]).double()[None]
+    grid = torch.stack(torch.meshgrid(*[torch.tensor([0.0, 1.0])] * 4, indexing="ij"), -1).reshape(16, 4).double()
+    p_lo = torch.cat([-1 + grid, torch.full((16, 4), -0.05).double()], 1)  # e split in half along every axis
+    p_hi = torch.cat([grid, torch.full((16, 4), 0.05).double()], 1)
+    pieces = _parallelotope_bounds(system, None, policy, p_lo, p_hi, centre.expand(16, 4), basis.expand(16, 4, 4))[2]
+    box = ((p_lo + p_hi) / 2, (p_hi - p_lo) / 2)
+    parents = torch.zeros(16, dtype=torch.long)
+    e = torch.rand(40_000, 8, generator=gen, dtype=torch.float64) * 2 - 1
+    e[:256] = torch.cartesian_prod(*[torch.tensor([-1.0, 1.0], dtype=torch.float64)] * 8)
+    x = centre + e[:, :4] @ basis[0].T
+    with torch.no_grad():
+        nxt = system.step_points(x, policy(x), e[:, 4:] * 0.05)
+    corners = nxt[:256].amax(0) - nxt[:256].amin(0)
+    for slack, cap in ((math.inf, 1), (0.0, 8)):  # one parallelotope, or regrouped into at most 8
+        nxt_c, nxt_b = _next_frontier(system, policy, (centre, basis), box, pieces, parents, slack=slack, cap=cap)
+        assert 1 <= nxt_c.shape[0] <= cap
+        coords = torch.linalg.solve(nxt_b[:, None], (nxt[None] - nxt_c[:, None]).unsqueeze(-1))[..., 0]  # [P, M, D]
+        assert bool((coords.abs() <= 1 + 1e-9).all(-1).any(0).all())  # every successor in some parallelotope
+        half = nxt_b.abs().sum(-1)  # [P, D] the box hull of each
+        assert bool((torch.linalg.slogdet(nxt_b)[1] <= half.log().sum(-1) + 1e-9).all())
+        hull = (nxt_c + half).amax(0) - (nxt_c - half).amin(0)
+        assert bool((hull <= 2.5 * corners).all()), (hull, corners)
+
+
 def _pointbot_loop():
     """A neural witness fitted to the gain ``GAIN`` and ``V = x^T P x`` of the linear closed loop."""
     a = torch.tensor([[1.0, 0, 1, 0], [0, 1, 0, 1], [0, 0, 0.8, 0], [0, 0, 0, 0.8]], dtype=torch.float64)
@@ -204,6 +275,26 @@ def test_pointbot_tube_against_brute_force():
     affine = reach_tube(system, value, policy, lo, hi, steps=40, margin_weight=0.1, goal_terminal=True, sets="affine")
     assert affine.proven and affine.start.boxes < cert.start.boxes
     assert not _pointbot_breaks(system, value, policy, lo, hi, w_bar, affine.start.steps, seed=2)
+
+
+def test_pointbot_zonotope_tube_against_brute_force():
+    # the disturbed tube of test_pointbot_tube_against_brute_force in parallelotopes: proven in 6
+    # boxes (the boxes need 59; measured), one parallelotope per step, and no simulated trajectory
+    # breaks it; its 8 coordinates per step stay 8 (affine sets: 4 more every step)
+    value, policy = _pointbot_loop()
+    w_bar = 0.02
+    system = pointbot_system(1, torch.tensor([-6.0, -4, -3, -3]), torch.tensor([6.0, 4, 3, 3]), disturbance=w_bar)
+    lo, hi = torch.tensor([2.15, -0.05, -0.05, -0.05]).double(), torch.tensor([2.25, 0.05, 0.05, 0.05]).double()
+    opts = dict(steps=40, margin_weight=0.1, goal_terminal=True, max_boxes=50_000)
+    cert = reach_tube(system, value, policy, lo, hi, sets="zonotope", **opts)
+    boxes = reach_tube(system, value, policy, lo, hi, **opts)
+    assert cert.proven and boxes.proven, cert.start
+    assert cert.start.boxes < boxes.start.boxes and max(cert.start.frontier) == 1 and cert.start.steps >= 4
+    assert not _pointbot_breaks(system, value, policy, lo, hi, w_bar, cert.start.steps, seed=4)
+    with pytest.raises(ValueError, match="merge must be 'none'"):
+        reach_tube(system, value, policy, lo, hi, sets="zonotope", merge="parent")
+    with pytest.raises(ValueError, match="regroup_slack"):
+        reach_tube(system, value, policy, lo, hi, sets="zonotope", regroup_slack=float("nan"))
 
 
 def test_pointbot_affine_tube_and_recurrence_against_brute_force():
@@ -316,14 +407,17 @@ def test_a_tube_without_the_decrease_never_evaluates_v():
         reach_tube(_line(0.0, 10.0), _Unusable(), policy, *START, steps=6, sets="affine")  # the decrease asks V
 
 
-@pytest.mark.parametrize("sets, total", [("boxes", 15), ("affine", 17)])
-def test_the_box_budget_counts_settled_boxes(sets, total):
-    # [5.5, 6.5] settles without a split at steps 0-3 (one box each) and is split at step 4 (15
-    # boxes to prove in all; 17 in affine sets): every bounded box counts, so a budget of 2 stops at step 2
+@pytest.mark.parametrize("sets, total, older", [("boxes", 9, 15), ("affine", 9, 17), ("zonotope", 9, 21)])
+def test_the_box_budget_counts_settled_boxes(sets, total, older):
+    # [5.5, 6.5] settles without a split at every step (9 boxes to prove in all, whatever the sets;
+    # with the interval and mean-value forms alone, 15, 17 and 21: split at step 4): every bounded box
+    # counts, so a budget of 2 stops at step 2
     value, policy = _line_loop(1.2)
     opts = dict(steps=6, goal_terminal=True, sets=sets)
     full = reach_tube(_line(0.0, 10.0), value, policy, *START, max_boxes=10**6, **opts)
     assert full.proven and full.start.boxes == total
+    with affine_forms(False):
+        assert reach_tube(_line(0.0, 10.0), value, policy, *START, max_boxes=10**6, **opts).start.boxes == older
     for budget, step in ((1, 1), (2, 2), (4, 4)):
         cut = reach_tube(_line(0.0, 10.0), value, policy, *START, max_boxes=budget, **opts)
         assert cut.start.status == "unknown" and cut.start.steps == step and cut.start.boxes == budget

@@ -6,7 +6,10 @@ per row) by three things, each computed in float64:
 - ``lo``, ``hi``: an interval of ``y`` over the box (interval arithmetic, ``[N, *S]``);
 - ``mid``: the exact value at the box's centre ``c`` (a point evaluation);
 - ``jc``, ``jr``: the centre and radius of an interval matrix ``[N, n, *S]`` that holds every
-  (generalised) Jacobian ``dy/dz`` of the box.
+  (generalised) Jacobian ``dy/dz`` of the box;
+- ``a0``, ``ag``, ``ae``: an affine form, ``y(z) in a0 + ag . (z - c) + [-ae, ae]`` for every
+  ``z`` of the box (``ag`` ``[N, n, *S]``, ``ae >= 0``): affine arithmetic, the first-order
+  part exact and each nonlinearity's error a second-order remainder (below).
 
 By the mean-value theorem (Lebourg's, for the locally Lipschitz functions built here: products,
 smooth activations, ReLU and clamps), ``y(z) - y(c)`` lies in ``J (z - c)`` for some ``J`` of
@@ -15,10 +18,24 @@ widths. Every operation intersects that first-order enclosure with the interval 
 (:meth:`Bound.tight`), so differences such as ``V(x+) - V(x)`` keep the correlation that plain
 interval arithmetic loses: their width shrinks with the square of the box, not linearly.
 
+The affine form (Stolfi and de Figueiredo's affine arithmetic; a zonotope per output, as DeepZ,
+Singh et al. 2018) is a third enclosure, intersected with the two others. A linear map is exact on
+it; a product ``a b`` keeps ``a0 b + b0 a`` and bounds the product of the two remainders; an
+elementwise ``f`` with ``f'`` in ``[d_lo, d_hi]`` over its input interval ``[l, u]`` is written
+``f(x) = s x + h(x)`` with the slope ``s`` one of ``d_lo``, ``d_hi``, so that ``h`` is monotone and
+lies in ``[h(l), h(u)]`` (the smaller of the two ranges is kept). The mean-value form's error is the
+Jacobian's interval radius, which grows through every layer's absolute weights; the affine form's is
+each activation's distance from a line, which vanishes as the box shrinks and never multiplies
+``|x|`` (measured on a trained SALVED ``V``: boxes 0.4 wide, bounds 8-10 times the sampled range
+with the two old forms, ``benchmarks/results/certified/`` round ten).
+
 Assumptions (written beside every result that uses them): real arithmetic. Products and sums
 are computed in float64 and not rounded outward (relative error ~1e-15 per operation, far below
 the margins a certificate tests; :mod:`torchrl_salved.certify.exact` leaves a tolerance); the
 extremes of SiLU and its derivative sit at constants known to 1e-9, enclosed with a slack.
+
+The affine form of a Bound built from the two others (``affine=None``) is the mean-value form
+itself: ``a0 = mid``, ``ag = jc``, ``ae = sum_j r_j jr_j``.
 
 Supported: ``nn.Linear``, ``nn.Sequential``, ``nn.Identity``, ``nn.Tanh``, ``nn.Sigmoid``,
 ``nn.ReLU``, ``nn.SiLU``, ``nn.Softplus`` (beta 1), the project's ``Standardizer``,
@@ -28,6 +45,7 @@ Supported: ``nn.Linear``, ``nn.Sequential``, ``nn.Identity``, ``nn.Tanh``, ``nn.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import math
 
@@ -39,7 +57,7 @@ from torchrl_salved.models.layers import EnsembleMLP, Standardizer
 from torchrl_salved.models.lyapunov import LyapunovValue
 from torchrl_salved.models.witness import WitnessPolicy
 
-__all__ = ["Bound", "bound_module", "bound_policy", "bound_value", "float64_copy", "interval_product"]
+__all__ = ["Bound", "affine_forms", "bound_module", "bound_policy", "bound_value", "float64_copy", "interval_product"]
 
 _SILU_MIN_X = -1.2784645427610738
 """Argmin of SiLU (``1 + x (1 - sigmoid(x)) = -x sigmoid(x) ...`` root), to 1e-12."""
@@ -47,6 +65,32 @@ _SILU_D_X = 2.3993572805154676
 """``+-`` this: the extremes of SiLU's derivative (roots of its second derivative)."""
 _SLACK = 1e-9
 """Outward slack at extremes evaluated at approximate critical points."""
+
+
+_AFFINE = [True]
+"""Whether operations build their own affine form (else the mean-value form's; see :func:`affine_forms`)."""
+
+
+@contextlib.contextmanager
+def affine_forms(enabled: bool):
+    """Within the block, operations build their own affine form (``True``, the default outside) or
+    take the mean-value form's (``False``: the interval and mean-value enclosures only, to measure
+    what the affine form adds; every bound stays sound either way).
+
+    Examples:
+        >>> b = Bound.input(torch.tensor([[1.9]]), torch.tensor([[2.1]]))[:, 0]
+        >>> with affine_forms(False):
+        ...     old = (b * 0.5).square() - b.square()
+        >>> new = (b * 0.5).square() - b.square()  # exact range [-3.3075, -2.7075]
+        >>> round(float(old.hi - old.lo), 4), round(float(new.hi - new.lo), 4)
+        (0.65, 0.6125)
+    """
+    before = _AFFINE[0]
+    _AFFINE[0] = bool(enabled)
+    try:
+        yield
+    finally:
+        _AFFINE[0] = before
 
 
 def float64_copy(module: nn.Module) -> nn.Module:
@@ -59,6 +103,21 @@ def interval_product(alo, ahi, blo, bhi):
     p1, p2, p3, p4 = alo * blo, alo * bhi, ahi * blo, ahi * bhi
     return torch.minimum(torch.minimum(p1, p2), torch.minimum(p3, p4)), torch.maximum(
         torch.maximum(p1, p2), torch.maximum(p3, p4)
+    )
+
+
+def _sane_affine(a0, ag, ae):
+    """An affine form with no NaN: an element whose form is not finite becomes ``0 +- inf`` (no enclosure)."""
+    lead = ag.shape[1]
+    bad = ~torch.isfinite(a0) | ~torch.isfinite(ae) | ~torch.isfinite(ag).all(1)
+    if not bool(bad.any()):
+        return a0, ag, ae
+    zero = torch.zeros_like(a0)
+    bad_g = bad.unsqueeze(1).expand(bad.shape[0], lead, *bad.shape[1:])
+    return (
+        torch.where(bad, zero, a0),
+        torch.where(bad_g, torch.zeros_like(ag), ag),
+        torch.where(bad, torch.full_like(ae, math.inf), ae),
     )
 
 
@@ -79,22 +138,31 @@ class Bound:
         rad (Tensor): ``[N, n]`` half widths of the input boxes.
         finite (bool): the Jacobian bounds are finite (False after an unbounded derivative,
             e.g. ``sqrt`` at 0: unknown entries are then made unbounded, never NaN).
+        affine (tuple of Tensor, optional): ``(a0 [N, *S], ag [N, n, *S], ae [N, *S])``, the affine
+            form relative to the boxes' centres (module docstring). Default None: the mean-value form's.
 
     Examples:
         >>> z = Bound.input(torch.tensor([[0.0, 1.0]]), torch.tensor([[1.0, 3.0]]))
         >>> x, y = z[:, 0], z[:, 1]
-        >>> d = x * y - x * y  # interval arithmetic alone: [-3, 3]; with the first-order form:
-        >>> float(d.lo), float(d.hi)
-        (-2.0, 2.0)
+        >>> d = x * y - x * y  # interval arithmetic alone: [-3, 3]; the first-order form: [-2, 2]
+        >>> float(d.lo), float(d.hi)  # the affine form: 0 but twice the product of the deviations
+        (-1.0, 1.0)
     """
 
-    def __init__(self, lo, hi, mid, jc, jr, rad, finite: bool = True):
+    def __init__(self, lo, hi, mid, jc, jr, rad, finite: bool = True, affine=None):
         if not finite:
             bad = torch.isnan(jc) | torch.isnan(jr)
             jc = torch.where(bad, torch.zeros_like(jc), jc)
             jr = torch.where(bad, torch.full_like(jr, math.inf), jr)
         self.lo, self.hi, self.mid, self.jc, self.jr, self.rad, self.finite = lo, hi, mid, jc, jr, rad, finite
+        if affine is None or not _AFFINE[0]:  # the mean-value form's: y - mid in jc (z - c) +- sum_j r_j jr_j
+            affine = (mid, jc, (self._rad_like() * jr).sum(1))
+        self.a0, self.ag, self.ae = _sane_affine(*affine)
         self._tighten()
+
+    def _rad_like(self) -> torch.Tensor:
+        """``rad`` ``[N, n]`` shaped to multiply a Jacobian ``[N, n, *S]``."""
+        return self.rad.reshape(*self.rad.shape, *([1] * (self.mid.ndim - 1)))
 
     # construction ---------------------------------------------------------------------------
     @classmethod
@@ -109,17 +177,32 @@ class Bound:
         eye = torch.eye(n, dtype=lo.dtype, device=lo.device).expand(lo.shape[0], n, n)
         return cls(lo, hi, (lo + hi) / 2, eye.clone(), torch.zeros_like(eye), (hi - lo) / 2)
 
-    def _new(self, lo, hi, mid, jc, jr, finite: bool | None = None) -> Bound:
-        return Bound(lo, hi, mid, jc, jr, self.rad, self.finite if finite is None else finite)
+    def _new(self, lo, hi, mid, jc, jr, finite: bool | None = None, affine=None) -> Bound:
+        return Bound(lo, hi, mid, jc, jr, self.rad, self.finite if finite is None else finite, affine)
 
     def _tighten(self) -> None:
-        """Intersect ``[lo, hi]`` with the first-order enclosure ``mid +- sum r (|jc| + jr)``."""
-        rad = self.rad.reshape(*self.rad.shape, *([1] * (self.mid.ndim - 1)))
+        """Intersect ``[lo, hi]`` with the first-order enclosure ``mid +- sum r (|jc| + jr)`` and the
+        affine one ``a0 +- (sum r |ag| + ae)``."""
+        rad = self._rad_like()
         spread = (rad * (self.jc.abs() + self.jr)).sum(1)
         if not self.finite:
             spread = torch.nan_to_num(spread, nan=math.inf)
-        self.lo = torch.maximum(self.lo, self.mid - spread)
-        self.hi = torch.minimum(self.hi, self.mid + spread)
+        a_lo, a_hi = self.affine_interval()
+        lo = torch.maximum(torch.maximum(self.lo, self.mid - spread), a_lo)
+        hi = torch.minimum(torch.minimum(self.hi, self.mid + spread), a_hi)
+        crossed = lo > hi  # only by rounding (three enclosures of one value): meet in the middle
+        self.lo = torch.where(crossed, (lo + hi) / 2, lo)
+        self.hi = torch.where(crossed, (lo + hi) / 2, hi)
+
+    def affine_interval(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The affine form's own interval ``a0 +- (sum_j r_j |ag_j| + ae)`` ``[N, *S]`` (tests compare it)."""
+        spread = (self._rad_like() * self.ag.abs()).sum(1) + self.ae
+        return self.a0 - spread, self.a0 + spread
+
+    @property
+    def affine(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(a0, ag, ae)``."""
+        return self.a0, self.ag, self.ae
 
     # shape ----------------------------------------------------------------------------------
     @property
@@ -133,14 +216,26 @@ class Bound:
         if extra < 0 or not torch.equal(rad[:, : self.rad.shape[1]], self.rad):
             raise ValueError("Bound.extend: rad must start with the bound's own half widths")
         pad = torch.zeros(self.jc.shape[0], extra, *self.jc.shape[2:], dtype=self.jc.dtype, device=self.jc.device)
+        affine = (self.a0, torch.cat([self.ag, pad], 1), self.ae)  # constant in the new inputs
         return Bound(
-            self.lo, self.hi, self.mid, torch.cat([self.jc, pad], 1), torch.cat([self.jr, pad], 1), rad, self.finite
+            self.lo,
+            self.hi,
+            self.mid,
+            torch.cat([self.jc, pad], 1),
+            torch.cat([self.jr, pad], 1),
+            rad,
+            self.finite,
+            affine,
         )
 
-    def compose(self, inner: Bound, mid: torch.Tensor) -> Bound:
+    def compose(self, inner: Bound, mid: torch.Tensor, centre: torch.Tensor | None = None) -> Bound:
         """``y(z) = f(x(z))`` over ``inner``'s boxes of ``z``: ``self`` bounds ``f`` over boxes of ``x``
-        that hold ``inner``'s range (``Bound.input(inner.lo, inner.hi)``), ``mid`` ``[N, *S]`` is
-        ``f(inner.mid)`` exactly.
+        that hold ``inner``'s range and ``inner.mid``, ``mid`` ``[N, *S]`` is ``f(inner.mid)`` exactly,
+        ``centre`` ``[N, n_x]`` the centres of those boxes of ``x`` (default: of
+        ``[min(inner.lo, inner.mid), max(inner.hi, inner.mid)]``, the boxes the tube bounds ``f`` over).
+
+        The affine forms compose exactly in their linear parts: with ``f in f0 + F (x - centre) +- fe``
+        and ``x in x0 + X (z - c) +- xe``, ``f(x(z)) in f0 + F (x0 - centre) + F X (z - c) +- (|F| xe + fe)``.
 
         The chain rule in interval form: every Jacobian ``df/dx dx/dz`` lies in the product of the
         two interval matrices (midpoint-radius: centre ``Jx_c Jf_c``, radius ``|Jx_c| Jf_r + Jx_r
@@ -159,24 +254,39 @@ class Bound:
         jc = torch.bmm(inner.jc, fc)
         jr = torch.bmm(inner.jc.abs(), fr) + torch.bmm(inner.jr, fc.abs() + fr)
         shape = (inner.jc.shape[0], inner.jc.shape[1], *self.mid.shape[1:])
+        if centre is None:
+            centre = (torch.minimum(inner.lo, inner.mid) + torch.maximum(inner.hi, inner.mid)) / 2
+        fg = self.ag.reshape(self.ag.shape[0], n_x, -1)  # [N, n_x, S]
+        flat = self.a0.reshape(self.a0.shape[0], -1)
+        a0 = flat + torch.bmm((inner.a0 - centre).unsqueeze(1), fg)[:, 0]
+        ae = self.ae.reshape(flat.shape) + torch.bmm(inner.ae.unsqueeze(1), fg.abs())[:, 0]
+        affine = (a0.reshape(self.a0.shape), torch.bmm(inner.ag, fg).reshape(shape), ae.reshape(self.a0.shape))
         return Bound(
-            self.lo, self.hi, mid, jc.reshape(shape), jr.reshape(shape), inner.rad, self.finite and inner.finite
+            self.lo,
+            self.hi,
+            mid,
+            jc.reshape(shape),
+            jr.reshape(shape),
+            inner.rad,
+            self.finite and inner.finite,
+            affine,
         )
 
     def rows(self) -> Bound:
         """``[N, K, *S] -> [N K, *S]``: the ``K`` entries of each box as boxes of their own (the
         same box repeated), so that a function of ``[M, D]`` rows can bound them."""
         n, k = self.mid.shape[0], self.mid.shape[1]
-        flat = [t.reshape(n * k, *t.shape[2:]) for t in (self.lo, self.hi, self.mid)]
-        jac = [t.movedim(2, 1).reshape(n * k, t.shape[1], *t.shape[3:]) for t in (self.jc, self.jr)]
-        return Bound(*flat, *jac, self.rad.repeat_interleave(k, 0), self.finite)
+        flat = [t.reshape(n * k, *t.shape[2:]) for t in (self.lo, self.hi, self.mid, self.a0, self.ae)]
+        jac = [t.movedim(2, 1).reshape(n * k, t.shape[1], *t.shape[3:]) for t in (self.jc, self.jr, self.ag)]
+        affine = (flat[3], jac[2], flat[4])
+        return Bound(*flat[:3], *jac[:2], self.rad.repeat_interleave(k, 0), self.finite, affine)
 
     def unrows(self, k: int) -> Bound:
         """The inverse of :meth:`rows`: ``[N K, *S] -> [N, K, *S]``."""
         n = self.mid.shape[0] // k
-        vals = [t.reshape(n, k, *t.shape[1:]) for t in (self.lo, self.hi, self.mid)]
-        jac = [t.reshape(n, k, *t.shape[1:]).movedim(1, 2) for t in (self.jc, self.jr)]
-        return Bound(*vals, *jac, self.rad[::k], self.finite)
+        vals = [t.reshape(n, k, *t.shape[1:]) for t in (self.lo, self.hi, self.mid, self.a0, self.ae)]
+        jac = [t.reshape(n, k, *t.shape[1:]).movedim(1, 2) for t in (self.jc, self.jr, self.ag)]
+        return Bound(*vals[:3], *jac[:2], self.rad[::k], self.finite, (vals[3], jac[2], vals[4]))
 
     def jacobian(self) -> tuple[torch.Tensor, torch.Tensor]:
         """``(jc, jr)`` with the input coordinate last, ``[N, *S, n]``."""
@@ -191,7 +301,7 @@ class Bound:
             raise IndexError("Bound: an index must keep the box dim (dim 0)")
         jindex = (rows, slice(None), *rest)
         out = (self.lo[index], self.hi[index], self.mid[index], self.jc[jindex], self.jr[jindex])
-        return Bound(*out, rad, self.finite)
+        return Bound(*out, rad, self.finite, (self.a0[index], self.ag[jindex], self.ae[index]))
 
     def reshape(self, *shape) -> Bound:
         """Reshape the value dims ``[N, *S] -> [N, *shape]``."""
@@ -202,6 +312,7 @@ class Bound:
             self.mid.reshape(first, *shape),
             self.jc.reshape(first, n, *shape),
             self.jr.reshape(first, n, *shape),
+            affine=(self.a0.reshape(first, *shape), self.ag.reshape(first, n, *shape), self.ae.reshape(first, *shape)),
         )
 
     def unsqueeze(self, dim: int) -> Bound:
@@ -214,6 +325,7 @@ class Bound:
             self.mid.unsqueeze(dim),
             self.jc.unsqueeze(dim + 1),
             self.jr.unsqueeze(dim + 1),
+            affine=(self.a0.unsqueeze(dim), self.ag.unsqueeze(dim + 1), self.ae.unsqueeze(dim)),
         )
 
     @staticmethod
@@ -229,13 +341,17 @@ class Bound:
             torch.cat([b.jc for b in bounds], dim),
             torch.cat([b.jr for b in bounds], dim),
             all(b.finite for b in bounds),
+            tuple(torch.cat([getattr(b, f) for b in bounds], dim) for f in ("a0", "ag", "ae")),
         )
 
     def sum(self, dim: int = -1) -> Bound:
         """Sum over a value dim, counted from the end (default the last)."""
         if dim >= 0:
             raise ValueError("Bound.sum: give dim counted from the end")
-        return self._new(self.lo.sum(dim), self.hi.sum(dim), self.mid.sum(dim), self.jc.sum(dim), self.jr.sum(dim))
+        affine = (self.a0.sum(dim), self.ag.sum(dim), self.ae.sum(dim))
+        return self._new(
+            self.lo.sum(dim), self.hi.sum(dim), self.mid.sum(dim), self.jc.sum(dim), self.jr.sum(dim), affine=affine
+        )
 
     # arithmetic -----------------------------------------------------------------------------
     def __add__(self, other) -> Bound:
@@ -247,14 +363,17 @@ class Bound:
                 self.jc + other.jc,
                 self.jr + other.jr,
                 self.finite and other.finite,
+                (self.a0 + other.a0, self.ag + other.ag, self.ae + other.ae),
             )
         c = torch.as_tensor(other, dtype=self.mid.dtype, device=self.mid.device)
-        return self._new(self.lo + c, self.hi + c, self.mid + c, self.jc, self.jr)
+        return self._new(
+            self.lo + c, self.hi + c, self.mid + c, self.jc, self.jr, affine=(self.a0 + c, self.ag, self.ae)
+        )
 
     __radd__ = __add__
 
     def __neg__(self) -> Bound:
-        return self._new(-self.hi, -self.lo, -self.mid, -self.jc, self.jr)
+        return self._new(-self.hi, -self.lo, -self.mid, -self.jc, self.jr, affine=(-self.a0, -self.ag, self.ae))
 
     def __sub__(self, other) -> Bound:
         return self + (-other)
@@ -267,24 +386,37 @@ class Bound:
             return self._mul_bound(other)
         c = torch.as_tensor(other, dtype=self.mid.dtype, device=self.mid.device)
         lo, hi = torch.minimum(self.lo * c, self.hi * c), torch.maximum(self.lo * c, self.hi * c)
-        return self._new(lo, hi, self.mid * c, self.jc * c, self.jr * c.abs())
+        affine = (self.a0 * c, self.ag * c, self.ae * c.abs())
+        return self._new(lo, hi, self.mid * c, self.jc * c, self.jr * c.abs(), affine=affine)
 
     __rmul__ = __mul__
 
+    def _remainder(self) -> torch.Tensor:
+        """``|y - a0| <= this`` over the box: the affine form's deviation from its centre ``[N, *S]``."""
+        return (self._rad_like() * self.ag.abs()).sum(1) + self.ae
+
     def _mul_bound(self, other: Bound) -> Bound:
-        """``y = a b``: ``dy = a db + b da`` with ``a``, ``b`` over the box."""
+        """``y = a b``: ``dy = a db + b da`` with ``a``, ``b`` over the box; affine: ``a0 b + b0 a``
+        and the product of the two deviations from the centres, bounded."""
         lo, hi = interval_product(self.lo, self.hi, other.lo, other.hi)
         c1, r1 = _scale_jacobian(self.lo, self.hi, other.jc, other.jr)
         c2, r2 = _scale_jacobian(other.lo, other.hi, self.jc, self.jr)
-        return self._new(lo, hi, self.mid * other.mid, c1 + c2, r1 + r2, self.finite and other.finite)
+        a0, b0 = self.a0, other.a0
+        ae = a0.abs() * other.ae + b0.abs() * self.ae + self._remainder() * other._remainder()
+        affine = (a0 * b0, a0.unsqueeze(1) * other.ag + b0.unsqueeze(1) * self.ag, ae)
+        return self._new(lo, hi, self.mid * other.mid, c1 + c2, r1 + r2, self.finite and other.finite, affine)
 
     def square(self) -> Bound:
-        """``y = a^2`` (tighter than ``a * a``: never negative)."""
+        """``y = a^2`` (tighter than ``a * a``: never negative); affine: ``(a0 + d)^2`` with
+        ``d^2`` in ``[0, s^2]``, ``s`` the deviation's bound."""
         lo2, hi2 = self.lo.pow(2), self.hi.pow(2)
         straddle = (self.lo <= 0) & (self.hi >= 0)
         lo = torch.where(straddle, torch.zeros_like(lo2), torch.minimum(lo2, hi2))
         hi = torch.maximum(lo2, hi2)
-        return self._chain(lo, hi, self.mid.pow(2), 2 * self.lo, 2 * self.hi)
+        jc, jr = _scale_jacobian(2 * self.lo, 2 * self.hi, self.jc, self.jr)
+        half = self._remainder().pow(2) / 2
+        affine = (self.a0.pow(2) + half, 2 * self.a0.unsqueeze(1) * self.ag, 2 * self.a0.abs() * self.ae + half)
+        return self._new(lo, hi, self.mid.pow(2), jc, jr, affine=affine)
 
     def linear(self, weight: torch.Tensor, bias: torch.Tensor | None = None) -> Bound:
         """``y = x W^T + b`` over the last value dim; ``weight`` ``[O, I]`` or member-stacked
@@ -295,25 +427,51 @@ class Bound:
             wt, at = w.T, w.abs().T
             yc, yr, mid = c @ wt, r @ at, self.mid @ wt
             jc, jr = self.jc @ wt, self.jr @ at
+            a0, ag, ae = self.a0 @ wt, self.ag @ wt, self.ae @ at
         else:  # x [N, E, I], jacobian [N, n, E, I]; members as the batch of a product
             wt, at = w.transpose(1, 2), w.abs().transpose(1, 2)  # [E, I, O]
             yc, yr = _members(c, wt), _members(r, at)
             mid = _members(self.mid, wt)
             jc, jr = _members(self.jc, wt), _members(self.jr, at)
+            a0, ag, ae = _members(self.a0, wt), _members(self.ag, wt), _members(self.ae, at)
         if bias is not None:
             b = bias.to(self.mid)
-            yc, mid = yc + b, mid + b
-        return self._new(yc - yr, yc + yr, mid, jc, jr)
+            yc, mid, a0 = yc + b, mid + b, a0 + b
+        return self._new(yc - yr, yc + yr, mid, jc, jr, affine=(a0, ag, ae))
 
     # elementwise functions ------------------------------------------------------------------
-    def _chain(self, lo, hi, mid, dlo, dhi, finite: bool | None = None) -> Bound:
-        """``y = f(a)`` with ``f(a)`` in ``[lo, hi]`` and ``f'`` in ``[dlo, dhi]`` over the box."""
+    def _chain(self, lo, hi, mid, dlo, dhi, finite: bool | None = None, f=None) -> Bound:
+        """``y = f(a)`` with ``f(a)`` in ``[lo, hi]`` and ``f'`` in ``[dlo, dhi]`` over the box
+        (``f`` itself, elementwise, for the affine form: the module docstring)."""
         jc, jr = _scale_jacobian(dlo, dhi, self.jc, self.jr)
-        return self._new(lo, hi, mid, jc, jr, finite)
+        affine = None if f is None or not _AFFINE[0] else self._affine_chain(f, dlo, dhi, lo, hi)  # None: derived
+        return self._new(lo, hi, mid, jc, jr, finite, affine)
+
+    def _affine_chain(self, f, dlo, dhi, lo, hi):
+        """``f(a) = s a + h(a)``: with ``s = d_lo`` ``h`` is non-decreasing on ``[a.lo, a.hi]``,
+        with ``s = d_hi`` non-increasing, so ``h`` lies between its values at the ends; the
+        slope with the smaller range of ``h`` is kept. Where neither slope is finite: ``f``'s
+        interval ``[lo, hi]`` as a constant."""
+        f_lo, f_hi = f(self.lo), f(self.hi)
+        h_up = (f_hi - dlo * self.hi - (f_lo - dlo * self.lo)) / 2  # s = d_lo: h(u) - h(l) >= 0, halved
+        h_down = (f_lo - dhi * self.lo - (f_hi - dhi * self.hi)) / 2  # s = d_hi
+        h_up = torch.where(torch.isfinite(dlo), h_up.clamp_min(0), torch.full_like(h_up, math.inf))
+        h_down = torch.where(torch.isfinite(dhi), h_down.clamp_min(0), torch.full_like(h_down, math.inf))
+        h_up, h_down = torch.nan_to_num(h_up, nan=math.inf), torch.nan_to_num(h_down, nan=math.inf)
+        up = h_up <= h_down
+        slope = torch.where(up, dlo, dhi)
+        slope = torch.where(torch.isfinite(slope), slope, torch.zeros_like(slope))
+        h_mid = (f_lo + f_hi - slope * (self.lo + self.hi)) / 2
+        err = torch.minimum(h_up, h_down)
+        const = ~torch.isfinite(err) | ~torch.isfinite(h_mid)  # f's interval as a constant
+        slope = torch.where(const, torch.zeros_like(slope), slope)
+        a0 = torch.where(const, (lo + hi) / 2, slope * self.a0 + h_mid)
+        ae = torch.where(const, (hi - lo) / 2, slope.abs() * self.ae + err)
+        return a0, slope.unsqueeze(1) * self.ag, ae
 
     def _monotone(self, f, df_range) -> Bound:
         dlo, dhi = df_range(self.lo, self.hi)
-        return self._chain(f(self.lo), f(self.hi), f(self.mid), dlo, dhi)
+        return self._chain(f(self.lo), f(self.hi), f(self.mid), dlo, dhi, f=f)
 
     def tanh(self) -> Bound:
         return self._monotone(torch.tanh, _bell_range(lambda x: 1 - torch.tanh(x).pow(2)))
@@ -337,7 +495,7 @@ class Bound:
         inside = (self.lo > low) & (self.hi < high)
         touches = (self.hi >= low) & (self.lo <= high)
         f = lambda x: torch.minimum(torch.maximum(x, low), high)  # noqa: E731
-        return self._chain(f(self.lo), f(self.hi), f(self.mid), inside.to(self.mid), touches.to(self.mid))
+        return self._chain(f(self.lo), f(self.hi), f(self.mid), inside.to(self.mid), touches.to(self.mid), f=f)
 
     def silu(self) -> Bound:
         """SiLU ``x sigmoid(x)``: decreasing below ``-1.278``, increasing above."""
@@ -355,7 +513,7 @@ class Bound:
         for crit in (-_SILU_D_X, _SILU_D_X):
             pts.append(d(torch.minimum(torch.maximum(torch.full_like(self.lo, crit), self.lo), self.hi)))
         ds = torch.stack(pts)
-        return self._chain(lo, hi, f(self.mid), ds.amin(0) - _SLACK, ds.amax(0) + _SLACK)
+        return self._chain(lo, hi, f(self.mid), ds.amin(0) - _SLACK, ds.amax(0) + _SLACK, f=f)
 
     def cos(self) -> Bound:
         return self._trig(0.0)
@@ -368,7 +526,7 @@ class Bound:
         shifted = self - phase
         lo, hi = _cos_range(shifted.lo, shifted.hi)
         slo, shi = _cos_range(shifted.lo - math.pi / 2, shifted.hi - math.pi / 2)  # sin = cos(. - pi/2)
-        return shifted._chain(lo, hi, torch.cos(shifted.mid), -shi, -slo)
+        return shifted._chain(lo, hi, torch.cos(shifted.mid), -shi, -slo, f=torch.cos)
 
     def sqrt(self) -> Bound:
         """``sqrt(a)`` of ``a >= 0`` (negative parts clamped to 0); unbounded derivative at 0."""
@@ -376,7 +534,8 @@ class Bound:
         dlo = 0.5 / torch.sqrt(hi)
         dhi = 0.5 / torch.sqrt(lo)
         finite = self.finite and bool((lo > 0).all())
-        return self._chain(torch.sqrt(lo), torch.sqrt(hi), torch.sqrt(self.mid.clamp_min(0)), dlo, dhi, finite)
+        sqrt = lambda a: torch.sqrt(a.clamp_min(0))  # noqa: E731
+        return self._chain(torch.sqrt(lo), torch.sqrt(hi), torch.sqrt(self.mid.clamp_min(0)), dlo, dhi, finite, sqrt)
 
     def width(self) -> torch.Tensor:
         return self.hi - self.lo
@@ -458,9 +617,9 @@ def _bound_ensemble_mlp(mlp: EnsembleMLP, x: Bound) -> Bound:
         raise TypeError(f"bound_module: no bound for the activation {type(mlp.activation).__name__} of EnsembleMLP")
     num = mlp.num_members
     h = x.unsqueeze(1)  # [N, 1, I], jacobian [N, n, 1, I]
-    values = (t.expand(t.shape[0], num, t.shape[-1]) for t in (h.lo, h.hi, h.mid))
-    jacobians = (t.expand(t.shape[0], t.shape[1], num, t.shape[-1]) for t in (h.jc, h.jr))
-    h = Bound(*values, *jacobians, h.rad, h.finite)
+    lo, hi, mid, a0, ae = (t.expand(t.shape[0], num, t.shape[-1]) for t in (h.lo, h.hi, h.mid, h.a0, h.ae))
+    jc, jr, ag = (t.expand(t.shape[0], t.shape[1], num, t.shape[-1]) for t in (h.jc, h.jr, h.ag))
+    h = Bound(lo, hi, mid, jc, jr, h.rad, h.finite, (a0, ag, ae))
     for i, layer in enumerate(mlp.layers):
         w = layer.weight.detach().transpose(1, 2)  # [E, O, I]
         h = h.linear(w, layer.bias.detach()[:, 0, :])

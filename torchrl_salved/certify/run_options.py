@@ -103,7 +103,7 @@ class CertifyArgs:
     and every excursion from the goal returns the same way; writes the tube section (Pointbot, Pendulum)."""
     tube_sets: Literal[SETS] = "affine"
     """The tube's sets: affine (each step a function of the start and the disturbances; its counterexamples are
-    real) or boxes (re-boxed every step)."""
+    real), boxes (re-boxed every step) or zonotope (parallelotopes re-based every step: long disturbed tubes)."""
     tube_steps: int = 100
     """Most steps a tube may take to reach the goal."""
     tube_max_boxes: int = 200_000

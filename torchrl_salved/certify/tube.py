@@ -66,6 +66,30 @@ point is split further, not reported). The cost: ``D`` coordinates per
 step with disturbance (the bound of step ``t`` costs ``t`` network bounds in ``D + (t + 1) D``
 inputs), so it suits the nominal loop (``D`` inputs only) and short or small disturbances.
 
+**Zonotope sets** (``sets="zonotope"``). The affine sets pay ``D`` coordinates per disturbed step;
+boxes wrap. A frontier element here is a parallelotope ``Z = {c + T e : |e_i| <= 1}`` (``T``
+``[D, D]``; step 0: ``X0``'s box, ``T = diag(half widths)``), and the branch and bound runs over boxes
+of ``(e, w)``, ``2 D`` coordinates at every step. The clauses are bounded on ``x = c + T e`` exactly as
+on a box (its hull for the box tests). The settled pieces of one element form a group; the group's
+successors are linearised at the centre ``z_c`` of the hull of its pieces' boxes (the exact value
+``a`` and Jacobian ``g`` there), and each piece's own bound (the tighter of its affine and mean-value
+forms, :class:`~torchrl_salved.certify.bounds.Bound`) bounds its successors' deviation from that linear
+part, ``|a_i - a - g (c_i - z_c)| + sum_j r_ij |g_i - g|_j + e_i``. With ``dev`` the largest deviation
+over the group, ``{a + g (z - z_c) +- dev}``, ``z`` over the pieces' hull, holds the successors of every
+piece: a zonotope of ``3 D`` generators ``G``, enclosed in the next parallelotope ``{a' + Q diag(rho) e}``
+(``Q`` orthonormal, the QR factor of the propagated ``T``'s columns, largest first: Lohner's method
+against the wrapping effect; ``rho = sum_j |Q^-1 G|_ij``). A group whose successors stray from one
+linear map (``regroup_slack``: a kink of a clipped action, a curve) is bisected along the coordinate
+of ``e`` whose Jacobian varies most, up to ``max_frontier`` elements. The statement is the box mode's,
+with "a leaf" read as the set of states ``c + T e`` over a settled piece; its proof: every state
+reachable at step ``t`` that has not been in ``G`` lies in a frontier parallelotope (step 0: ``X0``;
+then by the two enclosures above), and a settled piece's states satisfy the clauses. A point of a later
+parallelotope may not be reachable, so a clause broken there is ``"unknown"``, as in the box mode. Each
+step re-splits its parallelotopes from whole boxes (about twice its pieces in bounded boxes), so the
+mode suits long phases where the reachable set is large and smooth (Pointbot far from the goal, the
+action saturated: ``benchmarks/results/certified/``, round ten); where the loop contracts hard near
+``G``, boxes that carry their leaves on can cost fewer.
+
 Assumptions: those of :mod:`~torchrl_salved.certify.bounds` (real arithmetic, float64) and of the
 :class:`~torchrl_salved.certify.systems.System` (its dynamics and disturbance model).
 """
@@ -91,8 +115,9 @@ __all__ = ["RECURRENCE_FALSIFY_POINTS", "TubeCertificate", "TubeCheck", "goal_po
 MERGES = ("parent", "none")
 """How the successors of one step's leaves become the next frontier: their hull per frontier box, or each its own box."""
 
-SETS = ("boxes", "affine")
-"""What a tube's step is: boxes of states (re-boxed every step), or the image of boxes of starts and disturbance sequences."""
+SETS = ("boxes", "affine", "zonotope")
+"""What a tube's step is: boxes of states (re-boxed every step), the image of boxes of starts and
+disturbance sequences, or parallelotopes of states (re-based every step)."""
 
 
 @dataclass
@@ -228,6 +253,137 @@ def _trajectory_bounds(
     return x_t, v_x, x_next, v_next, Bound.cat([x_next, v_next.unsqueeze(1)])
 
 
+def _parallelotope_states(centre: torch.Tensor, basis: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor) -> Bound:
+    """``x = c + T e`` ``[N, D]`` over boxes ``[N, n]`` of ``(e, w)`` (``e`` the first ``D``
+    coordinates), exactly: its Jacobian is ``T`` in ``e`` and zero in ``w`` (``centre`` ``[N, D]``,
+    ``basis`` ``[N, D, D]``)."""
+    d = centre.shape[1]
+    z = Bound.input(lo, hi)
+    jc = torch.zeros_like(z.jc[:, :, :d])
+    jc[:, :d] = basis.transpose(1, 2)  # [N, n, D]: row j, the generator T[:, j]
+    mid = centre + torch.bmm(basis, z.mid[:, :d, None])[..., 0]
+    spread = (z.rad[:, :, None] * jc.abs()).sum(1)
+    return Bound(mid - spread, mid + spread, mid, jc, torch.zeros_like(jc), z.rad)
+
+
+def _parallelotope_bounds(system: System, value: nn.Module | None, policy: nn.Module, lo, hi, centre, basis):
+    """``x``, ``V(x)`` ``[N]``, ``x+`` ``[N, D]`` and ``V(x+)`` ``[N]`` over boxes of ``(e, w)``,
+    ``x = c + T e`` (:func:`_parallelotope_states`); ``value`` None: ``V`` counts 0."""
+    d = system.dim
+    x = _parallelotope_states(centre, basis, lo, hi)
+    obs = system.observe(x)
+    w = Bound.input(lo, hi)[:, d:] if lo.shape[1] > d else None
+    x_next = system.step(x, bound_policy(policy, obs), w)
+    if x_next.mid.ndim != 2:
+        raise ValueError(
+            f"reach_tube: sets='zonotope' needs a system with one successor (true dynamics), got {x_next.mid.shape[1]}"
+        )
+    if value is None:
+        zero = torch.zeros(lo.shape[0], dtype=x.mid.dtype, device=lo.device)
+        v_x = v_next = Bound(zero, zero, zero, torch.zeros_like(x.rad), torch.zeros_like(x.rad), x.rad)
+    else:
+        v_x, v_next = bound_value(value, obs), bound_value(value, system.observe(x_next))
+    return x, v_x, x_next, v_next
+
+
+def _per_group(values: torch.Tensor, groups: torch.Tensor, count: int, how: str) -> torch.Tensor:
+    """``values`` ``[L, k]`` reduced per group (``groups`` ``[L]`` in ``[0, count)``) -> ``[count, k]``
+    (``how``: ``"amax"`` or ``"amin"``; a group without rows holds ``-inf`` or ``inf``)."""
+    fill = -math.inf if how == "amax" else math.inf
+    out = torch.full((count, values.shape[1]), fill, dtype=values.dtype, device=values.device)
+    return out.scatter_reduce(0, groups.unsqueeze(-1).expand_as(values), values, how)
+
+
+def _enclose_groups(leaf_box, leaf_bound: Bound, groups, form, count: int):
+    """Each group's parallelotope: its successors linearised at ``form`` ``(a [P, D], g [P, n, D],
+    z_c [P, n])`` (the exact value and Jacobian at the centre of the hull of its pieces' boxes),
+    widened by the largest deviation of its pieces' successors from that linear part (each piece by
+    the tighter of its affine and its mean-value form), then enclosed in a parallelotope ``{c + Q
+    diag(rho) e}`` (the module docstring). Returns ``(centre [P, D], basis [P, D, D], mismatch [P, D],
+    linear [P, D])``: the deviation's part that the pieces' own remainders do not explain, and the
+    linear part's half widths (what deciding a regrouping compares)."""
+    a, g, zc = form
+    c_leaf, r_leaf = leaf_box
+    r = r_leaf.unsqueeze(-1)
+    linear_at = a[groups] + ((c_leaf - zc[groups]).unsqueeze(-1) * g[groups]).sum(1)
+    slope_gap = (r * (leaf_bound.jc - g[groups]).abs()).sum(1)
+    by_affine = (leaf_bound.a0 - linear_at).abs() + (r * (leaf_bound.ag - g[groups]).abs()).sum(1) + leaf_bound.ae
+    by_mean_value = (leaf_bound.mid - linear_at).abs() + slope_gap + (r * leaf_bound.jr).sum(1)
+    dev = _per_group(torch.minimum(by_affine, by_mean_value), groups, count, "amax")  # [P, D]
+    mismatch = _per_group((leaf_bound.mid - linear_at).abs() + slope_gap, groups, count, "amax")
+    z_lo = _per_group(c_leaf - r_leaf, groups, count, "amin")  # the hull of the pieces, in z
+    z_hi = _per_group(c_leaf + r_leaf, groups, count, "amax")
+    z_mid, z_rad = (z_lo + z_hi) / 2, (z_hi - z_lo) / 2
+    centre = a + ((z_mid - zc).unsqueeze(-1) * g).sum(1)
+    linear = (g * z_rad.unsqueeze(-1)).transpose(1, 2)  # [P, D, n]
+    gens = torch.cat([linear, torch.diag_embed(dev)], -1)
+    return centre, _parallelotope_hull(linear, gens), mismatch, linear.abs().sum(-1)
+
+
+def _parallelotope_hull(linear: torch.Tensor, gens: torch.Tensor) -> torch.Tensor:
+    """A parallelotope basis ``[P, D, D]`` that holds the zonotope ``{G xi : |xi| <= 1}`` (``gens``
+    ``G`` ``[P, D, k]``): ``Q diag(rho)``, ``rho = sum_j |Q^-1 G|_ij``, ``Q`` the orthonormal QR
+    factor of the images of the parallelotope's own generators (``linear`` ``[P, D, n]``, those
+    first), largest first, completed by the axes (Lohner's QR method against the wrapping effect).
+    Measured on Pointbot far from the goal, it carries the tube further than the smallest-volume
+    choice among this frame, the images themselves and the axes (step 13 against 10, 45,000 boxes;
+    the axes alone are the box tube's hull)."""
+    d = gens.shape[1]
+    image = linear[:, :, :d]
+    order = image.norm(dim=1).argsort(-1, descending=True)
+    image = image.gather(2, order.unsqueeze(1).expand_as(image))
+    eye = torch.eye(d, dtype=gens.dtype, device=gens.device).expand(gens.shape[0], d, d)
+    q, _ = torch.linalg.qr(torch.cat([image, eye], -1))  # [P, D, D], orthonormal
+    return q * torch.linalg.solve(q, gens).abs().sum(-1).unsqueeze(1)
+
+
+REGROUP_ROUNDS = 8
+"""The most times one step's groups of settled pieces are bisected (:func:`_next_frontier`)."""
+
+
+def _next_frontier(system, policy, shape, leaf_box, leaf_bound: Bound, parents, *, slack: float, cap: int):
+    """The next frontier ``(centre [P, D], basis [P, D, D])`` from the settled pieces (boxes
+    ``leaf_box`` ``(centres, half widths)`` ``[L, n]`` of ``(e, w)`` in the parallelotopes ``shape``
+    ``(centre, basis)`` of their ``parents`` ``[L]``, successor bounds ``leaf_bound`` ``[L, D]``).
+
+    The pieces of one parent start as one group; a group whose successors stray from one linear map
+    (``mismatch > slack * linear`` in some coordinate: a kink or a curve over the group, e.g. an
+    action that saturates on part of it) is bisected along the coordinate of ``e`` whose Jacobian
+    varies most over its pieces, at most :data:`REGROUP_ROUNDS` times and while fewer than ``cap``
+    groups exist. Every group becomes one parallelotope (:func:`_enclose_groups`)."""
+    c_leaf, _ = leaf_box
+    d = shape[0].shape[1]
+    groups = torch.unique(parents, return_inverse=True)[1]
+    owner = torch.unique(parents)  # each group's parent parallelotope
+    count = owner.numel()
+    for round_ in range(REGROUP_ROUNDS + 1):
+        z_lo = _per_group(leaf_box[0] - leaf_box[1], groups, count, "amin")
+        z_hi = _per_group(leaf_box[0] + leaf_box[1], groups, count, "amax")
+        z_mid = (z_lo + z_hi) / 2
+        at = _parallelotope_bounds(system, None, policy, z_mid, z_mid, shape[0][owner], shape[1][owner])[2]
+        form = (at.mid, at.jc, z_mid)  # exact at the hull's centre
+        centre, basis, mismatch, linear = _enclose_groups(leaf_box, leaf_bound, groups, form, count)
+        if round_ == REGROUP_ROUNDS or count >= cap:
+            break
+        jac = leaf_bound.jc[:, :d].reshape(groups.numel(), -1)  # [L, D * D]: the e-rows
+        spread = (_per_group(jac, groups, count, "amax") - _per_group(jac, groups, count, "amin")).reshape(count, d, d)
+        score = (z_hi - z_lo)[:, :d] * (spread / (linear.unsqueeze(1) + 1e-300)).sum(-1)  # [P, D]
+        axis = score.argmax(-1)
+        upper = c_leaf[torch.arange(groups.numel()), axis[groups]] > z_mid[groups, axis[groups]]
+        sizes = torch.bincount(groups[upper], minlength=count)
+        split = (mismatch > slack * linear).any(-1) & (sizes > 0) & (sizes < torch.bincount(groups, minlength=count))
+        split &= torch.cumsum(split.long(), 0) <= cap - count  # within the cap
+        if not bool(split.any()):
+            break
+        new_id = torch.full((count,), -1, dtype=torch.long, device=groups.device)
+        new_id[split] = count + torch.arange(int(split.sum()), device=groups.device)
+        moves = upper & split[groups]
+        groups = torch.where(moves, new_id[groups], groups)
+        owner = torch.cat([owner, owner[split]])
+        count = owner.numel()
+    return centre, basis
+
+
 class _TubeVerdict(NamedTuple):
     arrived: torch.Tensor  # [N] every state of the box lies in G (the recurrence's step 0: none is a start)
     settled: torch.Tensor  # [N] every clause holds on the box
@@ -243,18 +399,36 @@ class _TubeVerdict(NamedTuple):
 
 
 def _verdict(
-    system, value, policy, lo, hi, lam, margin_weight, tol, goal_terminal, decrease, from_goal, t=None, carried=None
+    system,
+    value,
+    policy,
+    lo,
+    hi,
+    lam,
+    margin_weight,
+    tol,
+    goal_terminal,
+    decrease,
+    from_goal,
+    t=None,
+    carried=None,
+    parallelotope=None,
 ) -> _TubeVerdict:
     """The tube's clauses on boxes ``[N, 2D]`` of ``(x, w)`` (``[N, D]`` without disturbance), or,
     for ``t`` an int, on boxes of ``(x_0, w_0, ..., w_t)`` (the state ``x_t``, :func:`_trajectory_bounds`,
-    ``carried`` the bounds of ``(x_t, V(x_t))`` if the step before computed them).
+    ``carried`` the bounds of ``(x_t, V(x_t))`` if the step before computed them), or, with
+    ``parallelotope`` ``(centre [N, D], basis [N, D, D])``, on boxes of ``(e, w)``, ``x = c + T e``
+    (``carry``: the successor's bound, whose affine form the next frontier is built from).
 
     ``from_goal``: step 0 of the recurrence, where a box holds start states only inside ``G``:
     nothing arrives, boxes outside ``G`` hold no start (``arrived``: dropped), the decrease is not asked."""
     d = system.dim
     low, high = system.low.to(lo), system.high.to(lo)
     carry = None
-    if t is None:
+    if parallelotope is not None:
+        x, v_x, carry, v_next = _parallelotope_bounds(system, value, policy, lo, hi, *parallelotope)
+        x_lo, x_hi, x_next, v_next = x.lo, x.hi, carry.unsqueeze(1), v_next.unsqueeze(1)
+    elif t is None:
         x_lo, x_hi = lo[:, :d], hi[:, :d]
         v_x, x_next, v_next = closed_loop_bounds(system, value, policy, lo, hi)
     else:
@@ -307,9 +481,13 @@ def _verdict(
     )
 
 
-def _point_broken(system, value, policy, z, lam, margin_weight, tol, goal_terminal, decrease, from_goal, t=None):
+def _point_broken(
+    system, value, policy, z, lam, margin_weight, tol, goal_terminal, decrease, from_goal, t=None, parallelotope=None
+):
     """Clauses at points ``z`` ``[M, n]`` (as :func:`_verdict`'s boxes): ``(broken [M, 4], g [M], x [M, D])``."""
-    v = _verdict(system, value, policy, z, z, lam, margin_weight, tol, goal_terminal, decrease, from_goal, t)
+    v = _verdict(
+        system, value, policy, z, z, lam, margin_weight, tol, goal_terminal, decrease, from_goal, t, None, parallelotope
+    )
     return v.broken, v.g_mid, v.state_lo
 
 
@@ -345,17 +523,24 @@ def _rows(b: Bound, rows) -> Bound | None:
 def _cat_rows(bounds: list[Bound]) -> Bound:
     """Bounds of one function over different boxes, ``[N_i, ...]`` -> ``[sum N_i, ...]``."""
     fields = ("lo", "hi", "mid", "jc", "jr", "rad")
-    return Bound(*(torch.cat([getattr(b, f) for b in bounds]) for f in fields), all(b.finite for b in bounds))
+    affine = tuple(torch.cat([getattr(b, f) for b in bounds]) for f in ("a0", "ag", "ae"))
+    return Bound(*(torch.cat([getattr(b, f) for b in bounds]) for f in fields), all(b.finite for b in bounds), affine)
 
 
 def _tube(system, value, policy, lo, hi, *, steps, from_goal, opts) -> TubeCheck:
     """One tube from the state boxes ``[M, D]`` (see the module docstring)."""
     d = system.dim
     affine = opts["sets"] == "affine"
+    zonotope = opts["sets"] == "zonotope"
     disturbed = bool((system.disturbance > 0).any())
     scale = (system.high - system.low).to(lo)
     w_scale = 2 * system.disturbance.to(lo)
     frontier = (*_with_disturbance(system, lo, hi), None)  # boxes, and (affine) (x_t, V(x_t))'s bounds over them
+    if zonotope:  # X0's boxes as parallelotopes c + diag(r) e, e in [-1, 1]^D
+        shape = (lo + hi) / 2, torch.diag_embed((hi - lo) / 2)
+        ones = torch.ones_like(lo)
+        frontier = (*_with_disturbance(system, -ones, ones), None)
+        scale = torch.full_like(scale, 2.0)  # the floor of e's half widths: min_width
     boxes = 0
     sizes, leaf_counts = [], []
     check = dict(
@@ -365,8 +550,8 @@ def _tube(system, value, policy, lo, hi, *, steps, from_goal, opts) -> TubeCheck
         goal_terminal=opts["goal_terminal"],
         decrease=opts["decrease"],
     )
-    if affine and not opts["decrease"]:
-        value = None  # nothing asks V: _trajectory_bounds skips it
+    if (affine or zonotope) and not opts["decrease"]:
+        value = None  # nothing asks V: the bounds skip it
     for t in range(steps + 1):
         first = t == 0
         goal_step = from_goal and first
@@ -376,10 +561,11 @@ def _tube(system, value, policy, lo, hi, *, steps, from_goal, opts) -> TubeCheck
         floor = torch.cat([scale, w_scale.repeat((n - d) // d)]) * opts["min_width"] / 2  # [n] smallest half widths
         # a point of the boxes is a real state: at step 0, in the affine mode (a start and a disturbance
         # sequence), or in a box tube of points without disturbance (the exact state of each start)
-        exact = first or affine or bool((frontier[0] == frontier[1]).all())
+        exact = first or affine or (not zonotope and bool((frontier[0] == frontier[1]).all()))
         parent = torch.arange(frontier[0].shape[0], device=lo.device)
         stack = [(frontier[0], frontier[1], parent, frontier[2])]
         next_lo, next_hi, next_parent, next_x = [], [], [], []
+
         while stack:
             b_lo, b_hi, b_par, b_x = stack.pop()
             if b_lo.shape[0] > opts["batch_size"]:
@@ -392,7 +578,8 @@ def _tube(system, value, policy, lo, hi, *, steps, from_goal, opts) -> TubeCheck
                 reason = f"step {t}: the box budget was spent with {left} boxes of this step left to bound"
                 return TubeCheck("unknown", t, boxes, sizes, leaf_counts, reason)
             boxes += b_lo.shape[0]
-            v = _verdict(system, value, policy, b_lo, b_hi, **check, **step, carried=b_x)
+            piece = (shape[0][b_par], shape[1][b_par]) if zonotope else None
+            v = _verdict(system, value, policy, b_lo, b_hi, **check, **step, carried=b_x, parallelotope=piece)
             arrived = v.arrived
             if affine and from_goal and not first:  # a box of z whose x_0 lies outside G holds no start
                 arrived = arrived | system.goal(b_lo[:, :d], b_hi[:, :d])[1]
@@ -401,10 +588,10 @@ def _tube(system, value, policy, lo, hi, *, steps, from_goal, opts) -> TubeCheck
             loose = v.settled & ~arrived & wide & (v.excess > (math.inf if slack is None else slack))  # a loose image
             leaf = v.settled & ~arrived & ~loose
             score = torch.where(loose.unsqueeze(-1), v.image_score, v.score)
-            next_lo.append(b_lo[leaf] if affine else v.next_lo[leaf])
-            next_hi.append(b_hi[leaf] if affine else v.next_hi[leaf])
+            next_lo.append(b_lo[leaf] if affine or zonotope else v.next_lo[leaf])
+            next_hi.append(b_hi[leaf] if affine or zonotope else v.next_hi[leaf])
             next_parent.append(b_par[leaf])
-            if affine:
+            if affine or zonotope:
                 next_x.append(v.carry[leaf])
             unsettled = ~v.settled & ~arrived
             open_ = unsettled | loose
@@ -416,7 +603,8 @@ def _tube(system, value, policy, lo, hi, *, steps, from_goal, opts) -> TubeCheck
                 z = centre.clone()
                 if disturbed:
                     z[:, n - d :] = sign * system.disturbance.to(z)
-                broken, g, x = _point_broken(system, value, policy, z, **check, **step)
+                o_piece = (shape[0][o_par], shape[1][o_par]) if zonotope else None
+                broken, g, x = _point_broken(system, value, policy, z, **check, **step, parallelotope=o_piece)
                 bad = broken.any(-1) & unsettled[open_]
                 if affine and from_goal:  # a trajectory of the recurrence starts in G
                     bad = bad & system.goal(z[:, :d], z[:, :d])[0]
@@ -451,7 +639,7 @@ def _tube(system, value, policy, lo, hi, *, steps, from_goal, opts) -> TubeCheck
             return TubeCheck("proven", t, boxes, sizes, leaf_counts)
         if t == steps:
             reason = f"{n_lo.shape[0]} boxes have not reached G within {steps} steps"
-            state = _cat_rows(next_x).mid[0, :d] if affine else (n_lo[0] + n_hi[0]) / 2
+            state = _cat_rows(next_x).mid[0, :d] if affine or zonotope else (n_lo[0] + n_hi[0]) / 2
             return TubeCheck("unknown", t, boxes, sizes, leaf_counts, reason, state)
         if opts["merge"] == "parent":
             m = frontier[0].shape[0]
@@ -465,7 +653,14 @@ def _tube(system, value, policy, lo, hi, *, steps, from_goal, opts) -> TubeCheck
             keep = torch.isfinite(h_lo).all(-1)
             n_lo, n_hi = h_lo[keep], h_hi[keep]
         x_next = None
-        if affine:  # (x_{t+1}, V(x_{t+1}))'s bounds, carried: functions of the same z, constant in w_{t+1}
+        if zonotope:  # the successors of each parent's settled pieces, in one parallelotope
+            box, forms = ((n_lo + n_hi) / 2, (n_hi - n_lo) / 2), _cat_rows(next_x)
+            slack, cap = opts["regroup_slack"], opts["max_frontier"]
+            shape = _next_frontier(system, policy, shape, box, forms, n_par, slack=slack, cap=cap)
+            centre, basis = shape
+            ones = torch.ones_like(centre)
+            frontier = (*_with_disturbance(system, -ones, ones), None)
+        elif affine:  # (x_{t+1}, V(x_{t+1}))'s bounds, carried: functions of the same z, constant in w_{t+1}
             x_next = _cat_rows(next_x)
             n_lo, n_hi = _with_disturbance(system, n_lo, n_hi)
             if disturbed:
@@ -514,6 +709,8 @@ def reach_tube(
     sets: str = "boxes",
     merge: str = "none",
     image_slack: float | None = None,
+    regroup_slack: float = 0.1,
+    max_frontier: int = 256,
     max_boxes: int = 2_000_000,
     batch_size: int = 2048,
     min_width: float = 1e-6,
@@ -540,9 +737,15 @@ def reach_tube(
             must return to ``G`` inside ``B``, safe, and nothing is said of ``V`` after ``G``;
             pair it with ``image_slack``, which keeps the returning boxes narrow). Default None: ``decrease``.
         start_cells (int): ``X0`` is cut into this many cells per coordinate. Default 1.
-        sets (str): ``"boxes"`` or ``"affine"`` (:data:`SETS`, the module docstring). Default
-            ``"boxes"``. ``"affine"`` needs a system with one successor (a true dynamics) and
-            takes neither ``merge="parent"`` nor ``image_slack``.
+        sets (str): ``"boxes"``, ``"affine"`` or ``"zonotope"`` (:data:`SETS`, the module
+            docstring). Default ``"boxes"``. ``"affine"`` and ``"zonotope"`` need a system with one
+            successor (a true dynamics) and do not take ``merge="parent"``.
+        regroup_slack (float): ``sets="zonotope"``: a group of settled pieces whose successors stray
+            from one linear map by more than this fraction of the linear part's half width is
+            bisected into two parallelotopes (``_next_frontier``; ``inf``: one parallelotope per
+            frontier element and step). Default 0.1.
+        max_frontier (int): ``sets="zonotope"``: the most parallelotopes in one step's frontier
+            (regrouping stops there; the enclosure stays sound). Default 256.
         merge (str): ``"none"`` or ``"parent"`` (:data:`MERGES`). Default ``"none"``: the hull
             of a feedback loop's image grows by the wrapping effect (``|A + BK|``'s spectral
             radius, 1.2 for Pointbot under the gain ``(-0.2, -0.6)``, where the loop contracts by 0.63).
@@ -571,6 +774,9 @@ def reach_tube(
     check_int("reach_tube", "start_cells", start_cells)
     check_int("reach_tube", "max_boxes", max_boxes)
     check_int("reach_tube", "batch_size", batch_size)
+    check_int("reach_tube", "max_frontier", max_frontier)
+    if isinstance(regroup_slack, bool) or not isinstance(regroup_slack, (int, float)) or not regroup_slack >= 0:
+        raise ValueError(f"reach_tube: regroup_slack must be a number >= 0 (inf: never regroup), got {regroup_slack!r}")
     check_finite("reach_tube", "lam", lam, minimum=0)
     if lam > 1:
         raise ValueError(f"reach_tube: lam must be <= 1 (a decrease), got {lam}")
@@ -579,8 +785,11 @@ def reach_tube(
         check_finite("reach_tube", "recurrence_margin_weight", recurrence_margin_weight, minimum=0)
     check_choice("reach_tube", "merge", merge, MERGES)
     check_choice("reach_tube", "sets", sets, SETS)
-    if sets == "affine" and merge != "none":
-        raise ValueError("reach_tube: sets='affine' keeps each box of starts apart: merge must be 'none'")
+    if sets != "boxes" and merge != "none":
+        raise ValueError(
+            f"reach_tube: sets={sets!r} keeps each box of starts apart (zonotope sets merge by construction): "
+            "merge must be 'none'"
+        )
     d = system.dim
     boxes_in = {"start": (start_low, start_high)}
     if recurrence is not None:
@@ -607,6 +816,8 @@ def reach_tube(
         sets=sets,
         merge=merge,
         image_slack=image_slack,
+        regroup_slack=regroup_slack,
+        max_frontier=max_frontier,
         max_boxes=max_boxes,
         batch_size=batch_size,
         min_width=min_width,

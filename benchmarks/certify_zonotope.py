@@ -1,0 +1,140 @@
+"""How far each tube set carries the disturbed start tube towards the terminal set, at one box budget (one run).
+
+For the run's system (the demo states' box padded by ``--pad``, as ``salved-certify --exact``) and
+each ``w_bar``: the proven terminal set ``E`` (:func:`~torchrl_salved.certify.terminal.design_terminal_set`),
+then the nominal start's tube towards ``E`` with the run's witness and ``V`` (``w_m`` = ``--margin``,
+goal-terminal; with ``--reach``, reach and safety only) in each of ``--sets`` (``reach_tube``'s
+boxes, affine and zonotope sets), every one with the same ``--max-boxes``: its verdict, the step it
+reached, boxes, frontier and settled pieces per step, seconds. One JSON per run and ``w_bar`` in
+``--out`` (an existing one is kept: the benchmark resumes), and the table ``--out/../zonotope.md``.
+
+    python benchmarks/certify_zonotope.py CELL --disturbances 0.05 0.15 --out benchmarks/results/certified/zonotope
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import torch
+from certify_exact import _machine, records_folder, run_head, run_setup, short_method  # beside this script
+
+from torchrl_salved.certify import reach_tube
+from torchrl_salved.certify.exact_run import float64_copy
+from torchrl_salved.certify.terminal import design_terminal_set
+
+
+def write_report(folder: Path, path: Path) -> None:
+    records = [json.loads(f.read_text()) for f in sorted(folder.glob("*.json"))]
+    lines = [
+        "# How far each tube set carries the disturbed start tube towards `E` (one box budget)",
+        "",
+        "Written by `benchmarks/certify_zonotope.py` (its docstring says what is done): the nominal start's",
+        "tube towards the proven terminal set `E`, the run's witness and `V`, goal-terminal; each cell: the",
+        "verdict, the step reached (the frontier of that step was not settled within the budget), the",
+        "boxes bounded, the largest frontier and seconds.",
+        "",
+        "| run | `w_bar` | clause | `E` semi-axes | " + " | ".join(f"`{s}`" for s in records[0]["sets"]) + " |",
+        "|---|---|---|---|" + "---|" * len(records[0]["sets"]),
+    ]
+    for rec in records:
+        t = rec["terminal"]
+        axes = f"{t['radii'][0]:.2f} - {t['radii'][1]:.1f}"
+        cells = []
+        for sets in rec["sets"]:
+            c = rec["tubes"][sets]
+            cells.append(
+                f"{c['status']}, step {c['steps']}, {c['boxes']} boxes, frontier {max(c['frontier'])}, {c['seconds']:.0f} s"
+            )
+        clause = "reach" if rec["reach"] else f"decrease by {rec['margin_weight']:g}"
+        lines.append(
+            f"| {rec['task']} {rec['method']} s{rec['seed']} | {rec['w_bar']:g} | {clause} | {axes} | {' | '.join(cells)} |"
+        )
+    commits = sorted({r["commit"] for r in records})
+    lines += ["", f"Commits: {', '.join(commits)}. Machine: {records[0]['machine'] if records else ''}."]
+    path.write_text("\n".join(lines) + "\n")
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("cell", help="a cell folder's name in --cache")
+    p.add_argument("--cache", default="benchmarks/cache/cells")
+    p.add_argument("--disturbances", nargs="+", type=float, default=[0.05, 0.15])
+    p.add_argument("--sets", nargs="+", default=["boxes", "affine", "zonotope"])
+    p.add_argument("--margin", type=float, default=0.25)
+    p.add_argument("--reach", action="store_true", help="reach and safety only (no decrease)")
+    p.add_argument("--pad", type=float, default=1.0)
+    p.add_argument("--max-boxes", type=int, default=45_000)
+    p.add_argument("--out", default="benchmarks/results/certified/zonotope")
+    p.add_argument("--report", action="store_true", help="only write the table of --out's runs")
+    args = p.parse_args()
+    if args.report:
+        write_report(Path(args.out), Path(args.out).parent / "zonotope.md")
+        return
+    torch.set_num_threads(1)
+    out, commit = records_folder(Path(args.out), ".")
+    models, system, policy, source, starts = run_setup(Path(args.cache), args.cell, pad=args.pad)
+    value64, policy64 = float64_copy(models.value), float64_copy(policy)
+    head = run_head(Path(args.cache), args.cell, models, source)
+    x0 = starts[0].double()
+    for w_bar in args.disturbances:
+        clause = "reach" if args.reach else "decrease"
+        name = f"{head['task']}-{short_method(head['method'])}-s{head['seed']}-w{w_bar:g}-{clause}.json"
+        if (out / name).is_file():
+            print("kept", name, flush=True)
+            continue
+        pushed = replace(system, disturbance=torch.full((system.dim,), w_bar, dtype=torch.float64))
+        terminal = design_terminal_set(pushed)
+        if terminal is None:
+            print(f"w_bar {w_bar:g}: no terminal set proven", flush=True)
+            continue
+        tubes = {}
+        for sets in args.sets:
+            begin = time.perf_counter()
+            tube = reach_tube(
+                terminal.as_goal(pushed),
+                value64,
+                policy64,
+                x0,
+                x0,
+                steps=100,
+                margin_weight=args.margin,
+                goal_terminal=True,
+                decrease=not args.reach,
+                sets=sets,
+                max_boxes=args.max_boxes,
+            )
+            check = tube.start
+            tubes[sets] = {
+                "status": check.status,
+                "steps": check.steps,
+                "boxes": check.boxes,
+                "frontier": check.frontier,
+                "leaves": check.leaves,
+                "reason": check.reason,
+                "seconds": time.perf_counter() - begin,
+            }
+            print(w_bar, sets, {k: tubes[sets][k] for k in ("status", "steps", "boxes", "seconds")}, flush=True)
+        record = {
+            **head,
+            "w_bar": w_bar,
+            "pad": args.pad,
+            "reach": args.reach,
+            "margin_weight": args.margin,
+            "max_boxes": args.max_boxes,
+            "sets": args.sets,
+            "start": x0.tolist(),
+            "terminal": terminal.report(),
+            "tubes": tubes,
+            "commit": commit,
+            "machine": _machine(),
+        }
+        (out / name).write_text(json.dumps(record, indent=2))
+    write_report(out, out.parent / "zonotope.md")
+
+
+if __name__ == "__main__":
+    main()
