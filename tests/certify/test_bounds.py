@@ -119,9 +119,14 @@ def test_affine_form_known_answers():
     assert (float(xy.lo), float(xy.hi)) == (-1.0, 1.0)
     lin = z.linear(torch.tensor([[2.0, -1.0]], dtype=torch.float64))
     assert torch.allclose(torch.stack(lin.affine_interval()).flatten(), torch.tensor([-3.0, 1.0], dtype=torch.float64))
-    # an activation whose derivative is unbounded on the box (sqrt at 0) falls back to its interval
-    s = (z[:, 0] * 0.0 + z[:, 0]).sqrt()
-    assert bool(torch.isfinite(torch.stack(s.affine_interval())).all()) and float(s.hi) <= 1.0 + 1e-12
+    # sqrt's derivative is unbounded at 0: the slope at the other end is kept; a bound that reaches
+    # below 0 (an over-approximated variance) is clamped first, so the form holds on the real inputs
+    for low in (0.0, -0.5):
+        a = Bound.input(torch.tensor([[low]], dtype=torch.float64), torch.ones(1, 1, dtype=torch.float64))[:, 0]
+        s = a.sqrt()
+        x = torch.linspace(max(low, 0.0), 1.0, 10_001, dtype=torch.float64)
+        linear = s.a0 + s.ag[:, 0] * (x - (low + 1) / 2)
+        assert bool(((x.sqrt() >= linear - s.ae - 1e-12) & (x.sqrt() <= linear + s.ae + 1e-12)).all())
 
 
 def _composed(outer: nn.Module, inner: nn.Module):

@@ -440,28 +440,31 @@ class Bound:
         return self._new(yc - yr, yc + yr, mid, jc, jr, affine=(a0, ag, ae))
 
     # elementwise functions ------------------------------------------------------------------
-    def _chain(self, lo, hi, mid, dlo, dhi, finite: bool | None = None, f=None) -> Bound:
+    def _chain(self, lo, hi, mid, dlo, dhi, finite: bool | None = None, f=None, domain=None) -> Bound:
         """``y = f(a)`` with ``f(a)`` in ``[lo, hi]`` and ``f'`` in ``[dlo, dhi]`` over the box
-        (``f`` itself, elementwise, for the affine form: the module docstring)."""
+        (``f`` itself, elementwise, for the affine form: the module docstring; ``domain`` ``(l, u)``,
+        the interval of ``a`` those ranges hold on, default ``[a.lo, a.hi]``)."""
         jc, jr = _scale_jacobian(dlo, dhi, self.jc, self.jr)
-        affine = None if f is None or not _AFFINE[0] else self._affine_chain(f, dlo, dhi, lo, hi)  # None: derived
+        affine = None
+        if f is not None and _AFFINE[0]:
+            affine = self._affine_chain(f, dlo, dhi, lo, hi, *(domain or (self.lo, self.hi)))
         return self._new(lo, hi, mid, jc, jr, finite, affine)
 
-    def _affine_chain(self, f, dlo, dhi, lo, hi):
-        """``f(a) = s a + h(a)``: with ``s = d_lo`` ``h`` is non-decreasing on ``[a.lo, a.hi]``,
+    def _affine_chain(self, f, dlo, dhi, lo, hi, a_lo, a_hi):
+        """``f(a) = s a + h(a)``: with ``s = d_lo`` ``h`` is non-decreasing on ``[a_lo, a_hi]``,
         with ``s = d_hi`` non-increasing, so ``h`` lies between its values at the ends; the
         slope with the smaller range of ``h`` is kept. Where neither slope is finite: ``f``'s
         interval ``[lo, hi]`` as a constant."""
-        f_lo, f_hi = f(self.lo), f(self.hi)
-        h_up = (f_hi - dlo * self.hi - (f_lo - dlo * self.lo)) / 2  # s = d_lo: h(u) - h(l) >= 0, halved
-        h_down = (f_lo - dhi * self.lo - (f_hi - dhi * self.hi)) / 2  # s = d_hi
+        f_lo, f_hi = f(a_lo), f(a_hi)
+        h_up = (f_hi - dlo * a_hi - (f_lo - dlo * a_lo)) / 2  # s = d_lo: h(u) - h(l) >= 0, halved
+        h_down = (f_lo - dhi * a_lo - (f_hi - dhi * a_hi)) / 2  # s = d_hi
         h_up = torch.where(torch.isfinite(dlo), h_up.clamp_min(0), torch.full_like(h_up, math.inf))
         h_down = torch.where(torch.isfinite(dhi), h_down.clamp_min(0), torch.full_like(h_down, math.inf))
         h_up, h_down = torch.nan_to_num(h_up, nan=math.inf), torch.nan_to_num(h_down, nan=math.inf)
         up = h_up <= h_down
         slope = torch.where(up, dlo, dhi)
         slope = torch.where(torch.isfinite(slope), slope, torch.zeros_like(slope))
-        h_mid = (f_lo + f_hi - slope * (self.lo + self.hi)) / 2
+        h_mid = (f_lo + f_hi - slope * (a_lo + a_hi)) / 2
         err = torch.minimum(h_up, h_down)
         const = ~torch.isfinite(err) | ~torch.isfinite(h_mid)  # f's interval as a constant
         slope = torch.where(const, torch.zeros_like(slope), slope)
@@ -529,13 +532,14 @@ class Bound:
         return shifted._chain(lo, hi, torch.cos(shifted.mid), -shi, -slo, f=torch.cos)
 
     def sqrt(self) -> Bound:
-        """``sqrt(a)`` of ``a >= 0`` (negative parts clamped to 0); unbounded derivative at 0."""
+        """``sqrt(a)`` of ``a >= 0`` (the caller's guarantee; negative parts of the bound clamped to 0);
+        unbounded derivative at 0. The ranges, and the affine form, hold on ``a``'s interval clamped."""
         lo, hi = self.lo.clamp_min(0), self.hi.clamp_min(0)
         dlo = 0.5 / torch.sqrt(hi)
         dhi = 0.5 / torch.sqrt(lo)
         finite = self.finite and bool((lo > 0).all())
-        sqrt = lambda a: torch.sqrt(a.clamp_min(0))  # noqa: E731
-        return self._chain(torch.sqrt(lo), torch.sqrt(hi), torch.sqrt(self.mid.clamp_min(0)), dlo, dhi, finite, sqrt)
+        mid = torch.sqrt(self.mid.clamp_min(0))
+        return self._chain(torch.sqrt(lo), torch.sqrt(hi), mid, dlo, dhi, finite, torch.sqrt, (lo, hi))
 
     def width(self) -> torch.Tensor:
         return self.hi - self.lo
