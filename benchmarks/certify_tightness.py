@@ -9,8 +9,8 @@ of 4,096 uniform points and the box's corners (all ``2^8`` corners of ``(x, w)``
 exact, and the sampled range is a lower bound of the true one. Both enclosures are measured: the
 interval and mean-value forms alone (``affine_forms(False)``) and with the affine form
 (:mod:`~torchrl_salved.certify.bounds`). Also the first-order part ``2 sum_j r_j |J_j|`` of ``g``
-over the sampled range: what any first-order bound must pay. Writes ``--out`` (markdown) and the
-JSON beside it.
+over the sampled range: what any first-order bound must pay; and the seconds of one bound pass over
+2,048 boxes with and without the affine form. Writes ``--out`` (markdown) and the JSON beside it.
 
     python benchmarks/certify_tightness.py CELL --out benchmarks/results/certified/tightness.md
 """
@@ -24,7 +24,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import torch
-from certify_exact import _machine, run_head, run_setup  # beside this script
+from certify_exact import _machine, records_folder, run_head, run_setup  # beside this script
 
 from torchrl_salved.certify.bounds import Bound, affine_forms, bound_policy, bound_value
 from torchrl_salved.certify.exact import closed_loop_bounds
@@ -85,6 +85,22 @@ def measure(system, value, policy, x: torch.Tensor, r: float, w_bar: float, gen)
     return row
 
 
+def bound_seconds(system, value, policy, states: torch.Tensor, r: float, w_bar: float, enabled: bool) -> float:
+    """Seconds of one :func:`closed_loop_bounds` pass over 2,048 boxes of half width ``r`` around
+    ``states`` (cycled), the best of three, with or without the affine form."""
+    d = system.dim
+    centre = states[torch.arange(2048) % states.shape[0]]
+    zw = torch.full((2048, d), w_bar, dtype=torch.float64)
+    lo, hi = torch.cat([centre - r, -zw], 1), torch.cat([centre + r, zw], 1)
+    best = float("inf")
+    with affine_forms(enabled):
+        for _ in range(3):
+            begin = time.perf_counter()
+            closed_loop_bounds(system, value, policy, lo, hi)
+            best = min(best, time.perf_counter() - begin)
+    return best
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("cell", help="a cell folder's name in --cache")
@@ -108,11 +124,17 @@ def main() -> None:
             row = measure(system, value64, policy64, x, r, args.disturbance, gen)
             rows.append({"step": t, "state": x.tolist(), "radius": r, **row})
             print(t, r, {k: {q: round(v, 2) for q, v in row[k].items()} for k in ("mean-value", "affine")}, flush=True)
+    seconds = {
+        name: bound_seconds(system, value64, policy64, states, 0.2, args.disturbance, enabled)
+        for name, enabled in (("mean-value", False), ("affine", True))
+    }
     head = run_head(Path(args.cache), args.cell, models, source)
-    record = {**head, "disturbance": args.disturbance, "pad": args.pad, "rows": rows, "machine": _machine()}
-    record["seconds"] = time.perf_counter() - begin
     out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
+    _, commit = records_folder(out.parent, ".")  # the folder made, and the commit
+    record = {**head, "disturbance": args.disturbance, "pad": args.pad, "rows": rows, "machine": _machine()}
+    record["commit"] = commit
+    record["bound_seconds_2048_boxes"] = seconds
+    record["seconds"] = time.perf_counter() - begin
     out.with_suffix(".json").write_text(json.dumps(record, indent=2))
     actions = [k for k in rows[0]["sampled"] if k.startswith("u")]
     lines = [
@@ -134,7 +156,14 @@ def main() -> None:
         lines.append(
             f"| {row['step']} | ({state}) | {row['radius']:g} | {' | '.join(cells)} | {row['g first-order']:.2f} |"
         )
-    lines += ["", f"Machine: {record['machine']}; {record['seconds']:.0f} s."]
+    lines += [
+        "",
+        f"One bound pass of the decrease over 2,048 boxes (`r` = 0.2, the states above): "
+        f"{seconds['mean-value']:.2f} s without the affine form, {seconds['affine']:.2f} s with it "
+        f"({seconds['affine'] / seconds['mean-value']:.2f} times; best of three).",
+        "",
+        f"Commit {commit}. Machine: {record['machine']}; {record['seconds']:.0f} s.",
+    ]
     out.write_text("\n".join(lines) + "\n")
 
 
