@@ -291,6 +291,7 @@ def test_pointbot_zonotope_tube_against_brute_force():
     assert cert.proven and boxes.proven, cert.start
     assert cert.start.boxes < boxes.start.boxes and max(cert.start.frontier) == 1 and cert.start.steps >= 4
     assert not _pointbot_breaks(system, value, policy, lo, hi, w_bar, cert.start.steps, seed=4)
+    assert any("parallelotope pieces" in a for a in cert.assumptions)
     with pytest.raises(ValueError, match="merge must be 'none'"):
         reach_tube(system, value, policy, lo, hi, sets="zonotope", merge="parent")
     with pytest.raises(ValueError, match="regroup_slack"):

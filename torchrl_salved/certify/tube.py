@@ -860,7 +860,12 @@ def reach_tube(
         *system.assumptions,
         "V, pi_w and f evaluated in real (float64) arithmetic; the deployed float32/bf16 networks differ by rounding",
         f"the decrease holds with a slack of {tolerance:g}" if decrease else "no decrease asked: reach and safety only",
-        "the proven set is a union of boxes around the states reachable from the starts, not a sublevel set of V",
+        (
+            "the proven set is a union of parallelotope pieces {c + T e} (a union of boxes of e) around the states "
+            "reachable from the starts, not a sublevel set of V"
+            if sets == "zonotope"
+            else "the proven set is a union of boxes around the states reachable from the starts, not a sublevel set of V"
+        ),
     ]
     if goal_terminal:
         assumptions.append("G is the target: V(x+) counts 0 for a successor in G (the goal-terminal clause)")
