@@ -3,7 +3,7 @@
 For the run's system (the demo states' box padded by ``--pad``, as ``salved-certify --exact``) and
 each ``w_bar``: the proven terminal set ``E`` (:func:`~torchrl_salved.certify.terminal.design_terminal_set`),
 then the nominal start's tube towards ``E`` with the run's witness and ``V`` (``w_m`` = ``--margin``,
-goal-terminal; with ``--reach``, reach and safety only) in each of ``--sets`` (``reach_tube``'s
+goal-terminal; with ``--reach``, reach and safety only; ``--image-slack`` as ``reach_tube``'s) in each of ``--sets`` (``reach_tube``'s
 boxes, affine and zonotope sets), every one with the same ``--max-boxes``: its verdict, the step it
 reached, boxes, frontier and settled pieces per step, seconds. One JSON per run and ``w_bar`` in
 ``--out`` (an existing one is kept: the benchmark resumes), and the table ``--out/../zonotope.md``.
@@ -50,6 +50,8 @@ def write_report(folder: Path, path: Path) -> None:
                 f"{c['status']}, step {c['steps']}, {c['boxes']} boxes, frontier {max(c['frontier'])}, {c['seconds']:.0f} s"
             )
         clause = "reach" if rec["reach"] else f"decrease by {rec['margin_weight']:g}"
+        if rec.get("image_slack") is not None:
+            clause += f", image slack {rec['image_slack']:g}"
         lines.append(
             f"| {rec['task']} {rec['method']} s{rec['seed']} | {rec['w_bar']:g} | {clause} | {axes} | {' | '.join(cells)} |"
         )
@@ -68,6 +70,9 @@ def main() -> None:
     p.add_argument("--reach", action="store_true", help="reach and safety only (no decrease)")
     p.add_argument("--pad", type=float, default=1.0)
     p.add_argument("--max-boxes", type=int, default=45_000)
+    p.add_argument(
+        "--image-slack", type=float, default=None, help="reach_tube's image_slack (split while a successor is loose)"
+    )
     p.add_argument("--out", default="benchmarks/results/certified/zonotope")
     p.add_argument("--report", action="store_true", help="only write the table of --out's runs")
     args = p.parse_args()
@@ -82,7 +87,8 @@ def main() -> None:
     x0 = starts[0].double()
     for w_bar in args.disturbances:
         clause = "reach" if args.reach else "decrease"
-        name = f"{head['task']}-{short_method(head['method'])}-s{head['seed']}-w{w_bar:g}-{clause}.json"
+        slack = "" if args.image_slack is None else f"-slack{args.image_slack:g}"
+        name = f"{head['task']}-{short_method(head['method'])}-s{head['seed']}-w{w_bar:g}-{clause}{slack}.json"
         if (out / name).is_file():
             print("kept", name, flush=True)
             continue
@@ -106,6 +112,7 @@ def main() -> None:
                 decrease=not args.reach,
                 sets=sets,
                 max_boxes=args.max_boxes,
+                image_slack=args.image_slack,
             )
             check = tube.start
             tubes[sets] = {
@@ -125,6 +132,7 @@ def main() -> None:
             "reach": args.reach,
             "margin_weight": args.margin,
             "max_boxes": args.max_boxes,
+            "image_slack": args.image_slack,
             "sets": args.sets,
             "start": x0.tolist(),
             "terminal": terminal.report(),
