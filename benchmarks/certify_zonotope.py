@@ -6,7 +6,7 @@ then the nominal start's tube towards ``E`` with the run's witness and ``V`` (``
 goal-terminal; with ``--reach``, reach and safety only; ``--image-slack`` as ``reach_tube``'s) in each of ``--sets`` (``reach_tube``'s
 boxes, affine and zonotope sets), every one with the same ``--max-boxes``: its verdict, the step it
 reached, boxes, frontier and settled pieces per step, seconds. One JSON per run and ``w_bar`` in
-``--out`` (an existing one is kept: the benchmark resumes), and the table ``--out/../zonotope.md``.
+``--out`` (an existing one is kept: the benchmark resumes), and the table ``--out`` + ``.md``.
 
     python benchmarks/certify_zonotope.py CELL --disturbances 0.05 0.15 --out benchmarks/results/certified/zonotope
 """
@@ -77,7 +77,7 @@ def main() -> None:
     p.add_argument("--report", action="store_true", help="only write the table of --out's runs")
     args = p.parse_args()
     if args.report:
-        write_report(Path(args.out), Path(args.out).parent / "zonotope.md")
+        write_report(Path(args.out), Path(args.out).with_suffix(".md"))
         return
     torch.set_num_threads(1)
     out, commit = records_folder(Path(args.out), ".")
@@ -141,7 +141,7 @@ def main() -> None:
             "machine": _machine(),
         }
         (out / name).write_text(json.dumps(record, indent=2))
-    write_report(out, out.parent / "zonotope.md")
+    write_report(out, Path(args.out).with_suffix(".md"))
 
 
 if __name__ == "__main__":
