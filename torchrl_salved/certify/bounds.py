@@ -25,9 +25,9 @@ elementwise ``f`` with ``f'`` in ``[d_lo, d_hi]`` over its input interval ``[l, 
 ``f(x) = s x + h(x)`` with the slope ``s`` one of ``d_lo``, ``d_hi``, so that ``h`` is monotone and
 lies in ``[h(l), h(u)]`` (the smaller of the two ranges is kept). The mean-value form's error is the
 Jacobian's interval radius, which grows through every layer's absolute weights; the affine form's is
-each activation's distance from a line, which vanishes as the box shrinks and never multiplies
-``|x|`` (measured on a trained SALVED ``V``: boxes 0.4 wide, bounds 8-10 times the sampled range
-with the two old forms, ``benchmarks/results/certified/`` round ten).
+each activation's distance from a line, carried through the layers as an interval. Measured on a
+trained SALVED run (``benchmarks/results/certified/tightness.md``): the decrease's bound is 6-26%
+narrower with it, and still 2-200 times the sampled range on boxes 0.1-0.4 wide.
 
 Assumptions (written beside every result that uses them): real arithmetic. Products and sums
 are computed in float64 and not rounded outward (relative error ~1e-15 per operation, far below
@@ -196,13 +196,8 @@ class Bound:
 
     def affine_interval(self) -> tuple[torch.Tensor, torch.Tensor]:
         """The affine form's own interval ``a0 +- (sum_j r_j |ag_j| + ae)`` ``[N, *S]`` (tests compare it)."""
-        spread = (self._rad_like() * self.ag.abs()).sum(1) + self.ae
+        spread = self._remainder()
         return self.a0 - spread, self.a0 + spread
-
-    @property
-    def affine(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """``(a0, ag, ae)``."""
-        return self.a0, self.ag, self.ae
 
     # shape ----------------------------------------------------------------------------------
     @property

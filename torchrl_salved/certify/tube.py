@@ -223,6 +223,12 @@ def _one_step(system: System, value: nn.Module, policy: nn.Module | None, x: Bou
     return v_x, f_x
 
 
+def _zero_value(rad: torch.Tensor) -> Bound:
+    """The constant 0 over boxes with half widths ``rad`` ``[N, n]``: ``V`` where nothing asks it."""
+    zero = torch.zeros(rad.shape[0], dtype=rad.dtype, device=rad.device)
+    return Bound(zero, zero, zero, torch.zeros_like(rad), torch.zeros_like(rad), rad)
+
+
 def _trajectory_bounds(
     system: System, value: nn.Module, policy: nn.Module, lo, hi, t: int, carried: Bound | None = None
 ):
@@ -246,19 +252,17 @@ def _trajectory_bounds(
         _, f_x = _one_step(system, None, policy, x_t)
     x_next = f_x + z[:, d + t * dw :] if dw else f_x
     if value is None:  # V is not asked (a tube without the decrease): the constant 0, at no cost
-        zero = torch.zeros(lo.shape[0], dtype=z.mid.dtype, device=lo.device)
-        v_x = v_next = Bound(zero, zero, zero, torch.zeros_like(z.rad), torch.zeros_like(z.rad), z.rad)
+        v_x = v_next = _zero_value(z.rad)
     else:
         v_next, _ = _one_step(system, value, None, x_next)
     return x_t, v_x, x_next, v_next, Bound.cat([x_next, v_next.unsqueeze(1)])
 
 
-def _parallelotope_states(centre: torch.Tensor, basis: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor) -> Bound:
-    """``x = c + T e`` ``[N, D]`` over boxes ``[N, n]`` of ``(e, w)`` (``e`` the first ``D``
-    coordinates), exactly: its Jacobian is ``T`` in ``e`` and zero in ``w`` (``centre`` ``[N, D]``,
-    ``basis`` ``[N, D, D]``)."""
+def _parallelotope_states(centre: torch.Tensor, basis: torch.Tensor, z: Bound) -> Bound:
+    """``x = c + T e`` ``[N, D]`` over the boxes ``z`` ``[N, n]`` of ``(e, w)`` (``e`` the first ``D``
+    coordinates; ``Bound.input``), exactly: its Jacobian is ``T`` in ``e`` and zero in ``w``
+    (``centre`` ``[N, D]``, ``basis`` ``[N, D, D]``)."""
     d = centre.shape[1]
-    z = Bound.input(lo, hi)
     jc = torch.zeros_like(z.jc[:, :, :d])
     jc[:, :d] = basis.transpose(1, 2)  # [N, n, D]: row j, the generator T[:, j]
     mid = centre + torch.bmm(basis, z.mid[:, :d, None])[..., 0]
@@ -270,17 +274,17 @@ def _parallelotope_bounds(system: System, value: nn.Module | None, policy: nn.Mo
     """``x``, ``V(x)`` ``[N]``, ``x+`` ``[N, D]`` and ``V(x+)`` ``[N]`` over boxes of ``(e, w)``,
     ``x = c + T e`` (:func:`_parallelotope_states`); ``value`` None: ``V`` counts 0."""
     d = system.dim
-    x = _parallelotope_states(centre, basis, lo, hi)
+    z = Bound.input(lo, hi)
+    x = _parallelotope_states(centre, basis, z)
     obs = system.observe(x)
-    w = Bound.input(lo, hi)[:, d:] if lo.shape[1] > d else None
+    w = z[:, d:] if lo.shape[1] > d else None
     x_next = system.step(x, bound_policy(policy, obs), w)
     if x_next.mid.ndim != 2:
         raise ValueError(
             f"reach_tube: sets='zonotope' needs a system with one successor (true dynamics), got {x_next.mid.shape[1]}"
         )
     if value is None:
-        zero = torch.zeros(lo.shape[0], dtype=x.mid.dtype, device=lo.device)
-        v_x = v_next = Bound(zero, zero, zero, torch.zeros_like(x.rad), torch.zeros_like(x.rad), x.rad)
+        v_x = v_next = _zero_value(x.rad)
     else:
         v_x, v_next = bound_value(value, obs), bound_value(value, system.observe(x_next))
     return x, v_x, x_next, v_next
@@ -294,15 +298,16 @@ def _per_group(values: torch.Tensor, groups: torch.Tensor, count: int, how: str)
     return out.scatter_reduce(0, groups.unsqueeze(-1).expand_as(values), values, how)
 
 
-def _enclose_groups(leaf_box, leaf_bound: Bound, groups, form, count: int):
-    """Each group's parallelotope: its successors linearised at ``form`` ``(a [P, D], g [P, n, D],
-    z_c [P, n])`` (the exact value and Jacobian at the centre of the hull of its pieces' boxes),
-    widened by the largest deviation of its pieces' successors from that linear part (each piece by
-    the tighter of its affine and its mean-value form), then enclosed in a parallelotope ``{c + Q
-    diag(rho) e}`` (the module docstring). Returns ``(centre [P, D], basis [P, D, D], mismatch [P, D],
-    linear [P, D])``: the deviation's part that the pieces' own remainders do not explain, and the
-    linear part's half widths (what deciding a regrouping compares)."""
-    a, g, zc = form
+def _enclose_groups(leaf_box, leaf_bound: Bound, groups, hull, form):
+    """Each group's parallelotope: its successors linearised at the centre ``z_c`` of the hull of its
+    pieces' boxes (``hull`` ``(z_c, half widths)`` ``[P, n]``; ``form`` ``(a [P, D], g [P, n, D])``,
+    the exact value and Jacobian there), widened by the largest deviation of its pieces' successors
+    from that linear part (each piece by the tighter of its affine and its mean-value form), then
+    enclosed in a parallelotope ``{a + Q diag(rho) e}`` (the module docstring). Returns ``(basis [P,
+    D, D], mismatch [P, D], linear [P, D])``: the deviation's part that the pieces' own remainders do
+    not explain, and the linear part's half widths (what deciding a regrouping compares)."""
+    (zc, z_rad), (a, g) = hull, form
+    count = a.shape[0]
     c_leaf, r_leaf = leaf_box
     r = r_leaf.unsqueeze(-1)
     linear_at = a[groups] + ((c_leaf - zc[groups]).unsqueeze(-1) * g[groups]).sum(1)
@@ -311,13 +316,9 @@ def _enclose_groups(leaf_box, leaf_bound: Bound, groups, form, count: int):
     by_mean_value = (leaf_bound.mid - linear_at).abs() + slope_gap + (r * leaf_bound.jr).sum(1)
     dev = _per_group(torch.minimum(by_affine, by_mean_value), groups, count, "amax")  # [P, D]
     mismatch = _per_group((leaf_bound.mid - linear_at).abs() + slope_gap, groups, count, "amax")
-    z_lo = _per_group(c_leaf - r_leaf, groups, count, "amin")  # the hull of the pieces, in z
-    z_hi = _per_group(c_leaf + r_leaf, groups, count, "amax")
-    z_mid, z_rad = (z_lo + z_hi) / 2, (z_hi - z_lo) / 2
-    centre = a + ((z_mid - zc).unsqueeze(-1) * g).sum(1)
     linear = (g * z_rad.unsqueeze(-1)).transpose(1, 2)  # [P, D, n]
     gens = torch.cat([linear, torch.diag_embed(dev)], -1)
-    return centre, _parallelotope_hull(linear, gens), mismatch, linear.abs().sum(-1)
+    return _parallelotope_hull(linear, gens), mismatch, linear.abs().sum(-1)
 
 
 def _parallelotope_hull(linear: torch.Tensor, gens: torch.Tensor) -> torch.Tensor:
@@ -325,9 +326,9 @@ def _parallelotope_hull(linear: torch.Tensor, gens: torch.Tensor) -> torch.Tenso
     ``G`` ``[P, D, k]``): ``Q diag(rho)``, ``rho = sum_j |Q^-1 G|_ij``, ``Q`` the orthonormal QR
     factor of the images of the parallelotope's own generators (``linear`` ``[P, D, n]``, those
     first), largest first, completed by the axes (Lohner's QR method against the wrapping effect).
-    Measured on Pointbot far from the goal, it carries the tube further than the smallest-volume
-    choice among this frame, the images themselves and the axes (step 13 against 10, 45,000 boxes;
-    the axes alone are the box tube's hull)."""
+    Measured during development on Pointbot far from the goal, it carried the tube further than the
+    smallest-volume choice among this frame, the images themselves and the axes (step 13 against
+    10, 45,000 boxes; the axes alone are the box tube's hull)."""
     d = gens.shape[1]
     image = linear[:, :, :d]
     order = image.norm(dim=1).argsort(-1, descending=True)
@@ -341,9 +342,9 @@ REGROUP_ROUNDS = 8
 """The most times one step's groups of settled pieces are bisected (:func:`_next_frontier`)."""
 
 
-def _next_frontier(system, policy, shape, leaf_box, leaf_bound: Bound, parents, *, slack: float, cap: int):
+def _next_frontier(system, policy, parallelotopes, leaf_box, leaf_bound: Bound, parents, *, slack: float, cap: int):
     """The next frontier ``(centre [P, D], basis [P, D, D])`` from the settled pieces (boxes
-    ``leaf_box`` ``(centres, half widths)`` ``[L, n]`` of ``(e, w)`` in the parallelotopes ``shape``
+    ``leaf_box`` ``(centres, half widths)`` ``[L, n]`` of ``(e, w)`` in the ``parallelotopes``
     ``(centre, basis)`` of their ``parents`` ``[L]``, successor bounds ``leaf_bound`` ``[L, D]``).
 
     The pieces of one parent start as one group; a group whose successors stray from one linear map
@@ -351,18 +352,18 @@ def _next_frontier(system, policy, shape, leaf_box, leaf_bound: Bound, parents, 
     action that saturates on part of it) is bisected along the coordinate of ``e`` whose Jacobian
     varies most over its pieces, at most :data:`REGROUP_ROUNDS` times and while fewer than ``cap``
     groups exist. Every group becomes one parallelotope (:func:`_enclose_groups`)."""
-    c_leaf, _ = leaf_box
-    d = shape[0].shape[1]
-    groups = torch.unique(parents, return_inverse=True)[1]
-    owner = torch.unique(parents)  # each group's parent parallelotope
+    c_leaf, r_leaf = leaf_box
+    centres, bases = parallelotopes
+    d = centres.shape[1]
+    owner, groups = torch.unique(parents, return_inverse=True)  # each group's parent parallelotope
     count = owner.numel()
     for round_ in range(REGROUP_ROUNDS + 1):
-        z_lo = _per_group(leaf_box[0] - leaf_box[1], groups, count, "amin")
-        z_hi = _per_group(leaf_box[0] + leaf_box[1], groups, count, "amax")
+        z_lo = _per_group(c_leaf - r_leaf, groups, count, "amin")  # the hull of each group's pieces
+        z_hi = _per_group(c_leaf + r_leaf, groups, count, "amax")
         z_mid = (z_lo + z_hi) / 2
-        at = _parallelotope_bounds(system, None, policy, z_mid, z_mid, shape[0][owner], shape[1][owner])[2]
-        form = (at.mid, at.jc, z_mid)  # exact at the hull's centre
-        centre, basis, mismatch, linear = _enclose_groups(leaf_box, leaf_bound, groups, form, count)
+        at = _parallelotope_bounds(system, None, policy, z_mid, z_mid, centres[owner], bases[owner])[2]
+        hull, form = (z_mid, (z_hi - z_lo) / 2), (at.mid, at.jc)  # exact at the hull's centre
+        basis, mismatch, linear = _enclose_groups(leaf_box, leaf_bound, groups, hull, form)
         if round_ == REGROUP_ROUNDS or count >= cap:
             break
         jac = leaf_bound.jc[:, :d].reshape(groups.numel(), -1)  # [L, D * D]: the e-rows
@@ -381,7 +382,7 @@ def _next_frontier(system, policy, shape, leaf_box, leaf_bound: Bound, parents, 
         groups = torch.where(moves, new_id[groups], groups)
         owner = torch.cat([owner, owner[split]])
         count = owner.numel()
-    return centre, basis
+    return at.mid, basis
 
 
 class _TubeVerdict(NamedTuple):
@@ -537,7 +538,7 @@ def _tube(system, value, policy, lo, hi, *, steps, from_goal, opts) -> TubeCheck
     w_scale = 2 * system.disturbance.to(lo)
     frontier = (*_with_disturbance(system, lo, hi), None)  # boxes, and (affine) (x_t, V(x_t))'s bounds over them
     if zonotope:  # X0's boxes as parallelotopes c + diag(r) e, e in [-1, 1]^D
-        shape = (lo + hi) / 2, torch.diag_embed((hi - lo) / 2)
+        parallelotopes = (lo + hi) / 2, torch.diag_embed((hi - lo) / 2)
         ones = torch.ones_like(lo)
         frontier = (*_with_disturbance(system, -ones, ones), None)
         scale = torch.full_like(scale, 2.0)  # the floor of e's half widths: min_width
@@ -578,7 +579,7 @@ def _tube(system, value, policy, lo, hi, *, steps, from_goal, opts) -> TubeCheck
                 reason = f"step {t}: the box budget was spent with {left} boxes of this step left to bound"
                 return TubeCheck("unknown", t, boxes, sizes, leaf_counts, reason)
             boxes += b_lo.shape[0]
-            piece = (shape[0][b_par], shape[1][b_par]) if zonotope else None
+            piece = (parallelotopes[0][b_par], parallelotopes[1][b_par]) if zonotope else None
             v = _verdict(system, value, policy, b_lo, b_hi, **check, **step, carried=b_x, parallelotope=piece)
             arrived = v.arrived
             if affine and from_goal and not first:  # a box of z whose x_0 lies outside G holds no start
@@ -603,7 +604,7 @@ def _tube(system, value, policy, lo, hi, *, steps, from_goal, opts) -> TubeCheck
                 z = centre.clone()
                 if disturbed:
                     z[:, n - d :] = sign * system.disturbance.to(z)
-                o_piece = (shape[0][o_par], shape[1][o_par]) if zonotope else None
+                o_piece = (parallelotopes[0][o_par], parallelotopes[1][o_par]) if zonotope else None
                 broken, g, x = _point_broken(system, value, policy, z, **check, **step, parallelotope=o_piece)
                 bad = broken.any(-1) & unsettled[open_]
                 if affine and from_goal:  # a trajectory of the recurrence starts in G
@@ -656,9 +657,8 @@ def _tube(system, value, policy, lo, hi, *, steps, from_goal, opts) -> TubeCheck
         if zonotope:  # the successors of each parent's settled pieces, in one parallelotope
             box, forms = ((n_lo + n_hi) / 2, (n_hi - n_lo) / 2), _cat_rows(next_x)
             slack, cap = opts["regroup_slack"], opts["max_frontier"]
-            shape = _next_frontier(system, policy, shape, box, forms, n_par, slack=slack, cap=cap)
-            centre, basis = shape
-            ones = torch.ones_like(centre)
+            parallelotopes = _next_frontier(system, policy, parallelotopes, box, forms, n_par, slack=slack, cap=cap)
+            ones = torch.ones_like(parallelotopes[0])
             frontier = (*_with_disturbance(system, -ones, ones), None)
         elif affine:  # (x_{t+1}, V(x_{t+1}))'s bounds, carried: functions of the same z, constant in w_{t+1}
             x_next = _cat_rows(next_x)
