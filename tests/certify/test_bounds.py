@@ -5,6 +5,8 @@ exactly (float64) and checks the value, and for scalar outputs the gradient, aga
 box's bounds.
 """
 
+import math
+
 import pytest
 import torch
 from torch import nn
@@ -127,6 +129,77 @@ def test_affine_form_known_answers():
         x = torch.linspace(max(low, 0.0), 1.0, 10_001, dtype=torch.float64)
         linear = s.a0 + s.ag[:, 0] * (x - (low + 1) / 2)
         assert bool(((x.sqrt() >= linear - s.ae - 1e-12) & (x.sqrt() <= linear + s.ae + 1e-12)).all())
+
+
+def test_chord_form_known_answers():
+    # exp on [0, 1] is convex: the chord's slope e - 1, h = exp(x) - (e - 1) x is 1 at both ends, and
+    # the tangent at 1/2 bounds it below, h >= h(1/2) - |exp(1/2) - (e - 1)| / 2
+    a = Bound.input(torch.zeros(1, 1, dtype=torch.float64), torch.ones(1, 1, dtype=torch.float64))[:, 0]
+    y = a.exp()
+    m = math.e - 1
+    bottom = math.exp(0.5) - m / 2 - abs(math.exp(0.5) - m) / 2
+    assert abs(float(y.ag[0, 0]) - m) < 1e-12
+    assert abs(float(y.ae) - (1 - bottom) / 2) < 1e-12
+    assert abs(float(y.a0) - (m * 0.5 + (1 + bottom) / 2)) < 1e-12
+    # on a short interval (nearly a parabola) the chord's error is a quarter of the end slope's
+    for name in ("exp", "softplus", "tanh", "sigmoid", "silu"):
+        b = Bound.input(torch.full((1, 1), -0.6, dtype=torch.float64), torch.full((1, 1), -0.59, dtype=torch.float64))
+        chord = getattr(b[:, 0], name)()
+        end_slope = b[:, 0]._affine_chain(
+            getattr(torch.nn.functional, name, getattr(torch, name, None)),
+            chord.jc[:, 0] - chord.jr[:, 0],
+            chord.jc[:, 0] + chord.jr[:, 0],
+            chord.lo,
+            chord.hi,
+            b.lo[:, 0],
+            b.hi[:, 0],
+        )
+        assert 3.5 < float(end_slope[2] / chord.ae) < 4.5, name
+
+
+@pytest.mark.parametrize("name", ["tanh", "sigmoid", "silu", "softplus", "exp", "sqrt"])
+def test_elementwise_affine_forms_hold_on_a_dense_grid(name):
+    # the affine form alone, on 1,500 intervals (short and long, across the inflections: 0 for tanh
+    # and sigmoid, +-2.3994 for SiLU) and 2,001 points of each, the ends included
+    exact = {"silu": nn.functional.silu, "softplus": nn.functional.softplus}.get(name, getattr(torch, name, None))
+    gen = torch.Generator().manual_seed(1)
+    centre = torch.cat(
+        [
+            torch.randn(500, generator=gen, dtype=torch.float64) * 4,
+            2.3993572805154676 * torch.sign(torch.randn(500, generator=gen, dtype=torch.float64))
+            + torch.randn(500, generator=gen, dtype=torch.float64) * 1e-3,
+            torch.randn(500, generator=gen, dtype=torch.float64) * 1e-3,
+        ]
+    )
+    half = torch.rand(1500, generator=gen, dtype=torch.float64) ** 3 * 3
+    lo, hi = (centre - half)[:, None], (centre + half)[:, None]
+    if name == "sqrt":
+        lo, hi = lo.abs().minimum(hi.abs()), lo.abs().maximum(hi.abs())
+    b = getattr(Bound.input(lo, hi)[:, 0], name)()
+    x = lo + torch.linspace(0, 1, 2001, dtype=torch.float64) * (hi - lo)
+    y = exact(x)
+    linear = b.a0[:, None] + b.ag[:, 0, None] * (x - (lo + hi) / 2)
+    tol = 1e-12 * (1 + y.abs())
+    assert bool(((y >= linear - b.ae[:, None] - tol) & (y <= linear + b.ae[:, None] + tol)).all())
+    assert bool(((y >= b.lo[:, None] - tol) & (y <= b.hi[:, None] + tol)).all())
+
+
+def test_curvature_regions_are_the_second_derivatives_sign():
+    # the chord form is sound only where f is convex (f'' >= 0) or concave (f'' <= 0) on the whole
+    # interval: the regions the bounds claim, checked against f'' by autograd on a dense grid
+    from torchrl_salved.certify.bounds import _inflection_at, _silu_curvature
+
+    x = torch.linspace(-12, 12, 240_001, dtype=torch.float64, requires_grad=True)
+    for f, curvature in ((nn.functional.silu, _silu_curvature), (torch.tanh, _inflection_at(0.0))):
+        (d1,) = torch.autograd.grad(f(x).sum(), x, create_graph=True)
+        (d2,) = torch.autograd.grad(d1.sum(), x)
+        sign = curvature(x.detach(), x.detach())
+        assert bool((d2[sign > 0] >= -1e-12).all()) and bool((d2[sign < 0] <= 1e-12).all())
+        assert 0.8 < float((sign != 0).double().mean()) <= 1.0  # the regions are not empty
+    sig = torch.sigmoid(x.detach())
+    d2 = sig * (1 - sig) * (1 - 2 * sig)
+    sign = _inflection_at(0.0)(x.detach(), x.detach())
+    assert bool((d2[sign > 0] >= 0).all()) and bool((d2[sign < 0] <= 0).all())
 
 
 def _composed(outer: nn.Module, inner: nn.Module):

@@ -23,16 +23,23 @@ Singh et al. 2018) is a third enclosure, intersected with the two others. A line
 it; a product ``a b`` keeps ``a0 b + b0 a`` and bounds the product of the two remainders; an
 elementwise ``f`` with ``f'`` in ``[d_lo, d_hi]`` over its input interval ``[l, u]`` is written
 ``f(x) = s x + h(x)`` with the slope ``s`` one of ``d_lo``, ``d_hi``, so that ``h`` is monotone and
-lies in ``[h(l), h(u)]`` (the smaller of the two ranges is kept). The mean-value form's error is the
-Jacobian's interval radius, which grows through every layer's absolute weights; the affine form's is
-each activation's distance from a line, carried through the layers as an interval. Measured on a
-trained SALVED run (``benchmarks/results/certified/tightness.md``): the decrease's bound is 6-26%
-narrower with it, and still 2-200 times the sampled range on boxes 0.1-0.4 wide.
+lies in ``[h(l), h(u)]``; or, where ``f`` is convex or concave on all of ``[l, u]`` (its second
+derivative's sign: SiLU between its inflections ``+-2.3994``, tanh and sigmoid on either side of 0,
+softplus and exp everywhere, sqrt concave), ``s`` the chord's slope: ``h`` is then convex (concave),
+largest (smallest) at an end, and the tangent at the centre bounds it on the other side. The
+smaller of the errors is kept; on a parabola ``k x^2 / 2`` the chord's is ``k w^2 / 16``, the end
+slope's ``k w^2 / 4``. The mean-value form's error is the Jacobian's interval radius, which grows
+through every layer's absolute weights; the affine form's is each activation's distance from a
+line, carried through the layers as an interval. Measured on a trained SALVED run
+(``benchmarks/results/certified/tightness_chord.md``): with the chord slope the decrease's bound is
+1.3-4.3 times the sampled range on boxes 0.1 wide and 2.4-33 times on boxes 0.4 wide (the end slopes
+alone: 1.9-15 and 7-190 times; ``tightness.md``, round ten).
 
 Assumptions (written beside every result that uses them): real arithmetic. Products and sums
 are computed in float64 and not rounded outward (relative error ~1e-15 per operation, far below
 the margins a certificate tests; :mod:`torchrl_salved.certify.exact` leaves a tolerance); the
-extremes of SiLU and its derivative sit at constants known to 1e-9, enclosed with a slack.
+extremes of SiLU and its derivative sit at constants known to 1e-9, enclosed with a slack, and
+the chord slope is used on SiLU only on intervals at least 1e-6 from its inflections.
 
 The affine form of a Bound built from the two others (``affine=None``) is the mean-value form
 itself: ``a0 = mid``, ``ag = jc``, ``ae = sum_j r_j jr_j``.
@@ -435,15 +442,46 @@ class Bound:
         return self._new(yc - yr, yc + yr, mid, jc, jr, affine=(a0, ag, ae))
 
     # elementwise functions ------------------------------------------------------------------
-    def _chain(self, lo, hi, mid, dlo, dhi, finite: bool | None = None, f=None, domain=None) -> Bound:
+    def _chain(
+        self, lo, hi, mid, dlo, dhi, finite: bool | None = None, f=None, domain=None, df=None, curvature=None
+    ) -> Bound:
         """``y = f(a)`` with ``f(a)`` in ``[lo, hi]`` and ``f'`` in ``[dlo, dhi]`` over the box
         (``f`` itself, elementwise, for the affine form: the module docstring; ``domain`` ``(l, u)``,
-        the interval of ``a`` those ranges hold on, default ``[a.lo, a.hi]``)."""
+        the interval of ``a`` those ranges hold on, default ``[a.lo, a.hi]``; ``df`` ``f'`` and
+        ``curvature`` ``(l, u) -> +1 / -1 / 0`` where ``f`` is convex / concave / neither on ``[l, u]``,
+        for the chord slope of :meth:`_chord_chain`)."""
         jc, jr = _scale_jacobian(dlo, dhi, self.jc, self.jr)
         affine = None
         if f is not None and _AFFINE[0]:
-            affine = self._affine_chain(f, dlo, dhi, lo, hi, *(domain or (self.lo, self.hi)))
+            a_lo, a_hi = domain or (self.lo, self.hi)
+            affine = self._affine_chain(f, dlo, dhi, lo, hi, a_lo, a_hi)
+            if df is not None and curvature is not None:
+                affine = _smaller_error(affine, self._chord_chain(f, df, curvature(a_lo, a_hi), a_lo, a_hi))
         return self._new(lo, hi, mid, jc, jr, finite, affine)
+
+    def _chord_chain(self, f, df, sign, a_lo, a_hi):
+        """``f(a) = m a + h(a)`` with ``m`` the chord's slope, where ``f`` is convex (``sign`` +1) or
+        concave (-1) on ``[a_lo, a_hi]``. For any ``m``, ``h`` is then convex (concave): its largest
+        (smallest) value is at an end, and the tangent of ``f`` at the centre ``c`` bounds it on the
+        other side, ``h(a) >= h(c) - |f'(c) - m| w / 2`` (``<=`` and ``+`` when concave), ``w = a_hi -
+        a_lo``. For ``f = k a^2 / 2`` the error is ``k w^2 / 16``, a quarter of the end slope's
+        (:meth:`_affine_chain`). Elements of ``sign`` 0, or not finite, get an infinite error."""
+        w = a_hi - a_lo
+        f_lo, f_hi = f(a_lo), f(a_hi)
+        slope = torch.where(w > 0, (f_hi - f_lo) / torch.where(w > 0, w, torch.ones_like(w)), df(a_lo))
+        c = (a_lo + a_hi) / 2
+        ends = torch.stack([f_lo - slope * a_lo, f_hi - slope * a_hi])
+        tangent = f(c) - slope * c
+        reach = (df(c) - slope).abs() * w / 2
+        convex = sign > 0
+        top = torch.where(convex, ends.amax(0), tangent + reach)
+        bottom = torch.where(convex, tangent - reach, ends.amin(0))
+        err = ((top - bottom) / 2).clamp_min(0)
+        bad = (sign == 0) | ~torch.isfinite(err) | ~torch.isfinite(slope) | ~torch.isfinite(top + bottom)
+        err = torch.where(bad, torch.full_like(err, math.inf), err)
+        slope = torch.where(bad, torch.zeros_like(slope), slope)
+        h_mid = torch.where(bad, torch.zeros_like(err), (top + bottom) / 2)
+        return slope * self.a0 + h_mid, slope.unsqueeze(1) * self.ag, slope.abs() * self.ae + err
 
     def _affine_chain(self, f, dlo, dhi, lo, hi, a_lo, a_hi):
         """``f(a) = s a + h(a)``: with ``s = d_lo`` ``h`` is non-decreasing on ``[a_lo, a_hi]``,
@@ -467,21 +505,25 @@ class Bound:
         ae = torch.where(const, (hi - lo) / 2, slope.abs() * self.ae + err)
         return a0, slope.unsqueeze(1) * self.ag, ae
 
-    def _monotone(self, f, df_range) -> Bound:
+    def _monotone(self, f, df_range, df=None, curvature=None) -> Bound:
         dlo, dhi = df_range(self.lo, self.hi)
-        return self._chain(f(self.lo), f(self.hi), f(self.mid), dlo, dhi, f=f)
+        return self._chain(f(self.lo), f(self.hi), f(self.mid), dlo, dhi, f=f, df=df, curvature=curvature)
 
     def tanh(self) -> Bound:
-        return self._monotone(torch.tanh, _bell_range(lambda x: 1 - torch.tanh(x).pow(2)))
+        df = lambda x: 1 - torch.tanh(x).pow(2)  # noqa: E731
+        return self._monotone(torch.tanh, _bell_range(df), df, _inflection_at(0.0))
 
     def sigmoid(self) -> Bound:
-        return self._monotone(torch.sigmoid, _bell_range(lambda x: torch.sigmoid(x) * (1 - torch.sigmoid(x))))
+        df = lambda x: torch.sigmoid(x) * (1 - torch.sigmoid(x))  # noqa: E731
+        return self._monotone(torch.sigmoid, _bell_range(df), df, _inflection_at(0.0))
 
     def softplus(self) -> Bound:
-        return self._monotone(nn.functional.softplus, lambda lo, hi: (torch.sigmoid(lo), torch.sigmoid(hi)))
+        return self._monotone(
+            nn.functional.softplus, lambda lo, hi: (torch.sigmoid(lo), torch.sigmoid(hi)), torch.sigmoid, _convex
+        )
 
     def exp(self) -> Bound:
-        return self._monotone(torch.exp, lambda lo, hi: (torch.exp(lo), torch.exp(hi)))
+        return self._monotone(torch.exp, lambda lo, hi: (torch.exp(lo), torch.exp(hi)), torch.exp, _convex)
 
     def relu(self) -> Bound:
         return self.clamp(0.0, math.inf)
@@ -503,15 +545,12 @@ class Bound:
         )
         hi = torch.maximum(f(self.lo), f(self.hi))
 
-        def d(x):
-            s = torch.sigmoid(x)
-            return s * (1 + x * (1 - s))
-
-        pts = [d(self.lo), d(self.hi)]
+        pts = [_silu_derivative(self.lo), _silu_derivative(self.hi)]
         for crit in (-_SILU_D_X, _SILU_D_X):
-            pts.append(d(torch.minimum(torch.maximum(torch.full_like(self.lo, crit), self.lo), self.hi)))
+            pts.append(_silu_derivative(torch.minimum(torch.maximum(torch.full_like(self.lo, crit), self.lo), self.hi)))
         ds = torch.stack(pts)
-        return self._chain(lo, hi, f(self.mid), ds.amin(0) - _SLACK, ds.amax(0) + _SLACK, f=f)
+        dlo, dhi = ds.amin(0) - _SLACK, ds.amax(0) + _SLACK
+        return self._chain(lo, hi, f(self.mid), dlo, dhi, f=f, df=_silu_derivative, curvature=_silu_curvature)
 
     def cos(self) -> Bound:
         return self._trig(0.0)
@@ -534,10 +573,59 @@ class Bound:
         dhi = 0.5 / torch.sqrt(lo)
         finite = self.finite and bool((lo > 0).all())
         mid = torch.sqrt(self.mid.clamp_min(0))
-        return self._chain(torch.sqrt(lo), torch.sqrt(hi), mid, dlo, dhi, finite, torch.sqrt, (lo, hi))
+        return self._chain(
+            torch.sqrt(lo), torch.sqrt(hi), mid, dlo, dhi, finite, torch.sqrt, (lo, hi), _sqrt_derivative, _concave
+        )
 
     def width(self) -> torch.Tensor:
         return self.hi - self.lo
+
+
+def _smaller_error(first, second):
+    """Per element, the affine form ``(a0, ag, ae)`` of the two with the smaller error ``ae``."""
+    take = second[2] < first[2]
+    return (
+        torch.where(take, second[0], first[0]),
+        torch.where(take.unsqueeze(1), second[1], first[1]),
+        torch.where(take, second[2], first[2]),
+    )
+
+
+def _convex(lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
+    """Convex on every interval (softplus, exp)."""
+    return torch.ones_like(lo)
+
+
+def _concave(lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
+    """Concave on every interval of its domain (sqrt on ``[0, inf)``)."""
+    return -torch.ones_like(lo)
+
+
+def _inflection_at(x0: float):
+    """Convex below ``x0``, concave above (tanh and sigmoid, ``x0 = 0``): ``(l, u) -> +1 / -1 / 0``."""
+
+    def curvature(lo, hi):
+        return (hi <= x0).to(lo) - (lo >= x0).to(lo)
+
+    return curvature
+
+
+def _silu_derivative(x: torch.Tensor) -> torch.Tensor:
+    s = torch.sigmoid(x)
+    return s * (1 + x * (1 - s))
+
+
+def _silu_curvature(lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
+    """SiLU is convex between its inflections ``+-2.3994`` (the extremes of its derivative) and concave
+    outside them; intervals within ``1e-6`` of an inflection get 0 (the constant is known to 1e-12)."""
+    gap = 1e-6
+    convex = (lo >= -_SILU_D_X + gap) & (hi <= _SILU_D_X - gap)
+    concave = (hi <= -_SILU_D_X - gap) | (lo >= _SILU_D_X + gap)
+    return convex.to(lo) - concave.to(lo)
+
+
+def _sqrt_derivative(x: torch.Tensor) -> torch.Tensor:
+    return 0.5 / torch.sqrt(x)
 
 
 def _members(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
