@@ -5,6 +5,7 @@ import copy
 import pytest
 import torch
 
+from torchrl_salved.certify.bounds import Bound
 from torchrl_salved.certify.exact import closed_loop_bounds, verify_level
 from torchrl_salved.certify.model_system import model_system
 from torchrl_salved.certify.systems import pendulum_system, pointbot_system
@@ -54,6 +55,30 @@ def test_model_successor_bounds_hold_on_random_points(mode, beta):
     assert x_next.shape == (n, nxt.shape[2], 4)
     lo_b, hi_b = x_next.lo[:, None], x_next.hi[:, None]
     assert not bool(((nxt < lo_b - 1e-9) | (nxt > hi_b + 1e-9)).any())
+
+
+@pytest.mark.parametrize(("mode", "beta"), [("members", 0.0), ("mean", 0.0), ("mean", 2.0)])
+def test_model_system_simulates_the_model_not_the_task(mode, beta):
+    # the point step is the bounds' step at a point (a box of width 0), not the base's true dynamics;
+    # with three members there is no single successor, so none is offered
+    ensemble, _, policy = _loop(2)
+    base = pointbot_system(1, -torch.tensor([30.0, 10, 4, 4]), torch.tensor([5.0, 10, 4, 4]), disturbance=0.0)
+    system = model_system(base, ensemble, -torch.ones(2), torch.ones(2), mode=mode, beta=beta)
+    if mode == "members":
+        assert system.step_points is None
+        one = copy.deepcopy(ensemble)
+        one.num_members = 1
+        assert model_system(base, one, -torch.ones(2), torch.ones(2)).step_points is not None
+        return
+    gen = torch.Generator().manual_seed(0)
+    x = base.low + torch.rand(64, 4, generator=gen, dtype=torch.float64) * (base.high - base.low)
+    u = torch.randn(64, 2, generator=gen, dtype=torch.float64) * 2  # beyond the action box: clipped
+    xi = torch.rand(64, 4, generator=gen, dtype=torch.float64) * 2 - 1
+    z = torch.cat([x, u, xi], 1)
+    z = Bound.input(z, z)  # boxes of width 0: the bounds' step at the points
+    bound = system.step(z[:, :4], z[:, 4:6], z[:, 6:] if beta > 0 else None)[:, 0]
+    assert torch.allclose(system.step_points(x, u, xi * (beta > 0)), bound.mid, atol=1e-10)
+    assert not torch.allclose(system.step_points(x, u, xi * 0), base.step_points(x, u, xi * 0))
 
 
 def test_every_member_must_decrease():

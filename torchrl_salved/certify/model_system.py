@@ -50,7 +50,9 @@ def model_system(
             the disturbance coordinates (``[-1, 1]^D``). Default 0 (the means only).
 
     Returns:
-        System with ``K = E`` successors per state (``members``) or one (``mean``).
+        System with ``K = E`` successors per state (``members``) or one (``mean``); its ``step_points``
+        is the model's step on points where there is one successor, and None otherwise (the base's
+        true step is never kept).
 
     Raises:
         ValueError: for a system whose coordinates are not the observations, or bad options.
@@ -88,6 +90,13 @@ def model_system(
             nxt = nxt + (log_var * 0.5).exp() * xi.unsqueeze(1) * beta
         return nxt
 
+    def step_points(x: torch.Tensor, u: torch.Tensor, xi: torch.Tensor) -> torch.Tensor:
+        """``step`` on points (one successor: ``mean`` mode, or a one-member ensemble), differentiable."""
+        mean, log_var = model.predict(x, torch.maximum(torch.minimum(u, high.to(u)), low.to(u)))  # [E, *M, D]
+        if mode == "mean":
+            return x + mean.mean(0) + mean.std(0, correction=0) * xi * beta
+        return x + mean[0] + (log_var[0] * 0.5).exp() * xi * beta
+
     disturbance = torch.full((d,), 1.0 if beta > 0 else 0.0, dtype=torch.float64)
     what = (
         f"every member's mean prediction within {beta:g} of its std"
@@ -100,6 +109,9 @@ def model_system(
         step=step,
         disturbance=disturbance,
         linear=None,  # the model is not the true linear dynamics
+        # the searches that simulate points (falsifier, counterexamples, goal hold) follow the model, never the
+        # task's true step; with several members there is no single successor to simulate
+        step_points=step_points if mode == "mean" or num == 1 else None,
         assumptions=(f"the learned dynamics ensemble: {what}; a statement about the model, not the task",),
     )
 
