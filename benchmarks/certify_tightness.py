@@ -6,11 +6,13 @@ nominal start (at ``--steps``) are bounded three ways: ``V`` over the box, each 
 and the decrease ``g = V(x+) - V(x)`` over the box and every ``|w_i| <= --disturbance``
 (:func:`~torchrl_salved.certify.exact.closed_loop_bounds`). Each bound's width is divided by the range
 of 4,096 uniform points and the box's corners (all ``2^8`` corners of ``(x, w)`` for ``g``): 1 is
-exact, and the sampled range is a lower bound of the true one. Both enclosures are measured: the
-interval and mean-value forms alone (``affine_forms(False)``) and with the affine form
-(:mod:`~torchrl_salved.certify.bounds`). Also the first-order part ``2 sum_j r_j |J_j|`` of ``g``
-over the sampled range: what any first-order bound must pay; and the seconds of one bound pass over
-2,048 boxes with and without the affine form. Writes ``--out`` (markdown) and the JSON beside it.
+exact, and the sampled range is a lower bound of the true one. Three enclosures are measured: the
+interval and mean-value forms alone (``affine_forms(False)``), with the affine form summing each
+network's activation errors layer by layer (``error_symbols(False)``), and with those errors kept as
+symbols to each network's output (the default; :mod:`~torchrl_salved.certify.bounds`). Also the
+first-order part ``2 sum_j r_j |J_j|`` of ``g`` over the sampled range: what any first-order bound
+must pay; and the seconds of one bound pass over 2,048 boxes for each. Writes ``--out`` (markdown) and
+the JSON beside it.
 
     python benchmarks/certify_tightness.py CELL --out benchmarks/results/certified/tightness.md
 """
@@ -18,6 +20,7 @@ over the sampled range: what any first-order bound must pay; and the seconds of 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import time
 from dataclasses import replace
@@ -26,11 +29,20 @@ from pathlib import Path
 import torch
 from certify_exact import _machine, records_folder, run_head, run_setup  # beside this script
 
-from torchrl_salved.certify.bounds import Bound, affine_forms, bound_policy, bound_value
+from torchrl_salved.certify.bounds import Bound, affine_forms, bound_policy, bound_value, error_symbols
 from torchrl_salved.certify.exact import closed_loop_bounds
 from torchrl_salved.certify.exact_run import float64_copy
 
 POINTS = 4096
+VARIANTS = {"mean-value": (False, False), "affine": (True, False), "symbols": (True, True)}
+"""Each enclosure measured: ``(affine_forms, error_symbols)``."""
+
+
+@contextlib.contextmanager
+def variant(name: str):
+    affine, symbols = VARIANTS[name]
+    with affine_forms(affine), error_symbols(symbols):
+        yield
 
 
 def nominal_states(system, policy, start: torch.Tensor, steps: list[int]) -> torch.Tensor:
@@ -67,8 +79,8 @@ def measure(system, value, policy, x: torch.Tensor, r: float, w_bar: float, gen)
     for i in range(a.shape[1]):
         sampled[f"u{i}"] = float(a[:, i].max() - a[:, i].min())
     row = {"sampled": sampled}
-    for name, enabled in (("mean-value", False), ("affine", True)):
-        with affine_forms(enabled):
+    for name in VARIANTS:
+        with variant(name):
             box = Bound.input(lo[None], hi[None])
             vb = bound_value(value, system.observe(box))
             ub = bound_policy(policy, system.observe(box))
@@ -80,20 +92,20 @@ def measure(system, value, policy, x: torch.Tensor, r: float, w_bar: float, gen)
         for i in range(ub.shape[1]):
             widths[f"u{i}"] = float(ub.hi[0, i] - ub.lo[0, i])
         row[name] = {k: widths[k] / max(sampled[k], 1e-12) for k in widths}
-        if enabled:
+        if name == "symbols":
             row["g first-order"] = float(2 * (gb.rad[0] * gb.jc[0].abs()).sum()) / max(sampled["g"], 1e-12)
     return row
 
 
-def bound_seconds(system, value, policy, states: torch.Tensor, r: float, w_bar: float, enabled: bool) -> float:
+def bound_seconds(system, value, policy, states: torch.Tensor, r: float, w_bar: float, name: str) -> float:
     """Seconds of one :func:`closed_loop_bounds` pass over 2,048 boxes of half width ``r`` around
-    ``states`` (cycled), the best of three, with or without the affine form."""
+    ``states`` (cycled), the best of three, in the enclosure ``name`` (:data:`VARIANTS`)."""
     d = system.dim
     centre = states[torch.arange(2048) % states.shape[0]]
     zw = torch.full((2048, d), w_bar, dtype=torch.float64)
     lo, hi = torch.cat([centre - r, -zw], 1), torch.cat([centre + r, zw], 1)
     best = float("inf")
-    with affine_forms(enabled):
+    with variant(name):
         for _ in range(3):
             begin = time.perf_counter()
             closed_loop_bounds(system, value, policy, lo, hi)
@@ -123,11 +135,8 @@ def main() -> None:
         for r in args.radii:
             row = measure(system, value64, policy64, x, r, args.disturbance, gen)
             rows.append({"step": t, "state": x.tolist(), "radius": r, **row})
-            print(t, r, {k: {q: round(v, 2) for q, v in row[k].items()} for k in ("mean-value", "affine")}, flush=True)
-    seconds = {
-        name: bound_seconds(system, value64, policy64, states, 0.2, args.disturbance, enabled)
-        for name, enabled in (("mean-value", False), ("affine", True))
-    }
+            print(t, r, {k: {q: round(v, 2) for q, v in row[k].items()} for k in VARIANTS}, flush=True)
+    seconds = {name: bound_seconds(system, value64, policy64, states, 0.2, args.disturbance, name) for name in VARIANTS}
     head = run_head(Path(args.cache), args.cell, models, source)
     out = Path(args.out)
     _, commit = records_folder(out.parent, ".")  # the folder made, and the commit
@@ -144,23 +153,24 @@ def main() -> None:
         f"{head['method']} seed {head['seed']}, the witness's undisturbed trajectory from the nominal start, "
         f"boxes of half width `r` around its states (all four coordinates), `g = V(x+) - V(x)` under every "
         f"`|w_i| <= {args.disturbance:g}`. Each cell: the bound's width over the sampled range (1 is exact), "
-        "the interval and mean-value forms alone / with the affine form; the last column is the first-order "
-        "part of `g` (what any first-order bound pays).",
+        "the interval and mean-value forms alone / with the affine form, activation errors summed layer by layer / "
+        "kept as symbols to each network's output (the default); the last column is the first-order part of `g` "
+        "(what any first-order bound pays).",
         "",
         f"| step | state | `r` | `V` | {' | '.join(f'`{a}`' for a in actions)} | `g` | `g`, first-order part |",
         "|---|---|---|---|" + "---|" * len(actions) + "---|---|",
     ]
     for row in rows:
-        cells = [f"{row['mean-value'][k]:.2f} / {row['affine'][k]:.2f}" for k in ("V", *actions, "g")]
+        cells = [" / ".join(f"{row[name][k]:.2f}" for name in VARIANTS) for k in ("V", *actions, "g")]
         state = ", ".join(f"{v:.1f}" for v in row["state"])
         lines.append(
             f"| {row['step']} | ({state}) | {row['radius']:g} | {' | '.join(cells)} | {row['g first-order']:.2f} |"
         )
     lines += [
         "",
-        f"One bound pass of the decrease over 2,048 boxes (`r` = 0.2, the states above): "
-        f"{seconds['mean-value']:.2f} s without the affine form, {seconds['affine']:.2f} s with it "
-        f"({seconds['affine'] / seconds['mean-value']:.2f} times; best of three).",
+        "One bound pass of the decrease over 2,048 boxes (`r` = 0.2, the states above), best of three: "
+        + ", ".join(f"{name} {seconds[name]:.2f} s" for name in VARIANTS)
+        + ".",
         "",
         f"Commit {commit}. Machine: {record['machine']}; {record['seconds']:.0f} s.",
     ]

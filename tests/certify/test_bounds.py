@@ -14,6 +14,7 @@ from torch import nn
 from torchrl_salved.certify.bounds import Bound, affine_forms, bound_module, bound_policy, bound_value
 from torchrl_salved.certify.closed_loop import LinearFeedback
 from torchrl_salved.models import EnsembleValue, LyapunovValue, WitnessPolicy
+from torchrl_salved.models.layers import EnsembleMLP
 
 BOXES, POINTS = 200, 5000  # 10^6 points
 
@@ -200,6 +201,39 @@ def test_curvature_regions_are_the_second_derivatives_sign():
     d2 = sig * (1 - sig) * (1 - 2 * sig)
     sign = _inflection_at(0.0)(x.detach(), x.detach())
     assert bool((d2[sign > 0] >= 0).all()) and bool((d2[sign < 0] <= 0).all())
+
+
+def test_error_symbols_cancel_through_two_layers():
+    # tanh(x) - tanh(x) through a chain: tanh's linearisation error is one symbol, which [1, 1] then
+    # [1, -1] cancel exactly; summed layer by layer it would count twice (2 err)
+    net = nn.Sequential(nn.Linear(1, 1), nn.Tanh(), nn.Linear(1, 2), nn.Identity(), nn.Linear(2, 1)).double()
+    with torch.no_grad():
+        for layer, w in zip((net[0], net[2], net[4]), ([[1.0]], [[1.0], [1.0]], [[1.0, -1.0]])):
+            layer.weight.copy_(torch.tensor(w))
+            layer.bias.zero_()
+    x = Bound.input(torch.tensor([[-0.5]], dtype=torch.float64), torch.tensor([[1.5]], dtype=torch.float64))
+    y = bound_module(net, x)
+    assert float(y.ae.abs().max()) < 1e-12 and float((y.hi - y.lo).max()) < 1e-12
+    summed = bound_module(net[4], bound_module(net[2], bound_module(net[1], bound_module(net[0], x))))
+    tanh_err = float(bound_module(net[1], bound_module(net[0], x)).ae)
+    assert tanh_err > 0.05 and abs(float(summed.ae) - 2 * tanh_err) < 1e-12
+
+
+def test_error_symbols_in_row_chunks_are_the_same_bound(monkeypatch):
+    # an ensemble of 3 members, 40 boxes: taken 7 rows at a time (a small symbol budget) or at once
+    import torchrl_salved.certify.bounds as bounds
+
+    torch.manual_seed(0)
+    mlp = EnsembleMLP(3, 2, num_members=3, hidden=8, depth=3, activation=nn.SiLU).double()
+    lo, hi, _ = _boxes(3, 2.0, 0.5, 3, 1)
+    whole = bound_module(mlp, Bound.input(lo[:40], hi[:40]))
+    monkeypatch.setattr(bounds, "_SYMBOL_ELEMENTS", 7 * 3 * 8 * 8 * 3)
+    chunked = bound_module(mlp, Bound.input(lo[:40], hi[:40]))
+    for key in ("lo", "hi", "a0", "ag", "ae", "jc", "jr"):
+        assert torch.allclose(getattr(whole, key), getattr(chunked, key), rtol=0, atol=1e-12), key
+    with affine_forms(False):
+        plain = bound_module(mlp, Bound.input(lo[:40], hi[:40]))
+    assert bool((whole.hi - whole.lo <= plain.hi - plain.lo + 1e-12).all())
 
 
 def _composed(outer: nn.Module, inner: nn.Module):

@@ -2,7 +2,7 @@
 exact one (every state of a level set, on the true dynamics, under a witness policy)."""
 
 from torchrl_salved.certify.bound import sampled_bound, verified_level
-from torchrl_salved.certify.bounds import Bound, affine_forms, bound_module, bound_policy, bound_value
+from torchrl_salved.certify.bounds import Bound, affine_forms, bound_module, bound_policy, bound_value, error_symbols
 from torchrl_salved.certify.certificate import certificate_from_step, certify, certify_values
 from torchrl_salved.certify.certified import Certified, load_certified
 from torchrl_salved.certify.certified_training import CertifiedRegion, certified_region, fit_certified
@@ -48,6 +48,7 @@ __all__ = [
     "RunCertificate",
     "RunModels",
     "affine_forms",
+    "error_symbols",
     "bound_module",
     "bound_policy",
     "bound_value",

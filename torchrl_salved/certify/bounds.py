@@ -30,7 +30,9 @@ largest (smallest) at an end, and the tangent at the centre bounds it on the oth
 smaller of the errors is kept; on a parabola ``k x^2 / 2`` the chord's is ``k w^2 / 16``, the end
 slope's ``k w^2 / 4``. The mean-value form's error is the Jacobian's interval radius, which grows
 through every layer's absolute weights; the affine form's is each activation's distance from a
-line, carried through the layers as an interval. Measured on a trained SALVED run
+line. Within a network (a sequence of linear layers and activations, an ``EnsembleMLP``) each
+activation's error is a symbol of its own to the network's output, so that later layers combine
+the errors with their signs (DeepZ); elsewhere it is carried as an interval. Measured on a trained SALVED run
 (``benchmarks/results/certified/tightness_chord.md``): with the chord slope the decrease's bound is
 1.3-4.3 times the sampled range on boxes 0.1 wide and 2.4-33 times on boxes 0.4 wide (the end slopes
 alone: 1.9-15 and 7-190 times; ``tightness.md``, round ten).
@@ -64,7 +66,16 @@ from torchrl_salved.models.layers import EnsembleMLP, Standardizer
 from torchrl_salved.models.lyapunov import LyapunovValue
 from torchrl_salved.models.witness import WitnessPolicy
 
-__all__ = ["Bound", "affine_forms", "bound_module", "bound_policy", "bound_value", "float64_copy", "interval_product"]
+__all__ = [
+    "Bound",
+    "affine_forms",
+    "bound_module",
+    "error_symbols",
+    "bound_policy",
+    "bound_value",
+    "float64_copy",
+    "interval_product",
+]
 
 _SILU_MIN_X = -1.2784645427610738
 """Argmin of SiLU (``1 + x (1 - sigmoid(x)) = -x sigmoid(x) ...`` root), to 1e-12."""
@@ -98,6 +109,35 @@ def affine_forms(enabled: bool):
         yield
     finally:
         _AFFINE[0] = before
+
+
+_SYMBOLS = [True]
+"""Whether a network's activation errors are kept as symbols to its output (see :func:`error_symbols`)."""
+
+
+@contextlib.contextmanager
+def error_symbols(enabled: bool):
+    """Within the block, a network's activation errors are kept as symbols of their own to its output
+    (``True``, the default outside: :func:`_bound_layers`) or summed layer by layer (``False``: fewer
+    products, looser; every bound stays sound either way).
+
+    Examples:
+        >>> net = nn.Sequential(nn.Linear(1, 1), nn.Tanh(), nn.Linear(1, 2), nn.Linear(2, 1)).double()
+        >>> with torch.no_grad():
+        ...     _ = net[0].weight.fill_(1.0), net[2].weight.fill_(1.0), net[3].weight.copy_(torch.tensor([[1.0, -1.0]]))
+        ...     _ = [layer.bias.zero_() for layer in (net[0], net[2], net[3])]
+        >>> x = Bound.input(torch.tensor([[-0.5]]), torch.tensor([[1.5]]))  # the net is tanh(x) - tanh(x)
+        >>> with error_symbols(False):
+        ...     summed = bound_module(net, x)
+        >>> float(bound_module(net, x).ae), round(float(summed.ae), 4)
+        (0.0, 0.6327)
+    """
+    before = _SYMBOLS[0]
+    _SYMBOLS[0] = bool(enabled)
+    try:
+        yield
+    finally:
+        _SYMBOLS[0] = before
 
 
 def float64_copy(module: nn.Module) -> nn.Module:
@@ -451,13 +491,24 @@ class Bound:
         ``curvature`` ``(l, u) -> +1 / -1 / 0`` where ``f`` is convex / concave / neither on ``[l, u]``,
         for the chord slope of :meth:`_chord_chain`)."""
         jc, jr = _scale_jacobian(dlo, dhi, self.jc, self.jr)
-        affine = None
+        affine = pieces = None
         if f is not None and _AFFINE[0]:
             a_lo, a_hi = domain or (self.lo, self.hi)
-            affine = self._affine_chain(f, dlo, dhi, lo, hi, a_lo, a_hi)
+            pieces = self._affine_chain(f, dlo, dhi, lo, hi, a_lo, a_hi)
             if df is not None and curvature is not None:
-                affine = _smaller_error(affine, self._chord_chain(f, df, curvature(a_lo, a_hi), a_lo, a_hi))
-        return self._new(lo, hi, mid, jc, jr, finite, affine)
+                pieces = self._smaller_error(pieces, self._chord_chain(f, df, curvature(a_lo, a_hi), a_lo, a_hi))
+            slope, offset, err = pieces
+            affine = (slope * self.a0 + offset, slope.unsqueeze(1) * self.ag, slope.abs() * self.ae + err)
+        out = self._new(lo, hi, mid, jc, jr, finite, affine)
+        out.pieces = pieces  # f(a) in slope a + offset +- err on a's interval (the symbolic layers read it)
+        return out
+
+    @staticmethod
+    def _smaller_error(first, second):
+        """Per element, the pieces ``(slope, offset, err)`` of the linearisation with the smaller error
+        (the slope's part stays linear, and can cancel in the layers after; the error cannot)."""
+        take = second[2] < first[2]
+        return tuple(torch.where(take, b, a) for a, b in zip(first, second))
 
     def _chord_chain(self, f, df, sign, a_lo, a_hi):
         """``f(a) = m a + h(a)`` with ``m`` the chord's slope, where ``f`` is convex (``sign`` +1) or
@@ -465,7 +516,8 @@ class Bound:
         (smallest) value is at an end, and the tangent of ``f`` at the centre ``c`` bounds it on the
         other side, ``h(a) >= h(c) - |f'(c) - m| w / 2`` (``<=`` and ``+`` when concave), ``w = a_hi -
         a_lo``. For ``f = k a^2 / 2`` the error is ``k w^2 / 16``, a quarter of the end slope's
-        (:meth:`_affine_chain`). Elements of ``sign`` 0, or not finite, get an infinite error."""
+        (:meth:`_affine_chain`). Returns ``(slope, offset, err)``, ``f(a) in slope a + offset +- err``;
+        elements of ``sign`` 0, or not finite, get an infinite error."""
         w = a_hi - a_lo
         f_lo, f_hi = f(a_lo), f(a_hi)
         slope = torch.where(w > 0, (f_hi - f_lo) / torch.where(w > 0, w, torch.ones_like(w)), df(a_lo))
@@ -481,13 +533,13 @@ class Bound:
         err = torch.where(bad, torch.full_like(err, math.inf), err)
         slope = torch.where(bad, torch.zeros_like(slope), slope)
         h_mid = torch.where(bad, torch.zeros_like(err), (top + bottom) / 2)
-        return slope * self.a0 + h_mid, slope.unsqueeze(1) * self.ag, slope.abs() * self.ae + err
+        return slope, h_mid, err
 
     def _affine_chain(self, f, dlo, dhi, lo, hi, a_lo, a_hi):
         """``f(a) = s a + h(a)``: with ``s = d_lo`` ``h`` is non-decreasing on ``[a_lo, a_hi]``,
         with ``s = d_hi`` non-increasing, so ``h`` lies between its values at the ends; the
         slope with the smaller range of ``h`` is kept. Where neither slope is finite: ``f``'s
-        interval ``[lo, hi]`` as a constant."""
+        interval ``[lo, hi]`` as a constant. Returns ``(slope, offset, err)``, as :meth:`_chord_chain`."""
         f_lo, f_hi = f(a_lo), f(a_hi)
         h_up = (f_hi - dlo * a_hi - (f_lo - dlo * a_lo)) / 2  # s = d_lo: h(u) - h(l) >= 0, halved
         h_down = (f_lo - dhi * a_lo - (f_hi - dhi * a_hi)) / 2  # s = d_hi
@@ -501,9 +553,7 @@ class Bound:
         err = torch.minimum(h_up, h_down)
         const = ~torch.isfinite(err) | ~torch.isfinite(h_mid)  # f's interval as a constant
         slope = torch.where(const, torch.zeros_like(slope), slope)
-        a0 = torch.where(const, (lo + hi) / 2, slope * self.a0 + h_mid)
-        ae = torch.where(const, (hi - lo) / 2, slope.abs() * self.ae + err)
-        return a0, slope.unsqueeze(1) * self.ag, ae
+        return slope, torch.where(const, (lo + hi) / 2, h_mid), torch.where(const, (hi - lo) / 2, err)
 
     def _monotone(self, f, df_range, df=None, curvature=None) -> Bound:
         dlo, dhi = df_range(self.lo, self.hi)
@@ -581,16 +631,6 @@ class Bound:
         return self.hi - self.lo
 
 
-def _smaller_error(first, second):
-    """Per element, the affine form ``(a0, ag, ae)`` of the two with the smaller error ``ae``."""
-    take = second[2] < first[2]
-    return (
-        torch.where(take, second[0], first[0]),
-        torch.where(take.unsqueeze(1), second[1], first[1]),
-        torch.where(take, second[2], first[2]),
-    )
-
-
 def _convex(lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
     """Convex on every interval (softplus, exp)."""
     return torch.ones_like(lo)
@@ -632,6 +672,8 @@ def _members(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
     """``x [..., E, I] @ w [E, I, O] -> [..., E, O]``: each member's product, as one batched product."""
     lead = x.shape[:-2]
     e, i = x.shape[-2], x.shape[-1]
+    if e == 1:  # one member: a plain product, no copies
+        return (x.squeeze(-2) @ w[0]).unsqueeze(-2)
     flat = x.reshape(-1, e, i).transpose(0, 1)  # [E, M, I]
     out = torch.bmm(flat, w)  # [E, M, O]
     return out.transpose(0, 1).reshape(*lead, e, w.shape[-1])
@@ -670,14 +712,116 @@ _ACTIVATIONS = {
 }
 
 
+_SYMBOL_ELEMENTS = 2**25
+"""The most elements of a chain's error symbols ``[rows, symbols, *S]`` held at once (rows are taken
+in chunks above it: 256 MiB of float64)."""
+
+
+def _bound_layers(x: Bound, layers: list) -> Bound:
+    """``x`` through a chain of ``("linear", weight, bias)`` and ``("act", fn)`` steps (``fn`` a
+    :class:`Bound` method), keeping each activation's linearisation error as a symbol of its own
+    until the chain's end (DeepZ, Singh et al. 2018), where they are summed into the output's error.
+
+    Between two activations the errors pass a linear layer with their signs, ``sum_k |sum_j e_j W_jk
+    W'_kl|`` instead of ``sum_j e_j sum_k |W_jk| |W'_kl|``; through one layer the two are equal, so
+    an activation with fewer than two linear layers after it has its errors summed at once. The chain's affine
+    form is ``a0 + ag (z - c) + S eps +- ae`` with ``eps in [-1, 1]^k``; its error ``sum |S| + ae``
+    replaces the one summed layer by layer where smaller (both enclose the same values; an element
+    whose form is not finite keeps the summed one)."""
+    if not (_SYMBOLS[0] and _AFFINE[0]):
+        for step in layers:
+            x = x.linear(step[1], step[2]) if step[0] == "linear" else step[1](x)
+        return x
+    linears = [i for i, step in enumerate(layers) if step[0] == "linear"]
+    kept = [layers[i][1].shape[-2] for i in linears[:-2]]  # the widths whose errors become symbols
+    width = max(layers[i][1].shape[-2] for i in linears)
+    per_row = sum(kept) * width * max(1, math.prod(x.mid.shape[1:-1]))
+    chunk = max(1, _SYMBOL_ELEMENTS // max(per_row, 1))
+    if x.mid.shape[0] > chunk:
+        rows = x.mid.shape[0]
+        return _cat_rows([_bound_layers(x[i : i + chunk], layers) for i in range(0, rows, chunk)])
+    linears_after = [sum(step[0] == "linear" for step in layers[i + 1 :]) for i in range(len(layers))]
+    blocks, fresh, ae_ns = [], None, x.ae  # symbol blocks [N, k_i, *P, O]; new ones on the diagonal [N, *P, O]
+    for index, step in enumerate(layers):
+        if step[0] == "linear":
+            _, weight, bias = step
+            collapsed = x.linear(weight, bias)
+            w = weight.to(x.mid)
+            wt = w.T if w.ndim == 2 else w.transpose(1, 2)  # [I, O] or [E, I, O]
+            ae_ns = ae_ns @ wt.abs() if w.ndim == 2 else _members(ae_ns, wt.abs())
+            blocks = [b @ wt if w.ndim == 2 else _members(b, wt) for b in blocks]
+            if fresh is not None:  # diag(err) W = err_j W_j, without the product
+                wb = wt if w.ndim == 2 else wt.transpose(0, 1)  # [I, O] or [I, E, O]
+                shape = (wb.shape[0], *([1] * (fresh.ndim - 2 - (w.ndim - 2))), *wb.shape[1:])
+                blocks.append(fresh.movedim(-1, 1).unsqueeze(-1) * wb.reshape(shape))
+                fresh = None
+            ae = collapsed.ae
+            if blocks and _AFFINE[0]:
+                tight = ae_ns + sum(torch.linalg.vector_norm(b, 1, dim=1) for b in blocks)
+                ae = torch.where(torch.isfinite(tight), torch.minimum(ae, tight), ae)
+            parts = [getattr(collapsed, k) for k in ("lo", "hi", "mid", "jc", "jr", "rad", "finite")]
+            x = Bound(*parts, (collapsed.a0, collapsed.ag, ae))
+            continue
+        out = step[1](x)
+        if out is x:  # the identity
+            continue
+        pieces = getattr(out, "pieces", None)
+        if pieces is None or not _AFFINE[0]:  # no linearisation to follow: the summed error from here
+            blocks, fresh, ae_ns, x = [], None, out.ae, out
+            continue
+        slope, _, err = pieces
+        blocks = [b.mul_(slope.unsqueeze(1)) for b in blocks]  # each block is this chain's own tensor
+        ae_ns = slope.abs() * ae_ns
+        if linears_after[index] < 2:  # one layer to go (or none): a symbol would gain nothing
+            ae_ns = ae_ns + err
+        else:
+            fresh = err
+        bad = ~torch.isfinite(out.ae)  # the form was dropped there (0 +- inf): so are its symbols
+        if bool(bad.any()):
+            blocks = [torch.where(bad.unsqueeze(1), torch.zeros_like(b), b) for b in blocks]
+            fresh = None if fresh is None else torch.where(bad, torch.zeros_like(fresh), fresh)
+            ae_ns = torch.where(bad, torch.full_like(ae_ns, math.inf), ae_ns)
+        x = out
+    return x
+
+
+def _cat_rows(bounds: list[Bound]) -> Bound:
+    """Bounds of consecutive row chunks as one (the inverse of slicing rows)."""
+    cat = {
+        k: torch.cat([getattr(b, k) for b in bounds]) for k in ("lo", "hi", "mid", "jc", "jr", "rad", "a0", "ag", "ae")
+    }
+    finite = all(b.finite for b in bounds)
+    return Bound(*(cat[k] for k in ("lo", "hi", "mid", "jc", "jr", "rad")), finite, (cat["a0"], cat["ag"], cat["ae"]))
+
+
+def _chain_steps(module: nn.Sequential) -> list | None:
+    """``module``'s layers as :func:`_bound_layers` steps, or None if one is not a linear layer or activation."""
+    steps = []
+    for layer in module:
+        if isinstance(layer, nn.Linear):
+            steps.append(("linear", layer.weight.detach(), None if layer.bias is None else layer.bias.detach()))
+        elif isinstance(layer, nn.Softplus) and layer.beta == 1:
+            steps.append(("act", Bound.softplus))
+        elif type(layer) in _ACTIVATIONS:
+            steps.append(("act", _ACTIVATIONS[type(layer)]))
+        else:
+            return None
+    return steps if any(step[0] == "linear" for step in steps) else None
+
+
 def bound_module(module: nn.Module, x: Bound) -> Bound:
     """Propagate ``x`` ``[N, ..., I]`` through ``module``: linear layers, activations, sequences,
     a ``Standardizer``, or an ``EnsembleMLP`` (``x`` ``[N, I]`` -> ``[N, E, O]``, every member).
+    A sequence of linear layers and activations, and an ``EnsembleMLP``, keep their activations'
+    errors as symbols to the end (:func:`_bound_layers`).
 
     Raises:
         TypeError: naming the module type, for anything else.
     """
     if isinstance(module, nn.Sequential):
+        steps = _chain_steps(module)
+        if steps is not None:
+            return _bound_layers(x, steps)
         for layer in module:
             x = bound_module(layer, x)
         return x
@@ -707,12 +851,12 @@ def _bound_ensemble_mlp(mlp: EnsembleMLP, x: Bound) -> Bound:
     lo, hi, mid, a0, ae = (t.expand(t.shape[0], num, t.shape[-1]) for t in (h.lo, h.hi, h.mid, h.a0, h.ae))
     jc, jr, ag = (t.expand(t.shape[0], t.shape[1], num, t.shape[-1]) for t in (h.jc, h.jr, h.ag))
     h = Bound(lo, hi, mid, jc, jr, h.rad, h.finite, (a0, ag, ae))
+    steps = []
     for i, layer in enumerate(mlp.layers):
-        w = layer.weight.detach().transpose(1, 2)  # [E, O, I]
-        h = h.linear(w, layer.bias.detach()[:, 0, :])
+        steps.append(("linear", layer.weight.detach().transpose(1, 2), layer.bias.detach()[:, 0, :]))  # [E, O, I]
         if i < len(mlp.layers) - 1:
-            h = act(h)
-    return h
+            steps.append(("act", act))
+    return _bound_layers(h, steps)
 
 
 def bound_policy(policy: nn.Module, obs: Bound) -> Bound:
