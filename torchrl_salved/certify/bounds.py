@@ -85,6 +85,17 @@ _SLACK = 1e-9
 """Outward slack at extremes evaluated at approximate critical points."""
 
 
+@contextlib.contextmanager
+def _switched(flag: list, enabled: bool):
+    """``flag[0] = enabled`` within the block (a module switch, restored after)."""
+    before = flag[0]
+    flag[0] = bool(enabled)
+    try:
+        yield
+    finally:
+        flag[0] = before
+
+
 _AFFINE = [True]
 """Whether operations build their own affine form (else the mean-value form's; see :func:`affine_forms`)."""
 
@@ -103,12 +114,8 @@ def affine_forms(enabled: bool):
         >>> round(float(old.hi - old.lo), 4), round(float(new.hi - new.lo), 4)
         (0.65, 0.6125)
     """
-    before = _AFFINE[0]
-    _AFFINE[0] = bool(enabled)
-    try:
+    with _switched(_AFFINE, enabled):
         yield
-    finally:
-        _AFFINE[0] = before
 
 
 _SYMBOLS = [True]
@@ -132,12 +139,8 @@ def error_symbols(enabled: bool):
         >>> float(bound_module(net, x).ae), round(float(summed.ae), 4)
         (0.0, 0.6327)
     """
-    before = _SYMBOLS[0]
-    _SYMBOLS[0] = bool(enabled)
-    try:
+    with _switched(_SYMBOLS, enabled):
         yield
-    finally:
-        _SYMBOLS[0] = before
 
 
 def float64_copy(module: nn.Module) -> nn.Module:
