@@ -8,8 +8,8 @@ and the decrease ``g = V(x+) - V(x)`` over the box and every ``|w_i| <= --distur
 of 4,096 uniform points and the box's corners (all ``2^8`` corners of ``(x, w)`` for ``g``): 1 is
 exact, and the sampled range is a lower bound of the true one. Three enclosures are measured: the
 interval and mean-value forms alone (``affine_forms(False)``), with the affine form summing each
-network's activation errors layer by layer (``error_symbols(False)``), and with those errors kept as
-symbols to each network's output (the default; :mod:`~torchrl_salved.certify.bounds`). Also the
+network's activation errors layer by layer (the default), and with those errors kept as symbols to
+each network's output (``error_symbols(True)``; :mod:`~torchrl_salved.certify.bounds`). Also the
 first-order part ``2 sum_j r_j |J_j|`` of ``g`` over the sampled range: what any first-order bound
 must pay; and the seconds of one bound pass over 2,048 boxes for each. Writes ``--out`` (markdown) and
 the JSON beside it.
@@ -153,8 +153,8 @@ def main() -> None:
         f"{head['method']} seed {head['seed']}, the witness's undisturbed trajectory from the nominal start, "
         f"boxes of half width `r` around its states (all four coordinates), `g = V(x+) - V(x)` under every "
         f"`|w_i| <= {args.disturbance:g}`. Each cell: the bound's width over the sampled range (1 is exact), "
-        "the interval and mean-value forms alone / with the affine form, activation errors summed layer by layer / "
-        "kept as symbols to each network's output (the default); the last column is the first-order part of `g` "
+        "the interval and mean-value forms alone / with the affine form, activation errors summed layer by layer "
+        "(the default) / kept as symbols to each network's output; the last column is the first-order part of `g` "
         "(what any first-order bound pays).",
         "",
         f"| step | state | `r` | `V` | {' | '.join(f'`{a}`' for a in actions)} | `g` | `g`, first-order part |",

@@ -5,9 +5,9 @@ each ``w_bar``: the proven terminal set ``E`` (:func:`~torchrl_salved.certify.te
 then the nominal start's tube towards ``E`` with the run's witness and ``V`` (``w_m`` = ``--margin``,
 goal-terminal; with ``--reach``, reach and safety only; ``--image-slack`` as ``reach_tube``'s) in each of ``--sets`` (``reach_tube``'s
 boxes, affine and zonotope sets), every one with the same ``--max-boxes``: its verdict, the step it
-reached, boxes, frontier and settled pieces per step, seconds (``--no-error-symbols``: the networks'
-activation errors summed layer by layer, as before round eleven; the record's name ends ``-summed``). One JSON per run and ``w_bar`` in
-``--out`` (an existing one is kept: the benchmark resumes), and the table ``--out`` + ``.md``.
+reached, boxes, frontier and settled pieces per step, seconds (``--error-symbols``: the networks'
+activation errors kept as symbols, ``error_symbols(True)``; the record's name ends ``-symbols``). One
+JSON per run and ``w_bar`` in ``--out`` (an existing one is kept: the benchmark resumes), and the table ``--out`` + ``.md``.
 
     python benchmarks/certify_zonotope.py CELL --disturbances 0.05 0.15 --out benchmarks/results/certified/zonotope
 """
@@ -53,8 +53,8 @@ def write_report(folder: Path, path: Path) -> None:
         clause = "reach" if rec["reach"] else f"decrease by {rec['margin_weight']:g}"
         if rec.get("image_slack") is not None:
             clause += f", image slack {rec['image_slack']:g}"
-        if not rec.get("error_symbols", False):
-            clause += ", errors summed"
+        if rec.get("error_symbols", False):
+            clause += ", error symbols"
         lines.append(
             f"| {rec['task']} {rec['method']} s{rec['seed']} | {rec['w_bar']:g} | {clause} | {axes} | {' | '.join(cells)} |"
         )
@@ -76,7 +76,7 @@ def main() -> None:
     p.add_argument(
         "--image-slack", type=float, default=None, help="reach_tube's image_slack (split while a successor is loose)"
     )
-    p.add_argument("--no-error-symbols", action="store_true", help="sum the networks' activation errors layer by layer")
+    p.add_argument("--error-symbols", action="store_true", help="keep the networks' activation errors as symbols")
     p.add_argument("--out", default="benchmarks/results/certified/zonotope")
     p.add_argument("--report", action="store_true", help="only write the table of --out's runs")
     args = p.parse_args()
@@ -92,7 +92,7 @@ def main() -> None:
     for w_bar in args.disturbances:
         clause = "reach" if args.reach else "decrease"
         slack = "" if args.image_slack is None else f"-slack{args.image_slack:g}"
-        slack += "-summed" if args.no_error_symbols else ""
+        slack += "-symbols" if args.error_symbols else ""
         name = f"{head['task']}-{short_method(head['method'])}-s{head['seed']}-w{w_bar:g}-{clause}{slack}.json"
         if (out / name).is_file():
             print("kept", name, flush=True)
@@ -105,7 +105,7 @@ def main() -> None:
         tubes = {}
         for sets in args.sets:
             begin = time.perf_counter()
-            with error_symbols(not args.no_error_symbols):
+            with error_symbols(args.error_symbols):
                 tube = reach_tube(
                     terminal.as_goal(pushed),
                     value64,
@@ -139,7 +139,7 @@ def main() -> None:
             "margin_weight": args.margin,
             "max_boxes": args.max_boxes,
             "image_slack": args.image_slack,
-            "error_symbols": not args.no_error_symbols,
+            "error_symbols": args.error_symbols,
             "sets": args.sets,
             "start": x0.tolist(),
             "terminal": terminal.report(),

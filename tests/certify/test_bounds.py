@@ -11,7 +11,7 @@ import pytest
 import torch
 from torch import nn
 
-from torchrl_salved.certify.bounds import Bound, affine_forms, bound_module, bound_policy, bound_value
+from torchrl_salved.certify.bounds import Bound, affine_forms, bound_module, bound_policy, bound_value, error_symbols
 from torchrl_salved.certify.closed_loop import LinearFeedback
 from torchrl_salved.models import EnsembleValue, LyapunovValue, WitnessPolicy
 from torchrl_salved.models.layers import EnsembleMLP
@@ -58,6 +58,30 @@ def test_mlp_bounds_hold_on_random_points(activation, points):
     torch.manual_seed(0)
     net = nn.Sequential(nn.Linear(3, 16), activation(), nn.Linear(16, 16), activation(), nn.Linear(16, 1)).double()
     _assert_encloses(lambda b: bound_module(net, b)[:, 0], lambda z: net(z)[..., 0], 3, points=points)
+
+
+@pytest.mark.parametrize("activation", [nn.Tanh, nn.SiLU])
+def test_error_symbol_bounds_hold_on_random_points(activation, lyapunov64):
+    # the symbols' path (error_symbols(True)) against brute force: a net of three hidden layers (the
+    # first two activations' errors pass two and three layers as symbols), a Lyapunov value on an
+    # EnsembleMLP and a witness; 10^6 points for the net, 10^5 for the others
+    torch.manual_seed(4)
+    net = nn.Sequential(
+        nn.Linear(3, 16),
+        activation(),
+        nn.Linear(16, 16),
+        activation(),
+        nn.Linear(16, 16),
+        activation(),
+        nn.Linear(16, 1),
+    ).double()
+    value = LyapunovValue(4, hidden=16, depth=3, s_v=0.5).double()
+    value.standardizer.fit(torch.randn(100, 4, dtype=torch.float64) * 3)
+    pi = WitnessPolicy(4, torch.tensor([-1.0, -2.0]), torch.tensor([1.0, 0.5]), hidden=8).double()
+    with error_symbols(True):
+        _assert_encloses(lambda b: bound_module(net, b)[:, 0], lambda z: net(z)[..., 0], 3)
+        _assert_encloses(lambda b: bound_value(value, b), lambda z: lyapunov64(value, z), 4, points=500)
+        _assert_encloses(lambda b: bound_policy(pi, b), lambda z: pi(z), 4, points=500)
 
 
 def test_lyapunov_value_bounds_hold_on_a_million_points(lyapunov64):
@@ -212,7 +236,8 @@ def test_error_symbols_cancel_through_two_layers():
             layer.weight.copy_(torch.tensor(w))
             layer.bias.zero_()
     x = Bound.input(torch.tensor([[-0.5]], dtype=torch.float64), torch.tensor([[1.5]], dtype=torch.float64))
-    y = bound_module(net, x)
+    with error_symbols(True):
+        y = bound_module(net, x)
     assert float(y.ae.abs().max()) < 1e-12 and float((y.hi - y.lo).max()) < 1e-12
     summed = bound_module(net[4], bound_module(net[2], bound_module(net[1], bound_module(net[0], x))))
     tanh_err = float(bound_module(net[1], bound_module(net[0], x)).ae)
@@ -226,14 +251,14 @@ def test_error_symbols_in_row_chunks_are_the_same_bound(monkeypatch):
     torch.manual_seed(0)
     mlp = EnsembleMLP(3, 2, num_members=3, hidden=8, depth=3, activation=nn.SiLU).double()
     lo, hi, _ = _boxes(3, 2.0, 0.5, 3, 1)
-    whole = bound_module(mlp, Bound.input(lo[:40], hi[:40]))
-    monkeypatch.setattr(bounds, "_SYMBOL_ELEMENTS", 7 * 3 * 8 * 8 * 3)
-    chunked = bound_module(mlp, Bound.input(lo[:40], hi[:40]))
+    with error_symbols(True):
+        whole = bound_module(mlp, Bound.input(lo[:40], hi[:40]))
+        monkeypatch.setattr(bounds, "_SYMBOL_ELEMENTS", 7 * 3 * 8 * 8 * 3)
+        chunked = bound_module(mlp, Bound.input(lo[:40], hi[:40]))
     for key in ("lo", "hi", "a0", "ag", "ae", "jc", "jr"):
         assert torch.allclose(getattr(whole, key), getattr(chunked, key), rtol=0, atol=1e-12), key
-    with affine_forms(False):
-        plain = bound_module(mlp, Bound.input(lo[:40], hi[:40]))
-    assert bool((whole.hi - whole.lo <= plain.hi - plain.lo + 1e-12).all())
+    summed = bound_module(mlp, Bound.input(lo[:40], hi[:40]))
+    assert bool((whole.ae <= summed.ae + 1e-12).all()) and bool((whole.ae < summed.ae).any())
 
 
 def _composed(outer: nn.Module, inner: nn.Module):

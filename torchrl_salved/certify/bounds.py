@@ -30,9 +30,9 @@ largest (smallest) at an end, and the tangent at the centre bounds it on the oth
 smaller of the errors is kept; on a parabola ``k x^2 / 2`` the chord's is ``k w^2 / 16``, the end
 slope's ``k w^2 / 4``. The mean-value form's error is the Jacobian's interval radius, which grows
 through every layer's absolute weights; the affine form's is each activation's distance from a
-line. Within a network (a sequence of linear layers and activations, an ``EnsembleMLP``) each
-activation's error is a symbol of its own to the network's output, so that later layers combine
-the errors with their signs (DeepZ); elsewhere it is carried as an interval. Measured on a trained SALVED run
+line, carried through the layers as an interval; within ``error_symbols(True)``, a network's
+(a sequence of linear layers and activations, an ``EnsembleMLP``) as a symbol of its own to the
+network's output, so that later layers combine the errors with their signs (DeepZ). Measured on a trained SALVED run
 (``benchmarks/results/certified/tightness_chord.md``): with the chord slope the decrease's bound is
 1.3-4.3 times the sampled range on boxes 0.1 wide and 2.4-33 times on boxes 0.4 wide (the end slopes
 alone: 1.9-15 and 7-190 times; ``tightness.md``, round ten).
@@ -118,15 +118,16 @@ def affine_forms(enabled: bool):
         yield
 
 
-_SYMBOLS = [True]
+_SYMBOLS = [False]
 """Whether a network's activation errors are kept as symbols to its output (see :func:`error_symbols`)."""
 
 
 @contextlib.contextmanager
 def error_symbols(enabled: bool):
     """Within the block, a network's activation errors are kept as symbols of their own to its output
-    (``True``, the default outside: :func:`_bound_layers`) or summed layer by layer (``False``: fewer
-    products, looser; every bound stays sound either way).
+    (``True``: :func:`_bound_layers`, tighter, about three times the seconds per box on the trained
+    SALVED runs) or summed layer by layer (``False``, the default outside); every bound stays sound
+    either way.
 
     Examples:
         >>> net = nn.Sequential(nn.Linear(1, 1), nn.Tanh(), nn.Linear(1, 2), nn.Linear(2, 1)).double()
@@ -134,9 +135,9 @@ def error_symbols(enabled: bool):
         ...     _ = net[0].weight.fill_(1.0), net[2].weight.fill_(1.0), net[3].weight.copy_(torch.tensor([[1.0, -1.0]]))
         ...     _ = [layer.bias.zero_() for layer in (net[0], net[2], net[3])]
         >>> x = Bound.input(torch.tensor([[-0.5]]), torch.tensor([[1.5]]))  # the net is tanh(x) - tanh(x)
-        >>> with error_symbols(False):
-        ...     summed = bound_module(net, x)
-        >>> float(bound_module(net, x).ae), round(float(summed.ae), 4)
+        >>> with error_symbols(True):
+        ...     kept = bound_module(net, x)
+        >>> float(kept.ae), round(float(bound_module(net, x).ae), 4)
         (0.0, 0.6327)
     """
     with _switched(_SYMBOLS, enabled):
@@ -815,8 +816,8 @@ def _chain_steps(module: nn.Sequential) -> list | None:
 def bound_module(module: nn.Module, x: Bound) -> Bound:
     """Propagate ``x`` ``[N, ..., I]`` through ``module``: linear layers, activations, sequences,
     a ``Standardizer``, or an ``EnsembleMLP`` (``x`` ``[N, I]`` -> ``[N, E, O]``, every member).
-    A sequence of linear layers and activations, and an ``EnsembleMLP``, keep their activations'
-    errors as symbols to the end (:func:`_bound_layers`).
+    A sequence of linear layers and activations, and an ``EnsembleMLP``, go through
+    :func:`_bound_layers` (their activations' errors kept as symbols within ``error_symbols(True)``).
 
     Raises:
         TypeError: naming the module type, for anything else.
