@@ -32,10 +32,11 @@ slope's ``k w^2 / 4``. The mean-value form's error is the Jacobian's interval ra
 through every layer's absolute weights; the affine form's is each activation's distance from a
 line, carried through the layers as an interval; within ``error_symbols(True)``, a network's
 (a sequence of linear layers and activations, an ``EnsembleMLP``) as a symbol of its own to the
-network's output, so that later layers combine the errors with their signs (DeepZ). Measured on a trained SALVED run
-(``benchmarks/results/certified/tightness_chord.md``): with the chord slope the decrease's bound is
-1.3-4.3 times the sampled range on boxes 0.1 wide and 2.4-33 times on boxes 0.4 wide (the end slopes
-alone: 1.9-15 and 7-190 times; ``tightness.md``, round ten).
+network's output, so that later layers combine the errors with their signs (DeepZ). Measured on a
+trained SALVED run (``benchmarks/results/certified/tightness_round11.md``): with the chord slope the
+decrease's bound is 1.3-4.3 times the sampled range on boxes 0.1 wide and 2.4-33 times on boxes 0.4
+wide (the end slopes alone: 1.9-15 and 7-190 times, round ten's ``tightness.md``); with the error
+symbols 1.2-2.7 and 1.8-17 times, for 3.6 times the seconds per bound pass.
 
 Assumptions (written beside every result that uses them): real arithmetic. Products and sums
 are computed in float64 and not rounded outward (relative error ~1e-15 per operation, far below
