@@ -6,7 +6,8 @@ then the nominal start's tube towards ``E`` with the run's witness and ``V`` (``
 goal-terminal; with ``--reach``, reach and safety only; ``--image-slack`` as ``reach_tube``'s) in each of ``--sets`` (``reach_tube``'s
 boxes, affine and zonotope sets), every one with the same ``--max-boxes``: its verdict, the step it
 reached, boxes, frontier and settled pieces per step, seconds (``--error-symbols``: the networks'
-activation errors kept as symbols, ``error_symbols(True)``; the record's name ends ``-symbols``). One
+activation errors kept as symbols, ``error_symbols(True)``; the record's name ends ``-symbols``;
+``--max-frontier``, as ``reach_tube``'s, in the name where not 256). One
 JSON per run and ``w_bar`` in ``--out`` (an existing one is kept: the benchmark resumes), and the table ``--out`` + ``.md``.
 
     python benchmarks/certify_zonotope.py CELL --disturbances 0.05 0.15 --out benchmarks/results/certified/zonotope
@@ -55,6 +56,8 @@ def write_report(folder: Path, path: Path) -> None:
             clause += f", image slack {rec['image_slack']:g}"
         if rec.get("error_symbols", False):
             clause += ", error symbols"
+        if rec.get("max_frontier", 256) != 256:
+            clause += f", frontier up to {rec['max_frontier']}"
         lines.append(
             f"| {rec['task']} {rec['method']} s{rec['seed']} | {rec['w_bar']:g} | {clause} | {axes} | {' | '.join(cells)} |"
         )
@@ -76,6 +79,7 @@ def main() -> None:
     p.add_argument(
         "--image-slack", type=float, default=None, help="reach_tube's image_slack (split while a successor is loose)"
     )
+    p.add_argument("--max-frontier", type=int, default=256, help="reach_tube's max_frontier (zonotope sets)")
     p.add_argument("--error-symbols", action="store_true", help="keep the networks' activation errors as symbols")
     p.add_argument("--out", default="benchmarks/results/certified/zonotope")
     p.add_argument("--report", action="store_true", help="only write the table of --out's runs")
@@ -93,6 +97,7 @@ def main() -> None:
         clause = "reach" if args.reach else "decrease"
         slack = "" if args.image_slack is None else f"-slack{args.image_slack:g}"
         slack += "-symbols" if args.error_symbols else ""
+        slack += "" if args.max_frontier == 256 else f"-frontier{args.max_frontier}"
         name = f"{head['task']}-{short_method(head['method'])}-s{head['seed']}-w{w_bar:g}-{clause}{slack}.json"
         if (out / name).is_file():
             print("kept", name, flush=True)
@@ -119,6 +124,7 @@ def main() -> None:
                     sets=sets,
                     max_boxes=args.max_boxes,
                     image_slack=args.image_slack,
+                    max_frontier=args.max_frontier,
                 )
             check = tube.start
             tubes[sets] = {
@@ -140,6 +146,7 @@ def main() -> None:
             "max_boxes": args.max_boxes,
             "image_slack": args.image_slack,
             "error_symbols": args.error_symbols,
+            "max_frontier": args.max_frontier,
             "sets": args.sets,
             "start": x0.tolist(),
             "terminal": terminal.report(),
