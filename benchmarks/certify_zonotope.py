@@ -7,7 +7,8 @@ goal-terminal; with ``--reach``, reach and safety only; ``--image-slack`` as ``r
 boxes, affine and zonotope sets), every one with the same ``--max-boxes``: its verdict, the step it
 reached, boxes, frontier and settled pieces per step, seconds (``--error-symbols``: the networks'
 activation errors kept as symbols, ``error_symbols(True)``; the record's name ends ``-symbols``;
-``--max-frontier``, as ``reach_tube``'s, in the name where not 256). One
+``--max-frontier``, as ``reach_tube``'s; ``--start i``, the i-th demo's first state instead of the
+nominal start 0; each in the name where not its default, as is ``--margin`` where not 0.25). One
 JSON per run and ``w_bar`` in ``--out`` (an existing one is kept: the benchmark resumes), and the table ``--out`` + ``.md``.
 
     python benchmarks/certify_zonotope.py CELL --disturbances 0.05 0.15 --out benchmarks/results/certified/zonotope
@@ -79,6 +80,7 @@ def main() -> None:
     p.add_argument(
         "--image-slack", type=float, default=None, help="reach_tube's image_slack (split while a successor is loose)"
     )
+    p.add_argument("--start", type=int, default=0, help="which start: 0 the nominal one, i the i-th demo's")
     p.add_argument("--max-frontier", type=int, default=256, help="reach_tube's max_frontier (zonotope sets)")
     p.add_argument("--error-symbols", action="store_true", help="keep the networks' activation errors as symbols")
     p.add_argument("--out", default="benchmarks/results/certified/zonotope")
@@ -92,9 +94,10 @@ def main() -> None:
     models, system, policy, source, starts = run_setup(Path(args.cache), args.cell, pad=args.pad)
     value64, policy64 = float64_copy(models.value), float64_copy(policy)
     head = run_head(Path(args.cache), args.cell, models, source)
-    x0 = starts[0].double()
+    x0 = starts[args.start].double()
     for w_bar in args.disturbances:
-        clause = "reach" if args.reach else "decrease"
+        clause = "reach" if args.reach else "decrease" + ("" if args.margin == 0.25 else f"{args.margin:g}")
+        clause += "" if args.start == 0 else f"-start{args.start}"
         slack = "" if args.image_slack is None else f"-slack{args.image_slack:g}"
         slack += "-symbols" if args.error_symbols else ""
         slack += "" if args.max_frontier == 256 else f"-frontier{args.max_frontier}"
