@@ -81,7 +81,12 @@ def main() -> None:
         "--image-slack", type=float, default=None, help="reach_tube's image_slack (split while a successor is loose)"
     )
     p.add_argument("--start", type=int, default=0, help="which start: 0 the nominal one, i the i-th demo's")
-    p.add_argument("--max-frontier", type=int, default=256, help="reach_tube's max_frontier (zonotope sets)")
+    p.add_argument(
+        "--max-frontier",
+        type=int,
+        default=256,
+        help="reach_tube's max_frontier (zonotope sets; 256 as before round eleven)",
+    )
     p.add_argument("--error-symbols", action="store_true", help="keep the networks' activation errors as symbols")
     p.add_argument("--out", default="benchmarks/results/certified/zonotope")
     p.add_argument("--report", action="store_true", help="only write the table of --out's runs")

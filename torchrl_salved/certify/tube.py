@@ -710,7 +710,7 @@ def reach_tube(
     merge: str = "none",
     image_slack: float | None = None,
     regroup_slack: float = 0.1,
-    max_frontier: int = 256,
+    max_frontier: int = 16_384,
     max_boxes: int = 2_000_000,
     batch_size: int = 2048,
     min_width: float = 1e-6,
@@ -745,7 +745,11 @@ def reach_tube(
             bisected into two parallelotopes (``_next_frontier``; ``inf``: one parallelotope per
             frontier element and step). Default 0.1.
         max_frontier (int): ``sets="zonotope"``: the most parallelotopes in one step's frontier
-            (regrouping stops there; the enclosure stays sound). Default 256.
+            (regrouping stops there; the enclosure stays sound). Default 16,384: on a trained
+            ``pointbot1`` run at ``w_bar`` 0.05 a cap of 256 or 4,096 merges the groups of the steps
+            that enter the terminal set into parallelotopes that leave ``B`` (step 23) or exhaust 4
+            million boxes (step 28); 16,384 proves the same reach-only tube in 1.1 million
+            (``benchmarks/results/certified/zonotope_long_r11.md``).
         merge (str): ``"none"`` or ``"parent"`` (:data:`MERGES`). Default ``"none"``: the hull
             of a feedback loop's image grows by the wrapping effect (``|A + BK|``'s spectral
             radius, 1.2 for Pointbot under the gain ``(-0.2, -0.6)``, where the loop contracts by 0.63).
