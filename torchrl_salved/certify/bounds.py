@@ -763,7 +763,8 @@ def _bound_layers(x: Bound, layers: list) -> Bound:
             ae = collapsed.ae
             if blocks and _AFFINE[0]:
                 tight = ae_ns + sum(torch.linalg.vector_norm(b, 1, dim=1) for b in blocks)
-                ae = torch.where(torch.isfinite(tight), torch.minimum(ae, tight), ae)
+                usable = torch.isfinite(tight) & torch.isfinite(ae)  # an infinite ae: the form was dropped (0 +- inf)
+                ae = torch.where(usable, torch.minimum(ae, tight), ae)
             parts = [getattr(collapsed, k) for k in ("lo", "hi", "mid", "jc", "jr", "rad", "finite")]
             x = Bound(*parts, (collapsed.a0, collapsed.ag, ae))
             continue
