@@ -103,10 +103,10 @@ def main() -> None:
     for w_bar in args.disturbances:
         clause = "reach" if args.reach else "decrease" + ("" if args.margin == 0.25 else f"{args.margin:g}")
         clause += "" if args.start == 0 else f"-start{args.start}"
-        slack = "" if args.image_slack is None else f"-slack{args.image_slack:g}"
-        slack += "-symbols" if args.error_symbols else ""
-        slack += "" if args.max_frontier == 256 else f"-frontier{args.max_frontier}"
-        name = f"{head['task']}-{short_method(head['method'])}-s{head['seed']}-w{w_bar:g}-{clause}{slack}.json"
+        suffix = "" if args.image_slack is None else f"-slack{args.image_slack:g}"
+        suffix += "-symbols" if args.error_symbols else ""
+        suffix += "" if args.max_frontier == 256 else f"-frontier{args.max_frontier}"
+        name = f"{head['task']}-{short_method(head['method'])}-s{head['seed']}-w{w_bar:g}-{clause}{suffix}.json"
         if (out / name).is_file():
             print("kept", name, flush=True)
             continue

@@ -42,8 +42,9 @@ def simulate(system, terminal, value, policy, x0, ws: torch.Tensor, margin: floa
             outside = ((x < system.low) | (x > system.high)).any(-1)
             unsafe = system.unsafe_distance(x) < 0
             nxt = system.step_points(x, policy(system.observe_points(x)), ws[t])
-            if margin is not None:  # V(x+) - V(x) + w_m <= 0 while outside E
-                fails = (value(nxt) - value(x))[..., 0] + margin > 1e-6
+            if margin is not None:  # V(x+) - V(x) + w_m <= 0 while outside E (goal-terminal: V(x+) = 0 in E)
+                v_next = torch.where(terminal.contains(nxt), 0.0, value(nxt)[..., 0])
+                fails = v_next - value(x)[..., 0] + margin > 1e-6
                 outside = outside | fails
             broken |= active & (outside | unsafe)
             x = nxt
@@ -80,11 +81,11 @@ def main() -> None:
         rec = json.loads(path.read_text())
         proven = {k: v for k, v in rec["tubes"].items() if v["status"] == "proven"}
         for sets, tube in proven.items():
-            _, system, policy, _, _ = run_setup(Path(args.cache), rec["cell"], pad=rec["pad"])
+            models, system, policy, _, _ = run_setup(Path(args.cache), rec["cell"], pad=rec["pad"])
             w_bar = rec["w_bar"]
             system = replace(system, disturbance=torch.full((system.dim,), w_bar, dtype=torch.float64))
             terminal = design_terminal_set(system)
-            value = float64_copy(run_setup(Path(args.cache), rec["cell"], pad=rec["pad"])[0].value)
+            value = float64_copy(models.value)
             policy = float64_copy(policy)
             x0 = torch.tensor(rec["start"], dtype=torch.float64)
             steps, d = 2 * tube["steps"], system.dim

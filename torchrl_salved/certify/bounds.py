@@ -71,9 +71,9 @@ __all__ = [
     "Bound",
     "affine_forms",
     "bound_module",
-    "error_symbols",
     "bound_policy",
     "bound_value",
+    "error_symbols",
     "float64_copy",
     "interval_product",
 ]
@@ -207,6 +207,7 @@ class Bound:
             jc = torch.where(bad, torch.zeros_like(jc), jc)
             jr = torch.where(bad, torch.full_like(jr, math.inf), jr)
         self.lo, self.hi, self.mid, self.jc, self.jr, self.rad, self.finite = lo, hi, mid, jc, jr, rad, finite
+        self.pieces = None  # an elementwise f's linearisation (slope, offset, err), where one made it (_chain)
         if affine is None or not _AFFINE[0]:  # the mean-value form's: y - mid in jc (z - c) +- sum_j r_j jr_j
             affine = (mid, jc, (self._rad_like() * jr).sum(1))
         self.a0, self.ag, self.ae = _sane_affine(*affine)
@@ -761,7 +762,7 @@ def _bound_layers(x: Bound, layers: list) -> Bound:
                 blocks.append(fresh.movedim(-1, 1).unsqueeze(-1) * wb.reshape(shape))
                 fresh = None
             ae = collapsed.ae
-            if blocks and _AFFINE[0]:
+            if blocks:
                 tight = ae_ns + sum(torch.linalg.vector_norm(b, 1, dim=1) for b in blocks)
                 usable = torch.isfinite(tight) & torch.isfinite(ae)  # an infinite ae: the form was dropped (0 +- inf)
                 ae = torch.where(usable, torch.minimum(ae, tight), ae)
@@ -771,8 +772,8 @@ def _bound_layers(x: Bound, layers: list) -> Bound:
         out = step[1](x)
         if out is x:  # the identity
             continue
-        pieces = getattr(out, "pieces", None)
-        if pieces is None or not _AFFINE[0]:  # no linearisation to follow: the summed error from here
+        pieces = out.pieces
+        if pieces is None:  # no linearisation to follow: the summed error from here
             blocks, fresh, ae_ns, x = [], None, out.ae, out
             continue
         slope, _, err = pieces
