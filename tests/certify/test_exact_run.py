@@ -302,3 +302,40 @@ def test_the_tube_towards_a_terminal_set_of_a_run(runs, capsys):
     assert bool(terminal.contains(nxt).all())
     assert main(args) == 0  # without the flag: no terminal part
     assert "terminal" not in json.loads((run / "certificate.json").read_text())["tube"]
+
+
+def test_the_tube_from_one_start_without_the_decrease(runs, capsys):
+    run = runs[("salved", "pointbot2")]
+    tube = ["--tube", "--tube-max-boxes", "3000", "--tube-steps", "60", "--goal-terminal", "--no-figure"]
+    tube += ["--disturbance", "0", "--tube-falsify", "8", "--margin-weight", "0.25"]
+    assert main([str(run), *SMALL, *tube]) == 0
+    every = json.loads((run / "certificate.json").read_text())["tube"]
+    assert every["starts"][:2] == ["nominal start", "demo 0"] and len(every["start_states"]) == 11
+    assert every["decrease"] is True and every["max_frontier"] == 16_384  # the defaults
+    one = ["--tube-start", "1", "--tube-sets", "zonotope", "--tube-max-frontier", "4", "--pad", "1.0"]
+    assert main([str(run), *SMALL, *tube, *one]) == 0
+    asked = json.loads((run / "certificate.json").read_text())["tube"]["start"]
+    assert "decrease fails" in asked["reason"] and asked["steps"] == 0  # (measured: V rises on the first step)
+    capsys.readouterr()
+    assert main([str(run), *SMALL, *tube, *one, "--no-tube-decrease", "--tube-terminal"]) == 0
+    out = capsys.readouterr().out
+    section = json.loads((run / "certificate.json").read_text())["tube"]
+    assert section["starts"] == ["demo 0"] and section["num_starts"] == 1
+    assert section["start_states"] == [every["start_states"][1]]  # the first demo's first state, alone
+    assert section["decrease"] is False and section["max_frontier"] == 4 and section["sets"] == "zonotope"
+    assert "nothing said of V" in section["statement"] and "from demo 0" in section["statement"]
+    assert "no decrease asked: reach and safety only" in section["assumptions"]
+    for check in (section["start"], section["terminal"]["start"]):  # neither the falsifier nor the bounds ask V
+        assert "decrease fails" not in (check["reason"] or ""), check["reason"]
+        assert max(check["frontier"], default=0) <= 4, check["frontier"]
+    assert section["terminal"]["decrease"] is False and "nothing said of V" in section["terminal"]["statement"]
+    assert "demo 0" in out and ("V not asked" in out or "demo 0 " in out)
+    with pytest.raises(SystemExit) as stop:
+        main([str(run), "--tube", "--tube-start", "-1"])
+    assert stop.value.code == 2 and "--tube-start must be >= 0" in capsys.readouterr().err
+    assert main([str(run), "--tube", "--tube-start", "11"]) == 2  # 11 starts: 0..10, refused before any work
+    err = capsys.readouterr().err
+    assert "--tube-start must be an int in [0, 10] (0 the nominal start, 1..10 the demos' first states)" in err
+    with pytest.raises(SystemExit) as stop:
+        main([str(run), "--tube", "--tube-max-frontier", "0"])
+    assert stop.value.code == 2 and "--tube-max-frontier must be >= 1" in capsys.readouterr().err

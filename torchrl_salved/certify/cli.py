@@ -63,7 +63,7 @@ def _flag_named(message: str) -> str:
 def _refuse(prog: str, run_dir, err: RunRefused) -> int:
     """Print the refusal of ``run_dir`` as one line; exit status 2."""
     where = "" if str(run_dir) in str(err) else f"{run_dir}: "
-    print(f"{prog}: error: {where}{err}", file=sys.stderr)
+    print(f"{prog}: error: {where}{_flag_named(str(err))}", file=sys.stderr)
     return 2
 
 
@@ -86,6 +86,7 @@ def _check_before_computing(parser, run_dirs, options: dict, level: str | None, 
                 exact_model=options["exact_model"],
                 dynamics=options["dynamics"],
                 tube=options["tube"],
+                tube_start=options["tube_start"],
             )
             RunFolder.lock_existing(run_dir, owner="certify_run").release()  # in use now: refused now
         except RunRefused as err:
@@ -185,7 +186,7 @@ def _tube_line(section: dict) -> str:
     if hold is not None:
         lines.append(_hold_line(hold))
     if section.get("terminal") is not None:
-        lines.append(_terminal_line(section["terminal"], section["num_starts"]))
+        lines.append(_terminal_line(section["terminal"], section["num_starts"], section.get("starts")))
     return "\n".join(lines)
 
 
@@ -201,7 +202,7 @@ def _hold_line(hold: dict) -> str:
     return line
 
 
-def _terminal_line(part: dict, num_starts: int) -> str:
+def _terminal_line(part: dict, num_starts: int, names: list[str] | None = None) -> str:
     """The terminal set's line: ``E``, then the starts' tube towards it."""
     e = part["terminal_set"]
     if e is None:
@@ -210,24 +211,30 @@ def _terminal_line(part: dict, num_starts: int) -> str:
         f"  terminal set E (semi-axes {e['radii'][0]:.3g}-{e['radii'][1]:.3g}, LQR cost {e['design']['cost']:g}): "
         f"invariant {e['invariant']} ({e['by']}), safe {e['safe']}"
     )
-    start = part["start"]
+    start, starts = part["start"], _starts_text(num_starts, names)
     if start["status"] == "proven":
-        return line + f"; all {num_starts} starts reach E within {start['steps']} steps"
-    return line + f"; the starts' tube to E {start['status']}: {start['reason']}"
+        how = "" if part.get("decrease", True) else " (V not asked)"
+        return line + f"; {starts} reach{'es' if num_starts == 1 else ''} E within {start['steps']} steps{how}"
+    return line + f"; the tube from {starts} to E {start['status']}: {start['reason']}"
+
+
+def _starts_text(num_starts: int, names: list[str] | None) -> str:
+    """``"all 101 starts"``, or the one start's name (``--tube-start``)."""
+    return names[0] if num_starts == 1 and names else f"all {num_starts} starts"
 
 
 def _tube_result(section: dict) -> str:
     """One line of the tube certificate, for the terminal."""
     what = f"  tube (w_bar {max(section['disturbance']):g}, {section['sets']}, witness {section['witness']})"
     start, rec, refit = section["start"], section["recurrence"], section.get("refit")
+    starts = _starts_text(section["num_starts"], section.get("starts"))
     if refit is not None and not refit["proven"]:
         what += f" (refit for {refit['steps']} steps: no start tube proven)"
     if start["status"] != "proven":
-        return f"{what}: from the {section['num_starts']} starts {start['status']}: {start['reason']}"
-    line = (
-        f"{what}: all {section['num_starts']} starts reach the goal within {start['steps']} steps, V falling by "
-        f"{section['margin_weight']:g} per step"
-    )
+        return f"{what}: from {starts} {start['status']}: {start['reason']}"
+    falling = f"V falling by {section['margin_weight']:g} per step" if section.get("decrease", True) else "V not asked"
+    verb = "reaches" if section["num_starts"] == 1 and section.get("starts") else "reach"
+    line = f"{what}: {starts} {verb} the goal within {start['steps']} steps, {falling}"
     if rec is None:
         return line + " (no recurrence tried)"
     if rec["status"] == "proven":

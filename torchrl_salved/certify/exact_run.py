@@ -39,12 +39,14 @@ from torchrl_salved.seeds import stream_seed
 __all__ = [
     "TUBE_WITNESS_FILE",
     "WITNESS_FILE",
+    "check_tube_start",
     "demo_states",
     "exact_section",
     "float64_copy",
     "model_section",
     "refit_run_witness",
     "run_witness",
+    "start_names",
     "tube_section",
 ]
 
@@ -106,11 +108,36 @@ def demo_mask(rows) -> torch.Tensor:
     return torch.ones(rows.shape[0], dtype=torch.bool, device=rows.device)
 
 
-def _starts(models, system: System) -> tuple[torch.Tensor, list[str]]:
-    """The demos' first states and the task's nominal start, in certificate coordinates."""
+def _demo_firsts(models) -> torch.Tensor:
+    """``[R]`` bool: the rows of ``models.transitions`` that are a demo's first state."""
     rows = models.transitions
-    first = demo_mask(rows) & (rows.get("step_count").reshape(-1) == 0)
-    states = system.to_coordinates(rows.get("observation")[first].cpu())
+    return demo_mask(rows) & (rows.get("step_count").reshape(-1) == 0)
+
+
+def start_names(models) -> list[str]:
+    """The names of a run's starts, in the order of the tube's: ``"nominal start"`` (Pointbot), then
+    ``"demo 0"``, ``"demo 1"``, ... (the demos' first states); index ``i`` is ``--tube-start i``."""
+    demos = [f"demo {i}" for i in range(int(_demo_firsts(models).sum()))]
+    return ["nominal start", *demos] if models.config.env.task.startswith("pointbot") else demos
+
+
+def check_tube_start(models, start: int | None) -> None:
+    """Refuse a ``start`` (``--tube-start``) that names none of the run's starts (:func:`start_names`)."""
+    if start is None:
+        return
+    names = start_names(models)
+    if isinstance(start, bool) or not isinstance(start, int) or not 0 <= start < len(names):
+        first = "0 the nominal start, 1.." if names and names[0] == "nominal start" else "0.."
+        raise RunRefused(
+            f"certify_run: tube_start must be an int in [0, {len(names) - 1}] ({first}{len(names) - 1} the demos' "
+            f"first states), got {start!r}"
+        )
+
+
+def _starts(models, system: System) -> tuple[torch.Tensor, list[str]]:
+    """The demos' first states and the task's nominal start, in certificate coordinates (names: :func:`start_names`)."""
+    rows = models.transitions
+    states = system.to_coordinates(rows.get("observation")[_demo_firsts(models)].cpu())
     names = [f"demo {i}" for i in range(states.shape[0])]
     task = models.config.env.task
     if task.startswith("pointbot"):
@@ -234,6 +261,9 @@ def tube_section(
     refit_clearance: float = 2.0,
     falsify: int = 64,
     terminal: bool = False,
+    decrease: bool = True,
+    max_frontier: int = 16_384,
+    start: int | None = None,
     write: bool = True,
 ) -> dict:
     """The tube certificate of a run (:func:`~torchrl_salved.certify.tube.reach_tube`): the ``tube``
@@ -268,14 +298,28 @@ def tube_section(
     system at ``w_bar`` (:func:`~torchrl_salved.certify.terminal.design_terminal_set`, linear dynamics
     only) and the starts' tube towards it, with the same clause, steps, sets, budget and falsifier.
 
+    With ``decrease`` False the starts' tubes (towards ``G`` and ``E``) prove reach and safety only,
+    nothing of ``V`` (the recurrence keeps ``recurrence_decrease``). ``max_frontier`` is
+    ``reach_tube``'s (zonotope sets). ``start`` (an index of :func:`start_names`) proves the tubes
+    from that start alone, with the whole budget; None: from every start together.
+
     Raises:
         RunRefused: for a run without a value or a task without built-in true dynamics.
     """
+    check_tube_start(models, start)
     system, policy, source = _witness_and_system(models, disturbance, pad, write, "--tube")
     starts, names = _starts(models, system)
+    if start is not None:
+        starts, names = starts[start : start + 1], names[start : start + 1]
     clause = dict(lam=lam, margin_weight=margin_weight, goal_terminal=goal_terminal)
     tube = dict(
-        steps=steps, image_slack=image_slack, sets=sets, max_boxes=max_boxes, falsify=_falsifier(models, falsify)
+        steps=steps,
+        image_slack=image_slack,
+        sets=sets,
+        max_boxes=max_boxes,
+        max_frontier=max_frontier,
+        decrease=decrease,
+        falsify=_falsifier(models, falsify),
     )
     recurrence = dict(
         recurrence=system.goal_box, recurrence_margin_weight=recurrence_margin, recurrence_decrease=recurrence_decrease
@@ -291,13 +335,17 @@ def tube_section(
             cert = reach_tube(system, value64, float64_copy(policy), starts, starts, **clause, **tube, **recurrence)
             if write:
                 _save_witness(models, policy, TUBE_WITNESS_FILE)
+    v_next = "(0 if x+ in G else V(x+))" if goal_terminal else "V(x+)"
+    clause_text = f", with {v_next} - lam V(x) + margin_weight <= 0 at every step before" if decrease else ""
     section = {
         "proven": cert.proven,
-        "statement": "from every start and every |w_i| <= w_bar_i, the witness on the true dynamics reaches G "
-        f"within the start tube's steps, inside B, safe, with {'(0 if x+ in G else V(x+))' if goal_terminal else 'V(x+)'}"
-        " - lam V(x) + margin_weight <= 0 at every step before; with the recurrence, every excursion from G "
+        "statement": f"from {'every start' if start is None else names[0]} and every |w_i| <= w_bar_i, the witness "
+        f"on the true dynamics reaches G within the start tube's steps, inside B, safe{clause_text}"
+        f"{'' if decrease else ' (nothing said of V: decrease false)'}; with the recurrence, every excursion from G "
         "returns the same way (recurrence_margin_weight; with recurrence_decrease false: returns inside B, safe, "
         "nothing said of V); see torchrl_salved.certify.tube",
+        "starts": names,
+        "start_states": starts.tolist(),
         "num_starts": len(names),
         "starts_inside": len(names) if cert.start.status == "proven" else 0,
         "disturbance": cert.disturbance,
@@ -305,6 +353,8 @@ def tube_section(
         "margin_weight": cert.margin_weight,
         "recurrence_margin_weight": cert.recurrence_margin_weight,
         "recurrence_decrease": cert.recurrence_decrease,
+        "decrease": cert.decrease,
+        "max_frontier": max_frontier,
         "image_slack": image_slack,
         "goal_terminal": goal_terminal,
         "sets": sets,
@@ -333,12 +383,14 @@ def terminal_part(system: System, value64, policy64, starts: torch.Tensor, claus
     if terminal is None:
         return {"proven": False, "terminal_set": None, "reason": "no candidate terminal set is proven at this w_bar"}
     cert = reach_tube(terminal.as_goal(system), value64, policy64, starts, starts, **clause, **tube)
+    before = "with the tube's clause at every step before" if cert.decrease else "(nothing said of V: decrease false)"
     return {
         "proven": cert.proven and terminal.proven,
         "statement": "from every start and every |w_i| <= w_bar_i, the switched controller (the witness outside E, "
-        "E's gain inside) stays in B, safe, enters E within the start tube's steps with the tube's clause at every "
-        "step before, then stays in E for ever and enters every level above E's ultimate level within "
-        "TerminalSet.steps_to steps; E need not lie in G; see torchrl_salved.certify.terminal",
+        f"E's gain inside) stays in B, safe, enters E within the start tube's steps {before}, then stays in E for "
+        "ever and enters every level above E's ultimate level within TerminalSet.steps_to steps; E need not lie "
+        "in G; see torchrl_salved.certify.terminal",
+        "decrease": cert.decrease,
         "terminal_set": terminal.report(),
         "start": cert.start.report(),
         "boxes": cert.boxes,

@@ -47,7 +47,7 @@ import torch
 from torchrl_salved.build import make_planner
 from torchrl_salved.certify.certificate import certify
 from torchrl_salved.certify.closed_loop import closed_loop_check
-from torchrl_salved.certify.exact_run import demo_states, exact_section, model_section, tube_section
+from torchrl_salved.certify.exact_run import check_tube_start, demo_states, exact_section, model_section, tube_section
 from torchrl_salved.certify.figure import plot_certificate
 from torchrl_salved.certify.region import region_from_states, task_region
 from torchrl_salved.certify.report import Certificate, ClosedLoopCheck
@@ -165,6 +165,9 @@ def certify_run(
     tube_refit_clearance: float = CertifyArgs.tube_refit_clearance,
     tube_falsify: int = CertifyArgs.tube_falsify,
     tube_terminal: bool = CertifyArgs.tube_terminal,
+    tube_decrease: bool = CertifyArgs.tube_decrease,
+    tube_start: int | None = CertifyArgs.tube_start,
+    tube_max_frontier: int = CertifyArgs.tube_max_frontier,
     write: bool = True,
     lock: bool = True,
     device=None,
@@ -225,6 +228,10 @@ def certify_run(
             bounds (``tube_section``'s ``falsify``). Default 64 (0: none).
         tube_terminal (bool): also the tube towards a terminal set (``tube_section``'s ``terminal``,
             :mod:`~torchrl_salved.certify.terminal`). Default False.
+        tube_decrease (bool): the starts' tubes ask the decrease (False: reach and safety only).
+            Default True. tube_start (int, optional): prove from that start alone (``tube_section``'s
+            ``start``; :func:`~torchrl_salved.certify.exact_run.start_names`). Default None: every start.
+        tube_max_frontier (int): ``reach_tube``'s ``max_frontier``. Default 16,384.
         write (bool): write ``certificate.json``, the CSV row and the failing states. Default True.
         lock (bool): hold the run folder's lock while writing (refusing a folder in use). False
             only for a caller that holds it already (the training loop's ``certify_every``).
@@ -273,6 +280,8 @@ def certify_run(
             tube_refit_steps=tube_refit_steps,
             tube_refit_clearance=tube_refit_clearance,
             tube_falsify=tube_falsify,
+            tube_start=tube_start,
+            tube_max_frontier=tube_max_frontier,
         )
     )
     t0 = time.perf_counter()
@@ -280,6 +289,8 @@ def certify_run(
     models = load_run_models(run_dir, device=device)
     task = models.task
     _check_task(models, dynamics, exact, exact_model, tube)
+    if tube:
+        check_tube_start(models, tube_start)
     if dynamics is None:
         dynamics = "task" if task.oracle_env is not None else "model"
     if draws is None:
@@ -375,6 +386,9 @@ def certify_run(
                 refit_clearance=tube_refit_clearance,
                 falsify=tube_falsify,
                 terminal=tube_terminal,
+                decrease=tube_decrease,
+                max_frontier=tube_max_frontier,
+                start=tube_start,
             )
         if figure and write and task.plot_states is None:
             notes.append(f"figure skipped: task {task.name!r} has no plot_states (the states of its plot plane)")
@@ -509,6 +523,7 @@ def check_run_folder(
     exact_model: bool = False,
     dynamics: str | None = None,
     tube: bool = False,
+    tube_start: int | None = None,
 ) -> None:
     """Refuse a run folder :func:`certify_run` would refuse for what it holds, without computing anything.
 
@@ -524,6 +539,7 @@ def check_run_folder(
         write (bool): the report will be written into the folder. Default True.
         device (torch.device, optional): where the models are rebuilt. Default CPU.
         exact, exact_model, tube (bool): the exact certificates asked.
+        tube_start (int, optional): the start the tube is asked from (one of the run's, with ``tube``).
         dynamics (str, optional): the one-step dynamics asked (None: the task's default).
 
     Raises:
@@ -538,6 +554,8 @@ def check_run_folder(
     models = load_run_models(run_dir, device=device)
     _certified_level(models, level)
     _check_task(models, dynamics, exact, exact_model, tube)
+    if tube:
+        check_tube_start(models, tube_start)
     if write:
         _check_writable(Path(run_dir))
 

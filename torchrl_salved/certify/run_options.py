@@ -106,6 +106,16 @@ class CertifyArgs:
     real), boxes (re-boxed every step) or zonotope (parallelotopes re-based every step: long disturbed tubes)."""
     tube_steps: int = 100
     """Most steps a tube may take to reach the goal."""
+    tube_decrease: bool = True
+    """The starts' tubes (towards the goal and towards E) must have V fall by --margin-weight per step
+    (--no-tube-decrease: they prove reach and safety only, nothing about V; the recurrence keeps
+    --recurrence-decrease)."""
+    tube_start: int | None = None
+    """Prove the tubes from this start alone, with the whole budget: 0 the nominal start (Pointbot), then the
+    demos' first states in order (none: every start together, one verdict for all)."""
+    tube_max_frontier: int = 16_384
+    """--tube-sets zonotope: the most parallelotopes in one step's frontier (past it groups are merged; the
+    enclosure stays sound, looser)."""
     tube_max_boxes: int = 200_000
     """Box budget of each tube (the starts', the recurrence's)."""
     recurrence_margin: float | None = None
@@ -180,6 +190,9 @@ def check_certify_options(options: dict) -> None:
         check_choice(owner, "tube_sets", o.get("tube_sets", CertifyArgs.tube_sets), SETS)
         check_int(owner, "tube_steps", o.get("tube_steps", CertifyArgs.tube_steps))
         check_int(owner, "tube_max_boxes", o.get("tube_max_boxes", CertifyArgs.tube_max_boxes))
+        check_int(owner, "tube_max_frontier", o.get("tube_max_frontier", CertifyArgs.tube_max_frontier))
+        if o.get("tube_start") is not None:
+            check_int(owner, "tube_start", o["tube_start"], minimum=0)
         check_int(owner, "tube_refit_steps", o.get("tube_refit_steps", CertifyArgs.tube_refit_steps), minimum=0)
         check_int(owner, "tube_falsify", o.get("tube_falsify", CertifyArgs.tube_falsify), minimum=0)
         check_finite(

@@ -172,6 +172,7 @@ class TubeCertificate:
         lam, margin_weight (float): the condition. goal_terminal (bool): its clause.
         recurrence_margin_weight (float or None): ``w_m`` of the recurrence tube (None: ``margin_weight``).
         recurrence_decrease (bool): the recurrence tube asks the decrease.
+        decrease (bool): the start tube asks the decrease (False: reach and safety only, nothing of ``V``).
         start (TubeCheck): the tube from ``X0``. recurrence (TubeCheck or None): the tube from ``G``.
         seconds (float): wall time. boxes (int): boxes bounded, both tubes.
         assumptions (list of str): what the proof assumes.
@@ -191,6 +192,7 @@ class TubeCertificate:
     assumptions: list[str] = field(default_factory=list)
     recurrence_margin_weight: float | None = None
     recurrence_decrease: bool = True
+    decrease: bool = True
 
 
 _REASONS = (
@@ -892,4 +894,5 @@ def reach_tube(
         assumptions=assumptions,
         recurrence_margin_weight=None if recurrence_margin_weight is None else float(recurrence_margin_weight),
         recurrence_decrease=decrease if recurrence_decrease is None else bool(recurrence_decrease),
+        decrease=bool(decrease),
     )
