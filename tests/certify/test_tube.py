@@ -43,6 +43,16 @@ def test_the_line_reaches_the_goal_at_step_six_and_not_before():
     assert hull.proven and hull.start.steps == 6 and max(hull.start.frontier) == 1  # one interval per step
 
 
+def test_the_progress_bar_counts_the_tube_steps(capsys):
+    value, policy = _line_loop(1.2)
+    quiet = reach_tube(_line(0.0, 10.0), value, policy, *START, steps=6, goal_terminal=True)
+    assert capsys.readouterr().err == ""  # off by default
+    shown = reach_tube(_line(0.0, 10.0), value, policy, *START, steps=6, goal_terminal=True, progress=True)
+    err = capsys.readouterr().err
+    assert "tube from the starts" in err and "/7 [" in err and "frontier 1, " in err  # steps 0..6; one interval
+    assert shown.start.report() == quiet.start.report()  # the bar changes nothing
+
+
 def test_the_line_clauses_known_answers():
     # c = 1.2: above 2, 1.2 ((x - 1)^2 - x^2) + 1 = 2.2 - 2.4 x < 0; a step into G from (1, 2]
     # asks V(x) = 1.2 x^2 >= 1 (goal-terminal: holds) or 1.2 (x^2 / 4 - x^2) + 1 <= 0, i.e.

@@ -264,6 +264,7 @@ def tube_section(
     decrease: bool = True,
     max_frontier: int = 16_384,
     start: int | None = None,
+    progress: bool = False,
     write: bool = True,
 ) -> dict:
     """The tube certificate of a run (:func:`~torchrl_salved.certify.tube.reach_tube`): the ``tube``
@@ -301,7 +302,8 @@ def tube_section(
     With ``decrease`` False the starts' tubes (towards ``G`` and ``E``) prove reach and safety only,
     nothing of ``V`` (the recurrence keeps ``recurrence_decrease``). ``max_frontier`` is
     ``reach_tube``'s (zonotope sets). ``start`` (an index of :func:`start_names`) proves the tubes
-    from that start alone, with the whole budget; None: from every start together.
+    from that start alone, with the whole budget; None: from every start together. ``progress``: a
+    bar per tube (``reach_tube``'s).
 
     Raises:
         RunRefused: for a run without a value or a task without built-in true dynamics.
@@ -320,6 +322,7 @@ def tube_section(
         max_frontier=max_frontier,
         decrease=decrease,
         falsify=_falsifier(models, falsify),
+        progress=progress,
     )
     recurrence = dict(
         recurrence=system.goal_box, recurrence_margin_weight=recurrence_margin, recurrence_decrease=recurrence_decrease

@@ -168,6 +168,7 @@ def certify_run(
     tube_decrease: bool = CertifyArgs.tube_decrease,
     tube_start: int | None = CertifyArgs.tube_start,
     tube_max_frontier: int = CertifyArgs.tube_max_frontier,
+    progress: bool = CertifyArgs.progress,
     write: bool = True,
     lock: bool = True,
     device=None,
@@ -232,6 +233,7 @@ def certify_run(
             Default True. tube_start (int, optional): prove from that start alone (``tube_section``'s
             ``start``; :func:`~torchrl_salved.certify.exact_run.start_names`). Default None: every start.
         tube_max_frontier (int): ``reach_tube``'s ``max_frontier``. Default 16,384.
+        progress (bool): a progress bar per tube (``reach_tube``'s). Default True.
         write (bool): write ``certificate.json``, the CSV row and the failing states. Default True.
         lock (bool): hold the run folder's lock while writing (refusing a folder in use). False
             only for a caller that holds it already (the training loop's ``certify_every``).
@@ -389,6 +391,7 @@ def certify_run(
                 decrease=tube_decrease,
                 max_frontier=tube_max_frontier,
                 start=tube_start,
+                progress=progress,
             )
         if figure and write and task.plot_states is None:
             notes.append(f"figure skipped: task {task.name!r} has no plot_states (the states of its plot plane)")

@@ -116,6 +116,8 @@ class CertifyArgs:
     tube_max_frontier: int = 16_384
     """--tube-sets zonotope: the most parallelotopes in one step's frontier (past it groups are merged; the
     enclosure stays sound, looser)."""
+    progress: bool = True
+    """A progress bar per tube on stderr: its steps, frontier and boxes (--no-progress hides them)."""
     tube_max_boxes: int = 200_000
     """Box budget of each tube (the starts', the recurrence's)."""
     recurrence_margin: float | None = None

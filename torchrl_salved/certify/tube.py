@@ -104,6 +104,7 @@ from typing import NamedTuple
 
 import torch
 from torch import nn
+from tqdm.auto import tqdm
 
 from torchrl_salved.certify.bounds import Bound, bound_policy, bound_value
 from torchrl_salved.certify.exact import TOLERANCE, _split, closed_loop_bounds, goal_terminal_bounds, grid_cells
@@ -531,7 +532,15 @@ def _cat_rows(bounds: list[Bound]) -> Bound:
 
 
 def _tube(system, value, policy, lo, hi, *, steps, from_goal, opts) -> TubeCheck:
-    """One tube from the state boxes ``[M, D]`` (see the module docstring)."""
+    """One tube from the state boxes ``[M, D]`` (see the module docstring), with ``opts["progress"]`` a bar of
+    its steps (the frontier and the boxes bounded beside it)."""
+    desc = "tube from G" if from_goal else "tube from the starts"
+    with tqdm(total=steps + 1, desc=desc, unit="step", leave=False, disable=not opts["progress"]) as bar:
+        return _tube_steps(system, value, policy, lo, hi, steps=steps, from_goal=from_goal, opts=opts, bar=bar)
+
+
+def _tube_steps(system, value, policy, lo, hi, *, steps, from_goal, opts, bar) -> TubeCheck:
+    """:func:`_tube`'s steps; ``bar`` (a tqdm bar) is advanced once per step."""
     d = system.dim
     affine = opts["sets"] == "affine"
     zonotope = opts["sets"] == "zonotope"
@@ -581,6 +590,8 @@ def _tube(system, value, policy, lo, hi, *, steps, from_goal, opts) -> TubeCheck
                 reason = f"step {t}: the box budget was spent with {left} boxes of this step left to bound"
                 return TubeCheck("unknown", t, boxes, sizes, leaf_counts, reason)
             boxes += b_lo.shape[0]
+            if opts["progress"]:
+                bar.set_postfix_str(f"frontier {sizes[-1]}, {boxes} boxes")
             piece = (parallelotopes[0][b_par], parallelotopes[1][b_par]) if zonotope else None
             v = _verdict(system, value, policy, b_lo, b_hi, **check, **step, carried=b_x, parallelotope=piece)
             arrived = v.arrived
@@ -638,6 +649,7 @@ def _tube(system, value, policy, lo, hi, *, steps, from_goal, opts) -> TubeCheck
             stack.append((s_lo2, s_hi2, torch.cat([o_par, o_par]), None))  # new boxes: bounded afresh
         n_lo, n_hi, n_par = torch.cat(next_lo), torch.cat(next_hi), torch.cat(next_parent)
         leaf_counts.append(n_lo.shape[0])
+        bar.update(1)
         if n_lo.shape[0] == 0:  # every state of step t lies in G (for the recurrence: t > 0)
             return TubeCheck("proven", t, boxes, sizes, leaf_counts)
         if t == steps:
@@ -718,6 +730,7 @@ def reach_tube(
     min_width: float = 1e-6,
     tolerance: float = TOLERANCE,
     falsify: Callable[..., TubeCheck | None] | None = None,
+    progress: bool = False,
 ) -> TubeCertificate:
     """Prove the clauses on the states reachable from ``X0 = [start_low, start_high]`` (module docstring).
 
@@ -772,6 +785,7 @@ def reach_tube(
             recurrence's bounds, on states of ``G`` with ``from_goal=True`` and the recurrence's
             clause. E.g. ``functools.partial(falsify_tube, samples=64)``
             (:func:`~torchrl_salved.certify.falsify.falsify_tube`). Default None.
+        progress (bool): a progress bar per tube (tqdm, on stderr): its steps, frontier and boxes. Default False.
 
     Returns:
         TubeCertificate.
@@ -827,6 +841,7 @@ def reach_tube(
         max_boxes=max_boxes,
         batch_size=batch_size,
         min_width=min_width,
+        progress=bool(progress),
     )
     begin = time.perf_counter()
     s_lo = torch.as_tensor(start_low, dtype=torch.float64).reshape(-1, d)
