@@ -330,6 +330,14 @@ def test_the_tube_from_one_start_without_the_decrease(runs, capsys):
         assert max(check["frontier"], default=0) <= 4, check["frontier"]
     assert section["terminal"]["decrease"] is False and "nothing said of V" in section["terminal"]["statement"]
     assert "demo 0" in out and ("V not asked" in out or "demo 0 " in out)
+    assert main([str(run), *SMALL, *tube, *one, "--no-tube-decrease", "--tube-terminal", "--no-tube-goal"]) == 0
+    assert "towards the goal not asked (--no-tube-goal)" in capsys.readouterr().out
+    alone = json.loads((run / "certificate.json").read_text())["tube"]
+    assert alone["goal"] is False and alone["start"] is None and alone["goal_hold"] is None and alone["boxes"] == 0
+    assert alone["terminal"]["start"] == section["terminal"]["start"]  # the same tube towards E, without G's first
+    with pytest.raises(SystemExit) as stop:
+        main([str(run), "--tube", "--no-tube-goal"])
+    assert stop.value.code == 2 and "--tube-goal false (--no-tube-goal) leaves nothing" in capsys.readouterr().err
     with pytest.raises(SystemExit) as stop:
         main([str(run), "--tube", "--tube-start", "-1"])
     assert stop.value.code == 2 and "--tube-start must be >= 0" in capsys.readouterr().err

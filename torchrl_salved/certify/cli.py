@@ -181,7 +181,11 @@ def _exact_line(section: dict, what: str = "exact") -> str:
 
 def _tube_line(section: dict) -> str:
     """The tube certificate's line, the goal hold's and the terminal set's, for the terminal."""
-    lines = [_tube_result(section)]
+    if section["start"] is None:
+        what = f"  tube (w_bar {max(section['disturbance']):g}, {section['sets']}, witness {section['witness']})"
+        lines = [f"{what}: towards the goal not asked (--no-tube-goal)"]
+    else:
+        lines = [_tube_result(section)]
     hold = section.get("goal_hold")
     if hold is not None:
         lines.append(_hold_line(hold))

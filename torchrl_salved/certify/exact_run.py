@@ -265,6 +265,7 @@ def tube_section(
     max_frontier: int = 16_384,
     start: int | None = None,
     progress: bool = False,
+    goal: bool = True,
     write: bool = True,
 ) -> dict:
     """The tube certificate of a run (:func:`~torchrl_salved.certify.tube.reach_tube`): the ``tube``
@@ -303,12 +304,16 @@ def tube_section(
     nothing of ``V`` (the recurrence keeps ``recurrence_decrease``). ``max_frontier`` is
     ``reach_tube``'s (zonotope sets). ``start`` (an index of :func:`start_names`) proves the tubes
     from that start alone, with the whole budget; None: from every start together. ``progress``: a
-    bar per tube (``reach_tube``'s).
+    bar per tube (``reach_tube``'s). With ``goal`` False (``terminal`` needed) only the terminal part
+    is proven: the tube towards ``G``, its recurrence, refit and goal hold are skipped and their fields
+    are None (a disturbance that holds the loop out of ``G`` leaves that tube unprovable at any budget).
 
     Raises:
         RunRefused: for a run without a value or a task without built-in true dynamics.
     """
     check_tube_start(models, start)
+    if not goal and not terminal:
+        raise RunRefused("certify_run: tube_goal false leaves nothing to prove without tube_terminal")
     system, policy, source = _witness_and_system(models, disturbance, pad, write, "--tube")
     starts, names = _starts(models, system)
     if start is not None:
@@ -328,6 +333,77 @@ def tube_section(
         recurrence=system.goal_box, recurrence_margin_weight=recurrence_margin, recurrence_decrease=recurrence_decrease
     )
     value64 = float64_copy(models.value)
+    section = {"starts": names, "start_states": starts.tolist(), "num_starts": len(names)}
+    if goal:
+        part = _goal_part(
+            models,
+            system,
+            value64,
+            policy,
+            source,
+            starts,
+            names[0] if start is not None else None,
+            clause=clause,
+            tube=tube,
+            recurrence=recurrence,
+            refit_steps=refit_steps,
+            refit_clearance=refit_clearance,
+            write=write,
+        )
+        section.update(part)
+        policy = section.pop("policy")
+    else:
+        section.update(
+            proven=False,
+            statement="no tube towards G was asked (goal false): the terminal part states what is proven",
+            starts_inside=0,
+            disturbance=[float(w) for w in system.disturbance],
+            start=None,
+            recurrence=None,
+            boxes=0,
+            seconds=0.0,
+            assumptions=[],
+            witness=source,
+            refit=None,
+            goal_hold=None,
+        )
+    section.update(
+        lam=lam,
+        margin_weight=margin_weight,
+        recurrence_margin_weight=section.get("recurrence_margin_weight", recurrence_margin),
+        recurrence_decrease=section.get("recurrence_decrease", recurrence_decrease),
+        decrease=decrease,
+        max_frontier=max_frontier,
+        image_slack=image_slack,
+        goal_terminal=goal_terminal,
+        sets=sets,
+        falsify=falsify,
+        goal=goal,
+    )
+    if terminal:
+        section["terminal"] = terminal_part(system, value64, float64_copy(policy), starts, clause, tube)
+    return section
+
+
+def _goal_part(
+    models,
+    system,
+    value64,
+    policy,
+    source,
+    starts,
+    one_start,
+    *,
+    clause,
+    tube,
+    recurrence,
+    refit_steps,
+    refit_clearance,
+    write,
+) -> dict:
+    """:func:`tube_section`'s tube towards ``G`` from ``starts`` (``one_start``: the name of the only one),
+    its recurrence, refit and goal hold: the section's fields, and ``policy``, the witness they are
+    about (the refit one where its tube was proven)."""
     cert = reach_tube(system, value64, float64_copy(policy), starts, starts, **clause, **tube, **recurrence)
     refit = None
     if refit_steps > 0 and cert.start.status == "refuted":
@@ -338,30 +414,21 @@ def tube_section(
             cert = reach_tube(system, value64, float64_copy(policy), starts, starts, **clause, **tube, **recurrence)
             if write:
                 _save_witness(models, policy, TUBE_WITNESS_FILE)
-    v_next = "(0 if x+ in G else V(x+))" if goal_terminal else "V(x+)"
+    v_next = "(0 if x+ in G else V(x+))" if clause["goal_terminal"] else "V(x+)"
+    decrease = tube["decrease"]
     clause_text = f", with {v_next} - lam V(x) + margin_weight <= 0 at every step before" if decrease else ""
-    section = {
+    return {
+        "policy": policy,
         "proven": cert.proven,
-        "statement": f"from {'every start' if start is None else names[0]} and every |w_i| <= w_bar_i, the witness "
+        "statement": f"from {one_start or 'every start'} and every |w_i| <= w_bar_i, the witness "
         f"on the true dynamics reaches G within the start tube's steps, inside B, safe{clause_text}"
         f"{'' if decrease else ' (nothing said of V: decrease false)'}; with the recurrence, every excursion from G "
         "returns the same way (recurrence_margin_weight; with recurrence_decrease false: returns inside B, safe, "
         "nothing said of V); see torchrl_salved.certify.tube",
-        "starts": names,
-        "start_states": starts.tolist(),
-        "num_starts": len(names),
-        "starts_inside": len(names) if cert.start.status == "proven" else 0,
+        "starts_inside": starts.shape[0] if cert.start.status == "proven" else 0,
         "disturbance": cert.disturbance,
-        "lam": cert.lam,
-        "margin_weight": cert.margin_weight,
         "recurrence_margin_weight": cert.recurrence_margin_weight,
         "recurrence_decrease": cert.recurrence_decrease,
-        "decrease": cert.decrease,
-        "max_frontier": max_frontier,
-        "image_slack": image_slack,
-        "goal_terminal": goal_terminal,
-        "sets": sets,
-        "falsify": falsify,
         "start": cert.start.report(),
         "recurrence": None if cert.recurrence is None else cert.recurrence.report(),
         "boxes": cert.boxes,
@@ -369,11 +436,8 @@ def tube_section(
         "assumptions": cert.assumptions,
         "witness": source,
         "refit": refit,
-        "goal_hold": goal_hold(system, float64_copy(policy), steps=steps).report(),
+        "goal_hold": goal_hold(system, float64_copy(policy), steps=tube["steps"]).report(),
     }
-    if terminal:
-        section["terminal"] = terminal_part(system, value64, float64_copy(policy), starts, clause, tube)
-    return section
 
 
 def terminal_part(system: System, value64, policy64, starts: torch.Tensor, clause: dict, tube: dict) -> dict:

@@ -168,6 +168,7 @@ def certify_run(
     tube_decrease: bool = CertifyArgs.tube_decrease,
     tube_start: int | None = CertifyArgs.tube_start,
     tube_max_frontier: int = CertifyArgs.tube_max_frontier,
+    tube_goal: bool = CertifyArgs.tube_goal,
     progress: bool = CertifyArgs.progress,
     write: bool = True,
     lock: bool = True,
@@ -233,6 +234,8 @@ def certify_run(
             Default True. tube_start (int, optional): prove from that start alone (``tube_section``'s
             ``start``; :func:`~torchrl_salved.certify.exact_run.start_names`). Default None: every start.
         tube_max_frontier (int): ``reach_tube``'s ``max_frontier``. Default 16,384.
+        tube_goal (bool): the tube towards ``G`` (``tube_section``'s ``goal``; False needs ``tube_terminal``).
+            Default True.
         progress (bool): a progress bar per tube (``reach_tube``'s). Default True.
         write (bool): write ``certificate.json``, the CSV row and the failing states. Default True.
         lock (bool): hold the run folder's lock while writing (refusing a folder in use). False
@@ -284,6 +287,8 @@ def certify_run(
             tube_falsify=tube_falsify,
             tube_start=tube_start,
             tube_max_frontier=tube_max_frontier,
+            tube_goal=tube_goal,
+            tube_terminal=tube_terminal,
         )
     )
     t0 = time.perf_counter()
@@ -392,6 +397,7 @@ def certify_run(
                 max_frontier=tube_max_frontier,
                 start=tube_start,
                 progress=progress,
+                goal=tube_goal,
             )
         if figure and write and task.plot_states is None:
             notes.append(f"figure skipped: task {task.name!r} has no plot_states (the states of its plot plane)")

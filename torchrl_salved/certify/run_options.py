@@ -116,6 +116,9 @@ class CertifyArgs:
     tube_max_frontier: int = 16_384
     """--tube-sets zonotope: the most parallelotopes in one step's frontier (past it groups are merged; the
     enclosure stays sound, looser)."""
+    tube_goal: bool = True
+    """The tube towards the goal, its recurrence and the goal hold (--no-tube-goal, with --tube-terminal: only the
+    starts' tube towards E, for a disturbance that holds the loop out of the goal)."""
     progress: bool = True
     """A progress bar per tube on stderr: its steps, frontier and boxes (--no-progress hides them)."""
     tube_max_boxes: int = 200_000
@@ -193,6 +196,8 @@ def check_certify_options(options: dict) -> None:
         check_int(owner, "tube_steps", o.get("tube_steps", CertifyArgs.tube_steps))
         check_int(owner, "tube_max_boxes", o.get("tube_max_boxes", CertifyArgs.tube_max_boxes))
         check_int(owner, "tube_max_frontier", o.get("tube_max_frontier", CertifyArgs.tube_max_frontier))
+        if not o.get("tube_goal", True) and not o.get("tube_terminal", False):
+            raise ValueError(f"{owner}: tube_goal false (--no-tube-goal) leaves nothing to prove without tube_terminal")
         if o.get("tube_start") is not None:
             check_int(owner, "tube_start", o["tube_start"], minimum=0)
         check_int(owner, "tube_refit_steps", o.get("tube_refit_steps", CertifyArgs.tube_refit_steps), minimum=0)
