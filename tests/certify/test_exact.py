@@ -62,6 +62,18 @@ def test_obstacle_level_is_proven_within_5_percent_and_never_past_it(known):
     assert float(x[0]) >= 3.0 and float(value(x[None])[0, 0]) <= 1.01 * analytic
 
 
+def test_the_progress_bar_counts_the_boxes_of_a_level(known, capsys):
+    k, p, value, policy = known
+    system = pointbot_system(1, -torch.tensor([12.0, 12, 6, 6]), torch.tensor([12.0, 12, 6, 6]), disturbance=0.0)
+    rho = 0.95 * saturation_level(p, k)
+    quiet = verify_level(system, value, policy, rho)
+    assert capsys.readouterr().err == ""  # off by default
+    shown = verify_level(system, value, policy, rho, progress=True)
+    err = capsys.readouterr().err
+    assert f"level {rho:.4g}" in err and "box" in err and "/2.00M" in err  # against the default budget
+    assert (shown.status, shown.boxes) == (quiet.status, quiet.boxes)  # the bar changes nothing
+
+
 def test_saturation_level_is_proven_and_sound(known):
     # nominal, no obstacle: the analytic level (unsaturated gain) is proven; past it the
     # saturated gain still decreases V for a while, so the proof may go further, never unsoundly

@@ -47,6 +47,7 @@ from typing import NamedTuple
 
 import torch
 from torch import nn
+from tqdm.auto import tqdm
 
 from torchrl_salved.certify.bounds import Bound, bound_policy, bound_value
 from torchrl_salved.certify.systems import System
@@ -293,6 +294,7 @@ def verify_level(
     goal_terminal: bool = False,
     split: str = "decrease",
     goal_kept: bool = False,
+    progress: bool = False,
 ) -> LevelCheck:
     """Prove or refute the condition (module docstring) at the level ``rho``.
 
@@ -317,6 +319,7 @@ def verify_level(
             :mod:`~torchrl_salved.certify.terminal`, given as ``G`` by ``TerminalSet.as_goal``): the
             clause from ``G`` is not asked, and the statement is about the switched controller
             (``pi_w`` on ``S_rho``, ``G``'s own inside ``G``). Default False.
+        progress (bool): a progress bar (tqdm, on stderr) of the boxes bounded against ``max_boxes``. Default False.
 
     Returns:
         LevelCheck.
@@ -327,46 +330,49 @@ def verify_level(
     check_int("verify_level", "max_boxes", max_boxes)
     check_int("verify_level", "batch_size", batch_size)
     check_choice("verify_level", "split", split, SPLITS)
-    start = time.perf_counter()
-    d = system.dim
-    lo_all, hi_all = initial_boxes(system)
-    floor = (system.high - system.low) * min_width / 2
-    boxes = 0
-    stack_lo, stack_hi = [lo_all], [hi_all]
-    unknown = None  # the last batch's open boxes when the search stops unsettled
-    while stack_lo:
-        lo, hi = stack_lo.pop(), stack_hi.pop()
-        if lo.shape[0] > batch_size:
-            stack_lo.extend([lo[batch_size:], lo[:batch_size]])
-            stack_hi.extend([hi[batch_size:], hi[:batch_size]])
-            continue
-        boxes += lo.shape[0]
-        verdict = _classify(
-            system, value, policy, lo, hi, rho, lam, margin_weight, tolerance, goal_terminal, split, goal_kept
-        )
-        open_ = ~verdict.proven
-        if not bool(open_.any()):
-            continue
-        lo, hi, score, sign = lo[open_], hi[open_], verdict.score[open_], verdict.sign[open_]
-        cex = _find_counterexample(
-            system, value, policy, lo, hi, sign, rho, lam, margin_weight, tolerance, goal_terminal, goal_kept
-        )
-        if cex is not None:
-            x, w, reason, v, xs, ws = cex
-            return LevelCheck(rho, "refuted", boxes, time.perf_counter() - start, x, w, reason, v, xs, ws)
-        splittable = ((hi - lo)[:, :d] / 2 > floor).any(-1)
-        if not bool(splittable.all()) or boxes >= max_boxes:
-            centre, worst = _centres(system, lo, hi, sign)
-            order = verdict.g_mid[open_].argsort(descending=True)
-            unknown = (centre[order], worst[order])
-            break
-        new_lo, new_hi = _split(lo, hi, score, d)
-        stack_lo.append(new_lo)
-        stack_hi.append(new_hi)
-    seconds = time.perf_counter() - start
-    if unknown is not None:
-        return LevelCheck(rho, "unknown", boxes, seconds, open_states=unknown[0], open_disturbances=unknown[1])
-    return LevelCheck(rho, "proven", boxes, seconds)
+    bar = tqdm(total=max_boxes, desc=f"level {rho:.4g}", unit="box", unit_scale=True, leave=False, disable=not progress)
+    with bar:
+        start = time.perf_counter()
+        d = system.dim
+        lo_all, hi_all = initial_boxes(system)
+        floor = (system.high - system.low) * min_width / 2
+        boxes = 0
+        stack_lo, stack_hi = [lo_all], [hi_all]
+        unknown = None  # the last batch's open boxes when the search stops unsettled
+        while stack_lo:
+            lo, hi = stack_lo.pop(), stack_hi.pop()
+            if lo.shape[0] > batch_size:
+                stack_lo.extend([lo[batch_size:], lo[:batch_size]])
+                stack_hi.extend([hi[batch_size:], hi[:batch_size]])
+                continue
+            boxes += lo.shape[0]
+            bar.update(lo.shape[0])
+            verdict = _classify(
+                system, value, policy, lo, hi, rho, lam, margin_weight, tolerance, goal_terminal, split, goal_kept
+            )
+            open_ = ~verdict.proven
+            if not bool(open_.any()):
+                continue
+            lo, hi, score, sign = lo[open_], hi[open_], verdict.score[open_], verdict.sign[open_]
+            cex = _find_counterexample(
+                system, value, policy, lo, hi, sign, rho, lam, margin_weight, tolerance, goal_terminal, goal_kept
+            )
+            if cex is not None:
+                x, w, reason, v, xs, ws = cex
+                return LevelCheck(rho, "refuted", boxes, time.perf_counter() - start, x, w, reason, v, xs, ws)
+            splittable = ((hi - lo)[:, :d] / 2 > floor).any(-1)
+            if not bool(splittable.all()) or boxes >= max_boxes:
+                centre, worst = _centres(system, lo, hi, sign)
+                order = verdict.g_mid[open_].argsort(descending=True)
+                unknown = (centre[order], worst[order])
+                break
+            new_lo, new_hi = _split(lo, hi, score, d)
+            stack_lo.append(new_lo)
+            stack_hi.append(new_hi)
+        seconds = time.perf_counter() - start
+        if unknown is not None:
+            return LevelCheck(rho, "unknown", boxes, seconds, open_states=unknown[0], open_disturbances=unknown[1])
+        return LevelCheck(rho, "proven", boxes, seconds)
 
 
 def _centres(system, lo, hi, sign):
@@ -432,7 +438,8 @@ def exact_level(
         seed (int): the samples' seed. Default 0.
         goal_terminal (bool): the clause of :func:`verify_level`. Default False.
         goal_kept (bool): ``G`` is kept by its own controller (:func:`verify_level`). Default False.
-        **verify_options: ``max_boxes``, ``batch_size``, ``min_width``, ``tolerance``, ``split``.
+        **verify_options: ``max_boxes``, ``batch_size``, ``min_width``, ``tolerance``, ``split``,
+            ``progress`` (a bar per level checked).
 
     Returns:
         ExactCertificate.

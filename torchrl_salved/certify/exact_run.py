@@ -160,6 +160,7 @@ def exact_section(
     write: bool = True,
     goal_terminal: bool = False,
     split: str = "decrease",
+    progress: bool = False,
 ) -> tuple[dict, ExactCertificate, System, WitnessPolicy]:
     """The exact certificate of a run: the ``exact`` section of ``certificate.json`` and its parts.
 
@@ -174,6 +175,7 @@ def exact_section(
         goal_terminal (bool): a successor in ``G`` counts ``V(x+) = 0``
             (:func:`~torchrl_salved.certify.verify_level`). Default False.
         split (str): how boxes are bisected (``verify_level``'s ``split``). Default ``"decrease"``.
+        progress (bool): a bar per level checked (``verify_level``'s). Default False.
 
     Raises:
         RunRefused: for a run without a value or a task without built-in true dynamics.
@@ -195,6 +197,7 @@ def exact_section(
         seed=seed,
         goal_terminal=goal_terminal,
         split=split,
+        progress=progress,
     )
     section = {
         **_common(cert),
@@ -509,6 +512,7 @@ def model_section(
     seed: int = 0,
     goal_terminal: bool = False,
     split: str = "decrease",
+    progress: bool = False,
 ) -> dict:
     """The same certificate on the run's learned model (:func:`~torchrl_salved.certify.model_system`):
     the ``exact_model`` section of ``certificate.json``. A statement about the model's confidence
@@ -540,6 +544,7 @@ def model_section(
         seed=seed,
         goal_terminal=goal_terminal,
         split=split,
+        progress=progress,
     )
     return {**_common(cert), "goal_terminal": goal_terminal, "mode": mode, "beta": beta, "witness": source}
 

@@ -236,7 +236,8 @@ def certify_run(
         tube_max_frontier (int): ``reach_tube``'s ``max_frontier``. Default 16,384.
         tube_goal (bool): the tube towards ``G`` (``tube_section``'s ``goal``; False needs ``tube_terminal``).
             Default True.
-        progress (bool): a progress bar per tube (``reach_tube``'s). Default True.
+        progress (bool): a progress bar per tube (``reach_tube``'s) and per level of the exact searches
+            (``verify_level``'s). Default True.
         write (bool): write ``certificate.json``, the CSV row and the failing states. Default True.
         lock (bool): hold the run folder's lock while writing (refusing a folder in use). False
             only for a caller that holds it already (the training loop's ``certify_every``).
@@ -317,6 +318,7 @@ def certify_run(
             write=write,
             goal_terminal=goal_terminal,
             split=exact_split,
+            progress=progress,
         )
         states = demo_states(models)
         region = task_region(task, states, pad=pad)  # [2, D_z]

@@ -120,7 +120,8 @@ class CertifyArgs:
     """The tube towards the goal, its recurrence and the goal hold (--no-tube-goal, with --tube-terminal: only the
     starts' tube towards E, for a disturbance that holds the loop out of the goal)."""
     progress: bool = True
-    """A progress bar per tube on stderr: its steps, frontier and boxes (--no-progress hides them)."""
+    """Progress bars on stderr: per tube its steps, frontier and boxes, per level of the exact searches the boxes
+    bounded against --exact-max-boxes (--no-progress hides them)."""
     tube_max_boxes: int = 200_000
     """Box budget of each tube (the starts', the recurrence's)."""
     recurrence_margin: float | None = None
