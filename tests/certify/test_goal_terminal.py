@@ -117,7 +117,9 @@ def test_the_score_counts_a_successor_in_the_goal_as_zero():
     v_x = 1.2 * x[:, 0] ** 2
     assert torch.allclose(goal.score[0], 1 - v_x[0] + 7)  # x+ = 0.605 in G: only V(x) >= 1 asked
     assert torch.allclose(strict.score[0], 1.2 * 0.605**2 - v_x[0] + 1 + 7)
-    assert torch.allclose(goal.score[1], strict.score[1]) and float(goal.score[1].detach()) == pytest.approx(2.0)  # x+ = 2
+    assert torch.allclose(goal.score[1], strict.score[1]) and float(goal.score[1].detach()) == pytest.approx(
+        2.0
+    )  # x+ = 2
     assert torch.equal(goal.v_next, strict.v_next)
 
 
