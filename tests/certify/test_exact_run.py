@@ -347,3 +347,13 @@ def test_the_tube_from_one_start_without_the_decrease(runs, capsys):
     with pytest.raises(SystemExit) as stop:
         main([str(run), "--tube", "--tube-max-frontier", "0"])
     assert stop.value.code == 2 and "--tube-max-frontier must be >= 1" in capsys.readouterr().err
+
+
+def test_the_terminal_line_says_whether_v_was_asked():
+    from torchrl_salved.certify.cli import _terminal_line
+
+    e = {"radii": [4.6, 27.1], "design": {"cost": 300}, "invariant": "proven", "by": "closed form", "safe": "proven"}
+    part = {"terminal_set": e, "start": {"status": "proven", "steps": 24}}
+    asked = _terminal_line(part, 1, ["nominal start"], 0.25)
+    assert asked.endswith("; nominal start reaches E within 24 steps, V falling by 0.25 per step")
+    assert _terminal_line(part, 11, None).endswith("; all 11 starts reach E within 24 steps (V not asked)")

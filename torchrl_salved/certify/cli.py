@@ -190,7 +190,8 @@ def _tube_line(section: dict) -> str:
     if hold is not None:
         lines.append(_hold_line(hold))
     if section.get("terminal") is not None:
-        lines.append(_terminal_line(section["terminal"], section["num_starts"], section.get("starts")))
+        margin = section["margin_weight"] if section.get("decrease", True) else None
+        lines.append(_terminal_line(section["terminal"], section["num_starts"], section.get("starts"), margin))
     return "\n".join(lines)
 
 
@@ -206,7 +207,7 @@ def _hold_line(hold: dict) -> str:
     return line
 
 
-def _terminal_line(part: dict, num_starts: int, names: list[str] | None = None) -> str:
+def _terminal_line(part: dict, num_starts: int, names: list[str] | None = None, margin: float | None = None) -> str:
     """The terminal set's line: ``E``, then the starts' tube towards it."""
     e = part["terminal_set"]
     if e is None:
@@ -217,7 +218,7 @@ def _terminal_line(part: dict, num_starts: int, names: list[str] | None = None) 
     )
     start, starts = part["start"], _starts_text(num_starts, names)
     if start["status"] == "proven":
-        how = "" if part.get("decrease", True) else " (V not asked)"
+        how = " (V not asked)" if margin is None else f", V falling by {margin:g} per step"
         return line + f"; {starts} reach{'es' if num_starts == 1 else ''} E within {start['steps']} steps{how}"
     return line + f"; the tube from {starts} to E {start['status']}: {start['reason']}"
 
