@@ -763,7 +763,8 @@ def reach_tube(
             (regrouping stops there; the enclosure stays sound). Default 16,384: on a trained
             ``pointbot1`` run at ``w_bar`` 0.05 a cap of 256 or 4,096 merges the groups of the steps
             that enter the terminal set into parallelotopes that leave ``B`` (step 23) or exhaust 4
-            million boxes (step 28); 16,384 proves the same reach-only tube in 1.1 million
+            million boxes (step 28); 16,384 proves the same reach-only tube in 1.1 million, and with
+            ``image_slack`` 0.01 the tube with the decrease by 0.25 on three runs in 0.47-1.08 million
             (``benchmarks/results/certified/zonotope_long_r11.md``).
         merge (str): ``"none"`` or ``"parent"`` (:data:`MERGES`). Default ``"none"``: the hull
             of a feedback loop's image grows by the wrapping effect (``|A + BK|``'s spectral
