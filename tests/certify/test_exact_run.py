@@ -325,6 +325,11 @@ def test_the_tube_from_one_start_without_the_decrease(runs, capsys):
     assert section["decrease"] is False and section["max_frontier"] == 4 and section["sets"] == "zonotope"
     assert "nothing said of V" in section["statement"] and "from demo 0" in section["statement"]
     assert "no decrease asked: reach and safety only" in section["assumptions"]
+    towards_e = section["terminal"]["assumptions"]  # said of E, the tube's goal there, not of G
+    assert any(a.startswith("E is the target") for a in towards_e) and not any(
+        "G is the target" in a for a in towards_e
+    )
+    assert any(a.startswith("after E is entered, E's gain keeps") for a in towards_e)
     for check in (section["start"], section["terminal"]["start"]):  # neither the falsifier nor the bounds ask V
         assert "decrease fails" not in (check["reason"] or ""), check["reason"]
         assert max(check["frontier"], default=0) <= 4, check["frontier"]

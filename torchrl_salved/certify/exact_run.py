@@ -465,8 +465,24 @@ def terminal_part(system: System, value64, policy64, starts: torch.Tensor, claus
         "start": cert.start.report(),
         "boxes": cert.boxes,
         "seconds": cert.seconds,
-        "assumptions": sorted({*cert.assumptions, *terminal.assumptions}),
+        "assumptions": sorted({*map(_about_e, cert.assumptions), *terminal.assumptions}),
     }
+
+
+_TOWARDS_E = {
+    "G is the target: V(x+) counts 0 for a successor in G (the goal-terminal clause)": (
+        "E is the target: V(x+) counts 0 for a successor in E (the goal-terminal clause)"
+    ),
+    "nothing is stated after G is entered (no recurrence tube)": (
+        "after E is entered, E's gain keeps the loop in E (the terminal set's proof); nothing else is stated"
+    ),
+}
+"""``reach_tube``'s assumptions that name its goal, said of ``E`` where the tube's goal is the terminal set."""
+
+
+def _about_e(assumption: str) -> str:
+    """``assumption`` of the tube towards ``E`` (:data:`_TOWARDS_E`), said of ``E`` rather than of its goal ``G``."""
+    return _TOWARDS_E.get(assumption, assumption)
 
 
 def _falsifier(models, samples: int):
