@@ -19,6 +19,7 @@ import ast
 import dataclasses
 import inspect
 import sys
+import textwrap
 import types
 import typing
 from collections.abc import Callable, Mapping
@@ -28,12 +29,21 @@ __all__ = ["ArgumentParser", "add_fields", "converter", "field_docs", "parse_dat
 _TRUE, _FALSE = ("1", "true", "yes", "on"), ("0", "false", "no", "off")
 
 
+class _WholeFlagsFormatter(argparse.HelpFormatter):
+    """Help wrapped at spaces only: a flag named in a help text (``--no-tube-decrease``) is never split."""
+
+    def _split_lines(self, text, width):
+        return textwrap.wrap(" ".join(text.split()), width, break_on_hyphens=False)
+
+
 class ArgumentParser(argparse.ArgumentParser):
-    """``argparse.ArgumentParser`` with one-line errors (exit 2), no abbreviations, and
-    ``renamed`` old flags (``{"--old": "--new"}``) refused with a message naming the new one."""
+    """``argparse.ArgumentParser`` with one-line errors (exit 2), no abbreviations, help wrapped
+    at spaces only, and ``renamed`` old flags (``{"--old": "--new"}``) refused with a message
+    naming the new one."""
 
     def __init__(self, *args, renamed: Mapping[str, str] | None = None, **kwargs):
         kwargs.setdefault("allow_abbrev", False)
+        kwargs.setdefault("formatter_class", _WholeFlagsFormatter)
         super().__init__(*args, **kwargs)
         self.renamed = dict(renamed or {})
 
