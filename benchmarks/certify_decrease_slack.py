@@ -23,6 +23,7 @@ from pathlib import Path
 
 import torch
 from certify_exact import _machine, records_folder, run_head, run_setup, short_method  # beside this script
+from certify_zonotope_recheck import disturbance_kinds
 
 from torchrl_salved.certify.exact_run import float64_copy
 from torchrl_salved.certify.falsify import falsify_tube
@@ -122,14 +123,7 @@ def main() -> None:
             print(f"{cell}: no terminal set proven at w_bar {w_bar:g}", flush=True)
             continue
         value, policy, x0 = float64_copy(models.value), float64_copy(policy), starts[0].double()
-        corners = torch.cartesian_prod(*[torch.tensor([-1.0, 1.0], dtype=torch.float64)] * d) * w_bar
-        shape = (args.steps, args.samples, d)
-        kinds = {
-            "uniform": (torch.rand(shape, generator=gen, dtype=torch.float64) * 2 - 1) * w_bar,
-            "random corners": torch.sign(torch.rand(shape, generator=gen, dtype=torch.float64) - 0.5) * w_bar,
-            "held corners": corners[None].expand(args.steps, corners.shape[0], d),
-            "nominal": torch.zeros(args.steps, 1, d, dtype=torch.float64),
-        }
+        kinds = disturbance_kinds(args.steps, args.samples, d, w_bar, gen)
         begin = time.perf_counter()
         sims = {k: least_decrease(system, terminal, value, policy, x0, ws) for k, ws in kinds.items()}
         sim_seconds = time.perf_counter() - begin

@@ -56,6 +56,19 @@ def simulate(system, terminal, value, policy, x0, ws: torch.Tensor, margin: floa
     }
 
 
+def disturbance_kinds(steps: int, samples: int, d: int, w_bar: float, gen: torch.Generator) -> dict:
+    """The disturbance sequences ``[T, M, D]`` of a recheck, by kind: ``samples`` uniform in ``|w_i| <= w_bar``,
+    as many of random corners, the ``2^D`` corners held, and the nominal one (float64; drawn from ``gen`` in that order)."""
+    corners = torch.cartesian_prod(*[torch.tensor([-1.0, 1.0], dtype=torch.float64)] * d) * w_bar
+    shape = (steps, samples, d)
+    return {
+        "uniform": (torch.rand(shape, generator=gen, dtype=torch.float64) * 2 - 1) * w_bar,
+        "random corners": torch.sign(torch.rand(shape, generator=gen, dtype=torch.float64) - 0.5) * w_bar,
+        "held corners": corners[None].expand(steps, corners.shape[0], d),
+        "nominal": torch.zeros(steps, 1, d, dtype=torch.float64),
+    }
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--cache", default="benchmarks/cache/cells")
@@ -90,16 +103,7 @@ def main() -> None:
             x0 = torch.tensor(rec["start"], dtype=torch.float64)
             steps, d = 2 * tube["steps"], system.dim
             margin = None if rec["reach"] else rec["margin_weight"]
-            corners = torch.cartesian_prod(*[torch.tensor([-1.0, 1.0], dtype=torch.float64)] * d) * w_bar
-            kinds = {
-                "uniform": (torch.rand(steps, args.samples, d, generator=gen, dtype=torch.float64) * 2 - 1) * w_bar,
-                "random corners": torch.sign(
-                    torch.rand(steps, args.samples, d, generator=gen, dtype=torch.float64) - 0.5
-                )
-                * w_bar,
-                "held corners": corners[None].expand(steps, corners.shape[0], d),
-                "nominal": torch.zeros(steps, 1, d, dtype=torch.float64),
-            }
+            kinds = disturbance_kinds(steps, args.samples, d, w_bar, gen)
             cells = []
             for ws in kinds.values():
                 r = simulate(system, terminal, value, policy, x0, ws, margin)
