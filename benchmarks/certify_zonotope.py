@@ -26,8 +26,12 @@ import torch
 from certify_exact import _machine, records_folder, run_head, run_setup, short_method  # beside this script
 
 from torchrl_salved.certify import error_symbols, reach_tube
+from torchrl_salved.certify.closed_loop import nominal_trajectory
 from torchrl_salved.certify.exact_run import float64_copy
 from torchrl_salved.certify.terminal import design_terminal_set
+
+PAST_SATURATION = (1.0, 0.7, 0.5, 0.3, 0.2, 0.1)
+"""The auxiliary scales ``alpha`` of ``--past-saturation`` (``design_terminal_set``'s ``auxiliaries``)."""
 
 
 def write_report(folder: Path, path: Path) -> None:
@@ -59,6 +63,8 @@ def write_report(folder: Path, path: Path) -> None:
             clause += ", error symbols"
         if rec.get("max_frontier", 256) != 256:
             clause += f", frontier up to {rec['max_frontier']}"
+        if rec.get("past_saturation", False):
+            clause += ", `E` past saturation"
         lines.append(
             f"| {rec['task']} {rec['method']} s{rec['seed']} | {rec['w_bar']:g} | {clause} | {axes} | {' | '.join(cells)} |"
         )
@@ -88,6 +94,12 @@ def main() -> None:
         help="reach_tube's max_frontier (zonotope sets; 256 as before round eleven)",
     )
     p.add_argument("--error-symbols", action="store_true", help="keep the networks' activation errors as symbols")
+    p.add_argument(
+        "--past-saturation",
+        action="store_true",
+        help="E designed past its gain's saturation (auxiliary scales PAST_SATURATION) and towards the witness's "
+        "nominal trajectory from the start (design_terminal_set's towards, depth 0.5)",
+    )
     p.add_argument("--out", default="benchmarks/results/certified/zonotope")
     p.add_argument("--report", action="store_true", help="only write the table of --out's runs")
     args = p.parse_args()
@@ -106,12 +118,17 @@ def main() -> None:
         suffix = "" if args.image_slack is None else f"-slack{args.image_slack:g}"
         suffix += "-symbols" if args.error_symbols else ""
         suffix += "" if args.max_frontier == 256 else f"-frontier{args.max_frontier}"
+        suffix += "-pastsat" if args.past_saturation else ""
         name = f"{head['task']}-{short_method(head['method'])}-s{head['seed']}-w{w_bar:g}-{clause}{suffix}.json"
         if (out / name).is_file():
             print("kept", name, flush=True)
             continue
         pushed = replace(system, disturbance=torch.full((system.dim,), w_bar, dtype=torch.float64))
-        terminal = design_terminal_set(pushed)
+        if args.past_saturation:
+            path = nominal_trajectory(pushed, policy64, x0, 100)
+            terminal = design_terminal_set(pushed, auxiliaries=PAST_SATURATION, towards=path)
+        else:
+            terminal = design_terminal_set(pushed)
         if terminal is None:
             print(f"w_bar {w_bar:g}: no terminal set proven", flush=True)
             continue
@@ -155,6 +172,7 @@ def main() -> None:
             "image_slack": args.image_slack,
             "error_symbols": args.error_symbols,
             "max_frontier": args.max_frontier,
+            "past_saturation": args.past_saturation,
             "sets": args.sets,
             "start": x0.tolist(),
             "terminal": terminal.report(),

@@ -10,6 +10,7 @@ which only the bounds can prove.
 """
 
 import itertools
+import json
 import math
 from dataclasses import replace
 
@@ -18,7 +19,8 @@ import torch
 from test_goal_terminal import _line  # the 1-D loop, beside this file
 
 from torchrl_salved.certify import LinearFeedback, QuadraticValue, pointbot_system
-from torchrl_salved.certify.terminal import SwitchedPolicy, design_terminal_set, invariant_ellipsoid
+from torchrl_salved.certify.closed_loop import nominal_trajectory
+from torchrl_salved.certify.terminal import SwitchedPolicy, TerminalSet, design_terminal_set, invariant_ellipsoid
 from torchrl_salved.certify.tube import reach_tube
 
 ONE = torch.ones(1, dtype=torch.float64)
@@ -104,6 +106,78 @@ def test_pointbot_terminal_set_holds_against_brute_force():
         push = torch.where(torch.rand(rim.shape, generator=w_gen, dtype=torch.float64) < 0.5, -0.15, 0.15)
         rim = system.step_points(rim, rim @ terminal.gain.T, push)
     assert float(terminal.values(rim).max()) <= level
+
+
+def test_the_line_past_saturation_known_answers_and_brute_force():
+    # alpha = 0.5: the vertices are 1 + k = 0.5 and 1 + alpha k = 0.75, so lambda = 0.75; the auxiliary
+    # gain -0.25 x stays within 1 up to |x| = 4 (c_sat = 16); s* = 0.3 / 0.25 = 1.2 (level 1.44)
+    system = _line_system(0.3)
+    p = torch.ones(1, 1, dtype=torch.float64)
+    past = invariant_ellipsoid(system, _feedback(), p, auxiliary=0.5)
+    assert past.proven and past.by == "closed form" and past.auxiliary == 0.5
+    assert past.contraction == pytest.approx(0.75) and past.saturation_level == pytest.approx(16.0)
+    assert past.level == pytest.approx(16.0) and past.ultimate_level == pytest.approx(1.44)
+    assert any("Hu and Lin" in a for a in past.assumptions) and past.report()["auxiliary"] == 0.5
+    assert invariant_ellipsoid(system, _feedback(), p, 1.5, auxiliary=0.5).proven
+    below = invariant_ellipsoid(system, _feedback(), p, 1.4, auxiliary=0.5)
+    assert below.invariant == "unknown" and "push outweighs" in below.reason
+    beyond = invariant_ellipsoid(system, _feedback(), p, 17.0, auxiliary=0.5)
+    assert beyond.invariant == "unknown" and "auxiliary gain 0.5 K saturates" in beyond.reason
+    assert invariant_ellipsoid(system, _feedback(), p, 16.0).invariant == "unknown"  # K alone clips past 2
+    # brute force: every state of [-4, 4] and both extreme pushes stay in [-4, 4] (x+ = x - 1 + w past 2)
+    x = torch.linspace(-4, 4, 8001, dtype=torch.float64)[:, None]
+    for w in (-0.3, 0.3):
+        nxt = system.step_points(x, x @ past.gain.T, torch.full_like(x, w))
+        assert float(nxt.abs().max()) <= 4.0
+    with pytest.raises(ValueError, match="auxiliary"):
+        invariant_ellipsoid(system, _feedback(), p, auxiliary=1.5)
+    with pytest.raises(ValueError, match="auxiliary"):
+        invariant_ellipsoid(system, _feedback(), p, 1.0, method="bounds", auxiliary=0.5)
+    with pytest.raises(ValueError, match="auxiliaries"):
+        design_terminal_set(system, auxiliaries=(0.5, 2.0))
+
+
+def _states_of(terminal, n: int, gen: torch.Generator) -> torch.Tensor:
+    """``n`` random states of ``E`` and ``n`` of its rim (just inside)."""
+    z = torch.randn(n, terminal.p.shape[0], dtype=torch.float64, generator=gen)
+    z = z / z.norm(dim=-1, keepdim=True) * torch.rand(n, 1, dtype=torch.float64, generator=gen) ** 0.25
+    x = torch.linalg.solve(torch.linalg.cholesky(terminal.p).T, z.T).T * math.sqrt(terminal.level)
+    x = torch.cat([x, x / x.norm(dim=-1, keepdim=True) * 1e3])
+    return x * torch.sqrt(terminal.level / terminal.values(x)).clamp(max=1.0)[:, None] * (1 - 1e-12)
+
+
+def test_pointbot_terminal_set_past_saturation_against_brute_force():
+    system = pointbot_system(1, torch.tensor([-60.0, -20, -5, -5]), torch.tensor([20.0, 20, 5, 5]), disturbance=0.15)
+    inside = design_terminal_set(system, costs=(10.0, 50.0), shapes=10)
+    past = design_terminal_set(system, costs=(10.0, 50.0), shapes=10, auxiliaries=(1.0, 0.5, 0.3))
+    assert past.proven and past.auxiliary < 1 and past.level > past.saturation_level * past.auxiliary**2
+    assert past.radii()[0] > inside.radii()[0]  # the search over alpha holds alpha = 1's candidates
+    x = _states_of(past, 20_000, torch.Generator().manual_seed(0))
+    assert bool(past.contains(x).all())
+    u = x @ past.gain.T
+    assert float(u.abs().max()) > 1.2  # K clips on part of E: the form past saturation is what proves it
+    for s in itertools.product((-0.15, 0.15), repeat=4):
+        nxt = system.step_points(x, u, torch.tensor(s, dtype=torch.float64).expand_as(x))
+        assert float(past.values(nxt).max()) <= past.level
+    # towards a trajectory: the candidate holding one of its states (at half the level) earliest
+    line = torch.stack([torch.linspace(-55.0, 0.0, 56, dtype=torch.float64)] + [torch.zeros(56)] * 3, -1)
+    early = design_terminal_set(system, costs=(10.0, 50.0), shapes=10, auxiliaries=(1.0, 0.5, 0.3), towards=line)
+    entry = early.design["entry"]
+    assert bool(early.values(line[entry : entry + 1]) <= 0.5 * early.level)
+    assert not bool((early.values(line[:entry]) <= 0.5 * early.level).any())
+    assert entry < 56 and (inside.values(line[: entry + 1]) > 0.5 * inside.level).all()  # earlier than alpha = 1's
+    # a wide box: E ends where the auxiliary gain saturates, and K clips on much of it
+    wide = pointbot_system(
+        1, torch.tensor([-400.0, -400, -60, -60]), torch.tensor([400.0, 400, 60, 60]), disturbance=0.15
+    )
+    far = design_terminal_set(wide, costs=(10.0, 50.0), shapes=10, auxiliaries=(0.5, 0.3))
+    assert far.proven and far.level == pytest.approx(far.saturation_level, rel=1e-6)
+    x = _states_of(far, 20_000, torch.Generator().manual_seed(1))
+    u = x @ far.gain.T
+    assert float((u.abs() > 1).any(-1).double().mean()) > 0.2
+    for s in itertools.product((-0.15, 0.15), repeat=4):
+        nxt = wide.step_points(x, u, torch.tensor(s, dtype=torch.float64).expand_as(x))
+        assert float(far.values(nxt).max()) <= far.level
 
 
 def test_pointbot_below_the_ultimate_level_the_bounds_find_an_escape():
@@ -224,3 +298,20 @@ def test_the_box_tests_against_brute_force_and_on_diverged_bounds():
     assert terminal.box_test(bad, bad)[0].tolist() == [False, False] == terminal.box_test(bad, bad)[1].tolist()
     wide = torch.full((1, 4), float("inf"), dtype=torch.float64)
     assert terminal.box_test(-wide, wide)[0].tolist() == [False] == terminal.box_test(-wide, wide)[1].tolist()
+
+
+def test_a_report_gives_back_its_terminal_set():
+    system = pointbot_system(1, torch.tensor([-60.0, -20, -5, -5]), torch.tensor([20.0, 20, 5, 5]), disturbance=0.15)
+    terminal = design_terminal_set(system, costs=(10.0,), shapes=5, auxiliaries=(1.0, 0.5))
+    again = TerminalSet.from_report(json.loads(json.dumps(terminal.report())))
+    assert again.report() == terminal.report()
+    x = _states_of(terminal, 100, torch.Generator().manual_seed(2)) * 1.01
+    assert torch.equal(again.contains(x), terminal.contains(x))
+
+
+def test_the_nominal_trajectory_of_the_line():
+    # x+ = x + clip(-x / 2, -1, 1): down by 1 while x > 2, then halved
+    path = nominal_trajectory(_line_system(0.3), _feedback(), torch.tensor([6.0], dtype=torch.float64), 6)
+    assert path[:, 0].tolist() == [6.0, 5.0, 4.0, 3.0, 2.0, 1.0, 0.5]
+    with pytest.raises(ValueError, match="x0"):
+        nominal_trajectory(_line_system(0.3), _feedback(), torch.zeros(2), 3)

@@ -18,7 +18,14 @@ from torchrl_salved.certify.report import ClosedLoopCheck
 from torchrl_salved.envs.pointbot import GOAL_RADIUS
 from torchrl_salved.validation import check_float, check_int
 
-__all__ = ["LinearFeedback", "closed_loop_check", "closed_loop_step", "task_in_obstacle", "witness_actions"]
+__all__ = [
+    "LinearFeedback",
+    "closed_loop_check",
+    "closed_loop_step",
+    "nominal_trajectory",
+    "task_in_obstacle",
+    "witness_actions",
+]
 
 
 class LinearFeedback(TensorDictModuleBase):
@@ -73,6 +80,24 @@ def witness_actions(policy: nn.Module, obs: torch.Tensor) -> torch.Tensor:
     if isinstance(policy, LinearFeedback):
         return (obs - policy.goal.to(obs)) @ policy.gain.to(obs).T
     return policy(obs)
+
+
+@torch.no_grad()
+def nominal_trajectory(system, policy: nn.Module, x0: torch.Tensor, steps: int) -> torch.Tensor:
+    """The closed loop ``x+ = f(x, pi(x))`` without disturbance from ``x0`` ``[D]`` on a
+    :class:`~torchrl_salved.certify.systems.System`'s point dynamics: ``[steps + 1, D]`` (``x0`` first)."""
+    check_int("nominal_trajectory", "steps", steps, minimum=0)
+    if system.step_points is None:
+        raise ValueError(f"nominal_trajectory: {system.name!r} has no step_points (point dynamics)")
+    x0 = torch.as_tensor(x0)
+    if x0.shape != (system.dim,):
+        raise ValueError(f"nominal_trajectory: x0 must be a state [{system.dim}], got {tuple(x0.shape)}")
+    observe = system.observe_points or (lambda x: x)
+    xs = [x0[None]]
+    for _ in range(steps):
+        x = xs[-1]
+        xs.append(system.step_points(x, witness_actions(policy, observe(x)), torch.zeros_like(x)))
+    return torch.cat(xs)
 
 
 def task_in_obstacle(env) -> Callable | None:

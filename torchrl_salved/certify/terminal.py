@@ -26,6 +26,18 @@ every level ``c' > s*^2`` is entered within :meth:`TerminalSet.steps_to` steps a
 bounding box, exact: half-widths ``sqrt(c (P^-1)_jj)``) and hold no unsafe state (branch and bound on
 that box with ``System.unsafe``, boxes outside ``E`` dropped).
 
+**Past saturation** (``auxiliary = alpha < 1``; Hu and Lin's convex hull of saturated feedback, 2001).
+For an auxiliary gain ``H = alpha K`` and each state with ``|h_i e| <= u_max_i``, every clipped action
+lies between ``k_i e`` and ``h_i e``: if ``k_i e > u_hi_i`` then ``clip = u_hi_i`` lies in ``[h_i e,
+k_i e]`` (``h_i e <= u_max_i <= u_hi_i``), and the same below. So ``clip(K e) = (D_theta K + (I -
+D_theta) H) e`` with ``D_theta = diag(theta)``, ``theta in [0, 1]^m``, and ``e+ = M(theta) e + w`` with
+``M`` affine in ``theta``: ``M(theta)`` is a convex combination of the ``2^m`` vertex matrices ``A + B
+(D K + (I - D) H)``, ``D`` diagonal with entries 0 or 1, and ``||C M(theta) C^-1||`` is at most their
+largest norm (a norm is convex). The theorem holds with ``lambda`` that largest norm (all ``2^m``
+vertices are enumerated) and ``c_sat = min_i u_max_i^2 / (h_i P^-1 h_i^T) = c_sat(K) / alpha^2``:
+``E`` may reach ``1 / alpha`` times further than ``K``'s linear region, where ``K`` clips. ``alpha =
+1`` is the theorem above (every vertex is ``A_cl``).
+
 Without ``System.linear`` (or with ``method="bounds"``) the invariance is proven by branch and bound
 on the System's own bound functions (:func:`~torchrl_salved.certify.exact.closed_loop_bounds`, which
 clip as the dynamics do): every box of ``E``'s bounding box times ``[-w_bar, w_bar]`` that meets
@@ -78,6 +90,21 @@ METHODS = ("auto", "closed form", "bounds")
 (``"auto"``), the closed form only, or branch and bound on the System's bound functions."""
 
 
+_PLAIN_FIELDS = (
+    "level",
+    "contraction",
+    "push",
+    "saturation_level",
+    "invariant",
+    "by",
+    "safe",
+    "reason",
+    "boxes",
+    "seconds",
+)
+"""The fields of :class:`TerminalSet` a report holds as they are (no tensors)."""
+
+
 @dataclass
 class TerminalSet:
     """An ellipsoid ``E = {(x - x*)^T P (x - x*) <= c}`` and what :func:`invariant_ellipsoid` proved of it.
@@ -88,7 +115,7 @@ class TerminalSet:
         disturbance (Tensor): ``[D]`` ``w_bar``.
         contraction (float): ``lambda = ||C A_cl C^-1||_2`` (nan without ``System.linear``).
         push (float): ``omega = max_w ||C w||``.
-        saturation_level (float): ``c_sat`` (nan without ``System.linear``).
+        saturation_level (float): ``c_sat`` of the auxiliary gain ``auxiliary * K`` (nan without ``System.linear``).
         invariant (str): ``"proven"``, ``"refuted"`` or ``"unknown"``; by (str): ``"closed form"`` or ``"bounds"``.
         safe (str): ``E`` lies in ``B`` and holds no unsafe state: ``"proven"``, ``"refuted"`` or ``"unknown"``.
         reason (str or None): why a part is not proven.
@@ -96,7 +123,9 @@ class TerminalSet:
             ``counterexample_disturbance`` ``[D]``. unsafe_state (Tensor or None): ``[D]`` an unsafe state of ``E``.
         boxes (int): boxes bounded (branch and bound). seconds (float): wall time.
         assumptions (list of str): what the proof assumes.
-        design (dict): how :func:`design_terminal_set` found it (``cost``, ``gamma``); empty otherwise.
+        design (dict): how :func:`design_terminal_set` found it (``cost``, ``gamma``, ``base``); empty otherwise.
+        auxiliary (float): ``alpha`` of the auxiliary gain ``H = alpha K`` of the closed form (1: ``K``'s
+            linear region; below 1, past saturation: the module docstring).
     """
 
     p: torch.Tensor
@@ -118,6 +147,7 @@ class TerminalSet:
     seconds: float = 0.0
     assumptions: list[str] = field(default_factory=list)
     design: dict = field(default_factory=dict)
+    auxiliary: float = 1.0
 
     @property
     def proven(self) -> bool:
@@ -191,23 +221,23 @@ class TerminalSet:
             system, name=f"{system.name}, G = terminal set", goal=self.box_test, goal_box=self.bounding_box()
         )
 
+    @classmethod
+    def from_report(cls, report: dict) -> TerminalSet:
+        """The set a :meth:`report` describes (float64 tensors; what was proven is as reported, not re-proven)."""
+        tensors = {k: torch.tensor(report[k], dtype=torch.float64) for k in ("p", "centre", "gain", "disturbance")}
+        for k in ("counterexample", "counterexample_disturbance", "unsafe_state"):
+            tensors[k] = None if report.get(k) is None else torch.tensor(report[k], dtype=torch.float64)
+        return cls(
+            **tensors,
+            **{k: report[k] for k in _PLAIN_FIELDS},
+            assumptions=list(report.get("assumptions", [])),
+            design=dict(report.get("design", {})),
+            auxiliary=float(report.get("auxiliary", 1.0)),  # reports before the form past saturation: 1
+        )
+
     def report(self) -> dict:
         """As JSON (tensors as lists)."""
-        out = {
-            k: getattr(self, k)
-            for k in (
-                "level",
-                "contraction",
-                "push",
-                "saturation_level",
-                "invariant",
-                "by",
-                "safe",
-                "reason",
-                "boxes",
-                "seconds",
-            )
-        }
+        out = {k: getattr(self, k) for k in (*_PLAIN_FIELDS, "auxiliary")}
         out.update(
             proven=self.proven,
             ultimate_level=self.ultimate_level,
@@ -303,16 +333,23 @@ def _check_inputs(system: System, gain: torch.Tensor, p: torch.Tensor, centre: t
         )
 
 
-def closed_form_terms(system: System, gain: torch.Tensor, p: torch.Tensor) -> tuple[float, float, float]:
-    """``(lambda, omega, c_sat)`` of the closed form (module docstring) for ``System.linear``."""
+def closed_form_terms(
+    system: System, gain: torch.Tensor, p: torch.Tensor, auxiliary: float = 1.0
+) -> tuple[float, float, float]:
+    """``(lambda, omega, c_sat)`` of the closed form (module docstring) for ``System.linear``, with the
+    auxiliary gain ``H = auxiliary * K`` (1: ``K`` itself; below 1, the form past saturation)."""
     a, b, u_lo, u_hi = (t.double() for t in system.linear)
     c = torch.linalg.cholesky(p).T  # P = C^T C
-    lam = float(torch.linalg.matrix_norm(c @ (a + b @ gain) @ torch.linalg.inv(c), 2))
+    m = gain.shape[0]
+    vertices = torch.tensor(list(itertools.product((0.0, 1.0), repeat=m)), dtype=torch.float64)  # [2^m, m]
+    scales = vertices + (1 - vertices) * auxiliary  # the gain's row i scaled by 1 (K) or alpha (H)
+    a_cl = a + b @ (scales.unsqueeze(-1) * gain)  # [2^m, D, D]: the vertex matrices
+    lam = float(torch.linalg.matrix_norm(c @ a_cl @ torch.linalg.inv(c), 2).max())
     omega = float((_corners(system.dim) * system.disturbance @ c.T).norm(dim=-1).max())
     u_max = torch.minimum(u_hi, -u_lo)
     if bool((u_max <= 0).any()):
         raise ValueError("invariant_ellipsoid: System.linear's action box must hold 0 inside")
-    reach = torch.einsum("ij,jk,ik->i", gain, torch.linalg.inv(p), gain)
+    reach = torch.einsum("ij,jk,ik->i", gain, torch.linalg.inv(p), gain) * auxiliary**2
     c_sat = float((u_max**2 / reach.clamp(min=1e-300)).min())
     return lam, omega, c_sat
 
@@ -335,6 +372,7 @@ def invariant_ellipsoid(
     method: str = "auto",
     max_boxes: int = 200_000,
     batch_size: int = 8192,
+    auxiliary: float = 1.0,
 ) -> TerminalSet:
     """Prove that ``E = {(x - x*)^T P (x - x*) <= c}`` is invariant under ``feedback`` and safe (module docstring).
 
@@ -344,6 +382,9 @@ def invariant_ellipsoid(
         p (Tensor): ``[D, D]`` symmetric positive definite.
         level (float, optional): ``c``. Default: the largest the closed form allows, ``min(c_sat,
             the largest c with E in B)`` less :data:`RELATIVE_SLACK` (needs ``System.linear``).
+        auxiliary (float): ``alpha`` in ``(0, 1]``, the closed form's auxiliary gain ``alpha K`` (module
+            docstring: below 1 the proof holds past ``K``'s saturation, with every vertex's contraction).
+            Default 1 (``K``'s linear region). The bounds do not use it.
         method (str): :data:`METHODS`. Default ``"auto"``.
         max_boxes (int): budget of the branch and bound (the invariance, and the unsafe set's).
         batch_size (int): boxes bounded together.
@@ -358,6 +399,9 @@ def invariant_ellipsoid(
     check_choice("invariant_ellipsoid", "method", method, METHODS)
     check_int("invariant_ellipsoid", "max_boxes", max_boxes)
     check_int("invariant_ellipsoid", "batch_size", batch_size)
+    auxiliary = check_finite("invariant_ellipsoid", "auxiliary", auxiliary, minimum=0, strict=True)
+    if auxiliary > 1:
+        raise ValueError(f"invariant_ellipsoid: auxiliary must lie in (0, 1], got {auxiliary}")
     start = time.perf_counter()
     p = torch.as_tensor(p, dtype=torch.float64)
     p = (p + p.T) / 2
@@ -367,6 +411,8 @@ def invariant_ellipsoid(
     linear = getattr(system, "linear", None)
     if method == "auto":
         method = "closed form" if linear is not None else "bounds"
+    if method == "bounds" and auxiliary != 1:
+        raise ValueError("invariant_ellipsoid: auxiliary is the closed form's; the bounds clip as the dynamics do")
     if linear is None and (method == "closed form" or level is None):
         raise ValueError(
             "invariant_ellipsoid: the closed form (and the default level) needs System.linear; "
@@ -377,16 +423,21 @@ def invariant_ellipsoid(
         a = linear[0].double()
         if not torch.allclose(a @ centre, centre, atol=1e-12, rtol=0):
             raise ValueError("invariant_ellipsoid: the feedback's goal x* must satisfy A x* = x* (an equilibrium)")
-        lam, omega, c_sat = closed_form_terms(system, gain, p)
+        lam, omega, c_sat = closed_form_terms(system, gain, p, auxiliary)
     if level is None:  # the largest the closed form allows, less its slack
         level = min(c_sat, box_level(system, p, centre)) / (1 + 2 * RELATIVE_SLACK)
     check_finite("invariant_ellipsoid", "level", level, minimum=0, strict=True)
     assumptions = [*system.assumptions]
     if method == "closed form":
-        invariant, reason, cex, cex_w, boxes = _closed_form(lam, omega, c_sat, level)
+        invariant, reason, cex, cex_w, boxes = _closed_form(lam, omega, c_sat, level, auxiliary)
         assumptions.append(
             f"float64 linear algebra within a relative {RELATIVE_SLACK:g} of exact (taken off the margins)"
         )
+        if auxiliary < 1:
+            assumptions.append(
+                f"past saturation: clip(K e) lies between K e and {auxiliary:g} K e on E (Hu and Lin's convex hull), "
+                f"so lambda is the largest of the {2 ** gain.shape[0]} vertex matrices' contractions"
+            )
     else:
         invariant, reason, cex, cex_w, boxes = _bounds_invariance(
             system, feedback, p, centre, level, max_boxes, batch_size
@@ -413,16 +464,19 @@ def invariant_ellipsoid(
         boxes=boxes + safe_boxes,
         seconds=time.perf_counter() - start,
         assumptions=assumptions,
+        auxiliary=float(auxiliary),
     )
 
 
-def _closed_form(lam, omega, c_sat, level):
+def _closed_form(lam, omega, c_sat, level, auxiliary=1.0):
     """The closed form's verdict: ``("proven" | "unknown", reason, None, None, 0)`` (it only proves)."""
     slack = 1 + RELATIVE_SLACK
     if level * slack > c_sat:
-        return "unknown", f"the gain saturates in E: c = {level:.6g} > c_sat = {c_sat:.6g}", None, None, 0
+        gain = "the gain" if auxiliary == 1 else f"the auxiliary gain {auxiliary:g} K"
+        return "unknown", f"{gain} saturates in E: c = {level:.6g} > c_sat = {c_sat:.6g}", None, None, 0
     if not lam * slack < 1:
-        return "unknown", f"no contraction in P's metric: lambda = {lam:.6g} >= 1", None, None, 0
+        vertices = "" if auxiliary == 1 else " (the largest over the vertex matrices)"
+        return "unknown", f"no contraction in P's metric: lambda = {lam:.6g} >= 1{vertices}", None, None, 0
     if (lam * math.sqrt(level) + omega) * slack > math.sqrt(level):
         need = (omega / (1 - lam)) ** 2
         return (
@@ -511,53 +565,93 @@ def design_terminal_set(
     costs=(1.0, 3.0, 10.0, 30.0, 100.0, 300.0),
     shapes: int = 40,
     centre: torch.Tensor | None = None,
+    auxiliaries=(1.0,),
+    towards: torch.Tensor | None = None,
+    depth: float = 0.5,
 ) -> TerminalSet | None:
-    """The proven terminal set with the largest smallest semi-axis among a family (needs ``System.linear``).
+    """The best proven terminal set among a family (needs ``System.linear``).
 
-    For each action cost ``r`` in ``costs``: the stationary LQR gain of ``(A, B)`` with ``Q = I``,
-    ``R = r I``; for ``shapes`` contraction rates ``gamma`` spread over ``(rho(A_cl), 1)``: ``P`` with
-    ``P = (A_cl / gamma)^T P (A_cl / gamma) + I`` (so ``lambda <= gamma``); the level the largest the
-    closed form allows in ``B``. Each candidate is proven or not by :func:`invariant_ellipsoid`;
-    none of the search is part of a proof.
+    For each action cost ``r`` in ``costs``: the stationary LQR gain ``K`` of ``(A, B)`` with ``Q =
+    I``, ``R = r I``; for each auxiliary scale ``alpha`` in ``auxiliaries`` (the closed form's
+    auxiliary gain ``alpha K``; 1: ``K``'s linear region, below 1: past saturation) and each base gain
+    ``beta K``, ``beta`` in ``{alpha, (1 + alpha) / 2, 1}`` (one for ``alpha = 1``); for ``shapes``
+    contraction rates ``gamma`` spread over ``(rho(A + B beta K), 1)``: ``P`` with ``P = (A_b /
+    gamma)^T P (A_b / gamma) + I``, ``A_b = A + B beta K``; the level the largest the closed form allows
+    in ``B``. The best is the one with the largest smallest semi-axis or, with ``towards``, the one
+    that holds a state of that trajectory earliest. Each candidate is proven or not by
+    :func:`invariant_ellipsoid`; none of the search is part of a proof.
 
     Args:
         system (System): with ``linear``.
         costs (sequence of float): the LQR action costs ``r``. shapes (int): ``gamma`` values per cost.
         centre (Tensor, optional): ``x*`` ``[D]``. Default the origin.
+        auxiliaries (sequence of float): the scales ``alpha`` in ``(0, 1]``. Default ``(1.0,)``: ``E``
+            inside ``K``'s linear region (as before the form past saturation).
+        towards (Tensor, optional): ``[T, D]`` states of a trajectory that should end in ``E`` (e.g. the
+            witness's nominal one from a start): the candidate whose ``{.. <= depth c}`` holds one of
+            them at the smallest index wins (ties: the larger smallest semi-axis).
+        depth (float): in ``(0, 1]``, how deep inside ``E`` a state of ``towards`` must lie (room for
+            the tube's spread around it). Default 0.5.
 
     Returns:
-        TerminalSet, or None where no candidate is proven.
+        TerminalSet, or None where no candidate is proven. Its ``design``: ``cost``, ``gamma``, ``base``
+        (``beta``) and, with ``towards``, ``entry`` (that index).
     """
     if getattr(system, "linear", None) is None:
         raise ValueError("design_terminal_set: needs System.linear (x+ = A x + B clip(u) + w)")
     check_int("design_terminal_set", "shapes", shapes)
     costs = [check_finite("design_terminal_set", "costs", r, minimum=0, strict=True) for r in costs]
+    auxiliaries = [check_finite("design_terminal_set", "auxiliaries", x, minimum=0, strict=True) for x in auxiliaries]
+    if not auxiliaries or max(auxiliaries) > 1:
+        raise ValueError(f"design_terminal_set: auxiliaries must be scales in (0, 1], got {auxiliaries}")
+    depth = check_finite("design_terminal_set", "depth", depth, minimum=0, strict=True)
+    if depth > 1:
+        raise ValueError(f"design_terminal_set: depth must lie in (0, 1], got {depth}")
     a, b = system.linear[0].double(), system.linear[1].double()
     d, m = b.shape
     centre = torch.zeros(d, dtype=torch.float64) if centre is None else torch.as_tensor(centre, dtype=torch.float64)
+    if towards is not None:
+        towards = torch.as_tensor(towards, dtype=torch.float64)
+        if towards.ndim != 2 or towards.shape[1] != d or not bool(torch.isfinite(towards).all()):
+            raise ValueError(f"design_terminal_set: towards must be finite states [T, {d}], got {tuple(towards.shape)}")
     eye = torch.eye(d, dtype=torch.float64)
-    best, best_radius = None, -1.0
+    best, best_key = None, None
     for r in costs:
         gain = lqr_gains(a, b, eye, r * torch.eye(m, dtype=torch.float64), 1000)[0]
         feedback = LinearFeedback(gain.float(), goal=centre.float())
-        a_cl = a + b @ feedback.gain.double()
-        rho = float(torch.linalg.eigvals(a_cl).abs().max())
-        if not rho < 1:
-            continue
-        for gamma in torch.linspace(rho + (1 - rho) / (2 * shapes), 1 - (1 - rho) / (2 * shapes), shapes).tolist():
-            p = discrete_lyapunov(a_cl / gamma, eye)
-            lam, omega, c_sat = closed_form_terms(system, feedback.gain.double(), p)
-            level = min(c_sat, box_level(system, p, centre)) / (1 + 2 * RELATIVE_SLACK)
-            if not (lam < 1 and level > 0 and math.sqrt(level) * (1 - lam) >= omega * (1 + RELATIVE_SLACK)):
-                continue
-            radius = math.sqrt(level / float(torch.linalg.eigvalsh(p).max()))
-            if radius <= best_radius:
-                continue
-            candidate = invariant_ellipsoid(system, feedback, p, level)
-            if candidate.proven:
-                candidate.design = {"cost": r, "gamma": gamma}
-                best, best_radius = candidate, radius
+        k = feedback.gain.double()
+        for alpha in auxiliaries:
+            for beta in sorted({alpha, (1 + alpha) / 2, 1.0}):
+                a_b = a + b @ (beta * k)
+                rho = float(torch.linalg.eigvals(a_b).abs().max())
+                if not rho < 1:
+                    continue
+                gammas = torch.linspace(rho + (1 - rho) / (2 * shapes), 1 - (1 - rho) / (2 * shapes), shapes)
+                for gamma in gammas.tolist():
+                    p = discrete_lyapunov(a_b / gamma, eye)
+                    lam, omega, c_sat = closed_form_terms(system, k, p, alpha)
+                    level = min(c_sat, box_level(system, p, centre)) / (1 + 2 * RELATIVE_SLACK)
+                    if not (lam < 1 and level > 0 and math.sqrt(level) * (1 - lam) >= omega * (1 + RELATIVE_SLACK)):
+                        continue
+                    radius = math.sqrt(level / float(torch.linalg.eigvalsh(p).max()))
+                    entry = None if towards is None else _entry(towards, p, centre, depth * level)
+                    key = (-radius,) if towards is None else (entry, -radius)
+                    if best_key is not None and key >= best_key:
+                        continue
+                    candidate = invariant_ellipsoid(system, feedback, p, level, auxiliary=alpha)
+                    if candidate.proven:
+                        candidate.design = {"cost": r, "gamma": gamma, "base": beta}
+                        if entry is not None:
+                            candidate.design["entry"] = entry
+                        best, best_key = candidate, key
     return best
+
+
+def _entry(states: torch.Tensor, p: torch.Tensor, centre: torch.Tensor, level: float) -> int:
+    """The first index of ``states`` ``[T, D]`` in ``{(x - x*)^T P (x - x*) <= level}`` (``T`` if none)."""
+    e = states - centre
+    inside = (torch.einsum("ti,ij,tj->t", e, p, e) <= level).nonzero()
+    return int(inside[0, 0]) if inside.numel() else states.shape[0]
 
 
 class SwitchedPolicy(TensorDictModuleBase):
