@@ -304,6 +304,48 @@ def test_the_tube_towards_a_terminal_set_of_a_run(runs, capsys):
     assert "terminal" not in json.loads((run / "certificate.json").read_text())["tube"]
 
 
+def test_the_terminal_set_past_saturation_of_a_run(runs, capsys):
+    from torchrl_salved.certify.terminal import TerminalSet
+
+    run = runs[("salved", "pointbot2")]
+    tube = ["--tube", "--tube-max-boxes", "2000", "--tube-steps", "60", "--goal-terminal", "--no-figure"]
+    args = [str(run), *SMALL, *tube, "--disturbance", "0.05", "--tube-falsify", "8", "--pad", "1.0", "--tube-terminal"]
+    assert main([*args, "--no-tube-goal"]) == 0
+    inside = json.loads((run / "certificate.json").read_text())["tube"]["terminal"]
+    assert inside["past_saturation"] is False and inside["terminal_set"]["auxiliary"] == 1.0
+    assert main([*args, "--no-tube-goal", "--tube-past-saturation"]) == 0
+    assert "past saturation: auxiliary gain" in capsys.readouterr().out
+    part = json.loads((run / "certificate.json").read_text())["tube"]["terminal"]
+    e = part["terminal_set"]
+    assert part["past_saturation"] is True and e["proven"] and e["by"] == "closed form" and e["auxiliary"] < 1
+    assert "entry" in e["design"] and any("Hu and Lin" in a for a in part["assumptions"])
+    terminal = TerminalSet.from_report(e)
+    # the closed form recomputed from the report: every vertex matrix A + B (D K + (I - D) alpha K) contracts
+    a = torch.tensor([[1.0, 0, 1, 0], [0, 1, 0, 1], [0, 0, 0.8, 0], [0, 0, 0, 0.8]], dtype=torch.float64)
+    b = torch.cat([torch.zeros(2, 2), torch.eye(2)]).double()
+    c = torch.linalg.cholesky(terminal.p).T
+    for dv in ((0.0, 0.0), (0.0, 1.0), (1.0, 0.0), (1.0, 1.0)):
+        scale = torch.tensor(dv, dtype=torch.float64) * (1 - e["auxiliary"]) + e["auxiliary"]
+        vertex = a + b @ (scale[:, None] * terminal.gain)
+        assert float(torch.linalg.matrix_norm(c @ vertex @ torch.linalg.inv(c), 2)) <= e["contraction"] + 1e-12
+    assert math.sqrt(e["level"]) * (1 - e["contraction"]) >= e["push"]
+    # brute force: random states of E (the gain clips on part of it), random corners of w
+    gen = torch.Generator().manual_seed(0)
+    x = torch.randn(8192, 4, dtype=torch.float64, generator=gen)
+    x = (
+        x
+        * torch.sqrt(e["level"] / terminal.values(x))[:, None]
+        * torch.rand(8192, 1, dtype=torch.float64, generator=gen) ** 0.25
+    )
+    w = torch.where(torch.rand(8192, 4, generator=gen) < 0.5, -0.05, 0.05).double()
+    u = x @ terminal.gain.T
+    nxt = torch.cat([x[:, :2] + x[:, 2:], 0.8 * x[:, 2:] + u.clamp(-1, 1)], -1) + w
+    assert bool(terminal.contains(nxt).all()) and float(u.abs().max()) > 1
+    with pytest.raises(SystemExit):
+        main([str(run), "--tube", "--tube-past-saturation"])
+    assert "about tube_terminal's E" in capsys.readouterr().err
+
+
 def test_the_tube_from_one_start_without_the_decrease(runs, capsys):
     run = runs[("salved", "pointbot2")]
     tube = ["--tube", "--tube-max-boxes", "3000", "--tube-steps", "60", "--goal-terminal", "--no-figure"]

@@ -213,7 +213,9 @@ def _terminal_line(part: dict, num_starts: int, names: list[str] | None = None, 
     if e is None:
         return f"  terminal set: none ({part['reason']})"
     line = (
-        f"  terminal set E (semi-axes {e['radii'][0]:.3g}-{e['radii'][1]:.3g}, LQR cost {e['design']['cost']:g}): "
+        f"  terminal set E (semi-axes {e['radii'][0]:.3g}-{e['radii'][1]:.3g}, LQR cost {e['design']['cost']:g}"
+        + ("" if e.get("auxiliary", 1.0) == 1 else f", past saturation: auxiliary gain {e['auxiliary']:g} K")
+        + "): "
         f"invariant {e['invariant']} ({e['by']}), safe {e['safe']}"
     )
     start, starts = part["start"], _starts_text(num_starts, names)

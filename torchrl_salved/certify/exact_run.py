@@ -21,6 +21,7 @@ import torch
 
 from torchrl_salved.build import make_task, make_witness, witness_pairs
 from torchrl_salved.certify.bounds import float64_copy
+from torchrl_salved.certify.closed_loop import nominal_trajectory
 from torchrl_salved.certify.exact import ExactCertificate, exact_level
 from torchrl_salved.certify.falsify import falsify_tube
 from torchrl_salved.certify.goal_hold import goal_hold
@@ -269,6 +270,7 @@ def tube_section(
     start: int | None = None,
     progress: bool = False,
     goal: bool = True,
+    past_saturation: bool = False,
     write: bool = True,
 ) -> dict:
     """The tube certificate of a run (:func:`~torchrl_salved.certify.tube.reach_tube`): the ``tube``
@@ -310,6 +312,7 @@ def tube_section(
     bar per tube (``reach_tube``'s). With ``goal`` False (``terminal`` needed) only the terminal part
     is proven: the tube towards ``G``, its recurrence, refit and goal hold are skipped and their fields
     are None (a disturbance that holds the loop out of ``G`` leaves that tube unprovable at any budget).
+    ``past_saturation`` is :func:`terminal_part`'s (``E`` past its gain's saturation, towards the starts).
 
     Raises:
         RunRefused: for a run without a value or a task without built-in true dynamics.
@@ -384,7 +387,8 @@ def tube_section(
         goal=goal,
     )
     if terminal:
-        section["terminal"] = terminal_part(system, value64, float64_copy(policy), starts, clause, tube)
+        policy64 = float64_copy(policy)
+        section["terminal"] = terminal_part(system, value64, policy64, starts, clause, tube, past_saturation)
     return section
 
 
@@ -443,13 +447,25 @@ def _goal_part(
     }
 
 
-def terminal_part(system: System, value64, policy64, starts: torch.Tensor, clause: dict, tube: dict) -> dict:
+PAST_SATURATION = (1.0, 0.7, 0.5, 0.3, 0.2, 0.1)
+"""The auxiliary scales ``alpha`` a terminal set past saturation is searched over (``design_terminal_set``'s ``auxiliaries``)."""
+
+
+def terminal_part(
+    system: System, value64, policy64, starts: torch.Tensor, clause: dict, tube: dict, past_saturation: bool = False
+) -> dict:
     """The tube towards a terminal set (the ``tube`` section's ``terminal``; module
     :mod:`~torchrl_salved.certify.terminal`): ``E`` designed for ``system`` at its ``w_bar``, then
-    ``reach_tube`` from ``starts`` to ``E`` with ``clause`` and ``tube`` (``reach_tube``'s options)."""
+    ``reach_tube`` from ``starts`` to ``E`` with ``clause`` and ``tube`` (``reach_tube``'s options).
+    With ``past_saturation``, ``E`` may reach past its gain's saturation (:data:`PAST_SATURATION`) and is
+    the candidate the starts' nominal trajectories under the witness enter earliest (half its level deep)."""
     if system.linear is None:
         return {"proven": False, "terminal_set": None, "reason": f"{system.name}: a terminal set needs linear dynamics"}
-    terminal = design_terminal_set(system)
+    if past_saturation:
+        paths = torch.stack([nominal_trajectory(system, policy64, x0, tube["steps"]) for x0 in starts.double()])
+        terminal = design_terminal_set(system, auxiliaries=PAST_SATURATION, towards=paths)
+    else:
+        terminal = design_terminal_set(system)
     if terminal is None:
         return {"proven": False, "terminal_set": None, "reason": "no candidate terminal set is proven at this w_bar"}
     cert = reach_tube(terminal.as_goal(system), value64, policy64, starts, starts, **clause, **tube)
@@ -462,6 +478,7 @@ def terminal_part(system: System, value64, policy64, starts: torch.Tensor, claus
         "in G; see torchrl_salved.certify.terminal",
         "decrease": cert.decrease,
         "terminal_set": terminal.report(),
+        "past_saturation": past_saturation,
         "start": cert.start.report(),
         "boxes": cert.boxes,
         "seconds": cert.seconds,

@@ -169,6 +169,7 @@ def certify_run(
     tube_start: int | None = CertifyArgs.tube_start,
     tube_max_frontier: int = CertifyArgs.tube_max_frontier,
     tube_goal: bool = CertifyArgs.tube_goal,
+    tube_past_saturation: bool = CertifyArgs.tube_past_saturation,
     progress: bool = CertifyArgs.progress,
     write: bool = True,
     lock: bool = True,
@@ -236,6 +237,8 @@ def certify_run(
         tube_max_frontier (int): ``reach_tube``'s ``max_frontier``. Default 16,384.
         tube_goal (bool): the tube towards ``G`` (``tube_section``'s ``goal``; False needs ``tube_terminal``).
             Default True.
+        tube_past_saturation (bool): ``E`` past its gain's saturation, towards the starts
+            (``tube_section``'s ``past_saturation``; needs ``tube_terminal``). Default False.
         progress (bool): a progress bar per tube (``reach_tube``'s) and per level of the exact searches
             (``verify_level``'s). Default True.
         write (bool): write ``certificate.json``, the CSV row and the failing states. Default True.
@@ -290,6 +293,7 @@ def certify_run(
             tube_max_frontier=tube_max_frontier,
             tube_goal=tube_goal,
             tube_terminal=tube_terminal,
+            tube_past_saturation=tube_past_saturation,
         )
     )
     t0 = time.perf_counter()
@@ -400,6 +404,7 @@ def certify_run(
                 start=tube_start,
                 progress=progress,
                 goal=tube_goal,
+                past_saturation=tube_past_saturation,
             )
         if figure and write and task.plot_states is None:
             notes.append(f"figure skipped: task {task.name!r} has no plot_states (the states of its plot plane)")

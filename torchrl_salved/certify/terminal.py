@@ -588,8 +588,10 @@ def design_terminal_set(
         auxiliaries (sequence of float): the scales ``alpha`` in ``(0, 1]``. Default ``(1.0,)``: ``E``
             inside ``K``'s linear region (as before the form past saturation).
         towards (Tensor, optional): ``[T, D]`` states of a trajectory that should end in ``E`` (e.g. the
-            witness's nominal one from a start): the candidate whose ``{.. <= depth c}`` holds one of
-            them at the smallest index wins (ties: the larger smallest semi-axis).
+            witness's nominal one from a start, :func:`~torchrl_salved.certify.closed_loop.nominal_trajectory`),
+            or ``[S, T, D]``, one per start: the candidate whose ``{.. <= depth c}`` holds a state of
+            each at the smallest index (the latest over the trajectories) wins (ties: the larger
+            smallest semi-axis).
         depth (float): in ``(0, 1]``, how deep inside ``E`` a state of ``towards`` must lie (room for
             the tube's spread around it). Default 0.5.
 
@@ -612,8 +614,10 @@ def design_terminal_set(
     centre = torch.zeros(d, dtype=torch.float64) if centre is None else torch.as_tensor(centre, dtype=torch.float64)
     if towards is not None:
         towards = torch.as_tensor(towards, dtype=torch.float64)
-        if towards.ndim != 2 or towards.shape[1] != d or not bool(torch.isfinite(towards).all()):
-            raise ValueError(f"design_terminal_set: towards must be finite states [T, {d}], got {tuple(towards.shape)}")
+        if towards.ndim not in (2, 3) or towards.shape[-1] != d or not bool(torch.isfinite(towards).all()):
+            raise ValueError(
+                f"design_terminal_set: towards must be finite states [T, {d}] or [S, T, {d}], got {tuple(towards.shape)}"
+            )
     eye = torch.eye(d, dtype=torch.float64)
     best, best_key = None, None
     for r in costs:
@@ -648,10 +652,13 @@ def design_terminal_set(
 
 
 def _entry(states: torch.Tensor, p: torch.Tensor, centre: torch.Tensor, level: float) -> int:
-    """The first index of ``states`` ``[T, D]`` in ``{(x - x*)^T P (x - x*) <= level}`` (``T`` if none)."""
+    """The first index of each trajectory of ``states`` ``[*S, T, D]`` in ``{(x - x*)^T P (x - x*) <= level}``
+    (``T`` if none), the latest over the trajectories."""
     e = states - centre
-    inside = (torch.einsum("ti,ij,tj->t", e, p, e) <= level).nonzero()
-    return int(inside[0, 0]) if inside.numel() else states.shape[0]
+    inside = torch.einsum("...i,ij,...j->...", e, p, e) <= level  # [*S, T]
+    steps = states.shape[-2]
+    first = torch.where(inside.any(-1), inside.double().argmax(-1), torch.full(inside.shape[:-1], steps))
+    return int(first.max())
 
 
 class SwitchedPolicy(TensorDictModuleBase):
