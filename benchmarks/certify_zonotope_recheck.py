@@ -1,7 +1,9 @@
 """Brute-force recheck of the proven tubes of ``certify_zonotope.py``'s records (disturbed Pointbot, towards ``E``).
 
-For each record in ``--out`` with a proven tube: the run's system and ``E`` are rebuilt as the
-benchmark builds them, and trajectories of the witness from the record's start are simulated
+For each record in ``--out`` with a proven tube: the run's system is rebuilt as the benchmark builds
+it and ``E`` from the record (``TerminalSet.from_report``). ``E``'s own invariance under its gain is
+checked on ``--samples`` random states of ``E`` and as many on its rim, each pushed by the 16 corners
+of ``|w_i| <= w_bar`` (the worst case of a convex form), one step of the clipped gain. Then trajectories of the witness from the record's start are simulated
 exactly (float64) under ``--samples`` uniform disturbance sequences, as many whose every push is a
 random corner of ``|w_i| <= w_bar``, the 16 corners held, and the nominal one; then the falsifier
 (:func:`~torchrl_salved.certify.falsify.falsify_tube`, gradient ascent on the sequences) searches
@@ -25,7 +27,7 @@ from certify_exact import _machine, records_folder, run_setup  # beside this scr
 
 from torchrl_salved.certify.exact_run import float64_copy
 from torchrl_salved.certify.falsify import falsify_tube
-from torchrl_salved.certify.terminal import design_terminal_set
+from torchrl_salved.certify.terminal import TerminalSet
 
 
 def simulate(system, terminal, value, policy, x0, ws: torch.Tensor, margin: float | None) -> dict:
@@ -56,6 +58,23 @@ def simulate(system, terminal, value, policy, x0, ws: torch.Tensor, margin: floa
     }
 
 
+def escapes_from_e(system, terminal: TerminalSet, samples: int, gen: torch.Generator) -> dict:
+    """``samples`` random states of ``E`` and as many of its rim, one step of ``clip(K (x - x*))`` under each of
+    the ``2^D`` corners: how many successors leave ``E``, and the share of states where ``K`` clips."""
+    d = system.dim
+    z = torch.randn(samples, d, dtype=torch.float64, generator=gen)
+    z = z / z.norm(dim=-1, keepdim=True)
+    radius = torch.cat([torch.rand(samples, 1, dtype=torch.float64, generator=gen) ** (1 / d), torch.ones(samples, 1)])
+    z = torch.cat([z, z]) * radius * (1 - 1e-12)
+    x = terminal.centre + torch.linalg.solve(torch.linalg.cholesky(terminal.p).T, z.T).T * terminal.level**0.5
+    u = (x - terminal.centre) @ terminal.gain.T
+    corners = torch.cartesian_prod(*[torch.tensor([-1.0, 1.0], dtype=torch.float64)] * d) * system.disturbance
+    out = sum(int((~terminal.contains(system.step_points(x, u, w.expand_as(x)))).sum()) for w in corners)
+    u_lo, u_hi = system.linear[2].to(u), system.linear[3].to(u)
+    clipped = ((u < u_lo) | (u > u_hi)).any(-1)
+    return {"states": x.shape[0], "escapes": out, "clipped": float(clipped.double().mean())}
+
+
 def disturbance_kinds(steps: int, samples: int, d: int, w_bar: float, gen: torch.Generator) -> dict:
     """The disturbance sequences ``[T, M, D]`` of a recheck, by kind: ``samples`` uniform in ``|w_i| <= w_bar``,
     as many of random corners, the ``2^D`` corners held, and the nominal one (float64; drawn from ``gen`` in that order)."""
@@ -79,16 +98,19 @@ def main() -> None:
     torch.set_num_threads(1)
     _, commit = records_folder(Path(args.out), ".")
     gen = torch.Generator().manual_seed(args.seed)
+    e_gen = torch.Generator().manual_seed(args.seed + 1)  # E's states: the trajectories' draws stay as before
     lines = [
         "# Brute-force recheck of the proven tubes towards `E`",
         "",
         "Written by `benchmarks/certify_zonotope_recheck.py` (its docstring says what is simulated). Each row:",
-        "a proven record, its proven steps, and for each kind of disturbance sequence the trajectories, the",
+        "a proven record, its proven steps, `E`'s invariance (random states of `E` and of its rim, each pushed by the",
+        "16 corners under `E`'s clipped gain: the successors that leave `E`, and where the gain clips), and for each",
+        "kind of disturbance sequence the trajectories, the",
         "latest step at which one enters `E`, those that never do within twice the proven steps, and those",
         "that break the statement before entering (leave `B`, enter an obstacle, or fail the decrease).",
         "",
-        "| record | proven within | uniform | random corners | held corners | nominal | falsifier |",
-        "|---|---|---|---|---|---|---|",
+        "| record | proven within | `E` holds | uniform | random corners | held corners | nominal | falsifier |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for path in sorted(Path(args.out).glob("*.json")):
         rec = json.loads(path.read_text())
@@ -97,14 +119,17 @@ def main() -> None:
             models, system, policy, _, _ = run_setup(Path(args.cache), rec["cell"], pad=rec["pad"])
             w_bar = rec["w_bar"]
             system = replace(system, disturbance=torch.full((system.dim,), w_bar, dtype=torch.float64))
-            terminal = design_terminal_set(system)
+            terminal = TerminalSet.from_report(rec["terminal"])
             value = float64_copy(models.value)
             policy = float64_copy(policy)
             x0 = torch.tensor(rec["start"], dtype=torch.float64)
             steps, d = 2 * tube["steps"], system.dim
             margin = None if rec["reach"] else rec["margin_weight"]
             kinds = disturbance_kinds(steps, args.samples, d, w_bar, gen)
-            cells = []
+            held = escapes_from_e(system, terminal, args.samples, e_gen)
+            cells = [
+                f"{held['states']} states x 16 corners: {held['escapes']} escape (K clips on {held['clipped']:.0%})"
+            ]
             for ws in kinds.values():
                 r = simulate(system, terminal, value, policy, x0, ws, margin)
                 cells.append(
