@@ -166,6 +166,13 @@ def test_pointbot_terminal_set_past_saturation_against_brute_force():
     assert bool(early.values(line[entry : entry + 1]) <= 0.5 * early.level)
     assert not bool((early.values(line[:entry]) <= 0.5 * early.level).any())
     assert entry < 56 and (inside.values(line[: entry + 1]) > 0.5 * inside.level).all()  # earlier than alpha = 1's
+    # two trajectories: the second stays 10 states longer at the start, so E holds it 10 states later
+    late = torch.cat([line[:1].expand(10, 4), line])
+    line = torch.cat([line, line[-1:].expand(10, 4)])
+    both = design_terminal_set(
+        system, costs=(10.0, 50.0), shapes=10, auxiliaries=(1.0, 0.5, 0.3), towards=torch.stack([line, late])
+    )
+    assert both.design["entry"] == entry + 10
     # a wide box: E ends where the auxiliary gain saturates, and K clips on much of it
     wide = pointbot_system(
         1, torch.tensor([-400.0, -400, -60, -60]), torch.tensor([400.0, 400, 60, 60]), disturbance=0.15
