@@ -26,12 +26,9 @@ import torch
 from certify_exact import _machine, records_folder, run_head, run_setup, short_method  # beside this script
 
 from torchrl_salved.certify import error_symbols, reach_tube
-from torchrl_salved.certify.closed_loop import nominal_trajectory
-from torchrl_salved.certify.exact_run import float64_copy
+from torchrl_salved.certify.closed_loop import held_trajectories
+from torchrl_salved.certify.exact_run import PAST_SATURATION, float64_copy
 from torchrl_salved.certify.terminal import design_terminal_set
-
-PAST_SATURATION = (1.0, 0.7, 0.5, 0.3, 0.2, 0.1)
-"""The auxiliary scales ``alpha`` of ``--past-saturation`` (``design_terminal_set``'s ``auxiliaries``)."""
 
 
 def write_report(folder: Path, path: Path) -> None:
@@ -64,7 +61,8 @@ def write_report(folder: Path, path: Path) -> None:
         if rec.get("max_frontier", 256) != 256:
             clause += f", frontier up to {rec['max_frontier']}"
         if rec.get("past_saturation", False):
-            clause += ", `E` past saturation"
+            clause += f", `E` past saturation towards the {rec.get('towards', 'nominal')} trajectories"
+            clause += f" (depth {rec.get('towards_depth', 0.5):g})"
         lines.append(
             f"| {rec['task']} {rec['method']} s{rec['seed']} | {rec['w_bar']:g} | {clause} | {axes} | {' | '.join(cells)} |"
         )
@@ -98,8 +96,15 @@ def main() -> None:
         "--past-saturation",
         action="store_true",
         help="E designed past its gain's saturation (auxiliary scales PAST_SATURATION) and towards the witness's "
-        "nominal trajectory from the start (design_terminal_set's towards, depth 0.5)",
+        "trajectories from the start (design_terminal_set's towards; --towards, --towards-depth)",
     )
+    p.add_argument(
+        "--towards",
+        choices=("nominal", "held"),
+        default="nominal",
+        help="--past-saturation: towards the nominal trajectory, or it and each corner push held (held_trajectories)",
+    )
+    p.add_argument("--towards-depth", type=float, default=0.5, help="--past-saturation: design_terminal_set's depth")
     p.add_argument("--out", default="benchmarks/results/certified/zonotope")
     p.add_argument("--report", action="store_true", help="only write the table of --out's runs")
     args = p.parse_args()
@@ -118,15 +123,18 @@ def main() -> None:
         suffix = "" if args.image_slack is None else f"-slack{args.image_slack:g}"
         suffix += "-symbols" if args.error_symbols else ""
         suffix += "" if args.max_frontier == 256 else f"-frontier{args.max_frontier}"
-        suffix += "-pastsat" if args.past_saturation else ""
+        if args.past_saturation:
+            variant = (args.towards, args.towards_depth) != ("nominal", 0.5)
+            suffix += "-pastsat" + (f"-{args.towards}{args.towards_depth:g}" if variant else "")
         name = f"{head['task']}-{short_method(head['method'])}-s{head['seed']}-w{w_bar:g}-{clause}{suffix}.json"
         if (out / name).is_file():
             print("kept", name, flush=True)
             continue
         pushed = replace(system, disturbance=torch.full((system.dim,), w_bar, dtype=torch.float64))
         if args.past_saturation:
-            path = nominal_trajectory(pushed, policy64, x0, 100)
-            terminal = design_terminal_set(pushed, auxiliaries=PAST_SATURATION, towards=path)
+            paths = held_trajectories(pushed, policy64, x0, 100)
+            paths = paths[:1] if args.towards == "nominal" else paths
+            terminal = design_terminal_set(pushed, auxiliaries=PAST_SATURATION, towards=paths, depth=args.towards_depth)
         else:
             terminal = design_terminal_set(pushed)
         if terminal is None:
@@ -173,6 +181,8 @@ def main() -> None:
             "error_symbols": args.error_symbols,
             "max_frontier": args.max_frontier,
             "past_saturation": args.past_saturation,
+            "towards": args.towards if args.past_saturation else None,
+            "towards_depth": args.towards_depth if args.past_saturation else None,
             "sets": args.sets,
             "start": x0.tolist(),
             "terminal": terminal.report(),

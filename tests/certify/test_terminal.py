@@ -19,7 +19,7 @@ import torch
 from test_goal_terminal import _line  # the 1-D loop, beside this file
 
 from torchrl_salved.certify import LinearFeedback, QuadraticValue, pointbot_system
-from torchrl_salved.certify.closed_loop import nominal_trajectory
+from torchrl_salved.certify.closed_loop import held_trajectories
 from torchrl_salved.certify.terminal import SwitchedPolicy, TerminalSet, design_terminal_set, invariant_ellipsoid
 from torchrl_salved.certify.tube import reach_tube
 
@@ -316,9 +316,19 @@ def test_a_report_gives_back_its_terminal_set():
     assert torch.equal(again.contains(x), terminal.contains(x))
 
 
-def test_the_nominal_trajectory_of_the_line():
-    # x+ = x + clip(-x / 2, -1, 1): down by 1 while x > 2, then halved
-    path = nominal_trajectory(_line_system(0.3), _feedback(), torch.tensor([6.0], dtype=torch.float64), 6)
-    assert path[:, 0].tolist() == [6.0, 5.0, 4.0, 3.0, 2.0, 1.0, 0.5]
+def test_the_held_trajectories_of_the_line():
+    # x+ = x + clip(-x / 2, -1, 1) + w: down by 1 - w while x > 2 (w held at 0, -0.3 or 0.3)
+    paths = held_trajectories(_line_system(0.3), _feedback(), torch.tensor([6.0], dtype=torch.float64), 6)
+    assert paths.shape == (3, 7, 1)
+    assert paths[0, :, 0].tolist() == [6.0, 5.0, 4.0, 3.0, 2.0, 1.0, 0.5]  # nominal: then halved
+    assert paths[1, :4, 0].tolist() == pytest.approx([6.0, 4.7, 3.4, 2.1])  # pushed down by 0.3
+    assert paths[2, :4, 0].tolist() == pytest.approx([6.0, 5.3, 4.6, 3.9])  # pushed up by 0.3
+    # at the fixed point of x / 2 + 0.3 = x the upward push holds it: x = 0.6
+    long = held_trajectories(_line_system(0.3), _feedback(), torch.tensor([6.0], dtype=torch.float64), 60)
+    assert float(long[2, -1, 0]) == pytest.approx(0.6)
+    one = held_trajectories(_line_system(0.3), _feedback(), torch.tensor([1.0]).double(), 2, torch.tensor([[0.1]]))
+    assert one[0, :, 0].tolist() == pytest.approx([1.0, 0.6, 0.4])
     with pytest.raises(ValueError, match="x0"):
-        nominal_trajectory(_line_system(0.3), _feedback(), torch.zeros(2), 3)
+        held_trajectories(_line_system(0.3), _feedback(), torch.zeros(2), 3)
+    with pytest.raises(ValueError, match="pushes"):
+        held_trajectories(_line_system(0.3), _feedback(), torch.zeros(1), 3, torch.zeros(2, 2))

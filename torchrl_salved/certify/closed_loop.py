@@ -22,7 +22,7 @@ __all__ = [
     "LinearFeedback",
     "closed_loop_check",
     "closed_loop_step",
-    "nominal_trajectory",
+    "held_trajectories",
     "task_in_obstacle",
     "witness_actions",
 ]
@@ -83,21 +83,35 @@ def witness_actions(policy: nn.Module, obs: torch.Tensor) -> torch.Tensor:
 
 
 @torch.no_grad()
-def nominal_trajectory(system, policy: nn.Module, x0: torch.Tensor, steps: int) -> torch.Tensor:
-    """The closed loop ``x+ = f(x, pi(x))`` without disturbance from ``x0`` ``[D]`` on a
-    :class:`~torchrl_salved.certify.systems.System`'s point dynamics: ``[steps + 1, D]`` (``x0`` first)."""
-    check_int("nominal_trajectory", "steps", steps, minimum=0)
+def held_trajectories(
+    system, policy: nn.Module, x0: torch.Tensor, steps: int, pushes: torch.Tensor | None = None
+) -> torch.Tensor:
+    """The closed loop ``x+ = f(x, pi(x)) + w`` from ``x0`` ``[D]`` on a
+    :class:`~torchrl_salved.certify.systems.System`'s point dynamics, each push ``w`` of ``pushes``
+    ``[K, D]`` held at every step (default: the nominal loop, ``w = 0``, and the ``2^D`` corners of
+    ``|w_i| <= w_bar_i`` where ``w_bar > 0``): ``[K, steps + 1, D]`` (``x0`` first)."""
+    check_int("held_trajectories", "steps", steps, minimum=0)
     if system.step_points is None:
-        raise ValueError(f"nominal_trajectory: {system.name!r} has no step_points (point dynamics)")
+        raise ValueError(f"held_trajectories: {system.name!r} has no step_points (point dynamics)")
     x0 = torch.as_tensor(x0)
     if x0.shape != (system.dim,):
-        raise ValueError(f"nominal_trajectory: x0 must be a state [{system.dim}], got {tuple(x0.shape)}")
+        raise ValueError(f"held_trajectories: x0 must be a state [{system.dim}], got {tuple(x0.shape)}")
+    if pushes is None:
+        corners = torch.cartesian_prod(*[torch.tensor([-1.0, 1.0], dtype=x0.dtype)] * system.dim).reshape(
+            -1, system.dim
+        )
+        pushes = torch.zeros(1, system.dim, dtype=x0.dtype)
+        if bool((system.disturbance > 0).any()):
+            pushes = torch.cat([pushes, corners * system.disturbance.to(x0)])
+    pushes = torch.as_tensor(pushes, dtype=x0.dtype)
+    if pushes.ndim != 2 or pushes.shape[1] != system.dim:
+        raise ValueError(f"held_trajectories: pushes must be [K, {system.dim}], got {tuple(pushes.shape)}")
     observe = system.observe_points or (lambda x: x)
-    xs = [x0[None]]
+    xs = [x0.expand(pushes.shape[0], system.dim)]
     for _ in range(steps):
         x = xs[-1]
-        xs.append(system.step_points(x, witness_actions(policy, observe(x)), torch.zeros_like(x)))
-    return torch.cat(xs)
+        xs.append(system.step_points(x, witness_actions(policy, observe(x)), pushes))
+    return torch.stack(xs, 1)
 
 
 def task_in_obstacle(env) -> Callable | None:

@@ -588,7 +588,7 @@ def design_terminal_set(
         auxiliaries (sequence of float): the scales ``alpha`` in ``(0, 1]``. Default ``(1.0,)``: ``E``
             inside ``K``'s linear region (as before the form past saturation).
         towards (Tensor, optional): ``[T, D]`` states of a trajectory that should end in ``E`` (e.g. the
-            witness's nominal one from a start, :func:`~torchrl_salved.certify.closed_loop.nominal_trajectory`),
+            witness's from a start, :func:`~torchrl_salved.certify.closed_loop.held_trajectories`),
             or ``[S, T, D]``, one per start: the candidate whose ``{.. <= depth c}`` holds a state of
             each at the smallest index (the latest over the trajectories) wins (ties: the larger
             smallest semi-axis).
