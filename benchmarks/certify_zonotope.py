@@ -60,6 +60,8 @@ def write_report(folder: Path, path: Path) -> None:
             clause += ", error symbols"
         if rec.get("max_frontier", 256) != 256:
             clause += f", frontier up to {rec['max_frontier']}"
+        if rec.get("regroup_fill", 0):
+            clause += f", regroup fill {rec['regroup_fill']:g}"
         if rec.get("past_saturation", False):
             clause += f", `E` past saturation towards the {rec.get('towards', 'nominal')} trajectories"
             clause += f" (depth {rec.get('towards_depth', 0.5):g})"
@@ -91,6 +93,7 @@ def main() -> None:
         default=256,
         help="reach_tube's max_frontier (zonotope sets; 256 as before round eleven)",
     )
+    p.add_argument("--regroup-fill", type=float, default=0.0, help="reach_tube's regroup_fill (zonotope sets)")
     p.add_argument("--error-symbols", action="store_true", help="keep the networks' activation errors as symbols")
     p.add_argument(
         "--past-saturation",
@@ -123,6 +126,7 @@ def main() -> None:
         suffix = "" if args.image_slack is None else f"-slack{args.image_slack:g}"
         suffix += "-symbols" if args.error_symbols else ""
         suffix += "" if args.max_frontier == 256 else f"-frontier{args.max_frontier}"
+        suffix += "" if args.regroup_fill == 0 else f"-fill{args.regroup_fill:g}"
         if args.past_saturation:
             variant = (args.towards, args.towards_depth) != ("nominal", 0.5)
             suffix += "-pastsat" + (f"-{args.towards}{args.towards_depth:g}" if variant else "")
@@ -158,6 +162,7 @@ def main() -> None:
                     max_boxes=args.max_boxes,
                     image_slack=args.image_slack,
                     max_frontier=args.max_frontier,
+                    regroup_fill=args.regroup_fill,
                 )
             check = tube.start
             tubes[sets] = {
@@ -180,6 +185,7 @@ def main() -> None:
             "image_slack": args.image_slack,
             "error_symbols": args.error_symbols,
             "max_frontier": args.max_frontier,
+            "regroup_fill": args.regroup_fill,
             "past_saturation": args.past_saturation,
             "towards": args.towards if args.past_saturation else None,
             "towards_depth": args.towards_depth if args.past_saturation else None,

@@ -224,6 +224,42 @@ def test_parallelotopes_hold_every_simulated_successor():
         assert bool((hull <= 2.5 * corners).all()), (hull, corners)
 
 
+def test_a_group_with_holes_is_bisected_and_still_holds_every_successor():
+    # the 16 pieces of the test above less the 4 with e_0 > 0 and e_1 > 0 (as if they had entered G):
+    # they fill 3/4 of their hull, so regroup_fill 0.8 bisects the group along e_0 into a full half and
+    # the quarter left, each filled; both parallelotopes hold every simulated successor of the 12 pieces
+    from torchrl_salved.certify.tube import _next_frontier, _parallelotope_bounds
+
+    _, policy = _pointbot_loop()
+    system = pointbot_system(1, -torch.full((4,), 6.0), torch.full((4,), 6.0), disturbance=0.05)
+    centre = torch.tensor([[2.0, -1.0, 0.3, 0.2]], dtype=torch.float64)
+    basis = torch.tensor([[0.3, 0.1, 0, 0], [0, 0.2, 0, 0.05], [0.05, 0, 0.1, 0], [0, 0, 0.02, 0.1]]).double()[None]
+    grid = torch.stack(torch.meshgrid(*[torch.tensor([0.0, 1.0])] * 4, indexing="ij"), -1).reshape(16, 4).double()
+    kept = ~((grid[:, 0] == 1) & (grid[:, 1] == 1))
+    grid = grid[kept]
+    p_lo = torch.cat([-1 + grid, torch.full((12, 4), -0.05).double()], 1)
+    p_hi = torch.cat([grid, torch.full((12, 4), 0.05).double()], 1)
+    pieces = _parallelotope_bounds(system, None, policy, p_lo, p_hi, centre.expand(12, 4), basis.expand(12, 4, 4))[2]
+    box, parents = ((p_lo + p_hi) / 2, (p_hi - p_lo) / 2), torch.zeros(12, dtype=torch.long)
+    gen = torch.Generator().manual_seed(8)
+    e = torch.rand(40_000, 8, generator=gen, dtype=torch.float64) * 2 - 1
+    e = e[~((e[:, 0] > 0) & (e[:, 1] > 0))]  # states of the 12 pieces only
+    with torch.no_grad():
+        x = centre + e[:, :4] @ basis[0].T
+        nxt = system.step_points(x, policy(x), e[:, 4:] * 0.05)
+    counts = {}
+    for fill in (0.0, 0.7, 0.8):
+        nxt_c, nxt_b = _next_frontier(
+            system, policy, (centre, basis), box, pieces, parents, slack=math.inf, cap=8, fill=fill
+        )
+        coords = torch.linalg.solve(nxt_b[:, None], (nxt[None] - nxt_c[:, None]).unsqueeze(-1))[..., 0]
+        assert bool((coords.abs() <= 1 + 1e-9).all(-1).any(0).all())  # every successor in some parallelotope
+        counts[fill] = nxt_c.shape[0]
+    assert counts == {0.0: 1, 0.7: 1, 0.8: 2}  # filled 3/4: 0.7 leaves it whole
+    with pytest.raises(ValueError, match="regroup_fill"):
+        reach_tube(system, *_pointbot_loop(), torch.zeros(4), torch.zeros(4), sets="zonotope", regroup_fill=1.0)
+
+
 def _pointbot_loop():
     """A neural witness fitted to the gain ``GAIN`` and ``V = x^T P x`` of the linear closed loop."""
     a = torch.tensor([[1.0, 0, 1, 0], [0, 1, 0, 1], [0, 0, 0.8, 0], [0, 0, 0, 0.8]], dtype=torch.float64)

@@ -345,7 +345,9 @@ REGROUP_ROUNDS = 8
 """The most times one step's groups of settled pieces are bisected (:func:`_next_frontier`)."""
 
 
-def _next_frontier(system, policy, parallelotopes, leaf_box, leaf_bound: Bound, parents, *, slack: float, cap: int):
+def _next_frontier(
+    system, policy, parallelotopes, leaf_box, leaf_bound: Bound, parents, *, slack: float, cap: int, fill: float = 0.0
+):
     """The next frontier ``(centre [P, D], basis [P, D, D])`` from the settled pieces (boxes
     ``leaf_box`` ``(centres, half widths)`` ``[L, n]`` of ``(e, w)`` in the ``parallelotopes``
     ``(centre, basis)`` of their ``parents`` ``[L]``, successor bounds ``leaf_bound`` ``[L, D]``).
@@ -354,7 +356,10 @@ def _next_frontier(system, policy, parallelotopes, leaf_box, leaf_bound: Bound, 
     (``mismatch > slack * linear`` in some coordinate: a kink or a curve over the group, e.g. an
     action that saturates on part of it) is bisected along the coordinate of ``e`` whose Jacobian
     varies most over its pieces, at most :data:`REGROUP_ROUNDS` times and while fewer than ``cap``
-    groups exist. Every group becomes one parallelotope (:func:`_enclose_groups`)."""
+    groups exist. So is a group whose pieces fill less than ``fill`` of the box that is their hull
+    (pieces dropped in ``G`` leave holes: a parallelotope around what is left would hold states no
+    piece maps to), along its widest coordinate of ``e``. Every group becomes one parallelotope
+    (:func:`_enclose_groups`)."""
     c_leaf, r_leaf = leaf_box
     centres, bases = parallelotopes
     d = centres.shape[1]
@@ -372,10 +377,18 @@ def _next_frontier(system, policy, parallelotopes, leaf_box, leaf_bound: Bound, 
         jac = leaf_bound.jc[:, :d].reshape(groups.numel(), -1)  # [L, D * D]: the e-rows
         spread = (_per_group(jac, groups, count, "amax") - _per_group(jac, groups, count, "amin")).reshape(count, d, d)
         score = (z_hi - z_lo)[:, :d] * (spread / (linear.unsqueeze(1) + 1e-300)).sum(-1)  # [P, D]
-        axis = score.argmax(-1)
+        strays = (mismatch > slack * linear).any(-1)
+        sparse = torch.zeros_like(strays)
+        if fill > 0:  # the pieces' share of their hull's volume (pieces are disjoint)
+            log_piece = (2 * r_leaf).clamp(min=1e-300).log().sum(-1)  # [L]
+            log_hull = (z_hi - z_lo).clamp(min=1e-300).log().sum(-1)  # [P]
+            filled = torch.zeros(count, dtype=r_leaf.dtype, device=r_leaf.device)
+            filled = filled.index_add(0, groups, (log_piece - log_hull[groups]).exp())
+            sparse = (filled < fill) & ~strays
+        axis = torch.where(sparse, (z_hi - z_lo)[:, :d].argmax(-1), score.argmax(-1))
         upper = c_leaf[torch.arange(groups.numel()), axis[groups]] > z_mid[groups, axis[groups]]
         sizes = torch.bincount(groups[upper], minlength=count)
-        split = (mismatch > slack * linear).any(-1) & (sizes > 0) & (sizes < torch.bincount(groups, minlength=count))
+        split = (strays | sparse) & (sizes > 0) & (sizes < torch.bincount(groups, minlength=count))
         split &= torch.cumsum(split.long(), 0) <= cap - count  # within the cap
         if not bool(split.any()):
             break
@@ -670,8 +683,10 @@ def _tube_steps(system, value, policy, lo, hi, *, steps, from_goal, opts, bar) -
         x_next = None
         if zonotope:  # the successors of each parent's settled pieces, in one parallelotope
             box, forms = ((n_lo + n_hi) / 2, (n_hi - n_lo) / 2), _cat_rows(next_x)
-            slack, cap = opts["regroup_slack"], opts["max_frontier"]
-            parallelotopes = _next_frontier(system, policy, parallelotopes, box, forms, n_par, slack=slack, cap=cap)
+            slack, cap, fill = opts["regroup_slack"], opts["max_frontier"], opts["regroup_fill"]
+            parallelotopes = _next_frontier(
+                system, policy, parallelotopes, box, forms, n_par, slack=slack, cap=cap, fill=fill
+            )
             ones = torch.ones_like(parallelotopes[0])
             frontier = (*_with_disturbance(system, -ones, ones), None)
         elif affine:  # (x_{t+1}, V(x_{t+1}))'s bounds, carried: functions of the same z, constant in w_{t+1}
@@ -724,6 +739,7 @@ def reach_tube(
     merge: str = "none",
     image_slack: float | None = None,
     regroup_slack: float = 0.1,
+    regroup_fill: float = 0.0,
     max_frontier: int = 16_384,
     max_boxes: int = 2_000_000,
     batch_size: int = 2048,
@@ -759,6 +775,9 @@ def reach_tube(
             from one linear map by more than this fraction of the linear part's half width is
             bisected into two parallelotopes (``_next_frontier``; ``inf``: one parallelotope per
             frontier element and step). Default 0.1.
+        regroup_fill (float): ``sets="zonotope"``, in ``[0, 1)``: a group whose settled pieces fill less
+            than this share of their hull's volume (the pieces of a parallelotope that straddles
+            ``G`` around the dropped ones) is bisected too, along its widest coordinate. Default 0 (never).
         max_frontier (int): ``sets="zonotope"``: the most parallelotopes in one step's frontier
             (regrouping stops there; the enclosure stays sound). Default 16,384: on a trained
             ``pointbot1`` run at ``w_bar`` 0.05 a cap of 256 or 4,096 merges the groups of the steps
@@ -798,6 +817,8 @@ def reach_tube(
     check_int("reach_tube", "max_frontier", max_frontier)
     if isinstance(regroup_slack, bool) or not isinstance(regroup_slack, (int, float)) or not regroup_slack >= 0:
         raise ValueError(f"reach_tube: regroup_slack must be a number >= 0 (inf: never regroup), got {regroup_slack!r}")
+    if isinstance(regroup_fill, bool) or not isinstance(regroup_fill, (int, float)) or not 0 <= regroup_fill < 1:
+        raise ValueError(f"reach_tube: regroup_fill must be a number in [0, 1), got {regroup_fill!r}")
     check_finite("reach_tube", "lam", lam, minimum=0)
     if lam > 1:
         raise ValueError(f"reach_tube: lam must be <= 1 (a decrease), got {lam}")
@@ -838,6 +859,7 @@ def reach_tube(
         merge=merge,
         image_slack=image_slack,
         regroup_slack=regroup_slack,
+        regroup_fill=regroup_fill,
         max_frontier=max_frontier,
         max_boxes=max_boxes,
         batch_size=batch_size,
