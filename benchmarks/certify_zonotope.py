@@ -60,6 +60,8 @@ def write_report(folder: Path, path: Path) -> None:
             clause += ", error symbols"
         if rec.get("max_frontier", 256) != 256:
             clause += f", frontier up to {rec['max_frontier']}"
+        if rec.get("start_box") is not None:
+            clause += ", `X0` the box of every start"
         if rec.get("regroup_fill", 0):
             clause += f", regroup fill {rec['regroup_fill']:g}"
         if rec.get("past_saturation", False):
@@ -87,6 +89,9 @@ def main() -> None:
         "--image-slack", type=float, default=None, help="reach_tube's image_slack (split while a successor is loose)"
     )
     p.add_argument("--start", type=int, default=0, help="which start: 0 the nominal one, i the i-th demo's")
+    p.add_argument(
+        "--start-box", action="store_true", help="X0 the smallest box holding every start (the nominal one, the demos')"
+    )
     p.add_argument(
         "--max-frontier",
         type=int,
@@ -120,9 +125,11 @@ def main() -> None:
     value64, policy64 = float64_copy(models.value), float64_copy(policy)
     head = run_head(Path(args.cache), args.cell, models, source)
     x0 = starts[args.start].double()
+    x_lo, x_hi = (starts.double().amin(0), starts.double().amax(0)) if args.start_box else (x0, x0)
     for w_bar in args.disturbances:
         clause = "reach" if args.reach else "decrease" + ("" if args.margin == 0.25 else f"{args.margin:g}")
         clause += "" if args.start == 0 else f"-start{args.start}"
+        clause += "-startbox" if args.start_box else ""
         suffix = "" if args.image_slack is None else f"-slack{args.image_slack:g}"
         suffix += "-symbols" if args.error_symbols else ""
         suffix += "" if args.max_frontier == 256 else f"-frontier{args.max_frontier}"
@@ -136,8 +143,9 @@ def main() -> None:
             continue
         pushed = replace(system, disturbance=torch.full((system.dim,), w_bar, dtype=torch.float64))
         if args.past_saturation:
-            paths = held_trajectories(pushed, policy64, x0, 100)
-            paths = paths[:1] if args.towards == "nominal" else paths
+            froms = starts.double() if args.start_box else x0[None]
+            paths = torch.cat([held_trajectories(pushed, policy64, x, 100) for x in froms])
+            paths = paths[:: 2**pushed.dim + 1] if args.towards == "nominal" else paths
             terminal = design_terminal_set(pushed, auxiliaries=PAST_SATURATION, towards=paths, depth=args.towards_depth)
         else:
             terminal = design_terminal_set(pushed)
@@ -152,8 +160,8 @@ def main() -> None:
                     terminal.as_goal(pushed),
                     value64,
                     policy64,
-                    x0,
-                    x0,
+                    x_lo,
+                    x_hi,
                     steps=100,
                     margin_weight=args.margin,
                     goal_terminal=True,
@@ -191,6 +199,7 @@ def main() -> None:
             "towards_depth": args.towards_depth if args.past_saturation else None,
             "sets": args.sets,
             "start": x0.tolist(),
+            "start_box": [x_lo.tolist(), x_hi.tolist()] if args.start_box else None,
             "terminal": terminal.report(),
             "tubes": tubes,
             "commit": commit,
