@@ -5,7 +5,8 @@ it and ``E`` from the record (``TerminalSet.from_report``). ``E``'s own invarian
 checked on ``--samples`` random states of ``E`` and as many on its rim, each pushed by the 16 corners
 of ``|w_i| <= w_bar`` (the worst case of a convex form), one step of the clipped gain. Then trajectories of the witness from the record's start are simulated
 exactly (float64) under ``--samples`` uniform disturbance sequences, as many whose every push is a
-random corner of ``|w_i| <= w_bar``, the 16 corners held, and the nominal one; then the falsifier
+random corner of ``|w_i| <= w_bar``, the 16 corners held, and the nominal one (a record whose ``X0`` is
+a box, ``--start-box``: each trajectory from its own start, the box's corners first, then uniform); then the falsifier
 (:func:`~torchrl_salved.certify.falsify.falsify_tube`, gradient ascent on the sequences) searches
 the tube's own statement. Every trajectory must enter ``E`` within the proven steps, inside ``B``
 and safe until it does (with the decrease: ``V`` falling by ``w_m`` per step until then). A proof
@@ -31,10 +32,11 @@ from torchrl_salved.certify.terminal import TerminalSet
 
 
 def simulate(system, terminal, value, policy, x0, ws: torch.Tensor, margin: float | None) -> dict:
-    """Trajectories from ``x0`` ``[D]`` under ``ws`` ``[T, M, D]``: the latest step of entry into ``E``, how
-    many never enter it, and how many leave ``B``, enter an obstacle or (``margin``) fail the decrease before."""
+    """Trajectories from ``x0`` ``[D]`` (or one start each, ``[M, D]``) under ``ws`` ``[T, M, D]``: the latest
+    step of entry into ``E``, how many never enter it, and how many leave ``B``, enter an obstacle or
+    (``margin``) fail the decrease before."""
     steps, m = ws.shape[0], ws.shape[1]
-    x = x0.expand(m, x0.numel()).clone()
+    x = x0.expand(m, x0.shape[-1]).clone()
     entered = torch.full((m,), -1, dtype=torch.long)
     broken = torch.zeros(m, dtype=torch.bool)
     with torch.no_grad():
@@ -73,6 +75,14 @@ def escapes_from_e(system, terminal: TerminalSet, samples: int, gen: torch.Gener
     u_lo, u_hi = system.linear[2].to(u), system.linear[3].to(u)
     clipped = ((u < u_lo) | (u > u_hi)).any(-1)
     return {"states": x.shape[0], "escapes": out, "clipped": float(clipped.double().mean())}
+
+
+def box_starts(box, m: int, gen: torch.Generator) -> torch.Tensor:
+    """``m`` starts ``[m, D]`` of the box ``(low, high)``: its ``2^D`` corners first, then uniform (float64)."""
+    lo, hi = (torch.tensor(b, dtype=torch.float64) for b in box)
+    corners = torch.cartesian_prod(*[torch.tensor([0.0, 1.0], dtype=torch.float64)] * lo.numel())
+    uniform = torch.rand(m, lo.numel(), generator=gen, dtype=torch.float64)
+    return (lo + torch.cat([corners, uniform]) * (hi - lo))[:m]
 
 
 def disturbance_kinds(steps: int, samples: int, d: int, w_bar: float, gen: torch.Generator) -> dict:
@@ -124,6 +134,8 @@ def main() -> None:
             policy = float64_copy(policy)
             x0 = torch.tensor(rec["start"], dtype=torch.float64)
             steps, d = 2 * tube["steps"], system.dim
+            box = rec.get("start_box")  # X0 a box: each trajectory from its own start in it
+            box = rec.get("start_box")
             margin = None if rec["reach"] else rec["margin_weight"]
             kinds = disturbance_kinds(steps, args.samples, d, w_bar, gen)
             held = escapes_from_e(system, terminal, args.samples, e_gen)
@@ -131,7 +143,15 @@ def main() -> None:
                 f"{held['states']} states x 16 corners: {held['escapes']} escape (K clips on {held['clipped']:.0%})"
             ]
             for ws in kinds.values():
-                r = simulate(system, terminal, value, policy, x0, ws, margin)
+                r = simulate(
+                    system,
+                    terminal,
+                    value,
+                    policy,
+                    x0 if box is None else box_starts(box, ws.shape[1], e_gen),
+                    ws,
+                    margin,
+                )
                 cells.append(
                     f"{r['trajectories']}: latest entry {r['latest_entry']}, never {r['never_entered']}, broken {r['broken']}"
                 )
@@ -140,7 +160,7 @@ def main() -> None:
                 terminal.as_goal(system),
                 value,
                 policy,
-                x0[None],
+                x0[None] if box is None else box_starts(box, 2**d + 1, e_gen),
                 steps=tube["steps"],
                 margin_weight=rec["margin_weight"],
                 goal_terminal=True,
