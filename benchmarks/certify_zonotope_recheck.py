@@ -129,7 +129,8 @@ def main() -> None:
             models, system, policy, _, _ = run_setup(Path(args.cache), rec["cell"], pad=rec["pad"])
             w_bar = rec["w_bar"]
             system = replace(system, disturbance=torch.full((system.dim,), w_bar, dtype=torch.float64))
-            terminal = TerminalSet.from_report(rec["terminal"])
+            e = rec["terminal"] if "terminal" in rec else rec["tube"]["terminal"]["terminal_set"]  # a CLI record's
+            terminal = TerminalSet.from_report(e)
             value = float64_copy(models.value)
             policy = float64_copy(policy)
             x0 = torch.tensor(rec["start"], dtype=torch.float64)
