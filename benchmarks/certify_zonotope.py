@@ -7,8 +7,9 @@ goal-terminal; with ``--reach``, reach and safety only; ``--image-slack`` as ``r
 boxes, affine and zonotope sets), every one with the same ``--max-boxes``: its verdict, the step it
 reached, boxes, frontier and settled pieces per step, seconds (``--error-symbols``: the networks'
 activation errors kept as symbols, ``error_symbols(True)``; the record's name ends ``-symbols``;
-``--max-frontier``, as ``reach_tube``'s; ``--start i``, the i-th demo's first state instead of the
-nominal start 0; each in the name where not its default, as is ``--margin`` where not 0.25). One
+``--max-frontier``, as ``reach_tube``'s; ``--start i j ...``, the i-th demo's first state instead of the
+nominal start 0, one record each; ``--past-saturation``, ``E`` past its gain's saturation, towards the
+start's trajectories, or with ``--e-every-start`` one ``E`` towards every start's; each in the name where not its default, as is ``--margin`` where not 0.25). One
 JSON per run and ``w_bar`` in ``--out`` (an existing one is kept: the benchmark resumes), and the table ``--out`` + ``.md``.
 
     python benchmarks/certify_zonotope.py CELL --disturbances 0.05 0.15 --out benchmarks/results/certified/zonotope
@@ -60,6 +61,10 @@ def write_report(folder: Path, path: Path) -> None:
             clause += ", error symbols"
         if rec.get("max_frontier", 256) != 256:
             clause += f", frontier up to {rec['max_frontier']}"
+        if rec.get("start_index", 0):
+            clause += f", demo start {rec['start_index']}"
+        if rec.get("e_every_start", False):
+            clause += ", one `E` for every start"
         if rec.get("start_box") is not None:
             clause += ", `X0` the box of every start"
         if rec.get("regroup_fill", 0):
@@ -75,6 +80,64 @@ def write_report(folder: Path, path: Path) -> None:
     path.write_text("\n".join(lines) + "\n")
 
 
+def record_name(args, head: dict, w_bar: float, start: int) -> str:
+    """A record's file name: the run, ``w_bar``, the clause and every option not at its default."""
+    clause = "reach" if args.reach else "decrease" + ("" if args.margin == 0.25 else f"{args.margin:g}")
+    clause += "" if start == 0 else f"-start{start}"
+    clause += "-startbox" if args.start_box else ""
+    suffix = "" if args.image_slack is None else f"-slack{args.image_slack:g}"
+    suffix += "-symbols" if args.error_symbols else ""
+    suffix += "" if args.max_frontier == 256 else f"-frontier{args.max_frontier}"
+    suffix += "" if args.regroup_fill == 0 else f"-fill{args.regroup_fill:g}"
+    if args.past_saturation:
+        variant = (args.towards, args.towards_depth) != ("nominal", 0.5)
+        suffix += "-pastsat" + (f"-{args.towards}{args.towards_depth:g}" if variant else "")
+        suffix += "-eall" if args.e_every_start else ""
+    return f"{head['task']}-{short_method(head['method'])}-s{head['seed']}-w{w_bar:g}-{clause}{suffix}.json"
+
+
+def terminal_set(args, system, policy64, froms: torch.Tensor):
+    """``E`` for ``system`` at its ``w_bar``: today's design, or (``--past-saturation``) past saturation
+    towards the witness's trajectories from the starts ``froms`` ``[S, D]`` (held, or nominal only)."""
+    if not args.past_saturation:
+        return design_terminal_set(system)
+    paths = torch.cat([held_trajectories(system, policy64, x, 100) for x in froms])
+    paths = paths[:: 2**system.dim + 1] if args.towards == "nominal" else paths
+    return design_terminal_set(system, auxiliaries=PAST_SATURATION, towards=paths, depth=args.towards_depth)
+
+
+def tube_run(args, target, value64, policy64, x_lo, x_hi, sets: str) -> dict:
+    """One start tube towards ``target`` (a system whose goal is ``E``) in ``sets``: its report and seconds."""
+    begin = time.perf_counter()
+    with error_symbols(args.error_symbols):
+        tube = reach_tube(
+            target,
+            value64,
+            policy64,
+            x_lo,
+            x_hi,
+            steps=100,
+            margin_weight=args.margin,
+            goal_terminal=True,
+            decrease=not args.reach,
+            sets=sets,
+            max_boxes=args.max_boxes,
+            image_slack=args.image_slack,
+            max_frontier=args.max_frontier,
+            regroup_fill=args.regroup_fill,
+        )
+    check = tube.start
+    return {
+        "status": check.status,
+        "steps": check.steps,
+        "boxes": check.boxes,
+        "frontier": check.frontier,
+        "leaves": check.leaves,
+        "reason": check.reason,
+        "seconds": time.perf_counter() - begin,
+    }
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("cell", help="a cell folder's name in --cache")
@@ -88,7 +151,18 @@ def main() -> None:
     p.add_argument(
         "--image-slack", type=float, default=None, help="reach_tube's image_slack (split while a successor is loose)"
     )
-    p.add_argument("--start", type=int, default=0, help="which start: 0 the nominal one, i the i-th demo's")
+    p.add_argument(
+        "--start",
+        type=int,
+        nargs="+",
+        default=[0],
+        help="which starts, one record each: 0 the nominal one, i the i-th demo's",
+    )
+    p.add_argument(
+        "--e-every-start",
+        action="store_true",
+        help="--past-saturation: one E for every start, designed towards all the starts' trajectories",
+    )
     p.add_argument(
         "--start-box", action="store_true", help="X0 the smallest box holding every start (the nominal one, the demos')"
     )
@@ -124,88 +198,55 @@ def main() -> None:
     models, system, policy, source, starts = run_setup(Path(args.cache), args.cell, pad=args.pad)
     value64, policy64 = float64_copy(models.value), float64_copy(policy)
     head = run_head(Path(args.cache), args.cell, models, source)
-    x0 = starts[args.start].double()
-    x_lo, x_hi = (starts.double().amin(0), starts.double().amax(0)) if args.start_box else (x0, x0)
     for w_bar in args.disturbances:
-        clause = "reach" if args.reach else "decrease" + ("" if args.margin == 0.25 else f"{args.margin:g}")
-        clause += "" if args.start == 0 else f"-start{args.start}"
-        clause += "-startbox" if args.start_box else ""
-        suffix = "" if args.image_slack is None else f"-slack{args.image_slack:g}"
-        suffix += "-symbols" if args.error_symbols else ""
-        suffix += "" if args.max_frontier == 256 else f"-frontier{args.max_frontier}"
-        suffix += "" if args.regroup_fill == 0 else f"-fill{args.regroup_fill:g}"
-        if args.past_saturation:
-            variant = (args.towards, args.towards_depth) != ("nominal", 0.5)
-            suffix += "-pastsat" + (f"-{args.towards}{args.towards_depth:g}" if variant else "")
-        name = f"{head['task']}-{short_method(head['method'])}-s{head['seed']}-w{w_bar:g}-{clause}{suffix}.json"
-        if (out / name).is_file():
-            print("kept", name, flush=True)
-            continue
         pushed = replace(system, disturbance=torch.full((system.dim,), w_bar, dtype=torch.float64))
-        if args.past_saturation:
-            froms = starts.double() if args.start_box else x0[None]
-            paths = torch.cat([held_trajectories(pushed, policy64, x, 100) for x in froms])
-            paths = paths[:: 2**pushed.dim + 1] if args.towards == "nominal" else paths
-            terminal = design_terminal_set(pushed, auxiliaries=PAST_SATURATION, towards=paths, depth=args.towards_depth)
-        else:
-            terminal = design_terminal_set(pushed)
-        if terminal is None:
-            print(f"w_bar {w_bar:g}: no terminal set proven", flush=True)
-            continue
-        tubes = {}
-        for sets in args.sets:
-            begin = time.perf_counter()
-            with error_symbols(args.error_symbols):
-                tube = reach_tube(
-                    terminal.as_goal(pushed),
-                    value64,
-                    policy64,
-                    x_lo,
-                    x_hi,
-                    steps=100,
-                    margin_weight=args.margin,
-                    goal_terminal=True,
-                    decrease=not args.reach,
-                    sets=sets,
-                    max_boxes=args.max_boxes,
-                    image_slack=args.image_slack,
-                    max_frontier=args.max_frontier,
-                    regroup_fill=args.regroup_fill,
-                )
-            check = tube.start
-            tubes[sets] = {
-                "status": check.status,
-                "steps": check.steps,
-                "boxes": check.boxes,
-                "frontier": check.frontier,
-                "leaves": check.leaves,
-                "reason": check.reason,
-                "seconds": time.perf_counter() - begin,
+        shared = None  # E towards every start's trajectories: designed once, the same for every start
+        for start in args.start:
+            name = record_name(args, head, w_bar, start)
+            if (out / name).is_file():
+                print("kept", name, flush=True)
+                continue
+            x0 = starts[start].double()
+            x_lo, x_hi = (starts.double().amin(0), starts.double().amax(0)) if args.start_box else (x0, x0)
+            if args.e_every_start:
+                shared = shared or terminal_set(args, pushed, policy64, starts.double())
+                terminal = shared
+            else:
+                terminal = terminal_set(args, pushed, policy64, starts.double() if args.start_box else x0[None])
+            if terminal is None:
+                print(f"w_bar {w_bar:g}: no terminal set proven", flush=True)
+                break
+            tubes = {
+                sets: tube_run(args, terminal.as_goal(pushed), value64, policy64, x_lo, x_hi, sets)
+                for sets in args.sets
             }
-            print(w_bar, sets, {k: tubes[sets][k] for k in ("status", "steps", "boxes", "seconds")}, flush=True)
-        record = {
-            **head,
-            "w_bar": w_bar,
-            "pad": args.pad,
-            "reach": args.reach,
-            "margin_weight": args.margin,
-            "max_boxes": args.max_boxes,
-            "image_slack": args.image_slack,
-            "error_symbols": args.error_symbols,
-            "max_frontier": args.max_frontier,
-            "regroup_fill": args.regroup_fill,
-            "past_saturation": args.past_saturation,
-            "towards": args.towards if args.past_saturation else None,
-            "towards_depth": args.towards_depth if args.past_saturation else None,
-            "sets": args.sets,
-            "start": x0.tolist(),
-            "start_box": [x_lo.tolist(), x_hi.tolist()] if args.start_box else None,
-            "terminal": terminal.report(),
-            "tubes": tubes,
-            "commit": commit,
-            "machine": _machine(),
-        }
-        (out / name).write_text(json.dumps(record, indent=2))
+            for sets, tube in tubes.items():
+                print(w_bar, start, sets, {k: tube[k] for k in ("status", "steps", "boxes", "seconds")}, flush=True)
+            record = {
+                **head,
+                "w_bar": w_bar,
+                "pad": args.pad,
+                "reach": args.reach,
+                "margin_weight": args.margin,
+                "max_boxes": args.max_boxes,
+                "image_slack": args.image_slack,
+                "error_symbols": args.error_symbols,
+                "max_frontier": args.max_frontier,
+                "regroup_fill": args.regroup_fill,
+                "past_saturation": args.past_saturation,
+                "towards": args.towards if args.past_saturation else None,
+                "towards_depth": args.towards_depth if args.past_saturation else None,
+                "e_every_start": args.e_every_start,
+                "sets": args.sets,
+                "start_index": start,
+                "start": x0.tolist(),
+                "start_box": [x_lo.tolist(), x_hi.tolist()] if args.start_box else None,
+                "terminal": terminal.report(),
+                "tubes": tubes,
+                "commit": commit,
+                "machine": _machine(),
+            }
+            (out / name).write_text(json.dumps(record, indent=2))
     write_report(out, Path(args.out).with_suffix(".md"))
 
 
