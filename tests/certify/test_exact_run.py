@@ -272,7 +272,7 @@ def test_the_tube_towards_a_terminal_set_of_a_run(runs, capsys):
     run = runs[("salved", "pointbot2")]
     tube = ["--tube", "--tube-max-boxes", "2000", "--tube-steps", "60", "--goal-terminal", "--no-figure"]
     args = [str(run), *SMALL, *tube, "--disturbance", "0.15", "--tube-falsify", "8", "--pad", "1.0"]
-    assert main([*args, "--tube-terminal"]) == 0
+    assert main([*args, "--tube-terminal", "--no-tube-past-saturation"]) == 0  # E in K's linear region
     assert "terminal set E (semi-axes" in capsys.readouterr().out
     part = json.loads((run / "certificate.json").read_text())["tube"]["terminal"]
     e = part["terminal_set"]
@@ -310,10 +310,10 @@ def test_the_terminal_set_past_saturation_of_a_run(runs, capsys):
     run = runs[("salved", "pointbot2")]
     tube = ["--tube", "--tube-max-boxes", "2000", "--tube-steps", "60", "--goal-terminal", "--no-figure"]
     args = [str(run), *SMALL, *tube, "--disturbance", "0.05", "--tube-falsify", "8", "--pad", "1.0", "--tube-terminal"]
-    assert main([*args, "--no-tube-goal"]) == 0
+    assert main([*args, "--no-tube-goal", "--no-tube-past-saturation"]) == 0
     inside = json.loads((run / "certificate.json").read_text())["tube"]["terminal"]
     assert inside["past_saturation"] is False and inside["terminal_set"]["auxiliary"] == 1.0
-    assert main([*args, "--no-tube-goal", "--tube-past-saturation"]) == 0
+    assert main([*args, "--no-tube-goal"]) == 0  # the default: E past saturation
     assert "past saturation: auxiliary gain" in capsys.readouterr().out
     part = json.loads((run / "certificate.json").read_text())["tube"]["terminal"]
     e = part["terminal_set"]
@@ -341,9 +341,6 @@ def test_the_terminal_set_past_saturation_of_a_run(runs, capsys):
     u = x @ terminal.gain.T
     nxt = torch.cat([x[:, :2] + x[:, 2:], 0.8 * x[:, 2:] + u.clamp(-1, 1)], -1) + w
     assert bool(terminal.contains(nxt).all()) and float(u.abs().max()) > 1
-    with pytest.raises(SystemExit):
-        main([str(run), "--tube", "--tube-past-saturation"])
-    assert "about tube_terminal's E" in capsys.readouterr().err
 
 
 def test_the_tube_from_one_start_without_the_decrease(runs, capsys):

@@ -270,7 +270,7 @@ def tube_section(
     start: int | None = None,
     progress: bool = False,
     goal: bool = True,
-    past_saturation: bool = False,
+    past_saturation: bool = True,
     write: bool = True,
 ) -> dict:
     """The tube certificate of a run (:func:`~torchrl_salved.certify.tube.reach_tube`): the ``tube``
@@ -312,7 +312,10 @@ def tube_section(
     bar per tube (``reach_tube``'s). With ``goal`` False (``terminal`` needed) only the terminal part
     is proven: the tube towards ``G``, its recurrence, refit and goal hold are skipped and their fields
     are None (a disturbance that holds the loop out of ``G`` leaves that tube unprovable at any budget).
-    ``past_saturation`` is :func:`terminal_part`'s (``E`` past its gain's saturation, towards the starts).
+    ``past_saturation`` is :func:`terminal_part`'s (``E`` past its gain's saturation, towards the starts;
+    default True: on three trained ``pointbot1`` runs at ``w_bar`` 0.05 it proved the nominal start's
+    tube with the decrease in 14-44 times fewer boxes, and it proved a fourth that ``K``'s linear region
+    left unknown within 2 million; ``benchmarks/results/certified/zonotope_pastsat.md``).
 
     Raises:
         RunRefused: for a run without a value or a task without built-in true dynamics.
@@ -455,7 +458,7 @@ TOWARDS_DEPTH = 0.5
 
 
 def terminal_part(
-    system: System, value64, policy64, starts: torch.Tensor, clause: dict, tube: dict, past_saturation: bool = False
+    system: System, value64, policy64, starts: torch.Tensor, clause: dict, tube: dict, past_saturation: bool = True
 ) -> dict:
     """The tube towards a terminal set (the ``tube`` section's ``terminal``; module
     :mod:`~torchrl_salved.certify.terminal`): ``E`` designed for ``system`` at its ``w_bar``, then

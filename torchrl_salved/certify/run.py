@@ -237,8 +237,8 @@ def certify_run(
         tube_max_frontier (int): ``reach_tube``'s ``max_frontier``. Default 16,384.
         tube_goal (bool): the tube towards ``G`` (``tube_section``'s ``goal``; False needs ``tube_terminal``).
             Default True.
-        tube_past_saturation (bool): ``E`` past its gain's saturation, towards the starts
-            (``tube_section``'s ``past_saturation``; needs ``tube_terminal``). Default False.
+        tube_past_saturation (bool): with ``tube_terminal``, ``E`` past its gain's saturation, towards the
+            starts (``tube_section``'s ``past_saturation``). Default True.
         progress (bool): a progress bar per tube (``reach_tube``'s) and per level of the exact searches
             (``verify_level``'s). Default True.
         write (bool): write ``certificate.json``, the CSV row and the failing states. Default True.

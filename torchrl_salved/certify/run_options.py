@@ -119,9 +119,11 @@ class CertifyArgs:
     tube_goal: bool = True
     """The tube towards the goal, its recurrence and the goal hold (--no-tube-goal, with --tube-terminal: only the
     starts' tube towards E, for a disturbance that holds the loop out of the goal)."""
-    tube_past_saturation: bool = False
-    """--tube-terminal: the terminal set E may reach past its gain's saturation (the closed form with an auxiliary
-    gain, Hu and Lin's convex hull) and is the candidate the starts' nominal trajectories enter earliest."""
+    tube_past_saturation: bool = True
+    """With --tube-terminal: the terminal set E may reach past its gain's saturation (the closed form with an
+    auxiliary gain, Hu and Lin's convex hull) and is the candidate that the witness's trajectories from the starts
+    (nominal, and each corner push held) all enter earliest (--no-tube-past-saturation: E inside the gain's linear
+    region, the largest smallest semi-axis)."""
     progress: bool = True
     """Progress bars on stderr: per tube its steps, frontier and boxes, per level of the exact searches the boxes
     bounded against --exact-max-boxes (--no-progress hides them)."""
@@ -202,8 +204,6 @@ def check_certify_options(options: dict) -> None:
         check_int(owner, "tube_max_frontier", o.get("tube_max_frontier", CertifyArgs.tube_max_frontier))
         if not o.get("tube_goal", True) and not o.get("tube_terminal", False):
             raise ValueError(f"{owner}: tube_goal false (--no-tube-goal) leaves nothing to prove without tube_terminal")
-        if o.get("tube_past_saturation", False) and not o.get("tube_terminal", False):
-            raise ValueError(f"{owner}: tube_past_saturation (--tube-past-saturation) is about tube_terminal's E")
         if o.get("tube_start") is not None:
             check_int(owner, "tube_start", o["tube_start"], minimum=0)
         check_int(owner, "tube_refit_steps", o.get("tube_refit_steps", CertifyArgs.tube_refit_steps), minimum=0)
