@@ -113,7 +113,8 @@ class TerminalSet:
         p (Tensor): ``[D, D]`` ``P``. centre (Tensor): ``[D]`` ``x*``. level (float): ``c``.
         gain (Tensor): ``[D_act, D]`` ``K`` (float64 copy of the feedback's gain).
         disturbance (Tensor): ``[D]`` ``w_bar``.
-        contraction (float): ``lambda = ||C A_cl C^-1||_2`` (nan without ``System.linear``).
+        contraction (float): ``lambda = ||C A_cl C^-1||_2``, past saturation the largest over the vertex
+            matrices (nan without ``System.linear``).
         push (float): ``omega = max_w ||C w||``.
         saturation_level (float): ``c_sat`` of the auxiliary gain ``auxiliary * K`` (nan without ``System.linear``).
         invariant (str): ``"proven"``, ``"refuted"`` or ``"unknown"``; by (str): ``"closed form"`` or ``"bounds"``.
