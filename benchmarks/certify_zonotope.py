@@ -75,6 +75,16 @@ def write_report(folder: Path, path: Path) -> None:
         lines.append(
             f"| {rec['task']} {rec['method']} s{rec['seed']} | {rec['w_bar']:g} | {clause} | {axes} | {' | '.join(cells)} |"
         )
+    counts = {}
+    for rec in records:
+        for sets in rec["sets"]:
+            key = (f"{rec['task']} {rec['method']} s{rec['seed']}", rec["w_bar"], sets)
+            status = rec["tubes"][sets]["status"]
+            counts.setdefault(key, {}).setdefault(status, 0)
+            counts[key][status] += 1
+    lines += ["", "Verdicts per run, `w_bar` and set (records of every clause together):", ""]
+    for (run, w_bar, sets), by in sorted(counts.items()):
+        lines.append(f"- {run}, `w_bar` {w_bar:g}, `{sets}`: " + ", ".join(f"{n} {k}" for k, n in sorted(by.items())))
     commits = sorted({r["commit"] for r in records})
     lines += ["", f"Commits: {', '.join(commits)}. Machine: {records[0]['machine'] if records else ''}."]
     path.write_text("\n".join(lines) + "\n")
