@@ -27,9 +27,8 @@ import torch
 from certify_exact import _machine, records_folder, run_head, run_setup, short_method  # beside this script
 
 from torchrl_salved.certify import error_symbols, reach_tube
-from torchrl_salved.certify.closed_loop import held_trajectories
-from torchrl_salved.certify.exact_run import PAST_SATURATION, float64_copy
-from torchrl_salved.certify.terminal import design_terminal_set
+from torchrl_salved.certify.exact_run import float64_copy
+from torchrl_salved.certify.terminal import design_past_saturation, design_terminal_set
 
 
 def write_report(folder: Path, path: Path) -> None:
@@ -111,9 +110,7 @@ def terminal_set(args, system, policy64, froms: torch.Tensor):
     towards the witness's trajectories from the starts ``froms`` ``[S, D]`` (held, or nominal only)."""
     if not args.past_saturation:
         return design_terminal_set(system)
-    paths = torch.cat([held_trajectories(system, policy64, x, 100) for x in froms])
-    paths = paths[:: 2**system.dim + 1] if args.towards == "nominal" else paths
-    return design_terminal_set(system, auxiliaries=PAST_SATURATION, towards=paths, depth=args.towards_depth)
+    return design_past_saturation(system, policy64, froms, 100, held=args.towards == "held", depth=args.towards_depth)
 
 
 def tube_run(args, target, value64, policy64, x_lo, x_hi, sets: str) -> dict:

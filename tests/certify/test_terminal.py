@@ -20,7 +20,14 @@ from test_goal_terminal import _line  # the 1-D loop, beside this file
 
 from torchrl_salved.certify import LinearFeedback, QuadraticValue, pointbot_system
 from torchrl_salved.certify.closed_loop import held_trajectories
-from torchrl_salved.certify.terminal import SwitchedPolicy, TerminalSet, design_terminal_set, invariant_ellipsoid
+from torchrl_salved.certify.terminal import (
+    PAST_SATURATION,
+    SwitchedPolicy,
+    TerminalSet,
+    design_past_saturation,
+    design_terminal_set,
+    invariant_ellipsoid,
+)
 from torchrl_salved.certify.tube import reach_tube
 
 ONE = torch.ones(1, dtype=torch.float64)
@@ -332,3 +339,18 @@ def test_the_held_trajectories_of_the_line():
         held_trajectories(_line_system(0.3), _feedback(), torch.zeros(2), 3)
     with pytest.raises(ValueError, match="pushes"):
         held_trajectories(_line_system(0.3), _feedback(), torch.zeros(1), 3, torch.zeros(2, 2))
+
+
+def test_designed_past_saturation_towards_the_starts():
+    # the same E as design_terminal_set towards the trajectories themselves; nominal only: one per start
+    system = pointbot_system(1, torch.tensor([-60.0, -20, -5, -5]), torch.tensor([20.0, 20, 5, 5]), disturbance=0.15)
+    feedback = LinearFeedback(torch.tensor([[-0.2, 0, -0.6, 0], [0, -0.2, 0, -0.6]]))
+    starts = torch.tensor([[-50.0, 5, 0, 0], [-40.0, -5, 0, 0]], dtype=torch.float64)
+    options = dict(costs=(10.0,), shapes=5)
+    for held, per_start in ((True, 17), (False, 1)):
+        ours = design_past_saturation(system, feedback, starts, 40, held=held, **options)
+        pushes = None if held else torch.zeros(1, 4, dtype=torch.float64)
+        paths = torch.cat([held_trajectories(system, feedback, x, 40, pushes) for x in starts])
+        assert paths.shape[0] == 2 * per_start
+        theirs = design_terminal_set(system, auxiliaries=PAST_SATURATION, towards=paths, **options)
+        assert ours.report() == {**theirs.report(), "seconds": ours.seconds}

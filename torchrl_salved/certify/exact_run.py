@@ -21,13 +21,12 @@ import torch
 
 from torchrl_salved.build import make_task, make_witness, witness_pairs
 from torchrl_salved.certify.bounds import float64_copy
-from torchrl_salved.certify.closed_loop import held_trajectories
 from torchrl_salved.certify.exact import ExactCertificate, exact_level
 from torchrl_salved.certify.falsify import falsify_tube
 from torchrl_salved.certify.goal_hold import goal_hold
 from torchrl_salved.certify.model_system import model_system
 from torchrl_salved.certify.systems import System, system_for_task
-from torchrl_salved.certify.terminal import design_terminal_set
+from torchrl_salved.certify.terminal import design_past_saturation, design_terminal_set
 from torchrl_salved.certify.tube import reach_tube
 from torchrl_salved.certify.witness_refit import refit_witness
 from torchrl_salved.config import RunRefused
@@ -450,27 +449,19 @@ def _goal_part(
     }
 
 
-PAST_SATURATION = (1.0, 0.7, 0.5, 0.3, 0.2, 0.1)
-"""The auxiliary scales ``alpha`` a terminal set past saturation is searched over (``design_terminal_set``'s ``auxiliaries``)."""
-
-TOWARDS_DEPTH = 0.5
-"""How deep in ``E`` (a share of its level) each trajectory a terminal set past saturation is designed towards must lie."""
-
-
 def terminal_part(
     system: System, value64, policy64, starts: torch.Tensor, clause: dict, tube: dict, past_saturation: bool = True
 ) -> dict:
     """The tube towards a terminal set (the ``tube`` section's ``terminal``; module
     :mod:`~torchrl_salved.certify.terminal`): ``E`` designed for ``system`` at its ``w_bar``, then
     ``reach_tube`` from ``starts`` to ``E`` with ``clause`` and ``tube`` (``reach_tube``'s options).
-    With ``past_saturation``, ``E`` may reach past its gain's saturation (:data:`PAST_SATURATION`) and is
-    the candidate that the witness's trajectories from the starts (nominal and each corner of the
-    disturbance held, :func:`~torchrl_salved.certify.closed_loop.held_trajectories`) all enter earliest."""
+    With ``past_saturation``, ``E`` may reach past its gain's saturation and is the candidate that the
+    witness's trajectories from the starts (nominal and each corner of the disturbance held) all enter
+    earliest (:func:`~torchrl_salved.certify.terminal.design_past_saturation`)."""
     if system.linear is None:
         return {"proven": False, "terminal_set": None, "reason": f"{system.name}: a terminal set needs linear dynamics"}
     if past_saturation:
-        paths = torch.cat([held_trajectories(system, policy64, x0, tube["steps"]) for x0 in starts.double()])
-        terminal = design_terminal_set(system, auxiliaries=PAST_SATURATION, towards=paths, depth=TOWARDS_DEPTH)
+        terminal = design_past_saturation(system, policy64, starts, tube["steps"])
     else:
         terminal = design_terminal_set(system)
     if terminal is None:

@@ -73,14 +73,23 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
-from torchrl_salved.certify.closed_loop import LinearFeedback, witness_actions
+from torchrl_salved.certify.closed_loop import LinearFeedback, held_trajectories, witness_actions
 from torchrl_salved.certify.exact import _split, closed_loop_bounds
 from torchrl_salved.certify.quadratic import QuadraticValue, discrete_lyapunov
 from torchrl_salved.certify.systems import System
 from torchrl_salved.envs.teacher import lqr_gains
 from torchrl_salved.validation import check_choice, check_finite, check_int
 
-__all__ = ["RELATIVE_SLACK", "SwitchedPolicy", "TerminalSet", "design_terminal_set", "invariant_ellipsoid"]
+__all__ = [
+    "PAST_SATURATION",
+    "RELATIVE_SLACK",
+    "SwitchedPolicy",
+    "TOWARDS_DEPTH",
+    "TerminalSet",
+    "design_past_saturation",
+    "design_terminal_set",
+    "invariant_ellipsoid",
+]
 
 RELATIVE_SLACK = 1e-9
 """The closed form's conditions must hold with this relative slack (float64 rounding is ~1e-15 here)."""
@@ -650,6 +659,34 @@ def design_terminal_set(
                             candidate.design["entry"] = entry
                         best, best_key = candidate, key
     return best
+
+
+PAST_SATURATION = (1.0, 0.7, 0.5, 0.3, 0.2, 0.1)
+"""The auxiliary scales ``alpha`` :func:`design_past_saturation` searches (``design_terminal_set``'s ``auxiliaries``)."""
+
+TOWARDS_DEPTH = 0.5
+""":func:`design_past_saturation`'s ``depth``: how deep in ``E`` (a share of its level) each trajectory must lie."""
+
+
+def design_past_saturation(
+    system: System,
+    policy: nn.Module,
+    starts: torch.Tensor,
+    steps: int,
+    *,
+    held: bool = True,
+    depth: float = TOWARDS_DEPTH,
+    **design,
+) -> TerminalSet | None:
+    """:func:`design_terminal_set` past saturation (:data:`PAST_SATURATION`) towards the witness's
+    trajectories from ``starts`` ``[S, D]``, ``steps`` steps each
+    (:func:`~torchrl_salved.certify.closed_loop.held_trajectories`: the nominal loop and, with
+    ``held``, each corner push of ``|w_i| <= w_bar_i`` held; without, the nominal loop only).
+    ``design``: more of :func:`design_terminal_set`'s options (``costs``, ``shapes``, ``centre``)."""
+    pushes = None if held else torch.zeros(1, system.dim, dtype=torch.float64)
+    starts = torch.as_tensor(starts, dtype=torch.float64)
+    paths = torch.cat([held_trajectories(system, policy, x0, steps, pushes) for x0 in starts])
+    return design_terminal_set(system, auxiliaries=PAST_SATURATION, towards=paths, depth=depth, **design)
 
 
 def _entry(states: torch.Tensor, p: torch.Tensor, centre: torch.Tensor, level: float) -> int:
